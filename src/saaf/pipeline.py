@@ -1,0 +1,205 @@
+"""The run folder: one sub-folder per stage, each written atomically, with a manifest in ``run.json``.
+
+A stage's *digest* hashes its config, its code version and the digests of the stages (or the scene) it
+reads. A stage whose digest is unchanged and whose folder exists is skipped, so a rerun after a crash
+resumes where it stopped, and a changed config re-runs that stage and everything after it.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from saaf import __version__
+from saaf.errors import SaafError
+from saaf.io import config_hash, read_json, write_json
+
+# Stage order of the pipeline, and which command makes each stage.
+STAGES = ["splat", "tracks", "labels", "features", "autoencoder", "field"]
+COMMAND_OF = {
+    "splat": "saaf splat",
+    "tracks": "saaf track",
+    "labels": "saaf label",
+    "features": "saaf features",
+    "autoencoder": "saaf autoencoder",
+    "field": "saaf field",
+}
+
+
+@dataclass
+class StageResult:
+    name: str
+    dir: Path
+    skipped: bool
+    seconds: float
+    summary: dict[str, Any]
+
+
+def scene_digest(scene_root: str | Path) -> str:
+    """Hash of a scene folder's metadata files and the names and sizes of its images."""
+    root = Path(scene_root)
+    parts: dict[str, Any] = {}
+    for name in sorted(os.listdir(root)):
+        p = root / name
+        if p.is_file() and p.suffix == ".json":
+            parts[name] = config_hash(p.read_text(encoding="utf-8", errors="replace"))
+    for sub in ("images", "depth", "instance", "sparse"):
+        d = root / sub
+        if d.is_dir():
+            parts[sub] = sorted(
+                (str(q.relative_to(d)), q.stat().st_size) for q in d.rglob("*") if q.is_file()
+            )
+    return config_hash(parts)
+
+
+class Run:
+    """A run folder ``RUN/`` holding every stage's artifacts for one scene."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self._meta_path = self.path / "run.json"
+
+    @classmethod
+    def create(cls, path: str | Path, scene_root: str | Path) -> Run:
+        """Open ``path`` as the run of ``scene_root``, creating it if needed."""
+        run = cls(path)
+        scene_root = Path(scene_root).resolve()
+        if run._meta_path.exists():
+            meta = run.meta
+            if Path(meta["scene"]) != scene_root:
+                raise SaafError(
+                    run.path,
+                    f"this run belongs to scene {meta['scene']}, not {scene_root}; use another --out",
+                )
+            return run
+        if run.path.exists() and any(run.path.iterdir()):
+            raise SaafError(run.path, "exists, is not empty and has no run.json; choose another --out")
+        run.path.mkdir(parents=True, exist_ok=True)
+        write_json(run._meta_path, {"scene": str(scene_root), "saaf": __version__, "stages": {}})
+        return run
+
+    @classmethod
+    def open(cls, path: str | Path) -> Run:
+        """Open an existing run folder (errors name the folder when it is not one)."""
+        run = cls(path)
+        if not run.path.is_dir():
+            raise SaafError(run.path, "run folder not found")
+        if not run._meta_path.is_file():
+            raise SaafError(
+                run.path, "not a saaf run folder (no run.json); create one with 'saaf splat SCENE --out RUN'"
+            )
+        return run
+
+    @property
+    def meta(self) -> dict[str, Any]:
+        return read_json(self._meta_path)
+
+    @property
+    def scene_root(self) -> Path:
+        return Path(self.meta["scene"])
+
+    def load_scene(self):
+        from saaf.scene.load import load_scene
+
+        return load_scene(self.scene_root)
+
+    def stage_dir(self, name: str) -> Path:
+        return self.path / name
+
+    def work_dir(self, name: str) -> Path:
+        """A folder that survives a crash of stage ``name`` (checkpoints to resume from)."""
+        d = self.path / ".work" / name
+        d.mkdir(parents=True, exist_ok=True)
+        return d
+
+    def manifest(self, name: str) -> dict[str, Any] | None:
+        m = self.meta["stages"].get(name)
+        if m is None or not self.stage_dir(name).is_dir():
+            return None
+        return m
+
+    def require(self, name: str) -> Path:
+        """The folder of a finished stage, or an error saying which command makes it."""
+        if self.manifest(name) is None:
+            cmd = COMMAND_OF.get(name, name)
+            raise SaafError(
+                self.stage_dir(name), f"stage '{name}' has not run yet; run '{cmd} {self.path}' first"
+            )
+        return self.stage_dir(name)
+
+    def digest_of(self, upstream: list[str]) -> dict[str, str]:
+        """Digests of the named upstream stages ('scene' for the scene folder)."""
+        out = {}
+        for name in upstream:
+            if name == "scene":
+                out["scene"] = scene_digest(self.scene_root)
+            else:
+                self.require(name)
+                out[name] = self.manifest(name)["digest"]
+        return out
+
+    def run_stage(
+        self,
+        name: str,
+        config: dict[str, Any],
+        upstream: list[str],
+        build: Callable[[Path, Path], dict[str, Any] | None],
+        force: bool = False,
+    ) -> StageResult:
+        """Run stage ``name`` unless its digest is unchanged.
+
+        ``build(out_dir, work_dir)`` writes the stage's artifacts into ``out_dir`` (a temporary folder
+        that replaces ``RUN/name`` only when ``build`` returns) and may keep checkpoints in
+        ``work_dir``, which survives a crash so that a rerun can resume. It returns a small summary dict
+        stored in the manifest.
+        """
+        inputs = self.digest_of(upstream)
+        digest = config_hash({"config": config, "inputs": inputs, "version": __version__})
+        old = self.manifest(name)
+        if old is not None and old.get("digest") == digest and not force:
+            return StageResult(name, self.stage_dir(name), True, 0.0, old.get("summary", {}))
+
+        tmp = self.path / f".{name}.tmp"
+        if tmp.exists():
+            shutil.rmtree(tmp)
+        tmp.mkdir(parents=True)
+        work = self.work_dir(name)
+        stamp = work / "digest.json"
+        if stamp.exists() and json.loads(stamp.read_text()).get("digest") != digest:
+            # Checkpoints of another config must not be resumed from.
+            shutil.rmtree(work)
+            work.mkdir(parents=True)
+        stamp.write_text(json.dumps({"digest": digest}))
+        t0 = time.perf_counter()
+        try:
+            summary = build(tmp, work) or {}
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        seconds = time.perf_counter() - t0
+        final = self.stage_dir(name)
+        trash = self.path / f".{name}.old"
+        if final.exists():
+            os.replace(final, trash)
+        os.replace(tmp, final)
+        shutil.rmtree(trash, ignore_errors=True)
+        shutil.rmtree(work, ignore_errors=True)
+
+        meta = self.meta
+        meta["stages"][name] = {
+            "digest": digest,
+            "config": config,
+            "inputs": inputs,
+            "version": __version__,
+            "seconds": round(seconds, 3),
+            "finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
+            "summary": summary,
+        }
+        write_json(self._meta_path, meta)
+        return StageResult(name, final, False, seconds, summary)

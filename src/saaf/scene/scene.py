@@ -1,0 +1,155 @@
+"""The uniform scene structure that every format reader returns; nothing downstream knows the format."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from saaf.errors import SaafError
+from saaf.io import read_image
+from saaf.scene.camera import Camera
+
+
+@dataclass
+class Frame:
+    """One view. Paths are absolute; depth and instance maps are optional."""
+
+    index: int
+    name: str
+    image_path: Path
+    camera: Camera
+    depth_path: Path | None = None
+    instance_path: Path | None = None
+
+    def load_image(self, background: tuple[float, float, float] = (1.0, 1.0, 1.0)) -> np.ndarray:
+        """[H, W, 3] float32 RGB in [0, 1]; RGBA is composited on ``background``."""
+        im = read_image(self.image_path)
+        if im.ndim == 2:
+            im = np.repeat(im[..., None], 3, axis=-1)
+        if im.dtype == np.uint16:
+            rgb = im.astype(np.float32) / 65535.0
+        else:
+            rgb = im.astype(np.float32) / 255.0
+        if rgb.shape[-1] == 4:
+            a = rgb[..., 3:4]
+            rgb = rgb[..., :3] * a + np.asarray(background, np.float32) * (1.0 - a)
+        self._check_size(rgb, self.image_path)
+        return np.ascontiguousarray(rgb[..., :3])
+
+    def load_depth(self, unit_scale: float) -> np.ndarray | None:
+        """[H, W] float32 z-depth in metres (0 = unknown), or None when the frame has no depth."""
+        if self.depth_path is None:
+            return None
+        d = read_image(self.depth_path)
+        if d.ndim != 2:
+            raise SaafError(self.depth_path, f"depth must be a single-channel PNG, got shape {d.shape}")
+        self._check_size(d, self.depth_path)
+        return d.astype(np.float32) * np.float32(unit_scale)
+
+    def load_instance(self) -> np.ndarray | None:
+        """[H, W] int32 instance ids (0 = background), or None when the frame has none."""
+        if self.instance_path is None:
+            return None
+        m = read_image(self.instance_path)
+        if m.ndim != 2:
+            raise SaafError(self.instance_path, f"instance map must be single-channel, got shape {m.shape}")
+        self._check_size(m, self.instance_path)
+        return m.astype(np.int32)
+
+    def _check_size(self, arr: np.ndarray, path: Path) -> None:
+        h, w = arr.shape[:2]
+        if (w, h) != (self.camera.width, self.camera.height):
+            raise SaafError(
+                path, f"size {w}x{h} does not match the intrinsics {self.camera.width}x{self.camera.height}"
+            )
+
+
+@dataclass
+class Instance:
+    """A ground-truth object (scene.json). ``kind`` is "object" or "background" (table, floor, walls)."""
+
+    id: int
+    label: str
+    category: str = ""
+    supercategories: list[str] = field(default_factory=list)
+    color: str = ""
+    description: str = ""
+    aabb_world: np.ndarray | None = None  # [2, 3] min and max corner, metres
+    pose_world: np.ndarray | None = None  # [4, 4]
+    kind: str = "object"
+
+
+@dataclass
+class Query:
+    """An evaluation query: ``ids`` are every instance the text refers to."""
+
+    text: str
+    ids: list[int]
+    ambiguous: bool
+
+
+@dataclass
+class Scene:
+    """A capture: frames with cameras, plus whatever ground truth and priors the folder carries."""
+
+    root: Path
+    frames: list[Frame]
+    source_format: str
+    depth_unit_scale: float = 0.001
+    background_color: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    background_id: int = 0
+    instances: list[Instance] = field(default_factory=list)
+    queries: list[Query] = field(default_factory=list)
+    points_xyz: np.ndarray | None = None  # [P, 3] sparse points (COLMAP), for initialisation
+    points_rgb: np.ndarray | None = None  # [P, 3] uint8
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    @property
+    def has_depth(self) -> bool:
+        return bool(self.frames) and all(f.depth_path is not None for f in self.frames)
+
+    @property
+    def has_instances(self) -> bool:
+        return bool(self.frames) and all(f.instance_path is not None for f in self.frames)
+
+    @property
+    def objects(self) -> list[Instance]:
+        """Ground-truth instances that are objects (not table/floor/walls)."""
+        return [i for i in self.instances if i.kind == "object"]
+
+    def instance(self, instance_id: int) -> Instance:
+        for inst in self.instances:
+            if inst.id == instance_id:
+                return inst
+        raise SaafError("scene.json", f"no instance with id {instance_id}")
+
+    def split(self, test_every: int = 8) -> tuple[list[int], list[int]]:
+        """Train and test frame indices: every ``test_every``-th view (0, 8, 16, ...) is held out.
+
+        ``test_every <= 0`` holds out nothing. A scene whose frames came from split files
+        (``transforms_train.json`` / ``transforms_test.json``) keeps that split instead.
+        """
+        if "split" in self.extra:
+            split = self.extra["split"]
+            return list(split["train"]), list(split["test"])
+        idx = list(range(len(self.frames)))
+        if test_every <= 0:
+            return idx, []
+        test = [i for i in idx if i % test_every == 0]
+        train = [i for i in idx if i % test_every != 0]
+        return train, test
+
+    def load_image(self, i: int) -> np.ndarray:
+        return self.frames[i].load_image(self.background_color)
+
+    def load_depth(self, i: int) -> np.ndarray | None:
+        return self.frames[i].load_depth(self.depth_unit_scale)
+
+    def load_instance(self, i: int) -> np.ndarray | None:
+        return self.frames[i].load_instance()
