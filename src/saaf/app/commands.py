@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import typer
 
 
@@ -14,3 +16,26 @@ def register(app: typer.Typer) -> None:
         from saaf import __version__
 
         typer.echo(f"saaf {__version__} (torch {torch.__version__})")
+
+    @app.command()
+    def fit(
+        scene: Path = typer.Argument(..., help="Scene folder (SCENE_FORMAT layout)."),
+        out: Path = typer.Option(
+            ..., "--out", help="Run folder to write (created, or resumed if it exists)."
+        ),
+        preset: str = typer.Option(
+            "offline",
+            "--preset",
+            help="offline: offline tracker and labeller, SIMULATED image encoder (needs ground truth); "
+            "real: SAM2, VLM labeller, CLIP.",
+        ),
+        fast: bool = typer.Option(
+            False, "--fast", help="Few steps and small resolution (tests, quick looks)."
+        ),
+    ) -> None:
+        """Run every stage (splat, tracks, labels, features, autoencoder, field), skipping unchanged ones."""
+        from saaf.app.fit import fit_and_print
+
+        if preset == "offline":
+            typer.echo("preset offline: the image encoder is SIMULATED from ground truth (not recognition)")
+        fit_and_print(scene, out, preset, fast)

@@ -1,0 +1,86 @@
+"""Named sets of stage configs: ``offline`` (no model weights, simulated image encoder) and ``real``.
+
+``fast`` shrinks every stage (few steps, small resolution) so that a whole fit of the small built-in
+scene runs in about a minute on one CPU thread; the tests and the demo's quick mode use it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+from typing import Any
+
+from saaf.errors import SaafError
+from saaf.pipeline import STAGES
+
+PRESETS = ("offline", "real")
+
+# Stage name -> (module, config class). The configs' defaults are the stage owners' full-quality settings.
+CONFIG_CLASSES: dict[str, tuple[str, str]] = {
+    "splat": ("saaf.splat", "SplatConfig"),
+    "tracks": ("saaf.track", "TrackConfig"),
+    "labels": ("saaf.label", "LabelConfig"),
+    "features": ("saaf.encode", "FeaturesConfig"),
+    "autoencoder": ("saaf.space", "SpaceConfig"),
+    "field": ("saaf.field", "FieldConfig"),
+}
+
+# Which backend each preset picks per stage.
+_BACKENDS: dict[str, dict[str, dict[str, Any]]] = {
+    "offline": {
+        "tracks": {"backend": "offline"},
+        "labels": {"backend": "offline"},
+        "features": {"encoder": "simulated"},
+    },
+    "real": {
+        "tracks": {"backend": "sam2"},
+        "labels": {"backend": "vlm"},
+        "features": {"encoder": "clip"},
+    },
+}
+
+# What "fast" means per stage: few optimisation steps and a reduced resolution.
+_FAST: dict[str, dict[str, Any]] = {
+    "splat": {"steps": 400},
+    "autoencoder": {"epochs": 60},
+    "field": {"steps": 150},
+}
+
+
+def config_class(stage: str) -> type:
+    """The config dataclass of ``stage`` (imported on demand, so a missing stage names itself)."""
+    if stage not in CONFIG_CLASSES:
+        raise SaafError(stage, f"unknown stage; stages are {', '.join(STAGES)}")
+    module, name = CONFIG_CLASSES[stage]
+    try:
+        return getattr(importlib.import_module(module), name)
+    except (ImportError, AttributeError) as e:
+        raise SaafError(module, f"stage '{stage}' is not available ({e})") from None
+
+
+def build_config(stage: str, **overrides: Any) -> Any:
+    """``<Stage>Config(**overrides)``, with a clear error when an override names no field of it."""
+    cls = config_class(stage)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(overrides) - names)
+    if unknown:
+        raise SaafError(f"{cls.__name__}", f"has no field(s) {', '.join(unknown)}")
+    return cls(**overrides)
+
+
+def preset_overrides(preset: str, fast: bool = False) -> dict[str, dict[str, Any]]:
+    """Per-stage field overrides of a preset (plain dicts, no imports)."""
+    if preset not in PRESETS:
+        raise SaafError("--preset", f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
+    out: dict[str, dict[str, Any]] = {s: {} for s in STAGES}
+    for stage, kw in _BACKENDS[preset].items():
+        out[stage].update(kw)
+    if fast:
+        for stage, kw in _FAST.items():
+            out[stage].update(kw)
+    return out
+
+
+def preset_configs(preset: str = "offline", fast: bool = False) -> dict[str, Any]:
+    """Stage name -> config instance for ``preset`` ("offline" | "real"); ``fast`` for tests and demos."""
+    return {stage: build_config(stage, **kw) for stage, kw in preset_overrides(preset, fast).items()}
