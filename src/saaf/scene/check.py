@@ -1,0 +1,250 @@
+"""``check_scene``: structural validation of a scene and the reprojection consistency of its ground truth.
+
+Structure: every referenced file exists, image / depth / instance sizes match the intrinsics, poses are
+finite rotations, intrinsics are positive, queries name known instances. Consistency: for each view and
+its nearest views (by camera centre), the object pixels of view a are lifted to 3D with a's depth,
+projected into view b and depth-tested against b's depth; of those visible in b, the fraction that lands
+on the same instance id says whether poses, depth and instance maps agree.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from saaf.errors import SaafError
+from saaf.scene.camera import is_rotation
+from saaf.scene.scene import Scene
+
+# PIL modes that hold one channel of integers: 8- and 16-bit PNG grey, and PIL's 32-bit integer mode.
+_SINGLE_CHANNEL_MODES = ("L", "I", "I;16", "I;16B", "I;16L")
+
+
+@dataclass
+class Problem:
+    """A structural problem: the file (or folder) at fault and what is wrong."""
+
+    where: str
+    problem: str
+
+    def __str__(self) -> str:
+        return f"{self.where}: {self.problem}"
+
+
+@dataclass
+class PairConsistency:
+    """Reprojection of view ``a``'s object pixels into view ``b``.
+
+    checked: object pixels of a that are visible in b (inside the image, passing the depth test).
+    same:    of those, how many land on the same instance id in b.
+    """
+
+    a: int
+    b: int
+    checked: int
+    same: int
+
+    @property
+    def fraction(self) -> float:
+        return self.same / self.checked if self.checked else float("nan")
+
+
+@dataclass
+class CheckReport:
+    """What ``check_scene`` found. ``consistency`` is None when the scene lacks depth or instance maps."""
+
+    frames: int
+    problems: list[Problem] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
+    pairs: list[PairConsistency] = field(default_factory=list)
+
+    @property
+    def ok(self) -> bool:
+        """True when there is no structural problem."""
+        return not self.problems
+
+    @property
+    def checked_pixels(self) -> int:
+        return sum(p.checked for p in self.pairs)
+
+    @property
+    def consistency(self) -> float | None:
+        """Fraction of visible reprojected object pixels (over all pairs) that keep their instance id."""
+        n = self.checked_pixels
+        return sum(p.same for p in self.pairs) / n if n else None
+
+    def error(self) -> SaafError | None:
+        """The first structural problem as a SaafError (naming how many more there are), or None."""
+        if not self.problems:
+            return None
+        first = self.problems[0]
+        more = f" (and {len(self.problems) - 1} more problems)" if len(self.problems) > 1 else ""
+        return SaafError(first.where, first.problem + more)
+
+
+def _check_map_file(path: Path, cam, kind: str, problems: list[Problem]) -> None:
+    """Existence, readability, size and channel count of an image, depth or instance file."""
+    from PIL import Image, UnidentifiedImageError
+
+    if not path.is_file():
+        problems.append(Problem(str(path), f"{kind} file not found"))
+        return
+    try:
+        with Image.open(path) as im:
+            (w, h), mode = im.size, im.mode
+    except (UnidentifiedImageError, OSError) as e:
+        problems.append(Problem(str(path), f"unreadable {kind} ({e})"))
+        return
+    if (w, h) != (cam.width, cam.height):
+        problems.append(
+            Problem(str(path), f"{kind} size {w}x{h} does not match the intrinsics {cam.width}x{cam.height}")
+        )
+    if kind != "image" and mode not in _SINGLE_CHANNEL_MODES:
+        problems.append(
+            Problem(str(path), f"{kind} map must be a single-channel integer PNG, got mode {mode}")
+        )
+
+
+def check_structure(scene: Scene) -> list[Problem]:
+    """Every structural problem of ``scene`` (an empty list when it is valid)."""
+    problems: list[Problem] = []
+    cameras_file = str(scene.extra.get("cameras_file", scene.root))
+    if not scene.frames:
+        problems.append(Problem(cameras_file, "the scene has no frames"))
+    for f in scene.frames:
+        cam = f.camera
+        what = f"frame {f.index} ({f.name})"
+        if not (
+            np.all(np.isfinite(cam.K)) and cam.fx > 0 and cam.fy > 0 and cam.width > 0 and cam.height > 0
+        ):
+            problems.append(
+                Problem(
+                    cameras_file,
+                    f"{what}: intrinsics must be finite and positive (fx={cam.fx}, fy={cam.fy}, "
+                    f"size {cam.width}x{cam.height})",
+                )
+            )
+        if not is_rotation(cam.w2c[:3, :3]) or not np.all(np.isfinite(cam.w2c)):
+            problems.append(Problem(cameras_file, f"{what}: pose is not a finite rotation and translation"))
+        _check_map_file(Path(f.image_path), cam, "image", problems)
+        if f.depth_path is not None:
+            _check_map_file(Path(f.depth_path), cam, "depth", problems)
+        if f.instance_path is not None:
+            _check_map_file(Path(f.instance_path), cam, "instance", problems)
+    known = {i.id for i in scene.instances}
+    if known:
+        for q in scene.queries:
+            unknown = sorted(set(q.ids) - known)
+            if unknown:
+                problems.append(
+                    Problem(
+                        str(scene.root / "queries.json"),
+                        f"query {q.text!r} names unknown instance ids {unknown}",
+                    )
+                )
+    return problems
+
+
+def neighbour_pairs(scene: Scene, frames: list[int], neighbours: int) -> list[tuple[int, int]]:
+    """(a, b) for each frame a and its ``neighbours`` nearest other frames by camera centre."""
+    if len(frames) < 2 or neighbours <= 0:
+        return []
+    centres = np.stack([scene.frames[i].camera.center for i in frames])
+    d = np.linalg.norm(centres[:, None] - centres[None], axis=-1)
+    np.fill_diagonal(d, np.inf)
+    order = np.argsort(d, axis=1, kind="stable")[:, : min(neighbours, len(frames) - 1)]
+    return [(frames[i], frames[j]) for i in range(len(frames)) for j in order[i]]
+
+
+def reproject_pair(
+    scene: Scene,
+    a: int,
+    b: int,
+    maps: dict | None = None,
+    object_ids: np.ndarray | None = None,
+    abs_tol: float = 0.02,
+    rel_tol: float = 0.01,
+    max_pixels: int | None = None,
+) -> PairConsistency:
+    """Reproject view a's object pixels into view b (see the module docstring).
+
+    maps:       optional ``index -> (depth [H,W] metres, instance [H,W] int32)`` loader (a callable).
+    object_ids: instance ids that count as objects; default every id but ``scene.background_id``.
+    abs_tol, rel_tol: depth test ``|z_a->b - depth_b| <= max(abs_tol, rel_tol * z)`` (metres).
+    max_pixels: evenly subsample a's object pixels to at most this many.
+    """
+    load = maps or (lambda i: (scene.load_depth(i), scene.load_instance(i)))
+    depth_a, inst_a = load(a)
+    depth_b, inst_b = load(b)
+    is_obj = np.isin(inst_a, object_ids) if object_ids is not None else inst_a != scene.background_id
+    ys, xs = np.nonzero(is_obj & (depth_a > 0))
+    if max_pixels is not None and len(ys) > max_pixels:
+        keep = np.linspace(0, len(ys) - 1, max_pixels).astype(np.int64)
+        ys, xs = ys[keep], xs[keep]
+    cam_a, cam_b = scene.frames[a].camera, scene.frames[b].camera
+    z_a = depth_a[ys, xs].astype(np.float64)
+    p_cam = np.stack(
+        [(xs + 0.5 - cam_a.cx) / cam_a.fx * z_a, (ys + 0.5 - cam_a.cy) / cam_a.fy * z_a, z_a], -1
+    )
+    c2w = cam_a.c2w
+    uv, z = cam_b.project(p_cam @ c2w[:3, :3].T + c2w[:3, 3])
+    with np.errstate(invalid="ignore"):
+        u = np.floor(uv[:, 0])
+        v = np.floor(uv[:, 1])
+        inside = (z > 0) & (u >= 0) & (u < cam_b.width) & (v >= 0) & (v < cam_b.height)
+    u, v, z = u[inside].astype(np.int64), v[inside].astype(np.int64), z[inside]
+    d_b = depth_b[v, u]
+    visible = (d_b > 0) & (np.abs(z - d_b) <= np.maximum(abs_tol, rel_tol * z))
+    same = inst_b[v, u][visible] == inst_a[ys[inside], xs[inside]][visible]
+    return PairConsistency(a, b, int(visible.sum()), int(same.sum()))
+
+
+def check_scene(
+    scene: Scene,
+    neighbours: int = 2,
+    abs_tol: float = 0.02,
+    rel_tol: float = 0.01,
+    max_pixels: int | None = 200_000,
+    progress: bool = False,
+) -> CheckReport:
+    """Validate ``scene``: structural problems first; then, when every file is sound and frames carry
+    depth and instance maps, reprojection consistency between each view and its ``neighbours`` nearest.
+
+    Object pixels are those whose id is an instance of kind "object" in scene.json (every non-background
+    id when the scene has no scene.json). Views with lens distortion are left out of the consistency
+    check (pinhole projection would misplace their pixels) and named in ``warnings``.
+    """
+    report = CheckReport(frames=len(scene.frames), problems=check_structure(scene))
+    if not report.ok:
+        return report
+    with_maps = [f.index for f in scene.frames if f.depth_path is not None and f.instance_path is not None]
+    distorted = [i for i in with_maps if np.any(scene.frames[i].camera.dist != 0)]
+    if distorted:
+        report.warnings.append(
+            f"{len(distorted)} views with lens distortion left out of the reprojection check"
+        )
+    usable = [i for i in with_maps if i not in set(distorted)]
+    if len(usable) < 2:
+        return report
+
+    object_ids = np.array([i.id for i in scene.objects]) if scene.instances else None
+    seen_ids: set[int] = set()
+
+    @lru_cache(maxsize=4 * (neighbours + 1))
+    def maps(i: int) -> tuple[np.ndarray, np.ndarray]:
+        depth, inst = scene.load_depth(i), scene.load_instance(i)
+        seen_ids.update(np.unique(inst).tolist())
+        return depth, inst
+
+    pairs = neighbour_pairs(scene, usable, neighbours)
+    for a, b in tqdm(pairs, desc="reprojection", unit="pair", disable=not progress):
+        report.pairs.append(reproject_pair(scene, a, b, maps, object_ids, abs_tol, rel_tol, max_pixels))
+    if scene.instances:
+        unknown = sorted(seen_ids - {i.id for i in scene.instances} - {scene.background_id})
+        if unknown:
+            report.warnings.append(f"instance maps hold ids that scene.json does not list: {unknown[:10]}")
+    return report

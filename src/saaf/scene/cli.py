@@ -1,0 +1,138 @@
+"""``saaf scene info`` and ``saaf scene check``."""
+
+from __future__ import annotations
+
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import typer
+from rich.console import Console
+from rich.table import Table
+
+scene_app = typer.Typer(
+    help="Inspect and validate scene folders (transforms.json, NeRF-synthetic, COLMAP).", no_args_is_help=True
+)
+
+
+def register(app: typer.Typer) -> None:
+    app.add_typer(scene_app, name="scene")
+
+
+def _fmt_intrinsics(cams) -> str:
+    keys = Counter((round(c.fx, 4), round(c.fy, 4), round(c.cx, 4), round(c.cy, 4)) for c in cams)
+    if len(keys) == 1:
+        fx, fy, cx, cy = next(iter(keys))
+        return f"fx {fx:g}  fy {fy:g}  cx {cx:g}  cy {cy:g}"
+    return f"{len(keys)} distinct (per frame)"
+
+
+@scene_app.command("info")
+def info(
+    scene_path: Path = typer.Argument(
+        ..., metavar="SCENE", help="Scene folder (or a transforms .json file)."
+    ),
+    test_every: int = typer.Option(8, "--test-every", help="Hold out every N-th view for the split counts."),
+) -> None:
+    """Print a summary: format, frames, image size, intrinsics, depth/instances, split, objects, queries."""
+    from saaf.scene.load import load_scene
+
+    scene = load_scene(scene_path)
+    cams = [f.camera for f in scene.frames]
+    sizes = Counter((c.width, c.height) for c in cams)
+    train, test = scene.split(test_every)
+    n = len(scene.frames)
+    n_depth = sum(f.depth_path is not None for f in scene.frames)
+    n_inst = sum(f.instance_path is not None for f in scene.frames)
+    distorted = sum(bool(np.any(c.dist != 0)) for c in cams)
+    split_src = "split files" if "split" in scene.extra else f"every {test_every}th view held out"
+
+    t = Table(title=f"scene {scene.root}", show_header=False)
+    t.add_column("key", style="bold")
+    t.add_column("value")
+    t.add_row("format", scene.source_format)
+    t.add_row("frames", str(n))
+    t.add_row(
+        "size", ", ".join(f"{w}x{h} ({k})" if len(sizes) > 1 else f"{w}x{h}" for (w, h), k in sizes.items())
+    )
+    t.add_row("intrinsics", _fmt_intrinsics(cams))
+    t.add_row("distortion", f"{distorted} of {n} views" if distorted else "none")
+    t.add_row("depth", f"{n_depth} of {n} views (unit {scene.depth_unit_scale:g} m)" if n_depth else "none")
+    t.add_row("instance maps", f"{n_inst} of {n} views" if n_inst else "none")
+    t.add_row("split", f"train {len(train)}, test {len(test)} ({split_src})")
+    pts = 0 if scene.points_xyz is None else len(scene.points_xyz)
+    t.add_row("sparse points", str(pts) if pts else "none")
+    n_amb = sum(q.ambiguous for q in scene.queries)
+    t.add_row("queries", f"{len(scene.queries)} ({n_amb} ambiguous)" if scene.queries else "none")
+    console = Console()
+    console.print(t)
+    if scene.instances:
+        it = Table(
+            title=f"{len(scene.objects)} objects, {len(scene.instances) - len(scene.objects)} background"
+        )
+        for col in ("id", "label", "category", "supercategories", "kind"):
+            it.add_column(col)
+        for i in scene.instances:
+            it.add_row(str(i.id), i.label, i.category, ", ".join(i.supercategories), i.kind)
+        console.print(it)
+
+
+@scene_app.command("check")
+def check(
+    scene_path: Path = typer.Argument(
+        ..., metavar="SCENE", help="Scene folder (or a transforms .json file)."
+    ),
+    min_consistency: float = typer.Option(
+        0.9, "--min-consistency", help="Exit 1 when fewer object pixels than this reproject onto their id."
+    ),
+    neighbours: int = typer.Option(
+        2, "--neighbours", help="Nearest views (by camera centre) each view is tested on."
+    ),
+    tolerance: float = typer.Option(0.02, "--tolerance", help="Depth-test tolerance in metres."),
+    rel_tolerance: float = typer.Option(
+        0.01, "--rel-tolerance", help="Depth-test tolerance relative to depth."
+    ),
+    pairs: bool = typer.Option(False, "--pairs", help="Print the consistency of every view pair."),
+) -> None:
+    """Validate a scene: files, sizes, poses, and reprojection consistency of depth and instance maps.
+
+    Checks that every file exists, sizes match the intrinsics and poses are rotations; where depth and
+    instance maps exist, object pixels reprojected into neighbouring views must land on the same id.
+
+    Exit 0 when valid, 2 on a structural problem, 1 when the consistency is below --min-consistency.
+    """
+    from saaf.scene.check import check_scene
+    from saaf.scene.load import load_scene
+
+    scene = load_scene(scene_path)
+    report = check_scene(
+        scene, neighbours=neighbours, abs_tol=tolerance, rel_tol=rel_tolerance, progress=True
+    )
+    err = report.error()
+    if err is not None:
+        raise err
+    typer.echo(f"structure: ok ({report.frames} frames, {scene.source_format})")
+    for w in report.warnings:
+        typer.echo(f"warning: {w}")
+    c = report.consistency
+    if c is None:
+        typer.echo("reprojection: not checked (needs depth and instance maps in at least two views)")
+        return
+    if pairs:
+        t = Table("view a", "view b", "pixels", "same id")
+        for p in report.pairs:
+            t.add_row(str(p.a), str(p.b), str(p.checked), f"{100 * p.fraction:.2f} %" if p.checked else "-")
+        Console().print(t)
+    worst = min((p for p in report.pairs if p.checked), key=lambda p: p.fraction, default=None)
+    worst_txt = f", worst pair {worst.a}->{worst.b} {100 * worst.fraction:.2f} %" if worst else ""
+    typer.echo(
+        f"reprojection: {100 * c:.2f} % of {report.checked_pixels} object pixels keep their instance id "
+        f"({len(report.pairs)} view pairs{worst_txt})"
+    )
+    if c < min_consistency:
+        typer.echo(
+            f"error: {scene.root}: reprojection consistency {100 * c:.2f} % is below "
+            f"--min-consistency {100 * min_consistency:.2f} %",
+            err=True,
+        )
+        raise typer.Exit(1)

@@ -1,0 +1,1 @@
+"""Readers and writers of scene-folder formats; each returns the uniform ``saaf.scene.Scene``."""
