@@ -1,0 +1,282 @@
+"""The language field: a d-dim feature per frozen Gaussian, trained so that the rendered feature map matches
+per pixel the code of the track covering it (the paper's best-frame embedding, or per-frame targets)."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from saaf.errors import SaafError
+from saaf.io import read_npz, read_torch, write_json, write_torch
+from saaf.pipeline import Run, StageResult
+
+TARGETS = ("best-frame", "per-frame")
+LOSSES = ("l1", "cos", "l1+cos")
+
+
+@dataclass
+class FieldConfig:
+    """Config of the language-field stage.
+
+    targets:      "best-frame" (the code of each track's best-frame image feature in every frame; the paper)
+                  or "per-frame" (that frame's own image feature; the LangSplat-style target / ablation).
+    steps:        optimisation steps, one training view per step.
+    lr:           Adam learning rate of the per-Gaussian features.
+    loss:         "l1" on the codes, "cos" (1 - cosine), or "l1+cos", on supervised pixels only.
+    scale:        render resolution relative to the scene's images; None = the splat's training scale.
+    autoencoder:  run sub-folder of the space whose codes are the targets.
+    out_name:     run sub-folder (and stage name) written, so that baselines can sit beside "field".
+    test_every:   every n-th view is held out (never trained on).
+    checkpoint_every: steps between resumable checkpoints in the stage's work folder.
+    seed:         seed of the view order and the feature initialisation.
+    """
+
+    targets: str = "best-frame"
+    steps: int = 1500
+    lr: float = 0.02
+    loss: str = "l1"
+    scale: float | None = None
+    autoencoder: str = "autoencoder"
+    out_name: str = "field"
+    test_every: int = 8
+    checkpoint_every: int = 100
+    seed: int = 0
+
+    def validate(self) -> None:
+        if self.targets not in TARGETS:
+            raise SaafError("--targets", f"unknown target mode {self.targets!r}; choose {', '.join(TARGETS)}")
+        if self.loss not in LOSSES:
+            raise SaafError("--loss", f"unknown loss {self.loss!r}; choose {', '.join(LOSSES)}")
+        if self.steps < 1:
+            raise SaafError("--steps", f"must be at least 1, got {self.steps}")
+        if self.lr <= 0:
+            raise SaafError("--lr", f"must be positive, got {self.lr}")
+        if self.scale is not None and not 0 < self.scale <= 1:
+            raise SaafError("--scale", f"must be in (0, 1], got {self.scale}")
+        if not self.out_name or "/" in self.out_name or self.out_name.startswith("."):
+            raise SaafError("--out-name", f"must be a plain folder name, got {self.out_name!r}")
+
+
+def load_splat(splat_dir: Path) -> dict[str, torch.Tensor]:
+    """Activated Gaussians from ``splat/checkpoint.pt``: means [N,3], quats [N,4] (unit, wxyz),
+    scales [N,3] (metres), opacities [N] in (0, 1)."""
+    ck = read_torch(Path(splat_dir) / "checkpoint.pt")
+    for key in ("means", "quats", "scales", "opacities"):
+        if key not in ck:
+            raise SaafError(Path(splat_dir) / "checkpoint.pt", f"has no '{key}' tensor")
+    quats = ck["quats"].float()
+    return {
+        "means": ck["means"].float(),
+        "quats": quats / quats.norm(dim=-1, keepdim=True).clamp_min(1e-12),
+        "scales": ck["scales"].float().exp(),
+        "opacities": torch.sigmoid(ck["opacities"].float().reshape(-1)),
+    }
+
+
+def render_features(
+    gs: dict[str, torch.Tensor], features: torch.Tensor, camera: Any
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Render ``features`` [N, d] of the Gaussians ``gs`` from ``camera``: ([H, W, d] map, [H, W] alpha)."""
+    from saaf.splat import rasterize
+
+    viewmats = torch.as_tensor(camera.w2c, dtype=torch.float32)[None]
+    Ks = torch.as_tensor(camera.K, dtype=torch.float32)[None]
+    colors, alphas, _ = rasterize(
+        gs["means"],
+        gs["quats"],
+        gs["scales"],
+        gs["opacities"],
+        features,
+        viewmats,
+        Ks,
+        int(camera.width),
+        int(camera.height),
+    )
+    return colors[0], alphas[0, ..., 0]
+
+
+def resample_ids(ids: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Nearest-neighbour resample of an [H, W] id map to [height, width], sampling at pixel centres."""
+    h, w = ids.shape
+    if (w, h) == (width, height):
+        return ids
+    ys = np.minimum(((np.arange(height) + 0.5) * h / height).astype(np.int64), h - 1)
+    xs = np.minimum(((np.arange(width) + 0.5) * w / width).astype(np.int64), w - 1)
+    return ids[ys[:, None], xs[None, :]]
+
+
+def splat_scale(run: Run) -> float:
+    """The resolution factor the splat was fitted at (its manifest's config), 1.0 when it does not say."""
+    manifest = run.manifest("splat") or {}
+    cfg = manifest.get("config", {})
+    for key in ("scale", "resolution_scale", "downscale_factor"):
+        if isinstance(cfg.get(key), int | float) and cfg[key] > 0:
+            value = float(cfg[key])
+            return 1.0 / value if key == "downscale_factor" else value
+    return 1.0
+
+
+def track_codes(
+    image_feats: dict[str, np.ndarray], tracks: list[Any], space: Any, targets: str
+) -> dict[tuple[int, int], np.ndarray]:
+    """Target code per (track id, frame index): the best-frame code for every frame, or each frame's own.
+
+    image_feats is ``features/image.npz`` (feats [K, D], track_ids [K], frame_idx [K]). A frame without its
+    own feature row falls back to the track's best-frame code.
+    """
+    codes = np.asarray(space.encode(image_feats["feats"].astype(np.float32)), np.float32)
+    row = {
+        (int(t), int(f)): k
+        for k, (t, f) in enumerate(zip(image_feats["track_ids"], image_feats["frame_idx"], strict=True))
+    }
+    out: dict[tuple[int, int], np.ndarray] = {}
+    for tr in tracks:
+        best = row.get((tr.id, int(tr.best_frame)))
+        if best is None:
+            raise SaafError(
+                "features/image.npz", f"no feature for track {tr.id} in its best frame {tr.best_frame}"
+            )
+        for f in (int(k) for k in tr.areas):
+            k = row.get((tr.id, f), best) if targets == "per-frame" else best
+            out[(tr.id, f)] = codes[k]
+    return out
+
+
+def _loss(pred: torch.Tensor, target: torch.Tensor, kind: str) -> torch.Tensor:
+    """Loss between rendered [P, d] and target [P, d] codes of the supervised pixels."""
+    parts = []
+    if "l1" in kind:
+        parts.append((pred - target).abs().mean())
+    if "cos" in kind:
+        parts.append((1.0 - torch.nn.functional.cosine_similarity(pred, target, dim=-1, eps=1e-6)).mean())
+    return sum(parts)
+
+
+def run_field(run: Run, cfg: FieldConfig | None = None, force: bool = False) -> StageResult:
+    """Train the language field of ``run`` (stage ``cfg.out_name``, default ``RUN/field/language.pt``)."""
+    from saaf.space import Space
+    from saaf.track import TrackSet
+
+    cfg = cfg or FieldConfig()
+    cfg.validate()
+    run.require("splat")
+    run.require("tracks")
+    run.require("features")
+    run.require(cfg.autoencoder)
+
+    def build(out_dir: Path, work_dir: Path) -> dict[str, Any]:
+        from tqdm import tqdm
+
+        scene = run.load_scene()
+        gs = load_splat(run.stage_dir("splat"))
+        trackset = TrackSet.load(run.stage_dir("tracks"))
+        space = Space.load(run.stage_dir(cfg.autoencoder))
+        image_feats = read_npz(run.stage_dir("features") / "image.npz")
+        codes = track_codes(image_feats, trackset.tracks, space, cfg.targets)
+        d = int(space.code_dim)
+        scale = cfg.scale if cfg.scale is not None else splat_scale(run)
+
+        train, _ = scene.split(cfg.test_every)
+        views = [i for i in train if i in set(trackset.frames)]
+        if not views:
+            raise SaafError(run.stage_dir("tracks"), "no tracked frame among the training views")
+        # Per view: the camera at training resolution, the supervised pixels and their target codes.
+        data = []
+        for i in views:
+            cam = scene.frames[i].camera.scaled(scale) if scale != 1.0 else scene.frames[i].camera
+            ids = resample_ids(np.asarray(trackset.id_map(i)), cam.width, cam.height).reshape(-1)
+            sel = np.flatnonzero(ids > 0)
+            if len(sel) == 0:
+                continue
+            table = {t: codes[(t, i)] for t in np.unique(ids[sel]).tolist() if (t, i) in codes}
+            sel = sel[np.isin(ids[sel], list(table))]
+            if len(sel) == 0:
+                continue
+            present = np.array(sorted(table))
+            stacked = np.stack([table[t] for t in present.tolist()])
+            target = stacked[np.searchsorted(present, ids[sel])]
+            data.append((cam, torch.from_numpy(sel), torch.from_numpy(target)))
+        if not data:
+            raise SaafError(run.stage_dir("tracks"), "the training views have no tracked pixels to supervise")
+
+        # Zero start: Gaussians that no supervised pixel sees keep a zero feature and never match a query.
+        features = torch.zeros(len(gs["means"]), d, requires_grad=True)
+        opt = torch.optim.Adam([features], lr=cfg.lr)
+        # The view order is fixed by the seed up front, so a resumed run visits the same views.
+        order = np.random.default_rng(cfg.seed).integers(len(data), size=cfg.steps)
+        history: list[float] = []
+        start = 0
+        ckpt = work_dir / "checkpoint.pt"
+        if ckpt.exists():
+            state = read_torch(ckpt)
+            with torch.no_grad():
+                features.copy_(state["features"])
+            opt.load_state_dict(state["optimizer"])
+            start = int(state["step"])
+            history = [float(x) for x in state["history"].tolist()]
+
+        bar = tqdm(range(start, cfg.steps), desc=f"field ({cfg.targets})", initial=start, total=cfg.steps)
+        for step in bar:
+            cam, sel, target = data[order[step]]
+            img, _ = render_features(gs, features, cam)
+            loss = _loss(img.reshape(-1, d)[sel], target, cfg.loss)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            history.append(float(loss))
+            if step % 10 == 0:
+                bar.set_postfix(loss=f"{np.mean(history[-10:]):.4f}")
+            if (step + 1) % cfg.checkpoint_every == 0 and step + 1 < cfg.steps:
+                write_torch(
+                    ckpt,
+                    {
+                        "features": features.detach().clone(),
+                        "optimizer": opt.state_dict(),
+                        "step": torch.tensor(step + 1),
+                        "history": torch.tensor(history),
+                    },
+                )
+        bar.close()
+
+        with torch.no_grad():
+            agreement = _agreement(gs, features, data, d)
+        feats = features.detach().clone()
+        write_torch(
+            out_dir / "language.pt",
+            {
+                "features": feats,
+                "code_dim": d,
+                "autoencoder": cfg.autoencoder,
+                "targets": cfg.targets,
+                "config": dataclasses.asdict(cfg),
+            },
+        )
+        summary = {
+            "targets": cfg.targets,
+            "code_dim": d,
+            "gaussians": len(feats),
+            "views": len(data),
+            "scale": scale,
+            "final_loss": float(np.mean(history[-20:])),
+            "train_cosine": agreement,
+        }
+        write_json(out_dir / "history.json", {"loss": history, "summary": summary})
+        return summary
+
+    return run.run_stage(
+        cfg.out_name, dataclasses.asdict(cfg), ["splat", "tracks", "features", cfg.autoencoder], build, force
+    )
+
+
+def _agreement(gs: dict[str, torch.Tensor], features: torch.Tensor, data: list, d: int) -> float:
+    """Mean cosine between rendered and target codes over the supervised pixels of up to 8 training views."""
+    vals = []
+    for cam, sel, target in data[:: max(1, len(data) // 8)]:
+        img, _ = render_features(gs, features, cam)
+        vals.append(torch.nn.functional.cosine_similarity(img.reshape(-1, d)[sel], target, dim=-1).mean())
+    return float(torch.stack(vals).mean())

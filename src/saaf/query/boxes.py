@@ -1,0 +1,125 @@
+"""From a query code to a 3D answer: select Gaussians by cosine, keep the dominant spatial cluster, box it."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+
+# A voxel grid larger than this many cells is coarsened so that clustering stays cheap.
+_MAX_CELLS = 4_000_000
+
+
+@dataclass
+class Selection:
+    """Gaussians chosen for a query.
+
+    indices:  [M] int64 indices into the field's Gaussians (the dominant cluster only).
+    weights:  [M] float32 opacity weights of those Gaussians.
+    box:      [2, 3] world min and max corner, or None when nothing was selected.
+    centroid: [3] world centre of the box, or None.
+    """
+
+    indices: np.ndarray
+    weights: np.ndarray
+    box: np.ndarray | None
+    centroid: np.ndarray | None
+
+
+def cosine_to(features: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Cosine of each row of ``features`` [N, d] with ``q`` [d]; rows of zero norm score 0. Returns [N]."""
+    fn = np.linalg.norm(features, axis=1)
+    qn = float(np.linalg.norm(q))
+    if qn == 0.0:
+        return np.zeros(len(features), np.float32)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = (features @ q) / (fn * qn)
+    return np.where(fn > 0, s, 0.0).astype(np.float32)
+
+
+def select_gaussians(
+    features: np.ndarray,
+    opacities: np.ndarray,
+    q: np.ndarray,
+    tau: float,
+    min_opacity: float = 0.1,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Gaussians with ``cos(q, f_g) > tau`` and opacity above ``min_opacity``.
+
+    features [N, d], opacities [N] (activated, in [0, 1]), q [d]. Returns (indices [M], weights [M]) where
+    the weight is the opacity times the cosine: faint or half-matching Gaussians count less.
+    """
+    cos = cosine_to(features, q)
+    keep = np.flatnonzero((cos > tau) & (opacities > min_opacity))
+    return keep.astype(np.int64), (opacities[keep] * cos[keep]).astype(np.float32)
+
+
+def dominant_cluster(points: np.ndarray, weights: np.ndarray, voxel: float) -> np.ndarray:
+    """Mask [M] of the points in the spatial cluster of largest total weight.
+
+    points [M, 3], weights [M]. Points are binned into cubes of side ``voxel`` and occupied cubes that touch
+    (26-neighbourhood) form one cluster; scipy's connected-component labelling does the grouping.
+    """
+    if len(points) == 0:
+        return np.zeros(0, bool)
+    lo = points.min(axis=0)
+    extent = points.max(axis=0) - lo
+    # Coarsen the grid when the selection spans far more cells than clustering needs.
+    cells = np.prod(np.floor(extent / voxel) + 1)
+    if cells > _MAX_CELLS:
+        voxel *= float((cells / _MAX_CELLS) ** (1.0 / 3.0))
+    ijk = np.floor((points - lo) / voxel).astype(np.int64)
+    shape = tuple(ijk.max(axis=0) + 1)
+    grid = np.zeros(shape, bool)
+    grid[ijk[:, 0], ijk[:, 1], ijk[:, 2]] = True
+    labels, n = ndimage.label(grid, structure=np.ones((3, 3, 3), bool))
+    point_label = labels[ijk[:, 0], ijk[:, 1], ijk[:, 2]]
+    mass = np.bincount(point_label, weights=weights, minlength=n + 1)
+    mass[0] = -1.0
+    return point_label == int(np.argmax(mass))
+
+
+def robust_box(points: np.ndarray, weights: np.ndarray, trim: float = 0.01) -> np.ndarray:
+    """[2, 3] box of ``points`` [M, 3] between the weighted ``trim`` and ``1 - trim`` quantiles per axis,
+    so that a few stray Gaussians do not stretch it."""
+    box = np.empty((2, 3), np.float64)
+    w = np.maximum(weights.astype(np.float64), 1e-12)
+    for a in range(3):
+        order = np.argsort(points[:, a])
+        cdf = np.cumsum(w[order]) / w.sum()
+        box[0, a] = points[order[np.searchsorted(cdf, trim)], a]
+        box[1, a] = points[order[min(np.searchsorted(cdf, 1.0 - trim), len(order) - 1)], a]
+    return box
+
+
+def default_voxel(means: np.ndarray) -> float:
+    """Cluster voxel size for a scene: 1/100 of the robust diagonal of all Gaussian centres [N, 3]."""
+    if len(means) == 0:
+        return 1.0
+    lo, hi = np.percentile(means, 2, axis=0), np.percentile(means, 98, axis=0)
+    return max(float(np.linalg.norm(hi - lo)) / 100.0, 1e-6)
+
+
+def locate(
+    means: np.ndarray,
+    features: np.ndarray,
+    opacities: np.ndarray,
+    q: np.ndarray,
+    tau: float,
+    voxel: float,
+    min_opacity: float = 0.1,
+) -> Selection:
+    """Select the Gaussians that match ``q`` [d], keep the dominant cluster and return its box and centre.
+
+    means [N, 3] world, features [N, d], opacities [N] activated. The centroid is the box centre: surface
+    Gaussians cover the visible side of an object, so their mean is biased towards the cameras, while
+    the box spans the object from its top to where it meets its support.
+    """
+    idx, w = select_gaussians(features, opacities, q, tau, min_opacity)
+    if len(idx) == 0:
+        return Selection(idx, w, None, None)
+    keep = dominant_cluster(means[idx], w, voxel)
+    idx, w = idx[keep], w[keep]
+    box = robust_box(means[idx], w)
+    return Selection(idx, w, box, box.mean(axis=0))

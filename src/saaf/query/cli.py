@@ -1,0 +1,134 @@
+"""``saaf query``, ``saaf chat`` and ``saaf serve`` on a trained language field."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import typer
+
+from saaf.errors import SaafError
+
+
+def _load(run: Path, field: str, autoencoder: str):
+    from saaf.query.field import LanguageField
+
+    return LanguageField.load(run, field=field, autoencoder=autoencoder)
+
+
+def _simulated_note(lf) -> None:
+    if getattr(lf.encoder, "simulated", False):
+        typer.echo(
+            "note: offline preset — the image encoder is simulated from ground truth, not recognition.",
+            err=True,
+        )
+
+
+def _describe(res) -> str:
+    lines = [
+        f"query: {res.text!r}  norm={res.norm:.3f}  ambiguity={res.score:.3f}  ambiguous={res.ambiguous}"
+    ]
+    for k, c in enumerate(res.candidates, 1):
+        lines.append(f"  {k}. track {c.track_id}: {c.label}  (cos {c.score:.3f})")
+    if res.box is not None:
+        lo, hi = res.box
+        lines.append(f"  box min {np.round(lo, 4).tolist()} max {np.round(hi, 4).tolist()}")
+        lines.append(f"  centroid {np.round(res.centroid, 4).tolist()}  gaussians {len(res.gaussians)}")
+    if res.mask is not None:
+        lines.append(f"  mask: {int(res.mask.sum())} pixels in view {res.view}")
+    lines.append("  ms: " + ", ".join(f"{k} {v:.1f}" for k, v in res.timings.items()))
+    return "\n".join(lines)
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("query")
+    def query_cmd(
+        run: Path = typer.Argument(..., help="Run folder with a trained field."),
+        text: str = typer.Argument(..., help="The object query, e.g. 'the green apple'."),
+        view: int = typer.Option(None, help="Scene view index to compute the mask in."),
+        as_json: bool = typer.Option(False, "--json", help="Print the result as JSON (mask as RLE)."),
+        out: Path = typer.Option(None, help="Write the mask overlaid on the rendered view to this PNG."),
+        field: str = typer.Option("field", help="Run sub-folder of the language field."),
+        autoencoder: str = typer.Option("autoencoder", help="Run sub-folder of the feature space."),
+    ) -> None:
+        """Answer one query: ambiguity, candidates, and for a specific query its mask and 3D box."""
+        from saaf.io import write_png
+
+        if out is not None and view is None:
+            raise SaafError("--out", "needs --view to know which view to draw the mask in")
+        lf = _load(run, field, autoencoder)
+        _simulated_note(lf)
+        res = lf.query(text, view=view)
+        if out is not None:
+            write_png(out, lf.overlay(view, res.mask))
+        if as_json:
+            typer.echo(json.dumps(res.to_dict(mask="rle")))
+        else:
+            typer.echo(_describe(res))
+            if out is not None:
+                typer.echo(f"  wrote {out}")
+
+    @app.command("chat")
+    def chat_cmd(
+        run: Path = typer.Argument(..., help="Run folder with a trained field."),
+        view: int = typer.Option(0, help="Scene view index to draw masks in."),
+        out: Path = typer.Option(None, help="Folder for mask PNGs (one per answer)."),
+        field: str = typer.Option("field", help="Run sub-folder of the language field."),
+        autoencoder: str = typer.Option("autoencoder", help="Run sub-folder of the feature space."),
+        history: Path = typer.Option(
+            Path("~/.saaf_chat_history"), help="Readline history file (up-arrow recalls earlier queries)."
+        ),
+    ) -> None:
+        """Interactive queries with clarification: ask for an object; an ambiguous one gets a question."""
+        import readline
+
+        from saaf.io import write_png
+        from saaf.query.dialogue import Dialogue
+
+        lf = _load(run, field, autoencoder)
+        _simulated_note(lf)
+        hist = history.expanduser()
+        if hist.exists():
+            readline.read_history_file(hist)
+        dialogue = Dialogue(lf, view=view)
+        typer.echo(f"saaf chat on {run} (view {view}); empty line or Ctrl-D quits.")
+        n = 0
+        try:
+            while True:
+                try:
+                    line = input("you> ").strip()
+                except EOFError:
+                    break
+                if not line:
+                    break
+                turn = dialogue.say(line)
+                typer.echo(f"saaf> {turn.text}")
+                if turn.kind == "answer" and turn.result is not None:
+                    typer.echo(_describe(turn.result))
+                    if out is not None:
+                        n += 1
+                        path = Path(out) / f"answer_{n:03d}.png"
+                        write_png(path, lf.overlay(view, turn.result.mask))
+                        typer.echo(f"  wrote {path}")
+        finally:
+            hist.parent.mkdir(parents=True, exist_ok=True)
+            readline.write_history_file(hist)
+
+    @app.command("serve")
+    def serve_cmd(
+        run: Path = typer.Argument(..., help="Run folder with a trained field."),
+        port: int = typer.Option(8000, help="TCP port to listen on."),
+        host: str = typer.Option("127.0.0.1", help="Interface to bind (0.0.0.0 for all)."),
+        field: str = typer.Option("field", help="Run sub-folder of the language field."),
+        autoencoder: str = typer.Option("autoencoder", help="Run sub-folder of the feature space."),
+        session_ttl: float = typer.Option(600.0, help="Seconds an unused dialogue session is kept."),
+    ) -> None:
+        """Serve the JSON HTTP API (POST /query, POST /clarify, GET /views/{i}.png, /docs, /openapi.json)."""
+        from saaf.app.server import serve
+
+        if not 0 < port < 65536:
+            raise SaafError("--port", f"must be in 1..65535, got {port}")
+        lf = _load(run, field, autoencoder)
+        _simulated_note(lf)
+        serve(lf, host=host, port=port, session_ttl=session_ttl)

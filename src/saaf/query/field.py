@@ -1,0 +1,373 @@
+"""Load a trained language field and answer text queries: ambiguity, candidates, masks and 3D boxes."""
+
+from __future__ import annotations
+
+import time
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from saaf.errors import SaafError
+from saaf.io import read_json, read_npz, read_torch
+from saaf.pipeline import Run
+from saaf.query.boxes import cosine_to, default_voxel, locate
+
+# Label levels from most to least specific: a candidate is named by its most specific label.
+LEVELS = ("specific", "attribute", "category", "supercategory")
+
+
+@dataclass
+class Candidate:
+    """An instance a query may mean: its track id, its most specific label, and cos(q, its prototype)."""
+
+    track_id: int
+    label: str
+    score: float
+
+
+@dataclass
+class QueryResult:
+    """The answer to one query in one view.
+
+    mask:      [H, W] bool at the scene's full resolution (pixels with cos(q, e_p) > tau); None without view.
+    gaussians: [M] int64 indices of the selected Gaussians (dominant cluster), empty when ambiguous.
+    box:       [2, 3] world min / max corner, centroid [3] world; None when ambiguous or nothing matched.
+    timings:   milliseconds per part: encode (text), compress (encoder of the space), score (ambiguity,
+               candidates, per-pixel and per-Gaussian cosines), render (feature map; 0 when cached), locate.
+    """
+
+    text: str
+    view: int | None
+    ambiguous: bool
+    norm: float
+    score: float
+    candidates: list[Candidate]
+    mask: np.ndarray | None
+    gaussians: np.ndarray
+    box: np.ndarray | None
+    centroid: np.ndarray | None
+    code: np.ndarray
+    timings: dict[str, float] = field(default_factory=dict)
+    track_id: int | None = None
+
+    @property
+    def target(self) -> Candidate | None:
+        """The retrieved instance for a specific query (the best candidate), None when ambiguous."""
+        if self.ambiguous or not self.candidates:
+            return None
+        return self.candidates[0]
+
+    def to_dict(self, mask: str = "rle") -> dict[str, Any]:
+        """JSON-ready dict; ``mask`` is "rle" (run lengths, row-major, starting with a run of False) or
+        "none"."""
+        out: dict[str, Any] = {
+            "text": self.text,
+            "view": self.view,
+            "ambiguous": bool(self.ambiguous),
+            "norm": float(self.norm),
+            "score": float(self.score),
+            "candidates": [
+                {"track_id": c.track_id, "label": c.label, "score": round(float(c.score), 4)}
+                for c in self.candidates
+            ],
+            "track_id": self.track_id,
+            "num_gaussians": int(len(self.gaussians)),
+            "box": None if self.box is None else np.round(self.box, 5).tolist(),
+            "centroid": None if self.centroid is None else np.round(self.centroid, 5).tolist(),
+            "timings_ms": {k: round(v, 3) for k, v in self.timings.items()},
+        }
+        if mask == "rle" and self.mask is not None:
+            out["mask"] = mask_to_rle(self.mask)
+        return out
+
+
+def mask_to_rle(mask: np.ndarray) -> dict[str, Any]:
+    """Run-length encoding of an [H, W] bool mask: row-major, alternating runs starting with False."""
+    flat = np.asarray(mask, bool).reshape(-1)
+    change = np.flatnonzero(np.diff(flat.astype(np.int8))) + 1
+    bounds = np.concatenate([[0], change, [flat.size]])
+    counts = np.diff(bounds).tolist()
+    if flat.size and flat[0]:
+        counts = [0, *counts]
+    return {"size": [int(mask.shape[0]), int(mask.shape[1])], "order": "row-major", "counts": counts}
+
+
+def rle_to_mask(rle: dict[str, Any]) -> np.ndarray:
+    """Inverse of :func:`mask_to_rle`: [H, W] bool."""
+    h, w = rle["size"]
+    values = np.arange(len(rle["counts"])) % 2 == 1
+    return np.repeat(values, rle["counts"]).reshape(h, w)
+
+
+def _retrieval_tau(space: Any, autoencoder_dir: Path) -> float:
+    """The space's calibrated retrieval threshold tau, naming calibration.json when it lacks one."""
+    try:
+        return float(space.tau)
+    except (KeyError, TypeError) as e:
+        raise SaafError(
+            autoencoder_dir / "calibration.json", f"has no retrieval threshold tau ({e})"
+        ) from None
+
+
+class LanguageField:
+    """A trained language field with everything a query needs: the frozen Gaussians and their features, the
+    feature space (encoder, prototypes, ambiguity scorer, tau), the text encoder and the track labels.
+
+    Build it with :meth:`load`; the constructor takes the parts so that tests can hand in their own.
+    """
+
+    def __init__(
+        self,
+        scene: Any,
+        gaussians: dict[str, torch.Tensor],
+        features: torch.Tensor,
+        space: Any,
+        encoder: Any,
+        labels: dict[int, list[dict[str, str]]],
+        tau: float,
+        run_path: Path | None = None,
+        rgb_renderer: Any = None,
+        cache_size: int = 32,
+        text_bank: dict[str, np.ndarray] | None = None,
+    ) -> None:
+        self.scene = scene
+        self.gaussians = gaussians
+        self.features = features.detach().float()
+        self.space = space
+        self.encoder = encoder
+        self.labels = labels
+        self.tau = float(tau)
+        self.run_path = run_path
+        self._rgb_renderer = rgb_renderer
+        self.track_ids = np.asarray(space.prototypes.track_ids, np.int64)
+        # The codes the space's own scorers compare against (best-frame or mean prototypes).
+        self.prototypes = np.asarray(space.reference_codes, np.float32)
+        self.names = {int(t): most_specific_label(labels.get(int(t), []), int(t)) for t in self.track_ids}
+        self._np_feats = self.features.numpy()
+        self._np_means = gaussians["means"].numpy()
+        self._np_opac = gaussians["opacities"].numpy()
+        self.voxel = default_voxel(self._np_means)
+        self._cache: OrderedDict[int, tuple[np.ndarray, np.ndarray]] = OrderedDict()
+        self._cache_size = cache_size
+        self._text_bank = dict(text_bank or {})
+
+    def label_features(self, track_id: int) -> np.ndarray:
+        """[L, D] encoder features of the labels of ``track_id`` (features/text.npz, else encoded once)."""
+        texts = [lab["text"] for lab in self.labels.get(int(track_id), []) if lab.get("text")]
+        texts = texts or [self.names[int(track_id)]]
+        missing = [t for t in texts if t not in self._text_bank]
+        if missing:
+            feats = np.asarray(self.encoder.encode_texts(missing), np.float32)
+            self._text_bank.update(zip(missing, feats, strict=True))
+        return np.stack([self._text_bank[t] for t in texts])
+
+    @classmethod
+    def load(
+        cls, run: str | Path | Run, field: str = "field", autoencoder: str = "autoencoder"
+    ) -> LanguageField:
+        """Load ``RUN/<field>/language.pt`` with the splat, the space ``RUN/<autoencoder>``, the labels and
+        the run's text encoder."""
+        from saaf.encode import load_encoder_for
+        from saaf.field.train import load_splat
+        from saaf.space import Space
+
+        run = run if isinstance(run, Run) else Run.open(run)
+        state = read_torch(run.require(field) / "language.pt")
+        gs = load_splat(run.require("splat"))
+        feats = state["features"]
+        if feats.shape[0] != gs["means"].shape[0]:
+            raise SaafError(
+                run.stage_dir(field) / "language.pt",
+                f"has {feats.shape[0]} features for {gs['means'].shape[0]} Gaussians; re-run 'saaf field'",
+            )
+        space_dir = run.require(autoencoder)
+        space = Space.load(space_dir)
+        if feats.shape[1] != space.code_dim:
+            raise SaafError(
+                run.stage_dir(field) / "language.pt",
+                f"features are {feats.shape[1]}-d but the space '{autoencoder}' has {space.code_dim}-d codes",
+            )
+        labels = load_labels(run.require("labels") / "labels.json")
+        text = read_npz(run.require("features") / "text.npz")
+        bank = {str(t): f.astype(np.float32) for t, f in zip(text["texts"], text["feats"], strict=True)}
+        return cls(
+            scene=run.load_scene(),
+            gaussians=gs,
+            features=feats,
+            space=space,
+            encoder=load_encoder_for(run),
+            labels=labels,
+            tau=_retrieval_tau(space, space_dir),
+            run_path=run.path,
+            rgb_renderer=_SplatRGB(run.stage_dir("splat")),
+            text_bank=bank,
+        )
+
+    # ---- rendering -------------------------------------------------------------------------------------
+    def _check_view(self, view: int) -> None:
+        if not isinstance(view, int | np.integer) or not 0 <= int(view) < len(self.scene.frames):
+            raise SaafError(
+                "--view", f"view {view} out of range; the scene has views 0..{len(self.scene.frames) - 1}"
+            )
+
+    def render_view(self, view: int) -> tuple[np.ndarray, np.ndarray]:
+        """Feature map of ``view`` at the scene's full resolution: ([H, W, d], alpha [H, W]), cached."""
+        from saaf.field.train import render_features
+
+        self._check_view(view)
+        view = int(view)
+        if view in self._cache:
+            self._cache.move_to_end(view)
+            return self._cache[view]
+        with torch.no_grad():
+            img, alpha = render_features(self.gaussians, self.features, self.scene.frames[view].camera)
+        out = (img.numpy().astype(np.float32), alpha.numpy().astype(np.float32))
+        self._cache[view] = out
+        if len(self._cache) > self._cache_size:
+            self._cache.popitem(last=False)
+        return out
+
+    def render_rgb(self, view: int) -> np.ndarray:
+        """[H, W, 3] uint8 rendered colours of ``view`` (the scene's photo when no splat renderer is set)."""
+        self._check_view(view)
+        if self._rgb_renderer is not None:
+            rgb = self._rgb_renderer(self.scene.frames[int(view)].camera)
+        else:
+            rgb = self.scene.load_image(int(view))
+        return (np.clip(rgb, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+
+    def overlay(
+        self, view: int, mask: np.ndarray | None, color: tuple[int, int, int] = (255, 40, 40)
+    ) -> np.ndarray:
+        """[H, W, 3] uint8 rendered view with ``mask`` [H, W] tinted in ``color``."""
+        rgb = self.render_rgb(view).astype(np.float32)
+        if mask is not None:
+            rgb[mask] = 0.45 * rgb[mask] + 0.55 * np.asarray(color, np.float32)
+        return rgb.astype(np.uint8)
+
+    # ---- queries ---------------------------------------------------------------------------------------
+    def encode_text(self, text: str) -> tuple[np.ndarray, dict[str, float]]:
+        """Code [d] of ``text`` and the ms spent encoding and compressing it."""
+        t0 = time.perf_counter()
+        feat = np.asarray(self.encoder.encode_texts([text]), np.float32)
+        t1 = time.perf_counter()
+        q = np.asarray(self.space.encode(feat), np.float32)[0]
+        t2 = time.perf_counter()
+        return q, {"encode": (t1 - t0) * 1e3, "compress": (t2 - t1) * 1e3}
+
+    def candidates_for(self, q: np.ndarray) -> list[Candidate]:
+        """Instances whose prototypes point along ``q`` [d]: cos > tau, best first (at least the best one)."""
+        cos = cosine_to(self.prototypes, q)
+        order = np.argsort(-cos)
+        keep = [k for k in order if cos[k] > self.tau] or [int(order[0])]
+        return [
+            Candidate(int(self.track_ids[k]), self.names[int(self.track_ids[k])], float(cos[k])) for k in keep
+        ]
+
+    def query(self, text: str, view: int | None = None) -> QueryResult:
+        """Answer ``text``: ambiguity (the space's calibrated scorer), candidates, and for ``view`` the mask;
+        for a specific query also the Gaussians, box and centroid of the target."""
+        if not isinstance(text, str) or not text.strip():
+            raise SaafError("query", "empty query text")
+        q, timings = self.encode_text(text.strip())
+        return self.query_code(q, view, text=text.strip(), timings=timings)
+
+    def query_instance(self, track_id: int, view: int | None = None) -> QueryResult:
+        """Closed-set retrieval of one track: its prototype code is the query."""
+        hits = np.flatnonzero(self.track_ids == int(track_id))
+        if len(hits) == 0:
+            raise SaafError("track", f"no track {track_id}; tracks are {', '.join(map(str, self.track_ids))}")
+        q = self.prototypes[hits[0]]
+        res = self.query_code(q, view, text=self.names[int(track_id)], force_specific=True)
+        res.track_id = int(track_id)
+        return res
+
+    def query_code(
+        self,
+        q: np.ndarray,
+        view: int | None,
+        text: str = "",
+        timings: dict[str, float] | None = None,
+        force_specific: bool = False,
+    ) -> QueryResult:
+        """Score the code ``q`` [d]: see :meth:`query`. ``force_specific`` skips the ambiguity test."""
+        timings = dict(timings or {})
+        if view is not None:
+            self._check_view(view)
+        t0 = time.perf_counter()
+        score = float(np.asarray(self.space.ambiguity(q[None]))[0])
+        ambiguous = False if force_specific else bool(np.asarray(self.space.is_ambiguous(q[None]))[0])
+        cands = self.candidates_for(q)
+        t1 = time.perf_counter()
+        mask = None
+        render_ms = 0.0
+        pixel_ms = 0.0
+        if view is not None:
+            r0 = time.perf_counter()
+            fmap, _ = self.render_view(int(view))
+            r1 = time.perf_counter()
+            h, w, d = fmap.shape
+            mask = (cosine_to(fmap.reshape(-1, d), q) > self.tau).reshape(h, w)
+            render_ms, pixel_ms = (r1 - r0) * 1e3, (time.perf_counter() - r1) * 1e3
+        t2 = time.perf_counter()
+        if ambiguous:
+            sel_idx, box, centroid = np.zeros(0, np.int64), None, None
+        else:
+            sel = locate(self._np_means, self._np_feats, self._np_opac, q, self.tau, self.voxel)
+            sel_idx, box, centroid = sel.indices, sel.box, sel.centroid
+        t3 = time.perf_counter()
+        timings.update(score=(t1 - t0) * 1e3 + pixel_ms, render=render_ms, locate=(t3 - t2) * 1e3)
+        return QueryResult(
+            text=text,
+            view=None if view is None else int(view),
+            ambiguous=ambiguous,
+            norm=float(np.linalg.norm(q)),
+            score=score,
+            candidates=cands,
+            mask=mask,
+            gaussians=sel_idx,
+            box=box,
+            centroid=centroid,
+            code=q,
+            timings=timings,
+            track_id=None if ambiguous or not cands else cands[0].track_id,
+        )
+
+
+class _SplatRGB:
+    """Renders the splat's colours for overlays (the splat package's own renderer, loaded on first use)."""
+
+    def __init__(self, splat_dir: Path) -> None:
+        self.splat_dir = splat_dir
+        self._gaussians = None
+
+    def __call__(self, camera: Any) -> np.ndarray:
+        from saaf.splat import Gaussians
+
+        if self._gaussians is None:
+            self._gaussians = Gaussians.load(self.splat_dir)
+        with torch.no_grad():
+            rgb = self._gaussians.render(camera)["rgb"]
+        return rgb.detach().cpu().numpy() if hasattr(rgb, "detach") else np.asarray(rgb)
+
+
+def load_labels(path: Path) -> dict[int, list[dict[str, str]]]:
+    """Track id -> its labels (``[{"text", "level"}]``) from ``labels.json``."""
+    data = read_json(path)
+    try:
+        return {int(inst["track_id"]): list(inst["labels"]) for inst in data["instances"]}
+    except (KeyError, TypeError, ValueError) as e:
+        raise SaafError(path, f"not a labels.json of the documented layout ({e})") from None
+
+
+def most_specific_label(labels: list[dict[str, str]], track_id: int) -> str:
+    """The first label of the most specific level present, or "object <id>" for an unlabelled track."""
+    for level in LEVELS:
+        for lab in labels:
+            if lab.get("level") == level and lab.get("text"):
+                return str(lab["text"])
+    return labels[0]["text"] if labels else f"object {track_id}"
