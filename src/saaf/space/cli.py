@@ -1,0 +1,132 @@
+"""``saaf autoencoder`` (train the feature space) and ``saaf space`` (plots of it)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import typer
+
+from saaf.errors import SaafError
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("autoencoder")
+    def autoencoder(
+        run: Path = typer.Argument(..., help="Run folder with features/ and labels/."),
+        variant: str = typer.Option(
+            "saaf", help="saaf (measured best) | paper (d=3, norm test) | langsplat."
+        ),
+        code_dim: int = typer.Option(None, help="Code dimension d (default: the variant's; paper 3)."),
+        labels: str = typer.Option("multiple", help="Training labels: none | specific | multiple."),
+        epochs: int = typer.Option(500, help="Training epochs (the paper's 500)."),
+        lr: float = typer.Option(0.007, help="Adam learning rate."),
+        batch_size: int = typer.Option(1024, help="Batch size."),
+        margin: float = typer.Option(0.5, help="Negative margin M of the contrastive loss."),
+        recon_weight: float = typer.Option(1.0, help="Weight lambda of the reconstruction loss."),
+        norm_weight: float = typer.Option(
+            None, help="Weight of the explicit norm term (default: variant's)."
+        ),
+        scorer: str = typer.Option(None, help="Ambiguity scorer: norm | gap | count | combined."),
+        threshold: float = typer.Option(None, help="Hand-set ambiguity threshold (on the scorer's scale)."),
+        tau: float = typer.Option(None, help="Hand-set retrieval threshold (cosine)."),
+        out_name: str = typer.Option(
+            "autoencoder", help="Run sub-folder to write (e.g. autoencoder_langsplat)."
+        ),
+        seed: int = typer.Option(0, help="Random seed."),
+        force: bool = typer.Option(False, help="Retrain even if inputs and config are unchanged."),
+    ) -> None:
+        """Train the metric-learning autoencoder and calibrate its ambiguity and retrieval thresholds."""
+        from saaf.pipeline import Run
+        from saaf.space.train import SpaceConfig, run_autoencoder
+
+        cfg = SpaceConfig(
+            variant=variant,
+            code_dim=code_dim,
+            labels=labels,
+            epochs=epochs,
+            lr=lr,
+            batch_size=batch_size,
+            neg_margin=margin,
+            recon_weight=recon_weight,
+            norm_weight=norm_weight,
+            scorer=scorer,
+            threshold=threshold,
+            tau=tau,
+            out_name=out_name,
+            seed=seed,
+        )
+        res = run_autoencoder(Run.open(run), cfg, force=force)
+        s = res.summary
+        state = "unchanged, skipped" if res.skipped else f"trained in {res.seconds:.1f} s"
+        sim = " [simulated features]" if s.get("simulated") else ""
+        typer.echo(
+            f"{res.dir}: {state}; {s['variant']} d={s['code_dim']} scorer={s['scorer']} "
+            f"threshold={s['threshold']:.4f} tau={s['tau']:.4f} best epoch {s['best_epoch']}{sim}"
+        )
+
+    @app.command("space")
+    def space(
+        run: Path = typer.Argument(..., help="Run folder with a trained autoencoder."),
+        name: str = typer.Option("autoencoder", help="Autoencoder sub-folder to plot."),
+        out: Path = typer.Option(None, help="Output folder for the PNGs (default RUN/<name>/plots)."),
+    ) -> None:
+        """Plot the feature space: ambiguity score per query with the threshold, and a 3-D code scatter."""
+        from saaf.pipeline import Run
+        from saaf.space.plots import plot_ambiguity, plot_codes
+        from saaf.space.space import Space
+        from saaf.space.train import label_pairs, load_inputs
+
+        r = Run.open(run)
+        sp = Space.load(r.require(name))
+        inputs = load_inputs(r)
+        out = Path(out) if out is not None else r.stage_dir(name) / "plots"
+        texts, amb = _query_texts(r, inputs)
+        feats = _text_feats(r, inputs.text_index, texts)
+        p1 = plot_ambiguity(sp, texts, sp.encode(feats), amb, out / "ambiguity.png")
+        img = inputs.image
+        pairs = label_pairs(inputs.labels)
+        owner: dict[str, int] = {}
+        for t, tid, shared in pairs:
+            owner[t] = -1 if shared else tid
+        ltexts = sorted(owner)
+        p2 = plot_codes(
+            sp.encode(np.asarray(img["feats"], np.float32)),
+            np.asarray(img["track_ids"]),
+            sp.encode(np.stack([inputs.text_index[t] for t in ltexts]))
+            if ltexts
+            else np.zeros((0, sp.code_dim)),
+            np.array([owner[t] for t in ltexts], np.int64),
+            out / "codes.png",
+            title=f"{sp.variant}, d={sp.code_dim}: image (dots) and label (crosses) codes",
+        )
+        typer.echo(f"wrote {p1} and {p2}")
+
+
+def _query_texts(run, inputs) -> tuple[list[str], list[bool] | None]:
+    """The scene's evaluation queries when it has queries.json, else the labels (shared = ambiguous)."""
+    try:
+        scene = run.load_scene()
+        queries = scene.queries
+    except SaafError:
+        queries = []
+    if queries:
+        return [q.text for q in queries], [bool(q.ambiguous) for q in queries]
+    from saaf.space.train import label_pairs
+
+    amb: dict[str, bool] = {}
+    for t, _, shared in label_pairs(inputs.labels):
+        amb[t] = amb.get(t, False) or shared
+    texts = sorted(amb)
+    return texts, [amb[t] for t in texts]
+
+
+def _text_feats(run, table: dict[str, np.ndarray], texts: list[str]) -> np.ndarray:
+    """Text features ``[N, D]``: from features/text.npz, the rest encoded by the run's encoder."""
+    missing = [t for t in texts if t not in table]
+    if missing:
+        from saaf.encode import load_encoder_for
+
+        enc = load_encoder_for(run)
+        table = {**table, **dict(zip(missing, enc.encode_texts(missing), strict=True))}
+    return np.stack([table[t] for t in texts]).astype(np.float32)

@@ -1,0 +1,154 @@
+"""A trained feature space: the autoencoder, its per-instance prototypes and its calibrated scorers.
+
+``Space.load(RUN/autoencoder)`` restores what ``run_autoencoder`` wrote (docs/ARTIFACTS.md):
+``model.pt``, ``prototypes.npz``, ``calibration.json``, ``history.json``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from saaf.errors import SaafError
+from saaf.io import read_json, read_npz, read_torch, write_json, write_npz, write_torch
+from saaf.space.model import Autoencoder, ModelConfig
+from saaf.space.scorers import AmbiguityScorer, make_scorer, prototype_cosines
+
+
+@dataclass
+class Prototypes:
+    """Per-instance codes: ``track_ids [T]``, ``codes [T, d]`` (best-frame image feature's code) and
+    ``mean_codes [T, d]`` (mean code of the instance's image features)."""
+
+    track_ids: np.ndarray
+    codes: np.ndarray
+    mean_codes: np.ndarray
+
+
+class Space:
+    """Encoder/decoder plus prototypes and calibrated ambiguity and retrieval thresholds."""
+
+    def __init__(
+        self,
+        model: Autoencoder,
+        variant: str,
+        prototypes: Prototypes,
+        calibration: dict[str, Any],
+        config: dict[str, Any] | None = None,
+    ) -> None:
+        self.model = model.eval()
+        self.variant = variant
+        self.prototypes = prototypes
+        self.calibration = calibration
+        self.config = config or {}
+        self._scorers: dict[str, AmbiguityScorer] = {}
+        self.scorer = self.scorer_named(calibration["scorer"])
+
+    @property
+    def code_dim(self) -> int:
+        return self.model.config.code_dim
+
+    @property
+    def in_dim(self) -> int:
+        return self.model.config.in_dim
+
+    @property
+    def reference_codes(self) -> np.ndarray:
+        """Prototype codes ``[T, d]`` the scorers and retrieval compare against (best frame or mean)."""
+        if self.calibration.get("prototype", "best_frame") == "mean":
+            return self.prototypes.mean_codes
+        return self.prototypes.codes
+
+    @property
+    def tau(self) -> float:
+        """Retrieval threshold on ``cos(q, e)`` for pixels and Gaussians."""
+        return float(self.calibration["tau"]["threshold"])
+
+    @property
+    def threshold(self) -> float:
+        """The active scorer's ambiguity threshold (``score > threshold`` = ambiguous)."""
+        return float(self.scorer.threshold.threshold)
+
+    def scorer_named(self, name: str) -> AmbiguityScorer:
+        """One of the calibrated scorers stored with the model (all four are calibrated at training)."""
+        if name not in self._scorers:
+            states = self.calibration.get("scorers", {})
+            if name not in states:
+                raise SaafError("calibration.json", f"no calibrated scorer {name!r} (have {sorted(states)})")
+            self._scorers[name] = make_scorer(name, self.reference_codes, self.tau, state=states[name])
+        return self._scorers[name]
+
+    def use_scorer(self, name: str, threshold: float | None = None) -> None:
+        """Switch the active scorer, optionally overriding its threshold by hand."""
+        self.scorer = self.scorer_named(name)
+        if threshold is not None:
+            self.scorer.set_threshold(threshold)
+
+    def _run(self, fn, x: Any) -> Any:
+        is_np = not isinstance(x, torch.Tensor)
+        t = torch.as_tensor(np.asarray(x, np.float32)) if is_np else x.float()
+        squeeze = t.ndim == 1
+        if squeeze:
+            t = t[None]
+        with torch.no_grad():
+            out = fn(t.to(next(self.model.parameters()).device)).cpu()
+        if squeeze:
+            out = out[0]
+        return out.numpy() if is_np else out
+
+    def encode(self, feats: Any) -> Any:
+        """``feats [N, D]`` (numpy or torch) -> ``codes [N, d]`` of the same kind."""
+        return self._run(self.model.encode, feats)
+
+    def decode(self, codes: Any) -> Any:
+        """``codes [N, d]`` -> reconstructed features ``[N, D]`` (LangSplat-style querying decodes)."""
+        return self._run(self.model.decode, codes)
+
+    def similarity(self, codes: Any) -> np.ndarray:
+        """Cosine of codes ``[N, d]`` to every instance prototype -> ``[N, T]`` (columns: track_ids)."""
+        return prototype_cosines(codes, self.reference_codes)
+
+    def ambiguity(self, codes: Any) -> np.ndarray:
+        """Ambiguity score ``[N]`` of codes ``[N, d]`` under the active scorer (higher = more ambiguous)."""
+        return self.scorer.score(codes)
+
+    def is_ambiguous(self, codes: Any) -> np.ndarray:
+        """``[N] bool`` at the calibrated (or hand-set) threshold of the active scorer."""
+        return self.scorer.is_ambiguous(codes)
+
+    def save(self, out_dir: str | Path, history: dict[str, Any] | None = None) -> None:
+        out = Path(out_dir)
+        write_torch(
+            out / "model.pt",
+            {
+                "state_dict": self.model.state_dict(),
+                "model_config": self.model.config.to_dict(),
+                "variant": self.variant,
+                "config": self.config,
+            },
+        )
+        p = self.prototypes
+        write_npz(out / "prototypes.npz", track_ids=p.track_ids, codes=p.codes, mean_codes=p.mean_codes)
+        cal = dict(self.calibration)
+        cal["scorers"] = {**cal.get("scorers", {}), **{k: s.state() for k, s in self._scorers.items()}}
+        write_json(out / "calibration.json", cal)
+        if history is not None:
+            write_json(out / "history.json", history)
+
+    @classmethod
+    def load(cls, path: str | Path) -> Space:
+        """Load ``RUN/autoencoder`` or another run_autoencoder folder (``autoencoder_langsplat``)."""
+        path = Path(path)
+        if not path.is_dir():
+            raise SaafError(path, "autoencoder folder not found; run 'saaf autoencoder RUN' first")
+        ckpt = read_torch(path / "model.pt")
+        model = Autoencoder(ModelConfig.from_dict(ckpt["model_config"]))
+        model.load_state_dict(ckpt["state_dict"])
+        z = read_npz(path / "prototypes.npz")
+        protos = Prototypes(z["track_ids"], z["codes"], z.get("mean_codes", z["codes"]))
+        cal = read_json(path / "calibration.json")
+        return cls(model, ckpt["variant"], protos, cal, ckpt.get("config"))

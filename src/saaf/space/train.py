@@ -1,0 +1,431 @@
+"""Training the feature space: samples from the features and labels stages, the training loop, calibration.
+
+Samples are the image features of every (track, frame) and the text feature of every (label, track) pair,
+with the track id as class: a label shared by k tracks is a sample of each of them (its conflicting
+classes are what the paper relies on to pull ambiguous text towards the origin).
+"""
+
+from __future__ import annotations
+
+import copy
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from saaf.errors import SaafError
+from saaf.io import read_json, read_npz, read_torch, write_torch
+from saaf.pipeline import Run, StageResult
+from saaf.space.calibrate import calibrate_threshold
+from saaf.space.losses import metric_loss, norm_loss, reconstruction_loss
+from saaf.space.model import Autoencoder, ModelConfig
+from saaf.space.scorers import SCORERS, make_scorer
+from saaf.space.space import Prototypes, Space
+
+VARIANTS = ("saaf", "paper", "langsplat")
+LABEL_SETS = ("none", "specific", "multiple")
+
+# Per-variant defaults for the options left as None in SpaceConfig. "saaf" is the setting chosen by
+# benchmarks/space_bench.py on held-out paraphrases; "paper" is the paper's exact method (d = 3, norm test);
+# "langsplat" is the reconstruction-only baseline with unit-length codes.
+VARIANT_DEFAULTS: dict[str, dict[str, Any]] = {
+    "saaf": {"code_dim": 8, "scorer": "combined", "norm_weight": 1.0, "metric_weight": 1.0},
+    "paper": {"code_dim": 3, "scorer": "norm", "norm_weight": 0.0, "metric_weight": 1.0},
+    "langsplat": {"code_dim": 3, "scorer": "gap", "norm_weight": 0.0, "metric_weight": 0.0},
+}
+
+
+@dataclass
+class SpaceConfig:
+    """Configuration of the autoencoder stage. ``None`` fields take the variant's default."""
+
+    variant: str = "saaf"  # saaf (measured best) | paper (d=3, norm test) | langsplat (reconstruction only)
+    code_dim: int | None = None  # d; saaf 8, paper and langsplat 3
+    labels: str = "multiple"  # label set used for training: none | specific | multiple (paper's ablation)
+    epochs: int = 500  # the paper's 500
+    lr: float = 0.007  # Adam, the paper's learning rate
+    batch_size: int = 1024  # the paper's batch size
+    neg_margin: float = 0.5  # M: negative pairs are penalised by relu(s - M)
+    recon_weight: float = 1.0  # lambda of L_reconst
+    metric_weight: float | None = None  # weight of L_lmc; 0 for langsplat
+    norm_weight: float | None = None  # weight of the explicit norm term; saaf 1.0, paper 0
+    norm_shared_max: float = 0.5  # the norm term pulls shared-label codes below this norm
+    norm_single_min: float = 2.0  # ... and holds single-instance codes above this one
+    scorer: str | None = None  # active ambiguity scorer: norm | gap | count | combined
+    criterion: str = "balanced_accuracy"  # threshold calibration criterion (or "accuracy")
+    threshold: float | None = None  # hand-set ambiguity threshold on the active scorer's scale
+    tau: float | None = None  # hand-set retrieval threshold (cosine)
+    prototype: str = "best_frame"  # per-instance reference code: best_frame | mean
+    exclude_labels: tuple[str, ...] = ()  # label texts kept out of training and calibration
+    test_every: int = 8  # image features of held-out views (index % test_every == 0) are ignored
+    seed: int = 0
+    out_name: str = "autoencoder"  # run sub-folder, e.g. autoencoder_langsplat for a baseline
+    checkpoint_every: int = 50  # epochs between resumable checkpoints in the stage's work_dir
+
+    def resolved(self) -> SpaceConfig:
+        """A copy with every variant default filled in, validated."""
+        if self.variant not in VARIANTS:
+            raise SaafError(
+                "--variant", f"unknown variant {self.variant!r}; choose one of {', '.join(VARIANTS)}"
+            )
+        if self.labels not in LABEL_SETS:
+            raise SaafError(
+                "--labels", f"unknown label set {self.labels!r}; choose one of {', '.join(LABEL_SETS)}"
+            )
+        d = VARIANT_DEFAULTS[self.variant]
+        out = replace(
+            self,
+            code_dim=d["code_dim"] if self.code_dim is None else self.code_dim,
+            scorer=d["scorer"] if self.scorer is None else self.scorer,
+            norm_weight=d["norm_weight"] if self.norm_weight is None else self.norm_weight,
+            metric_weight=d["metric_weight"] if self.metric_weight is None else self.metric_weight,
+            exclude_labels=tuple(self.exclude_labels),
+        )
+        if out.scorer not in SCORERS:
+            raise SaafError("--scorer", f"unknown scorer {out.scorer!r}; choose one of {', '.join(SCORERS)}")
+        if out.variant == "langsplat" and out.scorer in ("norm", "combined"):
+            raise SaafError("--scorer", "langsplat codes have unit length: the norm carries no information")
+        if out.code_dim < 1:
+            raise SaafError("--code-dim", f"must be >= 1, got {out.code_dim}")
+        if out.prototype not in ("best_frame", "mean"):
+            raise SaafError("prototype", f"must be best_frame or mean, got {out.prototype!r}")
+        return out
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["exclude_labels"] = list(self.exclude_labels)
+        return d
+
+
+@dataclass
+class Samples:
+    """Training samples: ``feats [N, D]``, ``classes [N]`` (track ids), ``is_text [N]``, ``shared [N]``
+    (a text shared by several tracks), ``texts`` (None for images), ``frame_idx [N]`` (-1 for texts)."""
+
+    feats: np.ndarray
+    classes: np.ndarray
+    is_text: np.ndarray
+    shared: np.ndarray
+    texts: list[str | None]
+    frame_idx: np.ndarray
+    areas: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+
+@dataclass
+class Inputs:
+    """What the stage reads: image rows, text table and the label file."""
+
+    image: dict[str, np.ndarray]
+    text_index: dict[str, np.ndarray]  # text -> feature [D]
+    labels: dict[str, Any]
+    simulated: bool
+
+
+def load_inputs(run: Run) -> Inputs:
+    """Read ``RUN/features/{image,text}.npz``, ``features.json`` and ``RUN/labels/labels.json``."""
+    fdir = run.require("features")
+    ldir = run.require("labels")
+    image = read_npz(fdir / "image.npz")
+    text = read_npz(fdir / "text.npz")
+    meta = read_json(fdir / "features.json") if (fdir / "features.json").is_file() else {}
+    labels = read_json(ldir / "labels.json")
+    return Inputs(image, text_table(text), labels, bool(meta.get("simulated", False)))
+
+
+def text_table(text_npz: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """``texts [L]`` + ``feats [L, D]`` as a dict text -> feature."""
+    return {str(t): f for t, f in zip(text_npz["texts"], text_npz["feats"], strict=True)}
+
+
+def label_pairs(
+    labels: dict[str, Any], label_set: str = "multiple", exclude: tuple[str, ...] = ()
+) -> list[tuple[str, int, bool]]:
+    """(text, track id, shared) for every label of every instance in ``labels.json``, deduplicated.
+
+    ``label_set`` "specific" keeps only level-"specific" labels, "none" keeps none.
+    """
+    if label_set == "none":
+        return []
+    shared_map = {t: set(ids) for t, ids in labels.get("shared", {}).items()}
+    owners: dict[str, set[int]] = {}
+    for inst in labels["instances"]:
+        for lab in inst["labels"]:
+            owners.setdefault(lab["text"], set()).add(int(inst["track_id"]))
+    skip = set(exclude)
+    out, seen = [], set()
+    for inst in labels["instances"]:
+        tid = int(inst["track_id"])
+        for lab in inst["labels"]:
+            t = lab["text"]
+            if t in skip or (label_set == "specific" and lab.get("level") != "specific"):
+                continue
+            if (t, tid) in seen:
+                continue
+            seen.add((t, tid))
+            shared = len(owners[t] | shared_map.get(t, set())) > 1
+            out.append((t, tid, shared))
+    return out
+
+
+def build_samples(inputs: Inputs, cfg: SpaceConfig) -> Samples:
+    """Image rows of train views plus the (label, track) text samples of ``cfg.labels``."""
+    img = inputs.image
+    frame = np.asarray(img["frame_idx"], np.int64)
+    keep = frame % cfg.test_every != 0 if cfg.test_every > 0 else np.ones(len(frame), bool)
+    feats = [np.asarray(img["feats"], np.float32)[keep]]
+    classes = [np.asarray(img["track_ids"], np.int64)[keep]]
+    n_img = int(keep.sum())
+    if n_img == 0:
+        raise SaafError("features/image.npz", "no image features of train views to train on")
+    texts: list[str | None] = [None] * n_img
+    shared = [False] * n_img
+    missing = []
+    for t, tid, sh in label_pairs(inputs.labels, cfg.labels, cfg.exclude_labels):
+        f = inputs.text_index.get(t)
+        if f is None:
+            missing.append(t)
+            continue
+        feats.append(f[None].astype(np.float32))
+        classes.append(np.array([tid]))
+        texts.append(t)
+        shared.append(sh)
+    if missing:
+        raise SaafError(
+            "features/text.npz", f"no text feature for {len(missing)} labels, e.g. {missing[0]!r}"
+        )
+    n = len(texts)
+    return Samples(
+        feats=np.concatenate(feats, 0),
+        classes=np.concatenate(classes, 0),
+        is_text=np.arange(n) >= n_img,
+        shared=np.asarray(shared, bool),
+        texts=texts,
+        frame_idx=np.concatenate([frame[keep], -np.ones(n - n_img, np.int64)]),
+        areas=np.concatenate([np.asarray(img["areas"], np.int64)[keep], np.zeros(n - n_img, np.int64)]),
+    )
+
+
+def train_model(
+    samples: Samples, cfg: SpaceConfig, work_dir: Path | None = None, progress: bool | None = None
+) -> tuple[Autoencoder, dict[str, Any]]:
+    """Train the autoencoder on ``samples``; returns the lowest-loss epoch's model and the history.
+
+    Deterministic for a seed and a thread count. ``work_dir`` holds a checkpoint every
+    ``cfg.checkpoint_every`` epochs so an interrupted run resumes. ``progress=None`` shows the bar on a TTY.
+    """
+    cfg = cfg.resolved()
+    torch.manual_seed(cfg.seed)
+    mcfg = ModelConfig(
+        in_dim=samples.feats.shape[1], code_dim=cfg.code_dim, normalize_code=cfg.variant == "langsplat"
+    )
+    model = Autoencoder(mcfg)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    x = torch.from_numpy(samples.feats)
+    y = torch.from_numpy(samples.classes)
+    shared = torch.from_numpy(samples.shared)
+    lmc = metric_loss(cfg.neg_margin)
+    history: list[dict[str, float]] = []
+    best = {"loss": float("inf"), "epoch": -1, "state": None}
+    start = 0
+    ckpt_path = None if work_dir is None else Path(work_dir) / "train.pt"
+    if ckpt_path is not None and ckpt_path.is_file():
+        ck = read_torch(ckpt_path)
+        model.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["opt"])
+        gen.set_state(ck["gen"])
+        history, start = ck["history"], ck["epoch"]
+        best = {"loss": ck["best_loss"], "epoch": ck["best_epoch"], "state": ck["best_state"]}
+    n = len(x)
+    t0 = time.perf_counter()
+    bar = tqdm(
+        range(start, cfg.epochs),
+        desc=f"autoencoder ({cfg.variant}, d={cfg.code_dim})",
+        initial=start,
+        total=cfg.epochs,
+        disable=None if progress is None else not progress,
+    )
+    for epoch in bar:
+        model.train()
+        perm = torch.randperm(n, generator=gen)
+        sums = {"loss": 0.0, "lmc": 0.0, "reconst": 0.0, "norm": 0.0}
+        batches = 0
+        for b0 in range(0, n, cfg.batch_size):
+            idx = perm[b0 : b0 + cfg.batch_size]
+            if len(idx) < 2:  # BatchNorm needs two samples; one left-over sample waits for the next epoch
+                continue
+            z, rec = model(x[idx])
+            l_rec = reconstruction_loss(x[idx], rec)
+            l_m = lmc(z, y[idx]) if cfg.metric_weight > 0 else z.new_zeros(())
+            l_n = (
+                norm_loss(z, shared[idx], cfg.norm_shared_max, cfg.norm_single_min)
+                if cfg.norm_weight > 0
+                else z.new_zeros(())
+            )
+            loss = cfg.metric_weight * l_m + cfg.recon_weight * l_rec + cfg.norm_weight * l_n
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            for k, v in (("loss", loss), ("lmc", l_m), ("reconst", l_rec), ("norm", l_n)):
+                sums[k] += float(v.detach())
+            batches += 1
+        row = {k: v / max(batches, 1) for k, v in sums.items()}
+        history.append(row)
+        if row["loss"] < best["loss"]:
+            best = {"loss": row["loss"], "epoch": epoch, "state": copy.deepcopy(model.state_dict())}
+        bar.set_postfix(
+            loss=f"{row['loss']:.3f}",
+            lmc=f"{row['lmc']:.3f}",
+            rec=f"{row['reconst']:.3f}",
+            norm=f"{row['norm']:.3f}",
+        )
+        if ckpt_path is not None and (epoch + 1) % cfg.checkpoint_every == 0 and epoch + 1 < cfg.epochs:
+            write_torch(
+                ckpt_path,
+                {
+                    "model": model.state_dict(),
+                    "opt": opt.state_dict(),
+                    "gen": gen.get_state(),
+                    "history": history,
+                    "epoch": epoch + 1,
+                    "best_loss": best["loss"],
+                    "best_epoch": best["epoch"],
+                    "best_state": best["state"],
+                },
+            )
+    bar.close()
+    if best["state"] is not None:
+        model.load_state_dict(best["state"])
+    model.eval()
+    return model, {
+        "epochs": history,
+        "best_epoch": best["epoch"],
+        "best_loss": best["loss"],
+        "seconds": time.perf_counter() - t0,
+        "samples": {"total": n, "text": int(samples.is_text.sum()), "shared": int(samples.shared.sum())},
+    }
+
+
+def compute_prototypes(model: Autoencoder, samples: Samples) -> Prototypes:
+    """Per track: the code of its best-frame (largest-area) image feature, and its mean image code."""
+    img = ~samples.is_text
+    with torch.no_grad():
+        z = model.encode(torch.from_numpy(samples.feats[img])).numpy()
+    cls, areas = samples.classes[img], samples.areas[img]
+    ids = np.unique(cls)
+    best = np.stack([z[cls == t][np.argmax(areas[cls == t])] for t in ids])
+    mean = np.stack([z[cls == t].mean(0) for t in ids])
+    return Prototypes(ids.astype(np.int32), best.astype(np.float32), mean.astype(np.float32))
+
+
+def calibrate_space(model: Autoencoder, prototypes: Prototypes, inputs: Inputs, cfg: SpaceConfig) -> dict:
+    """Calibrate tau and every scorer's threshold on the training labels; returns calibration.json's dict.
+
+    Ambiguity: every label text of labels.json (whatever label set trained the model, minus
+    ``exclude_labels``), ambiguous when several tracks share it. Tau: cosine of each specific label's code
+    to its own track's image codes (matches) vs other tracks' image codes.
+    """
+    cfg = cfg.resolved()
+    pairs = label_pairs(inputs.labels, "multiple", cfg.exclude_labels)
+    texts = sorted({t for t, _, _ in pairs})
+    if not texts:
+        raise SaafError("labels/labels.json", "no labels to calibrate the ambiguity thresholds on")
+    amb = {t: False for t in texts}
+    owner: dict[str, int] = {}
+    for t, tid, sh in pairs:
+        amb[t] |= sh
+        owner[t] = tid
+    amb_arr = np.array([amb[t] for t in texts])
+    with torch.no_grad():
+        z = model.encode(torch.from_numpy(np.stack([inputs.text_index[t] for t in texts]).astype(np.float32)))
+        z = z.numpy()
+        img = inputs.image
+        keep = np.asarray(img["frame_idx"]) % cfg.test_every != 0 if cfg.test_every > 0 else slice(None)
+        zi = model.encode(torch.from_numpy(np.asarray(img["feats"], np.float32)[keep])).numpy()
+        ci = np.asarray(img["track_ids"])[keep]
+    ref = prototypes.mean_codes if cfg.prototype == "mean" else prototypes.codes
+
+    spec = [i for i, t in enumerate(texts) if not amb[t]]
+    if spec:
+        zs = z[spec] / np.maximum(np.linalg.norm(z[spec], axis=1, keepdims=True), 1e-12)
+        zin = zi / np.maximum(np.linalg.norm(zi, axis=1, keepdims=True), 1e-12)
+        cos = zs @ zin.T  # [S, K]
+        own = np.array([owner[texts[i]] for i in spec])[:, None] == ci[None, :]
+        tau_thr = calibrate_threshold(cos.ravel(), own.ravel(), cfg.criterion)
+    else:
+        tau_thr = None
+    tau = {
+        "threshold": cfg.tau if cfg.tau is not None else (tau_thr.threshold if tau_thr else 0.5),
+        "criterion": "manual" if cfg.tau is not None else cfg.criterion,
+        "auroc": tau_thr.auroc if tau_thr else float("nan"),
+        "curve": tau_thr.curve if tau_thr else {},
+    }
+
+    states, summary = {}, {}
+    for name in SCORERS:
+        if cfg.variant == "langsplat" and name in ("norm", "combined"):
+            continue
+        s = make_scorer(name, ref, tau["threshold"])
+        thr = s.calibrate(z, amb_arr, cfg.criterion)
+        if name == cfg.scorer and cfg.threshold is not None:
+            s.set_threshold(cfg.threshold)
+        states[name] = s.state()
+        summary[name] = {"auroc": thr.auroc, cfg.criterion: thr.value}
+    active = make_scorer(cfg.scorer, ref, tau["threshold"], state=states[cfg.scorer])
+    norms = np.linalg.norm(z, axis=1)
+    return {
+        "scorer": cfg.scorer,
+        "threshold": active.threshold.threshold,
+        "mu": -states["norm"]["threshold"]["threshold"] if "norm" in states else None,
+        "tau": tau,
+        "prototype": cfg.prototype,
+        "criterion": cfg.criterion,
+        "train_label_fit": summary,
+        "labels": {
+            "texts": texts,
+            "ambiguous": amb_arr.tolist(),
+            "norms": norms.tolist(),
+            "scores": active.score(z).tolist(),
+        },
+        "scorers": states,
+        "simulated": inputs.simulated,
+    }
+
+
+def fit_space(
+    inputs: Inputs, cfg: SpaceConfig, work_dir: Path | None = None, progress: bool | None = None
+) -> tuple[Space, dict[str, Any]]:
+    """Samples -> trained model -> prototypes -> calibration, as a :class:`Space` plus its history."""
+    cfg = cfg.resolved()
+    samples = build_samples(inputs, cfg)
+    model, history = train_model(samples, cfg, work_dir, progress)
+    protos = compute_prototypes(model, samples)
+    cal = calibrate_space(model, protos, inputs, cfg)
+    return Space(model, cfg.variant, protos, cal, cfg.to_dict()), history
+
+
+def run_autoencoder(run: Run, cfg: SpaceConfig, force: bool = False) -> StageResult:
+    """The autoencoder stage: writes ``RUN/<cfg.out_name>/`` (model.pt, history.json, calibration.json,
+    prototypes.npz); skipped when the features, labels and config are unchanged."""
+    cfg = cfg.resolved()
+
+    def build(out: Path, work: Path) -> dict[str, Any]:
+        space, history = fit_space(load_inputs(run), cfg, work)
+        space.save(out, history)
+        cal = space.calibration
+        return {
+            "variant": cfg.variant,
+            "code_dim": space.code_dim,
+            "scorer": cal["scorer"],
+            "threshold": cal["threshold"],
+            "tau": cal["tau"]["threshold"],
+            "best_epoch": history["best_epoch"],
+            "train_seconds": round(history["seconds"], 2),
+            "simulated": cal["simulated"],
+        }
+
+    return run.run_stage(cfg.out_name, cfg.to_dict(), ["features", "labels"], build, force=force)
