@@ -408,20 +408,17 @@ def read_colmap_scene(root: Path, sparse_dir: Path, background: tuple[float, flo
     """A scene from a COLMAP model: images under ``root/images/NAME``, depth and instance maps found by
     image stem in ``root/depth`` and ``root/instance`` (millimetre depth), points from ``points3D``."""
     model = read_model(sparse_dir)
+    images_file = model.path / ("images.bin" if model.binary else "images.txt")
     if not model.images:
-        raise SaafError(
-            model.path / ("images.bin" if model.binary else "images.txt"), "the model has no images"
-        )
+        raise SaafError(images_file, "the model has no images")
     frames = []
     for k, (name, cam) in enumerate(model_cameras(model)):
         image = (root / "images" / name).resolve()
         if not image.is_file():
-            where = model.path / ("images.bin" if model.binary else "images.txt")
-            raise SaafError(image, f"image file not found (image {name} of {where})")
+            raise SaafError(image, f"image file not found (listed in {images_file})")
         maps = [root / sub / f"{image.stem}.png" for sub in ("depth", "instance")]
         depth, inst = (p.resolve() if p.is_file() else None for p in maps)
         frames.append(Frame(k, image.stem, image, cam, depth_path=depth, instance_path=inst))
-    images_file = model.path / ("images.bin" if model.binary else "images.txt")
     return Scene(
         root=root.resolve(),
         frames=frames,

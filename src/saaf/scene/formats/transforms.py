@@ -154,7 +154,7 @@ def parse_frames(
         image = resolve_image(base, fr["file_path"])
         if image is None:
             raise SaafError(
-                (base / fr["file_path"]).resolve(), f"image file not found ({what} of {json_path.name})"
+                (base / fr["file_path"]).resolve(), f"image file not found (frame {k} of {json_path.name})"
             )
         cam = _frame_camera(meta, fr, image, json_path, what)
         frames.append(
