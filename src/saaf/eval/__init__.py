@@ -1,0 +1,1 @@
+"""Evaluation of a run (DESIGN.md §4): retrieval, ambiguity, clarification, 3D boxes, latency, baselines."""

@@ -1,0 +1,73 @@
+"""The paper's ablation table: best-frame targets on/off x training labels none / specific / multiple.
+
+Each cell trains its own autoencoder (``RUN/autoencoder_labels_<set>``; the run's own ``autoencoder`` for
+"multiple") and field (``RUN/field_<bf|pf>_<set>``; the run's own ``field`` for best frame + multiple), all
+derived from the run's configs so they train as long as SaaF itself, and skipped when already trained.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from saaf.errors import SaafError
+from saaf.eval import baselines as bl
+from saaf.eval.evaluate import EvalConfig, _view_mean, load_queries, saaf_view, score_views, select_views
+from saaf.pipeline import Run
+
+LABEL_SETS = ("none", "specific", "multiple")
+
+
+def cell_names(best_frame: bool, labels: str) -> tuple[str, str]:
+    """(autoencoder folder, field folder) of one ablation cell."""
+    space = "autoencoder" if labels == "multiple" else f"autoencoder_labels_{labels}"
+    field = (
+        "field" if best_frame and labels == "multiple" else f"field_{'bf' if best_frame else 'pf'}_{labels}"
+    )
+    return space, field
+
+
+def run_ablation(run: Run, cfg: EvalConfig, progress: bool = True) -> list[dict[str, Any]]:
+    """Train every cell of the grid (when needed) and score its retrieval; one row per cell."""
+    from saaf.query import LanguageField
+    from saaf.space.calibrate import auroc
+
+    scene = run.load_scene()
+    queries = load_queries(cfg.queries) if cfg.queries else list(scene.queries)
+    views = select_views(scene, cfg.views, cfg.test_every)
+    specific = [k for k, q in enumerate(queries) if not q.ambiguous and len(q.ids) == 1]
+    rows = []
+    cells = [(bf, labels) for labels in LABEL_SETS for bf in (False, True)]
+    for best_frame, labels in tqdm(cells, desc="ablation", disable=not progress):
+        space_name, field_name = cell_names(best_frame, labels)
+        field_changes = {"targets": "best-frame" if best_frame else "per-frame"}
+        bl.train_space_and_field(run, space_name, field_name, {"labels": labels}, field_changes)
+        lf = LanguageField.load(run, field=field_name, autoencoder=space_name)
+        feats = np.asarray(lf.encoder.encode_texts([q.text for q in queries]), np.float32)
+        q_codes = np.asarray(lf.space.encode(feats), np.float32)
+        iou, closed, _ = score_views(
+            scene,
+            views,
+            queries,
+            specific,
+            lambda v, lf=lf, c=q_codes: saaf_view(lf, c[specific], v),
+            cfg.min_visible,
+        )
+        try:
+            amb = auroc(lf.space.ambiguity(q_codes), np.asarray([q.ambiguous for q in queries]))
+        except SaafError:  # a space trained without labels has no calibrated ambiguity scorer
+            amb = None
+        rows.append(
+            {
+                "best_frame": best_frame,
+                "labels": labels,
+                "autoencoder": space_name,
+                "field": field_name,
+                "miou": _view_mean(iou, views),
+                "miou_closed": _view_mean(closed, views),
+                "auroc": amb,
+            }
+        )
+    return rows

@@ -1,0 +1,84 @@
+"""Metric functions on plain arrays: mask IoU, AUROC, thresholded accuracy, 3D box IoU, track-to-GT map."""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+
+import numpy as np
+from scipy.stats import rankdata
+
+
+def mask_iou(pred: np.ndarray, gt: np.ndarray) -> float:
+    """IoU of two [H, W] bool masks; 1.0 when both are empty (nothing to find, nothing found)."""
+    pred, gt = np.asarray(pred, bool), np.asarray(gt, bool)
+    union = np.logical_or(pred, gt).sum()
+    if union == 0:
+        return 1.0
+    return float(np.logical_and(pred, gt).sum() / union)
+
+
+def auroc(scores: Iterable[float], positive: Iterable[bool]) -> float:
+    """Area under the ROC curve of ``scores`` (higher = positive), ties counted half (Mann-Whitney U).
+
+    NaN when either class is empty.
+    """
+    s = np.asarray(list(scores), np.float64)
+    y = np.asarray(list(positive), bool)
+    n_pos, n_neg = int(y.sum()), int((~y).sum())
+    if n_pos == 0 or n_neg == 0:
+        return float("nan")
+    ranks = rankdata(s)
+    return float((ranks[y].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
+
+
+def accuracy(predicted: Iterable[bool], truth: Iterable[bool]) -> float:
+    """Fraction of equal booleans; NaN for empty input."""
+    p = np.asarray(list(predicted), bool)
+    t = np.asarray(list(truth), bool)
+    return float((p == t).mean()) if p.size else float("nan")
+
+
+def box_iou_3d(a: np.ndarray, b: np.ndarray) -> float:
+    """IoU of two axis-aligned boxes given as [2, 3] (min corner, max corner)."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    inter = np.clip(np.minimum(a[1], b[1]) - np.maximum(a[0], b[0]), 0.0, None).prod()
+    vol_a = np.clip(a[1] - a[0], 0.0, None).prod()
+    vol_b = np.clip(b[1] - b[0], 0.0, None).prod()
+    union = vol_a + vol_b - inter
+    return float(inter / union) if union > 0 else 0.0
+
+
+def box_center(box: np.ndarray) -> np.ndarray:
+    """[3] centre of a [2, 3] box."""
+    box = np.asarray(box, np.float64)
+    return (box[0] + box[1]) / 2.0
+
+
+def majority_map(pairs: Iterable[tuple[np.ndarray, np.ndarray]], background_ids: set[int]) -> dict[int, int]:
+    """Track id -> ground-truth id by majority pixel overlap, summed over frames.
+
+    ``pairs`` yields ([H, W] track-id map, [H, W] GT instance map) per frame (0 = no track / nothing).
+    A track whose pixels lie mostly on ``background_ids`` (or id 0) maps to 0.
+    """
+    counts: dict[tuple[int, int], int] = {}
+    for tracks, gt in pairs:
+        sel = tracks > 0
+        if not sel.any():
+            continue
+        t = tracks[sel].astype(np.int64)
+        g = gt[sel].astype(np.int64)
+        keys, n = np.unique(np.stack([t, g], axis=1), axis=0, return_counts=True)
+        for (ti, gi), c in zip(keys.tolist(), n.tolist(), strict=True):
+            counts[(ti, gi)] = counts.get((ti, gi), 0) + c
+    best: dict[int, tuple[int, int]] = {}
+    for (ti, gi), c in counts.items():
+        if ti not in best or c > best[ti][1]:
+            best[ti] = (gi, c)
+    return {ti: (0 if gi in background_ids else gi) for ti, (gi, _) in sorted(best.items())}
+
+
+def mean(values: Iterable[float]) -> float:
+    """Mean ignoring NaN; NaN when nothing is left."""
+    v = np.asarray([x for x in values if x is not None], np.float64)
+    v = v[np.isfinite(v)]
+    return float(v.mean()) if v.size else float("nan")
