@@ -260,12 +260,19 @@ class LanguageField:
         return q, {"encode": (t1 - t0) * 1e3, "compress": (t2 - t1) * 1e3}
 
     def candidates_for(self, q: np.ndarray) -> list[Candidate]:
-        """Instances whose prototypes point along ``q`` [d]: cos > tau, best first (at least the best one)."""
+        """Instances whose prototypes point along ``q`` [d], best first.
+
+        Among the prototypes of positive cosine, sorted, the list is cut at the largest drop between
+        consecutive cosines (a drop to 0 closes the list): an ambiguous code sits between its candidates,
+        often below tau for each of them, so a fixed cut would miss them. At least the best one is kept.
+        """
         cos = cosine_to(self.prototypes, q)
         order = np.argsort(-cos)
-        keep = [k for k in order if cos[k] > self.tau] or [int(order[0])]
+        vals = cos[order][cos[order] > 0]
+        n = int(np.argmax(-np.diff(np.append(vals, 0.0)))) + 1 if len(vals) else 1
         return [
-            Candidate(int(self.track_ids[k]), self.names[int(self.track_ids[k])], float(cos[k])) for k in keep
+            Candidate(int(self.track_ids[k]), self.names[int(self.track_ids[k])], float(cos[k]))
+            for k in order[:n]
         ]
 
     def query(self, text: str, view: int | None = None) -> QueryResult:
