@@ -39,3 +39,16 @@ def register(app: typer.Typer) -> None:
         if preset == "offline":
             typer.echo("preset offline: the image encoder is SIMULATED from ground truth (not recognition)")
         fit_and_print(scene, out, preset, fast)
+
+    @app.command()
+    def demo(
+        out: Path = typer.Option(
+            Path("saaf-demo"), "--out", help="Folder for the scene, the run and the report."
+        ),
+        fast: bool = typer.Option(False, "--fast", help="Fast preset (fewer steps): a minute or two."),
+    ) -> None:
+        """Synthesise the built-in scene, fit it with the offline preset, run a scripted clarification
+        dialogue and the evaluation; prints the transcript and where the report is."""
+        from saaf.app.fit import demo as run_demo
+
+        run_demo(out, fast=fast)

@@ -8,6 +8,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from saaf.app.presets import preset_configs
 from saaf.errors import SaafError
 from saaf.pipeline import STAGES, Run, StageResult
@@ -96,3 +98,84 @@ def fit_and_print(scene_root: str | Path, out: str | Path, preset: str, fast: bo
     results = fit(scene_root, out, preset=preset, fast=fast)
     Console().print(summary_table(results, time.perf_counter() - t0))
     return results
+
+
+SIMULATED_NOTE = (
+    "NOTE: the offline preset SIMULATES the image encoder from the scene's ground truth (object masks and "
+    "descriptions mixed into real text embeddings). It exercises everything around the models; it is not "
+    "recognition."
+)
+
+
+def scripted_dialogue(scene) -> list[list[str]]:
+    """The demo's conversations: "apple" then "the green one" (when the scene has two apples), and the first
+    specific query of the scene."""
+    texts = {q.text for q in scene.queries}
+    script = []
+    if "apple" in texts:
+        script.append(["apple", "the green one"])
+    specific = [q.text for q in scene.queries if not q.ambiguous and len(q.ids) == 1]
+    if specific:
+        script.append([specific[0]])
+    return script
+
+
+def run_dialogue(run: Run, view: int, out_dir: Path) -> list[str]:
+    """Play the scripted dialogue on ``view``, saving each answer's mask overlay; returns the transcript."""
+    from saaf.io import write_png
+    from saaf.query import Dialogue, LanguageField
+
+    lf = LanguageField.load(run)
+    lines = []
+    for k, conversation in enumerate(scripted_dialogue(lf.scene)):
+        dialogue = Dialogue(lf, view=view)
+        for j, utterance in enumerate(conversation):
+            turn = dialogue.say(utterance)
+            lines.append(f"user: {utterance}")
+            lines.append(f"saaf: {turn.text}")
+            res = turn.result
+            if turn.kind == "answer" and res is not None and res.mask is not None:
+                png = out_dir / f"dialogue_{k}_{j}.png"
+                write_png(png, lf.overlay(view, res.mask))
+                where = "" if res.centroid is None else f" centroid (m) {np.round(res.centroid, 3).tolist()};"
+                lines.append(f"      [{int(res.mask.sum())} px in view {view};{where} mask: {png}]")
+        lines.append("")
+    return lines
+
+
+def demo(out: str | Path, fast: bool = False) -> dict[str, Any]:
+    """Synthesise the built-in scene, fit it (offline preset), run the scripted dialogue and the evaluation.
+
+    Returns the paths written and the transcript. ``fast`` uses the fast preset (a minute or two).
+    """
+    from rich.console import Console
+
+    from saaf.eval.cli import print_summary
+    from saaf.eval.evaluate import EvalConfig, run_eval
+    from saaf.io import read_json, write_text
+    from saaf.scene.synth import builtin_scene
+
+    con = Console()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    con.print(f"[yellow]{SIMULATED_NOTE}[/]")
+    t0 = time.perf_counter()
+    scene_root = builtin_scene(cache_dir=out / "scene_cache")
+    con.print(f"scene: {scene_root} ({time.perf_counter() - t0:.0f} s)")
+    results = fit(scene_root, out / "run", preset="offline", fast=fast)
+    con.print(summary_table(results, time.perf_counter() - t0))
+    run = Run.open(out / "run")
+    cfg = EvalConfig()
+    view = run.load_scene().split(cfg.test_every)[1][0]
+    transcript = run_dialogue(run, view, out)
+    write_text(out / "transcript.txt", "\n".join(transcript) + "\n")
+    res = run_eval(run, cfg)
+    con.print(f"\n[bold]dialogue (held-out view {view})[/]")
+    con.print("\n".join(transcript), markup=False, highlight=False)
+    print_summary(read_json(res.dir / "metrics.json"))
+    report = res.dir / "report.html"
+    con.print(f"[yellow]{SIMULATED_NOTE}[/]")
+    con.print(
+        f"total {time.perf_counter() - t0:.0f} s · transcript {out / 'transcript.txt'} · report {report}"
+    )
+    return {"report": report, "transcript": transcript, "run": run.path, "seconds": time.perf_counter() - t0}
