@@ -1,0 +1,109 @@
+"""Unit tests of the evaluation's metric functions and baseline scoring on hand-made arrays."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from saaf.errors import SaafError
+from saaf.eval import baselines as bl
+from saaf.eval.evaluate import _closed_set, _view_mean, load_queries
+from saaf.eval.metrics import accuracy, box_iou_3d, majority_map, mask_iou, mean
+
+
+def test_mask_iou_counts_overlap_over_union():
+    a = np.zeros((4, 4), bool)
+    b = np.zeros((4, 4), bool)
+    a[:2] = True  # 8 px
+    b[1:3] = True  # 8 px, 4 shared
+    assert mask_iou(a, b) == pytest.approx(4 / 12)
+    assert mask_iou(a, a) == 1.0
+    assert mask_iou(a, ~a) == 0.0
+    assert mask_iou(np.zeros((2, 2), bool), np.zeros((2, 2), bool)) == 1.0
+
+
+def test_box_iou_3d():
+    a = np.array([[0, 0, 0], [2, 2, 2]], float)
+    b = np.array([[1, 0, 0], [3, 2, 2]], float)  # half of a, volume 8 each, overlap 4
+    assert box_iou_3d(a, b) == pytest.approx(4 / 12)
+    assert box_iou_3d(a, a) == pytest.approx(1.0)
+    assert box_iou_3d(a, a + 5) == 0.0
+
+
+def test_majority_map_sums_over_frames_and_drops_background():
+    t1 = np.array([[1, 1, 2, 2], [1, 1, 3, 3]])
+    g1 = np.array([[5, 5, 6, 0], [5, 7, 0, 0]])
+    t2 = np.array([[2, 2, 2, 0]])
+    g2 = np.array([[6, 6, 6, 9]])
+    m = majority_map([(t1, g1), (t2, g2)], background_ids={0})
+    assert m == {1: 5, 2: 6, 3: 0}
+
+
+def test_mean_and_accuracy_ignore_nan():
+    assert mean([1.0, float("nan"), 3.0]) == 2.0
+    assert np.isnan(mean([]))
+    assert accuracy([True, False, True], [True, True, True]) == pytest.approx(2 / 3)
+
+
+def test_view_mean_averages_queries_per_view_then_views():
+    per_query = {"a": {0: 1.0, 8: 0.0}, "b": {0: 0.5}}
+    # view 0: mean(1, .5) = .75; view 8: 0; view 16: nothing visible -> left out
+    assert _view_mean(per_query, [0, 8, 16]) == pytest.approx(0.375)
+
+
+def test_closed_set_gives_each_selected_pixel_to_best_query():
+    scores = np.array([[[0.9, 0.2, 0.1]], [[0.5, 0.8, 0.1]]])  # [Q=2, H=1, W=3]
+    opens = np.array([[[True, True, False]], [[True, True, False]]])
+    closed = _closed_set(scores, opens)
+    assert closed[0].tolist() == [[True, False, False]]
+    assert closed[1].tolist() == [[False, True, False]]
+
+
+def test_relevancy_prefers_the_query_over_canonical_phrases():
+    rng = np.random.default_rng(0)
+    q = bl.normalise(rng.normal(size=8))
+    canon = bl.normalise(rng.normal(size=(4, 8)))
+    feats = np.stack([q, canon[0]])
+    rel = bl.relevancy(feats, q, canon)
+    assert rel[0] > 0.5 > rel[1]
+    assert np.all((rel > 0) & (rel < 1))
+
+
+def test_langsplat_mask_thresholds_the_normalised_smoothed_map():
+    rel = np.zeros((40, 40))
+    rel[10:20, 10:20] = 1.0
+    m = bl.langsplat_mask(rel)
+    assert m[15, 15] and not m[35, 35]
+    assert 50 < m.sum() < 200
+
+
+def test_instance_regions_label_pixels_by_nearest_prototype():
+    protos = np.array([[1.0, 0, 0], [0, 1.0, 0]])
+    codes = np.array([[[2.0, 0.1, 0], [0.1, 3.0, 0], [0, 0, 1.0]]])  # [1, 3, 3]
+    alpha = np.array([[1.0, 1.0, 1.0]])
+    regions = bl.instance_regions(codes, alpha, protos, np.array([4, 7]), tau=0.5)
+    assert regions.tolist() == [[4, 7, 0]]
+    assert bl.instance_regions(codes, alpha * 0.1, protos, np.array([4, 7]), tau=0.5).max() == 0
+
+
+def test_load_queries_from_any_path(tmp_path):
+    f = tmp_path / "elsewhere" / "my_queries.json"
+    f.parent.mkdir()
+    f.write_text(
+        json.dumps(
+            [{"text": "green apple", "ids": [2], "ambiguous": False}, {"text": "apple", "ids": [1, 2]}]
+        )
+    )
+    qs = load_queries(f)
+    assert [(q.text, q.ids, q.ambiguous) for q in qs] == [
+        ("green apple", [2], False),
+        ("apple", [1, 2], True),
+    ]
+    f.write_text(json.dumps({"text": "x"}))
+    with pytest.raises(SaafError, match="JSON list"):
+        load_queries(f)
+    f.write_text(json.dumps([{"ids": [1]}]))
+    with pytest.raises(SaafError, match="entry 0"):
+        load_queries(f)
