@@ -1,0 +1,121 @@
+"""Tracking quality against ground-truth instance maps (reporting only: the tracker never reads them).
+
+Per ground-truth instance, over all tracked frames: its *majority track* (the track holding most of its
+pixels), the fraction of its pixels given to that track, the pooled mask IoU with it
+(sum of intersections / sum of unions over frames) and its id switches (frames where the instance's
+majority track differs from the overall one). A track is *spurious* when it is the majority track of no
+instance. ``eligible`` instances cover >= 1 % of the image in >= 3 tracked frames; the issue's check asks
+each of them to have exactly one track (exactly one track whose own majority instance it is).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from saaf.scene.scene import Scene
+
+
+def track_metrics(tracks, scene: Scene, min_frac: float = 0.01, min_views: int = 3) -> dict[str, Any]:
+    """Metrics of a TrackSet against ``scene``'s instance maps; {"instances": [...], "summary": {...}}."""
+    frames = tracks.frames
+    kinds = {inst.id: inst.kind for inst in scene.instances}
+    labels = {inst.id: inst.label for inst in scene.instances}
+    bg = scene.background_id
+    # joint[(gt, track)] = pixels over all frames; per-frame majority for id switches.
+    joint: dict[tuple[int, int], int] = {}
+    gt_area: dict[int, int] = {}
+    tr_area: dict[int, int] = {}
+    visible_views: dict[int, int] = {}
+    per_frame: list[dict[int, dict[int, int]]] = []
+    for f in frames:
+        gt = scene.load_instance(f)
+        tr = tracks.id_map(f)
+        hw = gt.size
+        pair = gt.astype(np.int64) * (1 << 20) + tr
+        keys, counts = np.unique(pair, return_counts=True)
+        frame_joint: dict[int, dict[int, int]] = {}
+        for key, c in zip(keys, counts):
+            g, t = int(key >> 20), int(key & ((1 << 20) - 1))
+            joint[(g, t)] = joint.get((g, t), 0) + int(c)
+            gt_area[g] = gt_area.get(g, 0) + int(c)
+            tr_area[t] = tr_area.get(t, 0) + int(c)
+            frame_joint.setdefault(g, {})[t] = int(c)
+        for g, d in frame_joint.items():
+            if sum(d.values()) >= min_frac * hw:
+                visible_views[g] = visible_views.get(g, 0) + 1
+        per_frame.append(frame_joint)
+
+    # Each track's own majority instance (background id included: a track on nothing is spurious).
+    track_major: dict[int, int] = {}
+    for t in tracks.ids:
+        cands = {g: n for (g, tt), n in joint.items() if tt == t}
+        track_major[t] = max(cands, key=lambda g: (cands[g], -g)) if cands else bg
+
+    rows = []
+    matched_tracks: set[int] = set()
+    for g in sorted(gt_area):
+        if g == bg:
+            continue
+        cands = {t: n for (gg, t), n in joint.items() if gg == g and t > 0}
+        major = max(cands, key=lambda t: (cands[t], -t)) if cands else 0
+        inter = joint.get((g, major), 0) if major else 0
+        union = gt_area[g] + (tr_area.get(major, 0) if major else 0) - inter
+        switches = 0
+        for fj in per_frame:
+            d = {t: n for t, n in fj.get(g, {}).items() if t > 0}
+            if d and max(d, key=lambda t: (d[t], -t)) != major:
+                switches += 1
+        if major:
+            matched_tracks.add(major)
+        rows.append(
+            {
+                "gt_id": g,
+                "label": labels.get(g, str(g)),
+                "kind": kinds.get(g, "object"),
+                "eligible": visible_views.get(g, 0) >= min_views,
+                "majority_track": major,
+                "fraction": inter / gt_area[g],
+                "iou": inter / union if union else 0.0,
+                "tracks": sum(1 for t, mg in track_major.items() if mg == g),
+                "id_switches": switches,
+            }
+        )
+    spurious = [t for t in tracks.ids if t not in matched_tracks]
+    summary: dict[str, Any] = {"tracks": len(tracks.ids), "spurious_tracks": len(spurious)}
+    for kind in ("object", "background"):
+        sel = [r for r in rows if r["kind"] == kind and r["eligible"]]
+        summary[kind] = {
+            "eligible": len(sel),
+            "exactly_one_track": sum(1 for r in sel if r["tracks"] == 1 and r["majority_track"]),
+            "mean_iou": float(np.mean([r["iou"] for r in sel])) if sel else None,
+            "mean_fraction": float(np.mean([r["fraction"] for r in sel])) if sel else None,
+            "id_switches": int(sum(r["id_switches"] for r in sel)),
+        }
+    return {"instances": rows, "spurious": spurious, "summary": summary}
+
+
+def format_table(metrics: dict[str, Any]) -> str:
+    """A plain-text table of per-instance metrics and the summary."""
+    lines = [
+        f"{'gt':>4} {'label':<22} {'kind':<10} {'elig':<4} {'track':>5} {'frac':>5} {'iou':>5} "
+        f"{'#tr':>3} {'sw':>3}"
+    ]
+    for r in metrics["instances"]:
+        lines.append(
+            f"{r['gt_id']:>4} {r['label'][:22]:<22} {r['kind']:<10} {'yes' if r['eligible'] else 'no':<4} "
+            f"{r['majority_track']:>5} {r['fraction']:>5.2f} {r['iou']:>5.2f} {r['tracks']:>3} "
+            f"{r['id_switches']:>3}"
+        )
+    s = metrics["summary"]
+    for kind in ("object", "background"):
+        k = s[kind]
+        if k["eligible"]:
+            lines.append(
+                f"{kind}s: {k['exactly_one_track']}/{k['eligible']} eligible with exactly one track, "
+                f"mean IoU {k['mean_iou']:.3f}, mean fraction {k['mean_fraction']:.3f}, "
+                f"id switches {k['id_switches']}"
+            )
+    lines.append(f"tracks: {s['tracks']}, spurious (match no instance): {s['spurious_tracks']}")
+    return "\n".join(lines)

@@ -1,0 +1,292 @@
+"""The offline backend: no model weights and no ground truth, only RGB, depth and the known cameras.
+
+Proposals: large planes (table top, floor, walls) found by RANSAC on the back-projected depth are one
+proposal each; the remaining pixels are split into connected regions wherever depth jumps, or depth jumps
+a little and colour changes a lot (a colour edge alone never splits: textures would shatter objects).
+Propagation: every target pixel is back-projected with the target depth, projected into the source
+frames and takes the track id found there if the source depth agrees (occlusion test), so masks follow
+the geometry exactly and nothing occluded in the source is copied.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+
+from saaf.errors import SaafError
+from saaf.scene.camera import Camera
+from saaf.track.base import FrameData, Masks, Propagator, Segmenter
+
+
+@dataclass
+class OfflineSegmenterConfig:
+    """Thresholds of the geometric segmenter (relative ones scale with depth, so scenes of any size work).
+
+    depth_jump: neighbouring pixels whose depths differ by more than this fraction of their depth are cut.
+    color_jump: RGB distance (0..sqrt 3) that, weighted with the depth jump, cuts an edge:
+        ``dz / depth_jump + drgb / color_jump > 1``; > sqrt 3 means colour alone never cuts.
+    plane_min_frac: a plane is a proposal when it holds at least this fraction of the image.
+    plane_dist: inlier distance to a plane as a fraction of depth.
+    plane_normal_deg: inliers' surface normals lie within this angle of the plane normal.
+    max_planes: at most this many planes per frame.
+    min_area: proposals smaller than this fraction of the image are dropped.
+    ransac_iters: RANSAC hypotheses per plane.
+    concave_fold: ``1 - cos`` of the angle between neighbours' normals at a concave crease that cuts
+        (0.3: about 45 degrees), weighted with the depth and colour terms.
+    bridge_px: regions joined by a neck thinner than about twice this many pixels are split there.
+    seed: RANSAC seed (proposals are deterministic).
+    """
+
+    depth_jump: float = 0.03
+    color_jump: float = 2.0
+    plane_min_frac: float = 0.06
+    plane_dist: float = 0.008
+    plane_normal_deg: float = 20.0
+    max_planes: int = 4
+    min_area: float = 0.002
+    ransac_iters: int = 200
+    concave_fold: float = 0.3
+    bridge_px: int = 2
+    seed: int = 0
+
+
+def _normals(points: np.ndarray, valid: np.ndarray, step: int = 2) -> np.ndarray:
+    """[H, W, 3] unit normals from central differences (``step`` pixels either side) of [H, W, 3]
+    points; zeros where undefined."""
+    p = np.where(valid[..., None], points, np.nan)
+    du = np.full_like(p, np.nan)
+    dv = np.full_like(p, np.nan)
+    du[:, step:-step] = p[:, 2 * step :] - p[:, : -2 * step]
+    dv[step:-step] = p[2 * step :] - p[: -2 * step]
+    n = np.cross(dv, du)  # faces the camera (OpenCV axes: x right, y down, z forward)
+    norm = np.linalg.norm(n, axis=-1, keepdims=True)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        n = n / norm
+    return np.nan_to_num(n)
+
+
+class OfflineSegmenter(Segmenter):
+    """Planes + depth/colour-connected regions; needs depth and the camera, never ground truth."""
+
+    name = "offline"
+
+    def __init__(self, cfg: OfflineSegmenterConfig | None = None) -> None:
+        self.cfg = cfg or OfflineSegmenterConfig()
+
+    def propose(
+        self, image: np.ndarray, depth: np.ndarray | None = None, camera: Camera | None = None
+    ) -> list[np.ndarray]:
+        if depth is None or camera is None:
+            raise SaafError("offline segmenter", "needs a depth map and the camera of every frame")
+        h, w = depth.shape
+        valid = depth > 0
+        if not valid.any():
+            return []
+        points = camera.unproject(depth)
+        normals = _normals(points, valid)
+        has_normal = valid & np.any(normals != 0, -1)
+        planes = self._planes(points, normals, has_normal, depth)
+        props = [m for m in planes]
+        # Pixels without a normal (the image border, next to unknown depth) join a neighbour at the end.
+        rest = has_normal.copy()
+        for m in planes:
+            rest &= ~m
+        props += self._regions(image, depth, points, normals, rest)
+        min_px = self.cfg.min_area * h * w
+        props = [m for m in props if m.sum() >= min_px]
+        props.sort(key=lambda m: -int(m.sum()))
+        return self._fill_gaps(props, valid)
+
+    def _fill_gaps(self, props: list[np.ndarray], valid: np.ndarray) -> list[np.ndarray]:
+        """Give unclaimed pixels near a proposal (the image border, where normals are undefined, and
+        single-pixel cracks) to the nearest proposal."""
+        if not props:
+            return props
+        lab = np.zeros(valid.shape, np.int32)
+        for k, m in enumerate(props):
+            lab[m] = k + 1
+        dist, (ri, ci) = ndimage.distance_transform_edt(lab == 0, return_indices=True)
+        grow = valid & (lab == 0) & (dist <= self.cfg.bridge_px)
+        lab[grow] = lab[ri[grow], ci[grow]]
+        return [lab == k + 1 for k in range(len(props))]
+
+    def _planes(self, points: np.ndarray, normals: np.ndarray, usable: np.ndarray, depth: np.ndarray):
+        """Masks of the large planes, each the union of its inliers (a floor split by a table is one)."""
+        cfg = self.cfg
+        rng = np.random.default_rng(cfg.seed)
+        h, w = depth.shape
+        min_px = cfg.plane_min_frac * h * w
+        cos_tol = np.cos(np.deg2rad(cfg.plane_normal_deg))
+        free = usable.copy()
+        out = []
+        for _ in range(cfg.max_planes):
+            idx = np.flatnonzero(free)
+            if idx.size < min_px:
+                break
+            pts, nrm, z = points.reshape(-1, 3)[idx], normals.reshape(-1, 3)[idx], depth.reshape(-1)[idx]
+            sample = rng.choice(idx.size, size=min(idx.size, 3000), replace=False)
+            best, best_count = None, 0
+            for _ in range(cfg.ransac_iters):
+                a, b, c = pts[rng.choice(idx.size, 3, replace=False)]
+                n = np.cross(b - a, c - a)
+                if np.linalg.norm(n) < 1e-12:
+                    continue
+                n /= np.linalg.norm(n)
+                inl = self._inliers(pts[sample], nrm[sample], z[sample], n, -n @ a, cos_tol)
+                if inl.sum() > best_count:
+                    best, best_count = (n, -n @ a), int(inl.sum())
+            if best is None or best_count / sample.size * idx.size < min_px:
+                break
+            inl = self._inliers(pts, nrm, z, *best, cos_tol)
+            # Least-squares refit on the inliers, then the final inlier set.
+            q = pts[inl]
+            centre = q.mean(0)
+            n = np.linalg.svd(q - centre, full_matrices=False)[2][-1]
+            inl = self._inliers(pts, nrm, z, n, -n @ centre, cos_tol)
+            mask = np.zeros(h * w, bool)
+            mask[idx[inl]] = True
+            mask = ndimage.binary_opening(mask.reshape(h, w), iterations=1)
+            free &= ~mask
+            if mask.sum() < min_px:
+                continue
+            out.append(mask)
+        return out
+
+    def _inliers(self, pts, nrm, z, n, d, cos_tol) -> np.ndarray:
+        # Points very close to the plane count whatever their normal: far, grazing parts of a floor have
+        # normals too noisy (quantised depth) for the angle test.
+        dist = np.abs(pts @ n + d)
+        tol = self.cfg.plane_dist * z
+        return (dist < tol / 3) | ((dist < tol) & (np.abs(nrm @ n) > cos_tol))
+
+    def _regions(
+        self, image: np.ndarray, depth: np.ndarray, points: np.ndarray, normals: np.ndarray, rest: np.ndarray
+    ) -> list[np.ndarray]:
+        """Connected regions of ``rest``: neighbours are joined unless depth jumps, the surface folds
+        inwards (where two objects touch the crease is concave; an object's own edges are convex), or
+        colour changes together with one of those."""
+        cfg = self.cfg
+        h, w = depth.shape
+        ids = np.arange(h * w).reshape(h, w)
+        rows, cols = [], []
+        for sl_a, sl_b in (
+            ((slice(None), slice(0, -1)), (slice(None), slice(1, None))),
+            ((slice(0, -1), slice(None)), (slice(1, None), slice(None))),
+        ):
+            za, zb = depth[sl_a], depth[sl_b]
+            dz = np.abs(za - zb) / np.maximum(np.minimum(za, zb), 1e-6)
+            dc = np.linalg.norm(image[sl_a] - image[sl_b], axis=-1)
+            na, nb = normals[sl_a], normals[sl_b]
+            concave = np.sum((nb - na) * (points[sl_b] - points[sl_a]), -1) < 0
+            fold = np.where(concave, 1.0 - np.sum(na * nb, -1), 0.0)
+            score = dz / cfg.depth_jump + dc / cfg.color_jump + fold / cfg.concave_fold
+            keep = rest[sl_a] & rest[sl_b] & (score < 1.0)
+            rows.append(ids[sl_a][keep])
+            cols.append(ids[sl_b][keep])
+        r, c = np.concatenate(rows), np.concatenate(cols)
+        graph = coo_matrix((np.ones(r.size, np.int8), (r, c)), shape=(h * w, h * w))
+        _, labels = connected_components(graph, directed=False)
+        labels = labels.reshape(h, w)
+        labels[~rest] = -1
+        uniq, counts = np.unique(labels[rest], return_counts=True)
+        min_px = cfg.min_area * h * w
+        out = []
+        for u, n in zip(uniq, counts):
+            if n >= min_px:
+                out += self._split_bridges(labels == u, min_px)
+        return out
+
+    def _split_bridges(self, region: np.ndarray, min_px: float) -> list[np.ndarray]:
+        """Cut thin bridges (two touching objects meet in a few pixels where depth is continuous).
+
+        The region is eroded; when it falls apart into several large cores, every pixel goes to its
+        nearest core.
+        """
+        core = ndimage.binary_erosion(region, iterations=self.cfg.bridge_px)
+        parts, n = ndimage.label(core)
+        if n < 2:
+            return [region]
+        sizes = ndimage.sum_labels(core, parts, index=np.arange(1, n + 1))
+        big = [k + 1 for k in range(n) if sizes[k] >= min_px / 2]
+        if len(big) < 2:
+            return [region]
+        seeds = np.where(np.isin(parts, big), parts, 0)
+        nearest = ndimage.distance_transform_edt(seeds == 0, return_distances=False, return_indices=True)
+        owner = seeds[nearest[0], nearest[1]]
+        return [region & (owner == k) for k in big]
+
+
+@dataclass
+class OfflinePropagatorConfig:
+    """Reprojection settings.
+
+    depth_tol: a target pixel takes a source id when the reprojected depth agrees with the source depth
+        within this fraction of the depth (the occlusion test).
+    close_px: radius of the morphological closing that fills pinholes of reprojected masks.
+    """
+
+    depth_tol: float = 0.03
+    close_px: int = 1
+
+
+class OfflinePropagator(Propagator):
+    """Backward reprojection with an occlusion test against the source depth."""
+
+    name = "offline"
+
+    def __init__(self, frames: FrameData, cfg: OfflinePropagatorConfig | None = None) -> None:
+        self.frames = frames
+        self.cfg = cfg or OfflinePropagatorConfig()
+
+    def propagate(self, sources: Mapping[int, Masks], target: int) -> Masks:
+        cam_t = self.frames.camera(target)
+        depth_t = self.frames.require_depth(target)
+        h, w = depth_t.shape
+        valid = depth_t > 0
+        world = cam_t.unproject(depth_t)[valid]  # [P, 3]
+        labels = np.zeros(world.shape[0], np.int64)
+        for src, masks in sources.items():
+            if not masks:
+                continue
+            cam_s = self.frames.camera(src)
+            depth_s = self.frames.require_depth(src)
+            id_map = np.zeros(depth_s.shape, np.int64)
+            for tid, m in masks.items():
+                id_map[m] = tid
+            uv, z = cam_s.project(world)
+            todo = labels == 0
+            with np.errstate(invalid="ignore"):
+                col = np.floor(uv[:, 0])
+                row = np.floor(uv[:, 1])
+                inside = todo & (z > 0) & (col >= 0) & (col < cam_s.width) & (row >= 0) & (row < cam_s.height)
+            ii = np.flatnonzero(inside)
+            r0, c0, zi = row[ii].astype(int), col[ii].astype(int), z[ii]
+            # Of the 3x3 source pixels around the projection, the one whose depth agrees best: a single
+            # nearest pixel fails on surfaces seen at grazing angles and next to silhouettes.
+            best_err = np.full(ii.size, np.inf)
+            best_lab = np.zeros(ii.size, np.int64)
+            for dr in (0, -1, 1):
+                for dc in (0, -1, 1):
+                    r = np.clip(r0 + dr, 0, cam_s.height - 1)
+                    c = np.clip(c0 + dc, 0, cam_s.width - 1)
+                    ds = depth_s[r, c]
+                    err = np.where(ds > 0, np.abs(ds - zi) / zi, np.inf)
+                    better = err < best_err
+                    best_err[better] = err[better]
+                    best_lab[better] = id_map[r[better], c[better]]
+            seen = best_err < self.cfg.depth_tol
+            labels[ii[seen]] = best_lab[seen]
+        out_map = np.zeros((h, w), np.int64)
+        out_map[valid] = labels
+        out: Masks = {}
+        for tid in np.unique(labels[labels > 0]):
+            m = out_map == tid
+            if self.cfg.close_px > 0:
+                m = ndimage.binary_closing(m, iterations=self.cfg.close_px) & (out_map == 0) | m
+            out[int(tid)] = m
+        return out

@@ -1,0 +1,477 @@
+"""The paper's multi-object tracking loop, the ``tracks/`` artifacts and the ``track`` stage.
+
+Loop (SaaF §III-A, with camera-aware propagation): order the train frames by camera proximity; segment
+the first frame into tracks; for every next frame propagate the tracks from the nearest frames already
+tracked, segment the frame, replace each propagated mask by the proposal that overlaps it well (masks
+would otherwise degrade), and start a new track for each proposal whose IoU with every propagated track is
+below ``new_track_iou``. At the end, tracks that cover the same 3-D region are merged, tracks seen in too
+few frames or too small are dropped, and ids are renumbered 1..T in order of first appearance.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from saaf.errors import SaafError
+from saaf.io import read_json, read_npz, write_json, write_npz
+from saaf.pipeline import Run, StageResult
+from saaf.scene.scene import Scene
+from saaf.track.base import FrameData, Masks, Propagator, Segmenter
+from saaf.track.offline import OfflinePropagatorConfig, OfflineSegmenterConfig
+
+
+@dataclass
+class Sam2Config:
+    """SAM2 backend options (transformers ``Sam2Model`` / ``Sam2VideoModel``).
+
+    model: hub id or local folder of a SAM2 checkpoint in transformers format.
+    points_per_side: automatic masks are prompted from a points_per_side x points_per_side grid.
+    pred_iou_thresh: keep automatic masks whose predicted IoU is at least this.
+    mask_threshold: logit threshold of the mask heads.
+    device: torch device ("cpu", "cuda").
+    """
+
+    model: str = "facebook/sam2.1-hiera-tiny"
+    points_per_side: int = 16
+    pred_iou_thresh: float = 0.7
+    mask_threshold: float = 0.0
+    device: str = "cpu"
+
+
+@dataclass
+class TrackConfig:
+    """Settings of the ``track`` stage (defaults chosen on the synthetic scenes, see the README).
+
+    backend: "offline" (geometry, no weights) or "sam2".
+    test_every: every test_every-th view is held out (only train views are tracked).
+    new_track_iou: a proposal starts a new track when its IoU with every propagated track is below this.
+    refine_iou: a proposal replaces the propagated mask of the track it overlaps with at least this IoU.
+    absorb_frac: a proposal lying this much inside one track (a fragment of it) joins that track.
+    num_sources: tracks are propagated from this many of the nearest frames already tracked.
+    min_frames: tracks seen in fewer frames are dropped.
+    min_area: tracks whose largest mask is below this fraction of the image are dropped.
+    merge_overlap: two tracks are merged when this fraction of the smaller one's 3-D voxels lies in the
+        other's (needs depth).
+    merge_voxel: voxel edge for that test, as a fraction of the median scene depth.
+    top_k: number of largest-area frames listed per track (for labelling).
+    offline, offline_propagation, sam2: backend settings.
+    """
+
+    backend: str = "offline"
+    test_every: int = 8
+    new_track_iou: float = 0.3
+    refine_iou: float = 0.5
+    absorb_frac: float = 0.5
+    num_sources: int = 3
+    min_frames: int = 3
+    min_area: float = 0.003
+    merge_overlap: float = 0.5
+    merge_voxel: float = 0.03
+    top_k: int = 5
+    offline: OfflineSegmenterConfig = field(default_factory=OfflineSegmenterConfig)
+    offline_propagation: OfflinePropagatorConfig = field(default_factory=OfflinePropagatorConfig)
+    sam2: Sam2Config = field(default_factory=Sam2Config)
+
+
+@dataclass
+class Track:
+    """One tracked instance: its mask area (pixels) per frame, best frame and the top-k frames."""
+
+    id: int
+    areas: dict[int, int]
+    best_frame: int
+    top_frames: list[int]
+    num_frames: int
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "id": self.id,
+            "areas": {str(k): int(v) for k, v in sorted(self.areas.items())},
+            "best_frame": self.best_frame,
+            "top_frames": self.top_frames,
+            "num_frames": self.num_frames,
+        }
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> Track:
+        return cls(
+            id=int(d["id"]),
+            areas={int(k): int(v) for k, v in d["areas"].items()},
+            best_frame=int(d["best_frame"]),
+            top_frames=[int(x) for x in d["top_frames"]],
+            num_frames=int(d["num_frames"]),
+        )
+
+
+class TrackSet:
+    """Per-frame track-id maps plus per-track statistics (``RUN/tracks``)."""
+
+    def __init__(
+        self,
+        id_maps: dict[int, np.ndarray],
+        tracks: list[Track],
+        backend: str,
+        metrics: dict[str, Any] | None = None,
+    ) -> None:
+        self._maps = id_maps
+        self.tracks = tracks
+        self.backend = backend
+        self.metrics = metrics
+
+    @property
+    def frames(self) -> list[int]:
+        """Scene indices of the tracked frames, ascending."""
+        return sorted(self._maps)
+
+    @property
+    def ids(self) -> list[int]:
+        return [t.id for t in self.tracks]
+
+    def track(self, track_id: int) -> Track:
+        for t in self.tracks:
+            if t.id == track_id:
+                return t
+        raise SaafError("tracks.json", f"no track with id {track_id}")
+
+    def id_map(self, frame_index: int) -> np.ndarray:
+        """[H, W] int32 track id per pixel (0 = no track) of a tracked frame."""
+        if frame_index not in self._maps:
+            raise SaafError("tracks", f"frame {frame_index} was not tracked (tracked: {self.frames})")
+        return self._maps[frame_index].astype(np.int32)
+
+    def mask(self, track_id: int, frame_index: int) -> np.ndarray:
+        """[H, W] bool mask of one track in one frame (all False where it is not seen)."""
+        return self.id_map(frame_index) == track_id
+
+    @classmethod
+    def from_maps(cls, id_maps: dict[int, np.ndarray], backend: str, top_k: int = 5) -> TrackSet:
+        """Statistics from id maps: areas per frame, best frame (largest area) and top-k frames."""
+        areas: dict[int, dict[int, int]] = {}
+        for f in sorted(id_maps):
+            ids, counts = np.unique(id_maps[f], return_counts=True)
+            for i, c in zip(ids, counts):
+                if i > 0:
+                    areas.setdefault(int(i), {})[f] = int(c)
+        tracks = []
+        for tid in sorted(areas):
+            a = areas[tid]
+            ranked = sorted(a, key=lambda f: (-a[f], f))
+            tracks.append(Track(tid, a, ranked[0], ranked[:top_k], len(a)))
+        return cls(id_maps, tracks, backend)
+
+    def save(self, out_dir: str | Path) -> None:
+        out_dir = Path(out_dir)
+        write_npz(
+            out_dir / "masks.npz", **{f"f{f:05d}": self._maps[f].astype(np.uint16) for f in self.frames}
+        )
+        write_json(
+            out_dir / "tracks.json",
+            {
+                "backend": self.backend,
+                "frames": self.frames,
+                "tracks": [t.to_json() for t in self.tracks],
+                "metrics": self.metrics,
+            },
+        )
+
+    @classmethod
+    def load(cls, directory: str | Path) -> TrackSet:
+        directory = Path(directory)
+        meta = read_json(directory / "tracks.json")
+        arrays = read_npz(directory / "masks.npz")
+        maps = {int(k[1:]): v for k, v in arrays.items()}
+        missing = set(meta["frames"]) - set(maps)
+        if missing:
+            raise SaafError(directory / "masks.npz", f"no masks for tracked frames {sorted(missing)}")
+        tracks = [Track.from_json(t) for t in meta["tracks"]]
+        return cls(maps, tracks, meta["backend"], meta.get("metrics"))
+
+
+def camera_order(frames: FrameData, indices: list[int]) -> list[int]:
+    """Greedy nearest-neighbour chain over camera centres and viewing directions, from ``indices[0]``.
+
+    Distance: ``|c_i - c_j| / s + (1 - d_i . d_j)`` with s the median camera distance to the cameras'
+    centroid, so position and direction weigh alike whatever the scene's scale.
+    """
+    if not indices:
+        return []
+    cams = [frames.camera(i) for i in indices]
+    centres = np.array([c.center for c in cams])
+    dirs = np.array([c.c2w[:3, 2] for c in cams])
+    scale = max(float(np.median(np.linalg.norm(centres - centres.mean(0), axis=1))), 1e-9)
+    dist = np.linalg.norm(centres[:, None] - centres[None], axis=-1) / scale + (1.0 - dirs @ dirs.T)
+    order = [0]
+    left = set(range(1, len(indices)))
+    while left:
+        cur = order[-1]
+        nxt = min(left, key=lambda j: (dist[cur, j], j))
+        order.append(nxt)
+        left.remove(nxt)
+    return [indices[k] for k in order]
+
+
+def _view_distance(frames: FrameData, a: int, b: int, scale: float) -> float:
+    ca, cb = frames.camera(a), frames.camera(b)
+    return float(np.linalg.norm(ca.center - cb.center) / scale + 1.0 - ca.c2w[:3, 2] @ cb.c2w[:3, 2])
+
+
+def associate(
+    propagated: Masks, proposals: list[np.ndarray], next_id: int, cfg: TrackConfig
+) -> tuple[np.ndarray | None, int, dict[str, int]]:
+    """One frame of the loop: combine propagated tracks and new proposals into an id map.
+
+    Returns the [H, W] int32 id map (None when there is nothing in either), the next free track id and
+    counts of what happened (refined, absorbed, new, ignored proposals).
+    """
+    stats = {"refined": 0, "absorbed": 0, "new": 0, "ignored": 0}
+    shape = next(iter(propagated.values())).shape if propagated else proposals[0].shape if proposals else None
+    if shape is None:
+        return None, next_id, stats
+    tids = list(propagated)
+    P = np.stack([p.reshape(-1) for p in proposals]).astype(np.float32) if proposals else None
+    T = np.stack([propagated[t].reshape(-1) for t in tids]).astype(np.float32) if tids else None
+    assigned: dict[int, list[int]] = {}
+    new: list[int] = []
+    if P is not None:
+        a_p = P.sum(1)
+        if T is not None:
+            a_t = T.sum(1)
+            inter = P @ T.T  # [num proposals, num tracks]
+            iou = inter / np.maximum(a_p[:, None] + a_t[None] - inter, 1.0)
+        for k in np.argsort(-a_p, kind="stable"):
+            if T is None:
+                new.append(int(k))
+                continue
+            b = int(np.argmax(iou[k]))
+            c = int(np.argmax(inter[k]))
+            if iou[k, b] >= cfg.refine_iou:
+                assigned.setdefault(b, []).append(int(k))
+                stats["refined"] += 1
+            elif inter[k, c] >= cfg.absorb_frac * a_p[k]:
+                assigned.setdefault(c, []).append(int(k))
+                stats["absorbed"] += 1
+            elif inter[k, c] >= 0.8 * a_t[c]:
+                # The track lies inside the proposal: the object came into view further.
+                assigned.setdefault(c, []).append(int(k))
+                stats["refined"] += 1
+            elif iou[k, b] < cfg.new_track_iou:
+                new.append(int(k))
+            else:
+                stats["ignored"] += 1
+    # Refined tracks take their proposals; tracks without a proposal keep their propagated masks on top
+    # (an under-segmented proposal must not swallow them); new tracks only take unclaimed pixels.
+    id_map = np.zeros(shape, np.int32)
+    for j, ks in assigned.items():
+        for k in ks:
+            id_map[proposals[k]] = tids[j]
+    for j, t in enumerate(tids):
+        if j not in assigned:
+            id_map[propagated[t]] = t
+    for k in new:
+        free = proposals[k] & (id_map == 0)
+        if free.any():
+            id_map[free] = next_id
+            next_id += 1
+            stats["new"] += 1
+    return id_map, next_id, stats
+
+
+def track_frames(
+    order: list[int],
+    frames: FrameData,
+    segmenter: Segmenter,
+    propagator: Propagator,
+    cfg: TrackConfig,
+    progress: bool = True,
+) -> tuple[dict[int, np.ndarray], dict[str, Any]]:
+    """Run the loop over ``order``; returns raw id maps {frame: [H, W] int32} and a summary."""
+    if not order:
+        raise SaafError("track", "no train frames to track (the scene has no views left after the split)")
+    propagator.start(order)
+    cams = [frames.camera(i) for i in order]
+    centres = np.array([c.center for c in cams])
+    scale = max(float(np.median(np.linalg.norm(centres - centres.mean(0), axis=1))), 1e-9)
+    maps: dict[int, np.ndarray] = {}
+    no_proposals: list[int] = []
+    totals = {"refined": 0, "absorbed": 0, "new": 0, "ignored": 0}
+    next_id = 1
+    for f in tqdm(order, desc=f"track ({segmenter.name})", unit="frame", disable=not progress):
+        proposals = segmenter.propose(frames.image(f), frames.depth(f), frames.camera(f))
+        if not proposals:
+            no_proposals.append(f)
+            tqdm.write(f"track: frame {f} ({frames.scene.frames[f].name}): no proposals (empty frame?)")
+        done = sorted(maps, key=lambda s: (_view_distance(frames, s, f, scale), s))[: cfg.num_sources]
+        sources = {s: {int(t): maps[s] == t for t in np.unique(maps[s]) if t > 0} for s in done}
+        propagated = propagator.propagate(sources, f) if done else {}
+        id_map, next_id, stats = associate(propagated, proposals, next_id, cfg)
+        for k in totals:
+            totals[k] += stats[k]
+        h, w = frames.camera(f).height, frames.camera(f).width
+        maps[f] = id_map if id_map is not None else np.zeros((h, w), np.int32)
+    if len(no_proposals) == len(order):
+        raise SaafError(
+            "track", f"the {segmenter.name} segmenter found no object in any of the {len(order)} frames"
+        )
+    return maps, {"no_proposals": no_proposals, "raw_tracks": next_id - 1, **totals}
+
+
+def merge_and_filter(
+    maps: dict[int, np.ndarray], frames: FrameData | None, order: list[int], cfg: TrackConfig
+) -> tuple[dict[int, np.ndarray], dict[str, int]]:
+    """Merge tracks covering the same 3-D region (when depth exists), drop short or small tracks and
+    renumber ids 1..T by first appearance in ``order``."""
+    merged = _merge_3d(maps, frames, cfg) if frames is not None else 0
+    any_map = next(iter(maps.values()))
+    hw = any_map.size
+    areas: dict[int, dict[int, int]] = {}
+    for f, m in maps.items():
+        ids, counts = np.unique(m, return_counts=True)
+        for i, c in zip(ids, counts):
+            if i > 0:
+                areas.setdefault(int(i), {})[f] = int(c)
+    keep = [t for t, a in areas.items() if len(a) >= cfg.min_frames and max(a.values()) >= cfg.min_area * hw]
+    first = {t: min(order.index(f) for f in areas[t]) for t in keep}
+    new_ids = {t: k + 1 for k, t in enumerate(sorted(keep, key=lambda t: (first[t], t)))}
+    lut_size = max(max(areas, default=0), 0) + 1
+    lut = np.zeros(lut_size, np.int32)
+    for t, n in new_ids.items():
+        lut[t] = n
+    out = {f: lut[m] for f, m in maps.items()}
+    return out, {"merged": merged, "dropped": len(areas) - len(keep), "tracks": len(keep)}
+
+
+def _merge_3d(maps: dict[int, np.ndarray], frames: FrameData, cfg: TrackConfig) -> int:
+    """Union tracks whose voxel sets overlap (in place on ``maps``); returns the number of merges."""
+    pts_per_track: dict[int, list[np.ndarray]] = {}
+    depths = []
+    for f, m in maps.items():
+        d = frames.depth(f)
+        if d is None:
+            return 0
+        depths.append(np.median(d[d > 0]) if (d > 0).any() else 0.0)
+        world = frames.camera(f).unproject(d)
+        sel = (m > 0) & (d > 0)
+        sel[1::2] = False  # every other row is plenty for a voxel occupancy test
+        sel[:, 1::2] = False
+        for t in np.unique(m[sel]):
+            pts_per_track.setdefault(int(t), []).append(world[sel & (m == t)])
+    voxel = cfg.merge_voxel * float(np.median(depths))
+    if voxel <= 0:
+        return 0
+    vox = {
+        t: set(map(tuple, np.floor(np.concatenate(p) / voxel).astype(np.int64)))
+        for t, p in pts_per_track.items()
+    }
+    parent = {t: t for t in vox}
+
+    def root(t: int) -> int:
+        while parent[t] != t:
+            t = parent[t]
+        return t
+
+    merges = 0
+    ids = sorted(vox, key=lambda t: len(vox[t]))
+    for i, a in enumerate(ids):
+        for b in ids[i + 1 :]:
+            if root(a) == root(b) or not vox[a]:
+                continue
+            if len(vox[a] & vox[b]) >= cfg.merge_overlap * len(vox[a]):
+                parent[root(a)] = root(b)
+                merges += 1
+    if merges:
+        for f, m in maps.items():
+            for t in np.unique(m):
+                if t > 0 and root(int(t)) != t:
+                    m[m == t] = root(int(t))
+    return merges
+
+
+def build_backends(cfg: TrackConfig, frames: FrameData) -> tuple[Segmenter, Propagator]:
+    """The segmenter and propagator a config names."""
+    if cfg.backend == "offline":
+        from saaf.track.offline import OfflinePropagator, OfflineSegmenter
+
+        return OfflineSegmenter(cfg.offline), OfflinePropagator(frames, cfg.offline_propagation)
+    if cfg.backend == "sam2":
+        from saaf.track.sam2 import Sam2Backend
+
+        backend = Sam2Backend.from_config(cfg.sam2, frames)
+        return backend.segmenter, backend.propagator
+    raise SaafError("--backend", f"unknown tracking backend '{cfg.backend}' (choose offline or sam2)")
+
+
+def depth_source(run: Run | None, scene: Scene):
+    """Depth for every frame: the scene's depth maps, else rendered from the fitted splat."""
+    if scene.has_depth:
+        return scene.load_depth
+    splat_dir = run.stage_dir("splat") if run is not None else None
+    if splat_dir is None or run.manifest("splat") is None:
+        raise SaafError(scene.root, "scene has no depth maps: run saaf splat first (its depth is used)")
+    from saaf.splat import Gaussians
+
+    gaussians = Gaussians.load(splat_dir)
+
+    def render_depth(i: int) -> np.ndarray:
+        out = gaussians.render(scene.frames[i].camera)
+        depth = np.asarray(out["depth"], np.float32).reshape(scene.frames[i].camera.height, -1)
+        alpha = np.asarray(out["alpha"], np.float32).reshape(depth.shape)
+        # Pixels the splat barely covers have no reliable depth.
+        return np.where(alpha > 0.5, depth, 0.0).astype(np.float32)
+
+    return render_depth
+
+
+def track_scene(
+    scene: Scene, cfg: TrackConfig, run: Run | None = None, progress: bool = True
+) -> tuple[TrackSet, dict[str, Any]]:
+    """Track the train views of ``scene``; returns the TrackSet (metrics added when ground truth
+    exists) and a summary."""
+    train, _ = scene.split(cfg.test_every)
+    if not train:
+        raise SaafError(scene.root, "the scene has no train views to track")
+    depth_fn = depth_source(run, scene) if cfg.backend == "offline" or scene.has_depth else None
+    frames = FrameData(scene, depth_fn)
+    segmenter, propagator = build_backends(cfg, frames)
+    t0 = time.perf_counter()
+    order = camera_order(frames, train)
+    raw, summary = track_frames(order, frames, segmenter, propagator, cfg, progress)
+    has_depth = depth_fn is not None
+    maps, post = merge_and_filter(raw, frames if has_depth else None, order, cfg)
+    summary.update(post)
+    summary["seconds"] = round(time.perf_counter() - t0, 3)
+    ts = TrackSet.from_maps(maps, cfg.backend, cfg.top_k)
+    if scene.has_instances:
+        from saaf.track.metrics import track_metrics
+
+        ts.metrics = track_metrics(ts, scene)
+    return ts, summary
+
+
+def run_track(
+    run: Run,
+    cfg: TrackConfig | None = None,
+    scene: Scene | None = None,
+    force: bool = False,
+    progress: bool = True,
+) -> StageResult:
+    """The ``track`` stage: writes ``RUN/tracks/masks.npz`` and ``tracks.json`` (docs/ARTIFACTS.md)."""
+    cfg = cfg or TrackConfig()
+    scene = scene if scene is not None else run.load_scene()
+    upstream = ["scene"] if scene.has_depth or cfg.backend != "offline" else ["scene", "splat"]
+    if "splat" in upstream and run.manifest("splat") is None:
+        raise SaafError(scene.root, "scene has no depth maps: run saaf splat first (its depth is used)")
+
+    def build(out_dir: Path, work_dir: Path) -> dict[str, Any]:
+        ts, summary = track_scene(scene, cfg, run, progress)
+        ts.save(out_dir)
+        if ts.metrics is not None:
+            summary["metrics"] = ts.metrics["summary"]
+        return summary
+
+    return run.run_stage("tracks", asdict(cfg), upstream, build, force=force)
