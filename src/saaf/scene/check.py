@@ -3,8 +3,11 @@
 Structure: every referenced file exists, image / depth / instance sizes match the intrinsics, poses are
 finite rotations, intrinsics are positive, queries name known instances. Consistency: for each view and
 its nearest views (by camera centre), the object pixels of view a are lifted to 3D with a's depth,
-projected into view b and depth-tested against b's depth; of those visible in b, the fraction that lands
-on the same instance id says whether poses, depth and instance maps agree.
+projected into view b and depth-tested against b's depth. A point at b's surface depth must land on the
+same instance id; a point clearly in front of everything b sees around that pixel contradicts b's depth
+(a free-space violation: this is what a wrong pose produces, and what an id test alone would miss, since
+the depth test would discard such points as occluded); a point behind b's surface is occluded and not
+counted. The fraction of counted points that keep their id says whether poses, depth and ids agree.
 """
 
 from __future__ import annotations
@@ -14,6 +17,7 @@ from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
+from scipy.ndimage import minimum_filter
 from tqdm import tqdm
 
 from saaf.errors import SaafError
@@ -39,14 +43,17 @@ class Problem:
 class PairConsistency:
     """Reprojection of view ``a``'s object pixels into view ``b``.
 
-    checked: object pixels of a that are visible in b (inside the image, passing the depth test).
-    same:    of those, how many land on the same instance id in b.
+    checked:    object pixels of a that are counted: inside b and either at b's surface depth (visible)
+                or in front of every surface b sees in the 3x3 pixels around (free-space violations).
+    same:       visible ones that land on the same instance id in b.
+    violations: the free-space violations among ``checked`` (they count as mismatches).
     """
 
     a: int
     b: int
     checked: int
     same: int
+    violations: int = 0
 
     @property
     def fraction(self) -> float:
@@ -72,8 +79,12 @@ class CheckReport:
         return sum(p.checked for p in self.pairs)
 
     @property
+    def violations(self) -> int:
+        return sum(p.violations for p in self.pairs)
+
+    @property
     def consistency(self) -> float | None:
-        """Fraction of visible reprojected object pixels (over all pairs) that keep their instance id."""
+        """Fraction of counted reprojected object pixels (over all pairs) that keep their instance id."""
         n = self.checked_pixels
         return sum(p.same for p in self.pairs) / n if n else None
 
@@ -197,10 +208,16 @@ def reproject_pair(
         v = np.floor(uv[:, 1])
         inside = (z > 0) & (u >= 0) & (u < cam_b.width) & (v >= 0) & (v < cam_b.height)
     u, v, z = u[inside].astype(np.int64), v[inside].astype(np.int64), z[inside]
+    tol = np.maximum(abs_tol, rel_tol * z)
     d_b = depth_b[v, u]
-    visible = (d_b > 0) & (np.abs(z - d_b) <= np.maximum(abs_tol, rel_tol * z))
+    visible = (d_b > 0) & (np.abs(z - d_b) <= tol)
+    # The 3x3 minimum keeps sub-pixel misses at silhouettes (the point's own surface is a pixel away)
+    # from counting as violations; unknown depth (0) never proves free space.
+    nearest = minimum_filter(np.where(depth_b > 0, depth_b, np.inf), size=3, mode="nearest")[v, u]
+    violation = ~visible & (z + tol < nearest)
     same = inst_b[v, u][visible] == inst_a[ys[inside], xs[inside]][visible]
-    return PairConsistency(a, b, int(visible.sum()), int(same.sum()))
+    n_viol = int(violation.sum())
+    return PairConsistency(a, b, int(visible.sum()) + n_viol, int(same.sum()), n_viol)
 
 
 def check_scene(

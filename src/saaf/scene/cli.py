@@ -119,15 +119,16 @@ def check(
         typer.echo("reprojection: not checked (needs depth and instance maps in at least two views)")
         return
     if pairs:
-        t = Table("view a", "view b", "pixels", "same id")
+        t = Table("view a", "view b", "pixels", "same id", "in front of b's depth")
         for p in report.pairs:
-            t.add_row(str(p.a), str(p.b), str(p.checked), f"{100 * p.fraction:.2f} %" if p.checked else "-")
+            frac = f"{100 * p.fraction:.2f} %" if p.checked else "-"
+            t.add_row(str(p.a), str(p.b), str(p.checked), frac, str(p.violations))
         Console().print(t)
     worst = min((p for p in report.pairs if p.checked), key=lambda p: p.fraction, default=None)
     worst_txt = f", worst pair {worst.a}->{worst.b} {100 * worst.fraction:.2f} %" if worst else ""
     typer.echo(
         f"reprojection: {100 * c:.2f} % of {report.checked_pixels} object pixels keep their instance id "
-        f"({len(report.pairs)} view pairs{worst_txt})"
+        f"({len(report.pairs)} view pairs, {report.violations} in front of the other view's depth{worst_txt})"
     )
     if c < min_consistency:
         typer.echo(
