@@ -1,0 +1,177 @@
+"""The features stage: image features per (track, train frame) and text features per label text."""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from saaf.encode.base import Crop, Encoder
+from saaf.errors import SaafError
+from saaf.io import read_json, write_json, write_npz
+from saaf.pipeline import Run, StageResult
+
+log = logging.getLogger(__name__)
+
+ENCODERS = ("clip", "simulated")
+
+
+@dataclass
+class FeaturesConfig:
+    """Config of ``saaf features``.
+
+    encoder:    "clip" (transformers CLIP) or "simulated" (offline preset: ground-truth simulator).
+    model:      CLIP hub id or local folder (clip only).
+    device:     torch device (clip only).
+    dtype:      "float32" | "float16" | "bfloat16" (clip only).
+    batch_size: crops / texts per forward pass.
+    seed:       seed of the simulated encoder's directions and noise (simulated only).
+    min_area:   masks with fewer pixels than this get no image feature (slivers at the image border).
+    test_every: every ``test_every``-th view is held out; only train views are encoded.
+    simulated:  extra options of the simulated encoder (see ``SimulatedEncoder``), e.g. {"noise": 2.0}.
+    """
+
+    encoder: str = "clip"
+    model: str = "laion/CLIP-ViT-B-16-laion2B-s34B-b88K"
+    device: str = "cpu"
+    dtype: str = "float32"
+    batch_size: int = 32
+    seed: int = 0
+    min_area: int = 20
+    test_every: int = 8
+    simulated: dict = dataclasses.field(default_factory=dict)
+
+
+def get_encoder(name: str, **options) -> Encoder:
+    """Build an encoder by name: ``clip`` (``ClipEncoder`` options) or ``simulated`` (needs ``scene=``)."""
+    if name == "clip":
+        from saaf.encode.clip import ClipEncoder
+
+        return ClipEncoder(**options)
+    if name == "simulated":
+        from saaf.encode.simulated import SimulatedEncoder
+
+        if options.get("scene") is None:
+            raise SaafError("simulated", "the simulated encoder is built with the scene: scene=...")
+        return SimulatedEncoder(**options)
+    raise SaafError("--encoder", f"unknown encoder '{name}'; choose one of {', '.join(ENCODERS)}")
+
+
+def encoder_from_config(cfg: FeaturesConfig, scene) -> Encoder:
+    """The encoder a FeaturesConfig names."""
+    if cfg.encoder == "clip":
+        return get_encoder(
+            "clip", model=cfg.model, device=cfg.device, dtype=cfg.dtype, batch_size=cfg.batch_size
+        )
+    if cfg.encoder == "simulated":
+        return get_encoder("simulated", scene=scene, seed=cfg.seed, **cfg.simulated)
+    return get_encoder(cfg.encoder)
+
+
+def load_encoder_for(run: Run | str | Path) -> Encoder:
+    """Rebuild the encoder that ``run``'s features came from (query texts must land in the same space)."""
+    run = run if isinstance(run, Run) else Run.open(run)
+    meta = read_json(run.require("features") / "features.json")
+    options = dict(meta.get("options", {}))
+    if meta["encoder"] == "simulated":
+        options["scene"] = run.load_scene()
+    return get_encoder(meta["encoder"], **options)
+
+
+def label_texts(labels_json: dict) -> list[str]:
+    """Every distinct label text of a labels.json, in first-seen order."""
+    seen: dict[str, None] = {}
+    for inst in labels_json["instances"]:
+        for lab in inst["labels"]:
+            seen.setdefault(lab["text"], None)
+    return list(seen)
+
+
+def _image_u8(scene, i: int) -> np.ndarray:
+    return (np.clip(scene.load_image(i), 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+
+
+def compute_features(
+    scene, tracks, texts: list[str], encoder: Encoder, cfg: FeaturesConfig
+) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """Image rows for every (track, train frame) mask of at least ``cfg.min_area`` pixels, and text rows.
+
+    Returns (image arrays: feats [K,D], track_ids [K], frame_idx [K], areas [K]; text arrays: texts [L],
+    feats [L,D]).
+    """
+    train = set(scene.split(cfg.test_every)[0])
+    frames = [f for f in tracks.frames if f in train]
+    tag = " (simulated)" if encoder.simulated else ""
+    feats, tids, fidx, areas = [], [], [], []
+    pending: list[Crop] = []
+
+    def flush() -> None:
+        if pending:
+            feats.append(encoder.encode_images(pending))
+            pending.clear()
+
+    for f in tqdm(frames, desc=f"image features [{encoder.name}]{tag}", unit="frame"):
+        id_map = tracks.id_map(f)
+        ids, counts = np.unique(id_map[id_map > 0], return_counts=True)
+        image = None
+        for tid, area in zip(ids.tolist(), counts.tolist(), strict=True):
+            if area < cfg.min_area:
+                continue
+            image = _image_u8(scene, f) if image is None else image
+            pending.append(Crop(image=image, mask=id_map == tid, frame_index=f))
+            tids.append(tid)
+            fidx.append(f)
+            areas.append(area)
+            if len(pending) >= cfg.batch_size:
+                flush()
+    flush()
+    img = {
+        "feats": np.concatenate(feats) if feats else np.zeros((0, encoder.dim), np.float32),
+        "track_ids": np.asarray(tids, np.int32),
+        "frame_idx": np.asarray(fidx, np.int32),
+        "areas": np.asarray(areas, np.int32),
+    }
+    text_feats = [np.zeros((0, encoder.dim), np.float32)]
+    step = max(1, cfg.batch_size)
+    for s in tqdm(range(0, len(texts), step), desc=f"text features [{encoder.name}]{tag}", unit="batch"):
+        text_feats.append(encoder.encode_texts(texts[s : s + step]))
+    txt = {"texts": np.asarray(texts, dtype=np.str_), "feats": np.concatenate(text_feats)}
+    return img, txt
+
+
+def run_features(run: Run, cfg: FeaturesConfig, force: bool = False) -> StageResult:
+    """Stage ``features``: writes RUN/features/{image.npz, text.npz, features.json}."""
+    if cfg.encoder not in ENCODERS:
+        raise SaafError("--encoder", f"unknown encoder '{cfg.encoder}'; choose one of {', '.join(ENCODERS)}")
+
+    def build(out: Path, work: Path) -> dict:
+        scene = run.load_scene()
+        from saaf.track import TrackSet
+
+        tracks = TrackSet.load(run.require("tracks"))
+        labels = read_json(run.require("labels") / "labels.json")
+        encoder = encoder_from_config(cfg, scene)
+        if encoder.simulated:
+            log.warning("features: the simulated encoder simulates image features from ground truth")
+        img, txt = compute_features(scene, tracks, label_texts(labels), encoder, cfg)
+        write_npz(out / "image.npz", **img)
+        write_npz(out / "text.npz", **txt)
+        meta = {
+            "encoder": encoder.name,
+            "dim": encoder.dim,
+            "simulated": encoder.simulated,
+            "options": encoder.options(),
+            "num_image": int(len(img["feats"])),
+            "num_text": int(len(txt["feats"])),
+            "num_tracks": int(len(np.unique(img["track_ids"]))),
+        }
+        write_json(out / "features.json", meta)
+        return {k: meta[k] for k in ("encoder", "simulated", "dim", "num_image", "num_text")}
+
+    return run.run_stage(
+        "features", dataclasses.asdict(cfg), ["scene", "tracks", "labels"], build, force=force
+    )

@@ -1,0 +1,6 @@
+"""Text labels per instance at several ambiguity levels: a VLM over the OpenAI API, or offline."""
+
+from saaf.label.base import LEVELS, Label, Labeller, TrackViews
+from saaf.label.stage import LabelConfig, get_labeller, run_label
+
+__all__ = ["LEVELS", "Label", "LabelConfig", "Labeller", "TrackViews", "get_labeller", "run_label"]

@@ -1,0 +1,235 @@
+"""The offline labeller of the offline preset: it reads ground truth (the tracker never does) and is a
+simulator of the VLM, so labels.json says ``simulated: true``.
+
+A track's dominant ground-truth object (majority id under its masks) gives the names; WordNet adds
+synonyms, colour words and hypernyms; the scene gives supercategories. A leaky track still gets its
+dominant object's labels, as a VLM shown a mostly-apple collage would answer "apple".
+"""
+
+from __future__ import annotations
+
+import logging
+import warnings
+
+import numpy as np
+
+from saaf.label.base import Label, Labeller, TrackViews, dedupe
+
+log = logging.getLogger(__name__)
+
+# Noun senses that name tangible things; the first such sense is the object's (``mug.n.01`` is "mugful").
+_CONCRETE = {"noun.artifact", "noun.food", "noun.plant", "noun.animal", "noun.object", "noun.substance"}
+# Hypernyms too abstract to be a label anyone would query.
+_TOO_ABSTRACT = {
+    "entity", "physical_entity", "abstraction", "object", "whole", "matter", "unit", "causal_agent",
+    "living_thing", "organism", "instrumentality", "artifact", "physical_object", "part", "relation",
+    "solid", "substance", "natural_object", "plant_part", "plant_organ", "reproductive_structure",
+}  # fmt: skip
+_MAX_HYPERNYM_DEPTH = 6
+
+
+def _plural(word: str) -> str:
+    # English plural of the last word, by the regular rules only (WordNet has no pluraliser).
+    head, _, last = word.rpartition(" ")
+    if last.endswith(("s", "x", "z", "ch", "sh")):
+        last += "es"
+    elif last.endswith("y") and last[-2:-1] not in "aeiou":
+        last = last[:-1] + "ies"
+    else:
+        last += "s"
+    return f"{head} {last}".strip()
+
+
+def _article(word: str) -> str:
+    return ("an " if word[:1].lower() in "aeiou" else "a ") + word
+
+
+def _phrase(lemma: str) -> str:
+    return lemma.replace("_", " ")
+
+
+class WordNetLexicon:
+    """Synonyms, colour words and hypernyms from WordNet (Debian wordnet-base via nltk)."""
+
+    def __init__(self) -> None:
+        from saaf.label.wordnet import wordnet
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            self.wn = wordnet()
+
+    def noun_synset(self, name: str):
+        """The first concrete noun sense of ``name`` (or of its last word), or None."""
+        for query in (name, name.split()[-1] if name.split() else name):
+            senses = self.wn.synsets(query.replace(" ", "_"), pos="n")
+            concrete = [s for s in senses if s.lexname() in _CONCRETE]
+            if concrete or senses:
+                return (concrete or senses)[0]
+        return None
+
+    def synonyms(self, name: str) -> list[str]:
+        s = self.noun_synset(name)
+        return [_phrase(n) for n in s.lemma_names()] if s is not None else []
+
+    def hypernyms(self, name: str) -> list[str]:
+        """Hypernym lemmas along the synset's first path upwards, nearest first, abstract ones dropped."""
+        s = self.noun_synset(name)
+        if s is None:
+            return []
+        path = s.hypernym_paths()[0][::-1][1 : 1 + _MAX_HYPERNYM_DEPTH]
+        # Only each synset's head lemma: later ones are often odd ("green goods" for produce).
+        return [_phrase(h.lemma_names()[0]) for h in path if h.lemma_names()[0].lower() not in _TOO_ABSTRACT]
+
+    def colour_words(self, colour: str) -> list[str]:
+        """The colour and its near-synonyms from its first adjective sense (red -> crimson, scarlet, ...)."""
+        if not colour:
+            return []
+        senses = self.wn.synsets(colour.replace(" ", "_"), pos="a")
+        words = [colour] + ([_phrase(n) for n in senses[0].lemma_names()] if senses else [])
+        return list(dict.fromkeys(w for w in words if "-" not in w))[:5]
+
+
+def shape_words(aabb: np.ndarray | None, scene_volumes: list[float]) -> list[str]:
+    """Coarse shape and size words from a ground-truth box (scene.json carries no shape field).
+
+    aabb: [2, 3] min/max corner in metres (z up in synthetic scenes); ``scene_volumes``: box volumes of
+    the scene's objects, to call an object small or large relative to the others.
+    """
+    if aabb is None:
+        return []
+    ext = np.maximum(np.asarray(aabb, float)[1] - np.asarray(aabb, float)[0], 1e-6)
+    xy, z = sorted(ext[:2]), ext[2]
+    words = []
+    if max(ext) / min(ext) < 1.35:
+        words += ["round", "compact"]
+    elif z > 1.5 * xy[1]:
+        words += ["tall", "upright"]
+    elif z < 0.4 * xy[0]:
+        words += ["flat", "low"]
+    elif xy[1] > 1.8 * xy[0]:
+        words += ["elongated", "long"]
+    else:
+        words += ["boxy"]
+    if scene_volumes:
+        vol, med = float(np.prod(ext)), float(np.median(scene_volumes))
+        if vol < 0.5 * med:
+            words.append("small")
+        elif vol > 2.0 * med:
+            words.append("large")
+    return words
+
+
+def cap_per_level(labels: list[Label], limit: int) -> list[Label]:
+    """At most ``limit`` labels, taken round-robin over the levels so that every level keeps some."""
+    if len(labels) <= limit:
+        return labels
+    by_level: dict[str, list[Label]] = {}
+    for lab in labels:
+        by_level.setdefault(lab.level, []).append(lab)
+    keep: set[int] = set()
+    queues = [list(q) for q in by_level.values()]
+    while len(keep) < limit and any(queues):
+        for q in queues:
+            if q and len(keep) < limit:
+                keep.add(id(q.pop(0)))
+    return [lab for lab in labels if id(lab) in keep]
+
+
+class OfflineLabeller(Labeller):
+    """Labels from the track's dominant ground-truth object, expanded with WordNet: ~50-100 per object.
+
+    max_labels: cap per instance (the paper asks its VLM for about 100).
+    """
+
+    name = "offline"
+    simulated = True
+
+    def __init__(self, max_labels: int = 100) -> None:
+        self.max_labels = int(max_labels)
+        self.lex = WordNetLexicon()
+
+    def dominant_object(self, views: TrackViews) -> tuple[int | None, float]:
+        """(majority ground-truth id under the track's masks, its pixel share), background excluded."""
+        scene = views.scene
+        counts: dict[int, int] = {}
+        for f in views.areas:
+            gt = scene.load_instance(f)
+            ids, c = np.unique(gt[views.mask(f)], return_counts=True)
+            for i, n in zip(ids.tolist(), c.tolist(), strict=True):
+                if i != scene.background_id:
+                    counts[i] = counts.get(i, 0) + n
+        known = {inst.id for inst in scene.instances}
+        counts = {i: n for i, n in counts.items() if i in known}
+        if not counts:
+            return None, 0.0
+        best = max(counts, key=lambda i: (counts[i], -i))
+        return best, counts[best] / sum(counts.values())
+
+    def label(self, views: TrackViews) -> list[Label]:
+        gt_id, share = self.dominant_object(views)
+        if gt_id is None:
+            log.warning("track %d covers no ground-truth object: no labels (simulated)", views.track_id)
+            return []
+        scene = views.scene
+        inst = scene.instance(gt_id)
+        volumes = [
+            float(np.prod(np.asarray(o.aabb_world)[1] - np.asarray(o.aabb_world)[0]))
+            for o in scene.instances
+            if o.aabb_world is not None and o.kind == inst.kind
+        ]
+        return cap_per_level(self.labels_for(inst, shape_words(inst.aabb_world, volumes)), self.max_labels)
+
+    def labels_for(self, inst, shapes: list[str]) -> list[Label]:
+        """Every label of one ground-truth instance, most specific first."""
+        name = inst.label or inst.category
+        cat = inst.category or name
+        colours = self.lex.colour_words(inst.color)
+        cat_syns = list(dict.fromkeys([cat] + self.lex.synonyms(cat)))[:4]
+        supers = list(dict.fromkeys(list(inst.supercategories) + self.lex.hypernyms(cat)))
+        supers = [s for s in supers if s.lower() not in {c.lower() for c in cat_syns}]
+
+        specific = [name, _article(name), f"the {name}"]
+        if inst.description:
+            specific.append(inst.description)
+        specific += [f"{c} {s}" for c in colours for s in cat_syns[:2]]
+        specific += [f"{shape} {name}" for shape in shapes[:2]]
+        specific.append(f"a photo of {_article(name)}")
+        if inst.kind == "object":
+            specific.append(f"{name} on the table")
+
+        attribute = []
+        for c in colours[:4]:
+            attribute += [c, f"{c} object", f"something {c}", f"a {c} thing"]
+        for shape in shapes:
+            attribute += [shape, f"{shape} object", f"something {shape}"]
+        if inst.color and shapes:
+            attribute.append(f"{shapes[0]} {inst.color} object")
+
+        category = []
+        for s in cat_syns:
+            category += [
+                s,
+                _article(s),
+                f"the {s}",
+                _plural(s),
+                f"some {_plural(s)}",
+                f"a photo of {_article(s)}",
+            ]
+            if inst.kind == "object":
+                category.append(f"{_article(s)} on the table")
+
+        supercategory = []
+        for s in supers:
+            supercategory += [s, f"some kind of {s}", f"a type of {s}", f"a kind of {s}", f"{s} item"]
+        if inst.kind == "object":
+            supercategory += ["object", "thing", "something on the table"]
+        else:
+            supercategory += ["background", "surface", "part of the room"]
+
+        labels = (
+            [Label(t, "specific") for t in specific]
+            + [Label(t, "attribute") for t in attribute]
+            + [Label(t, "category") for t in category]
+            + [Label(t, "supercategory") for t in supercategory]
+        )
+        return dedupe(labels)

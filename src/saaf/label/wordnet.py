@@ -1,0 +1,75 @@
+"""WordNet for the offline labeller: Debian's ``wordnet-base`` files read with nltk's WordNetCorpusReader.
+
+nltk only reads corpora under ``nltk.data.path`` and refuses symlinks that leave it, and the Debian files
+lack ``lexnames`` (which nltk needs) and ``index.sense``: so the plain files are copied into
+``<cache>/nltk_data/corpora/wordnet/``, ``lexnames`` is written there and ``index.sense`` left empty.
+"""
+
+from __future__ import annotations
+
+import shutil
+from functools import lru_cache
+from pathlib import Path
+
+from saaf.encode.text_cache import cache_root
+from saaf.errors import SaafError
+
+DEBIAN_WORDNET = Path("/usr/share/wordnet")
+
+# WordNet 3.0's 45 lexicographer files, in their fixed numbering (nltk maps lexname ids through it).
+LEXNAMES = (
+    "adj.all adj.pert adv.all noun.Tops noun.act noun.animal noun.artifact noun.attribute noun.body "
+    "noun.cognition noun.communication noun.event noun.feeling noun.food noun.group noun.location "
+    "noun.motive noun.object noun.person noun.phenomenon noun.plant noun.possession noun.process "
+    "noun.quantity noun.relation noun.shape noun.state noun.substance noun.time verb.body verb.change "
+    "verb.cognition verb.communication verb.competition verb.consumption verb.contact verb.creation "
+    "verb.emotion verb.motion verb.perception verb.possession verb.social verb.stative verb.weather adj.ppl"
+).split()
+_CAT = {"adj": 3, "adv": 4, "noun": 1, "verb": 2}
+_NEEDED = ("data.noun", "index.noun", "data.adj", "index.adj", "noun.exc", "adj.exc")
+
+
+def nltk_data_dir() -> Path:
+    """``<cache>/nltk_data`` (``$SAAF_CACHE`` or ``~/.cache/saaf``)."""
+    return cache_root() / "nltk_data"
+
+
+def prepare_wordnet(source: str | Path = DEBIAN_WORDNET, target: str | Path | None = None) -> Path:
+    """Copy Debian's WordNet files into an nltk data folder and add ``lexnames`` and ``index.sense``.
+
+    Returns the nltk data folder (the one holding ``corpora/wordnet``). Idempotent.
+    """
+    source = Path(source)
+    root = Path(target) if target is not None else nltk_data_dir()
+    dest = root / "corpora" / "wordnet"
+    if (dest / "lexnames").is_file() and all((dest / n).is_file() for n in _NEEDED):
+        return root
+    missing = [n for n in _NEEDED if not (source / n).is_file()]
+    if missing:
+        raise SaafError(
+            source,
+            f"WordNet files missing ({', '.join(missing)}); install Debian's wordnet-base "
+            "(apt-get install wordnet-base) for the offline labeller",
+        )
+    dest.mkdir(parents=True, exist_ok=True)
+    for p in source.iterdir():
+        if p.is_file():
+            shutil.copyfile(p, dest / p.name)
+    lines = [f"{i:02d}\t{name}\t{_CAT[name.split('.')[0]]}" for i, name in enumerate(LEXNAMES)]
+    (dest / "lexnames").write_text("\n".join(lines) + "\n")
+    sense = dest / "index.sense"
+    if not sense.exists():
+        sense.write_text("")
+    return root
+
+
+@lru_cache(maxsize=1)
+def wordnet():
+    """nltk's WordNetCorpusReader over the prepared Debian files (built once per process)."""
+    import nltk
+    from nltk.corpus.reader.wordnet import WordNetCorpusReader
+
+    root = prepare_wordnet()
+    if str(root) not in nltk.data.path:
+        nltk.data.path.insert(0, str(root))
+    return WordNetCorpusReader(nltk.data.find("corpora/wordnet"), None)

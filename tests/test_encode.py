@@ -1,0 +1,208 @@
+"""Encoders: crops, the simulated encoder (ground-truth simulator) and the features stage on a tiny scene."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from saaf.encode import Crop, FeaturesConfig, get_encoder, load_encoder_for, run_features
+from saaf.encode.crops import square_crop
+from saaf.io import write_json, write_png
+from saaf.pipeline import Run
+
+W, H, FRAMES = 64, 48, 10
+OBJECTS = [
+    {"id": 1, "label": "red apple", "category": "apple", "supercategories": ["fruit", "food"],
+     "color": "red", "description": "a shiny red apple", "aabb_world": [[0, 0, 0], [0.08, 0.08, 0.08]]},
+    {"id": 2, "label": "green apple", "category": "apple", "supercategories": ["fruit", "food"],
+     "color": "green", "description": "a shiny green apple", "aabb_world": [[0.2, 0, 0], [0.28, 0.08, 0.08]]},
+    {"id": 3, "label": "blue mug", "category": "mug", "supercategories": ["cup", "kitchenware"],
+     "color": "blue", "description": "a blue ceramic coffee mug",
+     "aabb_world": [[0, 0.2, 0], [0.09, 0.28, 0.1]]},
+    {"id": 4, "label": "wooden table", "category": "table", "supercategories": ["furniture"],
+     "color": "brown", "description": "a wooden table top", "kind": "background",
+     "aabb_world": [[-0.5, -0.5, -0.05], [0.5, 0.5, 0]]},
+]  # fmt: skip
+COLOURS = {1: (200, 20, 20), 2: (40, 190, 40), 3: (30, 60, 200), 4: (120, 80, 40)}
+
+
+def gt_map(f: int) -> np.ndarray:
+    """[H, W] instance ids of frame ``f``: the table below, two apples and a mug that move and shrink."""
+    yy, xx = np.mgrid[0:H, 0:W]
+    m = np.zeros((H, W), np.int32)
+    m[30:, :] = 4
+    r1 = 9 - 0.6 * f  # the red apple shrinks from view to view: low visibility late in the sequence
+    m[(yy - 22) ** 2 + (xx - 14) ** 2 < r1**2] = 1
+    m[(yy - 22) ** 2 + (xx - (34 + f)) ** 2 < 49] = 2
+    m[14 + f // 3 : 34, 48:60] = 3
+    return m
+
+
+def make_scene(root: Path) -> Path:
+    """A tiny scene folder (transforms.json, images, instance maps, scene.json) with ground truth."""
+    frames = []
+    for f in range(FRAMES):
+        m = gt_map(f)
+        img = np.full((H, W, 3), 230, np.uint8)
+        for i, c in COLOURS.items():
+            img[m == i] = c
+        write_png(root / "images" / f"frame_{f:03d}.png", img)
+        write_png(root / "instance" / f"frame_{f:03d}.png", m.astype(np.uint16))
+        c2w = np.eye(4)
+        c2w[:3, 3] = [0.1 * f, 0.0, 1.0]
+        frames.append(
+            {
+                "file_path": f"images/frame_{f:03d}.png",
+                "instance_mask_path": f"instance/frame_{f:03d}.png",
+                "transform_matrix": c2w.tolist(),
+            }
+        )
+    write_json(
+        root / "transforms.json",
+        {"fl_x": 60.0, "fl_y": 60.0, "cx": W / 2, "cy": H / 2, "w": W, "h": H, "camera_model": "PINHOLE",
+         "frames": frames},
+    )  # fmt: skip
+    write_json(root / "scene.json", {"background_id": 0, "instances": OBJECTS})
+    return root
+
+
+def make_run(tmp: Path, track_of_gt: dict[int, int] | None = None, leak: bool = False) -> Run:
+    """A run of the tiny scene whose tracks stage holds the ground-truth maps under other ids.
+
+    ``track_of_gt`` renames GT ids to track ids; ``leak`` merges the mug's pixels into the green apple's
+    track in every frame (a leaky mask whose dominant object is still the apple).
+    """
+    from saaf.track import TrackSet
+
+    scene_root = make_scene(tmp / "scene")
+    run = Run.create(tmp / "run", scene_root)
+    track_of_gt = track_of_gt or {1: 7, 2: 3, 3: 5, 4: 9}
+
+    def build(out: Path, work: Path) -> dict:
+        maps = {}
+        for f in range(FRAMES):
+            g = gt_map(f)
+            t = np.zeros_like(g)
+            for gid, tid in track_of_gt.items():
+                t[g == gid] = tid
+            if leak:
+                t[(g == 3) & (np.arange(W)[None, :] < 54)] = track_of_gt[2]
+            maps[f] = t.astype(np.uint16)
+        TrackSet.from_maps(maps, backend="ground-truth").save(out)
+        return {}
+
+    run.run_stage("tracks", {"gt": True, "leak": leak}, ["scene"], build)
+    return run
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    from saaf.scene.load import load_scene
+
+    return load_scene(make_scene(tmp_path_factory.mktemp("enc") / "scene"))
+
+
+@pytest.fixture(scope="module")
+def sim(scene, tmp_path_factory):
+    return get_encoder("simulated", scene=scene)
+
+
+def test_square_crop_blacks_out_pads_and_resizes():
+    img = np.full((20, 30, 3), 200, np.uint8)
+    mask = np.zeros((20, 30), bool)
+    mask[5:9, 10:22] = True  # a 4 x 12 box
+    mask[5, 10] = False
+    out = square_crop(img, mask)
+    assert out.shape == (12, 12, 3)
+    # content centred vertically: 4 rows of content start at row (12 - 4) // 2 = 4
+    assert out[:4].max() == 0 and out[8:].max() == 0
+    assert out[4, 0].max() == 0 and out[4, 1].min() == 200 and out[5:8].min() == 200
+    assert square_crop(img, mask, 224).shape == (224, 224, 3)
+
+
+def test_simulated_is_deterministic_and_normalised(sim, scene):
+    m = scene.load_instance(2) == 1
+    a = sim.encode_images([Crop(np.zeros((H, W, 3), np.uint8), m, 2)])
+    b = sim.encode_images([Crop(np.zeros((H, W, 3), np.uint8), m, 2)])
+    np.testing.assert_array_equal(a, b)
+    assert a.shape == (1, 384) and abs(float(np.linalg.norm(a)) - 1.0) < 1e-5
+    m2 = m.copy()
+    m2[np.argwhere(m)[0][0], np.argwhere(m)[0][1]] = False  # another mask: other noise
+    c = sim.encode_images([Crop(np.zeros((H, W, 3), np.uint8), m2, 2)])
+    assert not np.allclose(a, c) and float(a[0] @ c[0]) > 0.7
+    assert sim.simulated and sim.name == "simulated"
+
+
+def _crop(scene, f, ids):
+    return Crop(np.zeros((H, W, 3), np.uint8), np.isin(scene.load_instance(f), ids), f)
+
+
+def test_simulated_modality_gap_figures(sim, scene):
+    """Matching image-text ~0.3, non-matching lower, two views of one object ~0.8-0.9 (defaults)."""
+    texts = sim.encode_texts([o["description"] for o in OBJECTS])
+    img = {i: sim.encode_images([_crop(scene, f, [i]) for f in (1, 2, 3)]) for i in (1, 2, 3, 4)}
+    match = np.mean([img[i] @ texts[i - 1] for i in img])
+    other = np.mean([img[i] @ texts[j - 1] for i in img for j in img if j != i])
+    views = np.mean([float(img[i][0] @ img[i][1]) for i in img])
+    cross = np.mean([float(img[i][0] @ img[j][1]) for i in img for j in img if i != j])
+    assert 0.22 < match < 0.4, match
+    assert 0.08 < other < match - 0.05, other
+    assert 0.78 < views < 0.93, views
+    assert cross < views - 0.15, cross
+
+
+def test_simulated_leaky_mask_mixes_and_small_view_drifts_to_category(sim, scene):
+    t = sim.encode_texts(["a shiny red apple", "a blue ceramic coffee mug", "apple"])
+    red = sim.encode_images([_crop(scene, 1, [1])])[0]
+    both = sim.encode_images([_crop(scene, 1, [1, 3])])[0]
+    assert both @ t[1] > red @ t[1] + 0.03  # the leak towards the mug shows in the feature
+    vis = sim.visibility(9)[1]
+    assert vis < 0.3  # frame 9 shows the red apple at radius 3.6 of 9
+    far = sim.encode_images([_crop(scene, 9, [1])])[0]
+    # relative to its description, the small view is closer to the category than the best view is
+    assert (far @ t[2] - far @ t[0]) > (red @ t[2] - red @ t[0]) + 0.02
+
+
+def test_paraphrase_closer_than_unrelated(sim):
+    t = sim.encode_texts(
+        ["red apple", "crimson apple", "blue mug", "coffee cup", "rubber duck", "yellow duck"]
+    )
+    assert t[0] @ t[1] > t[0] @ t[2] + 0.2
+    assert t[2] @ t[3] > t[2] @ t[0]
+    assert t[4] @ t[5] > t[4] @ t[3]
+
+
+def test_features_stage_writes_artifacts_and_reloads(tmp_path):
+    from saaf.label import LabelConfig, run_label
+
+    run = make_run(tmp_path)
+    run_label(run, LabelConfig(backend="offline", test_every=4))
+    res = run_features(run, FeaturesConfig(encoder="simulated", test_every=4, batch_size=5))
+    assert not res.skipped and res.summary["simulated"] is True
+    img = np.load(run.path / "features" / "image.npz")
+    txt = np.load(run.path / "features" / "text.npz")
+    meta = json.loads((run.path / "features" / "features.json").read_text())
+    assert meta["encoder"] == "simulated" and meta["simulated"] is True and meta["dim"] == 384
+    assert set(img["frame_idx"].tolist()) == {1, 2, 3, 5, 6, 7, 9}  # 0, 4, 8 held out
+    assert set(img["track_ids"].tolist()) == {3, 5, 7, 9}
+    assert len(img["feats"]) == 7 * 4 and img["feats"].dtype == np.float32
+    np.testing.assert_allclose(np.linalg.norm(img["feats"], axis=1), 1.0, atol=1e-5)
+    labels = json.loads((run.path / "labels" / "labels.json").read_text())
+    all_texts = {lab["text"] for i in labels["instances"] for lab in i["labels"]}
+    assert set(txt["texts"].tolist()) == all_texts and len(txt["texts"]) == len(txt["feats"])
+    # a rebuilt encoder puts texts where the stage put them
+    enc = load_encoder_for(run)
+    k = 5
+    np.testing.assert_allclose(enc.encode_texts([str(txt["texts"][k])])[0], txt["feats"][k], atol=1e-6)
+    # rows of one track's image features: its own labels score higher than another track's
+    row = int(np.flatnonzero(img["track_ids"] == 7)[0])
+    own = [lab["text"] for i in labels["instances"] if i["track_id"] == 7 for lab in i["labels"]]
+    mug = [lab["text"] for i in labels["instances"] if i["track_id"] == 5 for lab in i["labels"]]
+    idx = {t: n for n, t in enumerate(txt["texts"].tolist())}
+    f = img["feats"][row]
+    assert f @ txt["feats"][idx["red apple"]] > f @ txt["feats"][idx["blue mug"]]
+    assert own and mug
+    assert run_features(run, FeaturesConfig(encoder="simulated", test_every=4, batch_size=5)).skipped
