@@ -24,6 +24,7 @@ app = typer.Typer(
 # Modules that define ``register(app)``; listed in pipeline order so that --help reads like the pipeline.
 COMMAND_MODULES = [
     "saaf.scene.cli",
+    "saaf.scene.synth.cli",
     "saaf.splat.cli",
     "saaf.track.cli",
     "saaf.label.cli",

@@ -1,0 +1,419 @@
+"""The catalogue of table-top objects: names, ground-truth text, and how to build each one's mesh.
+
+Look-alikes share a ``category`` (two apples, three mugs, two bottles, two cans, several balls) so that a
+category query is ambiguous; ``supercategories`` go from specific to general and are shared across
+categories ("fruit", "container", "toy"). ``description`` is the sentence the simulated image encoder
+embeds for the object.
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from saaf.errors import SaafError
+from saaf.io import read_image
+from saaf.scene.synth import meshes, textures
+from saaf.scene.synth.assets import pybullet_data_dir, robosuite_assets
+from saaf.scene.synth.meshes import Mesh
+
+
+@dataclass
+class Shape:
+    """What the renderer needs for one object: a mesh (z up, resting on z = 0), a texture, a tint.
+
+    texture: [H, W, 3] uint8 (row 0 = v 1) or None for a flat colour.
+    rgba:    colour multiplied with the texture (pybullet's ``rgbaColor``).
+    source:  "pybullet_data", "robosuite" or "procedural".
+    """
+
+    mesh: Mesh
+    texture: np.ndarray | None
+    rgba: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
+    source: str = "procedural"
+
+
+@dataclass
+class BuildContext:
+    """Where assets come from, plus the names of objects that fell back to procedural stand-ins."""
+
+    robosuite: Path | None
+    pybullet: Path = field(default_factory=pybullet_data_dir)
+    fallbacks: list[str] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class ObjectSpec:
+    """One catalogue entry. ``make(ctx, rng)`` builds its Shape (deterministic given ``rng``)."""
+
+    name: str
+    label: str
+    category: str
+    supercategories: tuple[str, ...]
+    color: str
+    description: str
+    make: Callable[[BuildContext, np.random.Generator], Shape]
+    mass: float = 0.2
+
+
+def _rot_x(deg: float) -> np.ndarray:
+    a = np.radians(deg)
+    return np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
+
+
+def cylindrical_uvs(mesh: Mesh) -> Mesh:
+    """Give a mesh without texture coordinates a cylindrical mapping about z (u around, v up)."""
+    v = mesh.vertices
+    lo, hi = v[:, 2].min(), v[:, 2].max()
+    u = (np.arctan2(v[:, 1], v[:, 0]) + np.pi) / (2 * np.pi)
+    uv = np.stack([u, (v[:, 2] - lo) / max(hi - lo, 1e-9)], 1)
+    return Mesh(v, uv, mesh.normals, mesh.faces)
+
+
+def _apple(rgb: tuple[float, float, float], radius: float):
+    def make(ctx: BuildContext, rng: np.random.Generator) -> Shape:
+        return Shape(meshes.apple(radius), textures.apple_skin(rgb, rng))
+
+    return make
+
+
+def _mug(rgb: tuple[float, float, float], scale: float = 1.0):
+    def make(ctx: BuildContext, rng: np.random.Generator) -> Shape:
+        m = meshes.load_obj(ctx.pybullet / "objects" / "mug.obj").transformed(scale=scale)
+        # The shipped mug has no texture coordinates: map one so the glaze can carry some variation.
+        m = cylindrical_uvs(m.rest_on_ground())
+        return Shape(m, textures.mottled(rgb, rng, amount=0.05, speckle=0.03), source="pybullet_data")
+
+    return make
+
+
+def _duck(ctx: BuildContext, rng: np.random.Generator) -> Shape:
+    # duck.obj is y-up; its URDF scales it by 0.05.
+    m = meshes.load_obj(ctx.pybullet / "duck.obj").transformed(_rot_x(90), 0.055).rest_on_ground()
+    return Shape(m, read_image(ctx.pybullet / "duckCM.png")[..., :3], source="pybullet_data")
+
+
+def _soccer_ball(ctx: BuildContext, rng: np.random.Generator) -> Shape:
+    m = meshes.load_obj(ctx.pybullet / "soccerball.obj").transformed(scale=0.1).rest_on_ground()
+    return Shape(m, read_image(ctx.pybullet / "colors16.png")[..., :3], source="pybullet_data")
+
+
+def _ball(kind: str, radius: float):
+    def make(ctx: BuildContext, rng: np.random.Generator) -> Shape:
+        return Shape(meshes.sphere(radius), textures.ball_pattern(kind, rng))
+
+    return make
+
+
+def _plain_ball(rgb: tuple[float, float, float], radius: float):
+    def make(ctx: BuildContext, rng: np.random.Generator) -> Shape:
+        return Shape(meshes.sphere(radius), textures.mottled(rgb, rng, amount=0.06, speckle=0.04))
+
+    return make
+
+
+def _bottle(body: tuple, cap: tuple, label: tuple, height: float, radius: float, neck: float):
+    def make(ctx: BuildContext, rng: np.random.Generator) -> Shape:
+        m = meshes.bottle(radius, height, neck, height * 0.3)
+        tex = textures.banded([(0.03, body), (0.93, body), (1.0, cap)], rng)
+        tex = textures.label_band(tex, (0.25, 0.5), label, rng)
+        return Shape(m, tex)
+
+    return make
+
+
+def _robosuite(
+    mesh: str,
+    texture: str,
+    scale: float | tuple,
+    fallback: Callable[[BuildContext, np.random.Generator], Shape],
+    recolor: Callable[[np.ndarray], np.ndarray] | None = None,
+):
+    """A robosuite mesh with its photo texture, or ``fallback`` (with a warning) when not fetched."""
+
+    def make(ctx: BuildContext, rng: np.random.Generator) -> Shape:
+        if ctx.robosuite is None:
+            ctx.fallbacks.append(mesh)
+            return fallback(ctx, rng)
+        m = meshes.load_obj(ctx.robosuite / "objects" / "meshes" / f"{mesh}.obj")
+        tex = read_image(ctx.robosuite / "textures" / texture)[..., :3]
+        if recolor is not None:
+            tex = recolor(tex)
+        return Shape(m.transformed(scale=np.asarray(scale)).rest_on_ground(), tex, source="robosuite")
+
+    return make
+
+
+def _swap_red_blue(tex: np.ndarray) -> np.ndarray:
+    # Swapping channels turns the red soda livery blue while keeping its print: a same-shape look-alike.
+    return np.ascontiguousarray(tex[..., ::-1])
+
+
+def _proc_can(body: tuple, label: tuple):
+    def make(ctx: BuildContext, rng: np.random.Generator) -> Shape:
+        tex = textures.banded([(0.08, (0.75, 0.75, 0.78)), (0.92, body), (1.0, (0.75, 0.75, 0.78))], rng)
+        return Shape(meshes.cylinder(0.031, 0.1), textures.label_band(tex, (0.4, 0.6), label, rng))
+
+    return make
+
+
+def _proc_lemon(ctx: BuildContext, rng: np.random.Generator) -> Shape:
+    return Shape(meshes.sphere(0.028, squash=(1.35, 1.0, 1.0)), textures.mottled((0.95, 0.85, 0.2), rng))
+
+
+def _proc_bread(ctx: BuildContext, rng: np.random.Generator) -> Shape:
+    m = meshes.sphere(0.06, squash=(1.0, 0.6, 0.5))
+    return Shape(m, textures.mottled((0.78, 0.52, 0.25), rng, amount=0.2, speckle=0.08))
+
+
+def _proc_box(size: tuple, rgb: tuple, label: tuple):
+    def make(ctx: BuildContext, rng: np.random.Generator) -> Shape:
+        tex = textures.label_band(textures.mottled(rgb, rng, (128, 128), 0.05, 0.03), (0.3, 0.7), label, rng)
+        return Shape(meshes.box(size), tex)
+
+    return make
+
+
+CATALOGUE: dict[str, ObjectSpec] = {
+    s.name: s
+    for s in [
+        ObjectSpec(
+            "red_apple",
+            "red apple",
+            "apple",
+            ("fruit", "food"),
+            "red",
+            "a shiny red apple",
+            _apple((0.72, 0.08, 0.06), 0.04),
+            0.18,
+        ),
+        ObjectSpec(
+            "green_apple",
+            "green apple",
+            "apple",
+            ("fruit", "food"),
+            "green",
+            "a green apple with a short brown stem",
+            _apple((0.45, 0.75, 0.18), 0.04),
+            0.18,
+        ),
+        ObjectSpec(
+            "lemon",
+            "lemon",
+            "lemon",
+            ("citrus", "fruit", "food"),
+            "yellow",
+            "a bright yellow lemon",
+            _robosuite("lemon", "lemon.png", (1.95, 1.3, 1.3), _proc_lemon),
+            0.1,
+        ),
+        ObjectSpec(
+            "bread",
+            "loaf of bread",
+            "bread",
+            ("baked goods", "food"),
+            "brown",
+            "a golden-brown loaf of bread",
+            _robosuite("bread", "bread.png", 1.7, _proc_bread),
+            0.25,
+        ),
+        ObjectSpec(
+            "red_mug",
+            "red mug",
+            "mug",
+            ("drinkware", "container"),
+            "red",
+            "a red ceramic coffee mug",
+            _mug((0.75, 0.1, 0.1)),
+            0.3,
+        ),
+        ObjectSpec(
+            "blue_mug",
+            "blue mug",
+            "mug",
+            ("drinkware", "container"),
+            "blue",
+            "a blue ceramic coffee mug",
+            _mug((0.12, 0.25, 0.75)),
+            0.3,
+        ),
+        ObjectSpec(
+            "white_mug",
+            "white mug",
+            "mug",
+            ("drinkware", "container"),
+            "white",
+            "a plain white ceramic mug",
+            _mug((0.92, 0.92, 0.9)),
+            0.3,
+        ),
+        ObjectSpec(
+            "duck",
+            "rubber duck",
+            "duck",
+            ("toy",),
+            "yellow",
+            "a yellow rubber duck with an orange beak",
+            _duck,
+            0.1,
+        ),
+        ObjectSpec(
+            "soccer_ball",
+            "soccer ball",
+            "ball",
+            ("sports equipment", "toy"),
+            "black and white",
+            "a small black and white soccer ball",
+            _soccer_ball,
+            0.2,
+        ),
+        ObjectSpec(
+            "tennis_ball",
+            "tennis ball",
+            "ball",
+            ("sports equipment", "toy"),
+            "yellow-green",
+            "a fuzzy yellow-green tennis ball",
+            _ball("tennis", 0.034),
+            0.06,
+        ),
+        ObjectSpec(
+            "basketball",
+            "small basketball",
+            "ball",
+            ("sports equipment", "toy"),
+            "orange",
+            "a small orange basketball with black ribs",
+            _ball("basket", 0.045),
+            0.15,
+        ),
+        ObjectSpec(
+            "red_ball",
+            "red rubber ball",
+            "ball",
+            ("toy",),
+            "red",
+            "a glossy red rubber ball",
+            _plain_ball((0.8, 0.1, 0.12), 0.035),
+            0.08,
+        ),
+        ObjectSpec(
+            "water_bottle",
+            "water bottle",
+            "bottle",
+            ("container",),
+            "clear blue",
+            "a clear plastic water bottle with a blue cap",
+            _bottle((0.7, 0.82, 0.9), (0.1, 0.3, 0.8), (0.2, 0.5, 0.9), 0.2, 0.032, 0.012),
+            0.3,
+        ),
+        ObjectSpec(
+            "wine_bottle",
+            "wine bottle",
+            "bottle",
+            ("container",),
+            "dark green",
+            "a dark green wine bottle with a cream label",
+            _bottle((0.08, 0.22, 0.1), (0.45, 0.05, 0.08), (0.92, 0.88, 0.75), 0.24, 0.035, 0.013),
+            0.5,
+        ),
+        ObjectSpec(
+            "red_can",
+            "red soda can",
+            "can",
+            ("drink", "container"),
+            "red",
+            "a red aluminium soda can",
+            _robosuite("can", "soda.png", 1.25, _proc_can((0.75, 0.08, 0.08), (0.95, 0.95, 0.95))),
+            0.1,
+        ),
+        ObjectSpec(
+            "blue_can",
+            "blue soda can",
+            "can",
+            ("drink", "container"),
+            "blue",
+            "a blue aluminium soda can",
+            _robosuite(
+                "can", "soda.png", 1.25, _proc_can((0.1, 0.2, 0.75), (0.95, 0.95, 0.95)), _swap_red_blue
+            ),
+            0.1,
+        ),
+        ObjectSpec(
+            "cereal",
+            "cereal box",
+            "box",
+            ("food", "container"),
+            "colourful",
+            "a colourful box of breakfast cereal",
+            _robosuite(
+                "cereal", "cereal.png", 1.0, _proc_box((0.1, 0.035, 0.15), (0.9, 0.7, 0.1), (0.8, 0.1, 0.1))
+            ),
+            0.3,
+        ),
+        ObjectSpec(
+            "milk",
+            "milk carton",
+            "carton",
+            ("drink", "container"),
+            "white",
+            "a white carton of milk",
+            _robosuite(
+                "milk",
+                "ceramic.png",
+                1.0,
+                _proc_box((0.05, 0.05, 0.16), (0.95, 0.95, 0.95), (0.2, 0.4, 0.85)),
+            ),
+            0.3,
+        ),
+    ]
+}
+
+# The built-in scene: two same-category pairs (apples, mugs) plus lemon, duck and bread; "fruit" and
+# "food" are shared by three and four objects.
+BUILTIN_OBJECTS = ["red_apple", "green_apple", "red_mug", "blue_mug", "lemon", "duck", "bread"]
+
+
+def resolve(names: list[str] | None, rng: np.random.Generator, count: int = 7) -> list[ObjectSpec]:
+    """Catalogue entries by name, or ``count`` entries drawn with ``rng`` (keeping look-alike pairs)."""
+    if names is not None:
+        unknown = [n for n in names if n not in CATALOGUE]
+        if unknown:
+            raise SaafError(
+                "--objects", f"unknown object(s) {', '.join(unknown)}; choose from {', '.join(CATALOGUE)}"
+            )
+        if len(set(names)) != len(names):
+            raise SaafError("--objects", "an object is listed twice")
+        if not names:
+            raise SaafError("--objects", "no objects given")
+        return [CATALOGUE[n] for n in names]
+    by_cat: dict[str, list[str]] = {}
+    for s in CATALOGUE.values():
+        by_cat.setdefault(s.category, []).append(s.name)
+    groups = [g for g in by_cat.values() if len(g) >= 2]
+    chosen: list[str] = []
+    # Two look-alike groups guarantee ambiguous category queries; the rest is drawn from everything.
+    for gi in rng.permutation(len(groups))[:2]:
+        g = groups[gi]
+        chosen += [g[i] for i in rng.permutation(len(g))[: min(len(g), 3)]]
+    rest = [n for n in CATALOGUE if n not in chosen]
+    chosen += [rest[i] for i in rng.permutation(len(rest))[: max(0, count - len(chosen))]]
+    return [CATALOGUE[n] for n in chosen[:count]]
+
+
+def build_shapes(specs: list[ObjectSpec], rng: np.random.Generator, cache: Path | None = None) -> list[Shape]:
+    """Build every object's Shape; warns once, naming the objects, when robosuite assets are missing."""
+    ctx = BuildContext(robosuite=robosuite_assets(cache))
+    shapes = [s.make(ctx, np.random.default_rng(rng.integers(2**32))) for s in specs]
+    if ctx.fallbacks:
+        warnings.warn(
+            f"robosuite assets not found under {cache or 'the cache'}: procedural stand-ins used for "
+            f"{', '.join(sorted(set(ctx.fallbacks)))}; "
+            "run 'python scripts/fetch_assets.py' for the real meshes",
+            stacklevel=2,
+        )
+    return shapes
