@@ -229,6 +229,7 @@ def test_nerf_synthetic_rgba_split(tmp_path):
     np.testing.assert_allclose(s.frames[2].camera.K, [[f, 0, 4.0], [0, f, 3.0], [0, 0, 1]])
     assert s.frames[2].image_path == (root / "test" / "r_0.png").resolve()
     assert s.split() == ([0, 1], [2]) and s.split(2) == ([0, 1], [2])
+    assert [f.name for f in s.frames] == ["train_r_0", "train_r_1", "test_r_0"]
     np.testing.assert_allclose(s.frames[2].camera.c2w_gl, poses[2], atol=1e-12)
     im = s.load_image(0)
     assert im.shape == (6, 8, 3) and im.dtype == np.float32
@@ -346,3 +347,66 @@ def test_scene_info_prints_summary(tmp_path):
     assert res.exit_code == 0, res.output
     assert "transforms" in res.output and "16x12" in res.output and "fx 20.5" in res.output
     assert "train 7, test 2" in res.output
+
+
+def test_colmap_files_with_keypoints_and_tracks(tmp_path):
+    """Models from real captures carry keypoints and point tracks, which the reader must skip over."""
+    import struct
+
+    root = make_scene(tmp_path / "s", n=2)
+    (root / "transforms.json").unlink()
+    q = [0.9238795325112867, 0.0, 0.3826834323650898, 0.0]  # 45 degrees about y
+    text, binary = root / "sparse" / "0", root / "bin" / "sparse" / "0"
+    text.mkdir(parents=True)
+    binary.mkdir(parents=True)
+    (text / "cameras.txt").write_text("# Camera list\n7 SIMPLE_RADIAL 16 12 20.0 8.0 6.0 0.05\n")
+    (text / "images.txt").write_text(
+        "# Image list\n"
+        f"3 {' '.join(map(str, q))} 0.1 0.2 0.3 7 frame_001.png\n"
+        "1.5 2.5 11 3.5 4.5 -1\n"
+        "1 1 0 0 0 0 0 1 7 frame_000.png\n"
+        "\n"
+    )
+    (text / "points3D.txt").write_text(
+        "# points\n11 0.5 -0.5 2.0 10 20 30 0.7 3 0 1 1\n12 1 2 3 4 5 6 0.1 1 0\n"
+    )
+    with open(binary / "cameras.bin", "wb") as f:
+        f.write(struct.pack("<QiiQQdddd", 1, 7, 2, 16, 12, 20.0, 8.0, 6.0, 0.05))
+    with open(binary / "images.bin", "wb") as f:
+        f.write(struct.pack("<Q", 2))
+        f.write(struct.pack("<idddddddi", 3, *q, 0.1, 0.2, 0.3, 7) + b"frame_001.png\x00")
+        f.write(struct.pack("<Q", 2) + struct.pack("<ddq", 1.5, 2.5, 11) + struct.pack("<ddq", 3.5, 4.5, -1))
+        f.write(
+            struct.pack("<idddddddi", 1, 1, 0, 0, 0, 0, 0, 1, 7) + b"frame_000.png\x00" + struct.pack("<Q", 0)
+        )
+    with open(binary / "points3D.bin", "wb") as f:
+        f.write(struct.pack("<Q", 2))
+        f.write(
+            struct.pack("<QdddBBBdQ", 11, 0.5, -0.5, 2.0, 10, 20, 30, 0.7, 2)
+            + struct.pack("<iiii", 3, 0, 1, 1)
+        )
+        f.write(struct.pack("<QdddBBBdQ", 12, 1, 2, 3, 4, 5, 6, 0.1, 1) + struct.pack("<ii", 1, 0))
+    (root / "bin" / "images").symlink_to(root / "images")
+    a, b = load_scene(root), load_scene(root / "bin")
+    assert (a.source_format, b.source_format) == ("colmap-text", "colmap-binary")
+    for s in (a, b):
+        assert [f.name for f in s.frames] == ["frame_000", "frame_001"]  # sorted by name, not by COLMAP id
+        cam = s.frames[1].camera
+        assert cam.fx == cam.fy == 20.0 and np.array_equal(cam.dist, [0.05, 0, 0, 0])
+        r = math.sqrt(0.5)
+        np.testing.assert_allclose(cam.w2c[:3, :3], [[r, 0, r], [0, 1, 0], [-r, 0, r]], atol=1e-12)
+        np.testing.assert_allclose(cam.center, -cam.w2c[:3, :3].T @ [0.1, 0.2, 0.3], atol=1e-12)
+        np.testing.assert_allclose(s.points_xyz, [[0.5, -0.5, 2.0], [1, 2, 3]])
+        assert s.points_rgb.tolist() == [[10, 20, 30], [4, 5, 6]]
+
+
+def test_nerfstudio_applied_transform_moves_colmap_points(tmp_path):
+    root = make_scene(tmp_path / "s", n=2)
+    meta = json.loads((root / "transforms.json").read_text())
+    meta["applied_transform"] = [[1, 0, 0, 0], [0, 0, 1, 0], [0, -1, 0, 0]]  # ns-process-data's rotation
+    (root / "transforms.json").write_text(json.dumps(meta))
+    scene = load_scene(root)
+    scene.points_xyz = np.array([[1.0, 2.0, 3.0]])
+    scene.points_rgb = np.array([[1, 2, 3]], np.uint8)
+    write_colmap(scene, root / "sparse" / "0")
+    np.testing.assert_allclose(load_scene(root).points_xyz, [[1.0, 3.0, -2.0]])

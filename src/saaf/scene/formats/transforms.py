@@ -227,6 +227,10 @@ def read_split_transforms(root: Path, background: tuple[float, float, float]) ->
         by_split[split] = [f.index for f in fr]
         frames.extend(fr)
         scale = depth_scale(meta, path)
+    if len({f.name for f in frames}) < len(frames):
+        # Blender exports reuse r_0, r_1, ... in every split; names must identify a frame.
+        for f in frames:
+            f.name = f"{Path(f.image_path).parent.name}_{f.name}"
     test = by_split.get("test", by_split.get("val", []))
     split = {"train": by_split.get("train", []), "test": test}
     if "test" in by_split and "val" in by_split:
