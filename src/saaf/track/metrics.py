@@ -36,7 +36,7 @@ def track_metrics(tracks, scene: Scene, min_frac: float = 0.01, min_views: int =
         pair = gt.astype(np.int64) * (1 << 20) + tr
         keys, counts = np.unique(pair, return_counts=True)
         frame_joint: dict[int, dict[int, int]] = {}
-        for key, c in zip(keys, counts):
+        for key, c in zip(keys, counts, strict=True):
             g, t = int(key >> 20), int(key & ((1 << 20) - 1))
             joint[(g, t)] = joint.get((g, t), 0) + int(c)
             gt_area[g] = gt_area.get(g, 0) + int(c)

@@ -196,7 +196,7 @@ class OfflineSegmenter(Segmenter):
         uniq, counts = np.unique(labels[rest], return_counts=True)
         min_px = cfg.min_area * h * w
         out = []
-        for u, n in zip(uniq, counts):
+        for u, n in zip(uniq, counts, strict=True):
             if n >= min_px:
                 out += self._split_bridges(labels == u, min_px)
         return out

@@ -155,7 +155,7 @@ class TrackSet:
         areas: dict[int, dict[int, int]] = {}
         for f in sorted(id_maps):
             ids, counts = np.unique(id_maps[f], return_counts=True)
-            for i, c in zip(ids, counts):
+            for i, c in zip(ids, counts, strict=True):
                 if i > 0:
                     areas.setdefault(int(i), {})[f] = int(c)
         tracks = []
@@ -332,7 +332,7 @@ def merge_and_filter(
     areas: dict[int, dict[int, int]] = {}
     for f, m in maps.items():
         ids, counts = np.unique(m, return_counts=True)
-        for i, c in zip(ids, counts):
+        for i, c in zip(ids, counts, strict=True):
             if i > 0:
                 areas.setdefault(int(i), {})[f] = int(c)
     keep = [t for t, a in areas.items() if len(a) >= cfg.min_frames and max(a.values()) >= cfg.min_area * hw]
@@ -385,7 +385,7 @@ def _merge_3d(maps: dict[int, np.ndarray], frames: FrameData, cfg: TrackConfig) 
                 parent[root(a)] = root(b)
                 merges += 1
     if merges:
-        for f, m in maps.items():
+        for m in maps.values():
             for t in np.unique(m):
                 if t > 0 and root(int(t)) != t:
                     m[m == t] = root(int(t))
