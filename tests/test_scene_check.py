@@ -167,3 +167,13 @@ def test_scene_without_depth_is_valid_but_unchecked(rendered, tmp_path):
     report = check_scene(scene)
     assert not report.ok and report.problems[0].where.endswith("nope.png")
     assert "instance file not found" in report.problems[0].problem
+
+
+def test_small_scene_reprojects_consistently(small_scene):
+    """The issue's check on the shared synthetic scene (pybullet render): >= 95 % of object pixels."""
+    scene = load_scene(small_scene)
+    report = check_scene(scene)
+    assert report.ok and len(report.pairs) == 2 * len(scene.frames)
+    assert report.checked_pixels > 50_000
+    assert report.consistency >= 0.95
+    assert report.violations <= 0.01 * report.checked_pixels

@@ -97,9 +97,8 @@ def _frame_camera(top: dict[str, Any], fr: dict[str, Any], image: Path, json_pat
         raise SaafError(
             json_path, f"{what}: intrinsics must be positive (fl_x={fx}, fl_y={fy}, w={w}, h={h})"
         )
+    # Like nerfstudio, distortion is read whatever camera_model says (PINHOLE files carry zeros).
     dist = np.array([get(k) or 0.0 for k in ("k1", "k2", "p1", "p2")])
-    if model == "PINHOLE" and np.any(dist != 0):
-        raise SaafError(json_path, f"{what}: camera_model PINHOLE with non-zero distortion; use OPENCV")
 
     M = fr.get("transform_matrix")
     try:
