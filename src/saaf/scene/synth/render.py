@@ -68,6 +68,7 @@ class World:
         self.near, self.far = near, far
         self._tmp = tempfile.TemporaryDirectory(prefix="saaf-synth-")
         self._ntex = 0
+        self._com: dict[int, np.ndarray] = {}  # body id -> centre of mass in the body's mesh frame
 
     def __enter__(self) -> World:
         return self
@@ -125,6 +126,7 @@ class World:
             baseOrientation=orn,
             baseInertialFramePosition=com,
         )
+        self._com[body] = np.asarray(com, np.float64)
         if mass > 0:
             c.changeDynamics(body, -1, lateralFriction=0.9, rollingFriction=0.002, spinningFriction=0.002)
         if shape.texture is not None:
@@ -141,11 +143,12 @@ class World:
             self.client.stepSimulation()
 
     def pose(self, body: int) -> np.ndarray:
-        """[4, 4] body-to-world transform of a body's base frame."""
+        """[4, 4] mesh-to-world transform of a body (the frame its Shape's vertices are given in)."""
+        # pybullet reports the pose of the centre of mass, not of the mesh frame it was created in.
         pos, orn = self.client.getBasePositionAndOrientation(body)
         T = np.eye(4)
         T[:3, :3] = np.asarray(self.client.getMatrixFromQuaternion(orn)).reshape(3, 3)
-        T[:3, 3] = pos
+        T[:3, 3] = np.asarray(pos) - T[:3, :3] @ self._com[body]
         return T
 
     def _render(self, camera: Camera, light: Light) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -1,0 +1,331 @@
+"""Synthetic scenes: layout, ground truth, determinism, renderer conventions and reprojection consistency."""
+
+from __future__ import annotations
+
+import json
+import math
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from saaf.errors import SaafError
+from saaf.io import read_image
+from saaf.scene.camera import GL_TO_CV, Camera, invert_pose
+from saaf.scene.synth import BUILTIN_OBJECTS, CATALOGUE, synthesize
+from saaf.scene.synth.assets import ROBOSUITE_FILES, extract_wheel, robosuite_assets
+from saaf.scene.synth.generate import TABLE_HEIGHT
+from saaf.scene.synth.ground_truth import make_queries
+from saaf.scene.synth.meshes import lathe, load_obj, sphere
+
+
+def _cameras(root: Path) -> tuple[list[Camera], dict]:
+    tf = json.loads((root / "transforms.json").read_text())
+    K = Camera.intrinsics(tf["fl_x"], tf["fl_y"], tf["cx"], tf["cy"])
+    cams = [Camera.from_c2w_gl(np.array(f["transform_matrix"]), K, tf["w"], tf["h"]) for f in tf["frames"]]
+    return cams, tf
+
+
+def _maps(root: Path, i: int) -> tuple[np.ndarray, np.ndarray]:
+    depth = read_image(root / "depth" / f"frame_{i:03d}.png").astype(np.float64) / 1000.0
+    ids = read_image(root / "instance" / f"frame_{i:03d}.png").astype(np.int64)
+    return depth, ids
+
+
+def _object_ids(root: Path) -> list[int]:
+    meta = json.loads((root / "scene.json").read_text())
+    return [i["id"] for i in meta["instances"] if i["kind"] == "object"]
+
+
+def reprojection_fraction(root: Path, a: int, b: int, cam_b: Camera | None = None) -> tuple[float, int]:
+    """Fraction of view a's object pixels that land on the same id in view b (where b sees them)."""
+    cams, _ = _cameras(root)
+    cam_b = cam_b or cams[b]
+    da, ia = _maps(root, a)
+    db, ib = _maps(root, b)
+    sel = (da > 0) & np.isin(ia, _object_ids(root))
+    pts = cams[a].unproject(da)[sel]
+    uv, z = cam_b.project(pts)
+    col, row = np.floor(uv[:, 0]).astype(int), np.floor(uv[:, 1]).astype(int)
+    inside = (z > 0) & (col >= 0) & (col < cam_b.width) & (row >= 0) & (row < cam_b.height)
+    col, row, z, src = col[inside], row[inside], z[inside], ia[sel][inside]
+    # Pixels occluded in b (b sees something clearly nearer) say nothing about ids.
+    visible = np.abs(db[row, col] - z) < 0.01 + 0.01 * z
+    same = ib[row, col][visible] == src[visible]
+    return float(same.mean()) if same.size else float("nan"), int(same.size)
+
+
+def test_layout_and_formats(small_scene: Path):
+    cams, tf = _cameras(small_scene)
+    assert len(tf["frames"]) == 24 and (tf["w"], tf["h"]) == (320, 240)
+    assert tf["camera_model"] == "PINHOLE" and tf["depth_unit_scale_factor"] == 0.001
+    for i, f in enumerate(tf["frames"]):
+        assert f["file_path"] == f"images/frame_{i:03d}.png"
+        rgb = read_image(small_scene / f["file_path"])
+        depth = read_image(small_scene / f["depth_file_path"])
+        ids = read_image(small_scene / f["instance_mask_path"])
+        assert rgb.shape == (240, 320, 3) and rgb.dtype == np.uint8
+        assert depth.shape == ids.shape == (240, 320)
+        assert depth.dtype == np.uint16 and ids.dtype == np.uint16
+        # The camera looks at the table: most of the view is covered and depth is metric (0.2 m to 6 m).
+        valid = depth[depth > 0] / 1000.0
+        assert valid.size > 0.9 * depth.size and 0.2 < np.median(valid) < 6.0
+    for name in ("cameras.txt", "images.txt", "points3D.txt"):
+        assert (small_scene / "sparse" / "0" / name).is_file()
+
+
+def test_every_object_is_seen(small_scene: Path):
+    """Each object covers >= 1 % of the image in at least 3 views."""
+    ids = _object_ids(small_scene)
+    assert len(ids) == len(BUILTIN_OBJECTS) <= 8
+    counts = dict.fromkeys(ids, 0)
+    for i in range(24):
+        _, m = _maps(small_scene, i)
+        for k in ids:
+            counts[k] += int((m == k).mean() >= 0.01)
+    assert min(counts.values()) >= 3, counts
+
+
+def test_reprojection_between_neighbouring_views(small_scene: Path):
+    cams, _ = _cameras(small_scene)
+    fracs = []
+    for a in range(0, 23, 3):
+        frac, n = reprojection_fraction(small_scene, a, a + 1)
+        assert n > 2000
+        fracs.append(frac)
+    assert min(fracs) >= 0.95, fracs
+    # A camera moved by 2 cm breaks the agreement: the check can fail.
+    moved = cams[1].c2w.copy()
+    moved[:3, 3] += [0.02, 0.0, 0.0]
+    bad = Camera(cams[1].K, invert_pose(moved), cams[1].width, cams[1].height)
+    frac_bad, _ = reprojection_fraction(small_scene, 0, 1, bad)
+    assert frac_bad < fracs[0] - 0.05
+
+
+def test_scene_json(small_scene: Path):
+    meta = json.loads((small_scene / "scene.json").read_text())
+    assert meta["background_id"] == 0
+    inst = meta["instances"]
+    by_label = {i["label"]: i for i in inst}
+    assert {"red apple", "green apple", "red mug", "blue mug"} <= set(by_label)
+    assert by_label["red apple"]["category"] == by_label["green apple"]["category"] == "apple"
+    assert by_label["red mug"]["category"] == by_label["blue mug"]["category"] == "mug"
+    assert {i["label"] for i in inst if i["kind"] == "background"} == {"table", "floor", "wall"}
+    assert len({i["id"] for i in inst}) == len(inst) and 0 not in {i["id"] for i in inst}
+    for i in inst:
+        assert i["description"] and i["color"] and isinstance(i["supercategories"], list)
+        lo, hi = np.array(i["aabb_world"])
+        assert np.all(hi > lo)
+        if i["kind"] == "object":
+            T = np.array(i["pose_world"])
+            assert np.allclose(T[:3, :3].T @ T[:3, :3], np.eye(3), atol=1e-5)
+            # Settled by physics: resting on the table top, not floating or sunk.
+            assert abs(lo[2] - TABLE_HEIGHT) < 0.012, (i["label"], lo[2])
+    # Every id in the instance maps is a known instance.
+    known = {i["id"] for i in inst} | {0}
+    _, m = _maps(small_scene, 5)
+    assert set(np.unique(m).tolist()) <= known
+
+
+def test_queries(small_scene: Path):
+    queries = {q["text"]: q for q in json.loads((small_scene / "queries.json").read_text())}
+    meta = json.loads((small_scene / "scene.json").read_text())
+    ids = {i["label"]: i["id"] for i in meta["instances"]}
+    for label in ("red apple", "green apple", "red mug", "blue mug", "rubber duck", "table"):
+        assert queries[label] == {"text": label, "ids": [ids[label]], "ambiguous": False}
+    assert queries["apple"]["ids"] == sorted([ids["red apple"], ids["green apple"]])
+    assert queries["mug"]["ids"] == sorted([ids["red mug"], ids["blue mug"]])
+    assert set(queries["fruit"]["ids"]) == {ids["red apple"], ids["green apple"], ids["lemon"]}
+    assert queries["container"]["ambiguous"] and len(queries["food"]["ids"]) == 4
+    for q in queries.values():
+        assert q["ambiguous"] == (len(q["ids"]) >= 2)
+
+
+def test_make_queries_rules():
+    inst = [
+        {"id": 1, "label": "red apple", "category": "apple", "supercategories": ["fruit"], "kind": "object"},
+        {"id": 2, "label": "lemon", "category": "lemon", "supercategories": ["fruit"], "kind": "object"},
+        {"id": 3, "label": "table", "category": "table", "supercategories": [], "kind": "background"},
+    ]
+    q = {x["text"]: (x["ids"], x["ambiguous"]) for x in make_queries(inst)}
+    assert q == {
+        "red apple": ([1], False),
+        "lemon": ([2], False),
+        "table": ([3], False),
+        "fruit": ([1, 2], True),
+        "apple": ([1], False),
+    }
+
+
+def test_colmap_text_matches_transforms(small_scene: Path):
+    from scipy.spatial.transform import Rotation
+
+    cams, tf = _cameras(small_scene)
+    sparse = small_scene / "sparse" / "0"
+    cam_line = [ln for ln in (sparse / "cameras.txt").read_text().splitlines() if not ln.startswith("#")][0]
+    _, model, w, h, fx, fy, cx, cy = cam_line.split()
+    assert model == "PINHOLE" and (int(w), int(h)) == (320, 240) and float(fx) == tf["fl_x"]
+    lines = [ln for ln in (sparse / "images.txt").read_text().splitlines() if not ln.startswith("#")]
+    obs, per_image = {}, {}
+    for k in range(0, len(lines), 2):
+        f = lines[k].split()
+        i = int(f[0]) - 1
+        qw, qx, qy, qz, tx, ty, tz = map(float, f[1:8])
+        w2c = np.eye(4)
+        w2c[:3, :3] = Rotation.from_quat([qx, qy, qz, qw]).as_matrix()
+        w2c[:3, 3] = [tx, ty, tz]
+        expect = GL_TO_CV @ np.linalg.inv(np.array(tf["frames"][i]["transform_matrix"]))
+        assert np.allclose(w2c, expect, atol=1e-6) and f[9] == f"frame_{i:03d}.png"
+        pts2d = np.array(lines[k + 1].split(), float).reshape(-1, 3)
+        per_image[i] = pts2d
+        for x, y, pid in pts2d:
+            obs[int(pid)] = (i, x, y)
+    pts = [ln.split() for ln in (sparse / "points3D.txt").read_text().splitlines() if not ln.startswith("#")]
+    assert 2000 <= len(pts) <= 5000
+    errs = []
+    for p in pts[::10]:
+        i, x, y = obs[int(p[0])]
+        # The track (IMAGE_ID, POINT2D_IDX) points back at the observation of this point.
+        assert int(p[8]) == i + 1 and int(per_image[i][int(p[9]), 2]) == int(p[0])
+        uv, _ = cams[i].project(np.array([[float(p[1]), float(p[2]), float(p[3])]]))
+        errs.append(np.hypot(uv[0, 0] - x, uv[0, 1] - y))
+    assert max(errs) < 0.01
+
+
+def test_loads_with_scene_reader(small_scene: Path):
+    from saaf.scene.load import load_scene
+
+    scene = load_scene(small_scene)
+    assert len(scene.frames) == 24 and scene.has_depth and scene.has_instances
+    assert len(scene.objects) == len(BUILTIN_OBJECTS)
+    assert {i.label for i in scene.instances if i.kind == "background"} == {"table", "floor", "wall"}
+    assert any(q.ambiguous for q in scene.queries) and any(not q.ambiguous for q in scene.queries)
+    depth = scene.load_depth(3)
+    assert depth is not None and 0.2 < float(np.median(depth[depth > 0])) < 6.0
+
+
+def _tiny(path: Path, seed: int, **kw) -> Path:
+    args = {"objects": ["red_apple", "green_apple", "duck"], "views": 3, "size": (64, 48), "supersample": 1}
+    args.update(kw)
+    return synthesize(path, seed=seed, points=60, progress=False, **args)
+
+
+def test_determinism_per_seed(tmp_path: Path):
+    a = _tiny(tmp_path / "a", 3)
+    b = _tiny(tmp_path / "b", 3)
+    c = _tiny(tmp_path / "c", 4)
+    for i in range(3):
+        assert np.array_equal(_maps(a, i)[1], _maps(b, i)[1])
+        assert np.array_equal(
+            read_image(a / f"images/frame_{i:03d}.png"), read_image(b / f"images/frame_{i:03d}.png")
+        )
+    pose = {
+        k: [np.array(x["pose_world"]) for x in json.loads((k / "scene.json").read_text())["instances"]]
+        for k in (a, b, c)
+    }
+    assert all(np.array_equal(p, q) for p, q in zip(pose[a], pose[b], strict=True))
+    moved = [np.linalg.norm(p[:3, 3] - q[:3, 3]) for p, q in zip(pose[a][:3], pose[c][:3], strict=True)]
+    assert min(moved) > 0.005
+    assert not np.array_equal(_maps(a, 0)[1], _maps(c, 0)[1])
+
+
+def test_rewrite_and_errors(tmp_path: Path):
+    out = _tiny(tmp_path / "s", 1)
+    assert _tiny(out, 2) == out and json.loads((out / "scene.json").read_text())["synth"]["seed"] == 2
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "notes.txt").write_text("keep me")
+    with pytest.raises(SaafError, match="not a scene"):
+        _tiny(tmp_path / "other", 1)
+    with pytest.raises(SaafError, match="unknown object"):
+        _tiny(tmp_path / "x", 1, objects=["red_apple", "unicorn"])
+    with pytest.raises(SaafError, match="views"):
+        _tiny(tmp_path / "x", 1, views=1)
+
+
+def test_procedural_fallback_without_assets(tmp_path: Path):
+    empty = tmp_path / "cache"
+    empty.mkdir()
+    with pytest.warns(UserWarning, match="procedural stand-ins"):
+        out = _tiny(tmp_path / "s", 0, objects=["lemon", "bread", "red_mug"], cache=empty)
+    meta = json.loads((out / "scene.json").read_text())
+    src = {i["name"]: i["source"] for i in meta["instances"] if i["kind"] == "object"}
+    assert src == {"lemon": "procedural", "bread": "procedural", "red_mug": "pybullet_data"}
+    assert meta["synth"]["assets"] == "procedural stand-ins"
+
+
+def test_projection_samples_pixel_centres():
+    """A rotated plate's mask centroid matches the projection of its centre through K to 0.05 px."""
+    import pybullet as p
+
+    from saaf.scene.synth.render import projection_matrix
+
+    cid = p.connect(p.DIRECT)
+    try:
+        vis = p.createVisualShape(p.GEOM_BOX, halfExtents=[0.25, 0.2, 0.001], physicsClientId=cid)
+        centre = np.array([0.0131, 0.0217, 0.0])
+        orn = p.getQuaternionFromEuler([0, 0, math.radians(33)])
+        body = p.createMultiBody(0, -1, vis, centre.tolist(), orn, physicsClientId=cid)
+        w, h, f = 160, 120, 150.0
+        # Looking straight down (OpenGL cameras look along -z): the plate is fronto-parallel, so the
+        # centroid of its image is the image of its centre.
+        c2w_gl = np.eye(4)
+        c2w_gl[2, 3] = 2.0
+        cam = Camera.from_c2w_gl(c2w_gl, Camera.intrinsics(f, f, 80, 60), w, h)
+        view = (GL_TO_CV @ cam.w2c).T.ravel().tolist()
+        *_, seg = p.getCameraImage(
+            w,
+            h,
+            view,
+            projection_matrix(cam.K, w, h, 0.1, 10),
+            renderer=p.ER_TINY_RENDERER,
+            physicsClientId=cid,
+        )
+        ys, xs = np.nonzero(np.asarray(seg).reshape(h, w) == body)
+        uv, _ = cam.project(centre[None])
+        assert abs(xs.mean() + 0.5 - uv[0, 0]) < 0.05 and abs(ys.mean() + 0.5 - uv[0, 1]) < 0.05
+    finally:
+        p.disconnect(cid)
+
+
+def test_meshes(tmp_path: Path):
+    s = sphere(0.05)
+    c = s.vertices - s.vertices.mean(0)
+    assert np.all(np.einsum("ij,ij->i", c, s.normals) > 0)  # normals point outwards
+    tri = s.vertices[s.faces]
+    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    assert np.all(np.einsum("ij,ij->i", fn, tri.mean(1) - s.vertices.mean(0)) > 0)  # CCW from outside
+    assert np.allclose(s.extent, 0.1, atol=1e-3) and abs(s.vertices[:, 2].min()) < 1e-9
+    cyl = lathe(np.array([0.0, 1.0, 1.0, 0.0]), np.array([0.0, 0.0, 2.0, 2.0]), segments=16)
+    assert cyl.uvs.min() >= 0 and cyl.uvs.max() <= 1
+    obj = tmp_path / "quad.obj"
+    obj.write_text("v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nvt 0 0\nvt 1 0\nvt 1 1\nvt 0 1\nf 1/1 2/2 3/3 4/4\n")
+    m = load_obj(obj)
+    assert m.faces.shape == (2, 3) and np.allclose(m.normals, [0, 0, 1]) and np.allclose(m.uvs[2], [1, 1])
+
+
+def test_extract_wheel(tmp_path: Path):
+    wheel = tmp_path / "robosuite-0-py3-none-any.whl"
+    with zipfile.ZipFile(wheel, "w") as z:
+        for f in ROBOSUITE_FILES:
+            z.writestr("robosuite/models/assets/" + f, f"content of {f}")
+        z.writestr("robosuite/models/assets/objects/door.xml", "unused")
+    dest = tmp_path / "cache" / "assets" / "robosuite-1.5.2"
+    extract_wheel(wheel, dest)
+    assert robosuite_assets(tmp_path / "cache") == dest
+    assert (dest / ROBOSUITE_FILES[0]).read_text() == f"content of {ROBOSUITE_FILES[0]}"
+    assert not (dest / "objects" / "door.xml").exists()
+    broken = tmp_path / "broken.whl"
+    with zipfile.ZipFile(broken, "w") as z:
+        z.writestr("robosuite/__init__.py", "")
+    with pytest.raises(SaafError, match="lacks"):
+        extract_wheel(broken, tmp_path / "x")
+
+
+def test_catalogue_has_look_alikes():
+    cats: dict[str, list[str]] = {}
+    for s in CATALOGUE.values():
+        cats.setdefault(s.category, []).append(s.name)
+        assert s.description and s.color and s.supercategories
+    assert {"red_apple", "green_apple"} <= set(cats["apple"]) and len(cats["mug"]) == 3
+    assert len(cats["bottle"]) == 2 and len(cats["can"]) == 2 and len(cats["ball"]) >= 3
