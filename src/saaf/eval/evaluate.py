@@ -27,6 +27,7 @@ from saaf.eval.metrics import accuracy, box_center, box_iou_3d, majority_map, ma
 from saaf.io import config_hash, read_json, write_json, write_text
 from saaf.pipeline import Run, StageResult
 from saaf.scene.scene import Query
+from saaf.space.calibrate import auroc, calibrate_threshold
 
 VIEWS = ("train", "test", "all")
 METHODS = ("saaf", "langsplat", "raw")
@@ -217,11 +218,14 @@ def evaluate(run: Run, cfg: EvalConfig, progress: bool = True) -> tuple[dict[str
         "simulated": bool(getattr(lf.encoder, "simulated", False)),
         "methods": {},
     }
+    # Specific queries about objects (not table, floor or walls): the 3D-OVS-style figure.
+    objects = {queries[k].text for k in specific if _kind(scene, queries[k].ids[0]) == "object"}
     view_masks: dict[str, dict[int, np.ndarray]] = {}
     for m, predict in tqdm(predictors.items(), desc="eval methods", disable=not progress):
         iou, closed, view_masks[m] = score_views(scene, views, queries, specific, predict, cfg.min_visible)
         metrics["methods"][m] = {
             "miou": _view_mean(iou, views),
+            "miou_objects": _view_mean({t: d for t, d in iou.items() if t in objects}, views),
             "miou_closed": _view_mean(closed, views),
             "per_query_iou": {t: mean(d.values()) for t, d in iou.items()},
             "per_query_iou_closed": {t: mean(d.values()) for t, d in closed.items()},
@@ -242,6 +246,11 @@ def evaluate(run: Run, cfg: EvalConfig, progress: bool = True) -> tuple[dict[str
     return metrics, view_data
 
 
+def _kind(scene, instance_id: int) -> str | None:
+    """``kind`` of a ground-truth instance, None when the scene has no such id (a foreign queries file)."""
+    return next((i.kind for i in scene.instances if i.id == instance_id), None)
+
+
 def _view_mean(per_query: dict[str, dict[int, float]], views: list[int]) -> float:
     """Mean over queries per view, then over views (views where no query is visible are left out)."""
     per_view = [mean(d[v] for d in per_query.values() if v in d) for v in views]
@@ -254,10 +263,8 @@ def _saaf_answers(queries, answers, space, q_codes, track_to_gt, scene) -> dict[
     scores = np.asarray(space.ambiguity(q_codes), np.float64)
     norms = np.linalg.norm(q_codes, axis=1)
     flagged = [bool(a.ambiguous) for a in answers]
-    from saaf.space.calibrate import auroc
-
     per_query = []
-    recalls, cerr, biou = [], [], []
+    recalls, cerr, biou, answered = [], [], [], []
     for q, a, s, n in zip(queries, answers, scores, norms, strict=True):
         cand_tracks = [int(c.track_id) for c in (a.candidates or [])]
         cand_gt = sorted({track_to_gt.get(t, 0) for t in cand_tracks} - {0})
@@ -272,9 +279,11 @@ def _saaf_answers(queries, answers, space, q_codes, track_to_gt, scene) -> dict[
         if q.ambiguous:
             row["recall"] = len(set(cand_gt) & set(q.ids)) / len(q.ids)
             recalls.append(row["recall"])
-        elif len(q.ids) == 1 and a.box is not None:
+        elif len(q.ids) == 1 and _kind(scene, q.ids[0]) == "object":
             gt_box = scene.instance(q.ids[0]).aabb_world
-            if gt_box is not None:
+            row["box_answered"] = a.box is not None
+            answered.append(row["box_answered"])
+            if gt_box is not None and a.box is not None:
                 row["box"], row["centroid"] = np.asarray(a.box).tolist(), np.asarray(a.centroid).tolist()
                 row["gt_box"] = np.asarray(gt_box).tolist()
                 row["centroid_error_m"] = float(np.linalg.norm(np.asarray(a.centroid) - box_center(gt_box)))
@@ -293,6 +302,7 @@ def _saaf_answers(queries, answers, space, q_codes, track_to_gt, scene) -> dict[
         "clarification_recall": mean(recalls),
         "centroid_error_m": mean(cerr),
         "box_iou": mean(biou),
+        "box_answered": mean(answered),
         "answers": per_query,
     }
 
@@ -300,7 +310,6 @@ def _saaf_answers(queries, answers, space, q_codes, track_to_gt, scene) -> dict[
 def _raw_ambiguity(run: Run, raw: bl.RawFeatureMethod, queries, raw_cos: np.ndarray) -> dict[str, Any]:
     """The gap score on raw D-dim cosines, its threshold calibrated on the training labels like SaaF's."""
     from saaf.io import read_npz
-    from saaf.space.calibrate import auroc, calibrate_threshold
 
     labels = read_json(run.require("labels") / "labels.json")
     text = read_npz(run.require("features") / "text.npz")

@@ -1,11 +1,10 @@
-"""Metric functions on plain arrays: mask IoU, AUROC, thresholded accuracy, 3D box IoU, track-to-GT map."""
+"""Metric functions on plain arrays: mask IoU, accuracy, 3D box IoU, track-to-GT map (AUROC: saaf.space)."""
 
 from __future__ import annotations
 
 from collections.abc import Iterable
 
 import numpy as np
-from scipy.stats import rankdata
 
 
 def mask_iou(pred: np.ndarray, gt: np.ndarray) -> float:
@@ -15,20 +14,6 @@ def mask_iou(pred: np.ndarray, gt: np.ndarray) -> float:
     if union == 0:
         return 1.0
     return float(np.logical_and(pred, gt).sum() / union)
-
-
-def auroc(scores: Iterable[float], positive: Iterable[bool]) -> float:
-    """Area under the ROC curve of ``scores`` (higher = positive), ties counted half (Mann-Whitney U).
-
-    NaN when either class is empty.
-    """
-    s = np.asarray(list(scores), np.float64)
-    y = np.asarray(list(positive), bool)
-    n_pos, n_neg = int(y.sum()), int((~y).sum())
-    if n_pos == 0 or n_neg == 0:
-        return float("nan")
-    ranks = rankdata(s)
-    return float((ranks[y].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
 
 
 def accuracy(predicted: Iterable[bool], truth: Iterable[bool]) -> float:
