@@ -18,12 +18,22 @@ def print_summary(metrics: dict, report: Path | None = None) -> None:
         return "n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.3f}"
 
     t = Table(title=f"saaf eval ({metrics['views']} views: {len(metrics['view_indices'])})")
-    for c in ("method", "mIoU", "mIoU closed", "AUROC", "amb. acc.", "clar. recall", "centroid err m"):
+    for c in (
+        "method",
+        "mIoU",
+        "mIoU objects",
+        "mIoU closed",
+        "AUROC",
+        "amb. acc.",
+        "clar. recall",
+        "centroid err m",
+    ):
         t.add_column(c, justify="left" if c == "method" else "right")
     for m, d in metrics["methods"].items():
         amb = d.get("ambiguity") or {}
         t.add_row(
-            m, f(d["miou"]), f(d["miou_closed"]), f(amb.get("auroc")), f(amb.get("accuracy")),
+            m, f(d["miou"]), f(d.get("miou_objects")), f(d["miou_closed"]), f(amb.get("auroc")),
+            f(amb.get("accuracy")),
             f(d.get("clarification_recall")), f(d.get("centroid_error_m")),
         )  # fmt: skip
     con = Console()

@@ -189,6 +189,7 @@ def write_report(metrics: dict[str, Any], view_data: list, run) -> str:
             [
                 METHOD_NAMES[m],
                 d["miou"],
+                d.get("miou_objects"),
                 d["miou_closed"],
                 amb.get("auroc"),
                 amb.get("accuracy"),
@@ -204,6 +205,7 @@ def write_report(metrics: dict[str, Any], view_data: list, run) -> str:
             [
                 "method",
                 "mIoU",
+                "mIoU objects",
                 "mIoU closed-set",
                 "ambiguity AUROC",
                 "ambiguity accuracy",
