@@ -94,6 +94,7 @@ class SimulatedEncoder(Encoder):
         self._areas: np.ndarray | None = None  # [F, K] visible pixels of each GT object per frame
         self._obj: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = {}
         self._gap: np.ndarray | None = None
+        self._last_map: tuple[int, np.ndarray] | None = None
         log.info("simulated encoder: image features are simulated from ground truth (not recognition)")
 
     def options(self) -> dict:
@@ -144,6 +145,12 @@ class SimulatedEncoder(Encoder):
         best = np.maximum(self._areas.max(axis=0), 1)
         return {i: float(a) for i, a in zip(self._ids, self._areas[frame_index] / best, strict=True)}
 
+    def _instance_map(self, f: int) -> np.ndarray:
+        # Crops come frame by frame: keep the last frame's map instead of re-reading its PNG per crop.
+        if self._last_map is None or self._last_map[0] != f:
+            self._last_map = (f, self.scene.load_instance(f))
+        return self._last_map[1]
+
     def encode_images(self, crops: list[Crop]) -> np.ndarray:
         """[N, 384] simulated image features; deterministic given seed, frame index and mask."""
         self._prepare()
@@ -156,7 +163,7 @@ class SimulatedEncoder(Encoder):
         f = int(crop.frame_index)
         if not 0 <= f < len(self.scene.frames):
             raise SaafError("crop", f"frame index {f} is outside the scene's {len(self.scene.frames)} frames")
-        inst_map = self.scene.load_instance(f)
+        inst_map = self._instance_map(f)
         mask = np.asarray(crop.mask, bool)
         if mask.shape != inst_map.shape:
             raise SaafError("crop", f"mask {mask.shape} does not match frame {f}'s size {inst_map.shape}")

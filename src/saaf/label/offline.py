@@ -58,22 +58,23 @@ class WordNetLexicon:
             warnings.simplefilter("ignore")
             self.wn = wordnet()
 
-    def noun_synset(self, name: str):
-        """The first concrete noun sense of ``name`` (or of its last word), or None."""
-        for query in (name, name.split()[-1] if name.split() else name):
-            senses = self.wn.synsets(query.replace(" ", "_"), pos="n")
+    def noun_synset(self, *names: str):
+        """The first concrete noun sense of the first of ``names`` that WordNet knows, or None."""
+        for name in names:
+            senses = self.wn.synsets(name.strip().replace(" ", "_"), pos="n") if name.strip() else []
             concrete = [s for s in senses if s.lexname() in _CONCRETE]
             if concrete or senses:
                 return (concrete or senses)[0]
         return None
 
-    def synonyms(self, name: str) -> list[str]:
-        s = self.noun_synset(name)
+    def synonyms(self, *names: str) -> list[str]:
+        """Lemmas of ``noun_synset(*names)``."""
+        s = self.noun_synset(*names)
         return [_phrase(n) for n in s.lemma_names()] if s is not None else []
 
-    def hypernyms(self, name: str) -> list[str]:
-        """Hypernym lemmas along the synset's first path upwards, nearest first, abstract ones dropped."""
-        s = self.noun_synset(name)
+    def hypernyms(self, *names: str) -> list[str]:
+        """Hypernyms along ``noun_synset(*names)``'s first path up, nearest first, abstract ones dropped."""
+        s = self.noun_synset(*names)
         if s is None:
             return []
         path = s.hypernym_paths()[0][::-1][1 : 1 + _MAX_HYPERNYM_DEPTH]
@@ -84,7 +85,10 @@ class WordNetLexicon:
         """The colour and its near-synonyms from its first adjective sense (red -> crimson, scarlet, ...)."""
         if not colour:
             return []
-        senses = self.wn.synsets(colour.replace(" ", "_"), pos="a")
+        # A compound colour unknown to WordNet ("light grey") takes the senses of its last word.
+        senses = self.wn.synsets(colour.replace(" ", "_"), pos="a") or self.wn.synsets(
+            colour.split()[-1], pos="a"
+        )
         words = [colour] + ([_phrase(n) for n in senses[0].lemma_names()] if senses else [])
         return list(dict.fromkeys(w for w in words if "-" not in w))[:5]
 
@@ -185,7 +189,8 @@ class OfflineLabeller(Labeller):
         cat = inst.category or name
         colours = self.lex.colour_words(inst.color)
         cat_syns = list(dict.fromkeys([cat] + self.lex.synonyms(cat)))[:4]
-        supers = list(dict.fromkeys(list(inst.supercategories) + self.lex.hypernyms(cat)))
+        # The full name first where WordNet has it ("loaf of bread"), else the category ("duck").
+        supers = list(dict.fromkeys(list(inst.supercategories) + self.lex.hypernyms(name, cat)))
         supers = [s for s in supers if s.lower() not in {c.lower() for c in cat_syns}]
 
         specific = [name, _article(name), f"the {name}"]
@@ -204,6 +209,10 @@ class OfflineLabeller(Labeller):
             attribute += [shape, f"{shape} object", f"something {shape}"]
         if inst.color and shapes:
             attribute.append(f"{shapes[0]} {inst.color} object")
+        # Colour or shape with a broad class ("red fruit", "round fruit"): ambiguous among look-alikes.
+        for s in supers[:3]:
+            attribute += [f"{inst.color} {s}"] if inst.color else []
+            attribute += [f"{shapes[0]} {s}"] if shapes else []
 
         category = []
         for s in cat_syns:
@@ -226,6 +235,9 @@ class OfflineLabeller(Labeller):
         else:
             supercategory += ["background", "surface", "part of the room"]
 
+        # A name that is also the category ("lemon") is a category label: look-alikes may share it.
+        generic = {t.lower() for t in category}
+        specific = [t for t in specific if t.lower() not in generic]
         labels = (
             [Label(t, "specific") for t in specific]
             + [Label(t, "attribute") for t in attribute]

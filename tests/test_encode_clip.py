@@ -1,0 +1,83 @@
+"""The clip backend on a tiny randomly initialised CLIP saved to a tmp folder (no network, no weights)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from saaf.encode import Crop, get_encoder
+from saaf.encode.clip import save_random_clip
+from saaf.encode.crops import square_crop
+from saaf.errors import SaafError
+
+
+@pytest.fixture(scope="module")
+def clip(tmp_path_factory):
+    path = save_random_clip(tmp_path_factory.mktemp("clip") / "tiny", seed=0)
+    return get_encoder("clip", model=str(path), batch_size=3)
+
+
+def _crops(n: int, seed: int = 0) -> list[Crop]:
+    rng = np.random.default_rng(seed)
+    out = []
+    for k in range(n):
+        img = rng.integers(0, 256, (40, 56, 3), dtype=np.uint8)
+        mask = np.zeros((40, 56), bool)
+        mask[3 + k : 20 + k, 5 + 2 * k : 30 + 2 * k] = True
+        out.append(Crop(img, mask, k))
+    return out
+
+
+def test_shapes_and_normalisation(clip):
+    f = clip.encode_images(_crops(5))
+    t = clip.encode_texts(["a red apple", "mug", "a much longer description of a blue ceramic mug"])
+    assert clip.dim == 16 and f.shape == (5, 16) and t.shape == (3, 16)
+    assert f.dtype == np.float32 and t.dtype == np.float32
+    np.testing.assert_allclose(np.linalg.norm(f, axis=1), 1.0, atol=1e-5)
+    np.testing.assert_allclose(np.linalg.norm(t, axis=1), 1.0, atol=1e-5)
+    assert not clip.simulated and clip.name == "clip"
+    assert clip.encode_images([]).shape == (0, 16)
+
+
+def test_batching_does_not_change_features(clip, tmp_path):
+    one = get_encoder("clip", model=clip.model_id, batch_size=1)
+    crops = _crops(5)
+    np.testing.assert_allclose(one.encode_images(crops), clip.encode_images(crops), atol=1e-5)
+    texts = ["a", "red apple", "a much longer description of a mug", "lemon"]
+    np.testing.assert_allclose(one.encode_texts(texts), clip.encode_texts(texts), atol=1e-5)
+    assert np.abs(clip.encode_texts(["a"]) - clip.encode_texts(["lemon"])).max() > 1e-3
+
+
+def test_crop_ignores_background_and_follows_the_mask(clip):
+    (c,) = _crops(1)
+    other = c.image.copy()
+    other[~c.mask] = 255 - other[~c.mask]  # change every pixel outside the mask
+    a = clip.encode_images([c])
+    b = clip.encode_images([Crop(other, c.mask, 0)])
+    np.testing.assert_allclose(a, b, atol=1e-6)
+    moved = clip.encode_images([Crop(c.image, np.roll(c.mask, 7, axis=1), 0)])
+    assert float(np.abs(a - moved).max()) > 1e-3
+    px = clip.preprocess([c])
+    assert tuple(px.shape) == (1, 3, 32, 32)
+    # the processor's input is the LangSplat square crop: resize + normalise only
+    sq = square_crop(c.image, c.mask, 32)
+    ref = clip.processor(images=[sq], return_tensors="pt")["pixel_values"]
+    np.testing.assert_allclose(px.numpy(), ref.numpy(), atol=1e-6)
+
+
+def test_missing_checkpoint_names_model_and_offline(tmp_path):
+    with pytest.raises(SaafError) as e:
+        get_encoder("clip", model=str(tmp_path / "nope"))
+    assert str(tmp_path / "nope") in str(e.value) and "offline" in str(e.value)
+    with pytest.raises(SaafError, match="dtype"):
+        get_encoder("clip", model=str(tmp_path), dtype="int8")
+    with pytest.raises(SaafError, match="unknown encoder"):
+        get_encoder("openclip")
+
+
+def test_bfloat16_runs(clip):
+    half = get_encoder("clip", model=clip.model_id, dtype="bfloat16")
+    f = half.encode_images(_crops(2))
+    assert f.dtype == np.float32 and f.shape == (2, 16)
+    ref = clip.encode_images(_crops(2))
+    assert float(np.min(np.sum(f * ref, axis=1))) > 0.95

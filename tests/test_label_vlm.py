@@ -1,0 +1,193 @@
+"""The vlm labeller against a local stand-in speaking OpenAI's /v1/chat/completions (no network)."""
+
+from __future__ import annotations
+
+import base64
+import io
+import json
+import threading
+import time
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from saaf.errors import SaafError
+from saaf.label.base import TrackViews
+from saaf.label.collage import make_collage, pick_frames
+from saaf.label.prompts import AMBIGUOUS_PROMPT, LABEL_PROMPT
+from saaf.label.vlm import VlmLabeller, parse_labels
+
+GOOD = {"labels": [{"text": "red apple", "level": "specific"}, {"text": "fruit", "level": "supercategory"}]}
+
+
+class StandIn(BaseHTTPRequestHandler):
+    """Answers per ``server.script``: a list of modes consumed one request at a time (last one repeats)."""
+
+    def log_message(self, *args) -> None:  # keep pytest output quiet
+        pass
+
+    def do_POST(self) -> None:
+        srv = self.server
+        body = json.loads(self.rfile.read(int(self.headers["Content-Length"])))
+        srv.requests.append({"path": self.path, "body": body, "auth": self.headers.get("Authorization")})
+        mode = srv.script[min(len(srv.requests) - 1, len(srv.script) - 1)]
+        if mode == "slow":
+            time.sleep(1.5)
+            mode = "ok"
+        if mode in ("500", "401"):
+            self._send(int(mode), {"error": {"message": f"stand-in {mode}", "type": "x", "code": mode}})
+            return
+        content = {"ok": json.dumps(GOOD), "fenced": "```json\n" + json.dumps(GOOD) + "\n```"}.get(
+            mode, "Sure! Here are some labels: apple, fruit"
+        )
+        self._send(
+            200,
+            {
+                "id": "x",
+                "object": "chat.completion",
+                "created": 0,
+                "model": body["model"],
+                "choices": [
+                    {
+                        "index": 0,
+                        "finish_reason": "stop",
+                        "message": {"role": "assistant", "content": content},
+                    }
+                ],
+            },
+        )
+
+    def _send(self, code: int, obj: dict) -> None:
+        data = json.dumps(obj).encode()
+        self.send_response(code)
+        self.send_header("Content-Type", "application/json")
+        self.send_header("Content-Length", str(len(data)))
+        self.end_headers()
+        try:
+            self.wfile.write(data)
+        except BrokenPipeError:  # the client gave up (the timeout test)
+            pass
+
+
+@pytest.fixture()
+def server():
+    srv = ThreadingHTTPServer(("127.0.0.1", 0), StandIn)
+    srv.requests, srv.script = [], ["ok"]
+    th = threading.Thread(target=srv.serve_forever, daemon=True)
+    th.start()
+    yield srv
+    srv.shutdown()
+    srv.server_close()
+
+
+def _views() -> TrackViews:
+    rng = np.random.default_rng(0)
+    masks, images = {}, {}
+    for f in range(10):
+        m = np.zeros((30, 40), bool)
+        m[5 : 10 + f, 5 : 12 + f] = True
+        masks[f] = m
+        images[f] = rng.integers(1, 256, (30, 40, 3), dtype=np.uint8)
+    areas = {f: int(m.sum()) for f, m in masks.items()}
+    return TrackViews(4, areas, masks.__getitem__, images.__getitem__, scene=None)
+
+
+def _labeller(srv, **kw) -> VlmLabeller:
+    url = f"http://127.0.0.1:{srv.server_address[1]}/v1"
+    return VlmLabeller(base_url=url, model="stand-in", api_key="k", backoff=0.01, **kw)
+
+
+def test_success_sends_prompts_and_collage(server):
+    labels = _labeller(server, timeout=5).label(_views())
+    assert [(x.text, x.level) for x in labels] == [("red apple", "specific"), ("fruit", "supercategory")]
+    (req,) = server.requests
+    assert req["path"] == "/v1/chat/completions" and req["auth"] == "Bearer k"
+    msgs = req["body"]["messages"]
+    assert msgs[0] == {"role": "system", "content": LABEL_PROMPT}
+    assert msgs[1]["role"] == "system" and msgs[1]["content"].startswith(AMBIGUOUS_PROMPT)
+    assert '"labels"' in msgs[1]["content"] and req["body"]["response_format"] == {"type": "json_object"}
+    url = msgs[2]["content"][1]["image_url"]["url"]
+    assert url.startswith("data:image/png;base64,")
+    im = np.asarray(Image.open(io.BytesIO(base64.b64decode(url.split(",", 1)[1]))))
+    assert im.shape == (512, 512, 3)  # four 256-px tiles
+    assert "Please make about 100 labels" in AMBIGUOUS_PROMPT and "blacked-out silhouettes" in LABEL_PROMPT
+
+
+def test_retry_after_500_then_success(server):
+    server.script = ["500", "fenced"]
+    labels = _labeller(server, timeout=5, retries=2).label(_views())
+    assert len(labels) == 2 and len(server.requests) == 2
+
+
+def test_malformed_json_is_a_clear_error_after_retries(server):
+    server.script = ["junk"]
+    with pytest.raises(SaafError, match="malformed answer: not JSON") as e:
+        _labeller(server, timeout=5, retries=2).label(_views())
+    assert len(server.requests) == 3 and "stand-in" in str(e.value)
+
+
+def test_timeout(server):
+    server.script = ["slow"]
+    with pytest.raises(SaafError, match="timed out"):
+        _labeller(server, timeout=0.3, retries=1).label(_views())
+    assert len(server.requests) == 2
+
+
+def test_http_500_and_401(server):
+    server.script = ["500"]
+    with pytest.raises(SaafError, match="HTTP 500"):
+        _labeller(server, timeout=5, retries=1).label(_views())
+    assert len(server.requests) == 2
+    server.script, server.requests[:] = ["401"], []
+    with pytest.raises(SaafError, match="HTTP 401"):
+        _labeller(server, timeout=5, retries=3).label(_views())
+    assert len(server.requests) == 1  # an auth error is not retried
+
+
+def test_unreachable_endpoint():
+    import socket
+
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    lab = VlmLabeller(base_url=f"http://127.0.0.1:{port}/v1", api_key="k", retries=0, timeout=2)
+    with pytest.raises(SaafError, match="unreachable"):
+        lab.label(_views())
+
+
+def test_strict_parsing():
+    assert [x.text for x in parse_labels('```\n{"labels": [{"text": "mug", "level": "category"}]}\n```')] == [
+        "mug"
+    ]
+    for bad in [
+        "",
+        "[]",
+        '{"labels": []}',
+        '{"labels": [{"text": "mug", "level": "vague"}]}',
+        '{"labels": [{"text": "", "level": "category"}]}',
+        '{"labels": [{"text": "mug", "level": "category"}]} trailing',
+        '{"names": ["mug"]}',
+    ]:
+        with pytest.raises(ValueError):
+            parse_labels(bad)
+
+
+def test_collage_frames_random_among_top_and_seeded():
+    v = _views()
+    a, b = pick_frames(v, 4, 8, seed=0), pick_frames(v, 4, 8, seed=0)
+    assert a == b and len(a) == 4 and set(a) <= {9, 8, 7, 6, 5, 4, 3, 2}  # the 8 largest
+    assert any(pick_frames(v, 4, 8, seed=s) != a for s in range(1, 6))
+    col = make_collage(v, a, tile=64)
+    assert col.shape == (128, 128, 3)
+    # the tiles keep only masked pixels: a 64-px tile of a non-square mask has black padding rows
+    assert col[:2, :64].max() == 0 and col[30:34, 20:40].any(axis=-1).all()
+
+
+def test_missing_api_key_without_base_url(monkeypatch):
+    monkeypatch.delenv("OPENAI_API_KEY", raising=False)
+    monkeypatch.delenv("OPENAI_BASE_URL", raising=False)
+    with pytest.raises(SaafError, match="OPENAI_API_KEY"):
+        VlmLabeller()
