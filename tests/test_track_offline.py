@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from saaf.errors import SaafError
 from saaf.io import write_png
 from saaf.scene.camera import Camera
 from saaf.scene.scene import Frame, Instance, Scene
@@ -138,3 +139,126 @@ def make_toy_scene(
 @pytest.fixture(scope="module")
 def toy_scene(tmp_path_factory) -> Scene:
     return make_toy_scene(tmp_path_factory.mktemp("toy"))
+
+
+def _iou(a: np.ndarray, b: np.ndarray) -> float:
+    return float((a & b).sum() / max((a | b).sum(), 1))
+
+
+def test_proposals_cover_each_instance_and_do_not_overlap(toy_scene):
+    from saaf.track.offline import OfflineSegmenter
+
+    gt = toy_scene.load_instance(3)
+    props = OfflineSegmenter().propose(
+        toy_scene.load_image(3), toy_scene.load_depth(3), toy_scene.frames[3].camera
+    )
+    assert np.sum(props, axis=0).max() == 1
+    for g in np.unique(gt):
+        assert max(_iou(p, gt == g) for p in props) > 0.85, f"instance {g} has no matching proposal"
+    assert len(props) <= len(np.unique(gt)) + 1
+
+
+def test_reprojection_follows_geometry_and_respects_occlusion(toy_scene):
+    from saaf.track.base import FrameData
+    from saaf.track.offline import OfflinePropagator
+
+    src, dst = toy_scene.load_instance(2), toy_scene.load_instance(3)
+    out = OfflinePropagator(FrameData(toy_scene)).propagate(
+        {2: {int(g): src == g for g in np.unique(src)}}, 3
+    )
+    for g in (3, 4, 5, 6):
+        assert _iou(out[g], dst == g) > 0.85
+    labelled = np.zeros(dst.shape, np.int32)
+    for g, m in out.items():
+        labelled[m] = g
+    wrong = (labelled > 0) & (labelled != dst)
+    assert wrong.sum() < 0.02 * (labelled > 0).sum()
+
+
+def test_camera_order_is_a_chain_along_the_orbit(toy_scene):
+    from saaf.track.base import FrameData
+    from saaf.track.tracker import camera_order
+
+    order = camera_order(FrameData(toy_scene), [5, 0, 1, 2, 3, 4, 6, 7])
+    assert order[0] == 5 and sorted(order) == [0, 1, 2, 3, 4, 5, 6, 7]
+    # Greedy nearest-neighbour: one walk to an end of the orbit, one jump back, then the other side.
+    assert sum(abs(a - b) != 1 for a, b in zip(order, order[1:], strict=False)) == 1
+
+
+def test_tracking_gives_one_track_per_instance(toy_scene):
+    from saaf.track.tracker import TrackConfig, track_scene
+
+    ts, summary = track_scene(toy_scene, TrackConfig(test_every=0), progress=False)
+    s = ts.metrics["summary"]
+    assert s["object"]["exactly_one_track"] == s["object"]["eligible"] == 4
+    assert s["object"]["mean_iou"] >= 0.85 and s["spurious_tracks"] <= 1
+    assert s["object"]["id_switches"] == 0
+    assert ts.ids == list(range(1, len(ts.tracks) + 1))
+    for t in ts.tracks:
+        assert t.best_frame == max(t.areas, key=t.areas.get) and t.top_frames[0] == t.best_frame
+        assert len(t.top_frames) == min(5, t.num_frames)
+        assert int(ts.mask(t.id, t.best_frame).sum()) == t.areas[t.best_frame]
+
+
+def test_run_track_writes_artifacts_and_skips_when_unchanged(toy_scene, tmp_path):
+    from saaf.io import read_json
+    from saaf.pipeline import Run
+    from saaf.track import TrackConfig, TrackSet, run_track
+
+    run = Run.create(tmp_path / "run", toy_scene.root)
+    res = run_track(run, TrackConfig(test_every=4), scene=toy_scene, progress=False)
+    meta = read_json(res.dir / "tracks.json")
+    assert set(meta) == {"backend", "frames", "tracks", "metrics"}
+    assert meta["frames"] == toy_scene.split(4)[0]
+    ts = TrackSet.load(res.dir)
+    assert ts.frames == meta["frames"] and ts.id_map(1).dtype == np.int32
+    with pytest.raises(SaafError, match="not tracked"):
+        ts.id_map(0)  # a held-out view
+    again = run_track(run, TrackConfig(test_every=4), scene=toy_scene, progress=False)
+    assert again.skipped
+
+
+def test_scene_without_depth_asks_for_the_splat(tmp_path):
+    from saaf.pipeline import Run
+    from saaf.track import TrackConfig, run_track
+
+    scene = make_toy_scene(tmp_path / "nodepth", views=4, size=(32, 24), depth=False)
+    run = Run.create(tmp_path / "run", scene.root)
+    with pytest.raises(SaafError, match="scene has no depth maps: run saaf splat first"):
+        run_track(run, TrackConfig(), scene=scene)
+
+
+def test_empty_frames_are_reported(toy_scene, capsys):
+    from saaf.track.base import FrameData
+    from saaf.track.offline import OfflinePropagator, OfflineSegmenter
+    from saaf.track.tracker import TrackConfig, track_frames
+
+    seg = OfflineSegmenter()
+    assert (
+        seg.propose(
+            np.zeros((24, 32, 3), np.float32), np.zeros((24, 32), np.float32), toy_scene.frames[0].camera
+        )
+        == []
+    )
+    empty = FrameData(toy_scene, depth_fn=lambda i: None if i == 99 else np.zeros((72, 96), np.float32))
+    with pytest.raises(SaafError, match="found no object in any"):
+        track_frames([0, 1], empty, seg, OfflinePropagator(empty), TrackConfig(), progress=False)
+    one_empty = FrameData(
+        toy_scene, depth_fn=lambda i: np.zeros((72, 96), np.float32) if i == 1 else toy_scene.load_depth(i)
+    )
+    maps, summary = track_frames(
+        [0, 1, 2], one_empty, seg, OfflinePropagator(one_empty), TrackConfig(), progress=False
+    )
+    assert summary["no_proposals"] == [1] and maps[1].max() == 0
+    assert "frame 1" in capsys.readouterr().out
+
+
+def test_builtin_scene_check(small_scene):
+    """The issue's check on the built-in synthetic scene (objects; background reported, not asserted)."""
+    from saaf.scene.load import load_scene
+    from saaf.track.tracker import TrackConfig, track_scene
+
+    ts, _ = track_scene(load_scene(small_scene), TrackConfig(), progress=False)
+    obj = ts.metrics["summary"]["object"]
+    assert obj["mean_iou"] >= 0.85
+    assert obj["exactly_one_track"] >= obj["eligible"] - 1

@@ -199,7 +199,7 @@ class OfflineSegmenter(Segmenter):
         for u, n in zip(uniq, counts, strict=True):
             if n >= min_px:
                 out += self._split_bridges(labels == u, min_px)
-        return out
+        return _merge_enclosed(out)
 
     def _split_bridges(self, region: np.ndarray, min_px: float) -> list[np.ndarray]:
         """Cut thin bridges (two touching objects meet in a few pixels where depth is continuous).
@@ -219,6 +219,29 @@ class OfflineSegmenter(Segmenter):
         nearest = ndimage.distance_transform_edt(seeds == 0, return_distances=False, return_indices=True)
         owner = seeds[nearest[0], nearest[1]]
         return [region & (owner == k) for k in big]
+
+
+def _merge_enclosed(regions: list[np.ndarray]) -> list[np.ndarray]:
+    """Merge a region lying in a hole of another into it: the inside of a mug or bowl is cut from its
+    outside by the depth jump at the rim, yet it belongs to the same object (planes are not passed
+    here: every object lies in a hole of the table)."""
+    regions = sorted(regions, key=lambda m: -int(m.sum()))
+    filled = [ndimage.binary_fill_holes(m) for m in regions]
+    owner = list(range(len(regions)))
+    for i in range(len(regions)):
+        for j in range(len(regions)):
+            if i != j and owner[j] == j and not np.any(regions[i] & ~filled[j]):
+                owner[i] = j
+                break
+    out = []
+    for j in range(len(regions)):
+        if owner[j] == j:
+            m = regions[j].copy()
+            for i in range(len(regions)):
+                if owner[i] == j:
+                    m |= regions[i]
+            out.append(m)
+    return out
 
 
 @dataclass

@@ -200,7 +200,7 @@ class Sam2Backend:
         except OSError as e:
             raise SaafError(
                 "--sam2-model",
-                f"cannot load SAM2 weights '{cfg.model}' ({str(e).splitlines()[0]}); give a local folder with "
-                "a transformers SAM2 checkpoint, or use --backend offline",
+                f"cannot load SAM2 weights '{cfg.model}' ({str(e).splitlines()[0]}); give a local folder "
+                "with a transformers SAM2 checkpoint, or use --backend offline",
             ) from None
         return cls(image_model, video_model, frames, cfg)

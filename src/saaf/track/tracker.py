@@ -375,13 +375,25 @@ def _merge_3d(maps: dict[int, np.ndarray], frames: FrameData, cfg: TrackConfig) 
             t = parent[t]
         return t
 
+    planes = {t: _plane_of(np.concatenate(p), voxel) for t, p in pts_per_track.items()}
+    boxes = {t: np.percentile(np.concatenate(p), [5, 95], axis=0) for t, p in pts_per_track.items()}
+    frames_of = {t: {f for f, m in maps.items() if np.any(m == t)} for t in pts_per_track}
     merges = 0
     ids = sorted(vox, key=lambda t: len(vox[t]))
     for i, a in enumerate(ids):
         for b in ids[i + 1 :]:
             if root(a) == root(b) or not vox[a]:
                 continue
-            if len(vox[a] & vox[b]) >= cfg.merge_overlap * len(vox[a]):
+            same_plane = (
+                planes[a] is not None
+                and planes[b] is not None
+                and abs(planes[a][0] @ planes[b][0]) > np.cos(np.deg2rad(10.0))
+                and abs(planes[a][2] @ planes[b][0] + planes[b][1]) < voxel
+            )
+            # A track lost (occluded, out of view) and found again from the other side covers other
+            # surfaces of the same box in space, and never shares a frame with its first half.
+            respawned = frames_of[a].isdisjoint(frames_of[b]) and _box_iou(boxes[a], boxes[b]) >= 0.3
+            if same_plane or respawned or len(vox[a] & vox[b]) >= cfg.merge_overlap * len(vox[a]):
                 parent[root(a)] = root(b)
                 merges += 1
     if merges:
@@ -390,6 +402,28 @@ def _merge_3d(maps: dict[int, np.ndarray], frames: FrameData, cfg: TrackConfig) 
                 if t > 0 and root(int(t)) != t:
                     m[m == t] = root(int(t))
     return merges
+
+
+def _box_iou(a: np.ndarray, b: np.ndarray) -> float:
+    """IoU of two [2, 3] (min, max) boxes."""
+    inter = np.prod(np.clip(np.minimum(a[1], b[1]) - np.maximum(a[0], b[0]), 0, None))
+    union = np.prod(a[1] - a[0]) + np.prod(b[1] - b[0]) - inter
+    return float(inter / union) if union > 0 else 0.0
+
+
+def _plane_of(points: np.ndarray, tol: float) -> tuple[np.ndarray, float, np.ndarray] | None:
+    """(normal, offset, centroid) when [N, 3] points form a large flat patch (floor, wall, table top:
+    seen piecewise from different views they must still become one track), else None."""
+    if len(points) < 50:
+        return None
+    centre = np.median(points, 0)
+    _, sv, vt = np.linalg.svd(points - centre, full_matrices=False)
+    n = vt[2]
+    # Robust to a few stray pixels (a track's mask leaking over an edge): most points must be on it.
+    on_plane = np.mean(np.abs((points - centre) @ n) < tol)
+    if on_plane < 0.8 or sv[1] / np.sqrt(len(points)) < 3 * tol:
+        return None
+    return n, float(-n @ centre), centre
 
 
 def build_backends(cfg: TrackConfig, frames: FrameData) -> tuple[Segmenter, Propagator]:
