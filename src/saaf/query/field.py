@@ -132,6 +132,7 @@ class LanguageField:
         run_path: Path | None = None,
         rgb_renderer: Any = None,
         cache_size: int = 32,
+        max_candidates: int = 5,
         text_bank: dict[str, np.ndarray] | None = None,
     ) -> None:
         self.scene = scene
@@ -153,6 +154,7 @@ class LanguageField:
         self.voxel = default_voxel(self._np_means)
         self._cache: OrderedDict[int, tuple[np.ndarray, np.ndarray]] = OrderedDict()
         self._cache_size = cache_size
+        self.max_candidates = max_candidates
         self._text_bank = dict(text_bank or {})
 
     def label_features(self, track_id: int) -> np.ndarray:
@@ -264,12 +266,14 @@ class LanguageField:
 
         Among the prototypes of positive cosine, sorted, the list is cut at the largest drop between
         consecutive cosines (a drop to 0 closes the list): an ambiguous code sits between its candidates,
-        often below tau for each of them, so a fixed cut would miss them. At least the best one is kept.
+        often below tau for each of them, so a fixed cut would miss them. At least the best one is kept, at
+        most ``max_candidates`` (a question naming more would not help a user choose).
         """
         cos = cosine_to(self.prototypes, q)
         order = np.argsort(-cos)
         vals = cos[order][cos[order] > 0]
         n = int(np.argmax(-np.diff(np.append(vals, 0.0)))) + 1 if len(vals) else 1
+        n = min(n, self.max_candidates)
         return [
             Candidate(int(self.track_ids[k]), self.names[int(self.track_ids[k])], float(cos[k]))
             for k in order[:n]
