@@ -27,4 +27,6 @@ fi
 .venv/bin/python -m pip install -q --upgrade pip
 # torch is pinned in the same resolver run so that no dependency pulls a CUDA build.
 .venv/bin/python -m pip install -q "torch==2.13.0" -e ".[${EXTRAS}]"
+# robosuite's textured meshes for synthetic scenes (optional: procedural stand-ins are used without them).
+.venv/bin/python scripts/fetch_assets.py || echo "[install] robosuite assets not fetched: synthetic scenes will use procedural stand-ins"
 echo "[install] done: activate with 'source .venv/bin/activate', then run 'saaf --help'"

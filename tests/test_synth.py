@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from scipy.ndimage import minimum_filter
 
 from saaf.errors import SaafError
 from saaf.io import read_image
@@ -39,7 +40,8 @@ def _object_ids(root: Path) -> list[int]:
 
 
 def reprojection_fraction(root: Path, a: int, b: int, cam_b: Camera | None = None) -> tuple[float, int]:
-    """Fraction of view a's object pixels that land on the same id in view b (where b sees them)."""
+    """Fraction of view a's object pixels that land on the same id in view b, among those b sees or
+    that land in front of b's surface; and how many pixels were counted."""
     cams, _ = _cameras(root)
     cam_b = cam_b or cams[b]
     da, ia = _maps(root, a)
@@ -50,10 +52,16 @@ def reprojection_fraction(root: Path, a: int, b: int, cam_b: Camera | None = Non
     col, row = np.floor(uv[:, 0]).astype(int), np.floor(uv[:, 1]).astype(int)
     inside = (z > 0) & (col >= 0) & (col < cam_b.width) & (row >= 0) & (row < cam_b.height)
     col, row, z, src = col[inside], row[inside], z[inside], ia[sel][inside]
-    # Pixels occluded in b (b sees something clearly nearer) say nothing about ids.
-    visible = np.abs(db[row, col] - z) < 0.01 + 0.01 * z
-    same = ib[row, col][visible] == src[visible]
-    return float(same.mean()) if same.size else float("nan"), int(same.size)
+    # A point behind b's surface is occluded there and says nothing. One at b's surface must keep its id;
+    # one clearly in front of everything b sees around that pixel contradicts b's depth (free space),
+    # which is what a wrong pose produces (the 3x3 minimum spares points that fall just off a silhouette).
+    tol = 0.01 + 0.01 * z
+    nearest = minimum_filter(np.where(db > 0, db, np.inf), size=3)
+    visible = np.abs(db[row, col] - z) < tol
+    in_front = z < nearest[row, col] - tol
+    same = visible & (ib[row, col] == src)
+    counted = int((visible | in_front).sum())
+    return (float(same.sum() / counted) if counted else float("nan")), counted
 
 
 def test_layout_and_formats(small_scene: Path):

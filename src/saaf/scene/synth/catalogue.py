@@ -208,7 +208,7 @@ CATALOGUE: dict[str, ObjectSpec] = {
             ("citrus", "fruit", "food"),
             "yellow",
             "a bright yellow lemon",
-            _robosuite("lemon", "lemon.png", (1.95, 1.3, 1.3), _proc_lemon),
+            _robosuite("lemon", "lemon.png", (2.2, 1.5, 1.5), _proc_lemon),
             0.1,
         ),
         ObjectSpec(

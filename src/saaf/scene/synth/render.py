@@ -13,7 +13,12 @@ Conventions handled here, once (DESIGN.md §5):
 
 from __future__ import annotations
 
+import ctypes
+import os
+import sys
 import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -54,15 +59,43 @@ def projection_matrix(K: np.ndarray, width: int, height: int, near: float, far: 
     )
 
 
+@contextmanager
+def _quiet_native_output() -> Iterator[None]:
+    """Silence what pybullet's C code prints on import and connect (build time, argv) on fds 1 and 2.
+
+    Python exceptions raised inside still propagate and are reported once the fds are restored.
+    """
+    sys.stdout.flush()
+    sys.stderr.flush()
+    try:
+        saved = [os.dup(1), os.dup(2)]
+    except OSError:  # no usable stdout/stderr: nothing to silence
+        yield
+        return
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 1)
+        os.dup2(devnull, 2)
+        yield
+    finally:
+        # C stdio buffers what pybullet printed; flush it while the fds still point at /dev/null.
+        ctypes.CDLL(None).fflush(None)
+        os.dup2(saved[0], 1)
+        os.dup2(saved[1], 2)
+        for fd in (*saved, devnull):
+            os.close(fd)
+
+
 class World:
     """A pybullet DIRECT client holding the scene's bodies. Use as a context manager."""
 
     def __init__(self, near: float = 0.02, far: float = 20.0, gravity: float = -9.81) -> None:
-        import pybullet as p
-        from pybullet_utils.bullet_client import BulletClient
+        with _quiet_native_output():
+            import pybullet as p
+            from pybullet_utils.bullet_client import BulletClient
 
+            self.client = BulletClient(connection_mode=p.DIRECT)
         self._p = p
-        self.client = BulletClient(connection_mode=p.DIRECT)
         self.client.setGravity(0, 0, gravity)
         self.client.setTimeStep(1.0 / 240.0)
         self.near, self.far = near, far
