@@ -72,7 +72,7 @@ class TrackConfig:
     min_frames: int = 3
     min_area: float = 0.003
     merge_overlap: float = 0.5
-    merge_voxel: float = 0.03
+    merge_voxel: float = 0.01
     top_k: int = 5
     offline: OfflineSegmenterConfig = field(default_factory=OfflineSegmenterConfig)
     offline_propagation: OfflinePropagatorConfig = field(default_factory=OfflinePropagatorConfig)
