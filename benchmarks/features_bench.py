@@ -19,6 +19,7 @@ import torch
 
 from saaf.encode import Crop, get_encoder
 from saaf.encode.clip import save_random_clip
+from saaf.encode.text_cache import TextEmbedder
 from saaf.label.base import LEVELS, TrackViews
 from saaf.label.offline import OfflineLabeller
 from saaf.scene.load import load_scene
@@ -136,10 +137,20 @@ def main() -> None:
     scene = load_scene(builtin_scene())
     train = scene.split(8)[0]
     crops = gt_crops(scene, train)
-    t0 = time.perf_counter()
     sim = get_encoder("simulated", scene=scene)
-    sim.encode_texts([i.description or i.label for i in scene.instances] + [i.label for i in scene.instances])
-    setup = time.perf_counter() - t0
+    with tempfile.TemporaryDirectory() as d:  # an empty cache: the real MiniLM cost
+        fresh = TextEmbedder(Path(d) / "cache.npz")
+        t0 = time.perf_counter()
+        fresh.embed(["warm-up"])
+        load = time.perf_counter() - t0
+        texts = [
+            f"{c} {o}"
+            for c in ("red", "small", "round", "shiny")
+            for o in ("apple", "mug", "duck", "box", "lemon")
+        ]
+        t0 = time.perf_counter()
+        fresh.embed(texts)
+        text_rate = len(texts) / (time.perf_counter() - t0)
     result = {
         "machine": f"{platform.processor() or platform.machine()}, torch {torch.__version__}",
         "date": time.strftime("%Y-%m-%d"),
@@ -147,7 +158,8 @@ def main() -> None:
         "simulated": {
             "note": "SIMULATED image features from ground truth (DESIGN.md §2), real MiniLM text features",
             "options": sim.options(),
-            "setup_seconds_incl_text_model": round(setup, 2),
+            "text_model_first_call_seconds": round(load, 2),
+            "texts_per_second_uncached": round(text_rate, 1),
             **gap_figures(scene, sim, crops),
         },
         "offline_labels": label_counts(scene, train),

@@ -206,3 +206,21 @@ def test_features_stage_writes_artifacts_and_reloads(tmp_path):
     assert f @ txt["feats"][idx["red apple"]] > f @ txt["feats"][idx["blue mug"]]
     assert own and mug
     assert run_features(run, FeaturesConfig(encoder="simulated", test_every=4, batch_size=5)).skipped
+
+
+def test_features_cli_with_simulated_options(tmp_path):
+    from typer.testing import CliRunner
+
+    from saaf.app.cli import app
+    from saaf.errors import SaafError
+    from saaf.label import LabelConfig, run_label
+
+    run = make_run(tmp_path)
+    run_label(run, LabelConfig(backend="offline"))
+    r = CliRunner().invoke(app, ["features", str(run.path), "--encoder", "simulated", "--sim", "noise=1.5"])
+    assert r.exit_code == 0, r.output
+    assert "SIMULATED" in r.output
+    meta = json.loads((run.path / "features" / "features.json").read_text())
+    assert meta["options"]["noise"] == 1.5 and meta["simulated"] is True
+    r = CliRunner().invoke(app, ["features", str(run.path), "--encoder", "simulated", "--sim", "nois=1"])
+    assert isinstance(r.exception, SaafError) and "--sim" in str(r.exception)

@@ -120,3 +120,15 @@ def test_builtin_scene_offline_preset(builtin_run):
     assert t[0] @ t[1] > t[0] @ t[2] + 0.2
     assert t[3] @ t[4] > t[3] @ t[5]
     assert t[2] @ t[0] < t[2] @ enc.encode_texts(["blue coffee mug"])[0]
+
+
+def test_prepare_wordnet_writes_lexnames_and_names_missing_files(tmp_path):
+    from saaf.label.wordnet import DEBIAN_WORDNET, prepare_wordnet
+
+    root = prepare_wordnet(DEBIAN_WORDNET, tmp_path / "nltk")
+    wn_dir = root / "corpora" / "wordnet"
+    lex = (wn_dir / "lexnames").read_text().splitlines()
+    assert len(lex) == 45 and lex[6] == "06\tnoun.artifact\t1" and lex[44] == "44\tadj.ppl\t3"
+    assert (wn_dir / "index.sense").is_file() and (wn_dir / "data.noun").is_file()
+    with pytest.raises(SaafError, match="wordnet-base"):
+        prepare_wordnet(tmp_path / "empty", tmp_path / "nltk2")

@@ -98,7 +98,8 @@ def _image_u8(scene, i: int) -> np.ndarray:
 def compute_features(
     scene, tracks, texts: list[str], encoder: Encoder, cfg: FeaturesConfig
 ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
-    """Image rows for every (track, train frame) mask of at least ``cfg.min_area`` pixels, and text rows.
+    """Image rows for every (track, train frame) mask of at least ``cfg.min_area`` pixels (and for each
+    track's best frame), and text rows.
 
     Returns (image arrays: feats [K,D], track_ids [K], frame_idx [K], areas [K]; text arrays: texts [L],
     feats [L,D]).
@@ -106,6 +107,8 @@ def compute_features(
     train = set(scene.split(cfg.test_every)[0])
     frames = [f for f in tracks.frames if f in train]
     tag = " (simulated)" if encoder.simulated else ""
+    # The field stage needs every track's best-frame feature, however small that mask is.
+    best = {int(t.id): int(t.best_frame) for t in tracks.tracks}
     feats, tids, fidx, areas = [], [], [], []
     pending: list[Crop] = []
 
@@ -119,7 +122,7 @@ def compute_features(
         ids, counts = np.unique(id_map[id_map > 0], return_counts=True)
         image = None
         for tid, area in zip(ids.tolist(), counts.tolist(), strict=True):
-            if area < cfg.min_area:
+            if area < cfg.min_area and best.get(tid) != f:
                 continue
             image = _image_u8(scene, f) if image is None else image
             pending.append(Crop(image=image, mask=id_map == tid, frame_index=f))

@@ -96,7 +96,11 @@ def track_views(scene, tracks, train: set[int], min_area: int = 20) -> list[Trac
 
     out = []
     for t in tracks.tracks:
-        areas = {int(f): int(a) for f, a in t.areas.items() if f in train and a >= min_area}
+        in_train = {int(f): int(a) for f, a in t.areas.items() if int(f) in train}
+        areas = {f: a for f, a in in_train.items() if a >= min_area}
+        if in_train and not areas:  # a track of slivers only is still labelled, from its largest one
+            f = max(in_train, key=lambda k: (in_train[k], -k))
+            areas = {f: in_train[f]}
         if areas:
             out.append(
                 TrackViews(
