@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from PIL import Image
 from tqdm import tqdm
 
 from saaf.errors import SaafError
@@ -59,8 +60,12 @@ def _tiled(tex: np.ndarray, reps: int) -> np.ndarray:
 def _room(rng: np.random.Generator, assets: Path | None) -> dict[str, tuple[Shape, list]]:
     """Table, floor and walls: (shape, collision boxes) per background instance."""
 
-    def photo(name: str, fallback: np.ndarray) -> np.ndarray:
-        return read_image(assets / "textures" / name)[..., :3] if assets is not None else fallback
+    def photo(name: str, fallback: np.ndarray, side: int = 512) -> np.ndarray:
+        if assets is None:
+            return fallback
+        # Room surfaces are tiled; a 512 px tile keeps the texture small enough to load fast.
+        img = Image.fromarray(read_image(assets / "textures" / name)[..., :3])
+        return np.asarray(img.resize((side, side), Image.Resampling.LANCZOS))
 
     wood = photo("light-wood.png", textures.wood(rng))
     floor_tex = photo("light-gray-floor-tile.png", textures.tiles((0.75, 0.74, 0.72), rng))

@@ -23,8 +23,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from PIL import Image
 
-from saaf.io import write_png
 from saaf.scene.camera import GL_TO_CV, Camera
 from saaf.scene.synth.catalogue import Shape
 
@@ -165,7 +165,8 @@ class World:
         if shape.texture is not None:
             path = Path(self._tmp.name) / f"tex{self._ntex:03d}.png"
             self._ntex += 1
-            write_png(path, shape.texture)
+            # A scratch file only pybullet reads: fast compression matters more than size here.
+            Image.fromarray(np.ascontiguousarray(shape.texture)).save(path, compress_level=1)
             tex = c.loadTexture(str(path))
             c.changeVisualShape(body, -1, textureUniqueId=tex, rgbaColor=list(shape.rgba))
         return body
