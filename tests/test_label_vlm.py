@@ -191,3 +191,19 @@ def test_missing_api_key_without_base_url(monkeypatch):
     monkeypatch.delenv("OPENAI_BASE_URL", raising=False)
     with pytest.raises(SaafError, match="OPENAI_API_KEY"):
         VlmLabeller()
+
+
+def test_label_stage_with_vlm_backend(server, tmp_path, monkeypatch):
+    from saaf.label import LabelConfig, run_label
+    from test_encode import make_run
+
+    monkeypatch.setenv("OPENAI_API_KEY", "secret-key")
+    run = make_run(tmp_path)
+    url = f"http://127.0.0.1:{server.server_address[1]}/v1"
+    res = run_label(run, LabelConfig(backend="vlm", base_url=url, model="stand-in", timeout=5, retries=0))
+    data = json.loads((run.path / "labels" / "labels.json").read_text())
+    assert data["backend"] == "vlm" and data["simulated"] is False and not res.summary["simulated"]
+    assert len(server.requests) == 4 and len(data["instances"]) == 4
+    assert data["shared"]["red apple"] == [3, 5, 7, 9]  # the stand-in answers the same for every track
+    assert "secret-key" not in (run.path / "run.json").read_text()
+    assert {r["auth"] for r in server.requests} == {"Bearer secret-key"}
