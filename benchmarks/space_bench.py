@@ -15,10 +15,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing
 import os
 import platform
 import sys
 import time
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -133,20 +135,27 @@ def write_gt_tracks(run: Run, scene, test_every: int = 8) -> None:
 
 
 def prepare(name: str, scene_root: Path, cache: Path, gt_tracks: bool, paraphrases: dict) -> Prepared:
-    from saaf.app.fit import fit
+    from saaf.app.fit import runner
+    from saaf.app.presets import build_config, preset_overrides
     from saaf.encode import load_encoder_for
 
-    run_dir = cache / f"run_{name}{'_gt' if gt_tracks else ''}"
+    def stages(names: list[str]) -> None:
+        # The offline preset's configs of just these stages (fit() would also build the splat config).
+        kw = preset_overrides("offline")
+        for n in names:
+            runner(n)(run, build_config(n, **kw[n]))
+
+    run_dir = cache / f"run_{scene_root.name}{'_gt' if gt_tracks else ''}"
     run = Run.create(run_dir, scene_root)
     scene = run.load_scene()
     if gt_tracks:
         write_gt_tracks(run, scene)
-        fit(scene_root, run_dir, preset="offline", only=["labels", "features"])
+        stages(["labels", "features"])
         source = (
             "ground-truth instance maps as tracks + offline labeller + simulated encoder (pipeline stages)"
         )
     else:
-        fit(scene_root, run_dir, preset="offline", only=["tracks", "labels", "features"])
+        stages(["tracks", "labels", "features"])
         source = "offline pipeline stages: offline tracker + offline labeller + simulated encoder"
     inputs = load_inputs(run)
     train_texts = {t.casefold() for t, _, _ in label_pairs(inputs.labels)}
@@ -213,15 +222,50 @@ def logo_group(prep: Prepared) -> tuple[list[int], tuple[str, ...], np.ndarray] 
     return None
 
 
-def settings(dims: list[int], norm_weights: list[float]) -> list[dict]:
+PREPS: list[Prepared] = []
+
+
+def _worker_init() -> None:
+    torch.set_num_threads(1)
+
+
+def run_task(task: tuple) -> dict:
+    """Train one setting on one scene with one seed (optionally leaving a group out) and evaluate it."""
+    st, pi, seed, epochs, logo = task
+    prep = PREPS[pi]
+    extra, mask, ids = {}, None, None
+    if logo:
+        ids, removed, mask = logo_group(prep)
+        extra = {"exclude_labels": removed}
+    cfg = SpaceConfig(**st, epochs=epochs, seed=seed, **extra).resolved()
+    space, hist = fit_space(prep.inputs, cfg, progress=False)
+    r = evaluate(space, prep, mask)
+    r.update(
+        key=key(st),
+        logo=logo,
+        scene=prep.name,
+        seed=seed,
+        train_seconds=hist["seconds"],
+        epochs=cfg.epochs,
+        batch_size=cfg.batch_size,
+        best_epoch=hist["best_epoch"],
+        final_loss=hist["epochs"][-1]["loss"],
+    )
+    if logo:
+        r.update(group_ids=ids, removed_labels=len(extra["exclude_labels"]))
+    return r
+
+
+def settings(dims: list[int], norm_weights: list[float], langsplat: bool = False) -> list[dict]:
     out = [{"variant": "saaf", "code_dim": d, "norm_weight": w} for d in dims for w in norm_weights]
-    out.append({"variant": "langsplat", "code_dim": 3, "norm_weight": 0.0})
+    if langsplat:
+        out.append({"variant": "langsplat", "code_dim": 3, "norm_weight": 0.0})
     return out
 
 
 def key(s: dict) -> str:
-    if s["variant"] == "langsplat":
-        return "langsplat_d3"
+    if s["variant"] != "saaf":
+        return f"{s['variant']}_exact"
     return f"d{s['code_dim']}_norm{s['norm_weight']:g}"
 
 
@@ -246,11 +290,23 @@ def summarise(rows: list[dict]) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=5, help="training seeds per setting and scene")
-    ap.add_argument("--epochs", type=int, default=None, help="training epochs (default: measured, see JSON)")
+    ap.add_argument("--epochs", type=int, default=None, help="training epochs (default: the saaf variant's)")
+    ap.add_argument("--convergence", action="store_true", help="also run the epoch study (50-300 epochs)")
     ap.add_argument("--dims", default="3,8,16", help="code dimensions to sweep")
     ap.add_argument("--norm-weights", default="0,1", help="weights of the explicit norm term to sweep")
     ap.add_argument("--scene-seeds", default="builtin,1,2", help="'builtin' and/or synthesize() seeds")
     ap.add_argument("--gt-tracks", action="store_true", help="use ground-truth instance maps as tracks")
+    ap.add_argument("--jobs", type=int, default=1, help="training processes (one torch thread each)")
+    ap.add_argument(
+        "--paper-seeds",
+        type=int,
+        default=5,
+        help="seeds of the paper's exact setting (500 epochs, batch 1024) on the first scene",
+    )
+    ap.add_argument(
+        "--logo-dims", default="8", help="code dimensions that also get the leave-one-group-out run"
+    )
+    ap.add_argument("--langsplat", action="store_true", help="also train the LangSplat-style baseline")
     ap.add_argument("--no-logo", action="store_true", help="skip the leave-one-group-out variant")
     ap.add_argument(
         "--cache",
@@ -286,61 +342,74 @@ def main() -> None:
 
     dims = [int(x) for x in args.dims.split(",")]
     norm_weights = [float(x) for x in args.norm_weights.split(",")]
-    convergence = None
     epochs = args.epochs
-    if epochs is None:
-        # Measure convergence once on the built-in scene at the paper's 500 epochs: the sweep then uses the
-        # first epoch whose loss is within 2 % of the 500-epoch best (rounded up to 50).
-        conv = {}
-        for s in (
-            {"variant": "saaf", "code_dim": 8, "norm_weight": 1.0},
-            {"variant": "paper", "code_dim": 3, "norm_weight": 0.0},
-        ):
-            _, hist = fit_space(preps[0].inputs, SpaceConfig(**s, epochs=500, seed=0), progress=False)
-            losses = np.array([e["loss"] for e in hist["epochs"]])
-            best = losses.min()
-            reach = int(np.argmax(losses <= best + 0.02 * abs(best)))
-            conv[key({**s, "variant": "saaf"})] = {
-                "best_epoch": hist["best_epoch"],
-                "within_2pct": reach,
-                "seconds_500": hist["seconds"],
-                "loss_every_25": losses[::25].round(4).tolist(),
+    convergence = None
+    if args.convergence:
+        # Epoch study on the first scene with the saaf setting: held-out metrics and final loss per length.
+        conv_tasks = [
+            ({"variant": "saaf"}, 0, seed, e, False) for e in (50, 100, 150, 300) for seed in range(3)
+        ]
+        PREPS[:] = preps
+        with ProcessPoolExecutor(
+            max_workers=args.jobs, mp_context=multiprocessing.get_context("fork"), initializer=_worker_init
+        ) as pool:
+            rows = list(pool.map(run_task, conv_tasks))
+        convergence = {}
+        for e in (50, 100, 150, 300):
+            rr = [r for r in rows if r["epochs"] == e]
+            convergence[str(e)] = {
+                "final_loss": float(np.mean([r["final_loss"] for r in rr])),
+                "combined_auroc": float(np.mean([r["combined"]["auroc"] for r in rr])),
+                "norm_auroc": float(np.mean([r["norm"]["auroc"] for r in rr])),
+                "retrieval_top1": float(np.mean([r["retrieval_top1"] for r in rr])),
+                "train_seconds": float(np.mean([r["train_seconds"] for r in rr])),
             }
-        epochs = int(min(500, 50 * np.ceil(max(v["within_2pct"] for v in conv.values()) / 50 + 1)))
-        convergence = {"per_setting": conv, "chosen_epochs": epochs}
-        print(f"convergence: {conv} -> {epochs} epochs", flush=True)
+        print(f"convergence: {convergence}", flush=True)
+
+    PREPS[:] = preps
+    tasks = []
+    for st in settings(dims, norm_weights, args.langsplat):
+        for pi, prep in enumerate(preps):
+            for seed in range(args.seeds):
+                tasks.append((st, pi, seed, epochs, False))
+                logo_ok = str(st["code_dim"]) in args.logo_dims.split(",") and st["variant"] == "saaf"
+                if not args.no_logo and logo_ok and logo_group(prep) is not None:
+                    tasks.append((st, pi, seed, epochs, True))
+    if args.paper_seeds:
+        paper = {"variant": "paper", "code_dim": 3, "norm_weight": 0.0}
+        tasks += [(paper, 0, seed, None, False) for seed in range(args.paper_seeds)]
+    print(f"{len(tasks)} trainings on {args.jobs} process(es)", flush=True)
+    done = []
+    ctx = multiprocessing.get_context("fork")  # workers inherit the prepared scenes
+    with ProcessPoolExecutor(max_workers=args.jobs, mp_context=ctx, initializer=_worker_init) as pool:
+        for i, r in enumerate(pool.map(run_task, tasks)):
+            done.append(r)
+            if (i + 1) % 10 == 0 or i + 1 == len(tasks):
+                print(
+                    f"  {i + 1}/{len(tasks)} trainings done ({time.perf_counter() - t_all:.0f} s)", flush=True
+                )
 
     results: dict = {}
     per_run: dict = {}
-    for st in settings(dims, norm_weights):
+    for st in [*settings(dims, norm_weights, args.langsplat), *([paper] if args.paper_seeds else [])]:
         k = key(st)
-        rows, logo_rows, secs = [], [], []
-        for prep in preps:
-            for seed in range(args.seeds):
-                cfg = SpaceConfig(**st, epochs=epochs, seed=seed)
-                space, hist = fit_space(prep.inputs, cfg, progress=False)
-                r = evaluate(space, prep)
-                r["train_seconds"] = hist["seconds"]
-                secs.append((prep.name, hist["seconds"]))
-                rows.append(r)
-                per_run.setdefault(k, []).append({"scene": prep.name, "seed": seed, **r})
-                g = None if args.no_logo else logo_group(prep)
-                if g is not None:
-                    ids, removed, mask = g
-                    sp2, _ = fit_space(
-                        prep.inputs,
-                        SpaceConfig(**st, epochs=epochs, seed=seed, exclude_labels=removed),
-                        progress=False,
-                    )
-                    lr = evaluate(sp2, prep, mask)
-                    lr["group_ids"] = ids
-                    lr["removed_labels"] = len(removed)
-                    logo_rows.append({k2: v for k2, v in lr.items() if k2 not in ("group_ids",)})
+        rows = [r for r in done if r["key"] == k and not r["logo"]]
+        logo_rows = [r for r in done if r["key"] == k and r["logo"]]
+        per_run[k] = rows + logo_rows
+        strip = ("key", "logo", "scene", "seed", "group_ids")
         results[k] = {
             "setting": st,
-            "held_out": summarise(rows),
-            "leave_one_group_out": summarise(logo_rows) if logo_rows else None,
-            "train_seconds_builtin": float(np.mean([s for n, s in secs if n == preps[0].name])),
+            "held_out": summarise([{a: v for a, v in r.items() if a not in strip} for r in rows]),
+            "leave_one_group_out": summarise(
+                [{a: v for a, v in r.items() if a not in strip} for r in logo_rows]
+            )
+            if logo_rows
+            else None,
+            "train_seconds_builtin": float(
+                np.mean([r["train_seconds"] for r in rows if r["scene"] == preps[0].name])
+            ),
+            "epochs": rows[0]["epochs"],
+            "batch_size": rows[0]["batch_size"],
         }
         h = results[k]["held_out"]
         print(
@@ -352,7 +421,7 @@ def main() -> None:
 
     best_key, best_scorer, best_val = None, None, -1.0
     for k, r in results.items():
-        if k.startswith("langsplat"):
+        if not k.startswith("d"):
             continue
         for n in SCORERS:
             h = r["held_out"].get(n)
@@ -379,7 +448,7 @@ def main() -> None:
         "convergence": convergence,
         "results": results,
         "best": {"setting": best_key, "scorer": best_scorer, "auroc": best_val},
-        "paper": results.get("d3_norm0", {}).get("held_out", {}).get("norm"),
+        "paper": {k: results[k]["held_out"].get("norm") for k in ("d3_norm0", "paper_exact") if k in results},
         "per_run": per_run,
         "total_seconds": time.perf_counter() - t_all,
         "command": " ".join([Path(sys.executable).name, *sys.argv]),

@@ -19,9 +19,9 @@ def register(app: typer.Typer) -> None:
         ),
         code_dim: int = typer.Option(None, help="Code dimension d (default: the variant's; paper 3)."),
         labels: str = typer.Option("multiple", help="Training labels: none | specific | multiple."),
-        epochs: int = typer.Option(500, help="Training epochs (the paper's 500)."),
+        epochs: int = typer.Option(None, help="Training epochs (default: the variant's; paper 500)."),
         lr: float = typer.Option(0.007, help="Adam learning rate."),
-        batch_size: int = typer.Option(1024, help="Batch size."),
+        batch_size: int = typer.Option(None, help="Batch size (default: the variant's; paper 1024)."),
         margin: float = typer.Option(0.5, help="Negative margin M of the contrastive loss."),
         recon_weight: float = typer.Option(1.0, help="Weight lambda of the reconstruction loss."),
         norm_weight: float = typer.Option(

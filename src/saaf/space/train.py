@@ -33,9 +33,30 @@ LABEL_SETS = ("none", "specific", "multiple")
 # benchmarks/space_bench.py on held-out paraphrases; "paper" is the paper's exact method (d = 3, norm test);
 # "langsplat" is the reconstruction-only baseline with unit-length codes.
 VARIANT_DEFAULTS: dict[str, dict[str, Any]] = {
-    "saaf": {"code_dim": 8, "scorer": "combined", "norm_weight": 1.0, "metric_weight": 1.0},
-    "paper": {"code_dim": 3, "scorer": "norm", "norm_weight": 0.0, "metric_weight": 1.0},
-    "langsplat": {"code_dim": 3, "scorer": "gap", "norm_weight": 0.0, "metric_weight": 0.0},
+    "saaf": {
+        "code_dim": 8,
+        "scorer": "combined",
+        "norm_weight": 1.0,
+        "metric_weight": 1.0,
+        "epochs": 80,
+        "batch_size": 256,
+    },
+    "paper": {
+        "code_dim": 3,
+        "scorer": "norm",
+        "norm_weight": 0.0,
+        "metric_weight": 1.0,
+        "epochs": 500,
+        "batch_size": 1024,
+    },
+    "langsplat": {
+        "code_dim": 3,
+        "scorer": "gap",
+        "norm_weight": 0.0,
+        "metric_weight": 0.0,
+        "epochs": 500,
+        "batch_size": 1024,
+    },
 }
 
 
@@ -46,9 +67,9 @@ class SpaceConfig:
     variant: str = "saaf"  # saaf (measured best) | paper (d=3, norm test) | langsplat (reconstruction only)
     code_dim: int | None = None  # d; saaf 8, paper and langsplat 3
     labels: str = "multiple"  # label set used for training: none | specific | multiple (paper's ablation)
-    epochs: int = 500  # the paper's 500
+    epochs: int | None = None  # paper 500; saaf: where the loss has converged (benchmarks/space_bench.py)
     lr: float = 0.007  # Adam, the paper's learning rate
-    batch_size: int = 1024  # the paper's batch size
+    batch_size: int | None = None  # paper 1024; saaf 256 (more steps per epoch, cheaper mining)
     neg_margin: float = 0.5  # M: negative pairs are penalised by relu(s - M)
     recon_weight: float = 1.0  # lambda of L_reconst
     metric_weight: float | None = None  # weight of L_lmc; 0 for langsplat
@@ -83,12 +104,16 @@ class SpaceConfig:
             scorer=d["scorer"] if self.scorer is None else self.scorer,
             norm_weight=d["norm_weight"] if self.norm_weight is None else self.norm_weight,
             metric_weight=d["metric_weight"] if self.metric_weight is None else self.metric_weight,
+            epochs=d["epochs"] if self.epochs is None else self.epochs,
+            batch_size=d["batch_size"] if self.batch_size is None else self.batch_size,
             exclude_labels=tuple(self.exclude_labels),
         )
         if out.scorer not in SCORERS:
             raise SaafError("--scorer", f"unknown scorer {out.scorer!r}; choose one of {', '.join(SCORERS)}")
         if out.variant == "langsplat" and out.scorer in ("norm", "combined"):
             raise SaafError("--scorer", "langsplat codes have unit length: the norm carries no information")
+        if out.epochs < 1 or out.batch_size < 2:
+            raise SaafError("--epochs/--batch-size", "need at least one epoch and batches of two or more")
         if out.code_dim < 1:
             raise SaafError("--code-dim", f"must be >= 1, got {out.code_dim}")
         if out.prototype not in ("best_frame", "mean"):
