@@ -337,3 +337,45 @@ def test_catalogue_has_look_alikes():
         assert s.description and s.color and s.supercategories
     assert {"red_apple", "green_apple"} <= set(cats["apple"]) and len(cats["mug"]) == 3
     assert len(cats["bottle"]) == 2 and len(cats["can"]) == 2 and len(cats["ball"]) >= 3
+
+
+def test_fetch_assets_reports_a_failed_download(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
+    import subprocess
+
+    from saaf.scene.synth import assets
+
+    def no_network(cmd, **kw):
+        assert cmd[1:4] == ["-m", "pip", "download"] and "--no-deps" in cmd
+        return subprocess.CompletedProcess(cmd, 1, "", "ERROR: Could not find a version\n")
+
+    monkeypatch.setattr(assets.subprocess, "run", no_network)
+    with pytest.raises(SaafError, match="pip download failed: ERROR: Could not find a version"):
+        assets.fetch_assets(tmp_path, quiet=True)
+    assert assets.robosuite_assets(tmp_path) is None
+
+
+def test_cli(tmp_path: Path):
+    import typer
+    from typer.testing import CliRunner
+
+    from saaf.scene.synth.cli import register
+
+    app = typer.Typer()
+
+    @app.callback()
+    def _group() -> None:
+        """Keeps 'synth' a subcommand."""
+
+    register(app)
+    runner = CliRunner()
+    out = tmp_path / "s"
+    res = runner.invoke(
+        app, ["synth", str(out), "--objects", "red_apple,duck", "--views", "2", "--size", "48x36"]
+    )
+    assert res.exit_code == 0, res.output
+    assert "2 views, 2 objects" in res.output and (out / "images" / "frame_001.png").is_file()
+    assert read_image(out / "images" / "frame_000.png").shape == (36, 48, 3)
+    res = runner.invoke(app, ["synth", str(tmp_path / "t"), "--size", "48by36"])
+    assert isinstance(res.exception, SaafError) and res.exception.where == "--size"
+    res = runner.invoke(app, ["synth", "--list-objects"])
+    assert res.exit_code == 0 and len(res.output.splitlines()) == len(CATALOGUE)

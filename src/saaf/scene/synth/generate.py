@@ -21,7 +21,7 @@ from saaf.io import read_image, write_json, write_png
 from saaf.scene.camera import Camera
 from saaf.scene.synth import meshes, textures
 from saaf.scene.synth.assets import cache_root, robosuite_assets
-from saaf.scene.synth.catalogue import BUILTIN_OBJECTS, Shape, build_shapes, resolve
+from saaf.scene.synth.catalogue import BUILTIN_OBJECTS, ObjectSpec, Shape, build_shapes, resolve
 from saaf.scene.synth.ground_truth import make_queries, write_colmap_text
 from saaf.scene.synth.render import Light, World
 
@@ -176,6 +176,155 @@ def _cameras(
     return cams
 
 
+def _light(rng: np.random.Generator) -> Light:
+    """A light from above at a random azimuth, with jittered ambient and diffuse strength."""
+    az, el = rng.uniform(0, 2 * np.pi), rng.uniform(math.radians(50), math.radians(75))
+    return Light(
+        direction=(math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)),
+        ambient=float(rng.uniform(0.45, 0.55)),
+        diffuse=float(rng.uniform(0.5, 0.6)),
+    )
+
+
+def _entry(id_: int, name: str, kind: str, text: dict[str, Any], v: np.ndarray, T: np.ndarray) -> dict:
+    """One scene.json instance; ``v`` [N, 3] are its world-space vertices, ``T`` [4, 4] its pose."""
+    return {
+        "id": id_,
+        "name": name,
+        **text,
+        "aabb_world": [v.min(0).round(5).tolist(), v.max(0).round(5).tolist()],
+        "pose_world": T.round(6).tolist(),
+        "kind": kind,
+    }
+
+
+def _settle(
+    world: World,
+    specs: list[ObjectSpec],
+    shapes: list[Shape],
+    room: dict,
+    rng: np.random.Generator,
+    seed: int,
+) -> tuple[dict[int, int], list[dict[str, Any]], list[np.ndarray]]:
+    """Drop the objects just above the table, let physics settle them, and read back where they are.
+
+    Returns the map pybullet body id -> instance id (objects 1..N, then table, floor, wall), the
+    scene.json instances, and each object's world-space vertices [N_k, 3].
+    """
+    bodies: dict[int, int] = {}
+    radii = [0.5 * float(np.hypot(*s.mesh.extent[:2])) for s in shapes]
+    xy = _place(radii, rng)
+    obj_bodies = []
+    for k, (spec, shape, p) in enumerate(zip(specs, shapes, xy, strict=True)):
+        yaw = float(rng.uniform(0, 2 * np.pi))
+        b = world.add(shape, (float(p[0]), float(p[1]), TABLE_HEIGHT + 0.01), yaw, mass=spec.mass)
+        bodies[b] = k + 1
+        obj_bodies.append(b)
+    bg_ids = {}
+    for name, (shape, boxes) in room.items():
+        b = world.add(shape, (0.0, 0.0, 0.0), collision_boxes=boxes)
+        bg_ids[name] = len(specs) + 1 + len(bg_ids)
+        bodies[b] = bg_ids[name]
+    world.settle()
+
+    instances, verts = [], []
+    for k, (spec, shape, b) in enumerate(zip(specs, shapes, obj_bodies, strict=True)):
+        T = world.pose(b)
+        v = shape.mesh.vertices @ T[:3, :3].T + T[:3, 3]
+        if v[:, 2].min() < TABLE_HEIGHT - 0.03:
+            raise SaafError(spec.name, f"fell off the table while settling (seed {seed}); try another seed")
+        verts.append(v)
+        text = {
+            "label": spec.label,
+            "category": spec.category,
+            "supercategories": list(spec.supercategories),
+            "color": spec.color,
+            "description": spec.description,
+        }
+        instances.append({**_entry(k + 1, spec.name, "object", text, v, T), "source": shape.source})
+    for name, (shape, _) in room.items():
+        label, sup, color, desc = BACKGROUND[name]
+        text = {
+            "label": label,
+            "category": label,
+            "supercategories": sup,
+            "color": color,
+            "description": desc,
+        }
+        instances.append(_entry(bg_ids[name], name, "background", text, shape.mesh.vertices, np.eye(4)))
+    return bodies, instances, verts
+
+
+def _render_views(
+    world: World,
+    cams: list[Camera],
+    light: Light,
+    bodies: dict[int, int],
+    folder: Path,
+    supersample: int,
+    points: int,
+    rng: np.random.Generator,
+    progress: bool,
+) -> tuple[list[dict], np.ndarray, np.ndarray, list[tuple[int, float, float]]]:
+    """Render and write every view's RGB, depth (mm) and instance map into ``folder``.
+
+    Returns the transforms.json frames, and ``points`` surface points sampled from the depth maps:
+    xyz [P, 3], rgb [P, 3] uint8 and (view index, x, y) where each was seen.
+    """
+    lut_keys = np.array(sorted(bodies))
+    lut_vals = np.array([bodies[k] for k in lut_keys], np.uint16)
+    frames, xyz, rgbs, obs = [], [], [], []
+    prng = np.random.default_rng(rng.integers(2**32))
+    per_view = max(1, points // len(cams))
+    for i, cam in enumerate(tqdm(cams, desc="synth: rendering", unit="view", disable=not progress)):
+        rgb, depth, body = world.render(cam, light, supersample)
+        ids = np.zeros(body.shape, np.uint16)
+        hit = body >= 0
+        ids[hit] = lut_vals[np.searchsorted(lut_keys, body[hit])]
+        depth_mm = np.clip(np.round(depth * 1000.0), 0, 65535).astype(np.uint16)
+        name = f"frame_{i:03d}.png"
+        write_png(folder / "images" / name, rgb)
+        write_png(folder / "depth" / name, depth_mm)
+        write_png(folder / "instance" / name, ids)
+        frames.append(
+            {
+                "file_path": f"images/{name}",
+                "depth_file_path": f"depth/{name}",
+                "instance_mask_path": f"instance/{name}",
+                "transform_matrix": cam.c2w_gl.tolist(),
+            }
+        )
+        ys, xs = np.nonzero(depth_mm > 0)
+        pick = prng.choice(len(ys), size=min(per_view, len(ys)), replace=False)
+        ys, xs = ys[pick], xs[pick]
+        # Points come from the written millimetre depth, so they agree with what readers load.
+        xyz.append(cam.unproject(depth_mm.astype(np.float64) / 1000.0)[ys, xs])
+        rgbs.append(rgb[ys, xs])
+        obs += [(i, float(x) + 0.5, float(y) + 0.5) for x, y in zip(xs, ys, strict=True)]
+    return frames, np.concatenate(xyz), np.concatenate(rgbs), obs
+
+
+def _transforms(cams: list[Camera], frames: list[dict]) -> dict[str, Any]:
+    """transforms.json (nerfstudio): shared pinhole intrinsics, millimetre depth, per-frame paths."""
+    c0 = cams[0]
+    return {
+        "camera_model": "PINHOLE",
+        "fl_x": c0.fx,
+        "fl_y": c0.fy,
+        "cx": c0.cx,
+        "cy": c0.cy,
+        "w": c0.width,
+        "h": c0.height,
+        "k1": 0.0,
+        "k2": 0.0,
+        "p1": 0.0,
+        "p2": 0.0,
+        "camera_angle_x": 2 * math.atan(c0.width / (2 * c0.fx)),
+        "depth_unit_scale_factor": 0.001,
+        "frames": frames,
+    }
+
+
 def synthesize(
     out_dir: str | Path,
     seed: int = 0,
@@ -215,164 +364,35 @@ def synthesize(
     shapes = build_shapes(specs, rng, Path(cache) if cache is not None else None)
     assets = robosuite_assets(cache)
     room = _room(rng, assets)
-    light_az, light_el = rng.uniform(0, 2 * np.pi), rng.uniform(math.radians(50), math.radians(75))
-    light = Light(
-        direction=(
-            math.cos(light_el) * math.cos(light_az),
-            math.cos(light_el) * math.sin(light_az),
-            math.sin(light_el),
-        ),
-        ambient=float(rng.uniform(0.45, 0.55)),
-        diffuse=float(rng.uniform(0.5, 0.6)),
-    )
+    light = _light(rng)
 
-    with World() as world:
-        bodies: dict[int, int] = {}  # pybullet body id -> instance id
-        radii = [0.5 * float(np.hypot(*s.mesh.extent[:2])) for s in shapes]
-        xy = _place(radii, rng)
-        obj_bodies = []
-        for k, (spec, shape, p) in enumerate(zip(specs, shapes, xy, strict=True)):
-            yaw = float(rng.uniform(0, 2 * np.pi))
-            b = world.add(shape, (float(p[0]), float(p[1]), TABLE_HEIGHT + 0.01), yaw, mass=spec.mass)
-            bodies[b] = k + 1
-            obj_bodies.append(b)
-        bg_ids = {}
-        for name, (shape, boxes) in room.items():
-            b = world.add(shape, (0.0, 0.0, 0.0), collision_boxes=boxes)
-            bg_ids[name] = len(specs) + 1 + len(bg_ids)
-            bodies[b] = bg_ids[name]
-        world.settle()
-
-        instances: list[dict[str, Any]] = []
-        corners = []
-        for k, (spec, shape, b) in enumerate(zip(specs, shapes, obj_bodies, strict=True)):
-            T = world.pose(b)
-            v = shape.mesh.vertices @ T[:3, :3].T + T[:3, 3]
-            if v[:, 2].min() < TABLE_HEIGHT - 0.03:
-                raise SaafError(
-                    spec.name, f"fell off the table while settling (seed {seed}); try another seed"
-                )
-            corners.append(v)
-            instances.append(
-                {
-                    "id": k + 1,
-                    "name": spec.name,
-                    "label": spec.label,
-                    "category": spec.category,
-                    "supercategories": list(spec.supercategories),
-                    "color": spec.color,
-                    "description": spec.description,
-                    "aabb_world": [v.min(0).round(5).tolist(), v.max(0).round(5).tolist()],
-                    "pose_world": T.round(6).tolist(),
-                    "kind": "object",
-                    "source": shape.source,
-                }
-            )
-        for name, (shape, _) in room.items():
-            label, sup, color, desc = BACKGROUND[name]
-            v = shape.mesh.vertices
-            instances.append(
-                {
-                    "id": bg_ids[name],
-                    "name": name,
-                    "label": label,
-                    "category": label,
-                    "supercategories": sup,
-                    "color": color,
-                    "description": desc,
-                    "aabb_world": [v.min(0).round(5).tolist(), v.max(0).round(5).tolist()],
-                    "pose_world": np.eye(4).tolist(),
-                    "kind": "background",
-                }
-            )
-
-        allv = np.concatenate(corners)
-        target = np.array([*(allv[:, :2].min(0) + allv[:, :2].max(0)) / 2, TABLE_HEIGHT + 0.03])
-        box_corners = np.concatenate([_box_corners(v) for v in corners])
-        cams = _cameras(views, (w, h), target, box_corners, rng)
-
-        out_dir.parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
-        try:
-            lut_keys = np.array(sorted(bodies))
-            lut_vals = np.array([bodies[k] for k in lut_keys], np.uint16)
-            frames, samples = [], []
-            prng = np.random.default_rng(rng.integers(2**32))
-            per_view = max(1, points // views)
-            for i, cam in enumerate(tqdm(cams, desc="synth: rendering", unit="view", disable=not progress)):
-                rgb, depth, body = world.render(cam, light, supersample)
-                ids = np.zeros(body.shape, np.uint16)
-                hit = body >= 0
-                ids[hit] = lut_vals[np.searchsorted(lut_keys, body[hit])]
-                depth_mm = np.clip(np.round(depth * 1000.0), 0, 65535).astype(np.uint16)
-                name = f"frame_{i:03d}.png"
-                write_png(tmp / "images" / name, rgb)
-                write_png(tmp / "depth" / name, depth_mm)
-                write_png(tmp / "instance" / name, ids)
-                frames.append(
-                    {
-                        "file_path": f"images/{name}",
-                        "depth_file_path": f"depth/{name}",
-                        "instance_mask_path": f"instance/{name}",
-                        "transform_matrix": cam.c2w_gl.tolist(),
-                    }
-                )
-                ys, xs = np.nonzero(depth_mm > 0)
-                pick = prng.choice(len(ys), size=min(per_view, len(ys)), replace=False)
-                ys, xs = ys[pick], xs[pick]
-                world_pts = cam.unproject(depth_mm.astype(np.float64) / 1000.0)[ys, xs]
-                samples.append((i, xs + 0.5, ys + 0.5, world_pts, rgb[ys, xs]))
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
-
-    c0 = cams[0]
-    transforms = {
-        "camera_model": "PINHOLE",
-        "fl_x": c0.fx,
-        "fl_y": c0.fy,
-        "cx": c0.cx,
-        "cy": c0.cy,
-        "w": w,
-        "h": h,
-        "k1": 0.0,
-        "k2": 0.0,
-        "p1": 0.0,
-        "p2": 0.0,
-        "camera_angle_x": 2 * math.atan(w / (2 * c0.fx)),
-        "depth_unit_scale_factor": 0.001,
-        "frames": frames,
-    }
-    xyz = np.concatenate([s[3] for s in samples])
-    rgb_pts = np.concatenate([s[4] for s in samples])
-    obs = [(i, float(x), float(y)) for i, xs, ys, _, _ in samples for x, y in zip(xs, ys, strict=True)]
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
     try:
-        write_json(tmp / "transforms.json", transforms)
+        with World() as world:
+            bodies, instances, verts = _settle(world, specs, shapes, room, rng, seed)
+            allv = np.concatenate(verts)
+            target = np.array([*(allv[:, :2].min(0) + allv[:, :2].max(0)) / 2, TABLE_HEIGHT + 0.03])
+            box_corners = np.concatenate([_box_corners(v) for v in verts])
+            cams = _cameras(views, (w, h), target, box_corners, rng)
+            frames, xyz, rgb, obs = _render_views(
+                world, cams, light, bodies, tmp, supersample, points, rng, progress
+            )
+        write_json(tmp / "transforms.json", _transforms(cams, frames))
         write_colmap_text(
-            tmp / "sparse" / "0", cams, [f["file_path"][len("images/") :] for f in frames], xyz, rgb_pts, obs
+            tmp / "sparse" / "0", cams, [f"frame_{i:03d}.png" for i in range(views)], xyz, rgb, obs
         )
-        seconds = time.perf_counter() - t0
-        write_json(
-            tmp / "scene.json",
-            {
-                "background_id": 0,
-                "instances": instances,
-                "synth": {
-                    "seed": seed,
-                    "objects": [s.name for s in specs],
-                    "views": views,
-                    "size": [w, h],
-                    "supersample": supersample,
-                    "assets": "robosuite" if assets is not None else "procedural stand-ins",
-                    "light": {
-                        "direction": list(light.direction),
-                        "ambient": light.ambient,
-                        "diffuse": light.diffuse,
-                    },
-                    "seconds": round(seconds, 2),
-                },
-            },
-        )
+        synth_meta = {
+            "seed": seed,
+            "objects": [s.name for s in specs],
+            "views": views,
+            "size": [w, h],
+            "supersample": supersample,
+            "assets": "robosuite" if assets is not None else "procedural stand-ins",
+            "light": {"direction": list(light.direction), "ambient": light.ambient, "diffuse": light.diffuse},
+            "seconds": round(time.perf_counter() - t0, 2),
+        }
+        write_json(tmp / "scene.json", {"background_id": 0, "instances": instances, "synth": synth_meta})
         write_json(tmp / "queries.json", make_queries(instances))
         _replace_dir(tmp, out_dir)
     except BaseException:
