@@ -3,9 +3,12 @@
 Per ground-truth instance, over all tracked frames: its *majority track* (the track holding most of its
 pixels), the fraction of its pixels given to that track, the pooled mask IoU with it
 (sum of intersections / sum of unions over frames) and its id switches (frames where the instance's
-majority track differs from the overall one). A track is *spurious* when it is the majority track of no
-instance. ``eligible`` instances cover >= 1 % of the image in >= 3 tracked frames; the issue's check asks
-each of them to have exactly one track (exactly one track whose own majority instance it is).
+majority track differs from the overall one). Each track has its own majority instance; a track is
+*spurious* when that is nothing (the scene's background id: it matches no instance), and a *duplicate*
+when its instance's majority track is another one (an object split over two tracks, or a room's walls,
+which the ground truth gives one id, tracked plane by plane). ``eligible`` instances cover >= 1 % of the
+image in >= 3 tracked frames; the issue's check asks each eligible object to have exactly one track
+(exactly one track whose own majority instance it is).
 """
 
 from __future__ import annotations
@@ -82,8 +85,16 @@ def track_metrics(tracks, scene: Scene, min_frac: float = 0.01, min_views: int =
                 "id_switches": switches,
             }
         )
-    spurious = [t for t in tracks.ids if t not in matched_tracks]
-    summary: dict[str, Any] = {"tracks": len(tracks.ids), "spurious_tracks": len(spurious)}
+    spurious = [t for t in tracks.ids if track_major[t] == bg or track_major[t] not in gt_area]
+    duplicates = [t for t in tracks.ids if t not in matched_tracks and t not in spurious]
+    summary: dict[str, Any] = {
+        "tracks": len(tracks.ids),
+        "spurious_tracks": len(spurious),
+        "duplicate_tracks": {
+            kind: sum(1 for t in duplicates if kinds.get(track_major[t], "object") == kind)
+            for kind in ("object", "background")
+        },
+    }
     for kind in ("object", "background"):
         sel = [r for r in rows if r["kind"] == kind and r["eligible"]]
         summary[kind] = {
@@ -93,7 +104,7 @@ def track_metrics(tracks, scene: Scene, min_frac: float = 0.01, min_views: int =
             "mean_fraction": float(np.mean([r["fraction"] for r in sel])) if sel else None,
             "id_switches": int(sum(r["id_switches"] for r in sel)),
         }
-    return {"instances": rows, "spurious": spurious, "summary": summary}
+    return {"instances": rows, "spurious": spurious, "duplicates": duplicates, "summary": summary}
 
 
 def format_table(metrics: dict[str, Any]) -> str:
@@ -117,5 +128,9 @@ def format_table(metrics: dict[str, Any]) -> str:
                 f"mean IoU {k['mean_iou']:.3f}, mean fraction {k['mean_fraction']:.3f}, "
                 f"id switches {k['id_switches']}"
             )
-    lines.append(f"tracks: {s['tracks']}, spurious (match no instance): {s['spurious_tracks']}")
+    dup = s["duplicate_tracks"]
+    lines.append(
+        f"tracks: {s['tracks']}, spurious (match no instance): {s['spurious_tracks']}, duplicates: "
+        f"{dup['object']} on objects, {dup['background']} on background"
+    )
     return "\n".join(lines)

@@ -130,16 +130,22 @@ class OfflineSegmenter(Segmenter):
                 break
             pts, nrm, z = points.reshape(-1, 3)[idx], normals.reshape(-1, 3)[idx], depth.reshape(-1)[idx]
             sample = rng.choice(idx.size, size=min(idx.size, 3000), replace=False)
+            # All hypotheses at once: [iters, 3] normals scored against the sample in one product.
+            tri = pts[rng.integers(0, idx.size, size=(cfg.ransac_iters, 3))]  # [iters, 3 points, 3]
+            n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+            norm = np.linalg.norm(n, axis=1)
+            ok = norm > 1e-12
+            n = n[ok] / norm[ok, None]
+            d = -np.einsum("ij,ij->i", n, tri[ok, 0])
+            ps, ns, zs = pts[sample], nrm[sample], z[sample]
+            dist = np.abs(ps @ n.T + d)  # [sample, hypotheses]
+            tol = cfg.plane_dist * zs[:, None]
+            inl = (dist < tol / 3) | ((dist < tol) & (np.abs(ns @ n.T) > cos_tol))
+            counts = inl.sum(0)
             best, best_count = None, 0
-            for _ in range(cfg.ransac_iters):
-                a, b, c = pts[rng.choice(idx.size, 3, replace=False)]
-                n = np.cross(b - a, c - a)
-                if np.linalg.norm(n) < 1e-12:
-                    continue
-                n /= np.linalg.norm(n)
-                inl = self._inliers(pts[sample], nrm[sample], z[sample], n, -n @ a, cos_tol)
-                if inl.sum() > best_count:
-                    best, best_count = (n, -n @ a), int(inl.sum())
+            if counts.size:
+                k = int(np.argmax(counts))
+                best, best_count = (n[k], float(d[k])), int(counts[k])
             if best is None or best_count / sample.size * idx.size < min_px:
                 break
             inl = self._inliers(pts, nrm, z, *best, cos_tol)
@@ -207,7 +213,9 @@ class OfflineSegmenter(Segmenter):
         The region is eroded; when it falls apart into several large cores, every pixel goes to its
         nearest core.
         """
-        core = ndimage.binary_erosion(region, iterations=self.cfg.bridge_px)
+        box = ndimage.find_objects(region.astype(np.int8))[0]
+        core = np.zeros_like(region)
+        core[box] = ndimage.binary_erosion(region[box], iterations=self.cfg.bridge_px)
         parts, n = ndimage.label(core)
         if n < 2:
             return [region]
@@ -307,9 +315,16 @@ class OfflinePropagator(Propagator):
         out_map = np.zeros((h, w), np.int64)
         out_map[valid] = labels
         out: Masks = {}
-        for tid in np.unique(labels[labels > 0]):
+        r = self.cfg.close_px
+        for tid, box in enumerate(ndimage.find_objects(out_map.astype(np.int32)), start=1):
+            if box is None:
+                continue
             m = out_map == tid
-            if self.cfg.close_px > 0:
-                m = ndimage.binary_closing(m, iterations=self.cfg.close_px) & (out_map == 0) | m
-            out[int(tid)] = m
+            if r > 0:
+                # Close inside the mask's box (padded by the radius) only: far cheaper than the full frame.
+                rows = slice(max(box[0].start - r, 0), box[0].stop + r)
+                cols = slice(max(box[1].start - r, 0), box[1].stop + r)
+                closed = ndimage.binary_closing(m[rows, cols], iterations=r)
+                m[rows, cols] |= closed & (out_map[rows, cols] == 0)
+            out[tid] = m
         return out

@@ -349,6 +349,7 @@ def merge_and_filter(
 def _merge_3d(maps: dict[int, np.ndarray], frames: FrameData, cfg: TrackConfig) -> int:
     """Union tracks whose voxel sets overlap (in place on ``maps``); returns the number of merges."""
     pts_per_track: dict[int, list[np.ndarray]] = {}
+    z_per_track: dict[int, list[np.ndarray]] = {}
     depths = []
     for f, m in maps.items():
         d = frames.depth(f)
@@ -361,13 +362,15 @@ def _merge_3d(maps: dict[int, np.ndarray], frames: FrameData, cfg: TrackConfig) 
         sel[:, 1::2] = False
         for t in np.unique(m[sel]):
             pts_per_track.setdefault(int(t), []).append(world[sel & (m == t)])
+            z_per_track.setdefault(int(t), []).append(d[sel & (m == t)])
     voxel = cfg.merge_voxel * float(np.median(depths))
     if voxel <= 0:
         return 0
-    vox = {
-        t: set(map(tuple, np.floor(np.concatenate(p) / voxel).astype(np.int64)))
-        for t, p in pts_per_track.items()
-    }
+    # Voxel keys packed into one int64 each (21 bits per axis), sorted and unique per track.
+    vox = {}
+    for t, p in pts_per_track.items():
+        k = np.floor(np.concatenate(p) / voxel).astype(np.int64) + (1 << 20)
+        vox[t] = np.unique((k[:, 0] << 42) | (k[:, 1] << 21) | k[:, 2])
     parent = {t: t for t in vox}
 
     def root(t: int) -> int:
@@ -375,25 +378,29 @@ def _merge_3d(maps: dict[int, np.ndarray], frames: FrameData, cfg: TrackConfig) 
             t = parent[t]
         return t
 
-    planes = {t: _plane_of(np.concatenate(p), voxel) for t, p in pts_per_track.items()}
+    pts = {t: np.concatenate(p) for t, p in pts_per_track.items()}
+    # Depth noise grows with distance: flatness is judged at 1 % of each point's depth.
+    tol = {t: 0.01 * np.concatenate(z) for t, z in z_per_track.items()}
+    planes = {t: _plane_of(pts[t], tol[t]) for t in pts}
     boxes = {t: np.percentile(np.concatenate(p), [5, 95], axis=0) for t, p in pts_per_track.items()}
     frames_of = {t: {f for f, m in maps.items() if np.any(m == t)} for t in pts_per_track}
     merges = 0
     ids = sorted(vox, key=lambda t: len(vox[t]))
     for i, a in enumerate(ids):
         for b in ids[i + 1 :]:
-            if root(a) == root(b) or not vox[a]:
+            if root(a) == root(b) or not vox[a].size:
                 continue
             same_plane = (
                 planes[a] is not None
                 and planes[b] is not None
                 and abs(planes[a][0] @ planes[b][0]) > np.cos(np.deg2rad(10.0))
-                and abs(planes[a][2] @ planes[b][0] + planes[b][1]) < voxel
+                and np.median(np.abs(pts[a] @ planes[b][0] + planes[b][1]) / tol[a]) < 1.0
             )
             # A track lost (occluded, out of view) and found again from the other side covers other
             # surfaces of the same box in space, and never shares a frame with its first half.
             respawned = frames_of[a].isdisjoint(frames_of[b]) and _box_iou(boxes[a], boxes[b]) >= 0.3
-            if same_plane or respawned or len(vox[a] & vox[b]) >= cfg.merge_overlap * len(vox[a]):
+            shared = np.intersect1d(vox[a], vox[b], assume_unique=True).size
+            if same_plane or respawned or shared >= cfg.merge_overlap * vox[a].size:
                 parent[root(a)] = root(b)
                 merges += 1
     if merges:
@@ -411,9 +418,10 @@ def _box_iou(a: np.ndarray, b: np.ndarray) -> float:
     return float(inter / union) if union > 0 else 0.0
 
 
-def _plane_of(points: np.ndarray, tol: float) -> tuple[np.ndarray, float, np.ndarray] | None:
-    """(normal, offset, centroid) when [N, 3] points form a large flat patch (floor, wall, table top:
-    seen piecewise from different views they must still become one track), else None."""
+def _plane_of(points: np.ndarray, tol: np.ndarray) -> tuple[np.ndarray, float] | None:
+    """(normal, offset) when [N, 3] points form a large flat patch (floor, wall, table top: seen
+    piecewise from different views they must still become one track), else None. ``tol`` [N] is the
+    flatness tolerance per point."""
     if len(points) < 50:
         return None
     centre = np.median(points, 0)
@@ -421,9 +429,9 @@ def _plane_of(points: np.ndarray, tol: float) -> tuple[np.ndarray, float, np.nda
     n = vt[2]
     # Robust to a few stray pixels (a track's mask leaking over an edge): most points must be on it.
     on_plane = np.mean(np.abs((points - centre) @ n) < tol)
-    if on_plane < 0.8 or sv[1] / np.sqrt(len(points)) < 3 * tol:
+    if on_plane < 0.8 or sv[1] / np.sqrt(len(points)) < 3 * np.median(tol):
         return None
-    return n, float(-n @ centre), centre
+    return n, float(-n @ centre)
 
 
 def build_backends(cfg: TrackConfig, frames: FrameData) -> tuple[Segmenter, Propagator]:
