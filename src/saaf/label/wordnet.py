@@ -7,7 +7,9 @@ lack ``lexnames`` (which nltk needs) and ``index.sense``: so the plain files are
 
 from __future__ import annotations
 
+import os
 import shutil
+import tempfile
 from functools import lru_cache
 from pathlib import Path
 
@@ -29,6 +31,10 @@ _CAT = {"adj": 3, "adv": 4, "noun": 1, "verb": 2}
 _NEEDED = ("data.noun", "index.noun", "data.adj", "index.adj", "noun.exc", "adj.exc")
 
 
+def _complete(dest: Path) -> bool:
+    return (dest / "lexnames").is_file() and all((dest / n).is_file() for n in _NEEDED)
+
+
 def nltk_data_dir() -> Path:
     """``<cache>/nltk_data`` (``$SAAF_CACHE`` or ``~/.cache/saaf``)."""
     return cache_root() / "nltk_data"
@@ -42,7 +48,7 @@ def prepare_wordnet(source: str | Path = DEBIAN_WORDNET, target: str | Path | No
     source = Path(source)
     root = Path(target) if target is not None else nltk_data_dir()
     dest = root / "corpora" / "wordnet"
-    if (dest / "lexnames").is_file() and all((dest / n).is_file() for n in _NEEDED):
+    if _complete(dest):
         return root
     missing = [n for n in _NEEDED if not (source / n).is_file()]
     if missing:
@@ -51,15 +57,30 @@ def prepare_wordnet(source: str | Path = DEBIAN_WORDNET, target: str | Path | No
             f"WordNet files missing ({', '.join(missing)}); install Debian's wordnet-base "
             "(apt-get install wordnet-base) for the offline labeller",
         )
-    dest.mkdir(parents=True, exist_ok=True)
-    for p in source.iterdir():
-        if p.is_file():
-            shutil.copyfile(p, dest / p.name)
-    lines = [f"{i:02d}\t{name}\t{_CAT[name.split('.')[0]]}" for i, name in enumerate(LEXNAMES)]
-    (dest / "lexnames").write_text("\n".join(lines) + "\n")
-    sense = dest / "index.sense"
-    if not sense.exists():
-        sense.write_text("")
+    # Built under a temporary name and renamed into place, so that a process reading the corpus never
+    # sees another process's half-copied files.
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=".wordnet.", dir=dest.parent))
+    os.chmod(tmp, 0o755)  # mkdtemp makes it private; the cache is a plain shared folder
+    try:
+        for p in source.iterdir():
+            if p.is_file():
+                shutil.copyfile(p, tmp / p.name)
+        lines = [f"{i:02d}\t{name}\t{_CAT[name.split('.')[0]]}" for i, name in enumerate(LEXNAMES)]
+        (tmp / "lexnames").write_text("\n".join(lines) + "\n")
+        if not (tmp / "index.sense").exists():
+            (tmp / "index.sense").write_text("")
+        if _complete(dest):  # another process finished first
+            return root
+        if dest.exists():
+            shutil.rmtree(dest, ignore_errors=True)  # an incomplete copy from an older saaf
+        try:
+            os.rename(tmp, dest)
+        except OSError:
+            if not _complete(dest):  # losing the race is fine when the winner's copy is complete
+                raise
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
     return root
 
 
