@@ -29,7 +29,7 @@ def register(app: typer.Typer) -> None:
         test_every: int = typer.Option(d.test_every, help="Hold out every N-th view (0 = none)."),
         sim: list[str] = typer.Option(
             [],
-            help="Simulated-encoder option KEY=VALUE (repeatable), e.g. noise=2.0 or gap_weight=4.2; "
+            help="Simulated-encoder option KEY=VALUE (repeatable), e.g. noise=2.0 or gap_weight=4.0; "
             "see saaf.encode.simulated.SimulatedEncoder.",
         ),
         force: bool = typer.Option(False, help="Recompute even when inputs and config are unchanged."),
