@@ -1,0 +1,136 @@
+"""The CPU backend: the C++ tile compositor (``csrc/rasterize.cpp``) as a torch extension, built with
+ninja on first use and cached, wrapped in an autograd Function with its hand-written backward."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import sys
+from pathlib import Path
+from types import ModuleType
+
+import torch
+from torch import Tensor
+
+from saaf.errors import SaafError
+
+_SOURCE = Path(__file__).parent / "csrc" / "rasterize.cpp"
+_EXT: ModuleType | None = None
+
+
+def cache_dir() -> Path:
+    """Where compiled extensions live: ``$SAAF_CACHE/torch_extensions`` or ``~/.cache/saaf/...``."""
+    root = Path(os.environ.get("SAAF_CACHE", Path.home() / ".cache" / "saaf"))
+    return root / "torch_extensions"
+
+
+def load_extension() -> ModuleType:
+    """Build (once, ~30 s) and import the C++ rasterizer."""
+    global _EXT
+    if _EXT is not None:
+        return _EXT
+    from torch.utils.cpp_extension import load
+
+    # The name carries the source hash and torch version, so an edited kernel or another torch rebuilds
+    # into a fresh folder instead of loading a stale library.
+    tag = hashlib.sha1(_SOURCE.read_bytes() + torch.__version__.encode()).hexdigest()[:10]
+    name = f"saaf_splat_cpu_{tag}"
+    build = cache_dir() / name
+    build.mkdir(parents=True, exist_ok=True)
+    if not any(build.glob(f"{name}*.so")):
+        print(f"saaf: building the C++ rasterizer into {build} (once, ~30 s)", file=sys.stderr)
+    try:
+        _EXT = load(
+            name=name,
+            sources=[str(_SOURCE)],
+            extra_cflags=["-O3", "-fno-trapping-math", "-fopenmp"],
+            extra_ldflags=["-fopenmp"],
+            build_directory=str(build),
+            verbose=False,
+        )
+    except (RuntimeError, OSError, ImportError) as e:
+        raise SaafError(
+            "backend=cpu",
+            f"building the C++ rasterizer failed ({e}); use backend='torch' or install g++ and ninja",
+        ) from None
+    return _EXT
+
+
+class _Composite(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, means2d, conics, colors, opacities, backgrounds, radii, depths, width, height, absgrad):
+        ext = load_extension()
+        bg = backgrounds.detach().contiguous() if backgrounds is not None else torch.empty(0)
+        render, alpha, ncon, offsets, flat = ext.forward(
+            means2d.detach().contiguous(),
+            conics.detach().contiguous(),
+            colors.detach().contiguous(),
+            opacities.detach().contiguous(),
+            bg,
+            radii,
+            depths.detach(),
+            width,
+            height,
+        )
+        ctx.save_for_backward(
+            means2d, conics, colors, opacities, backgrounds, render, alpha, ncon, offsets, flat
+        )
+        ctx.size = (width, height)
+        ctx.absgrad = absgrad
+        return render, alpha
+
+    @staticmethod
+    def backward(ctx, g_render, g_alpha):
+        means2d, conics, colors, opacities, backgrounds, render, alpha, ncon, offsets, flat = (
+            ctx.saved_tensors
+        )
+        width, height = ctx.size
+        v_m2d, v_abs, v_con, v_col, v_opa = load_extension().backward(
+            means2d.detach().contiguous(),
+            conics.detach().contiguous(),
+            colors.detach().contiguous(),
+            opacities.detach().contiguous(),
+            render,
+            alpha,
+            ncon,
+            offsets,
+            flat,
+            g_render.contiguous(),
+            g_alpha.contiguous(),
+            width,
+            height,
+        )
+        if ctx.absgrad:
+            # gsplat's convention: the summed per-pixel |dL/dmeans2d| is exposed as means2d.absgrad.
+            means2d.absgrad = v_abs
+        v_bg = None
+        if backgrounds is not None and ctx.needs_input_grad[4]:
+            v_bg = (g_render * (1.0 - alpha)).sum(dim=(1, 2))
+        return v_m2d, v_con, v_col, v_opa, v_bg, None, None, None, None, None
+
+
+def composite_cpu(
+    means2d: Tensor,
+    conics: Tensor,
+    colors: Tensor,
+    opacities: Tensor,
+    radii: Tensor,
+    depths: Tensor,
+    width: int,
+    height: int,
+    backgrounds: Tensor | None = None,
+    absgrad: bool = False,
+) -> tuple[Tensor, Tensor]:
+    """Same contract as :func:`saaf.splat.torch_ref.composite_torch`, in C++ (float32)."""
+    return _Composite.apply(
+        means2d.float(),
+        conics.float(),
+        colors.float(),
+        opacities.float(),
+        backgrounds,
+        radii,
+        depths,
+        int(width),
+        int(height),
+        bool(absgrad),
+    )

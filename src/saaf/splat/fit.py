@@ -1,0 +1,378 @@
+"""The ``splat`` stage: fit RGB Gaussians to a scene's train views (L1 + D-SSIM, Adam, densification)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+from tqdm import tqdm
+
+from saaf.errors import SaafError
+from saaf.io import read_torch, write_json, write_torch
+from saaf.pipeline import Run, StageResult
+from saaf.scene.camera import Camera
+from saaf.scene.scene import Scene
+from saaf.splat.gaussians import Gaussians
+from saaf.splat.rasterize import rasterize
+from saaf.splat.sh import num_sh_bases, rgb_to_sh0
+from saaf.splat.strategy import DefaultStrategy
+
+PARAM_KEYS = ("means", "quats", "scales", "opacities", "sh0", "shN")
+
+
+@dataclass
+class SplatConfig:
+    """Settings of ``saaf splat`` (defaults fit the built-in 320x240 scene at half size in minutes).
+
+    steps:            optimisation steps, one train view each.
+    downscale_factor: images and intrinsics are divided by this (2: 160x120 for the built-in scene).
+    max_gaussians:    densification never grows beyond this many Gaussians.
+    init_points:      Gaussians to start from (subsampled COLMAP points, depth points or random).
+    sh_degree:        degree of the view-dependent colour (0 = constant colour, fastest).
+    ssim_lambda:      weight of D-SSIM in the loss ``(1 - l) L1 + l (1 - SSIM)``.
+    lr_*:             Adam learning rates (3DGS values); ``lr_means`` is scaled by the scene size and
+                      decays exponentially to ``lr_means_final`` over the run.
+    init_opacity:     starting opacity of every Gaussian.
+    refine_*:         densification schedule (gsplat DefaultStrategy); refine_stop <= 0 means 70% of steps.
+    grow_grad2d:      image-plane gradient above which a Gaussian is cloned or split.
+    reset_every:      opacity reset period (steps).
+    checkpoint_every: a resumable checkpoint goes to the run's work folder this often.
+    test_every:       every ``test_every``-th view is held out (never trained on) and scored at the end.
+    backend:          rasterizer backend ("auto": gsplat on CUDA, the C++ kernel on CPU).
+    device:           "cpu" or "cuda".
+    seed:             seeds initialisation, view order and splits.
+    """
+
+    steps: int = 3000
+    downscale_factor: int = 2
+    max_gaussians: int = 40_000
+    init_points: int = 15_000
+    sh_degree: int = 0
+    ssim_lambda: float = 0.2
+    lr_means: float = 1.6e-4
+    lr_means_final: float = 1.6e-6
+    lr_scales: float = 5e-3
+    lr_quats: float = 1e-3
+    lr_opacities: float = 5e-2
+    lr_sh0: float = 2.5e-3
+    lr_shN: float = 2.5e-3 / 20
+    init_opacity: float = 0.1
+    refine_start: int = 300
+    refine_stop: int = 0
+    refine_every: int = 100
+    grow_grad2d: float = 0.0002
+    reset_every: int = 3000
+    checkpoint_every: int = 500
+    test_every: int = 8
+    backend: str = "auto"
+    device: str = "cpu"
+    seed: int = 0
+
+
+def run_splat(run: Run, cfg: SplatConfig | None = None, force: bool = False) -> StageResult:
+    """Fit the run's scene and write ``RUN/splat/{gaussians.ply, checkpoint.pt, metrics.json}``."""
+    cfg = cfg or SplatConfig()
+    _check_config(cfg)
+
+    def build(out: Path, work: Path) -> dict[str, Any]:
+        scene = run.load_scene()
+        gaussians, metrics = fit_scene(scene, cfg, work_dir=work)
+        gaussians.save(out)
+        write_json(out / "metrics.json", metrics)
+        return {k: metrics[k] for k in ("test_psnr", "train_psnr", "n_gaussians", "steps", "seconds")}
+
+    return run.run_stage("splat", dataclasses.asdict(cfg), ["scene"], build, force=force)
+
+
+def _check_config(cfg: SplatConfig) -> None:
+    if cfg.steps < 0:
+        raise SaafError("--steps", f"must be >= 0, got {cfg.steps}")
+    if cfg.downscale_factor < 1:
+        raise SaafError("--downscale", f"must be a positive integer, got {cfg.downscale_factor}")
+    if cfg.init_points < 1 or cfg.max_gaussians < 1:
+        raise SaafError("--max-gaussians", "init_points and max_gaussians must be positive")
+    if not 0 <= cfg.sh_degree <= 3:
+        raise SaafError("--sh-degree", f"must be 0..3, got {cfg.sh_degree}")
+
+
+@dataclass
+class _View:
+    index: int
+    camera: Camera
+    image: Tensor  # [H, W, 3]
+
+
+def load_views(scene: Scene, indices: list[int], downscale: int, device: str = "cpu") -> list[_View]:
+    """Images at 1/downscale (area average) with matching cameras."""
+    views = []
+    for i in indices:
+        cam = scene.frames[i].camera
+        if cam.width <= 0 or cam.height <= 0:
+            raise SaafError(scene.frames[i].image_path, f"zero-size image ({cam.width}x{cam.height})")
+        img = torch.from_numpy(scene.load_image(i))
+        if img.numel() == 0:
+            raise SaafError(scene.frames[i].image_path, "zero-size image")
+        w, h = cam.width // downscale, cam.height // downscale
+        if w < 1 or h < 1:
+            raise SaafError(
+                "--downscale", f"{downscale} leaves no pixels of a {cam.width}x{cam.height} image"
+            )
+        if downscale > 1:
+            img = img[: h * downscale, : w * downscale]
+            img = F.avg_pool2d(img.permute(2, 0, 1)[None], downscale)[0].permute(1, 2, 0)
+            cam = cam.scaled(1.0 / downscale)
+            cam = Camera(K=cam.K, w2c=cam.w2c, width=w, height=h, dist=cam.dist)
+        views.append(_View(i, cam, img.contiguous().to(device)))
+    return views
+
+
+def scene_scale(cameras: list[Camera]) -> float:
+    """1.1 x the largest distance of a camera from the cameras' centroid (3DGS / gsplat)."""
+    centres = np.stack([c.center for c in cameras])
+    return float(1.1 * np.linalg.norm(centres - centres.mean(0), axis=1).max()) or 1.0
+
+
+def initial_points(scene: Scene, train: list[int], cfg: SplatConfig) -> tuple[np.ndarray, np.ndarray, str]:
+    """Starting points [P,3] and colours [P,3] in [0,1]: COLMAP points, else depth, else random."""
+    rng = np.random.default_rng(cfg.seed)
+    if scene.points_xyz is not None and len(scene.points_xyz) > 0:
+        xyz = np.asarray(scene.points_xyz, np.float64)
+        rgb = (
+            np.asarray(scene.points_rgb, np.float64) / 255.0
+            if scene.points_rgb is not None
+            else np.full_like(xyz, 0.5)
+        )
+        if len(xyz) > cfg.init_points:
+            pick = rng.choice(len(xyz), cfg.init_points, replace=False)
+            xyz, rgb = xyz[pick], rgb[pick]
+        return xyz, rgb, "points"
+    if all(scene.frames[i].depth_path is not None for i in train):
+        per_view = max(1, math.ceil(cfg.init_points / len(train)))
+        xyz_all, rgb_all = [], []
+        for i in train:
+            depth = scene.load_depth(i)
+            img = scene.load_image(i)
+            world = scene.frames[i].camera.unproject(depth)
+            ok = np.flatnonzero((depth > 0).reshape(-1))
+            if len(ok) == 0:
+                continue
+            pick = rng.choice(ok, min(per_view, len(ok)), replace=False)
+            xyz_all.append(world.reshape(-1, 3)[pick])
+            rgb_all.append(img.reshape(-1, 3)[pick])
+        if xyz_all:
+            return np.concatenate(xyz_all), np.concatenate(rgb_all).astype(np.float64), "depth"
+    # Random points on random rays of the train cameras, between 0.3x and 1.7x the distance from a
+    # camera to the cameras' centroid (where an orbit capture puts the content).
+    cams = [scene.frames[i].camera for i in train]
+    centroid = np.stack([c.center for c in cams]).mean(0)
+    xyz = []
+    for k in range(cfg.init_points):
+        c = cams[k % len(cams)]
+        u, v = rng.uniform(0, c.width), rng.uniform(0, c.height)
+        ray = np.array([(u - c.cx) / c.fx, (v - c.cy) / c.fy, 1.0])
+        dist = max(np.linalg.norm(c.center - centroid), 1e-3) * rng.uniform(0.3, 1.7)
+        xyz.append(c.c2w[:3, :3] @ (ray * dist) + c.c2w[:3, 3])
+    xyz = np.stack(xyz)
+    return xyz, rng.uniform(0.3, 0.7, size=xyz.shape), "random"
+
+
+def init_params(
+    xyz: np.ndarray, rgb: np.ndarray, cfg: SplatConfig, device: str
+) -> dict[str, torch.nn.Parameter]:
+    """3DGS initialisation: isotropic scales from the mean distance to the 3 nearest neighbours."""
+    from scipy.spatial import cKDTree
+
+    n = len(xyz)
+    k = min(4, n)
+    dist, _ = cKDTree(xyz).query(xyz, k=k)
+    d = dist[:, 1:].mean(1) if k > 1 else np.full(n, 0.01)
+    d = np.clip(d, 1e-4, None)
+    t = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32, device=device)  # noqa: E731
+    params = {
+        "means": t(xyz),
+        "quats": t(np.tile([1.0, 0.0, 0.0, 0.0], (n, 1))),
+        "scales": t(np.log(np.repeat(d[:, None], 3, axis=1))),
+        "opacities": torch.full((n,), math.log(cfg.init_opacity / (1 - cfg.init_opacity)), device=device),
+        "sh0": rgb_to_sh0(t(rgb))[:, None, :],
+        "shN": torch.zeros(n, num_sh_bases(cfg.sh_degree) - 1, 3, device=device),
+    }
+    return {k: torch.nn.Parameter(v) for k, v in params.items()}
+
+
+def make_optimizers(params: dict[str, torch.nn.Parameter], cfg: SplatConfig, scale: float) -> dict[str, Any]:
+    lrs = {
+        "means": cfg.lr_means * scale,
+        "quats": cfg.lr_quats,
+        "scales": cfg.lr_scales,
+        "opacities": cfg.lr_opacities,
+        "sh0": cfg.lr_sh0,
+        "shN": cfg.lr_shN,
+    }
+    return {k: torch.optim.Adam([params[k]], lr=lrs[k], eps=1e-15) for k in PARAM_KEYS}
+
+
+def gaussian_window(size: int = 11, sigma: float = 1.5) -> Tensor:
+    x = torch.arange(size, dtype=torch.float32) - (size - 1) / 2
+    g = torch.exp(-(x**2) / (2 * sigma**2))
+    g = g / g.sum()
+    return g[:, None] * g[None, :]
+
+
+def ssim(a: Tensor, b: Tensor, window: int = 11, sigma: float = 1.5) -> Tensor:
+    """Mean SSIM of images [B, C, H, W] in [0, 1] with an 11x11 Gaussian window (sigma 1.5), as 3DGS."""
+    C = a.shape[1]
+    w = gaussian_window(window, sigma).to(a)[None, None].expand(C, 1, window, window)
+    pad = window // 2
+    conv = lambda x: F.conv2d(x, w, padding=pad, groups=C)  # noqa: E731
+    mu_a, mu_b = conv(a), conv(b)
+    s_aa = conv(a * a) - mu_a**2
+    s_bb = conv(b * b) - mu_b**2
+    s_ab = conv(a * b) - mu_a * mu_b
+    c1, c2 = 0.01**2, 0.03**2
+    m = ((2 * mu_a * mu_b + c1) * (2 * s_ab + c2)) / ((mu_a**2 + mu_b**2 + c1) * (s_aa + s_bb + c2))
+    return m.mean()
+
+
+def psnr(a: Tensor, b: Tensor) -> float:
+    mse = float(((a - b) ** 2).mean())
+    return float("inf") if mse == 0 else -10.0 * math.log10(mse)
+
+
+def _render(params: dict[str, Tensor], view: _View, sh_degree: int, bg: Tensor, backend: str):
+    dev = params["means"].device
+    viewmat = torch.as_tensor(view.camera.w2c, dtype=torch.float32, device=dev)[None]
+    K = torch.as_tensor(view.camera.K, dtype=torch.float32, device=dev)[None]
+    colors = torch.cat([params["sh0"], params["shN"]], dim=1)
+    out, _, info = rasterize(
+        params["means"], F.normalize(params["quats"], dim=-1), torch.exp(params["scales"]),
+        torch.sigmoid(params["opacities"]), colors, viewmat, K, view.camera.width, view.camera.height,
+        sh_degree=sh_degree, backgrounds=bg, backend=backend,
+    )  # fmt: skip
+    return out[0], info
+
+
+def fit_scene(
+    scene: Scene, cfg: SplatConfig, work_dir: Path | None = None
+) -> tuple[Gaussians, dict[str, Any]]:
+    """Fit Gaussians to ``scene``'s train views; resumes from ``work_dir/train.pt`` when present."""
+    t0 = time.perf_counter()
+    if len(scene.frames) == 0:
+        raise SaafError(scene.root, "scene has no frames")
+    train_idx, test_idx = scene.split(cfg.test_every)
+    if not train_idx:
+        raise SaafError("--test-every", "no train views are left after holding out the test views")
+    torch.manual_seed(cfg.seed)
+    device = cfg.device
+    train = load_views(scene, train_idx, cfg.downscale_factor, device)
+    scale = scene_scale([v.camera for v in train])
+    bg = torch.tensor(scene.background_color, dtype=torch.float32, device=device)[None]
+    refine_stop = cfg.refine_stop if cfg.refine_stop > 0 else int(0.7 * cfg.steps)
+    strategy = DefaultStrategy(
+        grow_grad2d=cfg.grow_grad2d,
+        refine_start_iter=cfg.refine_start,
+        refine_stop_iter=refine_stop,
+        refine_every=cfg.refine_every,
+        reset_every=cfg.reset_every,
+        max_gaussians=cfg.max_gaussians,
+    )
+    ckpt_path = work_dir / "train.pt" if work_dir is not None else None
+    start, init_source = 0, None
+    if ckpt_path is not None and ckpt_path.is_file():
+        ck = read_torch(ckpt_path)
+        params = {k: torch.nn.Parameter(ck["params"][k].to(device)) for k in PARAM_KEYS}
+        optimizers = make_optimizers(params, cfg, scale)
+        for k, opt in optimizers.items():
+            opt.load_state_dict(ck["optimizers"][k])
+        state = strategy.initialize_state(scene_scale=scale)
+        state.update({k: v.to(device) if isinstance(v, Tensor) else v for k, v in ck["strategy"].items()})
+        start, init_source = int(ck["step"]), ck["init"]
+        torch.set_rng_state(ck["rng"])
+    else:
+        xyz, rgb, init_source = initial_points(scene, train_idx, cfg)
+        if len(xyz) == 0:
+            raise SaafError(scene.root, "no points to initialise Gaussians from")
+        params = init_params(xyz, rgb, cfg, device)
+        optimizers = make_optimizers(params, cfg, scale)
+        state = strategy.initialize_state(scene_scale=scale)
+
+    gen = np.random.default_rng(cfg.seed)
+    orders = [gen.permutation(len(train)) for _ in range(cfg.steps // len(train) + 1)]
+    decay = (cfg.lr_means_final / cfg.lr_means) ** (1.0 / max(cfg.steps, 1))
+    bar = tqdm(range(start, cfg.steps), desc="splat", initial=start, total=cfg.steps, leave=False)
+    for step in bar:
+        view = train[orders[step // len(train)][step % len(train)]]
+        render, info = _render(params, view, cfg.sh_degree, bg, cfg.backend)
+        strategy.step_pre_backward(params, optimizers, state, step, info)
+        l1 = (render - view.image).abs().mean()
+        d_ssim = 1.0 - ssim(render.permute(2, 0, 1)[None], view.image.permute(2, 0, 1)[None])
+        loss = (1.0 - cfg.ssim_lambda) * l1 + cfg.ssim_lambda * d_ssim
+        if not torch.isfinite(loss):
+            raise SaafError(
+                "splat", f"training diverged at step {step} (non-finite loss); lower the learning rates"
+            )
+        loss.backward()
+        for opt in optimizers.values():
+            opt.step()
+            opt.zero_grad(set_to_none=True)
+        optimizers["means"].param_groups[0]["lr"] = cfg.lr_means * scale * decay ** (step + 1)
+        strategy.step_post_backward(params, optimizers, state, step, info)
+        if step % 10 == 0:
+            bar.set_postfix(
+                loss=f"{loss.item():.4f}",
+                psnr=f"{psnr(render.detach(), view.image):.2f}",
+                n=len(params["means"]),
+            )
+        if ckpt_path is not None and cfg.checkpoint_every > 0 and (step + 1) % cfg.checkpoint_every == 0:
+            write_torch(
+                ckpt_path,
+                {
+                    "params": {k: p.detach().cpu() for k, p in params.items()},
+                    "optimizers": {k: o.state_dict() for k, o in optimizers.items()},
+                    "strategy": {k: v.cpu() if isinstance(v, Tensor) else v for k, v in state.items()},
+                    "step": step + 1,
+                    "init": init_source,
+                    "rng": torch.get_rng_state(),
+                },
+            )
+    bar.close()
+    for k in PARAM_KEYS:
+        if not bool(torch.isfinite(params[k]).all()):
+            raise SaafError("splat", f"parameter '{k}' became non-finite; lower the learning rates")
+    fit_seconds = time.perf_counter() - t0
+
+    with torch.no_grad():
+        train_psnr = float(
+            np.mean([psnr(_render(params, v, cfg.sh_degree, bg, cfg.backend)[0], v.image) for v in train])
+        )
+        test = load_views(scene, test_idx, cfg.downscale_factor, device)
+        test_scores = [psnr(_render(params, v, cfg.sh_degree, bg, cfg.backend)[0], v.image) for v in test]
+    g = Gaussians(
+        **{k: params[k].detach().cpu() for k in PARAM_KEYS},
+        sh_degree=cfg.sh_degree,
+        step=cfg.steps,
+        background=tuple(float(x) for x in scene.background_color),
+    )
+    metrics = {
+        "train_psnr": round(train_psnr, 3),
+        "test_psnr": round(float(np.mean(test_scores)), 3) if test_scores else None,
+        "test_psnr_per_view": {str(v.index): round(s, 3) for v, s in zip(test, test_scores, strict=True)},
+        "train_views": train_idx,
+        "test_views": test_idx,
+        "steps": cfg.steps,
+        "resumed_from": start,
+        "n_gaussians": len(g),
+        "init": init_source,
+        "resolution": [train[0].camera.width, train[0].camera.height],
+        "seconds": round(time.perf_counter() - t0, 2),
+        "fit_seconds": round(fit_seconds, 2),
+        "backend": cfg.backend,
+    }
+    return g, metrics

@@ -1,0 +1,43 @@
+"""The CUDA backend: gsplat's ``rasterization`` (optional extra ``saaf[cuda]``)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from torch import Tensor
+
+from saaf.errors import MissingDependency, SaafError
+
+
+def rasterize_gsplat(
+    means: Tensor,
+    quats: Tensor,
+    scales: Tensor,
+    opacities: Tensor,
+    colors: Tensor,
+    viewmats: Tensor,
+    Ks: Tensor,
+    width: int,
+    height: int,
+    **kwargs: Any,
+) -> tuple[Tensor, Tensor, dict[str, Any]]:
+    """Call ``gsplat.rasterization`` with the same arguments; failures become one SaafError."""
+    try:
+        import gsplat
+    except ImportError:
+        raise MissingDependency("gsplat", "cuda", "rendering CUDA tensors") from None
+    try:
+        colors_out, alphas, meta = gsplat.rasterization(
+            means, quats, scales, opacities, colors, viewmats, Ks, width, height, **kwargs
+        )
+    except (RuntimeError, ImportError, OSError, AssertionError, AttributeError) as e:
+        # gsplat imports on machines without a working CUDA toolkit and fails only here (JIT build or
+        # missing kernels); say so once instead of a long traceback.
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise SaafError(
+            "backend=gsplat",
+            f"gsplat failed to rasterize ({first}); it needs a CUDA GPU and toolkit. "
+            "Move the tensors to the CPU to use saaf's C++ rasterizer",
+        ) from None
+    meta["backend"] = "gsplat"
+    return colors_out, alphas, meta
