@@ -99,6 +99,10 @@ def _check_config(cfg: SplatConfig) -> None:
         raise SaafError("--downscale", f"must be a positive integer, got {cfg.downscale_factor}")
     if cfg.init_points < 1 or cfg.max_gaussians < 1:
         raise SaafError("--max-gaussians", "init_points and max_gaussians must be positive")
+    for f in dataclasses.fields(cfg):
+        value = getattr(cfg, f.name)
+        if f.name.startswith("lr_") and not (math.isfinite(value) and value >= 0):
+            raise SaafError(f.name, f"learning rate must be finite and >= 0, got {value}")
     if not 0 <= cfg.sh_degree <= 3:
         raise SaafError("--sh-degree", f"must be 0..3, got {cfg.sh_degree}")
 

@@ -1,0 +1,207 @@
+"""The splat stage on a tiny scene rendered from known Gaussians: it fits, resumes, exports, and fails
+clearly on bad scenes."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from saaf.errors import SaafError
+from saaf.io import write_png
+from saaf.pipeline import Run
+from saaf.scene.camera import Camera
+from saaf.scene.load import load_scene
+from saaf.scene.scene import Scene
+from saaf.splat import Gaussians, SplatConfig, rasterize, run_splat
+from saaf.splat.fit import fit_scene, ssim
+
+W, H, VIEWS = 48, 36, 9
+
+
+def orbit_c2w_gl(angle: float, radius: float = 2.0, height: float = 0.8) -> np.ndarray:
+    """Camera-to-world (OpenGL axes) on a circle, looking at the origin."""
+    eye = np.array([radius * math.cos(angle), radius * math.sin(angle), height])
+    fwd = -eye / np.linalg.norm(eye)
+    right = np.cross(fwd, [0.0, 0.0, 1.0])
+    right /= np.linalg.norm(right)
+    up = np.cross(right, fwd)
+    c2w = np.eye(4)
+    c2w[:3, 0], c2w[:3, 1], c2w[:3, 2], c2w[:3, 3] = right, up, -fwd, eye
+    return c2w
+
+
+@pytest.fixture(scope="module")
+def tiny_scene(tmp_path_factory):
+    """A folder scene (transforms.json, images, millimetre depth) rendered from 300 coloured Gaussians."""
+    root = tmp_path_factory.mktemp("tiny_scene")
+    g = torch.Generator().manual_seed(0)
+    n = 300
+    means = (torch.rand(n, 3, generator=g) - 0.5) * 0.8
+    quats = torch.randn(n, 4, generator=g)
+    scales = torch.rand(n, 3, generator=g) * 0.05 + 0.03
+    opac = torch.rand(n, generator=g) * 0.5 + 0.5
+    colors = torch.rand(n, 3, generator=g)
+    f = 50.0
+    K = Camera.intrinsics(f, f, W / 2, H / 2)
+    frames = []
+    (root / "images").mkdir()
+    (root / "depth").mkdir()
+    for i in range(VIEWS):
+        c2w = orbit_c2w_gl(2 * math.pi * i / VIEWS)
+        cam = Camera.from_c2w_gl(c2w, K, W, H)
+        out, alpha, _ = rasterize(
+            means, quats, scales, opac, colors, torch.tensor(cam.w2c, dtype=torch.float32)[None],
+            torch.tensor(K, dtype=torch.float32)[None], W, H, backgrounds=torch.ones(1, 3),
+            render_mode="RGB+ED", backend="cpu",
+        )  # fmt: skip
+        rgb = (out[0, ..., :3].clamp(0, 1).numpy() * 255).round().astype(np.uint8)
+        depth = torch.where(alpha[0, ..., 0] > 0.5, out[0, ..., 3], torch.zeros(H, W))
+        write_png(root / "images" / f"frame_{i:03d}.png", rgb)
+        write_png(root / "depth" / f"frame_{i:03d}.png", (depth.numpy() * 1000).round().astype(np.uint16))
+        frames.append({"file_path": f"images/frame_{i:03d}.png", "transform_matrix": c2w.tolist()})
+    meta = {"fl_x": f, "fl_y": f, "cx": W / 2, "cy": H / 2, "w": W, "h": H, "camera_model": "PINHOLE",
+            "depth_unit_scale_factor": 0.001, "frames": frames}  # fmt: skip
+    (root / "transforms.json").write_text(json.dumps(meta))
+    return root
+
+
+def small_cfg(**kw) -> SplatConfig:
+    base = dict(steps=150, downscale_factor=1, init_points=600, max_gaussians=2000, refine_start=40,
+                refine_every=40, test_every=4, checkpoint_every=0)  # fmt: skip
+    base.update(kw)
+    return SplatConfig(**base)
+
+
+def test_fit_reaches_good_held_out_psnr_from_depth(tiny_scene):
+    scene = load_scene(tiny_scene)
+    g, m = fit_scene(scene, small_cfg())
+    assert m["init"] == "depth"
+    assert m["test_views"] == [0, 4, 8] and 0 not in m["train_views"]
+    assert m["train_psnr"] > 24.0, m
+    assert m["test_psnr"] > 20.0, m
+    assert m["n_gaussians"] > 600  # densification grew the set
+    assert len(g) == m["n_gaussians"] and g.background == (1.0, 1.0, 1.0)
+
+
+def test_random_init_also_learns(tiny_scene):
+    scene = load_scene(tiny_scene)
+    for f in scene.frames:
+        f.depth_path = None
+    _, m = fit_scene(scene, small_cfg(steps=60, refine_start=1000))
+    assert m["init"] == "random"
+    # a white image against these renders scores ~10 dB; even 60 steps from random points beat it
+    assert m["train_psnr"] > 13.0, m
+
+
+def test_run_splat_writes_artifacts_and_skips_when_unchanged(tiny_scene, tmp_path):
+    run = Run.create(tmp_path / "run", tiny_scene)
+    cfg = small_cfg(steps=30, refine_start=1000)
+    res = run_splat(run, cfg)
+    assert not res.skipped
+    d = run.stage_dir("splat")
+    for name in ("gaussians.ply", "checkpoint.pt", "metrics.json"):
+        assert (d / name).is_file(), name
+    metrics = json.loads((d / "metrics.json").read_text())
+    assert metrics["steps"] == 30 and metrics["test_psnr"] is not None
+    ck = torch.load(d / "checkpoint.pt", weights_only=True)
+    assert {"means", "quats", "scales", "opacities", "sh0", "shN", "sh_degree", "step"} <= set(ck)
+    assert ck["sh0"].shape == (len(ck["means"]), 1, 3)
+    from_ply = Gaussians.load(d / "gaussians.ply")
+    torch.testing.assert_close(from_ply.means, ck["means"])
+    assert run_splat(run, cfg).skipped
+
+
+def test_resume_after_a_crash_matches_an_uninterrupted_fit(tiny_scene, tmp_path, monkeypatch):
+    scene = load_scene(tiny_scene)
+    cfg = small_cfg(steps=40, refine_start=5, refine_every=10, checkpoint_every=20)
+    straight, _ = fit_scene(scene, cfg)
+
+    from saaf.splat import strategy
+
+    original = strategy.DefaultStrategy.step_post_backward
+
+    def crash_at_30(self, params, optimizers, state, step, info, packed=False):
+        if step == 30:
+            raise KeyboardInterrupt
+        return original(self, params, optimizers, state, step, info, packed)
+
+    work = tmp_path / "work"
+    work.mkdir()
+    monkeypatch.setattr(strategy.DefaultStrategy, "step_post_backward", crash_at_30)
+    with pytest.raises(KeyboardInterrupt):
+        fit_scene(scene, cfg, work_dir=work)
+    monkeypatch.setattr(strategy.DefaultStrategy, "step_post_backward", original)
+    assert (work / "train.pt").is_file()
+    resumed, m = fit_scene(scene, cfg, work_dir=work)
+    assert m["resumed_from"] == 20
+    assert len(resumed) == len(straight)
+    torch.testing.assert_close(resumed.means, straight.means, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(resumed.sh0, straight.sh0, atol=1e-5, rtol=1e-5)
+
+
+def test_cli_splat_command(tiny_scene, tmp_path):
+    from saaf.app.cli import app
+
+    out = tmp_path / "cli_run"
+    args = [
+        "splat",
+        str(tiny_scene),
+        "--out",
+        str(out),
+        "--steps",
+        "20",
+        "--downscale",
+        "2",
+        "--test-every",
+        "4",
+    ]
+    res = CliRunner().invoke(app, args)
+    assert res.exit_code == 0, res.output
+    assert "held-out PSNR" in res.output
+    m = json.loads((out / "splat" / "metrics.json").read_text())
+    assert m["resolution"] == [W // 2, H // 2]
+    res2 = CliRunner().invoke(app, args)
+    assert "skipped" in res2.output
+
+
+def test_bad_scenes_and_configs_raise_saaf_error(tiny_scene, tmp_path):
+    scene = load_scene(tiny_scene)
+    empty = Scene(root=tmp_path, frames=[], source_format="transforms")
+    with pytest.raises(SaafError, match="no frames"):
+        fit_scene(empty, small_cfg())
+    with pytest.raises(SaafError, match="no pixels"):
+        fit_scene(scene, small_cfg(downscale_factor=100))
+    with pytest.raises(SaafError, match="--steps"):
+        run_splat(Run.create(tmp_path / "r", tiny_scene), small_cfg(steps=-1))
+    zero = Scene(root=tmp_path, frames=list(scene.frames), source_format="transforms")
+    f0 = zero.frames[1]
+    zero.frames[1] = type(f0)(
+        index=f0.index, name=f0.name, image_path=f0.image_path,
+        camera=Camera(K=f0.camera.K, w2c=f0.camera.w2c, width=0, height=0),
+    )  # fmt: skip
+    with pytest.raises(SaafError, match="zero-size"):
+        fit_scene(zero, small_cfg())
+    with pytest.raises(SaafError, match="learning rate"):
+        run_splat(Run.create(tmp_path / "r", tiny_scene), small_cfg(lr_means=float("nan")))
+    # a checkpoint whose parameters went non-finite: resuming names the bad parameter
+    work = tmp_path / "work"
+    work.mkdir()
+    fit_scene(scene, small_cfg(steps=5, checkpoint_every=5), work_dir=work)
+    ck = torch.load(work / "train.pt", weights_only=True)
+    ck["params"]["means"][0, 0] = float("nan")
+    torch.save(ck, work / "train.pt")
+    with pytest.raises(SaafError, match="NaN or infinite"):
+        fit_scene(scene, small_cfg(steps=10, checkpoint_every=5), work_dir=work)
+
+
+def test_ssim_is_one_for_equal_images_and_drops_with_noise():
+    g = torch.Generator().manual_seed(0)
+    a = torch.rand(1, 3, 24, 24, generator=g)
+    assert float(ssim(a, a)) == pytest.approx(1.0, abs=1e-5)
+    noisy = (a + 0.2 * torch.randn(a.shape, generator=g)).clamp(0, 1)
+    assert float(ssim(a, noisy)) < 0.9
