@@ -259,6 +259,44 @@ def test_builtin_scene_check(small_scene):
     from saaf.track.tracker import TrackConfig, track_scene
 
     ts, _ = track_scene(load_scene(small_scene), TrackConfig(), progress=False)
-    obj = ts.metrics["summary"]["object"]
+    summary = ts.metrics["summary"]
+    obj = summary["object"]
+    assert obj["eligible"] >= 5
+    assert obj["exactly_one_track"] == obj["eligible"]
     assert obj["mean_iou"] >= 0.85
-    assert obj["exactly_one_track"] >= obj["eligible"] - 1
+    assert summary["spurious_tracks"] <= 1
+
+
+def test_metrics_count_duplicates_spurious_tracks_and_switches(toy_scene):
+    from saaf.track.metrics import track_metrics
+    from saaf.track.tracker import TrackSet
+
+    maps = {}
+    for f in range(6):
+        gt = toy_scene.load_instance(f)
+        m = gt.copy()
+        m[gt == 5] = 7 if f < 3 else 5  # the box changes id half-way: 3 switches against its majority
+        m[(gt == 6) & (np.arange(gt.shape[1]) < gt.shape[1] // 2)] = 8  # sphere 6 split in two tracks
+        m[:2] = 9  # a strip on top of everything
+        maps[f] = m.astype(np.int32)
+    toy_scene.background_id = 1  # treat the floor as "nothing", so a track on it is spurious
+    try:
+        ts = TrackSet.from_maps(maps, "test")
+        m = track_metrics(ts, toy_scene)
+    finally:
+        toy_scene.background_id = 0
+    rows = {r["gt_id"]: r for r in m["instances"]}
+    assert rows[5]["id_switches"] == 3 and rows[5]["iou"] < 0.9
+    assert rows[3]["iou"] == pytest.approx(1.0) and rows[3]["tracks"] == 1
+    assert 1 not in rows and 1 in m["spurious"]
+    assert m["summary"]["duplicate_tracks"]["object"] >= 1
+
+
+def test_contained_fragments_merge_only_on_repeated_evidence():
+    from saaf.track.tracker import FrameEvents, _merge_contained
+
+    maps = {f: np.array([[1, 1, 2], [3, 3, 0]], np.int32) for f in range(5)}
+    events = [FrameEvents(contained=[(2, 1)], refined={1}) for _ in range(4)] + [FrameEvents(refined={1, 3})]
+    events[0].contained.append((3, 1))  # one leaky proposal: not enough to merge track 3
+    assert _merge_contained(maps, events) == 1
+    assert all(set(np.unique(m)) == {0, 1, 3} for m in maps.values())

@@ -221,18 +221,33 @@ def _view_distance(frames: FrameData, a: int, b: int, scale: float) -> float:
     return float(np.linalg.norm(ca.center - cb.center) / scale + 1.0 - ca.c2w[:3, 2] @ cb.c2w[:3, 2])
 
 
+@dataclass
+class FrameEvents:
+    """What one frame says about pairs of tracks, for the end-of-loop merge.
+
+    contained: (small, big) pairs where the small track lay inside the proposal that refined the big one
+        (a handle split from its mug in an earlier view, a piece of floor).
+    refined: tracks refined by proposals of their own in this frame (seen apart: evidence against
+        merging any two of them).
+    """
+
+    contained: list[tuple[int, int]] = field(default_factory=list)
+    refined: set[int] = field(default_factory=set)
+
+
 def associate(
     propagated: Masks, proposals: list[np.ndarray], next_id: int, cfg: TrackConfig
-) -> tuple[np.ndarray | None, int, dict[str, int]]:
+) -> tuple[np.ndarray | None, int, dict[str, int], FrameEvents]:
     """One frame of the loop: combine propagated tracks and new proposals into an id map.
 
-    Returns the [H, W] int32 id map (None when there is nothing in either), the next free track id and
-    counts of what happened (refined, absorbed, new, ignored proposals).
+    Returns the [H, W] int32 id map (None when there is nothing in either), the next free track id,
+    counts of what happened (refined, absorbed, new, ignored proposals) and the frame's merge evidence.
     """
     stats = {"refined": 0, "absorbed": 0, "new": 0, "ignored": 0}
+    events = FrameEvents()
     shape = next(iter(propagated.values())).shape if propagated else proposals[0].shape if proposals else None
     if shape is None:
-        return None, next_id, stats
+        return None, next_id, stats, events
     tids = list(propagated)
     P = np.stack([p.reshape(-1) for p in proposals]).astype(np.float32) if proposals else None
     T = np.stack([propagated[t].reshape(-1) for t in tids]).astype(np.float32) if tids else None
@@ -279,7 +294,13 @@ def associate(
             id_map[free] = next_id
             next_id += 1
             stats["new"] += 1
-    return id_map, next_id, stats
+    for j, ks in assigned.items():
+        events.refined.add(tids[j])
+        for k in ks:
+            for c in range(len(tids)):
+                if c != j and inter[k, c] >= 0.8 * a_t[c] and a_t[c] < 0.5 * a_p[k]:
+                    events.contained.append((tids[c], tids[j]))
+    return id_map, next_id, stats, events
 
 
 def track_frames(
@@ -300,6 +321,7 @@ def track_frames(
     maps: dict[int, np.ndarray] = {}
     no_proposals: list[int] = []
     totals = {"refined": 0, "absorbed": 0, "new": 0, "ignored": 0}
+    events: list[FrameEvents] = []
     next_id = 1
     for f in tqdm(order, desc=f"track ({segmenter.name})", unit="frame", disable=not progress):
         proposals = segmenter.propose(frames.image(f), frames.depth(f), frames.camera(f))
@@ -309,7 +331,8 @@ def track_frames(
         done = sorted(maps, key=lambda s: (_view_distance(frames, s, f, scale), s))[: cfg.num_sources]
         sources = {s: {int(t): maps[s] == t for t in np.unique(maps[s]) if t > 0} for s in done}
         propagated = propagator.propagate(sources, f) if done else {}
-        id_map, next_id, stats = associate(propagated, proposals, next_id, cfg)
+        id_map, next_id, stats, ev = associate(propagated, proposals, next_id, cfg)
+        events.append(ev)
         for k in totals:
             totals[k] += stats[k]
         h, w = frames.camera(f).height, frames.camera(f).width
@@ -318,7 +341,45 @@ def track_frames(
         raise SaafError(
             "track", f"the {segmenter.name} segmenter found no object in any of the {len(order)} frames"
         )
-    return maps, {"no_proposals": no_proposals, "raw_tracks": next_id - 1, **totals}
+    absorbed = _merge_contained(maps, events)
+    return maps, {"no_proposals": no_proposals, "raw_tracks": next_id - 1, "fragments": absorbed, **totals}
+
+
+def _merge_contained(
+    maps: dict[int, np.ndarray], events: list[FrameEvents], min_votes: int = 2, min_share: float = 0.6
+) -> int:
+    """Relabel a track as the one whose proposals kept containing it (in place; returns merges).
+
+    Merged when that happened in at least ``min_votes`` frames, in ``min_share`` of the frames the small
+    track is in, and more often than the two were refined apart: one leaky proposal (a wall plane
+    reaching over a strip of floor) is no evidence, a handle inside its mug's proposal view after view is.
+    """
+    votes: dict[tuple[int, int], int] = {}
+    for ev in events:
+        for pair in set(ev.contained):
+            votes[pair] = votes.get(pair, 0) + 1
+    present: dict[int, int] = {}
+    for m in maps.values():
+        for t in np.unique(m):
+            present[int(t)] = present.get(int(t), 0) + 1
+    target: dict[int, int] = {}
+    for (small, big), n in sorted(votes.items(), key=lambda kv: -kv[1]):
+        apart = sum(1 for ev in events if small in ev.refined and big in ev.refined)
+        enough = n >= min_votes and n >= min_share * present.get(small, 0)
+        if enough and n > apart and small not in target:
+            target[small] = big
+
+    def root(t: int) -> int:
+        seen = set()
+        while t in target and t not in seen:
+            seen.add(t)
+            t = target[t]
+        return t
+
+    for m in maps.values():
+        for small in target:
+            m[m == small] = root(small)
+    return len(target)
 
 
 def merge_and_filter(
