@@ -59,6 +59,9 @@ def test_closed_set_gives_each_selected_pixel_to_best_query():
     closed = _closed_set(scores, opens)
     assert closed[0].tolist() == [[True, False, False]]
     assert closed[1].tolist() == [[False, True, False]]
+    # Synonyms (same ground-truth ids) share their pixels instead of splitting them.
+    same = _closed_set(scores, opens, groups=[0, 0])
+    assert same[0].tolist() == same[1].tolist() == [[True, True, False]]
 
 
 def test_relevancy_prefers_the_query_over_canonical_phrases():

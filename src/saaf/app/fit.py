@@ -55,7 +55,8 @@ def fit(
             )
     if not Path(scene_root).is_dir():
         raise SaafError(scene_root, "scene folder not found")
-    cfgs = preset_configs(preset, fast)
+    wanted = [s for s in (STAGES if only is None else only) if s not in (configs or {})]
+    cfgs = preset_configs(preset, fast, stages=wanted)
     cfgs.update(configs or {})
     run = Run.create(out, scene_root)
     results = []

@@ -41,8 +41,8 @@ _BACKENDS: dict[str, dict[str, dict[str, Any]]] = {
 
 # What "fast" means per stage: few optimisation steps and a reduced resolution.
 _FAST: dict[str, dict[str, Any]] = {
-    "splat": {"steps": 400},
-    "autoencoder": {"epochs": 60},
+    "splat": {"steps": 500, "init_points": 10_000, "max_gaussians": 20_000, "refine_start": 100},
+    "autoencoder": {"epochs": 200},
     "field": {"steps": 150},
 }
 
@@ -81,6 +81,12 @@ def preset_overrides(preset: str, fast: bool = False) -> dict[str, dict[str, Any
     return out
 
 
-def preset_configs(preset: str = "offline", fast: bool = False) -> dict[str, Any]:
-    """Stage name -> config instance for ``preset`` ("offline" | "real"); ``fast`` for tests and demos."""
-    return {stage: build_config(stage, **kw) for stage, kw in preset_overrides(preset, fast).items()}
+def preset_configs(
+    preset: str = "offline", fast: bool = False, stages: list[str] | tuple[str, ...] | None = None
+) -> dict[str, Any]:
+    """Stage name -> config instance for ``preset`` ("offline" | "real"); ``fast`` for tests and demos.
+
+    ``stages`` limits the configs built (and the stage packages imported) to those named.
+    """
+    overrides = preset_overrides(preset, fast)
+    return {s: build_config(s, **kw) for s, kw in overrides.items() if stages is None or s in stages}

@@ -103,11 +103,16 @@ def _gt_mask(gt: np.ndarray, ids: list[int]) -> np.ndarray:
     return np.isin(gt, ids)
 
 
-def _closed_set(scores: np.ndarray, opens: np.ndarray) -> np.ndarray:
-    """Closed-set masks [Q, H, W]: pixels selected by any query [Q, H, W] go to the best-scoring query."""
+def _closed_set(scores: np.ndarray, opens: np.ndarray, groups: list[int] | None = None) -> np.ndarray:
+    """Closed-set masks [Q, H, W]: each pixel selected by any query (opens [Q, H, W]) goes to the query
+    that scores it highest (scores [Q, H, W]). Queries of the same ``groups`` value (synonyms: the same
+    ground-truth ids) share their pixels, so that "bread" and "loaf of bread" do not split the loaf."""
+    if not len(scores):
+        return opens
+    groups = list(range(len(scores))) if groups is None else groups
     fg = opens.any(axis=0)
-    best = scores.argmax(axis=0)
-    return np.stack([fg & (best == j) for j in range(len(scores))]) if len(scores) else opens
+    best = np.asarray(groups)[scores.argmax(axis=0)]
+    return np.stack([fg & (best == g) for g in groups])
 
 
 def _timed(fn, repeats: int) -> tuple[Any, float]:
@@ -138,10 +143,12 @@ def score_views(
     iou: dict[str, dict[int, float]] = {}
     closed_iou: dict[str, dict[int, float]] = {}
     masks = {}
+    targets = [tuple(sorted(queries[k].ids)) for k in specific]
+    groups = [targets.index(t) for t in targets]
     for v in views:
         gt = scene.load_instance(v)
         opens, scores = predict(v)
-        closed = _closed_set(scores, opens)
+        closed = _closed_set(scores, opens, groups)
         masks[v] = opens
         for j, k in enumerate(specific):
             g = _gt_mask(gt, queries[k].ids)

@@ -328,6 +328,11 @@ def write_report(metrics: dict[str, Any], view_data: list, run) -> str:
             f"<p>LangSplat-style / SaaF latency: <b>{lat['ratio_langsplat_over_saaf']:.2f}×</b> "
             f"(without text encoding {lat['ratio_without_text']:.2f}×), view {lat['view']}.</p>"
         )
+    parts.append(
+        "<p>Text encoding is the run's own text encoder, which caches the embeddings of texts it has seen "
+        "(a repeated query is a cache lookup); the comparison that matters is compression / decoding plus "
+        "scoring. All parts run on the CPU in one process.</p>"
+    )
     parts.append(_figure("fig-latency", latency_figure(lat), "median latency per query, split into parts"))
     parts.append("</section>")
 
