@@ -25,7 +25,7 @@ _TOO_ABSTRACT = {
     "living_thing", "organism", "instrumentality", "artifact", "physical_object", "part", "relation",
     "solid", "substance", "natural_object", "plant_part", "plant_organ", "reproductive_structure",
 }  # fmt: skip
-_MAX_HYPERNYM_DEPTH = 6
+_MAX_HYPERNYM_DEPTH = 4
 
 
 def _plural(word: str) -> str:
@@ -58,28 +58,55 @@ class WordNetLexicon:
             warnings.simplefilter("ignore")
             self.wn = wordnet()
 
-    def noun_synset(self, *names: str):
-        """The first concrete noun sense of the first of ``names`` that WordNet knows, or None."""
+    def _senses(self, name: str) -> list:
+        name = name.strip().replace(" ", "_")
+        return self.wn.synsets(name, pos="n") if name else []
+
+    def noun_synset(self, names: list[str], anchors: list[str] = ()):
+        """The noun sense of the first of ``names`` that WordNet knows, or None.
+
+        With ``anchors`` (the scene's supercategories) the sense must have one of them among its
+        hypernyms ("duck" under "toy" is none of WordNet's ducks: None); without, or when WordNet knows no
+        anchor, the first concrete sense (``mug.n.01`` is "mugful", ``mug.n.04`` the drinking vessel).
+        """
+        anchor_senses = {a for name in anchors for a in self._senses(name)}
         for name in names:
-            senses = self.wn.synsets(name.strip().replace(" ", "_"), pos="n") if name.strip() else []
+            senses = self._senses(name)
+            if anchor_senses:
+                fits = [s for s in senses if anchor_senses & set(s.closure(lambda x: x.hypernyms()))]
+                if fits:
+                    return fits[0]
+                continue
             concrete = [s for s in senses if s.lexname() in _CONCRETE]
             if concrete or senses:
                 return (concrete or senses)[0]
         return None
 
-    def synonyms(self, *names: str) -> list[str]:
-        """Lemmas of ``noun_synset(*names)``."""
-        s = self.noun_synset(*names)
+    def synonyms(self, names: list[str], anchors: list[str] = ()) -> list[str]:
+        """Lemmas of ``noun_synset(names, anchors)``."""
+        s = self.noun_synset(names, anchors)
         return [_phrase(n) for n in s.lemma_names()] if s is not None else []
 
-    def hypernyms(self, *names: str) -> list[str]:
-        """Hypernyms along ``noun_synset(*names)``'s first path up, nearest first, abstract ones dropped."""
-        s = self.noun_synset(*names)
+    def hypernyms(self, names: list[str], anchors: list[str] = ()) -> list[str]:
+        """Hypernyms of ``noun_synset(names, anchors)`` (else of the first anchor WordNet knows, itself
+        included) over all paths up, nearest first and by name within a level, abstract ones dropped."""
+        s = self.noun_synset(names, anchors)
+        level = [] if s is None else sorted(s.hypernyms() + s.instance_hypernyms(), key=lambda x: x.name())
         if s is None:
-            return []
-        path = s.hypernym_paths()[0][::-1][1 : 1 + _MAX_HYPERNYM_DEPTH]
-        # Only each synset's head lemma: later ones are often odd ("green goods" for produce).
-        return [_phrase(h.lemma_names()[0]) for h in path if h.lemma_names()[0].lower() not in _TOO_ABSTRACT]
+            level = next(([a] for name in anchors for a in self._senses(name)[:1]), [])
+        out, seen = [], set()
+        for _ in range(_MAX_HYPERNYM_DEPTH):
+            nxt = []
+            for h in level:
+                if h in seen:
+                    continue
+                seen.add(h)
+                # Only each synset's head lemma: later ones are often odd ("green goods" for produce).
+                if h.lemma_names()[0].lower() not in _TOO_ABSTRACT:
+                    out.append(_phrase(h.lemma_names()[0]))
+                nxt += h.hypernyms() + h.instance_hypernyms()
+            level = sorted(set(nxt) - seen, key=lambda x: x.name())
+        return out
 
     def colour_words(self, colour: str) -> list[str]:
         """The colour and its near-synonyms from its first adjective sense (red -> crimson, scarlet, ...)."""
@@ -188,14 +215,16 @@ class OfflineLabeller(Labeller):
         name = inst.label or inst.category
         cat = inst.category or name
         colours = self.lex.colour_words(inst.color)
-        cat_syns = list(dict.fromkeys([cat] + self.lex.synonyms(cat)))[:4]
-        # The full name first where WordNet has it ("loaf of bread"), else the category ("duck").
-        supers = list(dict.fromkeys(list(inst.supercategories) + self.lex.hypernyms(name, cat)))
+        anchors = list(inst.supercategories)
+        cat_syns = list(dict.fromkeys([cat] + self.lex.synonyms([cat], anchors)))[:4]
+        # The full name first where WordNet has it ("loaf of bread"), else the category.
+        supers = list(dict.fromkeys(anchors + self.lex.hypernyms([name, cat], anchors)))
         supers = [s for s in supers if s.lower() not in {c.lower() for c in cat_syns}]
 
         specific = [name, _article(name), f"the {name}"]
         if inst.description:
-            specific.append(inst.description)
+            bare = inst.description.split(" ", 1)[-1] if inst.description.split()[0] in ("a", "an") else ""
+            specific += [inst.description] + ([bare, f"the {bare}"] if bare else [])
         specific += [f"{c} {s}" for c in colours for s in cat_syns[:2]]
         specific += [f"{shape} {name}" for shape in shapes[:2]]
         specific.append(f"a photo of {_article(name)}")
@@ -230,6 +259,8 @@ class OfflineLabeller(Labeller):
         supercategory = []
         for s in supers:
             supercategory += [s, f"some kind of {s}", f"a type of {s}", f"a kind of {s}", f"{s} item"]
+            if inst.kind == "object":
+                supercategory.append(f"{s} on the table")
         if inst.kind == "object":
             supercategory += ["object", "thing", "something on the table"]
         else:
