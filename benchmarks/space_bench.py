@@ -17,7 +17,6 @@ import argparse
 import json
 import multiprocessing
 import os
-import platform
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -306,6 +305,7 @@ def main() -> None:
     ap.add_argument(
         "--logo-dims", default="8", help="code dimensions that also get the leave-one-group-out run"
     )
+    ap.add_argument("--logo-norm-weights", default="0,1", help="norm-term weights that get the LOGO run")
     ap.add_argument("--langsplat", action="store_true", help="also train the LangSplat-style baseline")
     ap.add_argument("--no-logo", action="store_true", help="skip the leave-one-group-out variant")
     ap.add_argument(
@@ -368,57 +368,73 @@ def main() -> None:
 
     PREPS[:] = preps
     tasks = []
-    for st in settings(dims, norm_weights, args.langsplat):
+    # Seed-major order: the partial report written along the way covers every setting evenly.
+    for seed in range(args.seeds):
         for pi, prep in enumerate(preps):
-            for seed in range(args.seeds):
+            for st in settings(dims, norm_weights, args.langsplat):
                 tasks.append((st, pi, seed, epochs, False))
                 logo_ok = str(st["code_dim"]) in args.logo_dims.split(",") and st["variant"] == "saaf"
+                logo_ok = logo_ok and st["norm_weight"] in [
+                    float(w) for w in args.logo_norm_weights.split(",")
+                ]
                 if not args.no_logo and logo_ok and logo_group(prep) is not None:
                     tasks.append((st, pi, seed, epochs, True))
-    if args.paper_seeds:
-        paper = {"variant": "paper", "code_dim": 3, "norm_weight": 0.0}
-        tasks += [(paper, 0, seed, None, False) for seed in range(args.paper_seeds)]
+    paper = {"variant": "paper", "code_dim": 3, "norm_weight": 0.0}
+    tasks += [(paper, 0, seed, None, False) for seed in range(args.paper_seeds)]
+    all_settings = [*settings(dims, norm_weights, args.langsplat), *([paper] if args.paper_seeds else [])]
     print(f"{len(tasks)} trainings on {args.jobs} process(es)", flush=True)
     done = []
     ctx = multiprocessing.get_context("fork")  # workers inherit the prepared scenes
+    meta = {"args": args, "preps": preps, "convergence": convergence, "t0": t_all, "n_tasks": len(tasks)}
     with ProcessPoolExecutor(max_workers=args.jobs, mp_context=ctx, initializer=_worker_init) as pool:
         for i, r in enumerate(pool.map(run_task, tasks)):
             done.append(r)
             if (i + 1) % 10 == 0 or i + 1 == len(tasks):
+                write_json(args.out, build_report(done, all_settings, meta))
                 print(
                     f"  {i + 1}/{len(tasks)} trainings done ({time.perf_counter() - t_all:.0f} s)", flush=True
                 )
+    report = build_report(done, all_settings, meta)
+    write_json(args.out, report)
+    for k, r in report["results"].items():
+        h = r["held_out"]
+        print(
+            f"{k}: "
+            + " ".join(f"{n}={h[n]['auroc']['mean']:.3f}" for n in SCORERS if n in h)
+            + f" top1={h['retrieval_top1']['mean']:.3f} t={r['train_seconds_builtin']:.1f}s",
+            flush=True,
+        )
+    b = report["best"]
+    print(f"best: {b['setting']} with {b['scorer']} (AUROC {b['auroc']:.3f}); wrote {args.out}")
 
+
+def build_report(done: list[dict], all_settings: list[dict], meta: dict) -> dict:
+    """The JSON report from the finished trainings (also written part-way, with ``complete`` false)."""
+    args, preps = meta["args"], meta["preps"]
     results: dict = {}
     per_run: dict = {}
-    for st in [*settings(dims, norm_weights, args.langsplat), *([paper] if args.paper_seeds else [])]:
+    strip = ("key", "logo", "scene", "seed", "group_ids")
+    for st in all_settings:
         k = key(st)
         rows = [r for r in done if r["key"] == k and not r["logo"]]
+        if not rows:
+            continue
         logo_rows = [r for r in done if r["key"] == k and r["logo"]]
         per_run[k] = rows + logo_rows
-        strip = ("key", "logo", "scene", "seed", "group_ids")
+        builtin = [r["train_seconds"] for r in rows if r["scene"] == preps[0].name]
         results[k] = {
             "setting": st,
+            "runs": len(rows),
             "held_out": summarise([{a: v for a, v in r.items() if a not in strip} for r in rows]),
             "leave_one_group_out": summarise(
                 [{a: v for a, v in r.items() if a not in strip} for r in logo_rows]
             )
             if logo_rows
             else None,
-            "train_seconds_builtin": float(
-                np.mean([r["train_seconds"] for r in rows if r["scene"] == preps[0].name])
-            ),
+            "train_seconds_builtin": float(np.mean(builtin)) if builtin else None,
             "epochs": rows[0]["epochs"],
             "batch_size": rows[0]["batch_size"],
         }
-        h = results[k]["held_out"]
-        print(
-            f"{k}: "
-            + " ".join(f"{n}={h[n]['auroc']['mean']:.3f}" for n in SCORERS if n in h)
-            + f" top1={h['retrieval_top1']['mean']:.3f} t={results[k]['train_seconds_builtin']:.1f}s",
-            flush=True,
-        )
-
     best_key, best_scorer, best_val = None, None, -1.0
     for k, r in results.items():
         if not k.startswith("d"):
@@ -427,9 +443,10 @@ def main() -> None:
             h = r["held_out"].get(n)
             if h and r["held_out"]["retrieval_top1"]["mean"] >= 0.9 and h["auroc"]["mean"] > best_val:
                 best_key, best_scorer, best_val = k, n, h["auroc"]["mean"]
-    report = {
+    return {
         "benchmark": "space_bench",
-        "machine": f"{os.cpu_count()}-core CPU shared, 1 torch thread, {platform.processor() or 'cpu'}",
+        "complete": len(done) == meta["n_tasks"],
+        "machine": f"{os.cpu_count()}-core CPU shared with other jobs, 1 torch thread per training process",
         "date": time.strftime("%Y-%m-%d"),
         "features": preps[0].source,
         "simulated": True,
@@ -444,17 +461,15 @@ def main() -> None:
             for p in preps
         },
         "seeds": args.seeds,
-        "epochs": epochs,
-        "convergence": convergence,
+        "jobs": args.jobs,
+        "convergence": meta["convergence"],
         "results": results,
         "best": {"setting": best_key, "scorer": best_scorer, "auroc": best_val},
         "paper": {k: results[k]["held_out"].get("norm") for k in ("d3_norm0", "paper_exact") if k in results},
         "per_run": per_run,
-        "total_seconds": time.perf_counter() - t_all,
-        "command": " ".join([Path(sys.executable).name, *sys.argv]),
+        "total_seconds": time.perf_counter() - meta["t0"],
+        "command": " ".join(["python", *sys.argv]),
     }
-    write_json(args.out, report)
-    print(f"best: {best_key} with {best_scorer} (AUROC {best_val:.3f}); wrote {args.out}")
 
 
 if __name__ == "__main__":

@@ -38,7 +38,7 @@ VARIANT_DEFAULTS: dict[str, dict[str, Any]] = {
         "scorer": "combined",
         "norm_weight": 1.0,
         "metric_weight": 1.0,
-        "epochs": 80,
+        "epochs": 60,
         "batch_size": 256,
     },
     "paper": {
@@ -67,7 +67,7 @@ class SpaceConfig:
     variant: str = "saaf"  # saaf (measured best) | paper (d=3, norm test) | langsplat (reconstruction only)
     code_dim: int | None = None  # d; saaf 8, paper and langsplat 3
     labels: str = "multiple"  # label set used for training: none | specific | multiple (paper's ablation)
-    epochs: int | None = None  # paper 500; saaf: where the loss has converged (benchmarks/space_bench.py)
+    epochs: int | None = None  # paper and langsplat 500; saaf 60 (held-out metrics level off, space_bench)
     lr: float = 0.007  # Adam, the paper's learning rate
     batch_size: int | None = None  # paper 1024; saaf 256 (more steps per epoch, cheaper mining)
     neg_margin: float = 0.5  # M: negative pairs are penalised by relu(s - M)
