@@ -121,7 +121,7 @@ def main() -> None:
         "--only", choices=["raster", "fit"], help="run one part only (the other is kept from the file)"
     )
     ap.add_argument(
-        "--fit-threads", type=int, default=2, help="torch threads for the fit (the machine has 2)"
+        "--fit-threads", type=int, default=1, help="torch threads for the fit (1: the CPU is shared)"
     )
     args = ap.parse_args()
     result = json.loads(OUT.read_text()) if OUT.is_file() else {}

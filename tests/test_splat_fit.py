@@ -205,3 +205,23 @@ def test_ssim_is_one_for_equal_images_and_drops_with_noise():
     assert float(ssim(a, a)) == pytest.approx(1.0, abs=1e-5)
     noisy = (a + 0.2 * torch.randn(a.shape, generator=g)).clamp(0, 1)
     assert float(ssim(a, noisy)) < 0.9
+
+
+def test_ssim_matches_a_direct_2d_window():
+    """The separable filter equals the 11x11 Gaussian window applied directly (zero padding, as 3DGS)."""
+    import torch.nn.functional as F
+
+    from saaf.splat.fit import gaussian_window
+
+    g = torch.Generator().manual_seed(1)
+    a, b = torch.rand(1, 3, 20, 17, generator=g), torch.rand(1, 3, 20, 17, generator=g)
+    w1 = gaussian_window()
+    w = (w1[:, None] * w1[None, :])[None, None].expand(3, 1, 11, 11)
+    conv = lambda x: F.conv2d(x, w, padding=5, groups=3)  # noqa: E731
+    mu_a, mu_b = conv(a), conv(b)
+    s_aa, s_bb, s_ab = conv(a * a) - mu_a**2, conv(b * b) - mu_b**2, conv(a * b) - mu_a * mu_b
+    c1, c2 = 0.01**2, 0.03**2
+    direct = (
+        ((2 * mu_a * mu_b + c1) * (2 * s_ab + c2)) / ((mu_a**2 + mu_b**2 + c1) * (s_aa + s_bb + c2))
+    ).mean()
+    assert float(ssim(a, b)) == pytest.approx(float(direct), abs=1e-6)

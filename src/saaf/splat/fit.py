@@ -224,22 +224,31 @@ def make_optimizers(params: dict[str, torch.nn.Parameter], cfg: SplatConfig, sca
 
 
 def gaussian_window(size: int = 11, sigma: float = 1.5) -> Tensor:
+    """Normalised 1D Gaussian [size]; the 2D SSIM window is its outer product."""
     x = torch.arange(size, dtype=torch.float32) - (size - 1) / 2
     g = torch.exp(-(x**2) / (2 * sigma**2))
-    g = g / g.sum()
-    return g[:, None] * g[None, :]
+    return g / g.sum()
 
 
 def ssim(a: Tensor, b: Tensor, window: int = 11, sigma: float = 1.5) -> Tensor:
-    """Mean SSIM of images [B, C, H, W] in [0, 1] with an 11x11 Gaussian window (sigma 1.5), as 3DGS."""
+    """Mean SSIM of images [B, C, H, W] in [0, 1] with an 11x11 Gaussian window (sigma 1.5), as 3DGS.
+
+    The window is applied as two 1D convolutions (it is separable): 22 taps a pixel instead of 121.
+    """
     C = a.shape[1]
-    w = gaussian_window(window, sigma).to(a)[None, None].expand(C, 1, window, window)
+    g = gaussian_window(window, sigma).to(a)
+    wx = g[None, None, None, :].expand(C, 1, 1, window)
+    wy = g[None, None, :, None].expand(C, 1, window, 1)
     pad = window // 2
-    conv = lambda x: F.conv2d(x, w, padding=pad, groups=C)  # noqa: E731
-    mu_a, mu_b = conv(a), conv(b)
-    s_aa = conv(a * a) - mu_a**2
-    s_bb = conv(b * b) - mu_b**2
-    s_ab = conv(a * b) - mu_a * mu_b
+
+    def blur(x: Tensor) -> Tensor:
+        x = F.conv2d(x, wx, padding=(0, pad), groups=C)
+        return F.conv2d(x, wy, padding=(pad, 0), groups=C)
+
+    mu_a, mu_b = blur(a), blur(b)
+    s_aa = blur(a * a) - mu_a**2
+    s_bb = blur(b * b) - mu_b**2
+    s_ab = blur(a * b) - mu_a * mu_b
     c1, c2 = 0.01**2, 0.03**2
     m = ((2 * mu_a * mu_b + c1) * (2 * s_ab + c2)) / ((mu_a**2 + mu_b**2 + c1) * (s_aa + s_bb + c2))
     return m.mean()
