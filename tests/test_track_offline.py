@@ -300,3 +300,54 @@ def test_contained_fragments_merge_only_on_repeated_evidence():
     events[0].contained.append((3, 1))  # one leaky proposal: not enough to merge track 3
     assert _merge_contained(maps, events) == 1
     assert all(set(np.unique(m)) == {0, 1, 3} for m in maps.values())
+
+
+def _toy_splat(scene: Scene):
+    """Gaussians on the toy scene's surfaces: one flat disc per pixel of every view, along the surface."""
+    import torch
+
+    from saaf.splat import Gaussians
+
+    means, colours, sizes, quats = [], [], [], []
+    for fr in scene.frames:
+        rgb, z, _ = render_toy(fr.camera)
+        pts = fr.camera.unproject(z)
+        n = np.cross(np.gradient(pts, axis=0), np.gradient(pts, axis=1)).reshape(-1, 3)
+        n /= np.linalg.norm(n, axis=1, keepdims=True) + 1e-12
+        # Quaternion (wxyz) turning +z onto the normal: the disc's thin axis.
+        q = np.concatenate([1.0 + n[:, 2:3], -n[:, 1:2], n[:, 0:1], np.zeros_like(n[:, :1])], axis=1)
+        q[q[:, 0] < 1e-6] = (0.0, 1.0, 0.0, 0.0)
+        quats.append(q / np.linalg.norm(q, axis=1, keepdims=True))
+        means.append(pts.reshape(-1, 3))
+        colours.append(rgb.reshape(-1, 3))
+        sizes.append((z / fr.camera.fx).reshape(-1))
+    s = np.concatenate(sizes)[:, None] * np.array([0.7, 0.7, 0.02])
+    return Gaussians(
+        means=torch.tensor(np.concatenate(means), dtype=torch.float32),
+        quats=torch.tensor(np.concatenate(quats), dtype=torch.float32),
+        scales=torch.log(torch.tensor(s, dtype=torch.float32)),
+        opacities=torch.full((len(s),), -1.0),
+        sh0=((torch.tensor(np.concatenate(colours)) - 0.5) / 0.28209479)[:, None],
+        shN=torch.zeros(len(s), 0, 3),
+    )
+
+
+def test_scene_without_depth_uses_the_splat_depth(tmp_path):
+    """Depth rendered from a fitted splat stands in for missing depth maps (here a splat built from the
+    toy scene's surfaces), and the stage then depends on the splat stage."""
+    from saaf.pipeline import Run
+    from saaf.track import TrackConfig, TrackSet, run_track
+
+    scene = make_toy_scene(tmp_path / "nodepth", views=6, size=(64, 48), depth=False)
+    g = _toy_splat(scene)
+    run = Run.create(tmp_path / "run", scene.root)
+    run.run_stage("splat", {"test": True}, ["scene"], lambda out, work: g.save(out) or {})
+    res = run_track(run, TrackConfig(test_every=0, min_frames=2), scene=scene, progress=False)
+    metrics = TrackSet.load(res.dir).metrics
+    # Rendered depth is biased on slanted surfaces (opaque splats sorted by centre depth), so this checks
+    # that reprojection with it holds objects together, not the exact-depth quality of the other tests.
+    objects = [r for r in metrics["instances"] if r["kind"] == "object"]
+    assert len(objects) == 4 and all(r["fraction"] > 0.8 for r in objects)
+    assert metrics["summary"]["object"]["mean_iou"] > 0.6
+    assert metrics["summary"]["spurious_tracks"] == 0
+    assert run.meta["stages"]["tracks"]["inputs"].keys() == {"scene", "splat"}

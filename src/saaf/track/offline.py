@@ -39,6 +39,7 @@ class OfflineSegmenterConfig:
     concave_fold: ``1 - cos`` of the angle between neighbours' normals at a concave crease that cuts
         (0.3: about 45 degrees), weighted with the depth and colour terms.
     bridge_px: regions joined by a neck thinner than about twice this many pixels are split there.
+    smooth_px: radius of the median filter applied to depth first (0: none).
     seed: RANSAC seed (proposals are deterministic).
     """
 
@@ -52,6 +53,7 @@ class OfflineSegmenterConfig:
     ransac_iters: int = 200
     concave_fold: float = 0.3
     bridge_px: int = 2
+    smooth_px: int = 0
     seed: int = 0
 
 
@@ -87,6 +89,11 @@ class OfflineSegmenter(Segmenter):
         valid = depth > 0
         if not valid.any():
             return []
+        if self.cfg.smooth_px > 0:
+            # A median keeps depth edges sharp while removing the speckle of rendered (splat) depth, which
+            # would otherwise cut surfaces apart through noisy normals.
+            size = 2 * self.cfg.smooth_px + 1
+            depth = np.where(valid, ndimage.median_filter(depth, size=size), 0).astype(np.float32)
         points = camera.unproject(depth)
         normals = _normals(points, valid)
         has_normal = valid & np.any(normals != 0, -1)

@@ -521,9 +521,12 @@ def depth_source(run: Run | None, scene: Scene):
     gaussians = Gaussians.load(splat_dir)
 
     def render_depth(i: int) -> np.ndarray:
-        out = gaussians.render(scene.frames[i].camera)
-        depth = np.asarray(out["depth"], np.float32).reshape(scene.frames[i].camera.height, -1)
-        alpha = np.asarray(out["alpha"], np.float32).reshape(depth.shape)
+        import torch
+
+        with torch.no_grad():
+            out = gaussians.render(scene.frames[i].camera)
+        depth = out["depth"].detach().cpu().numpy().astype(np.float32)
+        alpha = out["alpha"].detach().cpu().numpy().astype(np.float32)
         # Pixels the splat barely covers have no reliable depth.
         return np.where(alpha > 0.5, depth, 0.0).astype(np.float32)
 
