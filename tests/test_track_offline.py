@@ -13,8 +13,9 @@ import numpy as np
 import pytest
 
 from saaf.errors import SaafError
-from saaf.io import write_png
+from saaf.io import write_json, write_png
 from saaf.scene.camera import Camera
+from saaf.scene.formats.transforms import write_transforms
 from saaf.scene.scene import Frame, Instance, Scene
 
 # (id, kind, centre, radius, rgb, checkered) for spheres; boxes as (id, min, max, rgb).
@@ -133,7 +134,17 @@ def make_toy_scene(
         )
     instances = [Instance(FLOOR_ID, "floor", kind="background"), Instance(WALL_ID, "wall", kind="background")]
     instances += [Instance(s[0], f"sphere {s[0]}") for s in SPHERES] + [Instance(b[0], "box") for b in BOXES]
-    return Scene(root=root, frames=frames, source_format="test", instances=instances)
+    scene = Scene(root=root, frames=frames, source_format="test", instances=instances)
+    # Written too so that the folder loads like any scene (the CLI reads it through saaf.scene.load).
+    write_transforms(scene, root)
+    write_json(
+        root / "scene.json",
+        {
+            "background_id": 0,
+            "instances": [{"id": i.id, "label": i.label, "kind": i.kind} for i in instances],
+        },
+    )
+    return scene
 
 
 @pytest.fixture(scope="module")
@@ -351,3 +362,22 @@ def test_scene_without_depth_uses_the_splat_depth(tmp_path):
     assert metrics["summary"]["object"]["mean_iou"] > 0.6
     assert metrics["summary"]["spurious_tracks"] == 0
     assert run.meta["stages"]["tracks"]["inputs"].keys() == {"scene", "splat"}
+
+
+def test_cli_track_prints_the_table_and_errors_in_one_line(toy_scene, tmp_path, monkeypatch, capsys):
+    from typer.testing import CliRunner
+
+    from saaf.app.cli import app, main
+    from saaf.pipeline import Run
+
+    run = Run.create(tmp_path / "run", toy_scene.root)
+    res = CliRunner().invoke(app, ["track", str(run.path), "--test-every", "4", "--min-frames", "2"])
+    assert res.exit_code == 0, res.output
+    assert "tracks over 9 frames" in res.output and "exactly one track" in res.output
+    assert (run.path / "tracks" / "masks.npz").is_file()
+    monkeypatch.setattr("sys.argv", ["saaf", "track", str(tmp_path / "missing")])
+    with pytest.raises(SystemExit) as e:
+        main()
+    assert e.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "run folder not found" in err[0]
