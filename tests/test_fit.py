@@ -29,7 +29,7 @@ def test_presets_pick_backends_and_fast_budget():
     )
     fast = preset_configs("offline", fast=True)
     assert fast["splat"].steps < off["splat"].steps
-    assert fast["autoencoder"].epochs < off["autoencoder"].epochs
+    assert fast["splat"].max_gaussians <= off["splat"].max_gaussians
     assert fast["field"].steps < off["field"].steps
     with pytest.raises(SaafError, match="unknown preset"):
         preset_configs("online")

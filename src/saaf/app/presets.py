@@ -39,10 +39,10 @@ _BACKENDS: dict[str, dict[str, dict[str, Any]]] = {
     },
 }
 
-# What "fast" means per stage: few optimisation steps and a reduced resolution.
+# What "fast" means per stage: few optimisation steps and fewer Gaussians. The autoencoder keeps its own
+# default (the saaf variant's is already short: 60 epochs).
 _FAST: dict[str, dict[str, Any]] = {
     "splat": {"steps": 500, "init_points": 10_000, "max_gaussians": 20_000, "refine_start": 100},
-    "autoencoder": {"epochs": 200},
     "field": {"steps": 150},
 }
 
