@@ -12,11 +12,11 @@ def register(app: typer.Typer) -> None:
     def splat(
         scene: Path = typer.Argument(..., metavar="SCENE", help="Scene folder (transforms.json or COLMAP)."),
         out: Path = typer.Option(..., "--out", "-o", help="Run folder to create or resume."),
-        steps: int = typer.Option(3000, "--steps", help="Optimisation steps (one train view each)."),
+        steps: int = typer.Option(2000, "--steps", help="Optimisation steps (one train view each)."),
         downscale: int = typer.Option(
             2, "--downscale", help="Divide image size by this (2: 160x120 for 320x240)."
         ),
-        max_gaussians: int = typer.Option(40_000, "--max-gaussians", help="Cap on the number of Gaussians."),
+        max_gaussians: int = typer.Option(20_000, "--max-gaussians", help="Cap on the number of Gaussians."),
         init_points: int = typer.Option(15_000, "--init-points", help="Gaussians to start from."),
         sh_degree: int = typer.Option(
             0, "--sh-degree", help="Spherical-harmonics degree of the colours (0..3)."

@@ -51,9 +51,9 @@ class SplatConfig:
     seed:             seeds initialisation, view order and splits.
     """
 
-    steps: int = 3000
+    steps: int = 2000
     downscale_factor: int = 2
-    max_gaussians: int = 40_000
+    max_gaussians: int = 20_000
     init_points: int = 15_000
     sh_degree: int = 0
     ssim_lambda: float = 0.2
