@@ -77,3 +77,28 @@ def test_mask_at_full_resolution_and_timings(field_and_checks):
     np.testing.assert_array_equal(again.mask, res.mask)
     assert len(res.gaussians) > 0 and res.box.shape == (2, 3)
     assert np.all(res.box[0] <= res.centroid) and np.all(res.centroid <= res.box[1])
+
+
+def test_cli_query_json_and_png(small_run, tmp_path):
+    import json
+
+    from typer.testing import CliRunner
+
+    from saaf.app.cli import app
+    from saaf.errors import SaafError
+    from saaf.io import read_image
+    from saaf.query import rle_to_mask
+
+    runner = CliRunner()
+    out = tmp_path / "mask.png"
+    res = runner.invoke(
+        app, ["query", str(small_run), "green apple", "--view", "8", "--json", "--out", str(out)]
+    )
+    assert res.exit_code == 0, res.output
+    body = json.loads(res.stdout.strip().splitlines()[-1])
+    assert body["ambiguous"] is False and body["candidates"][0]["label"]
+    mask = rle_to_mask(body["mask"])
+    img = read_image(out)
+    assert img.shape[:2] == mask.shape and mask.any()
+    bad = runner.invoke(app, ["query", str(small_run), "green apple", "--view", "999"])
+    assert isinstance(bad.exception, SaafError) and "out of range" in str(bad.exception)

@@ -28,6 +28,10 @@ class FieldConfig:
     steps:        optimisation steps, one training view per step.
     lr:           Adam learning rate of the per-Gaussian features.
     loss:         "l1" on the codes, "cos" (1 - cosine), or "l1+cos", on supervised pixels only.
+    normalize_targets: train towards unit-length codes. Queries score the field by cosine only, and the
+                  codes' norms (2-8 for the 8-d space) would otherwise take most of the steps to reach at
+                  Adam's fixed step size; measured on the small run, un-normalised targets left the lemon's
+                  rendered code at cosine 0.83 to its own prototype after 150 steps.
     scale:        render resolution relative to the scene's images; None = the splat's training scale.
     autoencoder:  run sub-folder of the space whose codes are the targets.
     out_name:     run sub-folder (and stage name) written, so that baselines can sit beside "field".
@@ -40,6 +44,7 @@ class FieldConfig:
     steps: int = 1500
     lr: float = 0.02
     loss: str = "l1"
+    normalize_targets: bool = True
     scale: float | None = None
     autoencoder: str = "autoencoder"
     out_name: str = "field"
@@ -122,14 +127,16 @@ def splat_scale(run: Run) -> float:
 
 
 def track_codes(
-    image_feats: dict[str, np.ndarray], tracks: list[Any], space: Any, targets: str
+    image_feats: dict[str, np.ndarray], tracks: list[Any], space: Any, targets: str, normalize: bool = False
 ) -> dict[tuple[int, int], np.ndarray]:
     """Target code per (track id, frame index): the best-frame code for every frame, or each frame's own.
 
     image_feats is ``features/image.npz`` (feats [K, D], track_ids [K], frame_idx [K]). A frame without its
-    own feature row falls back to the track's best-frame code.
+    own feature row falls back to the track's best-frame code. ``normalize`` scales every code to unit length.
     """
     codes = np.asarray(space.encode(image_feats["feats"].astype(np.float32)), np.float32)
+    if normalize:
+        codes = codes / np.maximum(np.linalg.norm(codes, axis=1, keepdims=True), 1e-12)
     row = {
         (int(t), int(f)): k
         for k, (t, f) in enumerate(zip(image_feats["track_ids"], image_feats["frame_idx"], strict=True))
@@ -177,7 +184,7 @@ def run_field(run: Run, cfg: FieldConfig | None = None, force: bool = False) -> 
         trackset = TrackSet.load(run.stage_dir("tracks"))
         space = Space.load(run.stage_dir(cfg.autoencoder))
         image_feats = read_npz(run.stage_dir("features") / "image.npz")
-        codes = track_codes(image_feats, trackset.tracks, space, cfg.targets)
+        codes = track_codes(image_feats, trackset.tracks, space, cfg.targets, cfg.normalize_targets)
         d = int(space.code_dim)
         scale = cfg.scale if cfg.scale is not None else splat_scale(run)
 
@@ -228,7 +235,7 @@ def run_field(run: Run, cfg: FieldConfig | None = None, force: bool = False) -> 
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
-            history.append(float(loss))
+            history.append(loss.item())
             if step % 10 == 0:
                 bar.set_postfix(loss=f"{np.mean(history[-10:]):.4f}")
             if (step + 1) % cfg.checkpoint_every == 0 and step + 1 < cfg.steps:
