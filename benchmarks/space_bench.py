@@ -29,7 +29,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from saaf.io import write_json  # noqa: E402
+from saaf.io import config_hash, write_json  # noqa: E402
 from saaf.pipeline import Run  # noqa: E402
 from saaf.space.calibrate import auroc  # noqa: E402
 from saaf.space.scorers import SCORERS  # noqa: E402
@@ -255,6 +255,17 @@ def run_task(task: tuple) -> dict:
     return r
 
 
+def task_row(task: tuple) -> dict:
+    st, pi, seed, epochs, logo = task
+    cfg = SpaceConfig(**st, epochs=epochs).resolved()
+    return {"key": key(st), "scene": PREPS[pi].name, "seed": seed, "epochs": cfg.epochs, "logo": logo}
+
+
+def task_id(row: dict) -> str:
+    """Identity of a training in the journal: setting, scene, seed, epochs, leave-one-group-out."""
+    return f"{row['key']}|{row['scene']}|{row['seed']}|{row['epochs']}|{row['logo']}"
+
+
 def settings(dims: list[int], norm_weights: list[float], langsplat: bool = False) -> list[dict]:
     out = [{"variant": "saaf", "code_dim": d, "norm_weight": w} for d in dims for w in norm_weights]
     if langsplat:
@@ -306,6 +317,7 @@ def main() -> None:
         "--logo-dims", default="8", help="code dimensions that also get the leave-one-group-out run"
     )
     ap.add_argument("--logo-norm-weights", default="0,1", help="norm-term weights that get the LOGO run")
+    ap.add_argument("--priority", default="d8_norm1,d3_norm0", help="settings trained first")
     ap.add_argument("--langsplat", action="store_true", help="also train the LangSplat-style baseline")
     ap.add_argument("--no-logo", action="store_true", help="skip the leave-one-group-out variant")
     ap.add_argument(
@@ -313,16 +325,20 @@ def main() -> None:
         default=str(Path.home() / ".cache" / "saaf" / "space_bench"),
         help="folder for the synthetic scenes and runs",
     )
+    ap.add_argument("--merge", default=None, help="merge the results of another report into --out and exit")
     ap.add_argument("--out", default=str(HERE / "results" / "space_bench.json"), help="result JSON")
     args = ap.parse_args()
     torch.set_num_threads(1)
+    if args.merge:
+        merge_reports(Path(args.out), Path(args.merge))
+        return
     from saaf.scene.synth import builtin_scene, synthesize
 
     cache = Path(args.cache)
     cache.mkdir(parents=True, exist_ok=True)
     paraphrases = json.loads(PARAPHRASES.read_text())
     t_all = time.perf_counter()
-    preps = []
+    preps, roots = [], []
     for s in args.scene_seeds.split(","):
         if s == "builtin":
             root = builtin_scene()
@@ -330,6 +346,7 @@ def main() -> None:
             root = cache / f"scene_seed{s}"
             if not (root / "scene.json").is_file():
                 synthesize(root, seed=int(s))
+        roots.append(root)
         t0 = time.perf_counter()
         prep = prepare(s, Path(root), cache, args.gt_tracks, paraphrases)
         print(
@@ -368,31 +385,45 @@ def main() -> None:
 
     PREPS[:] = preps
     tasks = []
-    # Seed-major order: the partial report written along the way covers every setting evenly.
-    for seed in range(args.seeds):
-        for pi, prep in enumerate(preps):
-            for st in settings(dims, norm_weights, args.langsplat):
-                tasks.append((st, pi, seed, epochs, False))
-                logo_ok = str(st["code_dim"]) in args.logo_dims.split(",") and st["variant"] == "saaf"
-                logo_ok = logo_ok and st["norm_weight"] in [
-                    float(w) for w in args.logo_norm_weights.split(",")
-                ]
-                if not args.no_logo and logo_ok and logo_group(prep) is not None:
-                    tasks.append((st, pi, seed, epochs, True))
+    logo_dims = [int(x) for x in args.logo_dims.split(",")]
+    logo_w = [float(w) for w in args.logo_norm_weights.split(",")]
+    # Priority settings first (the default candidate, the paper's method, the LOGO runs), then the rest,
+    # each seed-major: a report written part-way covers those settings over every scene evenly.
+    first = [st for st in settings(dims, norm_weights, args.langsplat) if key(st) in args.priority.split(",")]
+    rest = [st for st in settings(dims, norm_weights, args.langsplat) if st not in first]
+    for group in (first, rest):
+        for seed in range(args.seeds):
+            for pi, prep in enumerate(preps):
+                for st in group:
+                    tasks.append((st, pi, seed, epochs, False))
+                    logo_ok = st["variant"] == "saaf" and st["code_dim"] in logo_dims
+                    if not args.no_logo and logo_ok and st["norm_weight"] in logo_w and logo_group(prep):
+                        tasks.append((st, pi, seed, epochs, True))
     paper = {"variant": "paper", "code_dim": 3, "norm_weight": 0.0}
     tasks += [(paper, 0, seed, None, False) for seed in range(args.paper_seeds)]
     all_settings = [*settings(dims, norm_weights, args.langsplat), *([paper] if args.paper_seeds else [])]
-    print(f"{len(tasks)} trainings on {args.jobs} process(es)", flush=True)
-    done = []
+    # Finished trainings are appended to a journal in the cache, so a rerun (after a crash) skips them.
+    scenes_id = config_hash([str(r) for r in roots])[:10]  # a regenerated scene starts a new journal
+    journal = cache / f"journal_{Path(args.out).stem}_{scenes_id}.jsonl"
+    seen = {}
+    if journal.is_file():
+        for line in journal.read_text().splitlines():
+            r = json.loads(line)
+            seen[task_id(r)] = r
+    done = [seen[task_id(t)] for t in map(task_row, tasks) if task_id(t) in seen]
+    todo = [t for t in tasks if task_id(task_row(t)) not in seen]
+    print(f"{len(todo)} trainings on {args.jobs} process(es), {len(done)} from the journal", flush=True)
     ctx = multiprocessing.get_context("fork")  # workers inherit the prepared scenes
     meta = {"args": args, "preps": preps, "convergence": convergence, "t0": t_all, "n_tasks": len(tasks)}
     with ProcessPoolExecutor(max_workers=args.jobs, mp_context=ctx, initializer=_worker_init) as pool:
-        for i, r in enumerate(pool.map(run_task, tasks)):
+        for i, r in enumerate(pool.map(run_task, todo)):
             done.append(r)
-            if (i + 1) % 10 == 0 or i + 1 == len(tasks):
+            with open(journal, "a") as f:
+                f.write(json.dumps(r) + "\n")
+            if (i + 1) % 10 == 0 or i + 1 == len(todo):
                 write_json(args.out, build_report(done, all_settings, meta))
                 print(
-                    f"  {i + 1}/{len(tasks)} trainings done ({time.perf_counter() - t_all:.0f} s)", flush=True
+                    f"  {i + 1}/{len(todo)} trainings done ({time.perf_counter() - t_all:.0f} s)", flush=True
                 )
     report = build_report(done, all_settings, meta)
     write_json(args.out, report)
@@ -406,6 +437,19 @@ def main() -> None:
         )
     b = report["best"]
     print(f"best: {b['setting']} with {b['scorer']} (AUROC {b['auroc']:.3f}); wrote {args.out}")
+
+
+def merge_reports(out: Path, other: Path) -> None:
+    """Add the settings of report ``other`` (e.g. the paper's exact schedule, run apart) to ``out``."""
+    base, extra = json.loads(out.read_text()), json.loads(other.read_text())
+    for k, r in extra["results"].items():
+        base["results"][k] = r
+        base["per_run"][k] = extra["per_run"][k]
+        if k == "paper_exact":
+            base["paper"][k] = r["held_out"].get("norm")
+    base.setdefault("merged", []).append({"from": extra["command"], "settings": sorted(extra["results"])})
+    write_json(out, base)
+    print(f"merged {sorted(extra['results'])} into {out}")
 
 
 def build_report(done: list[dict], all_settings: list[dict], meta: dict) -> dict:

@@ -80,14 +80,19 @@ def calibrate_threshold(
     y = np.asarray(positive, bool)
     if len(s) != len(y) or len(s) == 0:
         raise ValueError("scores and labels must be non-empty and of equal length")
-    u = np.unique(s)
+    u, inv = np.unique(s, return_inverse=True)
     cuts = np.concatenate([[u[0] - 1e-6], (u[:-1] + u[1:]) / 2.0, [u[-1] + 1e-6]])
-    pred = s[None, :] > cuts[:, None]  # [C, N]
+    # Counts above each cut from cumulative sums over the sorted distinct scores: O(N log N) memory-light
+    # (a [cuts x samples] comparison needs gigabytes for the ~1e5 pair cosines of the tau calibration).
+    pos_at = np.bincount(inv, weights=y, minlength=len(u))
+    neg_at = np.bincount(inv, weights=~y, minlength=len(u))
     n_pos, n_neg = int(y.sum()), int((~y).sum())
-    tpr = (pred & y).sum(1) / max(n_pos, 1)
-    fpr = (pred & ~y).sum(1) / max(n_neg, 1)
-    bacc = 0.5 * (tpr + 1.0 - fpr) if n_pos and n_neg else (pred == y).mean(1)
-    acc = (pred == y).mean(1)
+    tp = n_pos - np.concatenate([[0.0], np.cumsum(pos_at)])  # [C] positives with score > cut
+    fp = n_neg - np.concatenate([[0.0], np.cumsum(neg_at)])
+    tpr = tp / max(n_pos, 1)
+    fpr = fp / max(n_neg, 1)
+    acc = (tp + (n_neg - fp)) / len(s)
+    bacc = 0.5 * (tpr + 1.0 - fpr) if n_pos and n_neg else acc
     objective = bacc if criterion == "balanced_accuracy" else acc
     best = int(np.argmax(objective))
     keep = np.unique(np.linspace(0, len(cuts) - 1, min(max_curve, len(cuts))).round().astype(int))
