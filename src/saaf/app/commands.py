@@ -45,10 +45,14 @@ def register(app: typer.Typer) -> None:
         out: Path = typer.Option(
             Path("saaf-demo"), "--out", help="Folder for the scene, the run and the report."
         ),
-        fast: bool = typer.Option(False, "--fast", help="Fast preset (fewer steps): a minute or two."),
+        full: bool = typer.Option(
+            False,
+            "--full",
+            help="Full-quality stage settings instead of the fast ones (far beyond 15 min on 2 CPUs).",
+        ),
     ) -> None:
-        """Synthesise the built-in scene, fit it with the offline preset, run a scripted clarification
-        dialogue and the evaluation; prints the transcript and where the report is."""
+        """Synthesise the built-in scene, fit it with the offline preset (fast settings), run a scripted
+        clarification dialogue and the evaluation; prints the transcript and where the report is."""
         from saaf.app.fit import demo as run_demo
 
-        run_demo(out, fast=fast)
+        run_demo(out, fast=not full)

@@ -144,10 +144,11 @@ def run_dialogue(run: Run, view: int, out_dir: Path) -> list[str]:
     return lines
 
 
-def demo(out: str | Path, fast: bool = False) -> dict[str, Any]:
+def demo(out: str | Path, fast: bool = True) -> dict[str, Any]:
     """Synthesise the built-in scene, fit it (offline preset), run the scripted dialogue and the evaluation.
 
-    Returns the paths written and the transcript. ``fast`` uses the fast preset (a minute or two).
+    Returns the paths written and the transcript. ``fast`` (the default) keeps the whole demo within
+    minutes on 2 CPU cores; ``fast=False`` uses the full-quality stage settings.
     """
     from rich.console import Console
 

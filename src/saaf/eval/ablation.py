@@ -29,8 +29,14 @@ def cell_names(best_frame: bool, labels: str) -> tuple[str, str]:
     return space, field
 
 
-def run_ablation(run: Run, cfg: EvalConfig, progress: bool = True) -> list[dict[str, Any]]:
-    """Train every cell of the grid (when needed) and score its retrieval; one row per cell."""
+GRID = [(bf, labels) for labels in LABEL_SETS for bf in (False, True)]
+
+
+def run_ablation(
+    run: Run, cfg: EvalConfig, cells: list[tuple[bool, str]] | None = None, progress: bool = True
+) -> list[dict[str, Any]]:
+    """Train every cell (best_frame, labels) of the grid, or of ``cells``, when needed, and score its
+    retrieval on the evaluation views; one row per cell."""
     from saaf.query import LanguageField
     from saaf.space.calibrate import auroc
 
@@ -39,8 +45,7 @@ def run_ablation(run: Run, cfg: EvalConfig, progress: bool = True) -> list[dict[
     views = select_views(scene, cfg.views, cfg.test_every)
     specific = [k for k, q in enumerate(queries) if not q.ambiguous and len(q.ids) == 1]
     rows = []
-    cells = [(bf, labels) for labels in LABEL_SETS for bf in (False, True)]
-    for best_frame, labels in tqdm(cells, desc="ablation", disable=not progress):
+    for best_frame, labels in tqdm(GRID if cells is None else cells, desc="ablation", disable=not progress):
         space_name, field_name = cell_names(best_frame, labels)
         field_changes = {"targets": "best-frame" if best_frame else "per-frame"}
         bl.train_space_and_field(run, space_name, field_name, {"labels": labels}, field_changes)
