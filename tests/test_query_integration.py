@@ -102,3 +102,17 @@ def test_cli_query_json_and_png(small_run, tmp_path):
     assert img.shape[:2] == mask.shape and mask.any()
     bad = runner.invoke(app, ["query", str(small_run), "green apple", "--view", "999"])
     assert isinstance(bad.exception, SaafError) and "out of range" in str(bad.exception)
+
+
+def test_cli_chat_scripted_dialogue(small_run, tmp_path):
+    from typer.testing import CliRunner
+
+    from saaf.app.cli import app
+
+    hist = tmp_path / "history"
+    args = ["chat", str(small_run), "--view", "8", "--out", str(tmp_path / "masks"), "--history", str(hist)]
+    res = CliRunner().invoke(app, args, input="apple\nthe green one\n\n")
+    assert res.exit_code == 0, res.output
+    assert "which one?" in res.stdout and "Here is a green apple." in res.stdout
+    assert (tmp_path / "masks" / "answer_001.png").is_file()
+    assert "the green one" in hist.read_text()
