@@ -72,8 +72,9 @@ class _Composite(torch.autograd.Function):
             width,
             height,
         )
+        radii = radii.to(torch.int32).contiguous()
         ctx.save_for_backward(
-            means2d, conics, colors, opacities, backgrounds, render, alpha, ncon, offsets, flat
+            means2d, conics, colors, opacities, backgrounds, radii, render, alpha, ncon, offsets, flat
         )
         ctx.size = (width, height)
         ctx.absgrad = absgrad
@@ -81,7 +82,7 @@ class _Composite(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, g_render, g_alpha):
-        means2d, conics, colors, opacities, backgrounds, render, alpha, ncon, offsets, flat = (
+        means2d, conics, colors, opacities, backgrounds, radii, render, alpha, ncon, offsets, flat = (
             ctx.saved_tensors
         )
         width, height = ctx.size
@@ -90,6 +91,7 @@ class _Composite(torch.autograd.Function):
             conics.detach().contiguous(),
             colors.detach().contiguous(),
             opacities.detach().contiguous(),
+            radii,
             render,
             alpha,
             ncon,

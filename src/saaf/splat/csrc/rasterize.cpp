@@ -80,6 +80,14 @@ void bin_camera(const float* m2d, const int32_t* radii, const float* depth, int6
   for (int t = 0; t <= T; ++t) offsets[t] = base + count[t];
 }
 
+// Rows [r0, r1) of tile row ty that can hold pixel centres within the Gaussian's y radius: its alpha is
+// below 1/255 outside its opacity-aware box, so skipping the other rows changes nothing.
+inline void row_range(float my, int32_t ry, int ty, int& r0, int& r1) {
+  const float r = static_cast<float>(ry);
+  r0 = std::max(0, static_cast<int>(std::floor(my - r - 0.5f)) - ty * TS);
+  r1 = std::min(TS, static_cast<int>(std::ceil(my + r - 0.5f)) - ty * TS + 1);
+}
+
 struct TilePixels {
   alignas(64) float px[TP];
   alignas(64) float py[TP];
@@ -103,22 +111,30 @@ struct TilePixels {
 #endif
 
 SAAF_CLONES void forward_tile(int tx, int ty, int W, int H, int D, const int32_t* ids, int64_t begin, int64_t end,
-                  const float* m2d, const float* con, const float* col, const float* opa, const float* bg,
-                  float* out, float* out_a, int32_t* ncon) {
+                  const float* m2d, const float* con, const float* col, const float* opa, const int32_t* radii,
+                  const float* bg, float* out, float* out_a, int32_t* ncon) {
   const TilePixels tp(tx, ty, W, H);
   alignas(64) float T[TP], w[TP], done[TP], nc[TP];
   std::vector<float> acc(static_cast<size_t>(D) * TP, 0.0f);
-  for (int p = 0; p < TP; ++p) T[p] = 1.0f, done[p] = 1.0f - tp.inside[p], nc[p] = 0.0f;
+  int32_t ndone = 0;
+  for (int p = 0; p < TP; ++p) {
+    T[p] = 1.0f, done[p] = 1.0f - tp.inside[p], nc[p] = 0.0f;
+    ndone += tp.inside[p] == 0.0f ? 1 : 0;
+  }
   for (int64_t k = begin; k < end; ++k) {
     const int32_t g = ids[k];
     const float mx = m2d[2 * g], my = m2d[2 * g + 1];
     const float a = con[3 * g], b = con[3 * g + 1], c = con[3 * g + 2], o = opa[g];
     const float kk = static_cast<float>(k - begin + 1);
-    int32_t ndone = 0;
+    int r0, r1;
+    row_range(my, radii[2 * g + 1], ty, r0, r1);
+    if (r0 >= r1) continue;
+    const int p0 = r0 * TS, p1 = r1 * TS;
+    int32_t nstop = 0;
     // Masks are 0/1 floats and every update is arithmetic or a max: GCC's if-conversion gives up on
     // this loop when it holds several selects, and then nothing vectorises.
 #pragma GCC ivdep
-    for (int p = 0; p < TP; ++p) {
+    for (int p = p0; p < p1; ++p) {
       const float dx = tp.px[p] - mx, dy = tp.py[p] - my;
       const float s = 0.5f * (a * dx * dx + c * dy * dy) + b * dx * dy;
       const float al = std::min(ALPHA_MAX, o * exp_nonpos(std::min(-s, 0.0f)));
@@ -131,14 +147,15 @@ SAAF_CLONES void forward_tile(int tx, int ty, int W, int H, int D, const int32_t
       T[p] = use != 0.0f ? nT : T[p];
       done[p] += stop;
       nc[p] = std::max(nc[p], use * kk);
-      ndone += done[p] != 0.0f ? 1 : 0;
+      nstop += stop != 0.0f ? 1 : 0;
     }
+    ndone += nstop;
     const float* cg = col + static_cast<int64_t>(g) * D;
     for (int d = 0; d < D; ++d) {
       const float cd = cg[d];
       float* ad = acc.data() + static_cast<size_t>(d) * TP;
 #pragma GCC ivdep
-      for (int p = 0; p < TP; ++p) ad[p] += w[p] * cd;
+      for (int p = p0; p < p1; ++p) ad[p] += w[p] * cd;
     }
     if (ndone == TP) break;
   }
@@ -152,7 +169,8 @@ SAAF_CLONES void forward_tile(int tx, int ty, int W, int H, int D, const int32_t
 }
 
 SAAF_CLONES void backward_tile(int tx, int ty, int W, int H, int D, const int32_t* ids, int64_t begin, const float* m2d,
-                   const float* con, const float* col, const float* opa, const float* out, const float* out_a,
+                   const float* con, const float* col, const float* opa, const int32_t* radii,
+                   const float* out, const float* out_a,
                    const int32_t* ncon, const float* g_out, const float* g_alpha, float* v_m2d,
                    float* v_m2d_abs, float* v_con, float* v_col, float* v_opa) {
   const TilePixels tp(tx, ty, W, H);
@@ -177,8 +195,12 @@ SAAF_CLONES void backward_tile(int tx, int ty, int W, int H, int D, const int32_
     const float mx = m2d[2 * g], my = m2d[2 * g + 1];
     const float a = con[3 * g], b = con[3 * g + 1], c = con[3 * g + 2], o = opa[g];
     const float kf = static_cast<float>(k);
+    int r0, r1;
+    row_range(my, radii[2 * g + 1], ty, r0, r1);
+    if (r0 >= r1) continue;
+    const int p0 = r0 * TS, p1 = r1 * TS;
 #pragma GCC ivdep
-    for (int p = 0; p < TP; ++p) {
+    for (int p = p0; p < p1; ++p) {
       const float dx = tp.px[p] - mx, dy = tp.py[p] - my;
       const float s = 0.5f * (a * dx * dx + c * dy * dy) + b * dx * dy;
       ex[p] = exp_nonpos(std::min(-s, 0.0f));
@@ -201,7 +223,7 @@ SAAF_CLONES void backward_tile(int tx, int ty, int W, int H, int D, const int32_
       float gc = 0.0f;
       // An OpenMP simd reduction may reassociate the sum; without it GCC keeps float sums scalar.
 #pragma omp simd reduction(+ : gc)
-      for (int p = 0; p < TP; ++p) {
+      for (int p = p0; p < p1; ++p) {
         // rd becomes S_j: what lies behind Gaussian j (later Gaussians plus the background)
         rd[p] -= w[p] * cd;
         gc += Gd[p] * w[p];
@@ -211,7 +233,7 @@ SAAF_CLONES void backward_tile(int tx, int ty, int W, int H, int D, const int32_
     }
     float gmx = 0, gmy = 0, gax = 0, gay = 0, ga = 0, gb = 0, gcc = 0, go = 0;
 #pragma omp simd reduction(+ : gmx, gmy, gax, gay, ga, gb, gcc, go)
-    for (int p = 0; p < TP; ++p) {
+    for (int p = p0; p < p1; ++p) {
       const float dx = tp.px[p] - mx, dy = tp.py[p] - my;
       const float e = ex[p];
       const float alr = o * e;
@@ -276,7 +298,8 @@ std::vector<torch::Tensor> forward(torch::Tensor means2d, torch::Tensor conics, 
       forward_tile(static_cast<int>(t % tw), static_cast<int>(t / tw), W, H, static_cast<int>(D), fid,
                    off[ci * (T + 1) + t], off[ci * (T + 1) + t + 1], means2d.data_ptr<float>() + ci * N * 2,
                    conics.data_ptr<float>() + ci * N * 3, colors.data_ptr<float>() + ci * N * D,
-                   opacities.data_ptr<float>() + ci * N, bg.data_ptr<float>() + ci * D,
+                   opacities.data_ptr<float>() + ci * N, radii.data_ptr<int32_t>() + ci * N * 2,
+                   bg.data_ptr<float>() + ci * D,
                    out.data_ptr<float>() + ci * H * W * D, out_a.data_ptr<float>() + ci * H * W,
                    ncon.data_ptr<int32_t>() + ci * H * W);
     }
@@ -287,7 +310,8 @@ std::vector<torch::Tensor> forward(torch::Tensor means2d, torch::Tensor conics, 
 // Gradients w.r.t. means2d [C,N,2], |means2d| per pixel summed [C,N,2] (absgrad), conics [C,N,3],
 // colors [C,N,D] and opacities [C,N]. Each worker accumulates into its own buffers (no atomics).
 std::vector<torch::Tensor> backward(torch::Tensor means2d, torch::Tensor conics, torch::Tensor colors,
-                                    torch::Tensor opacities, torch::Tensor out, torch::Tensor out_a,
+                                    torch::Tensor opacities, torch::Tensor radii, torch::Tensor out,
+                                    torch::Tensor out_a,
                                     torch::Tensor ncon, torch::Tensor offsets, torch::Tensor flat,
                                     torch::Tensor g_out, torch::Tensor g_alpha, int64_t width, int64_t height) {
   check_inputs(means2d, conics, colors, opacities);
@@ -296,6 +320,7 @@ std::vector<torch::Tensor> backward(torch::Tensor means2d, torch::Tensor conics,
   const int tw = (W + TS - 1) / TS, th = (H + TS - 1) / TS, T = tw * th;
   g_out = g_out.to(torch::kFloat32).contiguous();
   g_alpha = g_alpha.to(torch::kFloat32).contiguous();
+  radii = radii.to(torch::kInt32).contiguous();
   const int64_t per = N * (2 + 2 + 3 + D + 1);
   const int nthreads = at::get_num_threads();
   auto buf = torch::zeros({nthreads, C, per}, torch::kFloat32);
@@ -309,7 +334,8 @@ std::vector<torch::Tensor> backward(torch::Tensor means2d, torch::Tensor conics,
       backward_tile(static_cast<int>(t % tw), static_cast<int>(t / tw), W, H, static_cast<int>(D), fid,
                     off[ci * (T + 1) + t], means2d.data_ptr<float>() + ci * N * 2,
                     conics.data_ptr<float>() + ci * N * 3, colors.data_ptr<float>() + ci * N * D,
-                    opacities.data_ptr<float>() + ci * N, out.data_ptr<float>() + ci * H * W * D,
+                    opacities.data_ptr<float>() + ci * N, radii.data_ptr<int32_t>() + ci * N * 2,
+                    out.data_ptr<float>() + ci * H * W * D,
                     out_a.data_ptr<float>() + ci * H * W, ncon.data_ptr<int32_t>() + ci * H * W,
                     g_out.data_ptr<float>() + ci * H * W * D, g_alpha.data_ptr<float>() + ci * H * W, base,
                     base + 2 * N, base + 4 * N, base + 7 * N, base + (7 + D) * N);
