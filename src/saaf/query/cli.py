@@ -91,6 +91,8 @@ def register(app: typer.Typer) -> None:
         hist = history.expanduser()
         if hist.exists():
             readline.read_history_file(hist)
+        # Lines are added by hand so that piped (non-terminal) sessions are kept in the history too.
+        readline.set_auto_history(False)
         dialogue = Dialogue(lf, view=view)
         typer.echo(f"saaf chat on {run} (view {view}); empty line or Ctrl-D quits.")
         n = 0
@@ -102,6 +104,7 @@ def register(app: typer.Typer) -> None:
                     break
                 if not line:
                     break
+                readline.add_history(line)
                 turn = dialogue.say(line)
                 typer.echo(f"saaf> {turn.text}")
                 if turn.kind == "answer" and turn.result is not None:
