@@ -245,12 +245,14 @@ class LanguageField:
         return (np.clip(rgb, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
 
     def overlay(
-        self, view: int, mask: np.ndarray | None, color: tuple[int, int, int] = (255, 40, 40)
+        self, view: int, mask: np.ndarray | None, color: tuple[int, int, int] = (255, 0, 255)
     ) -> np.ndarray:
-        """[H, W, 3] uint8 rendered view with ``mask`` [H, W] tinted in ``color``."""
+        """[H, W, 3] uint8 rendered view with ``mask`` [H, W] tinted in ``color`` and the rest dimmed (a tint
+        alone can look like the object's own colour)."""
         rgb = self.render_rgb(view).astype(np.float32)
         if mask is not None:
-            rgb[mask] = 0.45 * rgb[mask] + 0.55 * np.asarray(color, np.float32)
+            rgb[~mask] *= 0.35
+            rgb[mask] = 0.6 * rgb[mask] + 0.4 * np.asarray(color, np.float32)
         return rgb.astype(np.uint8)
 
     # ---- queries ---------------------------------------------------------------------------------------
