@@ -33,11 +33,15 @@ from saaf.track import TrackSet
 OUT = Path(__file__).parent / "results" / "field_bench.json"
 
 
-def summarise(checks: dict) -> dict:
-    spec, amb = checks["specific"], checks["ambiguous"]
+def summarise(checks: dict, objects: set[int]) -> dict:
+    """Headline figures over queries of objects; background structure (table, floor, walls) is listed apart
+    in per_query, since its boxes are cut by the room and several tracks may share it."""
+    spec = [s for s in checks["specific"] if set(s["ids"]) <= objects]
+    amb = checks["ambiguous"]
     ious = [s["mean_iou"] for s in spec]
     cerr = [s["centroid_error_m"] for s in spec if "centroid_error_m" in s]
     return {
+        "specific_queries": len(spec),
         "specific_mean_iou": float(np.mean(ious)),
         "specific_min_iou": float(np.min(ious)),
         "specific_all_iou_ge_0.8": bool(all(i >= 0.8 for i in ious)),
@@ -50,6 +54,22 @@ def summarise(checks: dict) -> dict:
         "ambiguous_total": len(amb),
         "ambiguous_recall_mean": float(np.mean([a["recall"] for a in amb])) if amb else None,
         "timings_ms": checks["timings_ms"],
+    }
+
+
+def view_latency(lf: LanguageField, texts: list[str], view: int) -> dict:
+    """Median ms per part of ``query(text, view)``: once with the feature map rendered afresh (cache
+    cleared before each query) and once from the cache. Text features come from the encoder's cache."""
+    fresh, cached = {}, {}
+    for t in texts:
+        lf._cache.clear()
+        for k, v in lf.query(t, view=view).timings.items():
+            fresh.setdefault(k, []).append(v)
+        for k, v in lf.query(t, view=view).timings.items():
+            cached.setdefault(k, []).append(v)
+    return {
+        "fresh_render": {k: float(np.median(v)) for k, v in fresh.items()},
+        "cached_render": {k: float(np.median(v)) for k, v in cached.items()},
     }
 
 
@@ -79,16 +99,18 @@ def main() -> None:
     for loss in LOSSES:
         for targets in TARGETS:
             name = f"field_{loss.replace('+', '_')}_{targets.replace('-', '_')}"
-            res = run_field(run, FieldConfig(loss=loss, targets=targets, steps=args.steps, out_name=name))
+            run_field(run, FieldConfig(loss=loss, targets=targets, steps=args.steps, out_name=name))
             lf = LanguageField.load(run, field=name)
             checks = query_checks(lf, trackset, test_views)
             dialogue = scripted_dialogue(lf, trackset, test_views[0])
+            latency = view_latency(lf, [q.text for q in scene.queries], test_views[0])
             variants[name] = {
                 "loss": loss,
                 "targets": targets,
-                "train_seconds": round(res.seconds, 1),
-                "train_cosine": res.summary.get("train_cosine"),
-                **summarise(checks),
+                "train_seconds": round(run.manifest(name)["seconds"], 1),  # also when skipped
+                "train_cosine": run.manifest(name)["summary"].get("train_cosine"),
+                **summarise(checks, {i.id for i in scene.objects}),
+                "latency_ms_with_view": latency,
                 "dialogue": dialogue,
                 "per_query": checks["specific"] + checks["ambiguous"],
             }

@@ -27,7 +27,9 @@ class FieldConfig:
                   or "per-frame" (that frame's own image feature; the LangSplat-style target / ablation).
     steps:        optimisation steps, one training view per step.
     lr:           Adam learning rate of the per-Gaussian features.
-    loss:         "l1" on the codes, "cos" (1 - cosine), or "l1+cos", on supervised pixels only.
+    loss:         "l1" on the codes, "cos" (1 - cosine), or "l1+cos", on supervised pixels only. L1 is the
+                  default by measurement (benchmarks/field_bench.py, small run, 300 steps): held-out mean
+                  IoU 0.89 vs 0.36 with either cosine variant, which leaves the field far from its targets.
     normalize_targets: train towards unit-length codes. Queries score the field by cosine only, and the
                   codes' norms (2-8 for the 8-d space) would otherwise take most of the steps to reach at
                   Adam's fixed step size; measured on the small run, un-normalised targets left the lemon's
