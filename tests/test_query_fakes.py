@@ -1,5 +1,5 @@
 """Hand-made inputs for the query tests: a 3-instance scene (red apple, green apple, duck) whose text
-encoder and feature space are tiny linear maps, so that every expected answer follows from the construction."""
+encoder and feature space are tiny linear maps, so every expected answer follows from the construction."""
 
 from __future__ import annotations
 
