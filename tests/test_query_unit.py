@@ -66,6 +66,9 @@ def test_query_specific_and_ambiguous(tmp_path):
     amb = lf.query("apple")
     assert amb.ambiguous and amb.box is None and len(amb.gaussians) == 0
     assert {c.track_id for c in amb.candidates} == {1, 2}
+    assert amb.scores[1] == pytest.approx(amb.scores[2]) and amb.scores[1] == pytest.approx(
+        0.5**0.5, abs=1e-5
+    )
     assert abs(amb.norm - 1.0) < 1e-5
     with pytest.raises(SaafError):
         lf.query("   ")

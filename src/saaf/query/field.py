@@ -55,6 +55,11 @@ class QueryResult:
     track_id: int | None = None
 
     @property
+    def scores(self) -> dict[int, float]:
+        """Track id -> cos(q, its prototype) of the candidates (DESIGN.md §3's ``scores``)."""
+        return {c.track_id: c.score for c in self.candidates}
+
+    @property
     def target(self) -> Candidate | None:
         """The retrieved instance for a specific query (the best candidate), None when ambiguous."""
         if self.ambiguous or not self.candidates:
