@@ -1,6 +1,6 @@
 """Rasterizer speed (torch reference vs the C++ kernel) and a fit of the built-in scene.
 
-Run: ``.venv/bin/python benchmarks/splat_bench.py [--only raster|fit] [--fit-threads 2]``.
+Run: ``.venv/bin/python benchmarks/splat_bench.py [--only raster|fit] [--fit-threads 1]``.
 Writes ``benchmarks/results/splat_bench.json``.
 """
 
