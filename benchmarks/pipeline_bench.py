@@ -104,13 +104,19 @@ def main() -> None:
     )
     args = ap.parse_args()
     args.work.mkdir(parents=True, exist_ok=True)
-    rows = [bench_seed(s, args.work, args.fast) for s in args.seeds]
+    rows = []
+    for s in args.seeds:
+        rows.append(bench_seed(s, args.work, args.fast))
+        write_results(rows, args.fast)  # after every seed, so that an interrupted run keeps what it measured
+
+
+def write_results(rows: list[dict], fast: bool) -> None:
     mean = {"seed": "mean"}
     for _, k in COLUMNS:
         mean[k] = float(np.nanmean([r[k] for r in rows]))
     out = {
         "benchmark": "pipeline_bench",
-        "preset": "offline (SIMULATED image encoder)" + (" fast" if args.fast else ""),
+        "preset": "offline (SIMULATED image encoder)" + (" fast" if fast else ""),
         "views": "held-out (every 8th)",
         "machine": {
             "platform": platform.platform(),

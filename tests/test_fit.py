@@ -69,3 +69,17 @@ def test_fit_cli_prints_summary_and_errors_in_one_line(small_run, tmp_path):
         assert stage in res.output
     res = runner.invoke(app, ["fit", str(tmp_path / "missing"), "--out", str(tmp_path / "r")])
     assert isinstance(res.exception, SaafError) and "scene folder not found" in str(res.exception)
+
+
+def test_demo_dialogue_asks_then_answers_the_green_apple(small_run, tmp_path):
+    from saaf.app.fit import run_dialogue, scripted_dialogue
+
+    run = Run.open(small_run)
+    scene = run.load_scene()
+    assert scripted_dialogue(scene)[0] == ["apple", "the green one"]
+    view = scene.split(8)[1][0]
+    lines = run_dialogue(run, view, tmp_path)
+    said = [line for line in lines if line.startswith("saaf:")]
+    assert "which one" in said[0] and "green apple" in said[0] and "red apple" in said[0]
+    assert said[1] == "saaf: Here is a green apple."
+    assert (tmp_path / "dialogue_0_1.png").is_file()
