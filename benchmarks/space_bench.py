@@ -266,8 +266,12 @@ def task_id(row: dict) -> str:
     return f"{row['key']}|{row['scene']}|{row['seed']}|{row['epochs']}|{row['logo']}"
 
 
-def settings(dims: list[int], norm_weights: list[float], langsplat: bool = False) -> list[dict]:
+def settings(
+    dims: list[int], norm_weights: list[float], langsplat: bool = False, shared_out: bool = False
+) -> list[dict]:
     out = [{"variant": "saaf", "code_dim": d, "norm_weight": w} for d in dims for w in norm_weights]
+    if shared_out:
+        out = [{**st, "shared_in_metric": False} for st in out]
     if langsplat:
         out.append({"variant": "langsplat", "code_dim": 3, "norm_weight": 0.0})
     return out
@@ -276,6 +280,8 @@ def settings(dims: list[int], norm_weights: list[float], langsplat: bool = False
 def key(s: dict) -> str:
     if s["variant"] != "saaf":
         return f"{s['variant']}_exact"
+    if s.get("shared_in_metric") is False:
+        return f"d{s['code_dim']}_norm{s['norm_weight']:g}_sharedout"
     return f"d{s['code_dim']}_norm{s['norm_weight']:g}"
 
 
@@ -318,6 +324,11 @@ def main() -> None:
     )
     ap.add_argument("--logo-norm-weights", default="0,1", help="norm-term weights that get the LOGO run")
     ap.add_argument("--priority", default="d8_norm1,d3_norm0", help="settings trained first")
+    ap.add_argument(
+        "--shared-out",
+        action="store_true",
+        help="keep shared-label samples out of L_lmc (reconstruction and norm term only)",
+    )
     ap.add_argument("--langsplat", action="store_true", help="also train the LangSplat-style baseline")
     ap.add_argument("--no-logo", action="store_true", help="skip the leave-one-group-out variant")
     ap.add_argument(
@@ -389,8 +400,12 @@ def main() -> None:
     logo_w = [float(w) for w in args.logo_norm_weights.split(",")]
     # Priority settings first (the default candidate, the paper's method, the LOGO runs), then the rest,
     # each seed-major: a report written part-way covers those settings over every scene evenly.
-    first = [st for st in settings(dims, norm_weights, args.langsplat) if key(st) in args.priority.split(",")]
-    rest = [st for st in settings(dims, norm_weights, args.langsplat) if st not in first]
+    first = [
+        st
+        for st in settings(dims, norm_weights, args.langsplat, args.shared_out)
+        if key(st) in args.priority.split(",")
+    ]
+    rest = [st for st in settings(dims, norm_weights, args.langsplat, args.shared_out) if st not in first]
     for group in (first, rest):
         for seed in range(args.seeds):
             for pi, prep in enumerate(preps):
@@ -401,7 +416,10 @@ def main() -> None:
                         tasks.append((st, pi, seed, epochs, True))
     paper = {"variant": "paper", "code_dim": 3, "norm_weight": 0.0}
     tasks += [(paper, 0, seed, None, False) for seed in range(args.paper_seeds)]
-    all_settings = [*settings(dims, norm_weights, args.langsplat), *([paper] if args.paper_seeds else [])]
+    all_settings = [
+        *settings(dims, norm_weights, args.langsplat, args.shared_out),
+        *([paper] if args.paper_seeds else []),
+    ]
     # Finished trainings are appended to a journal in the cache, so a rerun (after a crash) skips them.
     scenes_id = config_hash([str(r) for r in roots])[:10]  # a regenerated scene starts a new journal
     journal = cache / f"journal_{Path(args.out).stem}_{scenes_id}.jsonl"

@@ -356,3 +356,15 @@ def test_cli_autoencoder_and_space_plots(tmp_path):
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 5000
     r = runner.invoke(app, ["autoencoder", str(tmp_path / "run"), "--variant", "nope"])
     assert r.exit_code != 0 and "unknown variant" in str(r.exception)
+
+
+def test_shared_labels_can_be_kept_out_of_the_metric_loss():
+    syn = Synth(seed=4, views=4, n_spec=2, n_shared=2)
+    cfg = SpaceConfig(epochs=8, seed=0, code_dim=8)
+    a, _ = fit_space(syn.inputs(), cfg, progress=False)
+    b, _ = fit_space(
+        syn.inputs(), SpaceConfig(epochs=8, seed=0, code_dim=8, shared_in_metric=False), progress=False
+    )
+    x = syn.image["feats"]
+    assert not np.allclose(a.encode(x), b.encode(x))
+    assert b.config["shared_in_metric"] is False

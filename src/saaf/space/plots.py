@@ -76,16 +76,16 @@ def plot_codes(
     plt = _figure()
     allc = pca3(np.concatenate([image_codes, text_codes], 0))
     pi, pt = allc[: len(image_codes)], allc[len(image_codes) :]
-    cmap = plt.get_cmap("tab10")
+    cmap = plt.get_cmap("tab20")
     ids = sorted(set(np.asarray(image_ids).tolist()))
     fig = plt.figure(figsize=(7, 6))
     ax = fig.add_subplot(projection="3d")
     for k, t in enumerate(ids):
         m = np.asarray(image_ids) == t
-        ax.scatter(*pi[m].T, s=8, color=cmap(k % 10), label=f"track {t}")
+        ax.scatter(*pi[m].T, s=8, color=cmap(k % 20), label=f"track {t}")
         mt = np.asarray(text_ids) == t
         if mt.any():
-            ax.scatter(*pt[mt].T, s=18, marker="x", color=cmap(k % 10))
+            ax.scatter(*pt[mt].T, s=18, marker="x", color=cmap(k % 20))
     ms = np.asarray(text_ids) == -1
     if ms.any():
         ax.scatter(*pt[ms].T, s=18, marker="x", color="k", label="shared labels")

@@ -74,6 +74,9 @@ class SpaceConfig:
     recon_weight: float = 1.0  # lambda of L_reconst
     metric_weight: float | None = None  # weight of L_lmc; 0 for langsplat
     norm_weight: float | None = None  # weight of the explicit norm term; saaf 1.0, paper 0
+    shared_in_metric: bool = (
+        True  # shared-label samples in L_lmc (the paper); False: reconstruction/norm only
+    )
     norm_shared_max: float = 0.5  # the norm term pulls shared-label codes below this norm
     norm_single_min: float = 2.0  # ... and holds single-instance codes above this one
     scorer: str | None = None  # active ambiguity scorer: norm | gap | count | combined
@@ -285,7 +288,13 @@ def train_model(
                 continue
             z, rec = model(x[idx])
             l_rec = reconstruction_loss(x[idx], rec)
-            l_m = lmc(z, y[idx]) if cfg.metric_weight > 0 else z.new_zeros(())
+            if cfg.metric_weight > 0 and cfg.shared_in_metric:
+                l_m = lmc(z, y[idx])
+            elif cfg.metric_weight > 0:
+                single = ~shared[idx]
+                l_m = lmc(z[single], y[idx][single])
+            else:
+                l_m = z.new_zeros(())
             l_n = (
                 norm_loss(z, shared[idx], cfg.norm_shared_max, cfg.norm_single_min)
                 if cfg.norm_weight > 0
