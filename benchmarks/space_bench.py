@@ -269,9 +269,11 @@ def task_id(row: dict) -> str:
 def settings(
     dims: list[int], norm_weights: list[float], langsplat: bool = False, shared_out: bool = False
 ) -> list[dict]:
-    out = [{"variant": "saaf", "code_dim": d, "norm_weight": w} for d in dims for w in norm_weights]
-    if shared_out:
-        out = [{**st, "shared_in_metric": False} for st in out]
+    out = [
+        {"variant": "saaf", "code_dim": d, "norm_weight": w, "shared_in_metric": not shared_out}
+        for d in dims
+        for w in norm_weights
+    ]
     if langsplat:
         out.append({"variant": "langsplat", "code_dim": 3, "norm_weight": 0.0})
     return out

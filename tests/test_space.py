@@ -360,11 +360,13 @@ def test_cli_autoencoder_and_space_plots(tmp_path):
 
 def test_shared_labels_can_be_kept_out_of_the_metric_loss():
     syn = Synth(seed=4, views=4, n_spec=2, n_shared=2)
-    cfg = SpaceConfig(epochs=8, seed=0, code_dim=8)
+    cfg = SpaceConfig(epochs=8, seed=0, code_dim=8, shared_in_metric=True)
     a, _ = fit_space(syn.inputs(), cfg, progress=False)
     b, _ = fit_space(
         syn.inputs(), SpaceConfig(epochs=8, seed=0, code_dim=8, shared_in_metric=False), progress=False
     )
     x = syn.image["feats"]
     assert not np.allclose(a.encode(x), b.encode(x))
-    assert b.config["shared_in_metric"] is False
+    assert b.config["shared_in_metric"] is False and a.config["shared_in_metric"] is True
+    assert SpaceConfig().resolved().shared_in_metric is False
+    assert SpaceConfig(variant="paper").resolved().shared_in_metric is True

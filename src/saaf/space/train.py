@@ -40,6 +40,7 @@ VARIANT_DEFAULTS: dict[str, dict[str, Any]] = {
         "metric_weight": 1.0,
         "epochs": 60,
         "batch_size": 256,
+        "shared_in_metric": False,
     },
     "paper": {
         "code_dim": 3,
@@ -48,6 +49,7 @@ VARIANT_DEFAULTS: dict[str, dict[str, Any]] = {
         "metric_weight": 1.0,
         "epochs": 500,
         "batch_size": 1024,
+        "shared_in_metric": True,
     },
     "langsplat": {
         "code_dim": 3,
@@ -56,6 +58,7 @@ VARIANT_DEFAULTS: dict[str, dict[str, Any]] = {
         "metric_weight": 0.0,
         "epochs": 500,
         "batch_size": 1024,
+        "shared_in_metric": True,
     },
 }
 
@@ -74,9 +77,7 @@ class SpaceConfig:
     recon_weight: float = 1.0  # lambda of L_reconst
     metric_weight: float | None = None  # weight of L_lmc; 0 for langsplat
     norm_weight: float | None = None  # weight of the explicit norm term; saaf 1.0, paper 0
-    shared_in_metric: bool = (
-        True  # shared-label samples in L_lmc (the paper); False: reconstruction/norm only
-    )
+    shared_in_metric: bool | None = None  # shared-label samples in L_lmc: paper True; saaf False (measured)
     norm_shared_max: float = 0.5  # the norm term pulls shared-label codes below this norm
     norm_single_min: float = 2.0  # ... and holds single-instance codes above this one
     scorer: str | None = None  # active ambiguity scorer: norm | gap | count | combined
@@ -109,6 +110,9 @@ class SpaceConfig:
             metric_weight=d["metric_weight"] if self.metric_weight is None else self.metric_weight,
             epochs=d["epochs"] if self.epochs is None else self.epochs,
             batch_size=d["batch_size"] if self.batch_size is None else self.batch_size,
+            shared_in_metric=d["shared_in_metric"]
+            if self.shared_in_metric is None
+            else self.shared_in_metric,
             exclude_labels=tuple(self.exclude_labels),
         )
         if out.scorer not in SCORERS:
