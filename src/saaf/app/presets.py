@@ -39,8 +39,14 @@ _BACKENDS: dict[str, dict[str, dict[str, Any]]] = {
     },
 }
 
-# What "fast" means per stage: few optimisation steps and fewer Gaussians. The autoencoder keeps its own
-# default (the saaf variant's is already short: 60 epochs).
+# Stage settings both presets change from the stage defaults, by measurement: the saaf variant's 60 epochs
+# leave retrieval through the field at held-out mIoU 0.18 (synthetic seed 2) / 0.63 (built-in scene);
+# 200 epochs reach 0.84 / 0.78 for ~10 s more CPU (fast preset, 2026-12-14).
+_COMMON: dict[str, dict[str, Any]] = {
+    "autoencoder": {"epochs": 200},
+}
+
+# What "fast" means per stage: few optimisation steps and fewer Gaussians.
 _FAST: dict[str, dict[str, Any]] = {
     "splat": {"steps": 500, "init_points": 10_000, "max_gaussians": 20_000, "refine_start": 100},
     "field": {"steps": 150},
@@ -72,7 +78,7 @@ def preset_overrides(preset: str, fast: bool = False) -> dict[str, dict[str, Any
     """Per-stage field overrides of a preset (plain dicts, no imports)."""
     if preset not in PRESETS:
         raise SaafError("--preset", f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
-    out: dict[str, dict[str, Any]] = {s: {} for s in STAGES}
+    out: dict[str, dict[str, Any]] = {s: dict(_COMMON.get(s, {})) for s in STAGES}
     for stage, kw in _BACKENDS[preset].items():
         out[stage].update(kw)
     if fast:
