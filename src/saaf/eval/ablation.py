@@ -48,7 +48,8 @@ def run_ablation(
     for best_frame, labels in tqdm(GRID if cells is None else cells, desc="ablation", disable=not progress):
         space_name, field_name = cell_names(best_frame, labels)
         field_changes = {"targets": "best-frame" if best_frame else "per-frame"}
-        bl.train_space_and_field(run, space_name, field_name, {"labels": labels}, field_changes)
+        if field_name != "field":  # the SaaF cell is the run's own field: scored, never retrained here
+            bl.train_space_and_field(run, space_name, field_name, {"labels": labels}, field_changes)
         lf = LanguageField.load(run, field=field_name, autoencoder=space_name)
         feats = np.asarray(lf.encoder.encode_texts([q.text for q in queries]), np.float32)
         q_codes = np.asarray(lf.space.encode(feats), np.float32)
