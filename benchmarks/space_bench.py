@@ -455,8 +455,24 @@ def main() -> None:
             + f" top1={h['retrieval_top1']['mean']:.3f} t={r['train_seconds_builtin']:.1f}s",
             flush=True,
         )
-    b = report["best"]
-    print(f"best: {b['setting']} with {b['scorer']} (AUROC {b['auroc']:.3f}); wrote {args.out}")
+    print(f"best: {report['best']}; wrote {args.out}")
+
+
+def best_setting(results: dict) -> dict:
+    """The swept setting and scorer ranked by mean held-out retrieval top-1 capped at the issue's 0.9,
+    then by mean held-out ambiguity AUROC (a setting that finds the object and flags ambiguity)."""
+    best = {"setting": None, "scorer": None, "auroc": -1.0, "retrieval_top1": -1.0}
+    rank = (-1.0, -1.0)
+    for k, r in results.items():
+        if not k.startswith("d"):
+            continue
+        top1 = r["held_out"]["retrieval_top1"]["mean"]
+        for n in SCORERS:
+            h = r["held_out"].get(n)
+            if h and (min(top1, 0.9), h["auroc"]["mean"]) > rank:
+                rank = (min(top1, 0.9), h["auroc"]["mean"])
+                best = {"setting": k, "scorer": n, "auroc": h["auroc"]["mean"], "retrieval_top1": top1}
+    return best
 
 
 def merge_reports(out: Path, other: Path) -> None:
@@ -468,6 +484,7 @@ def merge_reports(out: Path, other: Path) -> None:
         if k == "paper_exact":
             base["paper"][k] = r["held_out"].get("norm")
     base.setdefault("merged", []).append({"from": extra["command"], "settings": sorted(extra["results"])})
+    base["best"] = best_setting(base["results"])
     write_json(out, base)
     print(f"merged {sorted(extra['results'])} into {out}")
 
@@ -499,14 +516,6 @@ def build_report(done: list[dict], all_settings: list[dict], meta: dict) -> dict
             "epochs": rows[0]["epochs"],
             "batch_size": rows[0]["batch_size"],
         }
-    best_key, best_scorer, best_val = None, None, -1.0
-    for k, r in results.items():
-        if not k.startswith("d"):
-            continue
-        for n in SCORERS:
-            h = r["held_out"].get(n)
-            if h and r["held_out"]["retrieval_top1"]["mean"] >= 0.9 and h["auroc"]["mean"] > best_val:
-                best_key, best_scorer, best_val = k, n, h["auroc"]["mean"]
     return {
         "benchmark": "space_bench",
         "complete": len(done) == meta["n_tasks"],
@@ -528,7 +537,7 @@ def build_report(done: list[dict], all_settings: list[dict], meta: dict) -> dict
         "jobs": args.jobs,
         "convergence": meta["convergence"],
         "results": results,
-        "best": {"setting": best_key, "scorer": best_scorer, "auroc": best_val},
+        "best": best_setting(results),
         "paper": {k: results[k]["held_out"].get("norm") for k in ("d3_norm0", "paper_exact") if k in results},
         "per_run": per_run,
         "total_seconds": time.perf_counter() - meta["t0"],

@@ -280,7 +280,7 @@ def test_held_out_wordings_ambiguity_and_retrieval(trained):
     syn, space, _ = trained
     feats, amb, ids = syn.held_out()
     q = space.encode(feats)
-    for name in ("gap", "combined"):
+    for name in ("norm", "gap", "combined"):
         s = space.scorer_named(name)
         assert auroc(s.score(q), amb) >= 0.9, name
         assert (s.is_ambiguous(q) == amb).mean() >= 0.85, name
@@ -316,7 +316,7 @@ def test_run_autoencoder_writes_artifacts_skips_and_reloads(tmp_path):
     for f in ("model.pt", "history.json", "calibration.json", "prototypes.npz"):
         assert (d / f).is_file(), f
     cal = json.loads((d / "calibration.json").read_text())
-    assert cal["scorer"] == "combined" and set(cal["scorers"]) == {"norm", "gap", "count", "combined"}
+    assert cal["scorer"] == "norm" and set(cal["scorers"]) == {"norm", "gap", "count", "combined"}
     assert len(cal["tau"]["curve"]["thresholds"]) > 2 and cal["mu"] > 0
     assert run_autoencoder(run, cfg).skipped
     sp = Space.load(d)

@@ -35,7 +35,7 @@ LABEL_SETS = ("none", "specific", "multiple")
 VARIANT_DEFAULTS: dict[str, dict[str, Any]] = {
     "saaf": {
         "code_dim": 8,
-        "scorer": "combined",
+        "scorer": "norm",
         "norm_weight": 1.0,
         "metric_weight": 1.0,
         "epochs": 60,
