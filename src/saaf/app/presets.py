@@ -39,12 +39,11 @@ _BACKENDS: dict[str, dict[str, dict[str, Any]]] = {
     },
 }
 
-# Stage settings both presets change from the stage defaults, by measurement: the saaf variant's 60 epochs
-# leave retrieval through the field at held-out mIoU 0.18 (synthetic seed 2) / 0.63 (built-in scene);
-# 200 epochs reach 0.84 / 0.78 for ~10 s more CPU (fast preset, 2026-12-14).
-_COMMON: dict[str, dict[str, Any]] = {
-    "autoencoder": {"epochs": 200},
-}
+# Stage settings both presets change from the stage defaults (none at present). Measured 2026-12-14, fast
+# preset: autoencoder 200 epochs instead of the saaf variant's 60 lifts held-out retrieval mIoU (synthetic
+# seed 2: 0.18 -> 0.84) but the ambiguous queries' candidates go wrong (clarification recall ~0.9 -> ~0.4,
+# "apple" no longer offers the apples), so the space's default stays until the space stage resolves that.
+_COMMON: dict[str, dict[str, Any]] = {}
 
 # What "fast" means per stage: few optimisation steps and fewer Gaussians.
 _FAST: dict[str, dict[str, Any]] = {
