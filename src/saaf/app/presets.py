@@ -39,10 +39,8 @@ _BACKENDS: dict[str, dict[str, dict[str, Any]]] = {
     },
 }
 
-# Stage settings both presets change from the stage defaults (none at present). Measured 2026-12-14, fast
-# preset: autoencoder 200 epochs instead of the saaf variant's 60 lifts held-out retrieval mIoU (synthetic
-# seed 2: 0.18 -> 0.84) but the ambiguous queries' candidates go wrong (clarification recall ~0.9 -> ~0.4,
-# "apple" no longer offers the apples), so the space's default stays until the space stage resolves that.
+# Stage settings both presets change from the stage defaults (none at present: each stage's defaults are
+# its owner's measured choice; benchmarks/results/pipeline_bench_ae200.json records a 200-epoch autoencoder).
 _COMMON: dict[str, dict[str, Any]] = {}
 
 # What "fast" means per stage: few optimisation steps and fewer Gaussians.
