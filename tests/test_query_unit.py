@@ -65,8 +65,13 @@ def test_query_specific_and_ambiguous(tmp_path):
     assert set(res.timings) >= {"encode", "compress", "score", "render", "locate"}
     amb = lf.query("apple")
     assert amb.ambiguous and amb.box is None and len(amb.gaussians) == 0
+    # Candidates by label: both apples carry the label "apple" itself; the duck's labels are far off.
     assert {c.track_id for c in amb.candidates} == {1, 2}
-    assert amb.scores[1] == pytest.approx(amb.scores[2]) and amb.scores[1] == pytest.approx(
+    assert amb.scores[1] == pytest.approx(1.0, abs=1e-5) and amb.scores[2] == pytest.approx(1.0, abs=1e-5)
+    # The paper's reading (codes pointing along q) finds the same two, at cos 1/sqrt(2) each.
+    by_code = fake_field(tmp_path, candidate_source="codes").query("apple")
+    assert {c.track_id for c in by_code.candidates} == {1, 2}
+    assert by_code.scores[1] == pytest.approx(by_code.scores[2]) and by_code.scores[1] == pytest.approx(
         0.5**0.5, abs=1e-5
     )
     assert abs(amb.norm - 1.0) < 1e-5

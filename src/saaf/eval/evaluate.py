@@ -237,7 +237,9 @@ def evaluate(run: Run, cfg: EvalConfig, progress: bool = True) -> tuple[dict[str
             "per_query_iou": {t: mean(d.values()) for t, d in iou.items()},
             "per_query_iou_closed": {t: mean(d.values()) for t, d in closed.items()},
         }
-    answers = [lf.query_code(q_codes[k], None, text=q.text) for k, q in enumerate(queries)]
+    answers = [
+        lf.query_code(q_codes[k], None, text=q.text, feature=text_feats[k]) for k, q in enumerate(queries)
+    ]
     metrics["methods"]["saaf"].update(_saaf_answers(queries, answers, space, q_codes, track_to_gt, scene))
     if raw is not None:
         metrics["methods"]["raw"].update(_raw_ambiguity(run, raw, queries, raw_cos))

@@ -15,6 +15,7 @@ from saaf.errors import SaafError
 from saaf.io import read_json, read_npz, read_torch
 from saaf.pipeline import Run
 from saaf.query.boxes import cosine_to, default_voxel, locate
+from saaf.query.candidates import LabelBank
 
 # Label levels from most to least specific: a candidate is named by its most specific label.
 LEVELS = ("specific", "attribute", "category", "supercategory")
@@ -22,7 +23,8 @@ LEVELS = ("specific", "attribute", "category", "supercategory")
 
 @dataclass
 class Candidate:
-    """An instance a query may mean: its track id, its most specific label, and cos(q, its prototype)."""
+    """An instance a query may mean: its track id, its most specific label, and its score (the best cosine
+    of the query to one of its labels, or cos(q, its prototype) when scored by codes)."""
 
     track_id: int
     label: str
@@ -140,7 +142,10 @@ class LanguageField:
         max_candidates: int = 5,
         candidate_ratio: float = 0.5,
         text_bank: dict[str, np.ndarray] | None = None,
+        candidate_source: str = "labels",
     ) -> None:
+        if candidate_source not in ("labels", "codes"):
+            raise SaafError("candidate_source", f"{candidate_source!r}: choose 'labels' or 'codes'")
         self.scene = scene
         self.gaussians = gaussians
         self.features = features.detach().float()
@@ -163,6 +168,8 @@ class LanguageField:
         self.max_candidates = max_candidates
         self.candidate_ratio = candidate_ratio
         self._text_bank = dict(text_bank or {})
+        self.candidate_source = candidate_source
+        self._label_bank: LabelBank | None = None
 
     def label_features(self, track_id: int) -> np.ndarray:
         """[L, D] encoder features of the labels of ``track_id`` (features/text.npz, else encoded once)."""
@@ -173,6 +180,19 @@ class LanguageField:
             feats = np.asarray(self.encoder.encode_texts(missing), np.float32)
             self._text_bank.update(zip(missing, feats, strict=True))
         return np.stack([self._text_bank[t] for t in texts])
+
+    @property
+    def label_bank(self) -> LabelBank:
+        """Every track's label features with the calibrated candidate margin (built on first use)."""
+        if self._label_bank is None:
+            texts_of = {}
+            for t in self.track_ids:
+                self.label_features(int(t))  # encodes any label text the run's text.npz lacks
+                texts_of[int(t)] = [
+                    lab["text"] for lab in self.labels.get(int(t), []) if lab.get("text")
+                ] or [self.names[int(t)]]
+            self._label_bank = LabelBank.build(self.track_ids, texts_of, self._text_bank)
+        return self._label_bank
 
     @classmethod
     def load(
@@ -263,15 +283,24 @@ class LanguageField:
     # ---- queries ---------------------------------------------------------------------------------------
     def encode_text(self, text: str) -> tuple[np.ndarray, dict[str, float]]:
         """Code [d] of ``text`` and the ms spent encoding and compressing it."""
+        _, q, timings = self.encode(text)
+        return q, timings
+
+    def encode(self, text: str) -> tuple[np.ndarray, np.ndarray, dict[str, float]]:
+        """Text feature [D] and code [d] of ``text``, and the ms spent encoding and compressing it."""
         t0 = time.perf_counter()
         feat = np.asarray(self.encoder.encode_texts([text]), np.float32)
         t1 = time.perf_counter()
         q = np.asarray(self.space.encode(feat), np.float32)[0]
         t2 = time.perf_counter()
-        return q, {"encode": (t1 - t0) * 1e3, "compress": (t2 - t1) * 1e3}
+        return feat[0], q, {"encode": (t1 - t0) * 1e3, "compress": (t2 - t1) * 1e3}
 
-    def candidates_for(self, q: np.ndarray) -> list[Candidate]:
-        """Instances whose prototypes point along ``q`` [d], best first.
+    def candidates_for(self, q: np.ndarray, feature: np.ndarray | None = None) -> list[Candidate]:
+        """Instances the query may mean, best first, at most ``max_candidates``.
+
+        With the query's text ``feature`` [D] and ``candidate_source="labels"`` (the default): the instances
+        whose own labels come within the calibrated margin of the best one (saaf.query.candidates says why).
+        Otherwise, the paper's reading: instances whose prototypes point along the code ``q`` [d].
 
         Kept: prototypes with ``cos >= candidate_ratio * best cos`` (and cos > 0), at least the best one and
         at most ``max_candidates``. An ambiguous code sits between its candidates, often below tau for each,
@@ -279,6 +308,13 @@ class LanguageField:
         between sorted cosines) on held-out paraphrases of the built-in scene (benchmarks/paraphrases.json,
         16 ambiguous wordings): recall of the true objects 0.94 vs 0.87 at precision 0.98 vs 1.0.
         """
+        if feature is not None and self.candidate_source == "labels":
+            bank = self.label_bank
+            scores = bank.scores(feature)
+            return [
+                Candidate(int(bank.track_ids[k]), self.names[int(bank.track_ids[k])], float(scores[k]))
+                for k in bank.select(scores)[: self.max_candidates]
+            ]
         cos = cosine_to(self.prototypes, q)
         order = np.argsort(-cos)
         best = float(cos[order[0]])
@@ -293,8 +329,8 @@ class LanguageField:
         for a specific query also the Gaussians, box and centroid of the target."""
         if not isinstance(text, str) or not text.strip():
             raise SaafError("query", "empty query text")
-        q, timings = self.encode_text(text.strip())
-        return self.query_code(q, view, text=text.strip(), timings=timings)
+        feat, q, timings = self.encode(text.strip())
+        return self.query_code(q, view, text=text.strip(), timings=timings, feature=feat)
 
     def query_instance(self, track_id: int, view: int | None = None) -> QueryResult:
         """Closed-set retrieval of one track: its prototype code is the query."""
@@ -313,15 +349,17 @@ class LanguageField:
         text: str = "",
         timings: dict[str, float] | None = None,
         force_specific: bool = False,
+        feature: np.ndarray | None = None,
     ) -> QueryResult:
-        """Score the code ``q`` [d]: see :meth:`query`. ``force_specific`` skips the ambiguity test."""
+        """Score the code ``q`` [d] (of the text feature ``feature`` [D], when known): see :meth:`query`.
+        ``force_specific`` skips the ambiguity test."""
         timings = dict(timings or {})
         if view is not None:
             self._check_view(view)
         t0 = time.perf_counter()
         score = float(np.asarray(self.space.ambiguity(q[None]))[0])
         ambiguous = False if force_specific else bool(np.asarray(self.space.is_ambiguous(q[None]))[0])
-        cands = self.candidates_for(q)
+        cands = self.candidates_for(q, feature)
         t1 = time.perf_counter()
         mask = None
         render_ms = 0.0

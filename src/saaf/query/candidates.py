@@ -1,0 +1,95 @@
+"""Which instances an ambiguous query may mean: scored against each instance's own labels.
+
+The paper offers the instances whose codes point along the query code. Measured on the built-in scene's
+held-out paraphrases, that recovers only ~25 % of the true objects of an ambiguous query with saaf's default
+space: an ambiguous code is pulled towards the origin, where its direction says little. Each instance's
+labels (the labeller's ~60-100 texts, shared ones included) are a better witness: a query's candidates are
+the instances with a label close to it in the text encoder's space (recall 1.0, precision 0.97 there). The
+cut below the best instance is calibrated from the labels themselves (leave one label text out, recover its
+instances), never from evaluation queries.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+MARGINS = np.round(np.arange(0.0, 0.41, 0.01), 2)
+
+
+@dataclass
+class LabelBank:
+    """Text features of every (instance, label) pair.
+
+    feats:  [B, D] L2-normalised text features.
+    texts:  [B] label texts.
+    owner:  [B] index into ``track_ids`` of the instance each row belongs to.
+    track_ids: [T] instance (track) ids.
+    margin: a candidate's score may be at most this far below the best instance's.
+    """
+
+    feats: np.ndarray
+    texts: np.ndarray
+    owner: np.ndarray
+    track_ids: np.ndarray
+    margin: float = 0.1
+
+    @classmethod
+    def build(cls, track_ids: np.ndarray, texts_of: dict[int, list[str]], feature_of: dict[str, np.ndarray]):
+        rows, texts, owner = [], [], []
+        for k, t in enumerate(track_ids):
+            for text in texts_of.get(int(t), []):
+                rows.append(feature_of[text])
+                texts.append(text)
+                owner.append(k)
+        bank = cls(
+            np.asarray(rows, np.float32).reshape(len(rows), -1),
+            np.asarray(texts),
+            np.asarray(owner, np.int64),
+            np.asarray(track_ids, np.int64),
+        )
+        bank.margin = bank.calibrate_margin()
+        return bank
+
+    def scores(self, feature: np.ndarray, exclude: str | None = None) -> np.ndarray:
+        """[T] per instance, the best cosine of ``feature`` [D] to one of its labels (``exclude``: a label
+        text left out, for calibration)."""
+        sims = self.feats @ (feature / max(float(np.linalg.norm(feature)), 1e-12))
+        if exclude is not None:
+            sims = np.where(self.texts == exclude, -np.inf, sims)
+        out = np.full(len(self.track_ids), -np.inf, np.float32)
+        np.maximum.at(out, self.owner, sims.astype(np.float32))
+        return np.where(np.isfinite(out), out, -1.0)
+
+    def select(self, scores: np.ndarray, margin: float | None = None) -> np.ndarray:
+        """Indices into ``track_ids`` of the instances within ``margin`` of the best, best first."""
+        margin = self.margin if margin is None else margin
+        order = np.argsort(-scores, kind="stable")
+        return order[scores[order] >= scores[order[0]] - margin]
+
+    def calibrate_margin(self) -> float:
+        """The margin that best recovers each label's own instances with that label text left out.
+
+        Mean F1 over label texts, shared (several instances) and single-instance texts weighted equally, so
+        that a wide margin (good for shared labels) pays for the specific ones it would blur.
+        """
+        if len(self.track_ids) < 2 or len(self.feats) == 0:
+            return 0.1
+        owners: dict[str, set[int]] = {}
+        first: dict[str, int] = {}
+        for i, (text, k) in enumerate(zip(self.texts, self.owner, strict=True)):
+            owners.setdefault(str(text), set()).add(int(k))
+            first.setdefault(str(text), i)
+        f1 = {True: np.zeros(len(MARGINS)), False: np.zeros(len(MARGINS))}
+        count = {True: 0, False: 0}
+        for text, true in owners.items():
+            s = self.scores(self.feats[first[text]], exclude=text)
+            shared = len(true) > 1
+            count[shared] += 1
+            for j, m in enumerate(MARGINS):
+                keep = set(self.select(s, m).tolist())
+                hit = len(keep & true)
+                f1[shared][j] += 2 * hit / (len(keep) + len(true))
+        parts = [f1[k] / count[k] for k in (True, False) if count[k]]
+        return float(MARGINS[int(np.argmax(np.mean(parts, axis=0)))])
