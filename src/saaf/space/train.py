@@ -38,7 +38,9 @@ VARIANT_DEFAULTS: dict[str, dict[str, Any]] = {
         "scorer": "norm",
         "norm_weight": 1.0,
         "metric_weight": 1.0,
-        "epochs": 60,
+        # 200, not 60: at 60 epochs synthetic seed 2 (three balls, two cans) stays undertrained — held-out
+        # object mIoU 0.48 and AUROC 0.85 in benchmarks/pipeline_bench.py, 0.81 and 0.95 at 200.
+        "epochs": 200,
         "batch_size": 256,
         "shared_in_metric": False,
     },
@@ -70,7 +72,7 @@ class SpaceConfig:
     variant: str = "saaf"  # saaf (measured best) | paper (d=3, norm test) | langsplat (reconstruction only)
     code_dim: int | None = None  # d; saaf 8, paper and langsplat 3
     labels: str = "multiple"  # label set used for training: none | specific | multiple (paper's ablation)
-    epochs: int | None = None  # paper and langsplat 500; saaf 60 (held-out metrics level off, space_bench)
+    epochs: int | None = None  # paper and langsplat 500; saaf 200 (pipeline_bench, seed 2)
     lr: float = 0.007  # Adam, the paper's learning rate
     batch_size: int | None = None  # paper 1024; saaf 256 (more steps per epoch, cheaper mining)
     neg_margin: float = 0.5  # M: negative pairs are penalised by relu(s - M)
