@@ -18,6 +18,13 @@ import numpy as np
 from saaf.errors import SaafError
 
 
+def cache_root() -> Path:
+    """saaf's cache folder (built extensions, fetched assets, WordNet, text embeddings, scenes):
+    ``$SAAF_CACHE`` if set, else ``~/.cache/saaf``."""
+    env = os.environ.get("SAAF_CACHE")
+    return Path(env).expanduser() if env else Path.home() / ".cache" / "saaf"
+
+
 @contextmanager
 def atomic_path(path: str | Path) -> Iterator[Path]:
     """Yield a temporary path next to ``path``; on success it is renamed onto ``path``."""

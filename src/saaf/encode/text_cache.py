@@ -11,16 +11,11 @@ from pathlib import Path
 import numpy as np
 
 from saaf.encode.base import l2_normalise
-from saaf.io import read_npz, write_npz
+from saaf.io import cache_root, read_npz, write_npz
 
 MINILM_DIM = 384
 _MODEL = None
 _LOCK = threading.Lock()
-
-
-def cache_root() -> Path:
-    """saaf's cache folder: ``$SAAF_CACHE`` or ``~/.cache/saaf``."""
-    return Path(os.environ.get("SAAF_CACHE") or Path.home() / ".cache" / "saaf")
 
 
 def _model():

@@ -13,8 +13,8 @@ import tempfile
 from functools import lru_cache
 from pathlib import Path
 
-from saaf.encode.text_cache import cache_root
 from saaf.errors import SaafError
+from saaf.io import cache_root
 
 DEBIAN_WORDNET = Path("/usr/share/wordnet")
 

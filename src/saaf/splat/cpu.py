@@ -4,7 +4,6 @@ ninja on first use and cached, wrapped in an autograd Function with its hand-wri
 from __future__ import annotations
 
 import hashlib
-import os
 import sys
 from pathlib import Path
 from types import ModuleType
@@ -13,6 +12,7 @@ import torch
 from torch import Tensor
 
 from saaf.errors import SaafError
+from saaf.io import cache_root
 
 _SOURCE = Path(__file__).parent / "csrc" / "rasterize.cpp"
 _EXT: ModuleType | None = None
@@ -20,8 +20,7 @@ _EXT: ModuleType | None = None
 
 def cache_dir() -> Path:
     """Where compiled extensions live: ``$SAAF_CACHE/torch_extensions`` or ``~/.cache/saaf/...``."""
-    root = Path(os.environ.get("SAAF_CACHE", Path.home() / ".cache" / "saaf"))
-    return root / "torch_extensions"
+    return cache_root() / "torch_extensions"
 
 
 def load_extension() -> ModuleType:

@@ -17,6 +17,7 @@ import zipfile
 from pathlib import Path
 
 from saaf.errors import SaafError
+from saaf.io import cache_root
 
 ROBOSUITE_VERSION = "1.5.2"
 _PREFIX = "robosuite/models/assets/"
@@ -37,12 +38,6 @@ ROBOSUITE_TEXTURES = [
 ROBOSUITE_FILES = [f"objects/meshes/{m}.obj" for m in ROBOSUITE_MESHES] + [
     f"textures/{t}" for t in ROBOSUITE_TEXTURES
 ]
-
-
-def cache_root() -> Path:
-    """``$SAAF_CACHE`` if set, else ``~/.cache/saaf``."""
-    env = os.environ.get("SAAF_CACHE")
-    return Path(env).expanduser() if env else Path.home() / ".cache" / "saaf"
 
 
 def asset_dir(cache: str | Path | None = None) -> Path:

@@ -17,10 +17,10 @@ from PIL import Image
 from tqdm import tqdm
 
 from saaf.errors import SaafError
-from saaf.io import read_image, write_json, write_png
+from saaf.io import cache_root, read_image, write_json, write_png
 from saaf.scene.camera import Camera
 from saaf.scene.synth import meshes, textures
-from saaf.scene.synth.assets import cache_root, robosuite_assets
+from saaf.scene.synth.assets import robosuite_assets
 from saaf.scene.synth.catalogue import BUILTIN_OBJECTS, ObjectSpec, Shape, build_shapes, resolve
 from saaf.scene.synth.ground_truth import make_queries, write_colmap_text
 from saaf.scene.synth.render import Light, World
