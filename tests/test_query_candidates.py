@@ -1,0 +1,52 @@
+"""Candidates of an ambiguous query scored against each instance's labels, with a calibrated margin."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from saaf.query.candidates import LabelBank
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    return v / np.linalg.norm(v)
+
+
+def _bank(seed: int = 0) -> tuple[LabelBank, dict[str, np.ndarray]]:
+    """Four instances; "apple" is shared by 1 and 2, "mug" by 3 and 4; each has two specific labels."""
+    rng = np.random.default_rng(seed)
+    base = {name: _unit(rng.normal(size=32)) for name in ("apple", "mug")}
+    feats: dict[str, np.ndarray] = dict(base)
+    texts = {1: ["apple"], 2: ["apple"], 3: ["mug"], 4: ["mug"]}
+    for t, group in ((1, "apple"), (2, "apple"), (3, "mug"), (4, "mug")):
+        for k in range(2):
+            text = f"{group} {t}.{k}"
+            # Specific labels lean on their group's direction, as "red apple" leans on "apple".
+            feats[text] = _unit(base[group] + 0.9 * _unit(rng.normal(size=32)))
+            texts[t].append(text)
+    return LabelBank.build(np.array([1, 2, 3, 4]), texts, feats), feats
+
+
+def test_scores_take_the_best_label_of_each_instance():
+    bank, feats = _bank()
+    s = bank.scores(feats["apple"])
+    assert s[0] == s[1] == np.float32(1.0) and max(s[2], s[3]) < 0.9
+    # Leaving the label itself out, the apples still lead through their specific labels.
+    s_out = bank.scores(feats["apple"], exclude="apple")
+    assert min(s_out[:2]) > max(s_out[2:])
+
+
+def test_select_keeps_ties_within_the_margin_and_the_best_first():
+    bank, feats = _bank()
+    assert sorted(bank.track_ids[bank.select(bank.scores(feats["mug"]))]) == [3, 4]
+    assert bank.track_ids[bank.select(bank.scores(feats["mug 3.0"]))[0]] == 3
+    assert list(bank.select(np.array([0.5, 0.9, 0.85, 0.1]), margin=0.1)) == [1, 2]
+
+
+def test_calibrated_margin_recovers_shared_and_specific_labels():
+    bank, feats = _bank()
+    assert 0.0 <= bank.margin <= 0.4
+    keep = set(bank.track_ids[bank.select(bank.scores(feats["apple"], exclude="apple"))].tolist())
+    assert keep == {1, 2}
+    # A margin of 0 cannot recover a shared label once it is left out; the calibration must beat it.
+    zero = set(bank.track_ids[bank.select(bank.scores(feats["apple"], exclude="apple"), margin=0.0)].tolist())
+    assert len(zero) == 1
