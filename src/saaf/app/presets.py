@@ -40,7 +40,7 @@ _BACKENDS: dict[str, dict[str, dict[str, Any]]] = {
 }
 
 # Stage settings both presets change from the stage defaults (none at present: each stage's defaults are
-# its owner's measured choice; benchmarks/results/pipeline_bench_ae200.json records a 200-epoch autoencoder).
+# its owner's measured choice).
 _COMMON: dict[str, dict[str, Any]] = {}
 
 # What "fast" means per stage: few optimisation steps and fewer Gaussians.
