@@ -10,21 +10,11 @@ import pytest
 from saaf.errors import SaafError
 from saaf.io import read_json, write_json
 from saaf.pipeline import Run
-from saaf.scene.camera import Camera, is_rotation
-
-
-def _look_at_gl(eye: np.ndarray) -> np.ndarray:
-    fwd = -eye / np.linalg.norm(eye)
-    right = np.cross(fwd, [0, 0, 1.0])
-    right /= np.linalg.norm(right)
-    up = np.cross(right, fwd)
-    c2w = np.eye(4)
-    c2w[:3, 0], c2w[:3, 1], c2w[:3, 2], c2w[:3, 3] = right, up, -fwd, eye
-    return c2w
+from saaf.scene.camera import Camera, is_rotation, look_at_gl
 
 
 def test_camera_conventions_and_projection():
-    c2w_gl = _look_at_gl(np.array([1.0, -2.0, 1.5]))
+    c2w_gl = look_at_gl(np.array([1.0, -2.0, 1.5]))
     cam = Camera.from_c2w_gl(c2w_gl, Camera.intrinsics(100, 100, 32, 24), 64, 48)
     assert np.allclose(cam.c2w_gl, c2w_gl, atol=1e-12)
     assert is_rotation(cam.w2c[:3, :3])

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from saaf.io import write_png
-from saaf.scene.camera import Camera
+from saaf.scene.camera import Camera, look_at_gl
 from saaf.scene.check import check_scene, neighbour_pairs, reproject_pair
 from saaf.scene.load import load_scene, write_transforms
 from saaf.scene.scene import Frame, Scene
@@ -19,17 +19,6 @@ W, H, F = 120, 90, 105.0
 FLOOR = 10
 BOXES = [((-0.35, -0.25, 0.0), (-0.05, 0.05, 0.3), 1), ((0.05, 0.1, 0.0), (0.3, 0.35, 0.2), 2)]
 SPHERE = ((0.25, -0.25, 0.12), 0.12, 3)
-
-
-def look_at_gl(eye) -> np.ndarray:
-    eye = np.asarray(eye, np.float64)
-    fwd = -eye / np.linalg.norm(eye)
-    right = np.cross(fwd, [0, 0, 1.0])
-    right /= np.linalg.norm(right)
-    up = np.cross(right, fwd)
-    c2w = np.eye(4)
-    c2w[:3, 0], c2w[:3, 1], c2w[:3, 2], c2w[:3, 3] = right, up, -fwd, eye
-    return c2w
 
 
 def raycast(cam: Camera) -> tuple[np.ndarray, np.ndarray]:

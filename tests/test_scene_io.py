@@ -14,23 +14,11 @@ import pytest
 
 from saaf.errors import SaafError
 from saaf.io import write_png
+from saaf.scene.camera import look_at_gl
 from saaf.scene.formats.colmap import ColmapCamera, ColmapModel, read_model, write_model
 from saaf.scene.load import load_scene, write_colmap, write_transforms
 
 W, H = 16, 12
-
-
-def look_at_gl(eye, target=(0.0, 0.0, 0.0)) -> np.ndarray:
-    """[4, 4] camera-to-world, OpenGL axes, looking from ``eye`` at ``target`` with z up."""
-    eye = np.asarray(eye, np.float64)
-    fwd = np.asarray(target, np.float64) - eye
-    fwd /= np.linalg.norm(fwd)
-    right = np.cross(fwd, [0, 0, 1.0])
-    right /= np.linalg.norm(right)
-    up = np.cross(right, fwd)
-    c2w = np.eye(4)
-    c2w[:3, 0], c2w[:3, 1], c2w[:3, 2], c2w[:3, 3] = right, up, -fwd, eye
-    return c2w
 
 
 def ring_poses(n: int, radius: float = 2.0, height: float = 1.0) -> list[np.ndarray]:

@@ -14,7 +14,7 @@ from typer.testing import CliRunner
 from saaf.errors import SaafError
 from saaf.io import write_png
 from saaf.pipeline import Run
-from saaf.scene.camera import Camera
+from saaf.scene.camera import Camera, look_at_gl
 from saaf.scene.load import load_scene
 from saaf.scene.scene import Scene
 from saaf.splat import Gaussians, SplatConfig, rasterize, run_splat
@@ -25,14 +25,7 @@ W, H, VIEWS = 48, 36, 9
 
 def orbit_c2w_gl(angle: float, radius: float = 2.0, height: float = 0.8) -> np.ndarray:
     """Camera-to-world (OpenGL axes) on a circle, looking at the origin."""
-    eye = np.array([radius * math.cos(angle), radius * math.sin(angle), height])
-    fwd = -eye / np.linalg.norm(eye)
-    right = np.cross(fwd, [0.0, 0.0, 1.0])
-    right /= np.linalg.norm(right)
-    up = np.cross(right, fwd)
-    c2w = np.eye(4)
-    c2w[:3, 0], c2w[:3, 1], c2w[:3, 2], c2w[:3, 3] = right, up, -fwd, eye
-    return c2w
+    return look_at_gl(np.array([radius * math.cos(angle), radius * math.sin(angle), height]))
 
 
 @pytest.fixture(scope="module")

@@ -14,7 +14,7 @@ import pytest
 
 from saaf.errors import SaafError
 from saaf.io import write_json, write_png
-from saaf.scene.camera import Camera
+from saaf.scene.camera import GL_TO_CV, Camera, look_at_gl
 from saaf.scene.formats.transforms import write_transforms
 from saaf.scene.scene import Frame, Instance, Scene
 
@@ -30,14 +30,7 @@ FLOOR_ID, WALL_ID, WALL_Y = 1, 2, 0.35
 
 def _look_at(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
     """[4, 4] camera-to-world in OpenCV axes looking from ``eye`` at ``target`` with world z up."""
-    fwd = target - eye
-    fwd /= np.linalg.norm(fwd)
-    right = np.cross(fwd, [0.0, 0.0, 1.0])
-    right /= np.linalg.norm(right)
-    down = np.cross(fwd, right)
-    c2w = np.eye(4)
-    c2w[:3, 0], c2w[:3, 1], c2w[:3, 2], c2w[:3, 3] = right, down, fwd, eye
-    return c2w
+    return look_at_gl(eye, target) @ GL_TO_CV
 
 
 def render_toy(cam: Camera) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

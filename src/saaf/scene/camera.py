@@ -100,6 +100,19 @@ class Camera:
         return p_cam @ c2w[:3, :3].T + c2w[:3, 3]
 
 
+def look_at_gl(eye: np.ndarray, target: np.ndarray | tuple = (0.0, 0.0, 0.0)) -> np.ndarray:
+    """[4, 4] camera-to-world in OpenGL axes for a camera at ``eye`` looking at ``target``, world z up."""
+    eye = np.asarray(eye, np.float64)
+    back = eye - np.asarray(target, np.float64)
+    back /= np.linalg.norm(back)
+    right = np.cross([0.0, 0.0, 1.0], back)
+    right /= np.linalg.norm(right)
+    up = np.cross(back, right)
+    T = np.eye(4)
+    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = right, up, back, eye
+    return T
+
+
 def invert_pose(T: np.ndarray) -> np.ndarray:
     """Inverse of a rigid [4, 4] transform."""
     T = np.asarray(T, dtype=np.float64)

@@ -18,7 +18,7 @@ from tqdm import tqdm
 
 from saaf.errors import SaafError
 from saaf.io import cache_root, read_image, write_json, write_png
-from saaf.scene.camera import Camera
+from saaf.scene.camera import Camera, look_at_gl
 from saaf.scene.synth import meshes, textures
 from saaf.scene.synth.assets import robosuite_assets
 from saaf.scene.synth.catalogue import BUILTIN_OBJECTS, ObjectSpec, Shape, build_shapes, resolve
@@ -31,18 +31,6 @@ ROOM_HALF = 2.2  # walls at +-ROOM_HALF in x and y
 WALL_HEIGHT = 2.4
 FOV_Y_DEG = 50.0
 RINGS = (24.0, 40.0, 58.0)  # camera elevations in degrees
-
-
-def look_at(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """[4, 4] camera-to-world in OpenGL axes for a camera at ``eye`` looking at ``target`` (z up)."""
-    back = eye - target
-    back /= np.linalg.norm(back)
-    right = np.cross([0.0, 0.0, 1.0], back)
-    right /= np.linalg.norm(right)
-    up = np.cross(back, right)
-    T = np.eye(4)
-    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = right, up, back, eye
-    return T
 
 
 def _box_corners(v: np.ndarray) -> np.ndarray:
@@ -140,7 +128,7 @@ def _fit_distance(
     lo, hi = 0.1, 5.0
     for _ in range(30):
         d = (lo + hi) / 2
-        cam = Camera.from_c2w_gl(look_at(target + d * direction, target), K, w, h)
+        cam = Camera.from_c2w_gl(look_at_gl(target + d * direction, target), K, w, h)
         uv, z = cam.project(points)
         inside = (
             np.all(z > 0.05)
@@ -172,7 +160,7 @@ def _cameras(
             el = math.radians(elev + rng.uniform(-3, 3))
             u = np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
             d = _fit_distance(u, target, points, K, (w, h)) * rng.uniform(1.0, 1.06)
-            cams.append(Camera.from_c2w_gl(look_at(target + d * u, target), K, w, h))
+            cams.append(Camera.from_c2w_gl(look_at_gl(target + d * u, target), K, w, h))
     return cams
 
 
