@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -10,28 +9,9 @@ from typing import Any
 
 import numpy as np
 
-from saaf.app.presets import preset_configs
+from saaf.app.presets import preset_configs, stage_api
 from saaf.errors import SaafError
 from saaf.pipeline import STAGES, Run, StageResult
-
-# Stage name -> (module, entry point ``run_<stage>(run, cfg) -> StageResult``).
-RUNNERS: dict[str, tuple[str, str]] = {
-    "splat": ("saaf.splat", "run_splat"),
-    "tracks": ("saaf.track", "run_track"),
-    "labels": ("saaf.label", "run_label"),
-    "features": ("saaf.encode", "run_features"),
-    "autoencoder": ("saaf.space", "run_autoencoder"),
-    "field": ("saaf.field", "run_field"),
-}
-
-
-def runner(stage: str):
-    """The ``run_<stage>`` entry point of a stage."""
-    module, name = RUNNERS[stage]
-    try:
-        return getattr(importlib.import_module(module), name)
-    except (ImportError, AttributeError) as e:
-        raise SaafError(module, f"stage '{stage}' is not available ({e})") from None
 
 
 def fit(
@@ -63,7 +43,7 @@ def fit(
     for stage in STAGES:
         if only is not None and stage not in only:
             continue
-        results.append(runner(stage)(run, cfgs[stage]))
+        results.append(stage_api(stage, "runner")(run, cfgs[stage]))
     return results
 
 

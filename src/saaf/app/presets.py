@@ -15,14 +15,15 @@ from saaf.pipeline import STAGES
 
 PRESETS = ("offline", "real")
 
-# Stage name -> (module, config class). The configs' defaults are the stage owners' full-quality settings.
-CONFIG_CLASSES: dict[str, tuple[str, str]] = {
-    "splat": ("saaf.splat", "SplatConfig"),
-    "tracks": ("saaf.track", "TrackConfig"),
-    "labels": ("saaf.label", "LabelConfig"),
-    "features": ("saaf.encode", "FeaturesConfig"),
-    "autoencoder": ("saaf.space", "SpaceConfig"),
-    "field": ("saaf.field", "FieldConfig"),
+# Stage name -> (module, config class, entry point ``run_<stage>(run, cfg) -> StageResult``). The configs'
+# defaults are the stage owners' full-quality settings.
+STAGE_API: dict[str, tuple[str, str, str]] = {
+    "splat": ("saaf.splat", "SplatConfig", "run_splat"),
+    "tracks": ("saaf.track", "TrackConfig", "run_track"),
+    "labels": ("saaf.label", "LabelConfig", "run_label"),
+    "features": ("saaf.encode", "FeaturesConfig", "run_features"),
+    "autoencoder": ("saaf.space", "SpaceConfig", "run_autoencoder"),
+    "field": ("saaf.field", "FieldConfig", "run_field"),
 }
 
 # Which backend each preset picks per stage.
@@ -50,11 +51,13 @@ _FAST: dict[str, dict[str, Any]] = {
 }
 
 
-def config_class(stage: str) -> type:
-    """The config dataclass of ``stage`` (imported on demand, so a missing stage names itself)."""
-    if stage not in CONFIG_CLASSES:
+def stage_api(stage: str, which: str) -> Any:
+    """The ``"config"`` class or the ``"runner"`` entry point of ``stage`` (imported on demand, so a
+    missing stage names itself)."""
+    if stage not in STAGE_API:
         raise SaafError(stage, f"unknown stage; stages are {', '.join(STAGES)}")
-    module, name = CONFIG_CLASSES[stage]
+    module, config, runner = STAGE_API[stage]
+    name = config if which == "config" else runner
     try:
         return getattr(importlib.import_module(module), name)
     except (ImportError, AttributeError) as e:
@@ -63,7 +66,7 @@ def config_class(stage: str) -> type:
 
 def build_config(stage: str, **overrides: Any) -> Any:
     """``<Stage>Config(**overrides)``, with a clear error when an override names no field of it."""
-    cls = config_class(stage)
+    cls = stage_api(stage, "config")
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(overrides) - names)
     if unknown:
