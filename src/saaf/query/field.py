@@ -171,26 +171,26 @@ class LanguageField:
         self.candidate_source = candidate_source
         self._label_bank: LabelBank | None = None
 
-    def label_features(self, track_id: int) -> np.ndarray:
-        """[L, D] encoder features of the labels of ``track_id`` (features/text.npz, else encoded once)."""
+    def label_texts(self, track_id: int) -> list[str]:
+        """The label texts of ``track_id`` (its name when it has none), each encoded into the text bank
+        (features/text.npz, else encoded once)."""
         texts = [lab["text"] for lab in self.labels.get(int(track_id), []) if lab.get("text")]
         texts = texts or [self.names[int(track_id)]]
         missing = [t for t in texts if t not in self._text_bank]
         if missing:
             feats = np.asarray(self.encoder.encode_texts(missing), np.float32)
             self._text_bank.update(zip(missing, feats, strict=True))
-        return np.stack([self._text_bank[t] for t in texts])
+        return texts
+
+    def label_features(self, track_id: int) -> np.ndarray:
+        """[L, D] encoder features of the labels of ``track_id``."""
+        return np.stack([self._text_bank[t] for t in self.label_texts(track_id)])
 
     @property
     def label_bank(self) -> LabelBank:
         """Every track's label features with the calibrated candidate margin (built on first use)."""
         if self._label_bank is None:
-            texts_of = {}
-            for t in self.track_ids:
-                self.label_features(int(t))  # encodes any label text the run's text.npz lacks
-                texts_of[int(t)] = [
-                    lab["text"] for lab in self.labels.get(int(t), []) if lab.get("text")
-                ] or [self.names[int(t)]]
+            texts_of = {int(t): self.label_texts(int(t)) for t in self.track_ids}
             self._label_bank = LabelBank.build(self.track_ids, texts_of, self._text_bank)
         return self._label_bank
 
