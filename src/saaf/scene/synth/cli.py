@@ -37,6 +37,12 @@ def register(app: typer.Typer) -> None:
         views: int = typer.Option(24, "--views", help="Number of views, on three rings around the table."),
         size: str = typer.Option("320x240", "--size", help="Image size WIDTHxHEIGHT in pixels."),
         supersample: int = typer.Option(2, "--supersample", help="RGB supersampling factor (anti-aliasing)."),
+        background: str = typer.Option(
+            "instances",
+            "--background",
+            help="How table, floor and walls are written: 'instances' (own ids, kind background) or "
+            "'zero' (id 0 with no scene.json entry, as scenes from other tools are).",
+        ),
         list_objects: bool = typer.Option(
             False, "--list-objects", help="Print the object catalogue and exit."
         ),
@@ -53,7 +59,13 @@ def register(app: typer.Typer) -> None:
             raise SaafError("OUT", "missing output scene folder (e.g. 'saaf synth /tmp/scene')")
         names = [n.strip() for n in objects.split(",") if n.strip()] or None
         path = synthesize(
-            out, seed=seed, objects=names, views=views, size=_parse_size(size), supersample=supersample
+            out,
+            seed=seed,
+            objects=names,
+            views=views,
+            size=_parse_size(size),
+            supersample=supersample,
+            background=background,
         )
         from saaf.io import read_json
 

@@ -33,6 +33,10 @@ FOV_Y_DEG = 50.0
 RINGS = (24.0, 40.0, 58.0)  # camera elevations in degrees
 
 
+# How table, floor and walls are written: as instances of kind "background", or as id 0 (no entry).
+BACKGROUND_MODES = ("instances", "zero")
+
+
 def _box_corners(v: np.ndarray) -> np.ndarray:
     """[8, 3] corners of the axis-aligned box of points [N, 3]."""
     lo, hi = v.min(0), v.max(0)
@@ -193,11 +197,13 @@ def _settle(
     room: dict,
     rng: np.random.Generator,
     seed: int,
+    background: str = "instances",
 ) -> tuple[dict[int, int], list[dict[str, Any]], list[np.ndarray]]:
     """Drop the objects just above the table, let physics settle them, and read back where they are.
 
     Returns the map pybullet body id -> instance id (objects 1..N, then table, floor, wall), the
-    scene.json instances, and each object's world-space vertices [N_k, 3].
+    scene.json instances, and each object's world-space vertices [N_k, 3]. With ``background="zero"``
+    table, floor and walls are written as id 0 with no instance entry, as scenes from other tools are.
     """
     bodies: dict[int, int] = {}
     radii = [0.5 * float(np.hypot(*s.mesh.extent[:2])) for s in shapes]
@@ -211,7 +217,7 @@ def _settle(
     bg_ids = {}
     for name, (shape, boxes) in room.items():
         b = world.add(shape, (0.0, 0.0, 0.0), collision_boxes=boxes)
-        bg_ids[name] = len(specs) + 1 + len(bg_ids)
+        bg_ids[name] = 0 if background == "zero" else len(specs) + 1 + len(bg_ids)
         bodies[b] = bg_ids[name]
     world.settle()
 
@@ -231,6 +237,8 @@ def _settle(
         }
         instances.append({**_entry(k + 1, spec.name, "object", text, v, T), "source": shape.source})
     for name, (shape, _) in room.items():
+        if background == "zero":
+            break
         label, sup, color, desc = BACKGROUND[name]
         text = {
             "label": label,
@@ -323,6 +331,7 @@ def synthesize(
     points: int = 4000,
     cache: str | Path | None = None,
     progress: bool = True,
+    background: str = "instances",
 ) -> Path:
     """Write a synthetic table-top scene to ``out_dir`` and return its path.
 
@@ -333,6 +342,8 @@ def synthesize(
     supersample: RGB is rendered at this factor and area-averaged.
     points:      number of surface points (from depth) written to sparse/0/points3D.txt.
     cache:       cache folder with the fetched assets (default ``$SAAF_CACHE`` or ``~/.cache/saaf``).
+    background:  "instances" writes table, floor and walls as instances of kind "background"; "zero"
+                 writes them as id 0 with no instance entry (as scenes made by other tools do).
 
     An existing ``out_dir`` is replaced only if it is empty or holds a scene (transforms.json).
     """
@@ -344,6 +355,8 @@ def synthesize(
         raise SaafError("--size", f"image size {w}x{h} is too small (at least 16x16)")
     if supersample < 1:
         raise SaafError("supersample", f"must be >= 1, got {supersample}")
+    if background not in BACKGROUND_MODES:
+        raise SaafError("--background", f"must be one of {', '.join(BACKGROUND_MODES)}, got {background!r}")
     if out_dir.exists() and any(out_dir.iterdir()) and not (out_dir / "transforms.json").exists():
         raise SaafError(out_dir, "exists, is not empty and is not a scene; choose another output folder")
     t0 = time.perf_counter()
@@ -358,7 +371,7 @@ def synthesize(
     tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
     try:
         with World() as world:
-            bodies, instances, verts = _settle(world, specs, shapes, room, rng, seed)
+            bodies, instances, verts = _settle(world, specs, shapes, room, rng, seed, background)
             allv = np.concatenate(verts)
             target = np.array([*(allv[:, :2].min(0) + allv[:, :2].max(0)) / 2, TABLE_HEIGHT + 0.03])
             box_corners = np.concatenate([_box_corners(v) for v in verts])
@@ -376,6 +389,7 @@ def synthesize(
             "views": views,
             "size": [w, h],
             "supersample": supersample,
+            "background": background,
             "assets": "robosuite" if assets is not None else "procedural stand-ins",
             "light": {"direction": list(light.direction), "ambient": light.ambient, "diffuse": light.diffuse},
             "seconds": round(time.perf_counter() - t0, 2),
