@@ -25,9 +25,41 @@ def cache_root() -> Path:
     return Path(env).expanduser() if env else Path.home() / ".cache" / "saaf"
 
 
+def umask() -> int:
+    """The process umask. Read from /proc where it can be (``os.umask`` can only be read by setting it,
+    which would briefly give files other threads create the wrong mode)."""
+    try:
+        with open("/proc/self/status", encoding="ascii") as f:
+            for line in f:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    old = os.umask(0o022)
+    os.umask(old)
+    return old
+
+
+def follow_umask(path: str | Path) -> None:
+    """Give a file or folder made by ``tempfile`` (always 0600 / 0700) the mode an ordinary ``open`` or
+    ``mkdir`` would have given it, so that artifacts are as readable as the user's other files."""
+    path = Path(path)
+    os.chmod(path, (0o777 if path.is_dir() else 0o666) & ~umask())
+
+
+def make_temp_dir(parent: str | Path, prefix: str) -> Path:
+    """A new empty folder in ``parent`` (to be renamed into place when complete), with umask modes."""
+    parent = Path(parent)
+    parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=prefix, dir=parent))
+    follow_umask(tmp)
+    return tmp
+
+
 @contextmanager
 def atomic_path(path: str | Path) -> Iterator[Path]:
-    """Yield a temporary path next to ``path``; on success it is renamed onto ``path``."""
+    """Yield a temporary path next to ``path``; on success it is renamed onto ``path``. The file gets
+    the mode the umask gives new files (mkstemp alone would make every artifact 0600)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
@@ -35,6 +67,8 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     tmp_path = Path(tmp)
     try:
         yield tmp_path
+        if tmp_path.is_file():
+            follow_umask(tmp_path)
         os.replace(tmp_path, path)
     finally:
         if tmp_path.exists():

@@ -8,7 +8,9 @@ resumes where it stopped, and a changed config re-runs that stage and everything
 from __future__ import annotations
 
 import json
+import math
 import os
+import re
 import shutil
 import time
 from collections.abc import Callable
@@ -18,7 +20,7 @@ from typing import Any
 
 from saaf import __version__
 from saaf.errors import SaafError
-from saaf.io import config_hash, read_json, write_json
+from saaf.io import config_hash, file_hash, read_json, write_json
 
 # Stage order of the pipeline, and which command makes each stage.
 STAGES = ["splat", "tracks", "labels", "features", "autoencoder", "field"]
@@ -30,6 +32,72 @@ COMMAND_OF = {
     "autoencoder": "saaf autoencoder",
     "field": "saaf field",
 }
+
+
+_PLAIN_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,99}")
+
+
+def check_out_name(name: str, stage: str, option: str = "--out-name") -> str:
+    """``name`` if it may name the output folder of stage ``stage`` inside a run, else a SaafError.
+
+    Only ``stage`` itself or ``<stage>_<suffix>`` (e.g. ``autoencoder_langsplat``) is accepted: a plain
+    name can neither leave the run (``../x``, ``a/b``) nor replace another stage's folder (``features``,
+    ``splat``), since a stage deletes the folder it writes.
+    """
+    if not isinstance(name, str) or not name:
+        raise SaafError(option, f"must name a folder; use '{stage}' or '{stage}_<suffix>'")
+    if not _PLAIN_NAME.fullmatch(name):
+        raise SaafError(
+            option, f"must be a plain folder name (letters, digits, '_', '.', '-'; at most 100), got {name!r}"
+        )
+    if name != stage and not name.startswith(stage + "_"):
+        raise SaafError(
+            option, f"must be '{stage}' or start with '{stage}_' (never another stage's folder), got {name!r}"
+        )
+    return name
+
+
+def check_range(
+    option: str,
+    value: Any,
+    lo: float | None = None,
+    hi: float | None = None,
+    *,
+    above: float | None = None,
+    integer: bool = False,
+) -> None:
+    """A SaafError naming ``option`` unless ``value`` is a finite number with ``lo <= value <= hi`` and
+    ``value > above`` (each bound optional; ``None`` as the value means "the default" and passes).
+
+    Config dataclasses call this from ``__post_init__`` so that a bad option stops a stage before it
+    touches the run (a NaN learning rate or a negative count otherwise yields a degenerate stage that
+    replaces a good one).
+    """
+    if value is None:
+        return
+    if isinstance(value, bool) or not isinstance(value, (int, float)) and not hasattr(value, "__float__"):
+        raise SaafError(option, f"must be a number, got {value!r}")
+    v = float(value)
+    if not math.isfinite(v):
+        raise SaafError(option, f"must be a finite number, got {v}")
+    if integer and v != int(v):
+        raise SaafError(option, f"must be a whole number, got {value!r}")
+    if (lo is not None and v < lo) or (hi is not None and v > hi) or (above is not None and v <= above):
+        parts = [f"> {above:g}" if above is not None else "", f">= {lo:g}" if lo is not None else ""]
+        parts.append(f"<= {hi:g}" if hi is not None else "")
+        raise SaafError(option, f"must be {' and '.join(p for p in parts if p)}, got {value!r}")
+
+
+def option_name(field: str) -> str:
+    """The command-line spelling of a config field (``min_frames`` -> ``--min-frames``)."""
+    return "--" + field.replace("_", "-")
+
+
+def artifact_hashes(folder: str | Path) -> dict[str, str]:
+    """sha1 of every file under ``folder`` by relative path: what a stage wrote, to tell later whether
+    its artifacts are still the ones it wrote (a truncated or edited file changes its hash)."""
+    folder = Path(folder)
+    return {p.relative_to(folder).as_posix(): file_hash(p) for p in sorted(folder.rglob("*")) if p.is_file()}
 
 
 @dataclass
@@ -124,12 +192,35 @@ class Run:
             return None
         return m
 
+    def changed_artifacts(self, name: str) -> list[str]:
+        """Files of stage ``name`` that are missing or differ from what the stage wrote (its manifest
+        keeps their hashes; a stage recorded before hashes were kept reports none)."""
+        m = self.manifest(name)
+        if m is None:
+            return []
+        folder = self.stage_dir(name)
+        bad = []
+        for rel, h in m.get("files", {}).items():
+            p = folder / rel
+            if not p.is_file() or file_hash(p) != h:
+                bad.append(rel)
+        return bad
+
     def require(self, name: str) -> Path:
-        """The folder of a finished stage, or an error saying which command makes it."""
+        """The folder of a finished stage whose artifacts are intact, else an error saying which
+        command makes it."""
+        cmd = COMMAND_OF.get(name) or COMMAND_OF.get(name.split("_")[0], name)
         if self.manifest(name) is None:
-            cmd = COMMAND_OF.get(name, name)
             raise SaafError(
                 self.stage_dir(name), f"stage '{name}' has not run yet; run '{cmd} {self.path}' first"
+            )
+        bad = self.changed_artifacts(name)
+        if bad:
+            more = f" (and {len(bad) - 1} more files)" if len(bad) > 1 else ""
+            raise SaafError(
+                self.stage_dir(name) / bad[0],
+                f"missing, truncated or changed since the stage wrote it{more}; rerun the stage "
+                f"('{cmd} {self.path} --force', or 'saaf fit' which redoes it)",
             )
         return self.stage_dir(name)
 
@@ -162,7 +253,9 @@ class Run:
         inputs = self.digest_of(upstream)
         digest = config_hash({"config": config, "inputs": inputs, "version": __version__})
         old = self.manifest(name)
-        if old is not None and old.get("digest") == digest and not force:
+        # A stage is skipped only when its artifacts are still the ones it wrote, so that a truncated
+        # or garbled file is rebuilt rather than trusted.
+        if old is not None and old.get("digest") == digest and not force and not self.changed_artifacts(name):
             return StageResult(name, self.stage_dir(name), True, 0.0, old.get("summary", {}))
 
         tmp = self.path / f".{name}.tmp"
@@ -200,6 +293,7 @@ class Run:
             "seconds": round(seconds, 3),
             "finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
             "summary": summary,
+            "files": artifact_hashes(final),
         }
         write_json(self._meta_path, meta)
         return StageResult(name, final, False, seconds, summary)

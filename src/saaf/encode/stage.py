@@ -13,7 +13,7 @@ from tqdm import tqdm
 from saaf.encode.base import Crop, Encoder
 from saaf.errors import SaafError
 from saaf.io import read_json, write_json, write_npz
-from saaf.pipeline import Run, StageResult
+from saaf.pipeline import Run, StageResult, check_range
 
 log = logging.getLogger(__name__)
 
@@ -44,6 +44,26 @@ class FeaturesConfig:
     min_area: int = 20
     test_every: int = 8
     simulated: dict = dataclasses.field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        # Checked before the stage touches the run: e.g. noise=nan would write all-NaN image features
+        # over a good features stage.
+        if self.encoder not in ENCODERS:
+            raise SaafError(
+                "--encoder", f"unknown encoder {self.encoder!r}; choose one of {', '.join(ENCODERS)}"
+            )
+        check_range("--batch-size", self.batch_size, 1, integer=True)
+        check_range("--seed", self.seed, 0, integer=True)
+        check_range("--min-area", self.min_area, 0)
+        check_range("--test-every", self.test_every, integer=True)
+        if not isinstance(self.simulated, dict):
+            raise SaafError("--sim", f"must be KEY=VALUE options, got {self.simulated!r}")
+        for key, value in self.simulated.items():
+            # gap_text_share is a cosine; full_visibility a fraction that divides; the rest are weights.
+            lo, above, hi = {"gap_text_share": (-1.0, None, 1.0), "full_visibility": (None, 0.0, 1.0)}.get(
+                key, (0.0, None, None)
+            )
+            check_range(f"--sim {key}", value, lo, hi, above=above)
 
 
 def get_encoder(name: str, **options) -> Encoder:

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from saaf.encode.base import l2_normalise
+from saaf.errors import SaafError
 from saaf.io import cache_root, read_npz, write_npz
 
 MINILM_DIM = 384
@@ -33,6 +34,19 @@ def _key(text: str) -> str:
     return "t" + hashlib.sha1(text.encode("utf-8")).hexdigest()
 
 
+def check_texts(texts: list[str]) -> None:
+    """A SaafError for a text that is not valid Unicode: a non-UTF-8 command-line argument arrives as
+    lone surrogates (Python's surrogateescape), which neither the tokenizer nor the cache key can encode.
+    The text itself is not echoed: it cannot be printed either."""
+    for k, t in enumerate(texts):
+        if not isinstance(t, str):
+            raise SaafError("text", f"must be a string, got {type(t).__name__}")
+        try:
+            t.encode("utf-8")
+        except UnicodeEncodeError as e:
+            raise SaafError("text", f"is not valid UTF-8 (undecodable byte at position {e.start})") from None
+
+
 class TextEmbedder:
     """``embed(texts) -> [M, 384]`` L2-normalised MiniLM embeddings, memoised in ``cache_file``."""
 
@@ -48,6 +62,7 @@ class TextEmbedder:
 
     def embed(self, texts: list[str]) -> np.ndarray:
         """[M, 384] float32 embeddings of ``texts`` (one row per text, duplicates allowed)."""
+        check_texts(texts)
         mem = self._load()
         missing = sorted({t for t in texts if _key(t) not in mem})
         if missing:

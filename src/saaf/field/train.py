@@ -13,7 +13,7 @@ import torch
 
 from saaf.errors import SaafError
 from saaf.io import read_npz, read_torch, write_json, write_torch
-from saaf.pipeline import Run, StageResult
+from saaf.pipeline import Run, StageResult, check_out_name, check_range
 
 TARGETS = ("best-frame", "per-frame")
 LOSSES = ("l1", "cos", "l1+cos")
@@ -54,19 +54,23 @@ class FieldConfig:
     checkpoint_every: int = 100
     seed: int = 0
 
+    def __post_init__(self) -> None:
+        # Before the stage touches the run: --out-name splat would otherwise replace the splat stage.
+        self.validate()
+
     def validate(self) -> None:
         if self.targets not in TARGETS:
             raise SaafError("--targets", f"unknown target mode {self.targets!r}; choose {', '.join(TARGETS)}")
         if self.loss not in LOSSES:
             raise SaafError("--loss", f"unknown loss {self.loss!r}; choose {', '.join(LOSSES)}")
-        if self.steps < 1:
-            raise SaafError("--steps", f"must be at least 1, got {self.steps}")
-        if self.lr <= 0:
-            raise SaafError("--lr", f"must be positive, got {self.lr}")
-        if self.scale is not None and not 0 < self.scale <= 1:
-            raise SaafError("--scale", f"must be in (0, 1], got {self.scale}")
-        if not self.out_name or "/" in self.out_name or self.out_name.startswith("."):
-            raise SaafError("--out-name", f"must be a plain folder name, got {self.out_name!r}")
+        check_range("--steps", self.steps, 1, integer=True)
+        check_range("--lr", self.lr, above=0)
+        check_range("--scale", self.scale, None, 1, above=0)
+        check_range("--test-every", self.test_every, integer=True)
+        check_range("--checkpoint-every", self.checkpoint_every, 1, integer=True)
+        check_range("--seed", self.seed, 0, integer=True)
+        check_out_name(self.out_name, "field")
+        check_out_name(self.autoencoder, "autoencoder", "--autoencoder")
 
 
 def load_splat(splat_dir: Path) -> dict[str, torch.Tensor]:

@@ -13,7 +13,7 @@ from tqdm import tqdm
 from saaf.errors import SaafError
 from saaf.io import write_json
 from saaf.label.base import Label, Labeller, TrackViews
-from saaf.pipeline import Run, StageResult
+from saaf.pipeline import Run, StageResult, check_range, option_name
 
 log = logging.getLogger(__name__)
 
@@ -51,6 +51,15 @@ class LabelConfig:
     seed: int = 0
     min_area: int = 20
     test_every: int = 8
+
+    def __post_init__(self) -> None:
+        # Checked before the stage touches the run (--max-labels -1 once wrote a stage with no labels).
+        for name, lo, hi in (
+            ("max_labels", 1, None), ("num_frames", 1, None), ("pool", 1, None), ("retries", 0, None),
+            ("seed", 0, None), ("min_area", 0, None), ("test_every", None, None),
+        ):  # fmt: skip
+            check_range(option_name(name), getattr(self, name), lo, hi, integer=True)
+        check_range("--timeout", self.timeout, above=0)
 
 
 def get_labeller(name: str, **options) -> Labeller:

@@ -19,7 +19,7 @@ from tqdm import tqdm
 
 from saaf.errors import SaafError
 from saaf.io import read_json, read_npz, read_torch, write_torch
-from saaf.pipeline import Run, StageResult
+from saaf.pipeline import Run, StageResult, check_out_name, check_range, option_name
 from saaf.space.calibrate import calibrate_threshold
 from saaf.space.losses import metric_loss, norm_loss, reconstruction_loss
 from saaf.space.model import Autoencoder, ModelConfig
@@ -92,6 +92,21 @@ class SpaceConfig:
     seed: int = 0
     out_name: str = "autoencoder"  # run sub-folder, e.g. autoencoder_langsplat for a baseline
     checkpoint_every: int = 50  # epochs between resumable checkpoints in the stage's work_dir
+
+    def __post_init__(self) -> None:
+        # Options are checked before the stage touches the run: a NaN or negative value would otherwise
+        # train a degenerate space that replaces a good one, and --out-name could name another stage.
+        check_out_name(self.out_name, "autoencoder")
+        for name, lo, above, hi, integer in (
+            ("code_dim", 1, None, 4096, True), ("epochs", 1, None, None, True), ("lr", None, 0, None, False),
+            ("batch_size", 2, None, None, True), ("neg_margin", -1, None, 1, False),
+            ("recon_weight", 0, None, None, False), ("metric_weight", 0, None, None, False),
+            ("norm_weight", 0, None, None, False), ("norm_shared_max", 0, None, None, False),
+            ("norm_single_min", 0, None, None, False), ("threshold", None, None, None, False),
+            ("tau", -1, None, 1, False), ("test_every", None, None, None, True),
+            ("seed", 0, None, None, True), ("checkpoint_every", 1, None, None, True),
+        ):  # fmt: skip
+            check_range(option_name(name), getattr(self, name), lo, hi, above=above, integer=integer)
 
     def resolved(self) -> SpaceConfig:
         """A copy with every variant default filled in, validated."""

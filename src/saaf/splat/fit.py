@@ -17,7 +17,7 @@ from tqdm import tqdm
 
 from saaf.errors import SaafError
 from saaf.io import read_torch, write_json, write_torch
-from saaf.pipeline import Run, StageResult
+from saaf.pipeline import Run, StageResult, check_range, option_name
 from saaf.scene.camera import Camera
 from saaf.scene.scene import Scene
 from saaf.splat.gaussians import Gaussians
@@ -76,6 +76,9 @@ class SplatConfig:
     device: str = "cpu"
     seed: int = 0
 
+    def __post_init__(self) -> None:
+        _check_config(self)  # before the stage touches the run
+
 
 def run_splat(run: Run, cfg: SplatConfig | None = None, force: bool = False) -> StageResult:
     """Fit the run's scene and write ``RUN/splat/{gaussians.ply, checkpoint.pt, metrics.json}``."""
@@ -105,6 +108,19 @@ def _check_config(cfg: SplatConfig) -> None:
             raise SaafError(f.name, f"learning rate must be finite and >= 0, got {value}")
     if not 0 <= cfg.sh_degree <= 3:
         raise SaafError("--sh-degree", f"must be 0..3, got {cfg.sh_degree}")
+    check_range("--ssim-lambda", cfg.ssim_lambda, 0, 1)
+    check_range("--init-opacity", cfg.init_opacity, above=0, hi=0.999)
+    check_range("--grow-grad2d", cfg.grow_grad2d, 0)
+    for name in ("refine_start", "refine_every", "reset_every", "checkpoint_every", "seed"):
+        check_range(option_name(name), getattr(cfg, name), 0 if name != "refine_every" else 1, integer=True)
+    check_range("--refine-stop", cfg.refine_stop, integer=True)
+    check_range("--test-every", cfg.test_every, integer=True)
+    if not isinstance(cfg.device, str) or not (cfg.device == "cpu" or cfg.device.startswith("cuda")):
+        raise SaafError("--device", f"must be cpu or cuda, got {cfg.device!r}")
+    if cfg.device.startswith("cuda") and not torch.cuda.is_available():
+        raise SaafError(
+            "--device", f"{cfg.device}: no CUDA device is available to this process; use --device cpu"
+        )
 
 
 @dataclass

@@ -11,7 +11,7 @@ few frames or too small are dropped, and ids are renumbered 1..T in order of fir
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields, is_dataclass
 from pathlib import Path
 from typing import Any
 
@@ -20,7 +20,7 @@ from tqdm import tqdm
 
 from saaf.errors import SaafError
 from saaf.io import read_json, read_npz, write_json, write_npz
-from saaf.pipeline import Run, StageResult
+from saaf.pipeline import Run, StageResult, check_range, option_name
 from saaf.scene.scene import Scene
 from saaf.track.base import FrameData, Masks, Propagator, Segmenter
 from saaf.track.offline import OfflinePropagatorConfig, OfflineSegmenterConfig
@@ -77,6 +77,22 @@ class TrackConfig:
     offline: OfflineSegmenterConfig = field(default_factory=OfflineSegmenterConfig)
     offline_propagation: OfflinePropagatorConfig = field(default_factory=OfflinePropagatorConfig)
     sam2: Sam2Config = field(default_factory=Sam2Config)
+
+    def __post_init__(self) -> None:
+        # Checked before the stage touches the run: e.g. --min-frames -1 --new-track-iou 5 once replaced
+        # good tracks with degenerate ones.
+        for name in ("new_track_iou", "refine_iou", "absorb_frac", "min_area", "merge_overlap"):
+            check_range(option_name(name), getattr(self, name), 0, 1)
+        for name in ("num_sources", "min_frames", "top_k"):
+            check_range(option_name(name), getattr(self, name), 1, integer=True)
+        check_range("--merge-voxel", self.merge_voxel, above=0)
+        check_range("--test-every", self.test_every, integer=True)
+        for group in ("offline", "offline_propagation"):
+            sub = getattr(self, group)
+            for f in fields(sub) if is_dataclass(sub) else ():
+                value = getattr(sub, f.name)
+                if isinstance(value, (int, float)) and not isinstance(value, bool):
+                    check_range(f"--{group.replace('_', '-')}.{f.name.replace('_', '-')}", value, 0)
 
 
 @dataclass

@@ -7,7 +7,6 @@ import json
 import math
 import os
 import shutil
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -17,7 +16,7 @@ from PIL import Image
 from tqdm import tqdm
 
 from saaf.errors import SaafError
-from saaf.io import cache_root, read_image, write_json, write_png
+from saaf.io import cache_root, make_temp_dir, read_image, write_json, write_png
 from saaf.scene.camera import Camera, look_at_gl
 from saaf.scene.synth import meshes, textures
 from saaf.scene.synth.assets import robosuite_assets
@@ -368,7 +367,7 @@ def synthesize(
     light = _light(rng)
 
     out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
+    tmp = make_temp_dir(out_dir.parent, f".{out_dir.name}.")  # umask modes, not mkdtemp's 0700
     try:
         with World() as world:
             bodies, instances, verts = _settle(world, specs, shapes, room, rng, seed, background)
@@ -439,7 +438,7 @@ def builtin_scene(cache_dir: str | Path | None = None, progress: bool = False) -
     if (path / "scene.json").is_file():
         return path
     root.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=".builtin-", dir=root))
+    tmp = make_temp_dir(root, ".builtin-")
     synthesize(tmp / "scene", seed=0, objects=list(BUILTIN_OBJECTS), progress=progress)
     try:
         os.replace(tmp / "scene", path)
