@@ -1,5 +1,6 @@
-"""SAM2 backend on tiny randomly initialised models (no weights can be downloaded here): the automatic
-mask path and a two-frame propagation run end to end; quality cannot be tested."""
+"""SAM2 backend on tiny randomly initialised models saved locally (no weights can be downloaded here): the
+automatic mask path, propagation, resume from saved frames, the whole loop through merge_and_filter and
+the checkpoint checks. Recognition quality cannot be tested."""
 
 from __future__ import annotations
 
@@ -11,49 +12,30 @@ from saaf.errors import SaafError
 from saaf.scene.camera import Camera
 from saaf.scene.scene import Frame, Scene
 from saaf.track.base import FrameData
-from saaf.track.sam2 import Sam2Backend, Sam2Propagator, Sam2Segmenter, pixel_values
-from saaf.track.tracker import Sam2Config
+from saaf.track.sam2 import (
+    FrameCache,
+    Sam2Backend,
+    Sam2Config,
+    Sam2Propagator,
+    Sam2Segmenter,
+    load_sam2,
+    pixel_values,
+    sam2_provenance,
+    save_random_sam2,
+)
 
-S, HID = 128, 128  # the video model needs hidden sizes > 64
-
-
-def _configs():
-    from transformers import Sam2Config as HFSam2Config
-    from transformers import Sam2VideoConfig
-
-    backbone = dict(
-        model_type="sam2_hiera_det_model", hidden_size=12, num_attention_heads=1,
-        embed_dim_per_stage=[12, 24, 48, 96], num_attention_heads_per_stage=[1, 1, 1, 1],
-        blocks_per_stage=[1, 1, 2, 1], window_size_per_stage=[4, 4, 4, 4], global_attention_blocks=[3],
-        image_size=[S, S], patch_kernel_size=[7, 7], patch_stride=[4, 4], patch_padding=[3, 3],
-        query_stride=[2, 2], window_positional_embedding_background_size=[2, 2],
-    )  # fmt: skip
-    vision = dict(
-        model_type="sam2_vision_model", backbone_config=backbone, backbone_channel_list=[96, 48, 24, 12],
-        backbone_feature_sizes=[[S // 4] * 2, [S // 8] * 2, [S // 16] * 2], fpn_hidden_size=HID,
-    )  # fmt: skip
-    prompt = dict(hidden_size=HID, image_size=S, patch_size=16, mask_input_channels=8)
-    decoder = dict(
-        hidden_size=HID, mlp_dim=64, num_hidden_layers=2, num_attention_heads=2, iou_head_hidden_dim=32
-    )
-    video = Sam2VideoConfig(
-        vision_config=vision, prompt_encoder_config=prompt, mask_decoder_config=decoder, image_size=S,
-        memory_attention_hidden_size=HID, memory_attention_num_layers=1,
-        memory_attention_feed_forward_hidden_size=64, memory_encoder_hidden_size=HID,
-        mask_downsampler_embed_dim=HID, memory_fuser_embed_dim=HID, memory_fuser_intermediate_dim=64,
-        memory_attention_rope_feat_sizes=[S // 16, S // 16], num_maskmem=3,
-    )  # fmt: skip
-    image = HFSam2Config(vision_config=vision, prompt_encoder_config=prompt, mask_decoder_config=decoder)
-    return image, video
+LOOSE = dict(points_per_side=4, pred_iou_thresh=-1e9, min_mask_area=0.0)  # a random model's scores are noise
 
 
 @pytest.fixture(scope="module")
-def models():
-    from transformers import Sam2Model, Sam2VideoModel
+def ckpt(tmp_path_factory):
+    return save_random_sam2(tmp_path_factory.mktemp("sam2") / "tiny", seed=0)
 
-    torch.manual_seed(0)
-    image_cfg, video_cfg = _configs()
-    return Sam2Model(image_cfg), Sam2VideoModel(video_cfg)
+
+@pytest.fixture(scope="module")
+def models(ckpt):
+    image, video, _ = load_sam2(Sam2Config(model=str(ckpt)))
+    return image, video
 
 
 def _frames(tmp_path, n: int = 2, w: int = 64, h: int = 48) -> FrameData:
@@ -69,63 +51,154 @@ def _frames(tmp_path, n: int = 2, w: int = 64, h: int = 48) -> FrameData:
     return FrameData(Scene(root=tmp_path, frames=frames, source_format="test"))
 
 
+def _boxes() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    a = np.zeros((48, 64), bool)
+    a[5:25, 5:30] = True
+    b = np.zeros((48, 64), bool)
+    b[20:45, 35:60] = True
+    c = np.zeros((48, 64), bool)
+    c[30:46, 2:20] = True
+    return a, b, c
+
+
 def test_pixel_values_shape_and_normalisation():
     x = pixel_values(np.full((30, 40, 3), 0.485, np.float32), 64)
     assert x.shape == (3, 64, 64)
     assert abs(float(x[0].mean())) < 1e-5  # the mean colour maps to 0 in the red channel
 
 
-def test_automatic_masks_are_disjoint_bool_masks(models, tmp_path):
-    frames = _frames(tmp_path)
-    seg = Sam2Segmenter(models[0], Sam2Config(points_per_side=4, pred_iou_thresh=-1e9))
-    props = seg.propose(frames.image(0))
-    assert props, "a random model still yields masks when every score is accepted"
+def test_automatic_masks_are_disjoint_capped_and_batch_independent(models, tmp_path):
+    image = _frames(tmp_path).image(0)
+    props = Sam2Segmenter(models[0], Sam2Config(**LOOSE)).propose(image)
+    assert len(props) >= 2, "a random model still yields masks when every score is accepted"
     total = np.zeros((48, 64), int)
     for m in props:
         assert m.dtype == bool and m.shape == (48, 64) and m.any()
         total += m
     assert total.max() == 1
-    assert (
-        Sam2Segmenter(models[0], Sam2Config(points_per_side=4, pred_iou_thresh=1e9)).propose(frames.image(0))
-        == []
-    )
+    assert [int(m.sum()) for m in props] == sorted((int(m.sum()) for m in props), reverse=True)
+    # Prompts decoded in batches of 3 give the same masks as all 16 at once.
+    small = Sam2Segmenter(models[0], Sam2Config(**LOOSE, points_per_batch=3)).propose(image)
+    assert len(small) == len(props) and all(np.array_equal(a, b) for a, b in zip(small, props, strict=True))
+    assert len(Sam2Segmenter(models[0], Sam2Config(**LOOSE, max_proposals=2)).propose(image)) <= 2
+    assert Sam2Segmenter(models[0], Sam2Config(**{**LOOSE, "pred_iou_thresh": 1e9})).propose(image) == []
+    big = dict(LOOSE, min_mask_area=0.99)
+    assert Sam2Segmenter(models[0], Sam2Config(**big)).propose(image) == []
 
 
-def test_two_frame_propagation_end_to_end(models, tmp_path):
-    frames = _frames(tmp_path)
+def test_each_object_runs_once_per_frame_and_calls_are_independent(models, tmp_path, monkeypatch):
+    frames = _frames(tmp_path, n=3)
     prop = Sam2Propagator(models[1], frames, Sam2Config())
-    with pytest.raises(SaafError):
+    with pytest.raises(SaafError, match="start"):
         prop.propagate({0: {1: np.ones((48, 64), bool)}}, 1)
-    prop.start([0, 1])
-    a = np.zeros((48, 64), bool)
-    a[5:25, 5:30] = True
-    b = np.zeros((48, 64), bool)
-    b[20:45, 35:60] = True
+    prop.start([0, 1, 2])
+    calls = []
+    real = type(models[1])._run_single_frame_inference
+
+    def counting(self, *args, **kwargs):
+        calls.append((kwargs["obj_idx"], kwargs["frame_idx"]))
+        return real(self, *args, **kwargs)
+
+    monkeypatch.setattr(type(models[1]), "_run_single_frame_inference", counting)
+    a, b, c = _boxes()
     out = prop.propagate({0: {3: a, 8: b}}, 1)
     assert set(out) <= {3, 8}
     for m in out.values():
         assert m.shape == (48, 64) and m.dtype == bool
     if len(out) == 2:
         assert not np.any(out[3] & out[8])
-    assert prop.session.obj_ids == [3, 8]
+    assert len(calls) == 4  # two objects: once at the source (conditioning), once at the target
+    # Track 5 only in the second source; 3 in both: conditioned on the first (most trusted) only.
+    calls.clear()
+    again = prop.propagate({1: {3: a}, 0: {3: b, 5: c}}, 2)
+    assert set(again) <= {3, 5} and len(calls) == 4
+    assert sorted(prop.session.obj_ids) in ([3], [5])  # only the last group's objects are in the session
+    # The same inputs give the same masks whatever ran before (the resume relies on it).
+    first = prop.propagate({0: {3: a, 8: b}}, 1)
+    assert set(first) == set(out) and all(np.array_equal(first[k], out[k]) for k in out)
     assert prop.propagate({}, 1) == {}
+    assert prop.propagate({0: {4: np.zeros((48, 64), bool)}}, 1) == {}
 
 
-def test_tracking_loop_runs_on_sam2(models, tmp_path):
-    from saaf.track.tracker import TrackConfig, associate, track_frames
+def test_saved_frames_are_replayed_without_the_model(models, tmp_path):
+    frames = _frames(tmp_path, n=2)
+    cfg = Sam2Config(**LOOSE)
+    work = tmp_path / "work"
+    seg = Sam2Segmenter(models[0], cfg, cache=FrameCache(work))
+    props = seg.propose(frames.image(0))
+    prop = Sam2Propagator(models[1], frames, cfg, cache=FrameCache(work))
+    prop.start([0, 1])
+    a, b, _ = _boxes()
+    out = prop.propagate({0: {3: a, 8: b}}, 1)
+    assert len(list((work / "sam2").glob("*.npz"))) == 2
 
-    frames = _frames(tmp_path, n=3)
-    cfg = TrackConfig(backend="sam2", sam2=Sam2Config(points_per_side=4, pred_iou_thresh=-1e9))
-    backend = Sam2Backend(models[0], models[1], frames, cfg.sam2)
-    maps, summary = track_frames(
-        [0, 1, 2], frames, backend.segmenter, backend.propagator, cfg, progress=False
+    class Broken(torch.nn.Module):
+        config = models[1].config
+
+        def forward(self, *args, **kwargs):
+            raise AssertionError("a saved frame must not run the model again")
+
+        get_image_embeddings = forward
+
+    replay = Sam2Segmenter(Broken(), cfg, cache=FrameCache(work)).propose(frames.image(0))
+    assert len(replay) == len(props) and all(np.array_equal(x, y) for x, y in zip(replay, props, strict=True))
+    rprop = Sam2Propagator(Broken(), frames, cfg, cache=FrameCache(work))
+    rprop.session = object()  # started, but never used for a saved frame
+    again = rprop.propagate({0: {3: a, 8: b}}, 1)
+    assert set(again) == set(out) and all(np.array_equal(again[k], out[k]) for k in out)
+    # A changed input is not replayed.
+    with pytest.raises((AssertionError, AttributeError)):
+        rprop.propagate({0: {3: b}}, 1)
+
+
+def test_sam2_tracking_through_merge_and_filter_gives_consistent_tracks(ckpt, tmp_path):
+    from saaf.track.tracker import TrackConfig, TrackSet, camera_order, merge_and_filter, track_frames
+    from test_track_offline import make_toy_scene
+
+    scene = make_toy_scene(tmp_path / "toy", views=5, size=(64, 48))
+    frames = FrameData(scene)
+    cfg = TrackConfig(
+        backend="sam2", min_frames=2, min_area=0.0, sam2=Sam2Config(model=str(ckpt), **LOOSE, max_proposals=6)
     )
-    assert sorted(maps) == [0, 1, 2]
-    assert all(m.shape == (48, 64) and m.dtype == np.int32 for m in maps.values())
-    assert summary["raw_tracks"] >= 1 and maps[0].max() >= 1
-    assert associate({}, [], 1, cfg)[0] is None
+    backend = Sam2Backend.from_config(cfg.sam2, frames, tmp_path / "work")
+    order = camera_order(frames, list(range(5)))
+    raw, summary = track_frames(order, frames, backend.segmenter, backend.propagator, cfg, progress=False)
+    assert summary["raw_tracks"] >= 1 and all(m.max() >= 1 for m in raw.values())
+    maps, post = merge_and_filter(raw, frames, order, cfg)
+    assert post["tracks"] >= 1
+    ids = sorted(set().union(*(set(np.unique(m).tolist()) for m in maps.values())) - {0})
+    assert ids == list(range(1, post["tracks"] + 1))  # renumbered 1..T, nothing lost or invented
+    ts = TrackSet.from_maps(maps, "sam2")
+    for t in ts.tracks:
+        assert t.num_frames >= cfg.min_frames
+        assert t.areas[t.best_frame] == max(t.areas.values())
+        assert all(int((maps[f] == t.id).sum()) == a for f, a in t.areas.items())
 
 
-def test_missing_weights_give_a_clear_error(tmp_path):
-    with pytest.raises(SaafError, match="cannot load SAM2 weights"):
-        Sam2Backend.from_config(Sam2Config(model=str(tmp_path / "nothing")), _frames(tmp_path))
+def test_checkpoint_checks_name_the_problem(ckpt, tmp_path):
+    from transformers import Sam2Config as HFSam2Config
+    from transformers import Sam2Model, Sam2VideoConfig
+
+    with pytest.raises(SaafError, match="local folder not found"):
+        load_sam2(Sam2Config(model=str(tmp_path / "nothing")))
+    # An image-only SAM2 checkpoint would give the video model random memory modules.
+    video_cfg = Sam2VideoConfig.from_pretrained(ckpt)
+    image_cfg = HFSam2Config(
+        vision_config=video_cfg.vision_config.to_dict(),
+        prompt_encoder_config=video_cfg.prompt_encoder_config.to_dict(),
+        mask_decoder_config=video_cfg.mask_decoder_config.to_dict(),
+    )
+    Sam2Model(image_cfg).save_pretrained(tmp_path / "image_only")
+    with pytest.raises(SaafError, match="image-only SAM2 checkpoint"):
+        load_sam2(Sam2Config(model=str(tmp_path / "image_only")))
+    from saaf.encode.clip import save_random_clip
+
+    with pytest.raises(SaafError, match="CLIP checkpoint: give it as features.clip.model"):
+        load_sam2(Sam2Config(model=str(save_random_clip(tmp_path / "clip"))))
+    if not torch.cuda.is_available():
+        with pytest.raises(SaafError, match="CUDA is not available"):
+            load_sam2(Sam2Config(model=str(ckpt), device="cuda"))
+    with pytest.raises(SaafError, match="sam2.max_proposals"):
+        Sam2Config(max_proposals=0)
+    prov = sam2_provenance(Sam2Config(model=str(ckpt)))
+    assert prov["model_type"] == "sam2_video" and len(prov["sha1"]) == 40 and prov["commit"] is None

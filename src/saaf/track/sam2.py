@@ -4,26 +4,80 @@ mask propagation with the video model's memory (``Sam2VideoModel`` + ``Sam2Video
 ``Sam2Processor`` needs torchvision, which does not import beside our torch, so resizing, normalisation
 and point scaling are done here by hand with the processor's conventions (square input of
 ``image_size``, ImageNet mean/std, points in input pixels).
+
+Cost (measured on 2 CPU cores with a tiny model: 150-245 s a frame before): the image is encoded once per
+frame and the grid's prompts run in batches against that embedding; at most ``max_proposals`` masks are
+kept per frame; each propagation conditions every tracked object on one source frame only (the most
+trusted one showing it) and runs each object once at the target, in a session holding only those objects.
+Every frame's proposals and propagated masks are saved in the stage's work folder as they are made, so a
+killed stage replays them and resumes at the first frame not done.
 """
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Mapping
-from typing import TYPE_CHECKING
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from saaf.errors import SaafError
+from saaf.io import read_npz, write_npz
 from saaf.scene.camera import Camera
 from saaf.track.base import FrameData, Masks, Propagator, Segmenter
 
 if TYPE_CHECKING:
     import torch
 
-    from saaf.track.tracker import Sam2Config
+    from saaf.hub import Checkpoint
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
+# Published transformers SAM2 checkpoints carry the video model (its memory modules) and load as both halves.
+SAM2_MODEL_TYPES = ("sam2_video",)
+
+
+@dataclass
+class Sam2Config:
+    """SAM2 backend options (transformers ``Sam2Model`` / ``Sam2VideoModel``, one checkpoint for both).
+
+    model: hub id (downloaded unless HF_HUB_OFFLINE is set) or local folder of a transformers SAM2 video
+        checkpoint (config.json with model_type "sam2_video"), e.g. facebook/sam2.1-hiera-tiny.
+    revision: hub revision (branch, tag or commit) of ``model``; ignored for a local folder.
+    device: torch device ("cpu", "cuda", "cuda:1").
+    dtype: weights and activations: "float32", "float16" or "bfloat16" (half precision on CUDA only).
+    points_per_side: automatic masks are prompted from a points_per_side x points_per_side grid.
+    points_per_batch: grid prompts decoded per forward pass (memory vs speed).
+    pred_iou_thresh: keep automatic masks whose predicted IoU is at least this.
+    mask_threshold: logit threshold of the mask heads.
+    dedupe_iou: an automatic mask overlapping a better-scoring kept one by this IoU is dropped.
+    min_mask_area: automatic masks smaller than this fraction of the image are dropped.
+    max_proposals: at most this many automatic masks per frame (the best-scoring ones); bounds the cost of
+        tracking, which grows with the number of tracks.
+    vision_cache: frames whose image encodings the video session keeps (each a few MB at 1024 px).
+    """
+
+    model: str = "facebook/sam2.1-hiera-tiny"
+    revision: str | None = None
+    device: str = "cpu"
+    dtype: str = "float32"
+    points_per_side: int = 16
+    points_per_batch: int = 64
+    pred_iou_thresh: float = 0.7
+    mask_threshold: float = 0.0
+    dedupe_iou: float = 0.7
+    min_mask_area: float = 0.001
+    max_proposals: int = 24
+    vision_cache: int = 6
+
+    def __post_init__(self) -> None:
+        for name in ("points_per_side", "points_per_batch", "max_proposals", "vision_cache"):
+            if int(getattr(self, name)) < 1:
+                raise SaafError(f"sam2.{name}", f"must be at least 1, got {getattr(self, name)}")
+        if not 0.0 <= float(self.min_mask_area) < 1.0:
+            raise SaafError("sam2.min_mask_area", f"must be in [0, 1), got {self.min_mask_area}")
 
 
 def _input_size(model) -> int:
@@ -66,19 +120,81 @@ def _exclusive(logits: torch.Tensor, keep: torch.Tensor, threshold: float) -> li
     return [((best == k) & on).numpy() for k in range(logits.shape[0])]
 
 
+class FrameCache:
+    """Per-frame results saved as they are made (``work/sam2/*.npz``), so that a rerun after a kill
+    replays them instead of recomputing. Keys hash the inputs, so a changed input is never replayed."""
+
+    def __init__(self, folder: Path | None) -> None:
+        self.folder = Path(folder) / "sam2" if folder is not None else None
+
+    @staticmethod
+    def key(*parts: Any) -> str:
+        h = hashlib.sha1()
+
+        def add(p: Any) -> None:
+            if isinstance(p, np.ndarray):
+                h.update(f"{p.dtype}{p.shape}".encode())
+                h.update(np.ascontiguousarray(p).tobytes())
+            elif isinstance(p, (tuple, list)):
+                for q in p:
+                    add(q)
+            else:
+                h.update(repr(p).encode())
+
+        add(parts)
+        return h.hexdigest()[:20]
+
+    def get(self, kind: str, key: str) -> dict[int, np.ndarray] | None:
+        if self.folder is None:
+            return None
+        path = self.folder / f"{kind}-{key}.npz"
+        if not path.is_file():
+            return None
+        try:
+            arrays = read_npz(path)
+        except SaafError:  # a file cut short by the kill: recompute it
+            return None
+        shape = tuple(int(v) for v in arrays["shape"])
+        return {int(i): np.unpackbits(m)[: shape[0] * shape[1]].reshape(shape).astype(bool)
+                for i, m in zip(arrays["ids"], arrays["bits"], strict=True)}  # fmt: skip
+
+    def put(self, kind: str, key: str, masks: dict[int, np.ndarray], shape: tuple[int, int]) -> None:
+        if self.folder is None:
+            return
+        ids = sorted(masks)
+        bits = (
+            np.stack([np.packbits(masks[i].reshape(-1)) for i in ids]) if ids else np.zeros((0, 0), np.uint8)
+        )
+        write_npz(self.folder / f"{kind}-{key}.npz", ids=np.asarray(ids, np.int64), bits=bits,
+                  shape=np.asarray(shape, np.int64))  # fmt: skip
+
+
 class Sam2Segmenter(Segmenter):
-    """Automatic masks: one positive point per grid cell, de-duplicated, made non-overlapping."""
+    """Automatic masks: one positive point per grid cell, de-duplicated, capped, made non-overlapping."""
 
     name = "sam2"
 
-    def __init__(self, model, cfg: Sam2Config, device: str = "cpu") -> None:
-        self.model = model.to(device).eval()
+    def __init__(
+        self, model, cfg: Sam2Config, device: str | None = None, cache: FrameCache | None = None
+    ) -> None:
+        self.device = device or cfg.device
+        self.model = model.to(self.device).eval()
         self.cfg = cfg
-        self.device = device
+        self.cache = cache or FrameCache(None)
 
     def propose(
         self, image: np.ndarray, depth: np.ndarray | None = None, camera: Camera | None = None
     ) -> list[np.ndarray]:
+        h, w = image.shape[:2]
+        key = FrameCache.key(image, self.cfg)
+        cached = self.cache.get("proposals", key)
+        if cached is not None:
+            return [cached[k] for k in sorted(cached)]
+        props = self._propose(image)
+        self.cache.put("proposals", key, dict(enumerate(props)), (h, w))
+        return props
+
+    def _propose(self, image: np.ndarray) -> list[np.ndarray]:
         import torch
 
         h, w = image.shape[:2]
@@ -87,24 +203,34 @@ class Sam2Segmenter(Segmenter):
         grid = (np.arange(n) + 0.5) / n
         gx, gy = np.meshgrid(grid * size, grid * size)
         points = torch.tensor(np.stack([gx.ravel(), gy.ravel()], -1), dtype=torch.float32)[None, :, None]
-        labels = torch.ones(points.shape[:3], dtype=torch.long)
+        dtype = next(self.model.parameters()).dtype
+        logits_parts, score_parts = [], []
         with torch.no_grad():
-            out = self.model(
-                pixel_values=pixel_values(image, size)[None].to(self.device),
-                input_points=points.to(self.device),
-                input_labels=labels.to(self.device),
-                multimask_output=False,
-            )
-        logits = _upsample(out.pred_masks[0, :, 0].float().cpu(), h, w)  # [P, H, W]
-        scores = out.iou_scores[0, :, 0].float().cpu()
+            # The image is encoded once; the grid's prompts are decoded in batches against that encoding.
+            emb = self.model.get_image_embeddings(pixel_values(image, size)[None].to(self.device, dtype))
+            for s in range(0, points.shape[1], self.cfg.points_per_batch):
+                pts = points[:, s : s + self.cfg.points_per_batch]
+                out = self.model(
+                    image_embeddings=emb,
+                    input_points=pts.to(self.device, dtype),
+                    input_labels=torch.ones(pts.shape[:3], dtype=torch.long, device=self.device),
+                    multimask_output=False,
+                )
+                logits_parts.append(out.pred_masks[0, :, 0].float().cpu())
+                score_parts.append(out.iou_scores[0, :, 0].float().cpu())
+        logits = _upsample(torch.cat(logits_parts), h, w)  # [P, H, W]
+        scores = torch.cat(score_parts)
         masks = logits > self.cfg.mask_threshold
+        areas = masks.flatten(1).sum(1)
         keep = torch.zeros(len(scores), dtype=torch.bool)
         kept: list[int] = []
         for k in torch.argsort(scores, descending=True).tolist():
-            if scores[k] < self.cfg.pred_iou_thresh or not masks[k].any():
+            if len(kept) >= self.cfg.max_proposals:
+                break
+            if scores[k] < self.cfg.pred_iou_thresh or areas[k] <= self.cfg.min_mask_area * h * w:
                 continue
             # Grid points on one object give near-identical masks: keep the best-scoring one.
-            if any(_iou(masks[k], masks[j]) > 0.7 for j in kept):
+            if any(_iou(masks[k], masks[j]) > self.cfg.dedupe_iou for j in kept):
                 continue
             kept.append(k)
             keep[k] = True
@@ -120,16 +246,25 @@ def _iou(a: torch.Tensor, b: torch.Tensor) -> float:
 
 
 class Sam2Propagator(Propagator):
-    """Video propagation: the tracker's masks at the most trusted source frame condition the session's
-    memory, then the model predicts every track at the target frame."""
+    """Video propagation: every track is conditioned on its mask in the most trusted source frame that
+    shows it, then predicted at the target frame once. Each call starts from an empty object memory, so the
+    result depends only on its inputs (which is what lets a killed stage replay saved frames)."""
 
     name = "sam2"
 
-    def __init__(self, model, frames: FrameData, cfg: Sam2Config, device: str = "cpu") -> None:
-        self.model = model.to(device).eval()
+    def __init__(
+        self,
+        model,
+        frames: FrameData,
+        cfg: Sam2Config,
+        device: str | None = None,
+        cache: FrameCache | None = None,
+    ) -> None:
+        self.device = device or cfg.device
+        self.model = model.to(self.device).eval()
         self.frames = frames
         self.cfg = cfg
-        self.device = device
+        self.cache = cache or FrameCache(None)
         self.session = None
         self._slot: dict[int, int] = {}
 
@@ -138,6 +273,7 @@ class Sam2Propagator(Propagator):
         from transformers import Sam2VideoInferenceSession
 
         size = _input_size(self.model)
+        dtype = next(self.model.parameters()).dtype
         video = torch.stack([pixel_values(self.frames.image(i), size) for i in order])
         cam = self.frames.camera(order[0])
         self._slot = {f: k for k, f in enumerate(order)}
@@ -147,60 +283,143 @@ class Sam2Propagator(Propagator):
             video_height=cam.height,
             video_width=cam.width,
             inference_device=self.device,
-            dtype=torch.float32,
+            dtype=dtype if isinstance(dtype, torch.dtype) else torch.float32,
+            max_vision_features_cache_size=self.cfg.vision_cache,
         )
 
     def propagate(self, sources: Mapping[int, Masks], target: int) -> Masks:
-        import torch
-
         if self.session is None:
             raise SaafError("sam2 propagator", "start(order) must be called before propagate")
-        src, masks = next(((s, m) for s, m in sources.items() if m), (None, None))
-        if src is None:
+        origin: dict[int, int] = {}  # track -> the most trusted source frame that shows it
+        for s, masks in sources.items():
+            for tid, m in masks.items():
+                if tid not in origin and m.any():
+                    origin[int(tid)] = s
+        if not origin:
             return {}
+        cam = self.frames.camera(target)
+        key = FrameCache.key(target, self.cfg, *[(t, s, sources[s][t]) for t, s in sorted(origin.items())])
+        cached = self.cache.get("propagated", key)
+        if cached is not None:
+            return cached
+        result = self._propagate(sources, origin, target, cam)
+        self.cache.put("propagated", key, result, (cam.height, cam.width))
+        return result
+
+    def _propagate(
+        self, sources: Mapping[int, Masks], origin: dict[int, int], target: int, cam: Camera
+    ) -> Masks:
+        import torch
+
         size = _input_size(self.model)
         sess = self.session
-        ids = sorted(masks)
-        for tid in ids:
-            m = torch.from_numpy(masks[tid].astype(np.float32))[None, None]
-            m = torch.nn.functional.interpolate(m, size=(size, size), mode="bilinear", align_corners=False)
-            idx = sess.obj_id_to_idx(tid)
-            sess.add_mask_inputs(idx, self._slot[src], (m >= 0.5).float())
-            sess.remove_point_inputs(idx, self._slot[src])
-        sess.obj_with_new_inputs = list(ids)
-        cam = self.frames.camera(target)
-        with torch.no_grad():
-            self.model(inference_session=sess, frame_idx=self._slot[src])
-            out = self.model(inference_session=sess, frame_idx=self._slot[target])
-        logits = _upsample(out.pred_masks[:, 0].float().cpu(), cam.height, cam.width)  # [O, H, W]
-        present = out.object_score_logits.reshape(-1).float().cpu() > 0
+        ids: list[int] = []
+        logit_parts, present_parts = [], []
+        for src in dict.fromkeys(origin.values()):
+            group = [t for t, s in origin.items() if s == src]
+            # Objects of other groups or earlier calls would be re-run on every forward pass: start clean
+            # (the frames' image encodings stay cached in the session).
+            sess.reset_tracking_data()
+            for tid in group:
+                m = torch.from_numpy(sources[src][tid].astype(np.float32))[None, None]
+                m = torch.nn.functional.interpolate(
+                    m, size=(size, size), mode="bilinear", align_corners=False
+                )
+                sess.add_mask_inputs(sess.obj_id_to_idx(tid), self._slot[src], (m >= 0.5).float())
+            sess.obj_with_new_inputs = list(group)
+            with torch.no_grad():
+                self.model(inference_session=sess, frame_idx=self._slot[src])
+                out = self.model(inference_session=sess, frame_idx=self._slot[target])
+            ids.extend(int(o) for o in out.object_ids)
+            logit_parts.append(_upsample(out.pred_masks[:, 0].float().cpu(), cam.height, cam.width))
+            present_parts.append(out.object_score_logits.reshape(-1).float().cpu() > 0)
+        logits, present = torch.cat(logit_parts), torch.cat(present_parts)  # [O, H, W], [O]
         result: Masks = {}
-        for oid, m in zip(out.object_ids, _exclusive(logits, present, self.cfg.mask_threshold), strict=True):
+        for oid, m in zip(ids, _exclusive(logits, present, self.cfg.mask_threshold), strict=True):
             if m.any():
-                result[int(oid)] = m
+                result[oid] = m
         return result
+
+
+def load_sam2(cfg: Sam2Config) -> tuple[Any, Any, Checkpoint]:
+    """The image and video models of ``cfg.model``, checked: the device exists, the checkpoint is a SAM2
+    video checkpoint and its weights cover both models."""
+    from saaf.hub import check_device, load_model, require_model_type, resolve
+
+    check_device(cfg.device, "sam2.device")
+    try:
+        from transformers import Sam2Model, Sam2VideoModel
+    except ImportError as e:
+        raise SaafError("transformers", f"has no SAM2 models ({e}); install transformers >= 5") from None
+    ckpt = resolve(cfg.model, cfg.revision, "sam2.model", "SAM2")
+    hint = {
+        "sam2": "it is an image-only SAM2 checkpoint; tracking needs the video model's memory weights "
+        "(a sam2_video checkpoint such as facebook/sam2.1-hiera-tiny)",
+        "clip": "it is a CLIP checkpoint: give it as features.clip.model",
+    }.get(ckpt.model_type, "give a SAM2 checkpoint in transformers format, e.g. facebook/sam2.1-hiera-tiny")
+    require_model_type(ckpt, SAM2_MODEL_TYPES, "sam2.model", "SAM2 video", hint)
+    video_model = load_model(Sam2VideoModel, ckpt, "sam2.model", "the SAM2 video model", cfg.dtype)
+    image_model = load_model(Sam2Model, ckpt, "sam2.model", "the SAM2 image model", cfg.dtype)
+    return image_model, video_model, ckpt
+
+
+def sam2_provenance(cfg: Sam2Config) -> dict[str, Any]:
+    """What identifies the SAM2 weights (id, revision, hub commit or content hash), for the stage digest."""
+    from saaf.hub import resolve
+
+    return resolve(cfg.model, cfg.revision, "sam2.model", "SAM2").provenance()
 
 
 class Sam2Backend:
     """Both halves from one checkpoint (the image and video models share SAM2's weights)."""
 
-    def __init__(self, image_model, video_model, frames: FrameData, cfg: Sam2Config) -> None:
-        self.segmenter = Sam2Segmenter(image_model, cfg, cfg.device)
-        self.propagator = Sam2Propagator(video_model, frames, cfg, cfg.device)
+    def __init__(
+        self, image_model, video_model, frames: FrameData, cfg: Sam2Config, work_dir: Path | None = None
+    ) -> None:
+        cache = FrameCache(work_dir)
+        self.segmenter = Sam2Segmenter(image_model, cfg, cfg.device, cache)
+        self.propagator = Sam2Propagator(video_model, frames, cfg, cfg.device, cache)
 
     @classmethod
-    def from_config(cls, cfg: Sam2Config, frames: FrameData) -> Sam2Backend:
-        try:
-            from transformers import Sam2Model, Sam2VideoModel
-        except ImportError as e:
-            raise SaafError("transformers", f"has no SAM2 models ({e}); install transformers >= 5") from None
-        try:
-            image_model = Sam2Model.from_pretrained(cfg.model)
-            video_model = Sam2VideoModel.from_pretrained(cfg.model)
-        except OSError as e:
-            raise SaafError(
-                "--sam2-model",
-                f"cannot load SAM2 weights '{cfg.model}' ({str(e).splitlines()[0]}); give a local folder "
-                "with a transformers SAM2 checkpoint, or use --backend offline",
-            ) from None
-        return cls(image_model, video_model, frames, cfg)
+    def from_config(cls, cfg: Sam2Config, frames: FrameData, work_dir: Path | None = None) -> Sam2Backend:
+        """Load the checkpoint ``cfg`` names; ``work_dir`` keeps per-frame results to resume from."""
+        image_model, video_model, _ = load_sam2(cfg)
+        return cls(image_model, video_model, frames, cfg, work_dir)
+
+
+def save_random_sam2(path: str | Path, image_size: int = 128, hidden: int = 128, seed: int = 0) -> Path:
+    """Write a randomly initialised SAM2 video checkpoint (config + weights) to ``path``.
+
+    For tests and benchmarks only (no weights can be downloaded here): the architecture is SAM2's, the
+    masks mean nothing. The video model needs hidden sizes above 64; ~1.2 M parameters at the defaults.
+    """
+    import torch
+    from transformers import Sam2VideoConfig, Sam2VideoModel
+
+    s = int(image_size)
+    backbone = dict(
+        model_type="sam2_hiera_det_model", hidden_size=12, num_attention_heads=1,
+        embed_dim_per_stage=[12, 24, 48, 96], num_attention_heads_per_stage=[1, 1, 1, 1],
+        blocks_per_stage=[1, 1, 2, 1], window_size_per_stage=[4, 4, 4, 4], global_attention_blocks=[3],
+        image_size=[s, s], patch_kernel_size=[7, 7], patch_stride=[4, 4], patch_padding=[3, 3],
+        query_stride=[2, 2], window_positional_embedding_background_size=[2, 2],
+    )  # fmt: skip
+    vision = dict(
+        model_type="sam2_vision_model", backbone_config=backbone, backbone_channel_list=[96, 48, 24, 12],
+        backbone_feature_sizes=[[s // 4] * 2, [s // 8] * 2, [s // 16] * 2], fpn_hidden_size=hidden,
+    )  # fmt: skip
+    config = Sam2VideoConfig(
+        vision_config=vision,
+        prompt_encoder_config=dict(hidden_size=hidden, image_size=s, patch_size=16, mask_input_channels=8),
+        mask_decoder_config=dict(
+            hidden_size=hidden, mlp_dim=64, num_hidden_layers=2, num_attention_heads=2, iou_head_hidden_dim=32
+        ),
+        image_size=s, memory_attention_hidden_size=hidden, memory_attention_num_layers=1,
+        memory_attention_feed_forward_hidden_size=64, memory_encoder_hidden_size=hidden,
+        mask_downsampler_embed_dim=hidden, memory_fuser_embed_dim=hidden, memory_fuser_intermediate_dim=64,
+        memory_attention_rope_feat_sizes=[s // 16, s // 16], num_maskmem=3,
+    )  # fmt: skip
+    torch.manual_seed(seed)
+    path = Path(path)
+    Sam2VideoModel(config).eval().save_pretrained(path)
+    return path

@@ -24,24 +24,7 @@ from saaf.pipeline import Run, StageResult, check_range, option_name
 from saaf.scene.scene import Scene
 from saaf.track.base import FrameData, Masks, Propagator, Segmenter
 from saaf.track.offline import OfflinePropagatorConfig, OfflineSegmenterConfig
-
-
-@dataclass
-class Sam2Config:
-    """SAM2 backend options (transformers ``Sam2Model`` / ``Sam2VideoModel``).
-
-    model: hub id or local folder of a SAM2 checkpoint in transformers format.
-    points_per_side: automatic masks are prompted from a points_per_side x points_per_side grid.
-    pred_iou_thresh: keep automatic masks whose predicted IoU is at least this.
-    mask_threshold: logit threshold of the mask heads.
-    device: torch device ("cpu", "cuda").
-    """
-
-    model: str = "facebook/sam2.1-hiera-tiny"
-    points_per_side: int = 16
-    pred_iou_thresh: float = 0.7
-    mask_threshold: float = 0.0
-    device: str = "cpu"
+from saaf.track.sam2 import Sam2Config
 
 
 @dataclass
@@ -511,8 +494,11 @@ def _plane_of(points: np.ndarray, tol: np.ndarray) -> tuple[np.ndarray, float] |
     return n, float(-n @ centre)
 
 
-def build_backends(cfg: TrackConfig, frames: FrameData) -> tuple[Segmenter, Propagator]:
-    """The segmenter and propagator a config names."""
+def build_backends(
+    cfg: TrackConfig, frames: FrameData, work_dir: Path | None = None
+) -> tuple[Segmenter, Propagator]:
+    """The segmenter and propagator a config names (``work_dir``: where a backend may save per-frame
+    results to resume from)."""
     if cfg.backend == "offline":
         from saaf.track.offline import OfflinePropagator, OfflineSegmenter
 
@@ -520,7 +506,7 @@ def build_backends(cfg: TrackConfig, frames: FrameData) -> tuple[Segmenter, Prop
     if cfg.backend == "sam2":
         from saaf.track.sam2 import Sam2Backend
 
-        backend = Sam2Backend.from_config(cfg.sam2, frames)
+        backend = Sam2Backend.from_config(cfg.sam2, frames, work_dir)
         return backend.segmenter, backend.propagator
     raise SaafError("--backend", f"unknown tracking backend '{cfg.backend}' (choose offline or sam2)")
 
@@ -559,7 +545,7 @@ def track_scene(
         raise SaafError(scene.root, "the scene has no train views to track")
     depth_fn = depth_source(run, scene) if cfg.backend == "offline" or scene.has_depth else None
     frames = FrameData(scene, depth_fn)
-    segmenter, propagator = build_backends(cfg, frames)
+    segmenter, propagator = build_backends(cfg, frames, run.work_dir("tracks") if run is not None else None)
     t0 = time.perf_counter()
     order = camera_order(frames, train)
     raw, summary = track_frames(order, frames, segmenter, propagator, cfg, progress)
@@ -596,4 +582,9 @@ def run_track(
             summary["metrics"] = ts.metrics["summary"]
         return summary
 
-    return run.run_stage("tracks", asdict(cfg), upstream, build, force=force)
+    config = asdict(cfg)
+    if cfg.backend == "sam2":  # other weights under the same name must rerun the stage
+        from saaf.track.sam2 import sam2_provenance
+
+        config["sam2_checkpoint"] = sam2_provenance(cfg.sam2)
+    return run.run_stage("tracks", config, upstream, build, force=force)
