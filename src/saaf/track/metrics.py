@@ -6,9 +6,14 @@ pixels), the fraction of its pixels given to that track, the pooled mask IoU wit
 majority track differs from the overall one). Each track has its own majority instance; a track is
 *spurious* when that is nothing (the scene's background id: it matches no instance), and a *duplicate*
 when its instance's majority track is another one (an object split over two tracks, or a room's walls,
-which the ground truth gives one id, tracked plane by plane). ``eligible`` instances cover >= 1 % of the
-image in >= 3 tracked frames; the issue's check asks each eligible object to have exactly one track
-(exactly one track whose own majority instance it is).
+which the ground truth gives one id, tracked plane by plane). Tracks the tracker marked as background
+(``Track.kind``) are counted apart: ``background_tracks``, and ``background_tracks_on_objects`` for those
+whose majority instance is an object (a wrong mark: that object would lose its track); they are neither
+spurious nor duplicates. ``object_tracks_on_background`` counts object tracks lying mostly on the
+background (the background id or a background instance), the tracks a labeller could misname.
+``eligible`` instances cover >= 150 px at 320x240 (the smallest object size the tracker must keep) in >= 3
+tracked frames; the issue's check asks each eligible object to have exactly one track (exactly one track
+whose own majority instance it is).
 """
 
 from __future__ import annotations
@@ -19,8 +24,13 @@ import numpy as np
 
 from saaf.scene.scene import Scene
 
+# 150 px at 320x240: objects this large in a view must get a track of their own (issue 11).
+MIN_OBJECT_FRAC = 150 / (320 * 240)
 
-def track_metrics(tracks, scene: Scene, min_frac: float = 0.01, min_views: int = 3) -> dict[str, Any]:
+
+def track_metrics(
+    tracks, scene: Scene, min_frac: float = MIN_OBJECT_FRAC, min_views: int = 3
+) -> dict[str, Any]:
     """Metrics of a TrackSet against ``scene``'s instance maps; {"instances": [...], "summary": {...}}."""
     frames = tracks.frames
     kinds = {inst.id: inst.kind for inst in scene.instances}
@@ -85,11 +95,26 @@ def track_metrics(tracks, scene: Scene, min_frac: float = 0.01, min_views: int =
                 "id_switches": switches,
             }
         )
-    spurious = [t for t in tracks.ids if track_major[t] == bg or track_major[t] not in gt_area]
-    duplicates = [t for t in tracks.ids if t not in matched_tracks and t not in spurious]
+    track_kind = {t.id: getattr(t, "kind", "object") for t in tracks.tracks}
+    marked = [t for t in tracks.ids if track_kind[t] == "background"]
+    on_nothing = {t for t in tracks.ids if track_major[t] == bg or track_major[t] not in gt_area}
+    spurious = [t for t in tracks.ids if t in on_nothing and t not in marked]
+    duplicates = [
+        t for t in tracks.ids if t not in matched_tracks and t not in on_nothing and t not in marked
+    ]
+    on_background = [
+        t
+        for t in tracks.ids
+        if track_kind[t] == "object" and (t in on_nothing or kinds.get(track_major[t]) == "background")
+    ]
     summary: dict[str, Any] = {
         "tracks": len(tracks.ids),
         "spurious_tracks": len(spurious),
+        "background_tracks": len(marked),
+        "background_tracks_on_objects": sum(
+            1 for t in marked if t not in on_nothing and kinds.get(track_major[t], "object") == "object"
+        ),
+        "object_tracks_on_background": len(on_background),
         "duplicate_tracks": {
             kind: sum(1 for t in duplicates if kinds.get(track_major[t], "object") == kind)
             for kind in ("object", "background")
@@ -104,7 +129,13 @@ def track_metrics(tracks, scene: Scene, min_frac: float = 0.01, min_views: int =
             "mean_fraction": float(np.mean([r["fraction"] for r in sel])) if sel else None,
             "id_switches": int(sum(r["id_switches"] for r in sel)),
         }
-    return {"instances": rows, "spurious": spurious, "duplicates": duplicates, "summary": summary}
+    return {
+        "instances": rows,
+        "spurious": spurious,
+        "duplicates": duplicates,
+        "background": marked,
+        "summary": summary,
+    }
 
 
 def format_table(metrics: dict[str, Any]) -> str:
@@ -133,4 +164,9 @@ def format_table(metrics: dict[str, Any]) -> str:
         f"tracks: {s['tracks']}, spurious (match no instance): {s['spurious_tracks']}, duplicates: "
         f"{dup['object']} on objects, {dup['background']} on background"
     )
+    if "background_tracks" in s:  # metrics written before tracks had kinds lack these
+        lines.append(
+            f"marked background: {s['background_tracks']} ({s['background_tracks_on_objects']} on objects); "
+            f"object tracks on background: {s['object_tracks_on_background']}"
+        )
     return "\n".join(lines)

@@ -31,19 +31,28 @@ from saaf.track.sam2 import Sam2Config
 class TrackConfig:
     """Settings of the ``track`` stage (defaults chosen on the synthetic scenes, see the README).
 
-    backend: "offline" (geometry, no weights) or "sam2".
-    test_every: every test_every-th view is held out (only train views are tracked).
-    new_track_iou: a proposal starts a new track when its IoU with every propagated track is below this.
-    refine_iou: a proposal replaces the propagated mask of the track it overlaps with at least this IoU.
-    absorb_frac: a proposal lying this much inside one track (a fragment of it) joins that track.
-    num_sources: tracks are propagated from this many of the nearest frames already tracked.
-    min_frames: tracks seen in fewer frames are dropped.
-    min_area: tracks whose largest mask is below this fraction of the image are dropped.
-    merge_overlap: two tracks are merged when this fraction of the smaller one's 3-D voxels lies in the
-        other's (needs depth).
-    merge_voxel: voxel edge for that test, as a fraction of the median scene depth.
-    top_k: number of largest-area frames listed per track (for labelling).
-    offline, offline_propagation, sam2: backend settings.
+    Attributes:
+        backend: "offline" (geometry, no weights) or "sam2".
+        test_every: every test_every-th view is held out (only train views are tracked).
+        new_track_iou: a proposal starts a new track when its IoU with every propagated track is below this.
+        refine_iou: a proposal replaces the propagated mask of the track it overlaps with at least this IoU.
+        absorb_frac: a proposal lying this much inside one track (a fragment of it) joins that track.
+        num_sources: tracks are propagated from this many of the nearest frames already tracked.
+        min_frames: tracks seen in fewer frames are dropped.
+        min_area: tracks whose largest mask is below this fraction of the image are dropped.
+        merge_overlap: two tracks are merged when this fraction of the smaller one's 3-D voxels lies in the
+            other's (needs depth).
+        merge_voxel: voxel edge for that test, as a fraction of the median scene depth.
+        top_k: number of largest-area frames listed per track (for labelling).
+        background: mark background surfaces (needs depth): a track is a *surface* (table top, floor, wall)
+            when its 3-D points fused over all its frames lie on one plane (``surface_planar`` of them within
+            1 % of their depth), its mask touches the image border in ``surface_border`` of its frames and
+            spans ``surface_span`` of the image width or height in its largest frame; a track whose points
+            lie (``surface_planar``) on one surface's plane joins that surface, on several surfaces' planes
+            (a room corner) it is marked background too. Geometry only: an object's fused points are never
+            one plane (two faces of a box, a curved side), a flat patch of object never spans the view.
+        surface_planar, surface_border, surface_span: those fractions.
+        offline, offline_propagation, sam2: backend settings.
     """
 
     backend: str = "offline"
@@ -57,6 +66,10 @@ class TrackConfig:
     merge_overlap: float = 0.5
     merge_voxel: float = 0.01
     top_k: int = 5
+    background: bool = True
+    surface_planar: float = 0.8
+    surface_border: float = 0.5
+    surface_span: float = 0.5
     offline: OfflineSegmenterConfig = field(default_factory=OfflineSegmenterConfig)
     offline_propagation: OfflinePropagatorConfig = field(default_factory=OfflinePropagatorConfig)
     sam2: Sam2Config = field(default_factory=Sam2Config)
@@ -64,7 +77,16 @@ class TrackConfig:
     def __post_init__(self) -> None:
         # Checked before the stage touches the run: e.g. --min-frames -1 --new-track-iou 5 once replaced
         # good tracks with degenerate ones.
-        for name in ("new_track_iou", "refine_iou", "absorb_frac", "min_area", "merge_overlap"):
+        for name in (
+            "new_track_iou",
+            "refine_iou",
+            "absorb_frac",
+            "min_area",
+            "merge_overlap",
+            "surface_planar",
+            "surface_border",
+            "surface_span",
+        ):
             check_range(option_name(name), getattr(self, name), 0, 1)
         for name in ("num_sources", "min_frames", "top_k"):
             check_range(option_name(name), getattr(self, name), 1, integer=True)
@@ -78,15 +100,24 @@ class TrackConfig:
                     check_range(f"--{group.replace('_', '-')}.{f.name.replace('_', '-')}", value, 0)
 
 
+# What a track is (tracks.json "kind"; the labeller reads the same two words, saaf.label.base.KINDS).
+TRACK_KINDS = ("object", "background")
+
+
 @dataclass
 class Track:
-    """One tracked instance: its mask area (pixels) per frame, best frame and the top-k frames."""
+    """One tracked instance: its mask area (pixels) per frame, best frame and the top-k frames.
+
+    kind: "object", or "background" for a background surface (table top, floor, wall; see
+    ``TrackConfig.background``). tracks.json written before kinds existed reads as "object".
+    """
 
     id: int
     areas: dict[int, int]
     best_frame: int
     top_frames: list[int]
     num_frames: int
+    kind: str = "object"
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -95,6 +126,7 @@ class Track:
             "best_frame": self.best_frame,
             "top_frames": self.top_frames,
             "num_frames": self.num_frames,
+            "kind": self.kind,
         }
 
     @classmethod
@@ -105,7 +137,14 @@ class Track:
             best_frame=int(d["best_frame"]),
             top_frames=[int(x) for x in d["top_frames"]],
             num_frames=int(d["num_frames"]),
+            kind=_read_kind(d.get("kind", "object"), int(d["id"])),
         )
+
+
+def _read_kind(kind: Any, track_id: int) -> str:
+    if kind not in TRACK_KINDS:
+        raise SaafError("tracks.json", f"track {track_id}: kind must be one of {TRACK_KINDS}, got {kind!r}")
+    return str(kind)
 
 
 class TrackSet:
@@ -132,6 +171,20 @@ class TrackSet:
     def ids(self) -> list[int]:
         return [t.id for t in self.tracks]
 
+    @property
+    def object_ids(self) -> list[int]:
+        """Ids of the tracks of kind "object"."""
+        return [t.id for t in self.tracks if t.kind == "object"]
+
+    @property
+    def background_ids(self) -> list[int]:
+        """Ids of the tracks marked as background surfaces."""
+        return [t.id for t in self.tracks if t.kind == "background"]
+
+    def kind(self, track_id: int) -> str:
+        """ "object" or "background" (a table top, floor or wall)."""
+        return self.track(track_id).kind
+
     def track(self, track_id: int) -> Track:
         for t in self.tracks:
             if t.id == track_id:
@@ -149,8 +202,16 @@ class TrackSet:
         return self.id_map(frame_index) == track_id
 
     @classmethod
-    def from_maps(cls, id_maps: dict[int, np.ndarray], backend: str, top_k: int = 5) -> TrackSet:
-        """Statistics from id maps: areas per frame, best frame (largest area) and top-k frames."""
+    def from_maps(
+        cls,
+        id_maps: dict[int, np.ndarray],
+        backend: str,
+        top_k: int = 5,
+        kinds: dict[int, str] | None = None,
+    ) -> TrackSet:
+        """Statistics from id maps: areas per frame, best frame (largest area) and top-k frames;
+        ``kinds`` {track id: "object" | "background"} (absent ids are objects)."""
+        kinds = kinds or {}
         areas: dict[int, dict[int, int]] = {}
         for f in sorted(id_maps):
             ids, counts = np.unique(id_maps[f], return_counts=True)
@@ -161,7 +222,7 @@ class TrackSet:
         for tid in sorted(areas):
             a = areas[tid]
             ranked = sorted(a, key=lambda f: (-a[f], f))
-            tracks.append(Track(tid, a, ranked[0], ranked[:top_k], len(a)))
+            tracks.append(Track(tid, a, ranked[0], ranked[:top_k], len(a), kinds.get(tid, "object")))
         return cls(id_maps, tracks, backend)
 
     def save(self, out_dir: str | Path) -> None:
@@ -387,63 +448,101 @@ def merge_and_filter(
     """Merge tracks covering the same 3-D region (when depth exists), drop short or small tracks and
     renumber ids 1..T by first appearance in ``order``."""
     merged = _merge_3d(maps, frames, cfg) if frames is not None else 0
-    any_map = next(iter(maps.values()))
-    hw = any_map.size
+    areas = _areas(maps)
+    hw = next(iter(maps.values())).size
+    keep = [t for t, a in areas.items() if len(a) >= cfg.min_frames and max(a.values()) >= cfg.min_area * hw]
+    out, _ = _renumber(maps, areas, keep, order)
+    return out, {"merged": merged, "dropped": len(areas) - len(keep), "tracks": len(keep)}
+
+
+def _areas(maps: dict[int, np.ndarray]) -> dict[int, dict[int, int]]:
+    """{track id: {frame: pixels}} of the ids > 0 in ``maps``."""
     areas: dict[int, dict[int, int]] = {}
     for f, m in maps.items():
         ids, counts = np.unique(m, return_counts=True)
         for i, c in zip(ids, counts, strict=True):
             if i > 0:
                 areas.setdefault(int(i), {})[f] = int(c)
-    keep = [t for t, a in areas.items() if len(a) >= cfg.min_frames and max(a.values()) >= cfg.min_area * hw]
-    first = {t: min(order.index(f) for f in areas[t]) for t in keep}
+    return areas
+
+
+def _renumber(
+    maps: dict[int, np.ndarray], areas: dict[int, dict[int, int]], keep: list[int], order: list[int]
+) -> tuple[dict[int, np.ndarray], dict[int, int]]:
+    """New maps with the ``keep`` ids renumbered 1..T by first appearance in ``order`` (others 0), and
+    {old id: new id}."""
+    rank = {f: k for k, f in enumerate(order)}
+    first = {t: min(rank.get(f, len(rank)) for f in areas[t]) for t in keep}
     new_ids = {t: k + 1 for k, t in enumerate(sorted(keep, key=lambda t: (first[t], t)))}
-    lut_size = max(max(areas, default=0), 0) + 1
-    lut = np.zeros(lut_size, np.int32)
+    lut = np.zeros(max(areas, default=0) + 1, np.int32)
     for t, n in new_ids.items():
         lut[t] = n
-    out = {f: lut[m] for f, m in maps.items()}
-    return out, {"merged": merged, "dropped": len(areas) - len(keep), "tracks": len(keep)}
+    return {f: lut[m] for f, m in maps.items()}, new_ids
 
 
-def _merge_3d(maps: dict[int, np.ndarray], frames: FrameData, cfg: TrackConfig) -> int:
-    """Union tracks whose voxel sets overlap (in place on ``maps``); returns the number of merges."""
-    pts_per_track: dict[int, list[np.ndarray]] = {}
-    z_per_track: dict[int, list[np.ndarray]] = {}
+def _track_points(
+    maps: dict[int, np.ndarray], frames: FrameData
+) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray], list[float]] | None:
+    """World points [N, 3] and their depths [N] per track, fused over all frames on a grid of every
+    other pixel, and each frame's median depth; None when a frame has no depth.
+
+    A track may have no pixel on that grid (a one-pixel SAM2 mask): it then has no entry.
+    """
+    pts: dict[int, list[np.ndarray]] = {}
+    zs: dict[int, list[np.ndarray]] = {}
     depths = []
     for f, m in maps.items():
         d = frames.depth(f)
         if d is None:
-            return 0
-        depths.append(np.median(d[d > 0]) if (d > 0).any() else 0.0)
+            return None
+        depths.append(float(np.median(d[d > 0])) if (d > 0).any() else 0.0)
         world = frames.camera(f).unproject(d)
         sel = (m > 0) & (d > 0)
-        sel[1::2] = False  # every other row is plenty for a voxel occupancy test
+        sel[1::2] = False  # every other row and column is plenty for occupancy and plane tests
         sel[:, 1::2] = False
-        for t in np.unique(m[sel]):
-            pts_per_track.setdefault(int(t), []).append(world[sel & (m == t)])
-            z_per_track.setdefault(int(t), []).append(d[sel & (m == t)])
+        ids = m[sel]
+        w_sel, z_sel = world[sel], d[sel]
+        for t in np.unique(ids):
+            on = ids == t
+            pts.setdefault(int(t), []).append(w_sel[on])
+            zs.setdefault(int(t), []).append(z_sel[on])
+    return (
+        {t: np.concatenate(p) for t, p in pts.items()},
+        {t: np.concatenate(z) for t, z in zs.items()},
+        depths,
+    )
+
+
+# Depth noise grows with distance: flatness is judged at 1 % of each point's depth.
+FLAT_TOL = 0.01
+
+
+def _merge_3d(maps: dict[int, np.ndarray], frames: FrameData, cfg: TrackConfig) -> int:
+    """Union tracks whose voxel sets overlap (in place on ``maps``); returns the number of merges."""
+    sampled = _track_points(maps, frames)
+    if sampled is None:
+        return 0
+    pts, zs, depths = sampled
     voxel = cfg.merge_voxel * float(np.median(depths))
     if voxel <= 0:
         return 0
     # Voxel keys packed into one int64 each (21 bits per axis), sorted and unique per track.
     vox = {}
-    for t, p in pts_per_track.items():
-        k = np.floor(np.concatenate(p) / voxel).astype(np.int64) + (1 << 20)
+    for t, p in pts.items():
+        k = np.floor(p / voxel).astype(np.int64) + (1 << 20)
         vox[t] = np.unique((k[:, 0] << 42) | (k[:, 1] << 21) | k[:, 2])
     parent = {t: t for t in vox}
 
     def root(t: int) -> int:
-        while parent[t] != t:
+        # Tracks without a sampled pixel are in no voxel set and never merge: their own root.
+        while parent.get(t, t) != t:
             t = parent[t]
         return t
 
-    pts = {t: np.concatenate(p) for t, p in pts_per_track.items()}
-    # Depth noise grows with distance: flatness is judged at 1 % of each point's depth.
-    tol = {t: 0.01 * np.concatenate(z) for t, z in z_per_track.items()}
+    tol = {t: FLAT_TOL * z for t, z in zs.items()}
     planes = {t: _plane_of(pts[t], tol[t]) for t in pts}
-    boxes = {t: np.percentile(np.concatenate(p), [5, 95], axis=0) for t, p in pts_per_track.items()}
-    frames_of = {t: {f for f, m in maps.items() if np.any(m == t)} for t in pts_per_track}
+    boxes = {t: np.percentile(p, [5, 95], axis=0) for t, p in pts.items()}
+    frames_of = {t: {f for f, m in maps.items() if np.any(m == t)} for t in pts}
     merges = 0
     ids = sorted(vox, key=lambda t: len(vox[t]))
     for i, a in enumerate(ids):
@@ -478,20 +577,101 @@ def _box_iou(a: np.ndarray, b: np.ndarray) -> float:
     return float(inter / union) if union > 0 else 0.0
 
 
+def _fit_plane(
+    points: np.ndarray, tol: np.ndarray, rounds: int = 2
+) -> tuple[np.ndarray, float, float, float]:
+    """Robust plane through [N, 3] points: (unit normal, offset, fraction of points within ``tol`` [N]
+    of it, in-plane spread of those inliers (second singular value per sqrt point, metres)).
+
+    Refit on the inliers a few times: a floor track with a strip of wall leaking into it would tilt
+    a plain least-squares fit off both.
+    """
+    inl = np.ones(len(points), bool)
+    n, d = np.array([0.0, 0.0, 1.0]), 0.0
+    for _ in range(rounds + 1):
+        q = points[inl]
+        centre = np.median(q, 0)
+        n = np.linalg.svd(q - centre, full_matrices=False)[2][2]
+        d = float(-n @ centre)
+        new = np.abs(points @ n + d) < tol
+        if new.sum() < 3 or np.array_equal(new, inl):
+            break
+        inl = new
+    on = np.abs(points @ n + d) < tol
+    q = points[on] if on.sum() >= 3 else points
+    sv = np.linalg.svd(q - q.mean(0), full_matrices=False)[1]
+    return n, d, float(on.mean()), float(sv[1] / np.sqrt(len(q)))
+
+
 def _plane_of(points: np.ndarray, tol: np.ndarray) -> tuple[np.ndarray, float] | None:
     """(normal, offset) when [N, 3] points form a large flat patch (floor, wall, table top: seen
     piecewise from different views they must still become one track), else None. ``tol`` [N] is the
     flatness tolerance per point."""
     if len(points) < 50:
         return None
-    centre = np.median(points, 0)
-    _, sv, vt = np.linalg.svd(points - centre, full_matrices=False)
-    n = vt[2]
+    n, d, on_plane, spread = _fit_plane(points, tol)
     # Robust to a few stray pixels (a track's mask leaking over an edge): most points must be on it.
-    on_plane = np.mean(np.abs((points - centre) @ n) < tol)
-    if on_plane < 0.8 or sv[1] / np.sqrt(len(points)) < 3 * np.median(tol):
+    if on_plane < 0.8 or spread < 3 * np.median(tol):
         return None
-    return n, float(-n @ centre)
+    return n, d
+
+
+def mark_background(
+    maps: dict[int, np.ndarray], frames: FrameData, order: list[int], cfg: TrackConfig
+) -> tuple[dict[int, np.ndarray], dict[int, str], dict[str, int]]:
+    """Find the background surfaces among the tracks of ``maps`` (see ``TrackConfig.background``).
+
+    Returns the maps (renumbered when a track lying on a surface joined it), {track id: kind} and
+    counts. Reads depth and cameras only, never ground truth.
+    """
+    sampled = _track_points(maps, frames)
+    if sampled is None or not cfg.background:
+        return maps, {}, {"surfaces": 0, "joined_surface": 0, "background": 0}
+    pts, zs, _ = sampled
+    h, w = next(iter(maps.values())).shape
+    areas = _areas(maps)
+    border: dict[int, int] = {}
+    for m in maps.values():
+        for t in np.unique(np.concatenate([m[0], m[-1], m[:, 0], m[:, -1]])):
+            border[int(t)] = border.get(int(t), 0) + 1
+    surfaces: dict[int, tuple[np.ndarray, float]] = {}
+    for t, a in areas.items():
+        if t not in pts or len(pts[t]) < 50:
+            continue
+        best = max(a, key=lambda f: (a[f], -f))
+        rows, cols = np.nonzero(maps[best] == t)
+        span = max((rows.max() - rows.min() + 1) / h, (cols.max() - cols.min() + 1) / w)
+        if border.get(t, 0) < cfg.surface_border * len(a) or span < cfg.surface_span:
+            continue
+        n, d, on_plane, _ = _fit_plane(pts[t], FLAT_TOL * zs[t])
+        if on_plane >= cfg.surface_planar:
+            surfaces[t] = (n, d)
+    kinds = {t: "background" for t in surfaces}
+    target: dict[int, int] = {}
+    for t in areas:
+        if t in surfaces or t not in pts or not surfaces:
+            continue
+        tol = FLAT_TOL * zs[t]
+        on = {s: np.abs(pts[t] @ n + d) < tol for s, (n, d) in surfaces.items()}
+        s_best = max(on, key=lambda s: (on[s].mean(), -s))
+        if on[s_best].mean() >= cfg.surface_planar:
+            target[t] = s_best  # a piece of that surface tracked apart (a strip of floor between objects)
+        elif np.mean(np.any(np.stack(list(on.values())), 0)) >= cfg.surface_planar:
+            kinds[t] = "background"  # on several surfaces at once: a room corner, a table edge on the floor
+    if target:
+        lut = np.arange(max(areas) + 1, dtype=np.int32)
+        for t, s in target.items():
+            lut[t] = s
+        maps = {f: lut[m] for f, m in maps.items()}
+        areas = _areas(maps)
+        maps, new_ids = _renumber(maps, areas, list(areas), order)
+        kinds = {new_ids[t]: k for t, k in kinds.items() if t in new_ids}
+    stats = {
+        "surfaces": len(surfaces),
+        "joined_surface": len(target),
+        "background": sum(1 for k in kinds.values() if k == "background"),
+    }
+    return maps, kinds, stats
 
 
 def build_backends(
@@ -552,8 +732,13 @@ def track_scene(
     has_depth = depth_fn is not None
     maps, post = merge_and_filter(raw, frames if has_depth else None, order, cfg)
     summary.update(post)
+    kinds: dict[int, str] = {}
+    if has_depth and maps:
+        maps, kinds, bg = mark_background(maps, frames, order, cfg)
+        summary.update(bg)
+        summary["tracks"] = len(_areas(maps))
     summary["seconds"] = round(time.perf_counter() - t0, 3)
-    ts = TrackSet.from_maps(maps, cfg.backend, cfg.top_k)
+    ts = TrackSet.from_maps(maps, cfg.backend, cfg.top_k, kinds)
     if scene.has_instances:
         from saaf.track.metrics import track_metrics
 
