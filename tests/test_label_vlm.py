@@ -17,7 +17,7 @@ from saaf.errors import SaafError
 from saaf.label.base import TrackViews
 from saaf.label.collage import make_collage, pick_frames
 from saaf.label.prompts import AMBIGUOUS_PROMPT, LABEL_PROMPT
-from saaf.label.vlm import VlmLabeller, parse_labels
+from saaf.label.vlm import VlmConfig, VlmLabeller, parse_labels
 
 GOOD = {"labels": [{"text": "red apple", "level": "specific"}, {"text": "fruit", "level": "supercategory"}]}
 
@@ -36,7 +36,11 @@ class StandIn(BaseHTTPRequestHandler):
         if mode == "slow":
             time.sleep(1.5)
             mode = "ok"
-        if mode in ("500", "401"):
+        if mode.startswith("429"):  # "429" or "429:SECONDS" (with a Retry-After header)
+            _, _, after = mode.partition(":")
+            self._send(429, {"error": {"message": "slow down", "type": "x", "code": 429}}, after)
+            return
+        if mode in ("500", "401", "404"):
             self._send(int(mode), {"error": {"message": f"stand-in {mode}", "type": "x", "code": mode}})
             return
         content = {"ok": json.dumps(GOOD), "fenced": "```json\n" + json.dumps(GOOD) + "\n```"}.get(
@@ -59,10 +63,12 @@ class StandIn(BaseHTTPRequestHandler):
             },
         )
 
-    def _send(self, code: int, obj: dict) -> None:
+    def _send(self, code: int, obj: dict, retry_after: str = "") -> None:
         data = json.dumps(obj).encode()
         self.send_response(code)
         self.send_header("Content-Type", "application/json")
+        if retry_after:
+            self.send_header("Retry-After", retry_after)
         self.send_header("Content-Length", str(len(data)))
         self.end_headers()
         try:
@@ -94,9 +100,12 @@ def _views() -> TrackViews:
     return TrackViews(4, areas, masks.__getitem__, images.__getitem__, scene=None)
 
 
-def _labeller(srv, **kw) -> VlmLabeller:
-    url = f"http://127.0.0.1:{srv.server_address[1]}/v1"
-    return VlmLabeller(base_url=url, model="stand-in", api_key="k", backoff=0.01, **kw)
+def _url(srv, path: str = "/v1") -> str:
+    return f"http://127.0.0.1:{srv.server_address[1]}{path}"
+
+
+def _labeller(srv, path: str = "/v1", **kw) -> VlmLabeller:
+    return VlmLabeller(VlmConfig(base_url=_url(srv, path), model="stand-in", backoff=0.01, **kw), api_key="k")
 
 
 def test_success_sends_prompts_and_collage(server):
@@ -153,9 +162,11 @@ def test_unreachable_endpoint():
     s.bind(("127.0.0.1", 0))
     port = s.getsockname()[1]
     s.close()
-    lab = VlmLabeller(base_url=f"http://127.0.0.1:{port}/v1", api_key="k", retries=0, timeout=2)
+    lab = VlmLabeller(VlmConfig(base_url=f"http://127.0.0.1:{port}/v1", retries=0, timeout=2), api_key="k")
     with pytest.raises(SaafError, match="unreachable"):
         lab.label(_views())
+    with pytest.raises(SaafError, match="unreachable.*is the server running"):
+        lab.probe()
 
 
 def test_strict_parsing():
@@ -191,6 +202,8 @@ def test_missing_api_key_without_base_url(monkeypatch):
     monkeypatch.delenv("OPENAI_BASE_URL", raising=False)
     with pytest.raises(SaafError, match="OPENAI_API_KEY"):
         VlmLabeller()
+    monkeypatch.setenv("MY_KEY", "k2")
+    assert VlmLabeller(VlmConfig(api_key_env="MY_KEY")).client.api_key == "k2"
 
 
 def test_label_stage_with_vlm_backend(server, tmp_path, monkeypatch):
@@ -200,10 +213,84 @@ def test_label_stage_with_vlm_backend(server, tmp_path, monkeypatch):
     monkeypatch.setenv("OPENAI_API_KEY", "secret-key")
     run = make_run(tmp_path)
     url = f"http://127.0.0.1:{server.server_address[1]}/v1"
-    res = run_label(run, LabelConfig(backend="vlm", base_url=url, model="stand-in", timeout=5, retries=0))
+    res = run_label(
+        run, LabelConfig(backend="vlm", vlm=VlmConfig(base_url=url, model="stand-in", timeout=5, retries=0))
+    )
     data = json.loads((run.path / "labels" / "labels.json").read_text())
     assert data["backend"] == "vlm" and data["simulated"] is False and not res.summary["simulated"]
     assert len(server.requests) == 4 and len(data["instances"]) == 4
     assert data["shared"]["red apple"] == [3, 5, 7, 9]  # the stand-in answers the same for every track
     assert "secret-key" not in (run.path / "run.json").read_text()
     assert {r["auth"] for r in server.requests} == {"Bearer secret-key"}
+
+
+def test_rate_limit_honours_retry_after_without_using_retries(server):
+    server.script = ["429:0.3", "429:0.3", "ok"]
+    t0 = time.perf_counter()
+    labels = _labeller(server, timeout=5, retries=0).label(_views())
+    assert len(labels) == 2 and len(server.requests) == 3
+    assert time.perf_counter() - t0 >= 0.6  # waited as the server asked, twice
+    server.script, server.requests[:] = ["429:0.2"], []
+    with pytest.raises(SaafError, match="still rate limited"):
+        _labeller(server, timeout=5, retries=5, rate_limit_wait=0.5).label(_views())
+    assert len(server.requests) == 3  # 0.2 + 0.2 s waited, a third wait would pass the 0.5 s budget
+
+
+def test_404_hints_at_v1_and_probe_checks_the_endpoint(server):
+    server.script = ["404"]
+    with pytest.raises(SaafError, match="HTTP 404.*try --vlm.base-url .*/v1"):
+        _labeller(server, path="", retries=2).label(_views())
+    assert len(server.requests) == 1 and server.requests[0]["path"] == "/chat/completions"
+    with pytest.raises(SaafError, match="one-token request.*/v1"):
+        _labeller(server, path="").probe()
+    server.script, server.requests[:] = ["ok"], []
+    _labeller(server).probe()
+    (req,) = server.requests
+    assert req["body"]["max_tokens"] == 1 and req["body"]["model"] == "stand-in"
+
+
+def test_config_checks_and_provenance(monkeypatch):
+    monkeypatch.setenv("OPENAI_BASE_URL", "http://example.invalid:9/v1")
+    monkeypatch.setenv("SAAF_VLM_MODEL", "qwen2.5-vl")
+    prov = VlmConfig().provenance()
+    assert prov["base_url"] == "http://example.invalid:9/v1" and prov["model"] == "qwen2.5-vl"
+    assert prov["prompts"].startswith("paper-json-")
+    assert VlmConfig(model="m", base_url="http://h/v1/").provenance()["base_url"] == "http://h/v1"
+    with pytest.raises(SaafError, match="vlm.base-url"):
+        VlmConfig(base_url="localhost:8000")
+    with pytest.raises(SaafError, match="vlm.num-frames"):
+        VlmConfig(num_frames=0)
+
+
+def test_label_stage_saves_each_answer_and_resumes(server, tmp_path, monkeypatch):
+    from saaf.label import LabelConfig, run_label
+    from test_encode import make_run
+
+    monkeypatch.delenv("OPENAI_API_KEY", raising=False)
+    run = make_run(tmp_path)
+    cfg = LabelConfig(
+        backend="vlm", vlm=VlmConfig(base_url=_url(server), model="stand-in", timeout=5, retries=0)
+    )
+    server.script = ["ok", "ok", "401"]  # the third track fails: the first two answers must survive
+    with pytest.raises(SaafError, match="track 7: HTTP 401"):
+        run_label(run, cfg)
+    assert len(server.requests) == 3
+    server.script, server.requests[:] = ["ok"], []
+    res = run_label(run, cfg)
+    assert len(server.requests) == 2  # only the tracks without an answer are asked again
+    data = json.loads((run.path / "labels" / "labels.json").read_text())
+    assert [i["track_id"] for i in data["instances"]] == [3, 5, 7, 9]
+    prompts = cfg.vlm.provenance()["prompts"]
+    assert data["labeller"] == {
+        "backend": "vlm",
+        "base_url": _url(server),
+        "model": "stand-in",
+        "prompts": prompts,
+    }
+    assert not res.skipped and run_label(run, cfg).skipped
+    # The model picked by the environment is part of the digest: another model reruns the stage.
+    monkeypatch.setenv("SAAF_VLM_MODEL", "another")
+    env_cfg = LabelConfig(backend="vlm", vlm=VlmConfig(base_url=_url(server), timeout=5, retries=0))
+    server.requests[:] = []
+    assert not run_label(run, env_cfg).skipped and len(server.requests) == 4
+    assert {r["body"]["model"] for r in server.requests} == {"another"}

@@ -1,4 +1,10 @@
-"""The SaaF paper's two system prompts for the VLM (verbatim) and saaf's JSON answer format."""
+"""The SaaF paper's two system prompts for the VLM (verbatim) and saaf's JSON answer format.
+
+``PROMPT_VERSION`` names the prompts by content: labels.json and the labels stage's digest record it, so
+labels asked with other prompts are never mistaken for these (and a changed prompt reruns the stage).
+"""
+
+import hashlib
 
 LABEL_PROMPT = (
     "Please output various names that accurately expresses the characteristics of this object. If proper "
@@ -26,4 +32,11 @@ JSON_INSTRUCTION = (
 USER_TEXT = (
     "The image is a collage of several views of one object; everything except the object is blacked out. "
     "Generate the labels for this object."
+)
+
+PROMPT_VERSION = (
+    "paper-json-"
+    + hashlib.sha1(
+        "\n".join((LABEL_PROMPT, AMBIGUOUS_PROMPT, JSON_INSTRUCTION, USER_TEXT)).encode()
+    ).hexdigest()[:10]
 )

@@ -3,20 +3,25 @@ or a local server such as Ollama or vLLM), with the paper's two system prompts a
 
 from __future__ import annotations
 
+import email.utils
 import json
 import logging
 import os
 import re
 import time
+from dataclasses import dataclass
+from typing import Any
 
 from saaf.errors import SaafError
 from saaf.label.base import LEVELS, Label, Labeller, TrackViews, dedupe
 from saaf.label.collage import make_collage, pick_frames, png_data_url
-from saaf.label.prompts import AMBIGUOUS_PROMPT, JSON_INSTRUCTION, LABEL_PROMPT, USER_TEXT
+from saaf.label.prompts import AMBIGUOUS_PROMPT, JSON_INSTRUCTION, LABEL_PROMPT, PROMPT_VERSION, USER_TEXT
+from saaf.pipeline import check_range, option_name
 
 log = logging.getLogger(__name__)
 
 DEFAULT_VLM_MODEL = "gpt-4o"
+OPENAI_BASE_URL = "https://api.openai.com/v1"
 _FENCE = re.compile(r"^```(?:json)?\s*(.*?)\s*```$", re.DOTALL)
 
 
@@ -50,59 +55,139 @@ def parse_labels(content: str | None) -> list[Label]:
     return dedupe(out)
 
 
-class VlmLabeller(Labeller):
-    """Labels from a VLM over the OpenAI chat-completions protocol.
+@dataclass
+class VlmConfig:
+    """The VLM labeller's settings (any OpenAI-compatible chat endpoint that takes images).
 
-    base_url:      endpoint (default ``$OPENAI_BASE_URL``, else OpenAI's).
-    model:         model name (default ``$SAAF_VLM_MODEL``, else gpt-4o).
-    api_key:       key (default ``$OPENAI_API_KEY``; local servers without auth need none).
-    num_frames:    views in the collage; ``pool``: drawn among this many largest-area views.
-    tile:          pixels per collage tile.
-    timeout:       seconds per request.
-    retries:       retries per instance (transport errors, HTTP 408/429/5xx and malformed answers),
-                   with exponential backoff from ``backoff`` seconds.
-    json_mode:     ask for ``response_format={"type": "json_object"}`` (disable for servers without it).
+    Attributes:
+        base_url: endpoint, ending in /v1 for most servers (http://localhost:11434/v1 for Ollama,
+            http://localhost:8000/v1 for vLLM); None reads $OPENAI_BASE_URL, else OpenAI's.
+        model: model name; None reads $SAAF_VLM_MODEL, else gpt-4o.
+        api_key_env: the environment variable holding the API key (the key itself is never part of a
+            config, so it never enters run.json); a local server without auth needs none.
+        num_frames: views in the collage, drawn at random among the ``pool`` largest-area views.
+        pool: see num_frames.
+        tile: pixels per collage tile.
+        timeout: seconds per request.
+        retries: retries per instance after transport errors, HTTP 408/409/5xx and malformed answers, with
+            exponential backoff from ``backoff`` seconds.
+        backoff: see retries.
+        rate_limit_wait: seconds an instance may wait in total on HTTP 429 (rate limited), honouring the
+            server's Retry-After; 429s do not use up ``retries``.
+        temperature: sampling temperature.
+        json_mode: ask for ``response_format={"type": "json_object"}`` (off for servers without it).
     """
+
+    base_url: str | None = None
+    model: str | None = None
+    api_key_env: str = "OPENAI_API_KEY"
+    num_frames: int = 4
+    pool: int = 8
+    tile: int = 256
+    timeout: float = 120.0
+    retries: int = 3
+    backoff: float = 1.0
+    rate_limit_wait: float = 600.0
+    temperature: float = 0.7
+    json_mode: bool = True
+
+    def __post_init__(self) -> None:
+        for name in ("num_frames", "pool", "tile"):
+            check_range(option_name(f"vlm.{name}"), getattr(self, name), 1, integer=True)
+        check_range(option_name("vlm.retries"), self.retries, 0, integer=True)
+        check_range(option_name("vlm.timeout"), self.timeout, above=0)
+        for name in ("backoff", "rate_limit_wait", "temperature"):
+            check_range(option_name(f"vlm.{name}"), getattr(self, name), 0)
+        if self.base_url is not None and not str(self.base_url).startswith(("http://", "https://")):
+            raise SaafError(option_name("vlm.base_url"), f"must be an http(s) URL, got {self.base_url!r}")
+
+    def endpoint(self) -> str:
+        """The base URL requests go to (the config's, else $OPENAI_BASE_URL, else OpenAI's)."""
+        return (self.base_url or os.environ.get("OPENAI_BASE_URL") or OPENAI_BASE_URL).rstrip("/")
+
+    def model_name(self) -> str:
+        """The model asked (the config's, else $SAAF_VLM_MODEL, else gpt-4o)."""
+        return self.model or os.environ.get("SAAF_VLM_MODEL") or DEFAULT_VLM_MODEL
+
+    def provenance(self) -> dict[str, Any]:
+        """What labels.json and the stage digest record: endpoint, model and prompts actually used (the
+        environment's choices included, so that changing $SAAF_VLM_MODEL reruns the stage)."""
+        return {
+            "backend": "vlm",
+            "base_url": self.endpoint(),
+            "model": self.model_name(),
+            "prompts": PROMPT_VERSION,
+        }
+
+    def api_key(self) -> str | None:
+        return os.environ.get(self.api_key_env) or None
+
+
+def _retry_after(error: Exception) -> float | None:
+    """Seconds the server asked to wait (Retry-After as seconds or an HTTP date), if it said."""
+    response = getattr(error, "response", None)
+    value = response.headers.get("retry-after") if response is not None else None
+    if not value:
+        return None
+    try:
+        return max(0.0, float(value))
+    except ValueError:
+        pass
+    try:
+        when = email.utils.parsedate_to_datetime(value)
+    except (TypeError, ValueError):
+        return None
+    return max(0.0, when.timestamp() - time.time())
+
+
+def _status_hint(status: int, base_url: str, model: str) -> str:
+    if status == 404 and not re.search(r"/v\d+$", base_url):
+        return f"; OpenAI-compatible servers answer under /v1: try --vlm.base-url {base_url}/v1"
+    if status == 404:
+        return f"; check that the server serves model '{model}'"
+    if status in (401, 403):
+        return "; check the API key (the environment variable named by vlm.api_key_env)"
+    return ""
+
+
+class VlmLabeller(Labeller):
+    """Labels from a VLM over the OpenAI chat-completions protocol (settings: ``VlmConfig``)."""
 
     name = "vlm"
     simulated = False
 
-    def __init__(
-        self,
-        base_url: str | None = None,
-        model: str | None = None,
-        api_key: str | None = None,
-        num_frames: int = 4,
-        pool: int = 8,
-        tile: int = 256,
-        timeout: float = 120.0,
-        retries: int = 3,
-        backoff: float = 1.0,
-        temperature: float = 0.7,
-        json_mode: bool = True,
-        seed: int = 0,
-    ) -> None:
+    def __init__(self, cfg: VlmConfig | None = None, seed: int = 0, api_key: str | None = None) -> None:
         from openai import OpenAI
 
-        self.base_url = base_url or os.environ.get("OPENAI_BASE_URL") or None
-        self.model = model or os.environ.get("SAAF_VLM_MODEL") or DEFAULT_VLM_MODEL
-        key = api_key or os.environ.get("OPENAI_API_KEY")
+        self.cfg = cfg or VlmConfig()
+        self.base_url = self.cfg.endpoint()
+        self.model = self.cfg.model_name()
+        self.seed = int(seed)
+        key = api_key or self.cfg.api_key()
         if not key:
-            if self.base_url is None:
+            if self.base_url == OPENAI_BASE_URL:
                 raise SaafError(
-                    "OPENAI_API_KEY", "not set: give an API key, or --base-url for a local server without one"
+                    self.cfg.api_key_env,
+                    "not set: OpenAI needs an API key in this environment variable (or give --vlm.base-url "
+                    "for a local server without one)",
                 )
             key = "none"  # local OpenAI-compatible servers ignore the key, the client needs a value
-        self.num_frames, self.pool, self.tile = int(num_frames), int(pool), int(tile)
-        self.retries, self.backoff = max(0, int(retries)), float(backoff)
-        self.temperature, self.json_mode, self.seed = float(temperature), bool(json_mode), int(seed)
         # Transport retries are our own loop below, so that malformed answers share the same backoff.
-        self.client = OpenAI(base_url=self.base_url, api_key=key, timeout=float(timeout), max_retries=0)
+        self.client = OpenAI(
+            base_url=self.base_url, api_key=key, timeout=float(self.cfg.timeout), max_retries=0
+        )
+
+    @property
+    def where(self) -> str:
+        return f"VLM {self.model} at {self.base_url}"
+
+    def provenance(self) -> dict[str, Any]:
+        return self.cfg.provenance()
 
     def messages(self, views: TrackViews) -> list[dict]:
         """The chat messages for one instance: the two paper prompts + JSON instruction, and the collage."""
-        frames = pick_frames(views, self.num_frames, self.pool, self.seed)
-        url = png_data_url(make_collage(views, frames, self.tile))
+        frames = pick_frames(views, self.cfg.num_frames, self.cfg.pool, self.seed)
+        url = png_data_url(make_collage(views, frames, self.cfg.tile))
         return [
             {"role": "system", "content": LABEL_PROMPT},
             {"role": "system", "content": AMBIGUOUS_PROMPT + " " + JSON_INSTRUCTION},
@@ -115,38 +200,81 @@ class VlmLabeller(Labeller):
             },
         ]
 
+    def probe(self) -> None:
+        """One request of one output token: the endpoint answers, knows the model and takes the key."""
+        import openai
+
+        try:
+            self.client.chat.completions.create(
+                model=self.model, messages=[{"role": "user", "content": "Say OK."}], max_tokens=1
+            )
+        except openai.APITimeoutError:
+            raise SaafError(
+                self.where, f"did not answer a one-token request within {self.cfg.timeout:g} s"
+            ) from None
+        except openai.APIConnectionError as e:
+            raise SaafError(self.where, f"unreachable ({e.__cause__ or e}); is the server running?") from None
+        except openai.APIStatusError as e:
+            raise SaafError(
+                self.where,
+                f"HTTP {e.status_code} to a one-token request: {str(e.message)[:120]}"
+                + _status_hint(e.status_code, self.base_url, self.model),
+            ) from None
+
     def label(self, views: TrackViews) -> list[Label]:
         import openai
 
         messages = self.messages(views)
-        where = f"VLM {self.model} at {self.base_url or 'api.openai.com'}"
-        extra = {"response_format": {"type": "json_object"}} if self.json_mode else {}
+        extra = {"response_format": {"type": "json_object"}} if self.cfg.json_mode else {}
         problem = ""
-        for attempt in range(self.retries + 1):
-            if attempt:
-                time.sleep(self.backoff * 2 ** (attempt - 1))
+        attempt, waited = 0, 0.0
+        delay = 0.0
+        while True:
+            if delay:
+                time.sleep(delay)
+            delay = 0.0
             try:
                 resp = self.client.chat.completions.create(
-                    model=self.model, messages=messages, temperature=self.temperature, **extra
+                    model=self.model, messages=messages, temperature=self.cfg.temperature, **extra
                 )
                 content = resp.choices[0].message.content
             except openai.APITimeoutError:
                 problem = "timed out"
-                continue
             except openai.APIConnectionError as e:
                 problem = f"unreachable ({e.__cause__ or e})"
-                continue
             except openai.APIStatusError as e:
                 problem = f"HTTP {e.status_code}: {str(e.message)[:120]}"
-                if e.status_code in (408, 409, 429) or e.status_code >= 500:
-                    continue
-                raise SaafError(where, problem) from None
+                asked = _retry_after(e)
+                if e.status_code == 429:
+                    # Rate limits are the server's pace, not a fault: wait as told, within the budget.
+                    wait = asked if asked is not None else min(60.0, self.cfg.backoff * 2 ** min(attempt, 6))
+                    if waited + wait <= self.cfg.rate_limit_wait:
+                        waited += wait
+                        delay = wait
+                        log.info("track %d: rate limited, waiting %.1f s", views.track_id, wait)
+                        continue
+                    raise SaafError(
+                        self.where,
+                        f"track {views.track_id}: still rate limited (HTTP 429) after waiting {waited:.0f} s "
+                        f"(vlm.rate_limit_wait {self.cfg.rate_limit_wait:g} s)",
+                    ) from None
+                if not (e.status_code in (408, 409) or e.status_code >= 500):
+                    hint = _status_hint(e.status_code, self.base_url, self.model)
+                    raise SaafError(self.where, f"track {views.track_id}: {problem}{hint}") from None
+                if asked is not None:
+                    delay = min(asked, self.cfg.rate_limit_wait)
             except (AttributeError, IndexError, TypeError, ValueError) as e:
                 problem = f"answer is not a chat completion ({e})"
-                continue
-            try:
-                return parse_labels(content)
-            except ValueError as e:
-                problem = f"malformed answer: {e}"
-                log.warning("track %d: %s (attempt %d)", views.track_id, problem, attempt + 1)
-        raise SaafError(where, f"track {views.track_id}: {problem} after {self.retries + 1} attempt(s)")
+            else:
+                try:
+                    return parse_labels(content)
+                except ValueError as e:
+                    problem = f"malformed answer: {e}"
+                    log.warning("track %d: %s (attempt %d)", views.track_id, problem, attempt + 1)
+            attempt += 1
+            if attempt > self.cfg.retries:
+                break
+            delay = delay or self.cfg.backoff * 2 ** (attempt - 1)
+        raise SaafError(
+            self.where, f"track {views.track_id}: {problem} after {self.cfg.retries + 1} attempt(s)"
+        )
