@@ -166,6 +166,31 @@ def test_simulated_leaky_mask_mixes_and_small_view_drifts_to_category(sim, scene
     assert (far @ t[2] - far @ t[0]) > (red @ t[2] - red @ t[0]) + 0.02
 
 
+def test_simulated_unnamed_background_counts_by_pixel_share(tmp_path):
+    """Table as id 0 with no scene.json entry (as other tools write it): a crop of the table with the red
+    apple on it is mostly table, so it reads as background, not as the apple (the encoder once dropped
+    id-0 pixels and encoded such a crop as the apple alone)."""
+    from saaf.scene.load import load_scene
+
+    root = make_scene(tmp_path / "scene")
+    write_json(root / "scene.json", {"background_id": 0, "instances": [o for o in OBJECTS if o["id"] != 4]})
+    for f in range(FRAMES):
+        write_png(
+            root / "instance" / f"frame_{f:03d}.png", np.where(gt_map(f) == 4, 0, gt_map(f)).astype(np.uint16)
+        )
+    bg0 = load_scene(root)
+    enc = get_encoder("simulated", scene=bg0)
+    g = gt_map(0)
+    table = (g == 4) & (np.arange(W)[None, :] < 40)  # 18 x 40 = 720 px of table
+    apple = g == 1  # ~250 px
+    f_mix, f_table, f_apple = enc.encode_images(
+        [Crop(np.zeros((H, W, 3), np.uint8), m, 0) for m in (table | apple, table, apple)]
+    )
+    assert f_mix @ f_table > 0.8 and f_mix @ f_table > f_mix @ f_apple + 0.2
+    t = enc.encode_texts([enc.background_text, "a shiny red apple"])
+    assert f_mix @ t[0] > f_apple @ t[0] + 0.1  # measured 0.26 vs 0.04: the surface's text shows
+
+
 def test_paraphrase_closer_than_unrelated(sim):
     t = sim.encode_texts(
         ["red apple", "crimson apple", "blue mug", "coffee cup", "rubber duck", "yellow duck"]
@@ -217,10 +242,14 @@ def test_features_cli_with_simulated_options(tmp_path):
 
     run = make_run(tmp_path)
     run_label(run, LabelConfig(backend="offline"))
-    r = CliRunner().invoke(app, ["features", str(run.path), "--encoder", "simulated", "--sim", "noise=1.5"])
+    r = CliRunner().invoke(
+        app, ["features", str(run.path), "--encoder", "simulated", "--simulated", "noise", "1.5"]
+    )
     assert r.exit_code == 0, r.output
     assert "SIMULATED" in r.output
     meta = json.loads((run.path / "features" / "features.json").read_text())
     assert meta["options"]["noise"] == 1.5 and meta["simulated"] is True
-    r = CliRunner().invoke(app, ["features", str(run.path), "--encoder", "simulated", "--sim", "nois=1"])
+    r = CliRunner().invoke(
+        app, ["features", str(run.path), "--encoder", "simulated", "--simulated", "nois", "1"]
+    )
     assert isinstance(r.exception, SaafError) and "--sim" in str(r.exception)

@@ -10,7 +10,7 @@ import pytest
 from saaf.errors import SaafError
 from saaf.eval import baselines as bl
 from saaf.eval.evaluate import _closed_set, _view_mean, load_queries
-from saaf.eval.metrics import accuracy, box_iou_3d, majority_map, mask_iou, mean
+from saaf.eval.metrics import accuracy, box_iou_3d, dominant_id, majority_map, mask_iou, mean, object_ids
 
 
 def test_mask_iou_counts_overlap_over_union():
@@ -37,8 +37,30 @@ def test_majority_map_sums_over_frames_and_drops_background():
     g1 = np.array([[5, 5, 6, 0], [5, 7, 0, 0]])
     t2 = np.array([[2, 2, 2, 0]])
     g2 = np.array([[6, 6, 6, 9]])
-    m = majority_map([(t1, g1), (t2, g2)], background_ids={0})
+    m = majority_map([(t1, g1), (t2, g2)], objects={5, 6, 7})
     assert m == {1: 5, 2: 6, 3: 0}
+
+
+def test_majority_map_counts_background_pooled():
+    # Track 1 lies on a table (id 0, no scene.json entry: 5 px) and a floor instance of kind background
+    # (id 9: 2 px) with a small lemon (id 5: 4 px) on it: 7 of 11 px are background, so it is no lemon's.
+    t = np.array([[1, 1, 1, 1, 1, 1], [1, 1, 1, 1, 1, 2]])
+    g = np.array([[0, 0, 0, 0, 0, 9], [9, 5, 5, 5, 5, 5]])
+    assert majority_map([(t, g)], objects={5}) == {1: 0, 2: 5}
+    # The lemon (5 px) beats the table (3) and the floor (3) one by one, not the two together (6).
+    g2 = np.array([[0, 0, 0, 9, 9, 9], [5, 5, 5, 5, 5, 5]])
+    assert majority_map([(t, g2)], objects={5}) == {1: 0, 2: 5}
+    assert dominant_id({0: 3, 9: 3, 5: 4}, {5}) == (0, 0.6)
+    assert dominant_id({0: 2, 5: 5, 6: 3}, {5, 6}) == (5, 0.5)
+    assert dominant_id({0: 5, 5: 5}, {5}) == (0, 0.5)  # a tie is background's
+    assert dominant_id({}, {5}) == (0, 0.0)
+
+
+def test_object_ids_leaves_background_kinds_out():
+    from types import SimpleNamespace as NS
+
+    scene = NS(instances=[NS(id=1, kind="object"), NS(id=4, kind="background"), NS(id=2, kind="object")])
+    assert object_ids(scene) == {1, 2}
 
 
 def test_mean_and_accuracy_ignore_nan():

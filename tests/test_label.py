@@ -132,3 +132,69 @@ def test_prepare_wordnet_writes_lexnames_and_names_missing_files(tmp_path):
     assert (wn_dir / "index.sense").is_file() and (wn_dir / "data.noun").is_file()
     with pytest.raises(SaafError, match="wordnet-base"):
         prepare_wordnet(tmp_path / "empty", tmp_path / "nltk2")
+
+
+def make_bg0_run(tmp: Path, mislabel: float = 0.0) -> tuple[Run, dict]:
+    """The tiny scene written as other tools write it: table and wall are id 0 with no scene.json entry.
+
+    Track 9 covers the table and the red apple standing on it (the apple has no track of its own, as a
+    small object merged into its support); track 11 is the wall above; 3 and 5 are the green apple and mug.
+    """
+    from saaf.io import write_json, write_png
+    from saaf.track import TrackSet
+    from test_encode import FRAMES, OBJECTS, gt_map, make_scene
+
+    root = make_scene(tmp / "scene")
+    write_json(root / "scene.json", {"background_id": 0, "instances": [o for o in OBJECTS if o["id"] != 4]})
+    maps = {}
+    for f in range(FRAMES):
+        g = gt_map(f)
+        write_png(root / "instance" / f"frame_{f:03d}.png", np.where(g == 4, 0, g).astype(np.uint16))
+        t = np.zeros_like(g)
+        t[(g == 4) | (g == 1)] = 9
+        t[(g == 0)] = 11
+        t[g == 2], t[g == 3] = 3, 5
+        maps[f] = t.astype(np.uint16)
+    run = Run.create(tmp / "run", root)
+    run.run_stage(
+        "tracks", {"bg0": True}, ["scene"], lambda out, work: TrackSet.from_maps(maps, "gt").save(out)
+    )
+    run_label(run, LabelConfig(backend="offline", mislabel=mislabel))
+    return run, json.loads((run.path / "labels" / "labels.json").read_text())
+
+
+def test_background_as_id_0_gets_no_object_label(tmp_path):
+    from saaf.label.offline import BACKGROUND_LABELS
+
+    run, data = make_bg0_run(tmp_path)
+    kinds = {i["track_id"]: i["kind"] for i in data["instances"]}
+    assert kinds == {3: "object", 5: "object", 9: "background", 11: "background"}
+    # The table track holds ~1150 table px and ~150-250 apple px: dominated by background, it is a surface
+    # (before background was counted it was named "red apple").
+    for tid in (9, 11):
+        assert set(_texts(data, tid)) == set(BACKGROUND_LABELS), tid
+    object_texts = set(_texts(data, 3)) | set(_texts(data, 5))
+    assert not object_texts & set(_texts(data, 9))
+    assert "green apple" in _texts(data, 3) and "blue mug" in _texts(data, 5)
+    # Background labels are shared by the two surfaces; no object text is shared with a surface.
+    assert sorted(data["shared"]["surface"]) == [9, 11]
+    assert all(set(ids) <= {9, 11} or not set(ids) & {9, 11} for ids in data["shared"].values())
+
+
+def test_mislabel_copies_object_names_onto_background_tracks_only(tmp_path):
+    from saaf.label.offline import BACKGROUND_LABELS
+
+    _, clean = make_bg0_run(tmp_path / "clean")
+    _, data = make_bg0_run(tmp_path / "wrong", mislabel=1.0)
+    names = {"red apple", "green apple", "blue mug"}
+    for tid in (9, 11):  # every background track got one object's name, its article forms and "the ..."
+        wrong = [t for t in _texts(data, tid) if t not in BACKGROUND_LABELS]
+        assert len(wrong) == 3 and wrong[0] in names and wrong[1:] == [f"a {wrong[0]}", f"the {wrong[0]}"]
+    assert "red apple" not in _texts(data, 3) + _texts(data, 5)  # object tracks keep their own labels
+    # A copy on a background track is no evidence of ambiguity: the object texts shared are the same.
+    assert "green apple" in _texts(data, 11) and "green apple" not in data["shared"]
+    assert data["shared"] == clean["shared"]
+    with pytest.raises(SaafError, match="mislabel"):
+        run_label(
+            Run.open(tmp_path / "wrong" / "run"), LabelConfig(backend="offline", mislabel=1.5), force=True
+        )

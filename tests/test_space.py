@@ -370,3 +370,50 @@ def test_shared_labels_can_be_kept_out_of_the_metric_loss():
     assert b.config["shared_in_metric"] is False and a.config["shared_in_metric"] is True
     assert SpaceConfig().resolved().shared_in_metric is False
     assert SpaceConfig(variant="paper").resolved().shared_in_metric is True
+
+
+def _with_mislabelled_surface(syn: Synth, kind: str | None) -> Inputs:
+    """``syn`` plus a surface track 7 (its own image direction) labelled "surface k" and, by a labeller's
+    error, with every specific label of instance 1; ``kind`` is what labels.json says track 7 is."""
+    rng = np.random.default_rng(9)
+    bg = _unit(rng.normal(size=D))
+    n = 12
+    image = {
+        "feats": np.concatenate([syn.image["feats"], _unit(bg + 0.25 * _unit(rng.normal(size=(n, D))))]),
+        "track_ids": np.concatenate([syn.image["track_ids"], np.full(n, 7, np.int32)]),
+        "frame_idx": np.concatenate([syn.image["frame_idx"], np.arange(n, dtype=np.int32) * 8 + 3]),
+        "areas": np.concatenate([syn.image["areas"], np.full(n, 5000, np.int32)]),
+    }
+    table = {str(t): f for t, f in zip(syn.text["texts"], syn.text["feats"], strict=True)}
+    surface = [{"text": f"surface {k}", "level": "supercategory"} for k in range(3)]
+    for k in range(3):
+        table[f"surface {k}"] = _unit(bg + 0.35 * _unit(rng.normal(size=D)))
+    wrong = [lab for lab in syn.labels["instances"][0]["labels"] if lab["level"] == "specific"]
+    inst7 = {"track_id": 7, "labels": surface + wrong} | ({"kind": kind} if kind else {})
+    labels = dict(syn.labels, instances=[*syn.labels["instances"], inst7])
+    return Inputs(image, table, labels, True)
+
+
+def test_a_wrong_label_on_a_background_track_does_not_make_a_specific_query_ambiguous():
+    syn = Synth(seed=5, views=8, n_spec=4, n_shared=2)
+    wrong = [f"thing 1 wording {k}" for k in range(4)]
+    feats, amb, ids = syn.held_out()
+    held = feats[ids == 1]  # new wordings of instance 1, the mislabelled one
+    cfg = SpaceConfig(epochs=100, code_dim=8, seed=0)
+    flagged = {}
+    for kind in ("background", None):
+        inp = _with_mislabelled_surface(syn, kind)
+        pairs = label_pairs(inp.labels)
+        owners = {tid for t, tid, _ in pairs if t in wrong}
+        space, _ = fit_space(inp, cfg, progress=False)
+        table = np.stack([inp.text_index[t] for t in wrong])
+        flagged[kind] = (space.is_ambiguous(space.encode(table)), space.is_ambiguous(space.encode(held)))
+        if kind == "background":
+            # The surface's copies are no samples and no evidence of sharing: instance 1's texts stay its.
+            assert owners == {1} and not any(sh for t, _, sh in pairs if t in wrong)
+            top1 = space.prototypes.track_ids[np.argmax(space.similarity(space.encode(held)), 1)]
+            assert (top1 == 1).all()
+        else:  # the same labels read as an object's: shared by two tracks, so trained as ambiguous
+            assert owners == {1, 7} and all(sh for t, _, sh in pairs if t in wrong)
+    assert not flagged["background"][0].any() and flagged["background"][1].mean() <= 0.25
+    assert flagged[None][0].all()  # without the track's kind the same error flips the query

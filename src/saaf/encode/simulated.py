@@ -7,11 +7,14 @@ Text features are real MiniLM sentence embeddings. The image feature of a crop (
 
 - ``m``: the text embeddings of the ground-truth objects' descriptions under the mask, mixed by pixel share;
   an object whose visible area in this frame is small relative to its best frame drifts towards its
-  category's embedding (occlusion, grazing views);
+  category's embedding (occlusion, grazing views). Background pixels count too: id 0 and ids without a
+  scene.json entry (other tools write table, floor and walls so) bring in the embedding of
+  ``background_text`` by their share, so a table crop with a lemon on it reads as a surface, not a lemon;
 - ``g``: the modality gap, one offset direction shared by all image features; it leans towards the mean
   description of the scene by ``gap_text_share`` so that non-matching image-text pairs are not orthogonal;
 - ``v``: a per-object "visual" direction that texts never see (images of one object resemble each other
-  more than any text resembles them), drifting towards a per-category direction like ``m``;
+  more than any text resembles them), drifting towards a per-category direction like ``m``; unnamed
+  background pixels bring in one background visual direction;
 - ``n``: per-(frame, mask) seeded noise, the view dependence.
 
 With the defaults, on the built-in scene: matching image-text cosine ~0.3, non-matching ~0.15-0.2, two
@@ -56,6 +59,7 @@ class SimulatedEncoder(Encoder):
     full_visibility: visible area (fraction of the object's best frame) from which an object is described
                      fully; below it the description drifts linearly towards the category.
     text_cache:      npz file memoising text embeddings (default ``~/.cache/saaf/minilm_text.npz``).
+    background_text: what unnamed background pixels look like to the text side (no scene.json entry).
     """
 
     name = "simulated"
@@ -73,6 +77,7 @@ class SimulatedEncoder(Encoder):
         noise: float = 2.0,
         full_visibility: float = 0.5,
         text_cache: str | Path | None = None,
+        background_text: str = "a plain background surface",
     ) -> None:
         if not scene.instances:
             raise SaafError(scene.root, "the simulated encoder needs ground truth (scene.json instances)")
@@ -89,11 +94,13 @@ class SimulatedEncoder(Encoder):
         self.noise = float(noise)
         self.full_visibility = float(full_visibility)
         self.text_cache = None if text_cache is None else str(text_cache)
+        self.background_text = str(background_text)
         self._texts = TextEmbedder(text_cache)
         self._ids = [inst.id for inst in scene.instances]
         self._areas: np.ndarray | None = None  # [F, K] visible pixels of each GT object per frame
         self._obj: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = {}
         self._gap: np.ndarray | None = None
+        self._background: tuple[np.ndarray, np.ndarray] | None = None  # (text, visual) of unnamed pixels
         self._last_map: tuple[int, np.ndarray] | None = None
         log.info("simulated encoder: image features are simulated from ground truth (not recognition)")
 
@@ -107,6 +114,7 @@ class SimulatedEncoder(Encoder):
             "noise": self.noise,
             "full_visibility": self.full_visibility,
             "text_cache": self.text_cache,
+            "background_text": self.background_text,
         }
 
     def encode_texts(self, texts: list[str]) -> np.ndarray:
@@ -125,6 +133,10 @@ class SimulatedEncoder(Encoder):
             v_obj = _unit(_rng(self.seed, "visual", inst.id), self.dim)
             v_cat = _unit(_rng(self.seed, "visual-category", cat[k]), self.dim)
             self._obj[inst.id] = (t_desc[k], t_cat[k], v_obj, v_cat)
+        self._background = (
+            self._texts.embed([self.background_text])[0],
+            _unit(_rng(self.seed, "visual-background"), self.dim),
+        )
         mean = t_desc.mean(axis=0)
         mean /= np.linalg.norm(mean)
         r = _unit(_rng(self.seed, "gap"), self.dim)
@@ -168,12 +180,15 @@ class SimulatedEncoder(Encoder):
         if mask.shape != inst_map.shape:
             raise SaafError("crop", f"mask {mask.shape} does not match frame {f}'s size {inst_map.shape}")
         ids, counts = np.unique(inst_map[mask], return_counts=True)
-        keep = np.isin(ids, self._ids) & (ids != self.scene.background_id)
-        ids, counts = ids[keep], counts[keep]
+        total = max(int(counts.sum()), 1)
+        # Every pixel counts: those of no scene.json instance (background id 0 and ids without an entry)
+        # are the unnamed background, mixed in by their share like any object.
+        named = np.isin(ids, self._ids)
+        w_bg = float(counts[~named].sum()) / total
+        ids, counts = ids[named], counts[named]
         vis = self.visibility(f)
-        m = np.zeros(self.dim)
-        v = np.zeros(self.dim)
-        total = counts.sum()
+        m = w_bg * self._background[0]
+        v = w_bg * self._background[1]
         for i, c in zip(ids.tolist(), counts.tolist(), strict=True):
             t_desc, t_cat, v_obj, v_cat = self._obj[i]
             clarity = min(1.0, vis[i] / self.full_visibility) if self.full_visibility > 0 else 1.0

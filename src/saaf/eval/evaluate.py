@@ -23,7 +23,15 @@ from tqdm import tqdm
 
 from saaf.errors import SaafError
 from saaf.eval import baselines as bl
-from saaf.eval.metrics import accuracy, box_center, box_iou_3d, majority_map, mask_iou, mean
+from saaf.eval.metrics import (
+    accuracy,
+    box_center,
+    box_iou_3d,
+    majority_map,
+    mask_iou,
+    mean,
+    object_ids,
+)
 from saaf.io import config_hash, read_json, write_json, write_text
 from saaf.pipeline import Run, StageResult
 from saaf.scene.scene import Query
@@ -37,14 +45,15 @@ METHODS = ("saaf", "langsplat", "raw")
 class EvalConfig:
     """Config of the evaluation.
 
-    views:        "test" (held-out views, default), "train" or "all".
-    test_every:   every n-th view is held out (must match the training stages').
-    queries:      a queries file in the SCENE_FORMAT layout, anywhere; None = the scene's queries.json.
-    baselines:    also train and score the LangSplat-style and raw-feature baselines.
-    ablation:     also train and score the paper's ablation grid (best frame x label set).
-    examples:     views per query shown with masks in the report.
-    latency_repeats: timed repetitions per latency figure (the median is reported).
-    min_visible:  ground-truth pixels a query's objects need in a view for that view to be scored.
+    Attributes:
+        views: "test" (held-out views, default), "train" or "all".
+        test_every: every n-th view is held out (must match the training stages').
+        queries: a queries file in the SCENE_FORMAT layout, anywhere; None = the scene's queries.json.
+        baselines: also train and score the LangSplat-style and raw-feature baselines.
+        ablation: also train and score the paper's ablation grid (best frame x label set).
+        examples: views per query shown with masks in the report.
+        latency_repeats: timed repetitions per latency figure (the median is reported).
+        min_visible: ground-truth pixels a query's objects need in a view for that view to be scored.
     """
 
     views: str = "test"
@@ -175,8 +184,9 @@ def evaluate(run: Run, cfg: EvalConfig, progress: bool = True) -> tuple[dict[str
     specific = [k for k, q in enumerate(queries) if not q.ambiguous and len(q.ids) == 1]
 
     tracks = TrackSet.load(run.require("tracks"))
+    # Background counted (id 0 with no entry and kind-"background" instances pooled), as the labeller does.
     track_to_gt = majority_map(
-        ((tracks.id_map(f), scene.load_instance(f)) for f in tracks.frames), {scene.background_id}
+        ((tracks.id_map(f), scene.load_instance(f)) for f in tracks.frames), object_ids(scene)
     )
 
     lf = LanguageField.load(run)
@@ -319,10 +329,11 @@ def _saaf_answers(queries, answers, space, q_codes, track_to_gt, scene) -> dict[
 def _raw_ambiguity(run: Run, raw: bl.RawFeatureMethod, queries, raw_cos: np.ndarray) -> dict[str, Any]:
     """The gap score on raw D-dim cosines, its threshold calibrated on the training labels like SaaF's."""
     from saaf.io import read_npz
+    from saaf.space.train import label_pairs
 
     labels = read_json(run.require("labels") / "labels.json")
     text = read_npz(run.require("features") / "text.npz")
-    shared = set(labels.get("shared", {}))
+    shared = {t for t, _, sh in label_pairs(labels) if sh}  # the same ambiguity truth as SaaF's calibration
     cal_cos = raw.cosines(text["feats"])
     cal_truth = np.asarray([str(t) in shared for t in text["texts"]])
     thr = calibrate_threshold(_gap(cal_cos), cal_truth)

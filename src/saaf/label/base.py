@@ -11,6 +11,9 @@ import numpy as np
 from saaf.errors import SaafError
 
 LEVELS = ("specific", "attribute", "category", "supercategory")
+# What a track is: an object, or a background surface (table, floor, wall). tracks.json may say so per
+# track ("kind", absent = object); labels.json records the labeller's answer per instance.
+KINDS = ("object", "background")
 
 
 @dataclass(frozen=True)
@@ -37,6 +40,7 @@ class TrackViews:
     mask:      frame index -> [H, W] bool mask of the track.
     image:     frame index -> [H, W, 3] uint8 RGB frame.
     scene:     the Scene (the offline labeller reads its ground truth; the VLM labeller does not).
+    kind:      the tracker's kind of the track (tracks.json ``kind``; "object" when it says nothing).
     """
 
     track_id: int
@@ -44,6 +48,7 @@ class TrackViews:
     mask: Callable[[int], np.ndarray]
     image: Callable[[int], np.ndarray]
     scene: object
+    kind: str = "object"
 
     def frames_by_area(self) -> list[int]:
         """Frame indices sorted by mask area, largest first (ties by frame index)."""
@@ -60,6 +65,11 @@ class Labeller(ABC):
     def label(self, views: TrackViews) -> list[Label]:
         """Labels of one instance, without duplicate texts."""
 
+    def kind(self, views: TrackViews) -> str:
+        """ "object" or "background" (a surface such as the table): the tracker's kind unless the labeller
+        knows better. Labels of background tracks are never evidence that an object query is ambiguous."""
+        return views.kind if views.kind in KINDS else "object"
+
 
 def dedupe(labels: list[Label]) -> list[Label]:
     """Keep the first occurrence of each text (case- and space-insensitive)."""
@@ -71,3 +81,23 @@ def dedupe(labels: list[Label]) -> list[Label]:
             seen.add(key)
             out.append(Label(" ".join(lab.text.split()), lab.level))
     return out
+
+
+def label_owners(labels: dict) -> dict[str, list[int]]:
+    """Text -> the tracks whose label it is, for labels.json content ``labels``, in the order met.
+
+    Only object tracks count where any object track holds the text: a background track (instance
+    ``kind`` "background"; absent = object) holding an object's label is a labeller's error or a leaky
+    mask, not a second instance the text could mean, so it must not make an object query ambiguous. A text
+    held by background tracks only ("surface") is owned by all of them.
+    """
+    objects: dict[str, list[int]] = {}
+    background: dict[str, list[int]] = {}
+    for inst in labels["instances"]:
+        tid = int(inst["track_id"])
+        into = background if inst.get("kind", "object") == "background" else objects
+        for lab in inst["labels"]:
+            ids = into.setdefault(lab["text"], [])
+            if tid not in ids:
+                ids.append(tid)
+    return {**background, **objects}

@@ -1,18 +1,27 @@
 """The offline labeller of the offline preset: it reads ground truth (the tracker never does) and is a
 simulator of the VLM, so labels.json says ``simulated: true``.
 
-A track's dominant ground-truth object (majority id under its masks) gives the names; WordNet adds
-synonyms, colour words and hypernyms; the scene gives supercategories. A leaky track still gets its
-dominant object's labels, as a VLM shown a mostly-apple collage would answer "apple".
+A track's dominant ground-truth object gives the names; WordNet adds synonyms, colour words and hypernyms;
+the scene gives supercategories. A leaky track still gets its dominant object's labels, as a VLM shown a
+mostly-apple collage would answer "apple". Background counts in that vote (``saaf.eval.metrics.dominant_id``:
+id 0, ids without an entry and kind-"background" instances pooled): a track that covers the table with a
+lemon on it is a background surface, named after a background instance of scene.json where one holds most
+of its background pixels ("wooden table"), else with generic background labels, never "lemon".
+
+``mislabel`` simulates a labeller that errs: a seeded share of the tracks also gets another object's
+specific labels, to measure that the space and the label bank stay right when that happens.
 """
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import warnings
 
 import numpy as np
 
+from saaf.errors import SaafError
+from saaf.eval.metrics import dominant_id, object_ids
 from saaf.label.base import Label, Labeller, TrackViews, dedupe
 
 log = logging.getLogger(__name__)
@@ -26,6 +35,12 @@ _TOO_ABSTRACT = {
     "solid", "substance", "natural_object", "plant_part", "plant_organ", "reproductive_structure",
 }  # fmt: skip
 _MAX_HYPERNYM_DEPTH = 4
+# What a VLM says of a bare surface it cannot name: shared by every such track, so never specific.
+BACKGROUND_LABELS = (
+    "background", "the background", "surface", "a surface", "background surface", "part of the room",
+    "plain surface", "backdrop",
+)  # fmt: skip
+MISLABEL_TARGETS = ("background", "any")
 
 
 def _plural(word: str) -> str:
@@ -169,46 +184,106 @@ def cap_per_level(labels: list[Label], limit: int) -> list[Label]:
 class OfflineLabeller(Labeller):
     """Labels from the track's dominant ground-truth object, expanded with WordNet: ~50-100 per object.
 
-    max_labels: cap per instance (the paper asks its VLM for about 100).
+    max_labels:      cap per instance (the paper asks its VLM for about 100).
+    mislabel:        share of the eligible tracks that also get another object's specific labels (the
+                     object's name, "a <name>", "the <name>"), drawn per track from ``mislabel_seed``.
+    mislabel_target: "background" (only background tracks are mislabelled) or "any" (every track).
     """
 
     name = "offline"
     simulated = True
 
-    def __init__(self, max_labels: int = 100) -> None:
+    def __init__(
+        self,
+        max_labels: int = 100,
+        mislabel: float = 0.0,
+        mislabel_target: str = "background",
+        mislabel_seed: int = 0,
+    ) -> None:
+        if not 0.0 <= float(mislabel) <= 1.0:
+            raise SaafError("mislabel", f"must be a share in [0, 1], got {mislabel}")
+        if mislabel_target not in MISLABEL_TARGETS:
+            raise SaafError(
+                "mislabel_target", f"{mislabel_target!r}: choose one of {', '.join(MISLABEL_TARGETS)}"
+            )
         self.max_labels = int(max_labels)
+        self.mislabel = float(mislabel)
+        self.mislabel_target = mislabel_target
+        self.mislabel_seed = int(mislabel_seed)
+        self.mislabelled: dict[int, list[str]] = {}  # track id -> the wrong texts it was given
         self.lex = WordNetLexicon()
+        self._counts: dict[tuple[int, int], dict[int, int]] = {}
+
+    def pixel_counts(self, views: TrackViews) -> dict[int, int]:
+        """{ground-truth id: pixels under the track's masks}, summed over its views, background included."""
+        key = (id(views.scene), views.track_id)
+        if key not in self._counts:
+            counts: dict[int, int] = {}
+            for f in views.areas:
+                ids, c = np.unique(views.scene.load_instance(f)[views.mask(f)], return_counts=True)
+                for i, n in zip(ids.tolist(), c.tolist(), strict=True):
+                    counts[i] = counts.get(i, 0) + n
+            self._counts[key] = counts
+        return self._counts[key]
 
     def dominant_object(self, views: TrackViews) -> tuple[int | None, float]:
-        """(majority ground-truth id under the track's masks, its pixel share), background excluded."""
+        """(the object that holds most of the track's pixels, background counted, and its share), or
+        (None, background share) for a track that is mostly background."""
+        gt, share = dominant_id(self.pixel_counts(views), object_ids(views.scene))
+        return (gt or None), share
+
+    def background_instance(self, views: TrackViews):
+        """The kind-"background" instance of scene.json holding most of the track's background pixels, when
+        it holds more of them than unnamed background (id 0, ids without an entry); else None."""
         scene = views.scene
-        counts: dict[int, int] = {}
-        for f in views.areas:
-            gt = scene.load_instance(f)
-            ids, c = np.unique(gt[views.mask(f)], return_counts=True)
-            for i, n in zip(ids.tolist(), c.tolist(), strict=True):
-                if i != scene.background_id:
-                    counts[i] = counts.get(i, 0) + n
-        known = {inst.id for inst in scene.instances}
-        counts = {i: n for i, n in counts.items() if i in known}
-        if not counts:
-            return None, 0.0
-        best = max(counts, key=lambda i: (counts[i], -i))
-        return best, counts[best] / sum(counts.values())
+        counts = self.pixel_counts(views)
+        named = {i.id: counts.get(i.id, 0) for i in scene.instances if i.kind == "background"}
+        named = {i: n for i, n in named.items() if n > 0}
+        if not named:
+            return None
+        best = max(named, key=lambda i: (named[i], -i))
+        objects = object_ids(scene)
+        unnamed = sum(n for i, n in counts.items() if i not in objects and i not in named)
+        return scene.instance(best) if named[best] > unnamed else None
+
+    def kind(self, views: TrackViews) -> str:
+        if views.kind == "background":  # the tracker's word: a background track never gets object labels
+            return "background"
+        return "object" if self.dominant_object(views)[0] is not None else "background"
 
     def label(self, views: TrackViews) -> list[Label]:
-        gt_id, share = self.dominant_object(views)
-        if gt_id is None:
-            log.warning("track %d covers no ground-truth object: no labels (simulated)", views.track_id)
-            return []
         scene = views.scene
-        inst = scene.instance(gt_id)
-        volumes = [
-            float(np.prod(np.asarray(o.aabb_world)[1] - np.asarray(o.aabb_world)[0]))
-            for o in scene.instances
-            if o.aabb_world is not None and o.kind == inst.kind
-        ]
-        return cap_per_level(self.labels_for(inst, shape_words(inst.aabb_world, volumes)), self.max_labels)
+        gt_id = None if self.kind(views) == "background" else self.dominant_object(views)[0]
+        inst = scene.instance(gt_id) if gt_id is not None else self.background_instance(views)
+        if inst is None:
+            labels = [Label(t, "supercategory") for t in BACKGROUND_LABELS]
+        else:
+            volumes = [
+                float(np.prod(np.asarray(o.aabb_world)[1] - np.asarray(o.aabb_world)[0]))
+                for o in scene.instances
+                if o.aabb_world is not None and o.kind == inst.kind
+            ]
+            shapes = shape_words(inst.aabb_world, volumes)
+            labels = cap_per_level(self.labels_for(inst, shapes), self.max_labels)
+        return dedupe(labels + self._wrong_labels(views, gt_id))
+
+    def _wrong_labels(self, views: TrackViews, own: int | None) -> list[Label]:
+        """Another object's specific labels for a seeded ``mislabel`` share of the eligible tracks."""
+        if self.mislabel <= 0 or (self.mislabel_target == "background" and own is not None):
+            return []
+        h = hashlib.sha1(f"mislabel|{self.mislabel_seed}|{views.track_id}".encode()).digest()
+        rng = np.random.default_rng(int.from_bytes(h[:8], "little"))
+        donors = sorted(i for i in object_ids(views.scene) if i != own)
+        if rng.random() >= self.mislabel or not donors:
+            return []
+        donor = views.scene.instance(donors[int(rng.integers(len(donors)))])
+        name = donor.label or donor.category
+        wrong = [Label(t, "specific") for t in (name, _article(name), f"the {name}")]
+        self.mislabelled[views.track_id] = [lab.text for lab in wrong]
+        log.warning(
+            "track %d: deliberately mislabelled %r (mislabel=%.2f)", views.track_id, name, self.mislabel
+        )
+        return wrong
 
     def labels_for(self, inst, shapes: list[str]) -> list[Label]:
         """Every label of one ground-truth instance, most specific first."""

@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from saaf.errors import SaafError
-from saaf.eval.metrics import box_center, majority_map, mask_iou
+from saaf.eval.metrics import box_center, majority_map, mask_iou, object_ids
 from saaf.query.dialogue import Dialogue
 from saaf.query.field import LanguageField
 
@@ -24,9 +24,8 @@ def track_to_gt(lf: LanguageField, trackset: Any) -> dict[int, int]:
     scene = lf.scene
     if not scene.has_instances:
         raise SaafError(scene.root, "has no instance maps; the query checks need ground truth")
-    background = {scene.background_id} | {i.id for i in scene.instances if i.kind == "background"}
     pairs = ((trackset.id_map(f), scene.load_instance(f)) for f in trackset.frames)
-    return majority_map(pairs, background)
+    return majority_map(pairs, object_ids(scene))
 
 
 def query_checks(lf: LanguageField, trackset: Any, views: list[int], min_pixels: int = 50) -> dict[str, Any]:

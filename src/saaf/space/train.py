@@ -1,8 +1,9 @@
 """Training the feature space: samples from the features and labels stages, the training loop, calibration.
 
 Samples are the image features of every (track, frame) and the text feature of every (label, track) pair,
-with the track id as class: a label shared by k tracks is a sample of each of them (its conflicting
-classes are what the paper relies on to pull ambiguous text towards the origin).
+with the track id as class: a label shared by k object tracks is a sample of each of them (its conflicting
+classes are what the paper relies on to pull ambiguous text towards the origin); background tracks' copies
+of object labels are left out (``label_pairs``).
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from tqdm import tqdm
 
 from saaf.errors import SaafError
 from saaf.io import read_json, read_npz, read_torch, write_torch
+from saaf.label.base import label_owners
 from saaf.pipeline import Run, StageResult, check_out_name, check_range, option_name
 from saaf.space.calibrate import calibrate_threshold
 from saaf.space.losses import metric_loss, norm_loss, reconstruction_loss
@@ -195,15 +197,16 @@ def label_pairs(
 ) -> list[tuple[str, int, bool]]:
     """(text, track id, shared) for every label of every instance in ``labels.json``, deduplicated.
 
-    ``label_set`` "specific" keeps only level-"specific" labels, "none" keeps none.
+    ``label_set`` "specific" keeps only level-"specific" labels, "none" keeps none. Sharing is counted
+    among the text's owners (``saaf.label.base.label_owners``): a background track's copy of an object
+    track's label is no sample at all, since training it would pull the object's text towards the table
+    and calling it shared would make the object's query ambiguous.
     """
     if label_set == "none":
         return []
-    shared_map = {t: set(ids) for t, ids in labels.get("shared", {}).items()}
-    owners: dict[str, set[int]] = {}
-    for inst in labels["instances"]:
-        for lab in inst["labels"]:
-            owners.setdefault(lab["text"], set()).add(int(inst["track_id"]))
+    owners = {t: set(ids) for t, ids in label_owners(labels).items()}
+    background = {int(i["track_id"]) for i in labels["instances"] if i.get("kind") == "background"}
+    shared_map = {t: set(ids) - background for t, ids in labels.get("shared", {}).items()}
     skip = set(exclude)
     out, seen = [], set()
     for inst in labels["instances"]:
@@ -212,7 +215,7 @@ def label_pairs(
             t = lab["text"]
             if t in skip or (label_set == "specific" and lab.get("level") != "specific"):
                 continue
-            if (t, tid) in seen:
+            if (t, tid) in seen or tid not in owners[t]:
                 continue
             seen.add((t, tid))
             shared = len(owners[t] | shared_map.get(t, set())) > 1
