@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
 
 from saaf.encode import Crop, get_encoder
 from saaf.encode.clip import save_random_clip
@@ -65,14 +66,62 @@ def test_crop_ignores_background_and_follows_the_mask(clip):
     np.testing.assert_allclose(px.numpy(), ref.numpy(), atol=1e-6)
 
 
-def test_missing_checkpoint_names_model_and_offline(tmp_path):
-    with pytest.raises(SaafError) as e:
+def test_missing_checkpoint_names_model_and_offline(tmp_path, monkeypatch):
+    with pytest.raises(SaafError, match="local folder not found") as e:
         get_encoder("clip", model=str(tmp_path / "nope"))
-    assert str(tmp_path / "nope") in str(e.value) and "offline" in str(e.value)
+    assert str(tmp_path / "nope") in str(e.value) and "hub id" not in str(e.value).split(":")[0]
     with pytest.raises(SaafError, match="dtype"):
         get_encoder("clip", model=str(tmp_path), dtype="int8")
     with pytest.raises(SaafError, match="unknown encoder"):
         get_encoder("openclip")
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    with pytest.raises(SaafError, match="not in the local hub cache and HF_HUB_OFFLINE is set"):
+        get_encoder("clip", model="saaf-tests/no-such-clip")
+    with pytest.raises(SaafError, match="nor a valid hub id"):
+        get_encoder("clip", model="no such model!")
+    with pytest.raises(SaafError, match="no config.json"):
+        get_encoder("clip", model=str(tmp_path))
+
+
+def test_wrong_or_partial_checkpoints_are_refused(clip, tmp_path):
+    import shutil
+
+    from safetensors.torch import load_file, save_file
+
+    from saaf.track.sam2 import save_random_sam2
+
+    with pytest.raises(SaafError, match="model_type 'sam2_video'.*give it as track.sam2.model"):
+        get_encoder("clip", model=str(save_random_sam2(tmp_path / "sam2")))
+    # Vision weights only: the text tower would be random.
+    part = tmp_path / "partial"
+    shutil.copytree(clip.model_id, part)
+    weights = load_file(part / "model.safetensors")
+    save_file(
+        {k: v for k, v in weights.items() if not k.startswith("text_model.")}, part / "model.safetensors"
+    )
+    with pytest.raises(SaafError, match=r"\d+ missing, 0 unexpected .*its parameters would be random"):
+        get_encoder("clip", model=str(part))
+    if not torch.cuda.is_available():
+        with pytest.raises(SaafError, match="CUDA is not available"):
+            get_encoder("clip", model=clip.model_id, device="cuda")
+
+
+def test_preprocessor_size_follows_the_model_and_provenance_hashes_the_weights(clip, tmp_path):
+    import json
+    import shutil
+
+    other = tmp_path / "other_size"
+    shutil.copytree(clip.model_id, other)
+    pre = json.loads((other / "preprocessor_config.json").read_text())
+    pre["crop_size"], pre["size"] = {"height": 48, "width": 48}, {"shortest_edge": 48}
+    (other / "preprocessor_config.json").write_text(json.dumps(pre))
+    enc = get_encoder("clip", model=str(other))
+    assert tuple(enc.preprocess(_crops(1)).shape) == (1, 3, 32, 32)  # the model's size, not the file's
+    np.testing.assert_allclose(enc.encode_images(_crops(2)), clip.encode_images(_crops(2)), atol=1e-5)
+    a, b = clip.provenance(), enc.provenance()
+    assert a["sha1"] == b["sha1"] and len(a["sha1"]) == 40 and a["model_type"] == "clip"  # same weights
+    reseeded = save_random_clip(tmp_path / "reseeded", seed=1)
+    assert get_encoder("clip", model=str(reseeded)).provenance()["sha1"] != a["sha1"]
 
 
 def test_bfloat16_runs(clip):

@@ -83,7 +83,11 @@ def resolve(source: str, revision: str | None, option: str, what: str) -> Checkp
         raise SaafError(
             folder, f"{option}: no config.json: not a transformers checkpoint folder ({what} expected)"
         )
-    weights = sorted(p for p in folder.iterdir() if p.is_file() and p.name.endswith(WEIGHT_SUFFIXES))
+    weights = sorted(
+        p
+        for p in folder.iterdir()
+        if p.is_file() and p.name.endswith(WEIGHT_SUFFIXES) and "open_clip" not in p.name
+    )
     if not weights:
         raise SaafError(folder, f"{option}: no weight files (*.safetensors or *.bin) in the {what} folder")
     config = read_json(folder / "config.json")
@@ -123,9 +127,13 @@ def _download(repo: str, revision: str | None, option: str, what: str) -> tuple[
         )
     except ImportError as e:
         raise SaafError("huggingface_hub", f"not importable ({e}); it comes with transformers") from None
-    patterns = ["*.json", "*.safetensors", "*.txt", "*.model"]
+    # Configs, tokenizer files and transformers weights only (repos often carry the same weights for
+    # other frameworks too); .bin weights only where no safetensors exist.
+    patterns = ["*.json", "*.txt", "model*.safetensors"]
     try:
         path = Path(snapshot_download(repo, revision=revision, allow_patterns=patterns))
+        if not any(path.glob("model*.safetensors")):
+            path = Path(snapshot_download(repo, revision=revision, allow_patterns=["pytorch_model*.bin"]))
     except HFValidationError:
         raise SaafError(
             repo,

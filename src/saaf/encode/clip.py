@@ -1,8 +1,15 @@
-"""CLIP through ``transformers`` (CLIPModel + tokenizer + the PIL image processor; no torchvision)."""
+"""CLIP through ``transformers`` (CLIPModel + tokenizer + the PIL image processor; no torchvision).
+
+The checkpoint is a local folder or a hub id (downloaded unless ``HF_HUB_OFFLINE`` is set), checked before
+any weights load: a folder of another architecture (a SAM2 checkpoint, say) is refused by its model_type,
+and weights that would leave CLIP's parameters random are refused by their missing keys.
+"""
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -10,23 +17,60 @@ import torch
 from saaf.encode.base import Crop, Encoder, l2_normalise
 from saaf.encode.crops import square_crop
 from saaf.errors import SaafError
+from saaf.hub import DTYPES
 
-# The LangSplat-equivalent OpenCLIP ViT-B/16 LAION-2B checkpoint in transformers format.
-DEFAULT_CLIP_MODEL = "laion/CLIP-ViT-B-16-laion2B-s34B-b88K"
-_DTYPES = {"float32": torch.float32, "float16": torch.float16, "bfloat16": torch.bfloat16}
+# ViT-B/16, 512-d, in transformers format. LangSplat's OpenCLIP ViT-B/16 LAION-2B weights
+# (laion/CLIP-ViT-B-16-laion2B-s34B-b88K) load only if their repo carries transformers files; saaf checks
+# and says so (docs/REAL_MODELS.md).
+DEFAULT_CLIP_MODEL = "openai/clip-vit-base-patch16"
+CLIP_MODEL_TYPES = ("clip",)
 
 
-def _crop_size(processor) -> int:
-    size = getattr(processor, "crop_size", None) or getattr(processor, "size", None) or {}
-    if isinstance(size, dict):
-        return int(size.get("height") or size.get("shortest_edge") or 224)
-    return int(getattr(size, "height", None) or getattr(size, "shortest_edge", None) or 224)
+@dataclass
+class ClipConfig:
+    """The CLIP encoder's checkpoint and where it runs.
+
+    Attributes:
+        model: hub id (downloaded unless HF_HUB_OFFLINE is set) or local folder of a transformers CLIP
+            checkpoint (config.json with model_type "clip", weights, tokenizer and preprocessor files).
+        revision: hub revision (branch, tag or commit) of ``model``; ignored for a local folder.
+        device: torch device ("cpu", "cuda", "cuda:1", "mps").
+        dtype: "float32", "float16" or "bfloat16" (half precision pays on CUDA only).
+    """
+
+    model: str = DEFAULT_CLIP_MODEL
+    revision: str | None = None
+    device: str = "cpu"
+    dtype: str = "float32"
+
+    def __post_init__(self) -> None:
+        if self.dtype not in DTYPES:
+            raise SaafError(
+                "--clip.dtype", f"unknown dtype '{self.dtype}'; choose one of {', '.join(DTYPES)}"
+            )
+        if not str(self.model).strip():
+            raise SaafError("--clip.model", "is empty: give a hub id or a local folder")
+
+
+def clip_checkpoint(cfg: ClipConfig):
+    """The resolved and architecture-checked checkpoint of ``cfg`` (a ``saaf.hub.Checkpoint``)."""
+    from saaf.hub import require_model_type, resolve
+
+    ckpt = resolve(cfg.model, cfg.revision, "clip.model", "CLIP")
+    hint = {
+        "sam2_video": "it is a SAM2 checkpoint: give it as track.sam2.model",
+        "sam2": "it is a SAM2 checkpoint: give it as track.sam2.model",
+        "": "OpenCLIP-only repos (open_clip_config.json) need a transformers conversion",
+    }.get(ckpt.model_type, "give a transformers CLIP checkpoint, e.g. openai/clip-vit-base-patch16")
+    require_model_type(ckpt, CLIP_MODEL_TYPES, "clip.model", "CLIP", hint)
+    return ckpt
 
 
 class ClipEncoder(Encoder):
     """CLIP image and text features (dim = the checkpoint's projection size, 512 for ViT-B/16).
 
     model:      hub id or a local folder with the model, tokenizer and image-processor files.
+    revision:   hub revision of ``model`` (None: the default branch).
     device:     torch device ("cpu", "cuda", ...).
     dtype:      "float32", "float16" or "bfloat16".
     batch_size: crops or texts per forward pass.
@@ -41,45 +85,63 @@ class ClipEncoder(Encoder):
         device: str = "cpu",
         dtype: str = "float32",
         batch_size: int = 32,
+        revision: str | None = None,
     ) -> None:
         from transformers import CLIPImageProcessorPil, CLIPModel, CLIPTokenizer
 
-        if dtype not in _DTYPES:
-            raise SaafError("--dtype", f"unknown dtype '{dtype}'; choose one of {', '.join(_DTYPES)}")
+        from saaf.hub import check_device, load_model
+
+        cfg = ClipConfig(model=str(model), revision=revision, device=str(device), dtype=dtype)
         if batch_size < 1:
             raise SaafError("--batch-size", "must be at least 1")
-        self.model_id = str(model)
-        self.device = str(device)
-        self.dtype = dtype
+        check_device(cfg.device, "clip.device")
+        self.model_id, self.revision = cfg.model, cfg.revision
+        self.device, self.dtype = cfg.device, cfg.dtype
         self.batch_size = int(batch_size)
+        self.checkpoint = clip_checkpoint(cfg)
+        folder = self.checkpoint.folder
+        self.model = (
+            load_model(CLIPModel, self.checkpoint, "clip.model", "CLIP", cfg.dtype).to(self.device).eval()
+        )
         try:
-            self.model = CLIPModel.from_pretrained(self.model_id, dtype=_DTYPES[dtype]).to(self.device).eval()
-            self.tokenizer = CLIPTokenizer.from_pretrained(self.model_id)
-            self.processor = CLIPImageProcessorPil.from_pretrained(self.model_id)
-        except (OSError, ValueError) as e:
-            where = "a local folder" if Path(self.model_id).is_dir() else "a hub id not in the local cache"
+            self.tokenizer = CLIPTokenizer.from_pretrained(folder)
+            self.processor = CLIPImageProcessorPil.from_pretrained(folder)
+        except (OSError, ValueError, TypeError) as e:
+            first = str(e).strip().splitlines()[0][:160] if str(e).strip() else type(e).__name__
             raise SaafError(
-                self.model_id,
-                f"cannot load the CLIP checkpoint from {where} ({type(e).__name__}); model weights cannot be "
-                "downloaded offline: pass --model with a local folder holding config.json, the weights, "
-                "tokenizer and preprocessor files",
+                folder,
+                f"clip.model: no usable tokenizer or preprocessor files (vocab.json, merges.txt, "
+                f"preprocessor_config.json) beside the weights ({first})",
             ) from None
         self.dim = int(self.model.config.projection_dim)
-        self.input_size = _crop_size(self.processor)
+        # The model's own input size: a preprocessor file that says otherwise would make every forward
+        # fail on the position embeddings, so crops are made at this size and the processor keeps it.
+        self.input_size = int(self.model.config.vision_config.image_size)
 
     def options(self) -> dict:
         return {
             "model": self.model_id,
+            "revision": self.revision,
             "device": self.device,
             "dtype": self.dtype,
             "batch_size": self.batch_size,
         }
 
+    def provenance(self) -> dict[str, Any]:
+        """The weights' id, revision, hub commit or content hash (features.json records it)."""
+        return self.checkpoint.provenance()
+
     def preprocess(self, crops: list[Crop]) -> torch.Tensor:
         """[N, 3, S, S] pixel values of LangSplat-style square crops (S = the model's input size)."""
-        squares = [square_crop(c.image, c.mask, self.input_size) for c in crops]
-        px = self.processor(images=squares, return_tensors="pt")["pixel_values"]
-        return px.to(self.device, _DTYPES[self.dtype])
+        s = self.input_size
+        squares = [square_crop(c.image, c.mask, s) for c in crops]
+        px = self.processor(
+            images=squares,
+            size={"shortest_edge": s},
+            crop_size={"height": s, "width": s},
+            return_tensors="pt",
+        )["pixel_values"]
+        return px.to(self.device, getattr(torch, self.dtype))
 
     @torch.inference_mode()
     def encode_images(self, crops: list[Crop]) -> np.ndarray:

@@ -11,6 +11,7 @@ import numpy as np
 from tqdm import tqdm
 
 from saaf.encode.base import Crop, Encoder
+from saaf.encode.clip import ClipConfig
 from saaf.errors import SaafError
 from saaf.io import read_json, write_json, write_npz
 from saaf.pipeline import Run, StageResult, check_range
@@ -24,26 +25,23 @@ ENCODERS = ("clip", "simulated")
 class FeaturesConfig:
     """Config of ``saaf features``.
 
-    encoder:    "clip" (transformers CLIP) or "simulated" (offline preset: ground-truth simulator).
-    model:      CLIP hub id or local folder (clip only).
-    device:     torch device (clip only).
-    dtype:      "float32" | "float16" | "bfloat16" (clip only).
-    batch_size: crops / texts per forward pass.
-    seed:       seed of the simulated encoder's directions and noise (simulated only).
-    min_area:   masks with fewer pixels than this get no image feature (slivers at the image border).
-    test_every: every ``test_every``-th view is held out; only train views are encoded.
-    simulated:  extra options of the simulated encoder (see ``SimulatedEncoder``), e.g. {"noise": 2.0}.
+    Attributes:
+        encoder: "clip" (transformers CLIP) or "simulated" (offline preset: ground-truth simulator).
+        clip: the CLIP checkpoint (hub id or local folder, revision), device and dtype (clip only).
+        batch_size: crops / texts per forward pass.
+        seed: seed of the simulated encoder's directions and noise (simulated only).
+        min_area: masks with fewer pixels than this get no image feature (slivers at the image border).
+        test_every: every ``test_every``-th view is held out; only train views are encoded.
+        simulated: extra options of the simulated encoder (see ``SimulatedEncoder``), e.g. {"noise": 2.0}.
     """
 
     encoder: str = "clip"
-    model: str = "laion/CLIP-ViT-B-16-laion2B-s34B-b88K"
-    device: str = "cpu"
-    dtype: str = "float32"
+    clip: ClipConfig = dataclasses.field(default_factory=ClipConfig)
     batch_size: int = 32
     seed: int = 0
     min_area: int = 20
     test_every: int = 8
-    simulated: dict = dataclasses.field(default_factory=dict)
+    simulated: dict[str, float] = dataclasses.field(default_factory=dict)
 
     def __post_init__(self) -> None:
         # Checked before the stage touches the run: e.g. noise=nan would write all-NaN image features
@@ -84,8 +82,14 @@ def get_encoder(name: str, **options) -> Encoder:
 def encoder_from_config(cfg: FeaturesConfig, scene) -> Encoder:
     """The encoder a FeaturesConfig names."""
     if cfg.encoder == "clip":
+        c = cfg.clip
         return get_encoder(
-            "clip", model=cfg.model, device=cfg.device, dtype=cfg.dtype, batch_size=cfg.batch_size
+            "clip",
+            model=c.model,
+            revision=c.revision,
+            device=c.device,
+            dtype=c.dtype,
+            batch_size=cfg.batch_size,
         )
     if cfg.encoder == "simulated":
         return get_encoder("simulated", scene=scene, seed=cfg.seed, **cfg.simulated)
@@ -99,7 +103,21 @@ def load_encoder_for(run: Run | str | Path) -> Encoder:
     options = dict(meta.get("options", {}))
     if meta["encoder"] == "simulated":
         options["scene"] = run.load_scene()
-    return get_encoder(meta["encoder"], **options)
+    encoder = get_encoder(meta["encoder"], **options)
+    made, now = meta.get("checkpoint"), _provenance(encoder)
+    if made and now and any(made.get(k) != now.get(k) for k in ("commit", "sha1")):
+        # Text encoded by other weights lands in another space than the run's image features.
+        raise SaafError(
+            options.get("model", meta["encoder"]),
+            "these are not the weights the run's features were computed with (hash changed); rerun "
+            f"'saaf features {run.path} --force' or restore the checkpoint",
+        )
+    return encoder
+
+
+def _provenance(encoder: Encoder) -> dict | None:
+    own = getattr(encoder, "provenance", None)
+    return own() if callable(own) else None
 
 
 def label_texts(labels_json: dict) -> list[str]:
@@ -188,6 +206,7 @@ def run_features(run: Run, cfg: FeaturesConfig, force: bool = False) -> StageRes
             "dim": encoder.dim,
             "simulated": encoder.simulated,
             "options": encoder.options(),
+            "checkpoint": _provenance(encoder),
             "num_image": int(len(img["feats"])),
             "num_text": int(len(txt["feats"])),
             "num_tracks": int(len(np.unique(img["track_ids"]))),
@@ -195,6 +214,9 @@ def run_features(run: Run, cfg: FeaturesConfig, force: bool = False) -> StageRes
         write_json(out / "features.json", meta)
         return {k: meta[k] for k in ("encoder", "simulated", "dim", "num_image", "num_text")}
 
-    return run.run_stage(
-        "features", dataclasses.asdict(cfg), ["scene", "tracks", "labels"], build, force=force
-    )
+    config = dataclasses.asdict(cfg)
+    if cfg.encoder == "clip":  # other weights under the same name must rerun the stage
+        from saaf.encode.clip import clip_checkpoint
+
+        config["clip_checkpoint"] = clip_checkpoint(cfg.clip).provenance()
+    return run.run_stage("features", config, ["scene", "tracks", "labels"], build, force=force)
