@@ -11,8 +11,9 @@ import numpy as np
 from tqdm import tqdm
 
 from saaf.errors import SaafError
-from saaf.io import write_json
-from saaf.label.base import Label, Labeller, TrackViews
+from saaf.io import read_json, write_json
+from saaf.label.base import Label, Labeller, TrackViews, label_owners
+from saaf.label.vlm import VlmConfig
 from saaf.pipeline import Run, StageResult, check_range, option_name
 
 log = logging.getLogger(__name__)
@@ -24,42 +25,34 @@ BACKENDS = ("offline", "vlm")
 class LabelConfig:
     """Config of ``saaf label``.
 
-    backend:     "vlm" (OpenAI-compatible chat endpoint with images) or "offline" (ground-truth simulator).
-    max_labels:  labels per instance at most (offline backend).
-    base_url:    VLM endpoint; None reads $OPENAI_BASE_URL (the API key only ever comes from the
-                 environment, $OPENAI_API_KEY, so that it is never written into run.json).
-    model:       VLM model; None reads $SAAF_VLM_MODEL, else gpt-4o.
-    num_frames:  views in the VLM collage, drawn at random among the ``pool`` largest-area views.
-    pool:        see num_frames.
-    timeout:     seconds per VLM request.
-    retries:     VLM retries per instance, with exponential backoff.
-    json_mode:   request JSON mode from the VLM endpoint.
-    seed:        seed of the collage's frame choice.
-    min_area:    frames where the track has fewer pixels are not shown to the labeller.
-    test_every:  every ``test_every``-th view is held out; labellers see only train views.
+    Attributes:
+        backend: "vlm" (OpenAI-compatible chat endpoint with images) or "offline" (ground-truth simulator).
+        max_labels: labels per instance at most (offline backend).
+        seed: seed of the VLM collage's frame choice (and of the offline labeller's mislabelling).
+        min_area: frames where the track has fewer pixels are not shown to the labeller.
+        test_every: every ``test_every``-th view is held out; labellers see only train views.
+        mislabel: offline backend: share of tracks that also get another object's specific labels (a
+            labeller that errs on purpose, to measure robustness; 0 = never).
+        mislabel_target: "background" (only background tracks are mislabelled) or "any".
+        vlm: the VLM backend: endpoint, model, API key variable, collage and retry settings.
     """
 
     backend: str = "vlm"
     max_labels: int = 100
-    base_url: str | None = None
-    model: str | None = None
-    num_frames: int = 4
-    pool: int = 8
-    timeout: float = 120.0
-    retries: int = 3
-    json_mode: bool = True
     seed: int = 0
     min_area: int = 20
     test_every: int = 8
+    mislabel: float = 0.0
+    mislabel_target: str = "background"
+    vlm: VlmConfig = dataclasses.field(default_factory=VlmConfig)
 
     def __post_init__(self) -> None:
         # Checked before the stage touches the run (--max-labels -1 once wrote a stage with no labels).
         for name, lo, hi in (
-            ("max_labels", 1, None), ("num_frames", 1, None), ("pool", 1, None), ("retries", 0, None),
-            ("seed", 0, None), ("min_area", 0, None), ("test_every", None, None),
+            ("max_labels", 1, None), ("seed", 0, None), ("min_area", 0, None), ("test_every", None, None),
         ):  # fmt: skip
             check_range(option_name(name), getattr(self, name), lo, hi, integer=True)
-        check_range("--timeout", self.timeout, above=0)
+        check_range("--mislabel", self.mislabel, 0, 1)
 
 
 def get_labeller(name: str, **options) -> Labeller:
@@ -77,19 +70,15 @@ def get_labeller(name: str, **options) -> Labeller:
 
 def labeller_from_config(cfg: LabelConfig) -> Labeller:
     if cfg.backend == "offline":
-        return get_labeller("offline", max_labels=cfg.max_labels)
-    if cfg.backend == "vlm":
         return get_labeller(
-            "vlm",
-            base_url=cfg.base_url,
-            model=cfg.model,
-            num_frames=cfg.num_frames,
-            pool=cfg.pool,
-            timeout=cfg.timeout,
-            retries=cfg.retries,
-            json_mode=cfg.json_mode,
-            seed=cfg.seed,
+            "offline",
+            max_labels=cfg.max_labels,
+            mislabel=cfg.mislabel,
+            mislabel_target=cfg.mislabel_target,
+            mislabel_seed=cfg.seed,
         )
+    if cfg.backend == "vlm":
+        return get_labeller("vlm", cfg=cfg.vlm, seed=cfg.seed)
     return get_labeller(cfg.backend)
 
 
@@ -118,27 +107,49 @@ def track_views(scene, tracks, train: set[int], min_area: int = 20) -> list[Trac
                     mask=lambda f, tid=int(t.id): tracks.mask(tid, f),
                     image=image,
                     scene=scene,
+                    kind=str(getattr(t, "kind", "object")),  # tracks.json "kind", absent = object
                 )
             )
     return out
 
 
-def label_tracks(views: list[TrackViews], labeller: Labeller) -> dict:
-    """labels.json content for ``views`` (see docs/ARTIFACTS.md)."""
+def labeller_provenance(labeller: Labeller) -> dict:
+    """What made the labels: the VLM's endpoint, model and prompt version; the offline labeller's name."""
+    own = getattr(labeller, "provenance", None)
+    return own() if callable(own) else {"backend": labeller.name, "simulated": labeller.simulated}
+
+
+def label_tracks(views: list[TrackViews], labeller: Labeller, work: Path | None = None) -> dict:
+    """labels.json content for ``views`` (see docs/ARTIFACTS.md). ``shared``: texts given to several
+    tracks, counted among object tracks only (saaf.label.base.label_owners says why).
+
+    With ``work``, each track's answer is saved there as it arrives and tracks already saved are not
+    asked again: a VLM error or a kill at track 40 keeps the 39 answers paid for.
+    """
     tag = " (simulated from ground truth)" if labeller.simulated else ""
+    provenance = labeller_provenance(labeller)
     instances = []
-    owners: dict[str, list[int]] = {}
+    resumed = 0
     for v in tqdm(views, desc=f"labels [{labeller.name}]{tag}", unit="track"):
+        saved = work / f"track_{v.track_id}.json" if work is not None else None
+        entry = read_json(saved) if saved is not None and saved.is_file() else None
+        if entry is not None and entry.get("provenance") == provenance:
+            resumed += 1
+            instances.append(entry["instance"])
+            continue
         labels: list[Label] = labeller.label(v)
-        instances.append({"track_id": v.track_id, "labels": [lab.to_json() for lab in labels]})
-        for lab in labels:
-            ids = owners.setdefault(lab.text, [])
-            if v.track_id not in ids:
-                ids.append(v.track_id)
+        inst = {"track_id": v.track_id, "kind": labeller.kind(v), "labels": [lab.to_json() for lab in labels]}
+        if saved is not None:
+            write_json(saved, {"provenance": provenance, "instance": inst})
+        instances.append(inst)
+    if resumed:
+        log.info("labels: %d of %d tracks resumed from answers saved by an earlier run", resumed, len(views))
+    owners = label_owners({"instances": instances})
     shared = {text: ids for text, ids in owners.items() if len(ids) > 1}
     return {
         "backend": labeller.name,
         "simulated": labeller.simulated,
+        "labeller": provenance,
         "instances": instances,
         "shared": shared,
     }
@@ -160,7 +171,7 @@ def run_label(run: Run, cfg: LabelConfig, force: bool = False) -> StageResult:
         if labeller.simulated:
             log.warning("labels: the offline labeller is simulated (it reads ground-truth names)")
         data = label_tracks(
-            track_views(scene, tracks, set(scene.split(cfg.test_every)[0]), cfg.min_area), labeller
+            track_views(scene, tracks, set(scene.split(cfg.test_every)[0]), cfg.min_area), labeller, work
         )
         write_json(out / "labels.json", data)
         n = [len(i["labels"]) for i in data["instances"]]
@@ -172,4 +183,7 @@ def run_label(run: Run, cfg: LabelConfig, force: bool = False) -> StageResult:
             "shared": len(data["shared"]),
         }
 
-    return run.run_stage("labels", dataclasses.asdict(cfg), ["scene", "tracks"], build, force=force)
+    config = dataclasses.asdict(cfg)
+    if cfg.backend == "vlm":  # the environment picks endpoint and model when the config does not
+        config["vlm_resolved"] = cfg.vlm.provenance()
+    return run.run_stage("labels", config, ["scene", "tracks"], build, force=force)

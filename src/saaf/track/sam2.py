@@ -43,20 +43,21 @@ SAM2_MODEL_TYPES = ("sam2_video",)
 class Sam2Config:
     """SAM2 backend options (transformers ``Sam2Model`` / ``Sam2VideoModel``, one checkpoint for both).
 
-    model: hub id (downloaded unless HF_HUB_OFFLINE is set) or local folder of a transformers SAM2 video
-        checkpoint (config.json with model_type "sam2_video"), e.g. facebook/sam2.1-hiera-tiny.
-    revision: hub revision (branch, tag or commit) of ``model``; ignored for a local folder.
-    device: torch device ("cpu", "cuda", "cuda:1").
-    dtype: weights and activations: "float32", "float16" or "bfloat16" (half precision on CUDA only).
-    points_per_side: automatic masks are prompted from a points_per_side x points_per_side grid.
-    points_per_batch: grid prompts decoded per forward pass (memory vs speed).
-    pred_iou_thresh: keep automatic masks whose predicted IoU is at least this.
-    mask_threshold: logit threshold of the mask heads.
-    dedupe_iou: an automatic mask overlapping a better-scoring kept one by this IoU is dropped.
-    min_mask_area: automatic masks smaller than this fraction of the image are dropped.
-    max_proposals: at most this many automatic masks per frame (the best-scoring ones); bounds the cost of
-        tracking, which grows with the number of tracks.
-    vision_cache: frames whose image encodings the video session keeps (each a few MB at 1024 px).
+    Attributes:
+        model: hub id (downloaded unless HF_HUB_OFFLINE is set) or local folder of a transformers SAM2
+            video checkpoint (config.json with model_type "sam2_video"), e.g. facebook/sam2.1-hiera-tiny.
+        revision: hub revision (branch, tag or commit) of ``model``; ignored for a local folder.
+        device: torch device ("cpu", "cuda", "cuda:1").
+        dtype: weights and activations: "float32", "float16" or "bfloat16" (half precision on CUDA only).
+        points_per_side: automatic masks are prompted from a points_per_side x points_per_side grid.
+        points_per_batch: grid prompts decoded per forward pass (memory vs speed).
+        pred_iou_thresh: keep automatic masks whose predicted IoU is at least this.
+        mask_threshold: logit threshold of the mask heads.
+        dedupe_iou: an automatic mask overlapping a better-scoring kept one by this IoU is dropped.
+        min_mask_area: automatic masks smaller than this fraction of the image are dropped.
+        max_proposals: at most this many automatic masks per frame (the best-scoring ones); bounds the
+            cost of tracking, which grows with the number of tracks.
+        vision_cache: frames whose image encodings the video session keeps (each a few MB at 1024 px).
     """
 
     model: str = "facebook/sam2.1-hiera-tiny"
