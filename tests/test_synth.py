@@ -16,9 +16,11 @@ from saaf.io import read_image
 from saaf.scene.camera import GL_TO_CV, Camera, invert_pose
 from saaf.scene.synth import BUILTIN_OBJECTS, CATALOGUE, synthesize
 from saaf.scene.synth.assets import ROBOSUITE_FILES, extract_wheel, robosuite_assets
-from saaf.scene.synth.generate import TABLE_HEIGHT
+from saaf.scene.synth.catalogue import resolve
+from saaf.scene.synth.generate import SMALL_SIZE, TABLE_HEIGHT
 from saaf.scene.synth.ground_truth import make_queries
 from saaf.scene.synth.meshes import lathe, load_obj, sphere
+from saaf.scene.synth.stats import scene_stats
 
 
 def _cameras(root: Path) -> tuple[list[Camera], dict]:
@@ -243,7 +245,7 @@ def test_rewrite_and_errors(tmp_path: Path):
     assert _tiny(out, 2) == out and json.loads((out / "scene.json").read_text())["synth"]["seed"] == 2
     (tmp_path / "other").mkdir()
     (tmp_path / "other" / "notes.txt").write_text("keep me")
-    with pytest.raises(SaafError, match="not a scene"):
+    with pytest.raises(SaafError, match="did not write"):
         _tiny(tmp_path / "other", 1)
     with pytest.raises(SaafError, match="unknown object"):
         _tiny(tmp_path / "x", 1, objects=["red_apple", "unicorn"])
@@ -336,7 +338,11 @@ def test_catalogue_has_look_alikes():
         cats.setdefault(s.category, []).append(s.name)
         assert s.description and s.color and s.supercategories
     assert {"red_apple", "green_apple"} <= set(cats["apple"]) and len(cats["mug"]) == 3
-    assert len(cats["bottle"]) == 2 and len(cats["can"]) == 2 and len(cats["ball"]) >= 3
+    assert len(cats["ball"]) >= 3
+    # The extended entries make every look-alike group at least three strong.
+    for cat in ("apple", "bottle", "can", "mug", "ball"):
+        assert len(cats[cat]) >= 3, cat
+        assert sum(not CATALOGUE[n].extended for n in cats[cat]) >= 2, cat
 
 
 def test_fetch_assets_reports_a_failed_download(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
@@ -379,3 +385,160 @@ def test_cli(tmp_path: Path):
     assert isinstance(res.exception, SaafError) and res.exception.where == "--size"
     res = runner.invoke(app, ["synth", "--list-objects"])
     assert res.exit_code == 0 and len(res.output.splitlines()) == len(CATALOGUE)
+
+
+def _meta(root: Path) -> dict:
+    return json.loads((root / "scene.json").read_text())
+
+
+def _objects(root: Path) -> dict[str, dict]:
+    return {i["name"]: i for i in _meta(root)["instances"] if i["kind"] == "object"}
+
+
+def test_default_draws_are_unchanged():
+    """The suite's options leave the default draw alone (seed 1 of the pipeline bench, as before)."""
+    names = [s.name for s in resolve(None, np.random.default_rng(1))]
+    assert names == ["blue_can", "red_can", "green_apple", "red_apple", "cereal", "bread", "wine_bottle"]
+    for seed in range(30):
+        assert not any(s.extended for s in resolve(None, np.random.default_rng(seed), count=15))
+
+
+def test_lookalike_draws():
+    for seed in range(10):
+        specs = resolve(None, np.random.default_rng(seed), count=8, lookalikes=3, extended=True)
+        cats: dict[str, int] = {}
+        for s in specs:
+            cats[s.category] = cats.get(s.category, 0) + 1
+        assert len(specs) == 8 and len({s.name for s in specs}) == 8
+        assert sum(v >= 3 for v in cats.values()) >= 2, cats
+    with pytest.raises(SaafError, match="no category has 7"):
+        resolve(None, np.random.default_rng(0), lookalikes=7)
+    with pytest.raises(SaafError, match="--count"):
+        resolve(None, np.random.default_rng(0), count=19)
+    with pytest.raises(SaafError, match="only shape a draw"):
+        _tiny(Path("/nonexistent/x"), 0, count=3)
+
+
+def test_clutter_packs_and_occludes(tmp_path: Path):
+    kw = {"objects": None, "count": 15, "extended": True, "views": 6, "size": (96, 72), "background": "zero"}
+    spread = _tiny(tmp_path / "spread", 2, **kw)
+    clutter = _tiny(tmp_path / "clutter", 2, layout="clutter", **kw)
+
+    def nn_gap(root: Path) -> float:
+        xy = np.array([np.array(o["pose_world"])[:2, 3] for o in _objects(root).values()])
+        d = np.linalg.norm(xy[:, None] - xy[None], axis=-1) + np.eye(len(xy)) * 9
+        return float(d.min(1).mean())
+
+    assert len(_objects(clutter)) == 15 and _meta(clutter)["synth"]["variant"]["layout"] == "clutter"
+    assert nn_gap(clutter) < 0.8 * nn_gap(spread), (nn_gap(clutter), nn_gap(spread))
+    a, b = scene_stats(spread), scene_stats(clutter)
+    assert b["occluded_view_fraction"] > a["occluded_view_fraction"] and b["occluded_view_fraction"] > 0.3
+    for o in _objects(clutter).values():  # packed, yet nothing was pushed off the table
+        assert abs(o["aabb_world"][0][2] - TABLE_HEIGHT) < 0.02, o["name"]
+
+
+def test_small_objects(tmp_path: Path):
+    names = ["red_apple", "green_apple", "red_mug", "wine_bottle"]
+    full = _tiny(tmp_path / "full", 5, objects=names, views=4, size=(160, 120))
+    small = _tiny(tmp_path / "small", 5, objects=names, views=4, size=(160, 120), small=2)
+    shrunk = _meta(small)["synth"]["variant"]["small"]
+    assert len(shrunk) == 2 and "variant" not in _meta(full)["synth"]
+    fo, so = _objects(full), _objects(small)
+    for n in names:
+        e = np.diff(np.array(so[n]["aabb_world"]), axis=0)[0]
+        face = np.sqrt(max(e[0] * e[2], e[1] * e[2], e[0] * e[1]))
+        if n in shrunk:
+            # Resting poses tilt the box a little, so the face is the target to within 25 %.
+            assert 0.75 * SMALL_SIZE < face < 1.25 * SMALL_SIZE, (n, face)
+        else:
+            fe = np.diff(np.array(fo[n]["aabb_world"]), axis=0)[0]
+            assert np.allclose(e, fe, atol=0.01), n
+    px_full = scene_stats(full)["per_object"]
+    px_small = scene_stats(small)["per_object"]
+    for n in shrunk:
+        assert px_small[n]["best_view_px"] < 0.5 * px_full[n]["best_view_px"]
+
+
+def test_varied_style_keeps_geometry(tmp_path: Path):
+    kw = {"views": 3, "size": (64, 48)}
+    plain = _tiny(tmp_path / "plain", 3, **kw)
+    varied = _tiny(tmp_path / "varied", 3, style="varied", **kw)
+    pm, vm = _meta(plain), _meta(varied)
+    for a, b in zip(pm["instances"], vm["instances"], strict=True):
+        assert a["pose_world"] == b["pose_world"]
+    assert vm["synth"]["light"]["color"] and vm["synth"]["light"] != pm["synth"]["light"]
+    bg = {i["name"]: i["description"] for i in vm["instances"] if i["kind"] == "background"}
+    assert bg == vm["synth"]["variant"]["surfaces"] and bg["table"] != "a light wooden table"
+    for i in range(3):  # same geometry and cameras, other surfaces and light
+        assert np.array_equal(_maps(plain, i)[1], _maps(varied, i)[1])
+        diff = np.abs(
+            read_image(plain / f"images/frame_{i:03d}.png").astype(int)
+            - read_image(varied / f"images/frame_{i:03d}.png").astype(int)
+        )
+        assert diff.mean() > 5
+    other = _tiny(tmp_path / "other", 4, style="varied", **kw)
+    assert (
+        _meta(other)["synth"]["variant"]["surfaces"] != bg
+        or _meta(other)["synth"]["light"] != vm["synth"]["light"]
+    )
+
+
+def test_foreign_files_are_kept(tmp_path: Path):
+    out = tmp_path / "scene"
+    out.mkdir()
+    (out / "notes.txt").write_text("keep me")
+    with pytest.raises(SaafError, match="1 file.*notes.txt.*--force") as e:
+        _tiny(out, 1)
+    assert Path(e.value.where) == out and sorted(p.name for p in out.iterdir()) == ["notes.txt"]
+    _tiny(out, 1, force=True)
+    assert (out / "notes.txt").read_text() == "keep me" and (out / "images" / "frame_002.png").is_file()
+    with pytest.raises(SaafError, match="did not write"):
+        _tiny(out, 2)  # the folder still holds the user's file
+    _tiny(out, 2, views=2, force=True)  # fewer views: the third frame is synth's own and goes
+    assert not (out / "images" / "frame_002.png").exists() and (out / "notes.txt").read_text() == "keep me"
+    assert _meta(out)["synth"]["seed"] == 2
+    # A transforms.json that lists the user's file as a frame does not make it synth's.
+    tf = json.loads((out / "transforms.json").read_text())
+    tf["frames"][0]["file_path"] = "notes.txt"
+    (out / "transforms.json").write_text(json.dumps(tf))
+    (out / "notes.txt").unlink()
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "a.png").write_text("x")
+    with pytest.raises(SaafError, match="did not write"):
+        _tiny(tmp_path / "mine", 1)
+    # A folder holding only an earlier synthetic scene is replaced whole, and an empty one is used.
+    clean = _tiny(tmp_path / "clean", 1)
+    _tiny(clean, 3, views=2)
+    assert sorted(p.name for p in (clean / "images").iterdir()) == ["frame_000.png", "frame_001.png"]
+    (tmp_path / "empty").mkdir()
+    assert _tiny(tmp_path / "empty", 1) == tmp_path / "empty"
+
+
+def test_cli_variant_options(tmp_path: Path):
+    import typer
+    from typer.testing import CliRunner
+
+    from saaf.scene.synth.cli import register
+
+    app = typer.Typer()
+
+    @app.callback()
+    def _group() -> None:
+        """Keeps 'synth' a subcommand."""
+
+    register(app)
+    runner = CliRunner()
+    out = tmp_path / "s"
+    out.mkdir()
+    (out / "keep.txt").write_text("mine")
+    args = ["synth", str(out), "--views", "2", "--size", "48x36", "--supersample", "1", "--count", "5"]
+    args += ["--extended", "--lookalikes", "3", "--layout", "clutter", "--small", "1", "--style", "varied"]
+    res = runner.invoke(app, args)
+    assert isinstance(res.exception, SaafError) and "did not write" in str(res.exception)
+    res = runner.invoke(app, [*args, "--force"])
+    assert res.exit_code == 0, res.output
+    v = _meta(out)["synth"]["variant"]
+    assert v["count"] == 5 and v["lookalikes"] == 3 and v["layout"] == "clutter" and len(v["small"]) == 1
+    assert v["style"] == "varied" and (out / "keep.txt").read_text() == "mine"
+    res = runner.invoke(app, ["synth", str(tmp_path / "t"), "--layout", "heap"])
+    assert isinstance(res.exception, SaafError) and res.exception.where == "--layout"

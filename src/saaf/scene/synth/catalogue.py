@@ -58,6 +58,9 @@ class ObjectSpec:
     description: str
     make: Callable[[BuildContext, np.random.Generator], Shape]
     mass: float = 0.2
+    # Entries added for the scene suite (look-alike groups of three, naturally small objects) are drawn
+    # only when asked for, so that the random draws of existing seeds stay what they were.
+    extended: bool = False
 
 
 def _rot_x(deg: float) -> np.ndarray:
@@ -151,6 +154,15 @@ def _robosuite(
 def _swap_red_blue(tex: np.ndarray) -> np.ndarray:
     # Swapping channels turns the red soda livery blue while keeping its print: a same-shape look-alike.
     return np.ascontiguousarray(tex[..., ::-1])
+
+
+def _swap_red_green(tex: np.ndarray) -> np.ndarray:
+    # The same trick for a third, green can: red and green channels exchanged.
+    return np.ascontiguousarray(tex[..., [1, 0, 2]])
+
+
+def _golf_ball(ctx: BuildContext, rng: np.random.Generator) -> Shape:
+    return Shape(meshes.sphere(0.0215), textures.dimpled((0.95, 0.95, 0.93), rng))
 
 
 def _proc_can(body: tuple, label: tuple):
@@ -370,6 +382,89 @@ CATALOGUE: dict[str, ObjectSpec] = {
             ),
             0.3,
         ),
+        # Extended entries: a third apple, can, bottle and rubber ball (look-alike groups of 3+) and
+        # naturally small objects (lime, plum, golf ball: 2-3 cm across).
+        ObjectSpec(
+            "yellow_apple",
+            "yellow apple",
+            "apple",
+            ("fruit", "food"),
+            "yellow",
+            "a golden yellow apple",
+            _apple((0.88, 0.74, 0.16), 0.039),
+            0.18,
+            extended=True,
+        ),
+        ObjectSpec(
+            "green_can",
+            "green soda can",
+            "can",
+            ("drink", "container"),
+            "green",
+            "a green aluminium soda can",
+            _robosuite(
+                "can", "soda.png", 1.25, _proc_can((0.1, 0.6, 0.15), (0.95, 0.95, 0.95)), _swap_red_green
+            ),
+            0.1,
+            extended=True,
+        ),
+        ObjectSpec(
+            "beer_bottle",
+            "beer bottle",
+            "bottle",
+            ("container",),
+            "brown",
+            "a brown glass beer bottle with a gold label",
+            _bottle((0.32, 0.16, 0.05), (0.8, 0.65, 0.2), (0.85, 0.7, 0.25), 0.21, 0.03, 0.012),
+            0.4,
+            extended=True,
+        ),
+        ObjectSpec(
+            "blue_ball",
+            "blue rubber ball",
+            "ball",
+            ("toy",),
+            "blue",
+            "a glossy blue rubber ball",
+            _plain_ball((0.12, 0.25, 0.8), 0.035),
+            0.08,
+            extended=True,
+        ),
+        ObjectSpec(
+            "lime",
+            "lime",
+            "lime",
+            ("citrus", "fruit", "food"),
+            "green",
+            "a small green lime",
+            lambda ctx, rng: Shape(
+                meshes.sphere(0.022, squash=(1.2, 1.0, 1.0)), textures.mottled((0.4, 0.68, 0.16), rng)
+            ),
+            0.06,
+            extended=True,
+        ),
+        ObjectSpec(
+            "plum",
+            "plum",
+            "plum",
+            ("fruit", "food"),
+            "purple",
+            "a dark purple plum",
+            lambda ctx, rng: Shape(meshes.sphere(0.023), textures.mottled((0.35, 0.1, 0.3), rng, amount=0.1)),
+            0.06,
+            extended=True,
+        ),
+        ObjectSpec(
+            "golf_ball",
+            "golf ball",
+            "ball",
+            ("sports equipment", "toy"),
+            "white",
+            "a small white dimpled golf ball",
+            _golf_ball,
+            0.05,
+            extended=True,
+        ),
     ]
 }
 
@@ -378,8 +473,19 @@ CATALOGUE: dict[str, ObjectSpec] = {
 BUILTIN_OBJECTS = ["red_apple", "green_apple", "red_mug", "blue_mug", "lemon", "duck", "bread"]
 
 
-def resolve(names: list[str] | None, rng: np.random.Generator, count: int = 7) -> list[ObjectSpec]:
-    """Catalogue entries by name, or ``count`` entries drawn with ``rng`` (keeping look-alike pairs)."""
+def resolve(
+    names: list[str] | None,
+    rng: np.random.Generator,
+    count: int = 7,
+    lookalikes: int | None = None,
+    extended: bool = False,
+) -> list[ObjectSpec]:
+    """Catalogue entries by name, or ``count`` entries drawn with ``rng``.
+
+    A draw holds two look-alike groups (same category) so that category queries are ambiguous: by
+    default groups of two or three; ``lookalikes=k`` draws only from categories with at least k members
+    and takes k of each. ``extended`` adds the suite's extra entries to what can be drawn.
+    """
     if names is not None:
         unknown = [n for n in names if n not in CATALOGUE]
         if unknown:
@@ -391,16 +497,26 @@ def resolve(names: list[str] | None, rng: np.random.Generator, count: int = 7) -
         if not names:
             raise SaafError("--objects", "no objects given")
         return [CATALOGUE[n] for n in names]
+    pool = [s.name for s in CATALOGUE.values() if extended or not s.extended]
+    if not 1 <= count <= len(pool):
+        raise SaafError("--count", f"must be 1 to {len(pool)} (objects that can be drawn), got {count}")
+    if lookalikes is not None and lookalikes < 2:
+        raise SaafError("--lookalikes", f"a look-alike group needs at least 2 objects, got {lookalikes}")
     by_cat: dict[str, list[str]] = {}
-    for s in CATALOGUE.values():
-        by_cat.setdefault(s.category, []).append(s.name)
-    groups = [g for g in by_cat.values() if len(g) >= 2]
+    for n in pool:
+        by_cat.setdefault(CATALOGUE[n].category, []).append(n)
+    groups = [g for g in by_cat.values() if len(g) >= (lookalikes or 2)]
+    if not groups:
+        biggest = max(len(g) for g in by_cat.values())
+        hint = "" if extended else "; --extended adds more look-alikes"
+        raise SaafError("--lookalikes", f"no category has {lookalikes} objects (at most {biggest}){hint}")
+    take = lookalikes or 3
     chosen: list[str] = []
     # Two look-alike groups guarantee ambiguous category queries; the rest is drawn from everything.
     for gi in rng.permutation(len(groups))[:2]:
         g = groups[gi]
-        chosen += [g[i] for i in rng.permutation(len(g))[: min(len(g), 3)]]
-    rest = [n for n in CATALOGUE if n not in chosen]
+        chosen += [g[i] for i in rng.permutation(len(g))[: min(len(g), take)]]
+    rest = [n for n in pool if n not in chosen]
     chosen += [rest[i] for i in rng.permutation(len(rest))[: max(0, count - len(chosen))]]
     return [CATALOGUE[n] for n in chosen[:count]]
 

@@ -23,7 +23,9 @@ def register(app: typer.Typer) -> None:
     @app.command("synth")
     def synth(
         out: Path | None = typer.Argument(
-            None, help="Output scene folder (created; an older scene there is replaced)."
+            None,
+            help="Output scene folder (created; an older synthetic scene there is replaced; a folder "
+            "holding other files is refused unless --force).",
         ),
         seed: int = typer.Option(
             0, "--seed", help="Seed for object choice, placement, lighting and cameras."
@@ -43,6 +45,47 @@ def register(app: typer.Typer) -> None:
             help="How table, floor and walls are written: 'instances' (own ids, kind background) or "
             "'zero' (id 0 with no scene.json entry, as scenes from other tools are).",
         ),
+        count: int | None = typer.Option(
+            None, "--count", help="Number of objects to draw (default 7, up to 18; 25 with --extended)."
+        ),
+        lookalikes: int | None = typer.Option(
+            None,
+            "--lookalikes",
+            help="Draw look-alike groups of exactly K objects of one category (e.g. 3 mugs); "
+            "default: groups of 2-3.",
+        ),
+        extended: bool = typer.Option(
+            False,
+            "--extended",
+            help="Also draw the extended catalogue (a third apple, can and bottle, a blue ball, "
+            "lime, plum, golf ball).",
+        ),
+        layout: str = typer.Option(
+            "spread",
+            "--layout",
+            help="'spread' (default) or 'clutter': objects packed touching, partly hidden behind "
+            "each other from low views.",
+        ),
+        small: int = typer.Option(
+            0, "--small", help="Shrink this many of the objects (picked by the seed) to --small-size."
+        ),
+        small_size: float | None = typer.Option(
+            None,
+            "--small-size",
+            help="Metres: a shrunk object's largest bounding-box face is this squared "
+            "(default 0.024: ~150-400 px in its best 320x240 view).",
+        ),
+        style: str = typer.Option(
+            "default",
+            "--style",
+            help="'default' surfaces and light, or 'varied': table, floor and wall textures and a "
+            "tinted light drawn from the seed (objects and placement unchanged).",
+        ),
+        force: bool = typer.Option(
+            False,
+            "--force",
+            help="Write into a folder holding files synth did not write; those files are kept.",
+        ),
         list_objects: bool = typer.Option(
             False, "--list-objects", help="Print the object catalogue and exit."
         ),
@@ -53,7 +96,8 @@ def register(app: typer.Typer) -> None:
         if list_objects:
             for spec in CATALOGUE.values():
                 sup = ", ".join(spec.supercategories)
-                typer.echo(f"{spec.name:14s} {spec.label:18s} category={spec.category:8s} ({sup})")
+                extra = " [extended]" if spec.extended else ""
+                typer.echo(f"{spec.name:14s} {spec.label:18s} category={spec.category:8s} ({sup}){extra}")
             return
         if out is None:
             raise SaafError("OUT", "missing output scene folder (e.g. 'saaf synth /tmp/scene')")
@@ -66,6 +110,14 @@ def register(app: typer.Typer) -> None:
             size=_parse_size(size),
             supersample=supersample,
             background=background,
+            count=count,
+            lookalikes=lookalikes,
+            extended=extended,
+            layout=layout,
+            small=small,
+            **({} if small_size is None else {"small_size": small_size}),
+            style=style,
+            force=force,
         )
         from saaf.io import read_json
 

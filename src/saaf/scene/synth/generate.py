@@ -6,6 +6,7 @@ import hashlib
 import json
 import math
 import os
+import re
 import shutil
 import time
 from pathlib import Path
@@ -16,7 +17,7 @@ from PIL import Image
 from tqdm import tqdm
 
 from saaf.errors import SaafError
-from saaf.io import cache_root, make_temp_dir, read_image, write_json, write_png
+from saaf.io import cache_root, make_temp_dir, read_image, read_json, write_json, write_png
 from saaf.scene.camera import Camera, look_at_gl
 from saaf.scene.synth import meshes, textures
 from saaf.scene.synth.assets import robosuite_assets
@@ -48,8 +49,15 @@ def _tiled(tex: np.ndarray, reps: int) -> np.ndarray:
     return np.ascontiguousarray(np.tile(tex, (reps, reps, 1)))
 
 
-def _room(rng: np.random.Generator, assets: Path | None) -> dict[str, tuple[Shape, list]]:
-    """Table, floor and walls: (shape, collision boxes) per background instance."""
+def _room(
+    rng: np.random.Generator, assets: Path | None, style: np.random.Generator | None = None
+) -> dict[str, tuple[Shape, list, tuple]]:
+    """Table, floor and walls: (shape, collision boxes, scene.json text) per background instance.
+
+    ``style`` (the "varied" style's own generator) replaces the default surfaces with ones drawn from
+    ``TABLE_STYLES``, ``FLOOR_STYLES`` and ``WALL_STYLES``; the default ones are still built first so that
+    ``rng`` is consumed exactly as in the default style.
+    """
 
     def photo(name: str, fallback: np.ndarray, side: int = 512) -> np.ndarray:
         if assets is None:
@@ -61,6 +69,15 @@ def _room(rng: np.random.Generator, assets: Path | None) -> dict[str, tuple[Shap
     wood = photo("light-wood.png", textures.wood(rng))
     floor_tex = photo("light-gray-floor-tile.png", textures.tiles((0.75, 0.74, 0.72), rng))
     wall_tex = photo("cream-plaster.png", textures.mottled((0.9, 0.86, 0.78), rng, (256, 256), 0.06, 0.02))
+    text = dict(BACKGROUND)
+    if style is not None:
+        picks = {}
+        for name, options in (("table", TABLE_STYLES), ("floor", FLOOR_STYLES), ("wall", WALL_STYLES)):
+            color, desc, make = options[int(style.integers(len(options)))]
+            picks[name] = make(style)
+            label, sup, _, _ = BACKGROUND[name]
+            text[name] = (label, sup, color, desc)
+        wood, floor_tex, wall_tex = picks["table"], picks["floor"], picks["wall"]
     tx, ty = TABLE_SIZE
     top_t, leg = 0.04, 0.05
     top = meshes.box((tx, ty, top_t))
@@ -85,22 +102,71 @@ def _room(rng: np.random.Generator, assets: Path | None) -> dict[str, tuple[Shap
             m.vertices[:, axis] += sign * ROOM_HALF
             walls.append(m)
     return {
-        "table": (Shape(table, wood, source="room"), table_col),
-        "floor": (Shape(floor, _tiled(floor_tex, 3), source="room"), floor_col),
-        "wall": (Shape(meshes.merge(walls), _tiled(wall_tex, 2), source="room"), []),
+        "table": (Shape(table, wood, source="room"), table_col, text["table"]),
+        "floor": (Shape(floor, _tiled(floor_tex, 3), source="room"), floor_col, text["floor"]),
+        "wall": (Shape(meshes.merge(walls), _tiled(wall_tex, 2), source="room"), [], text["wall"]),
     }
 
 
+# (label, supercategories, colour, description) of the default surfaces.
 BACKGROUND = {
     "table": ("table", ["furniture"], "light wood", "a light wooden table"),
     "floor": ("floor", [], "light grey", "a light grey tiled floor"),
     "wall": ("wall", [], "cream", "a cream plastered wall"),
 }
 
+# The "varied" style's surfaces: (colour, description, texture from a generator) per option.
+TABLE_STYLES = [
+    ("dark brown", "a dark walnut table", lambda r: textures.wood(r, color=(0.36, 0.22, 0.12))),
+    (
+        "white",
+        "a white laminate table",
+        lambda r: textures.mottled((0.9, 0.9, 0.88), r, (256, 256), 0.04, 0.02),
+    ),
+    (
+        "red and white",
+        "a table under a red and white checked cloth",
+        lambda r: textures.checker((0.75, 0.12, 0.1), (0.93, 0.92, 0.9), r),
+    ),
+    ("grey", "a grey marble table", lambda r: textures.marble((0.8, 0.8, 0.78), (0.35, 0.35, 0.38), r)),
+    ("black", "a black table", lambda r: textures.mottled((0.13, 0.13, 0.14), r, (256, 256), 0.1, 0.03)),
+]
+FLOOR_STYLES = [
+    ("brown", "a wooden plank floor", lambda r: textures.planks((0.55, 0.38, 0.22), r)),
+    (
+        "dark grey",
+        "a dark grey tiled floor",
+        lambda r: textures.tiles((0.3, 0.3, 0.32), r, grout=(0.15, 0.15, 0.15)),
+    ),
+    ("blue", "a blue carpet", lambda r: textures.mottled((0.2, 0.3, 0.55), r, (256, 256), 0.15, 0.15)),
+    ("beige", "a beige stone floor", lambda r: textures.tiles((0.78, 0.7, 0.58), r, n=3)),
+]
+WALL_STYLES = [
+    (
+        "pale blue",
+        "a pale blue painted wall",
+        lambda r: textures.mottled((0.7, 0.8, 0.9), r, (256, 256), 0.05, 0.02),
+    ),
+    (
+        "sage green",
+        "a sage green wall",
+        lambda r: textures.mottled((0.62, 0.7, 0.56), r, (256, 256), 0.05, 0.02),
+    ),
+    ("grey", "a grey plastered wall", lambda r: textures.mottled((0.6, 0.6, 0.6), r, (256, 256), 0.08, 0.03)),
+    (
+        "terracotta",
+        "a terracotta wall",
+        lambda r: textures.mottled((0.72, 0.42, 0.3), r, (256, 256), 0.06, 0.02),
+    ),
+]
 
-def _place(radii: list[float], rng: np.random.Generator, gap: float = 0.02) -> list[np.ndarray]:
-    """Non-overlapping xy positions (discs of ``radii``) in a region that grows until they fit."""
-    half = np.array([0.16, 0.12])
+
+def _place(
+    radii: list[float], rng: np.random.Generator, gap: float = 0.02, start: tuple[float, float] = (0.16, 0.12)
+) -> list[np.ndarray]:
+    """Non-overlapping xy positions (discs of ``radii``) in a region (half sizes ``start``) that grows
+    until they fit."""
+    half = np.array(start)
     for _attempt in range(200):
         placed: list[np.ndarray] = []
         for r in radii:
@@ -177,6 +243,18 @@ def _light(rng: np.random.Generator) -> Light:
     )
 
 
+def _varied_light(rng: np.random.Generator) -> Light:
+    """The "varied" style's light: any azimuth, lower or higher sun, dimmer or brighter, tinted."""
+    az, el = rng.uniform(0, 2 * np.pi), rng.uniform(math.radians(30), math.radians(80))
+    tint = np.array([(1.0, 0.9, 0.75), (0.8, 0.9, 1.0), (1.0, 1.0, 1.0)][int(rng.integers(3))])
+    return Light(
+        direction=(math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)),
+        ambient=float(rng.uniform(0.3, 0.62)),
+        diffuse=float(rng.uniform(0.4, 0.75)),
+        color=tuple(float(c) for c in tint),
+    )
+
+
 def _entry(id_: int, name: str, kind: str, text: dict[str, Any], v: np.ndarray, T: np.ndarray) -> dict:
     """One scene.json instance; ``v`` [N, 3] are its world-space vertices, ``T`` [4, 4] its pose."""
     return {
@@ -197,16 +275,26 @@ def _settle(
     rng: np.random.Generator,
     seed: int,
     background: str = "instances",
+    layout: str = "spread",
+    footprints: list[np.ndarray] | None = None,
 ) -> tuple[dict[int, int], list[dict[str, Any]], list[np.ndarray]]:
     """Drop the objects just above the table, let physics settle them, and read back where they are.
 
     Returns the map pybullet body id -> instance id (objects 1..N, then table, floor, wall), the
     scene.json instances, and each object's world-space vertices [N_k, 3]. With ``background="zero"``
     table, floor and walls are written as id 0 with no instance entry, as scenes from other tools are.
+    ``layout="clutter"`` packs the objects: each keeps only the disc inscribed in its footprint, with no
+    gap, in a region that starts half as large, so neighbours touch and hide parts of each other.
+    ``footprints`` ([2] xy sizes per object, default the shapes') are what the placement makes room for.
     """
     bodies: dict[int, int] = {}
-    radii = [0.5 * float(np.hypot(*s.mesh.extent[:2])) for s in shapes]
-    xy = _place(radii, rng)
+    feet = footprints if footprints is not None else [s.mesh.extent[:2] for s in shapes]
+    if layout == "clutter":
+        radii = [0.5 * float(max(f)) for f in feet]
+        xy = _place(radii, rng, gap=0.0, start=(0.08, 0.06))
+    else:
+        radii = [0.5 * float(np.hypot(*f)) for f in feet]
+        xy = _place(radii, rng)
     obj_bodies = []
     for k, (spec, shape, p) in enumerate(zip(specs, shapes, xy, strict=True)):
         yaw = float(rng.uniform(0, 2 * np.pi))
@@ -214,7 +302,7 @@ def _settle(
         bodies[b] = k + 1
         obj_bodies.append(b)
     bg_ids = {}
-    for name, (shape, boxes) in room.items():
+    for name, (shape, boxes, _) in room.items():
         b = world.add(shape, (0.0, 0.0, 0.0), collision_boxes=boxes)
         bg_ids[name] = 0 if background == "zero" else len(specs) + 1 + len(bg_ids)
         bodies[b] = bg_ids[name]
@@ -235,10 +323,10 @@ def _settle(
             "description": spec.description,
         }
         instances.append({**_entry(k + 1, spec.name, "object", text, v, T), "source": shape.source})
-    for name, (shape, _) in room.items():
+    for name, (shape, _, bg_text) in room.items():
         if background == "zero":
             break
-        label, sup, color, desc = BACKGROUND[name]
+        label, sup, color, desc = bg_text
         text = {
             "label": label,
             "category": label,
@@ -320,6 +408,13 @@ def _transforms(cams: list[Camera], frames: list[dict]) -> dict[str, Any]:
     }
 
 
+LAYOUTS = ("spread", "clutter")
+STYLES = ("default", "varied")
+# Shrunk objects are scaled until their largest bounding-box face is SMALL_SIZE squared (4.8 cm², a
+# 2.4 cm ball): ~150-400 px in their best 320x240 view of a 7-object scene (full size: 1300-5000 px).
+SMALL_SIZE = 0.024
+
+
 def synthesize(
     out_dir: str | Path,
     seed: int = 0,
@@ -331,11 +426,19 @@ def synthesize(
     cache: str | Path | None = None,
     progress: bool = True,
     background: str = "instances",
+    count: int | None = None,
+    lookalikes: int | None = None,
+    extended: bool = False,
+    layout: str = "spread",
+    small: int = 0,
+    small_size: float = SMALL_SIZE,
+    style: str = "default",
+    force: bool = False,
 ) -> Path:
     """Write a synthetic table-top scene to ``out_dir`` and return its path.
 
     seed:        everything random (object choice, placement, yaw, lighting, camera jitter) follows it.
-    objects:     catalogue names (``saaf.scene.synth.CATALOGUE``); None draws 7 with two look-alike groups.
+    objects:     catalogue names (``saaf.scene.synth.CATALOGUE``); None draws ``count`` objects.
     views:       number of cameras, spread over three rings around the objects.
     size:        (width, height) of the images in pixels.
     supersample: RGB is rendered at this factor and area-averaged.
@@ -343,8 +446,18 @@ def synthesize(
     cache:       cache folder with the fetched assets (default ``$SAAF_CACHE`` or ``~/.cache/saaf``).
     background:  "instances" writes table, floor and walls as instances of kind "background"; "zero"
                  writes them as id 0 with no instance entry (as scenes made by other tools do).
+    count:       objects to draw (default 7) when ``objects`` is None, with two look-alike groups.
+    lookalikes:  draw look-alike groups of exactly this many objects of one category (e.g. 3).
+    extended:    also draw the catalogue's extended entries (third apple, can, bottle; lime, plum...).
+    layout:      "spread" (default) or "clutter": objects packed touching, partly hiding each other.
+    small:       this many of the objects (picked by the seed) are shrunk until their largest
+                 bounding-box face is ``small_size`` metres squared (never enlarged).
+    style:       "default" surfaces and light, or "varied": table, floor, wall and a tinted light
+                 drawn from the seed (the objects and their placement stay those of the default).
+    force:       write into a folder holding files ``synth`` did not write (they are kept).
 
-    An existing ``out_dir`` is replaced only if it is empty or holds a scene (transforms.json).
+    An existing ``out_dir`` that holds an earlier synthetic scene and nothing else is replaced; any
+    other file there makes this a ``SaafError`` unless ``force``. Other files are never removed.
     """
     out_dir = Path(out_dir)
     w, h = (int(v) for v in size)
@@ -356,21 +469,49 @@ def synthesize(
         raise SaafError("supersample", f"must be >= 1, got {supersample}")
     if background not in BACKGROUND_MODES:
         raise SaafError("--background", f"must be one of {', '.join(BACKGROUND_MODES)}, got {background!r}")
-    if out_dir.exists() and any(out_dir.iterdir()) and not (out_dir / "transforms.json").exists():
-        raise SaafError(out_dir, "exists, is not empty and is not a scene; choose another output folder")
+    if layout not in LAYOUTS:
+        raise SaafError("--layout", f"must be one of {', '.join(LAYOUTS)}, got {layout!r}")
+    if style not in STYLES:
+        raise SaafError("--style", f"must be one of {', '.join(STYLES)}, got {style!r}")
+    if objects is not None and (count is not None or lookalikes is not None or extended):
+        raise SaafError(
+            "--objects", "names the objects; --count, --lookalikes and --extended only shape a draw"
+        )
+    if not (math.isfinite(small_size) and 0.01 <= small_size <= 0.2):
+        raise SaafError("--small-size", f"must be 0.01 to 0.2 metres, got {small_size}")
+    _check_out_dir(out_dir, force)  # before the work: fail fast
     t0 = time.perf_counter()
     rng = np.random.default_rng(seed)
-    specs = resolve(objects, rng)
+    specs = resolve(objects, rng, 7 if count is None else count, lookalikes, extended)
+    if not 0 <= small <= len(specs):
+        raise SaafError("--small", f"must be 0 to {len(specs)} (the number of objects), got {small}")
     shapes = build_shapes(specs, rng, Path(cache) if cache is not None else None)
+    # Variants draw from their own generators, so that the objects and placement of a seed stay those
+    # of its default scene (and the default scene stays bit for bit what it was).
+    shrunk = sorted(np.random.default_rng([seed, 2]).permutation(len(specs))[:small].tolist())
+    # Shrunk objects keep their full-size room on the table: the layout and the camera framing stay
+    # those of the full-size scene, so the shrunk objects really are small in the images.
+    footprints = [sh.mesh.extent[:2].copy() for sh in shapes]
+    for k in shrunk:
+        sh = shapes[k]
+        e = sh.mesh.extent
+        # The largest face, not the longest side: a shrunk bottle stays as visible as a shrunk ball.
+        scale = min(1.0, small_size / float(np.sqrt(max(e[0] * e[2], e[1] * e[2], e[0] * e[1]))))
+        shapes[k] = Shape(sh.mesh.transformed(scale=scale), sh.texture, sh.rgba, sh.source)
     assets = robosuite_assets(cache)
-    room = _room(rng, assets)
+    style_rng = np.random.default_rng([seed, 1]) if style == "varied" else None
+    room = _room(rng, assets, style_rng)
     light = _light(rng)
+    if style_rng is not None:
+        light = _varied_light(style_rng)
 
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     tmp = make_temp_dir(out_dir.parent, f".{out_dir.name}.")  # umask modes, not mkdtemp's 0700
     try:
         with World() as world:
-            bodies, instances, verts = _settle(world, specs, shapes, room, rng, seed, background)
+            bodies, instances, verts = _settle(
+                world, specs, shapes, room, rng, seed, background, layout, footprints
+            )
             allv = np.concatenate(verts)
             target = np.array([*(allv[:, :2].min(0) + allv[:, :2].max(0)) / 2, TABLE_HEIGHT + 0.03])
             box_corners = np.concatenate([_box_corners(v) for v in verts])
@@ -393,25 +534,122 @@ def synthesize(
             "light": {"direction": list(light.direction), "ambient": light.ambient, "diffuse": light.diffuse},
             "seconds": round(time.perf_counter() - t0, 2),
         }
+        variant = {
+            k: v
+            for k, v, default in [
+                ("count", count, None),
+                ("lookalikes", lookalikes, None),
+                ("extended", extended, False),
+                ("layout", layout, "spread"),
+                ("small", [specs[k].name for k in shrunk], []),
+                ("style", style, "default"),
+            ]
+            if v != default
+        }
+        if shrunk:
+            variant["small_size"] = small_size
+        if style_rng is not None:
+            variant["surfaces"] = {name: text[3] for name, (_, _, text) in room.items()}
+            synth_meta["light"]["color"] = list(light.color)
+        if variant:  # only variants say so: the default scene.json stays as it was
+            synth_meta["variant"] = variant
         write_json(tmp / "scene.json", {"background_id": 0, "instances": instances, "synth": synth_meta})
         write_json(tmp / "queries.json", make_queries(instances))
-        _replace_dir(tmp, out_dir)
+        _move_into(tmp, out_dir, force)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return out_dir
 
 
-def _replace_dir(tmp: Path, out_dir: Path) -> None:
-    """Move the finished folder ``tmp`` onto ``out_dir`` (which may hold an older scene)."""
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    if out_dir.exists():
+# What synth writes besides the fixed files: one PNG per frame in each of these folders.
+_FRAME_FILE = re.compile(r"(images|depth|instance)/frame_\d{3,}\.png")
+_FIXED_FILES = (
+    "scene.json",
+    "transforms.json",
+    "queries.json",
+    "sparse/0/cameras.txt",
+    "sparse/0/images.txt",
+    "sparse/0/points3D.txt",
+)
+
+
+def synth_files(folder: Path) -> set[str] | None:
+    """Relative paths of the files an earlier ``synth`` wrote into ``folder`` (None: no synthetic scene).
+
+    Read from the folder itself (scene.json's ``synth`` block, transforms.json's frames), and only names
+    synth itself uses count, so a doctored transforms.json cannot make another file look like synth's.
+    """
+    try:
+        meta, tf = read_json(folder / "scene.json"), read_json(folder / "transforms.json")
+    except SaafError:
+        return None
+    if not isinstance(meta, dict) or not isinstance(meta.get("synth"), dict) or not isinstance(tf, dict):
+        return None
+    files = set(_FIXED_FILES)
+    for f in tf.get("frames", []) if isinstance(tf.get("frames"), list) else []:
+        for key in ("file_path", "depth_file_path", "instance_mask_path"):
+            if isinstance(f, dict) and isinstance(f.get(key), str) and _FRAME_FILE.fullmatch(f[key]):
+                files.add(f[key])
+    return files
+
+
+def _check_out_dir(out_dir: Path, force: bool) -> tuple[set[str], bool]:
+    """Refuse an output folder holding files synth did not write (unless ``force``).
+
+    Returns the files an earlier synth wrote there (to be replaced) and whether other files are present.
+    """
+    if out_dir.is_symlink() or (out_dir.exists() and not out_dir.is_dir()):
+        raise SaafError(out_dir, "exists and is not a folder; choose another output folder")
+    if not out_dir.exists():
+        return set(), False
+    ours = synth_files(out_dir) or set()
+    dirs = {p.as_posix() for f in ours for p in Path(f).parents} | {"sparse"}
+    foreign = []
+    for root, subdirs, files in os.walk(out_dir):
+        rel_root = Path(root).relative_to(out_dir)
+        foreign += [(rel_root / n).as_posix() for n in files if (rel_root / n).as_posix() not in ours]
+        for n in subdirs:
+            rel = (rel_root / n).as_posix()
+            if (Path(root) / n).is_symlink() or (rel not in dirs and not any(os.scandir(Path(root) / n))):
+                foreign.append(rel + "/")  # a link or an empty folder of the user's is theirs too
+    if foreign and not force:
+        shown = ", ".join(sorted(foreign)[:3]) + (", ..." if len(foreign) > 3 else "")
+        raise SaafError(
+            out_dir,
+            f"holds {len(foreign)} file(s) that saaf synth did not write ({shown}); choose another "
+            "output folder, or pass --force to write the scene beside them (they are kept)",
+        )
+    return ours, bool(foreign)
+
+
+def _move_into(tmp: Path, out_dir: Path, force: bool) -> None:
+    """Put the finished scene ``tmp`` at ``out_dir``.
+
+    A missing, empty or synth-only ``out_dir`` is swapped for ``tmp`` whole. When other files are
+    present (``force``), the new files are moved in one by one, scene.json last, and only files the
+    earlier synth wrote and this one did not are removed: nothing else in the folder is touched.
+    """
+    # Checked again: files may have appeared while the scene was rendered.
+    old_files, merge = _check_out_dir(out_dir, force)
+    if not out_dir.exists():
+        os.replace(tmp, out_dir)
+        return
+    if not merge:
         trash = out_dir.with_name(f".{out_dir.name}.old-{os.getpid()}")
         os.replace(out_dir, trash)
         os.replace(tmp, out_dir)
         shutil.rmtree(trash, ignore_errors=True)
-    else:
-        os.replace(tmp, out_dir)
+        return
+    new_files = [(Path(r) / f).relative_to(tmp).as_posix() for r, _, files in os.walk(tmp) for f in files]
+    last = ["queries.json", "transforms.json", "scene.json"]
+    for rel in sorted(new_files, key=lambda r: (last.index(r) if r in last else -1, r)):
+        dest = out_dir / rel
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        os.replace(tmp / rel, dest)
+    for rel in sorted(old_files - set(new_files)):
+        (out_dir / rel).unlink(missing_ok=True)
+    shutil.rmtree(tmp, ignore_errors=True)
 
 
 def _code_key() -> str:

@@ -38,6 +38,7 @@ class Light:
     diffuse: float = 0.55
     specular: float = 0.08
     shadow: bool = True
+    color: tuple[float, float, float] = (1.0, 1.0, 1.0)  # a warm or cool tint in the "varied" style
 
 
 def projection_matrix(K: np.ndarray, width: int, height: int, near: float, far: float) -> list[float]:
@@ -196,7 +197,7 @@ class World:
             proj,
             renderer=self._p.ER_TINY_RENDERER,
             lightDirection=list(light.direction),
-            lightColor=[1.0, 1.0, 1.0],
+            lightColor=list(light.color),
             lightAmbientCoeff=light.ambient,
             lightDiffuseCoeff=light.diffuse,
             lightSpecularCoeff=light.specular,

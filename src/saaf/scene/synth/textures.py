@@ -108,13 +108,17 @@ def label_band(
     return _finish(img)
 
 
-def wood(rng: np.random.Generator, size: tuple[int, int] = (256, 256)) -> np.ndarray:
-    """Light wood grain (the table when robosuite's wood photo is missing)."""
+def wood(
+    rng: np.random.Generator,
+    size: tuple[int, int] = (256, 256),
+    color: tuple[float, float, float] = (0.72, 0.55, 0.36),
+) -> np.ndarray:
+    """Wood grain, light by default (the table when robosuite's wood photo is missing)."""
     h, w = size
     y = np.arange(h)[:, None] / h
     warp = 0.01 * smooth_noise(size, rng, 32)
     rings = np.sin((y + warp) * 160.0 + 1.5 * smooth_noise(size, rng, 64))
-    base = _rgb((0.72, 0.55, 0.36))
+    base = _rgb(color)
     img = base * (1 + 0.12 * rings[..., None]) * (1 + 0.05 * rng.normal(0, 1, size)[..., None])
     return _finish(img)
 
@@ -136,6 +140,69 @@ def tiles(
     line = max(1, h // (n * 24))
     img[(np.arange(h) % (h // n)) < line] = grout
     img[:, (np.arange(w) % (w // n)) < line] = grout
+    return _finish(img)
+
+
+def checker(
+    a: tuple[float, float, float],
+    b: tuple[float, float, float],
+    rng: np.random.Generator,
+    size: tuple[int, int] = (256, 256),
+    n: int = 16,
+) -> np.ndarray:
+    """A woven check (table cloth): two colours in n x n squares with thread-like speckle."""
+    h, w = size
+    sq = ((np.arange(h)[:, None] * n // h) + (np.arange(w)[None, :] * n // w)) % 2
+    img = np.where(sq[..., None] == 0, _rgb(a), _rgb(b))
+    img = (
+        img
+        * (1 + 0.06 * rng.normal(0, 1, size)[..., None])
+        * (1 + 0.05 * smooth_noise(size, rng, 8)[..., None])
+    )
+    return _finish(img)
+
+
+def marble(
+    color: tuple[float, float, float],
+    vein: tuple[float, float, float],
+    rng: np.random.Generator,
+    size: tuple[int, int] = (256, 256),
+) -> np.ndarray:
+    """Stone with soft veins (a table top): a sine of warped coordinates picks out thin bands."""
+    h, w = size
+    y, x = np.mgrid[0:h, 0:w] / h
+    warp = 2.0 * smooth_noise(size, rng, 32) + 0.7 * smooth_noise(size, rng, 8)
+    veins = np.abs(np.sin(6.0 * (x + 0.6 * y) + 3.0 * warp)) ** 8
+    img = _rgb(color) * (1 - veins[..., None]) + _rgb(vein) * veins[..., None]
+    img *= 1 + 0.03 * rng.normal(0, 1, size)[..., None]
+    return _finish(img)
+
+
+def planks(
+    color: tuple[float, float, float],
+    rng: np.random.Generator,
+    size: tuple[int, int] = (256, 256),
+    n: int = 6,
+) -> np.ndarray:
+    """A plank floor: ``n`` boards of wood grain with their own shade and dark joints."""
+    h, w = size
+    img = wood(rng, size, color).astype(np.float64) / 255.0
+    board = np.arange(w)[None, :] * n // w
+    img *= rng.uniform(0.85, 1.15, n)[board][..., None]
+    img[:, (np.arange(w) % (w // n)) < max(1, w // 128)] *= 0.45
+    return _finish(img)
+
+
+def dimpled(
+    color: tuple[float, float, float], rng: np.random.Generator, size: tuple[int, int] = (128, 256)
+) -> np.ndarray:
+    """A golf ball's dimples: a regular grid of small darker dots on a bright shell."""
+    h, w = size
+    yy, xx = np.mgrid[0:h, 0:w]
+    dots = ((yy % 8 - 4) ** 2 + ((xx + 4 * ((yy // 8) % 2)) % 8 - 4) ** 2) < 5
+    img = np.broadcast_to(_rgb(color), (h, w, 3)).copy()
+    img[dots] *= 0.82
+    img *= 1 + 0.02 * rng.normal(0, 1, size)[..., None]
     return _finish(img)
 
 
