@@ -12,7 +12,7 @@ import torch
 from torch import Tensor
 
 from saaf.errors import SaafError
-from saaf.io import cache_root
+from saaf.io import cache_root, write_bytes
 
 _SOURCE = Path(__file__).parent / "csrc" / "rasterize.cpp"
 _EXT: ModuleType | None = None
@@ -30,18 +30,24 @@ def load_extension() -> ModuleType:
         return _EXT
     from torch.utils.cpp_extension import load
 
-    # The name carries the source hash and torch version, so an edited kernel or another torch rebuilds
-    # into a fresh folder instead of loading a stale library.
-    tag = hashlib.sha1(_SOURCE.read_bytes() + torch.__version__.encode()).hexdigest()[:10]
+    # The cache is keyed by content (source, torch version, Python ABI), never by where the checkout is:
+    # the source is compiled from a copy inside the build folder, so two checkouts of the same kernel
+    # share one build instead of rebuilding in turn (ninja's build file would name each one's path).
+    code = _SOURCE.read_bytes()
+    key = code + torch.__version__.encode() + sys.implementation.cache_tag.encode()
+    tag = hashlib.sha1(key).hexdigest()[:10]
     name = f"saaf_splat_cpu_{tag}"
     build = cache_dir() / name
     build.mkdir(parents=True, exist_ok=True)
+    source = build / _SOURCE.name
+    if not source.is_file() or source.read_bytes() != code:
+        write_bytes(source, code)
     if not any(build.glob(f"{name}*.so")):
         print(f"saaf: building the C++ rasterizer into {build} (once, ~30 s)", file=sys.stderr)
     try:
         _EXT = load(
             name=name,
-            sources=[str(_SOURCE)],
+            sources=[str(source)],
             extra_cflags=["-O3", "-fno-trapping-math", "-fopenmp"],
             extra_ldflags=["-fopenmp"],
             build_directory=str(build),
