@@ -50,3 +50,19 @@ def test_calibrated_margin_recovers_shared_and_specific_labels():
     # A margin of 0 cannot recover a shared label once it is left out; the calibration must beat it.
     zero = set(bank.track_ids[bank.select(bank.scores(feats["apple"], exclude="apple"), margin=0.0)].tolist())
     assert len(zero) == 1
+
+
+def test_background_tracks_are_no_candidates_of_an_object_query():
+    rng = np.random.default_rng(1)
+    feats = {t: _unit(rng.normal(size=32)) for t in ("apple", "red apple", "green apple", "surface", "table")}
+    # Track 9 is the table; the labeller wrongly also called it "red apple".
+    texts = {1: ["apple", "red apple"], 2: ["apple", "green apple"], 9: ["surface", "table", "red apple"]}
+    ids = np.array([1, 2, 9])
+    plain = LabelBank.build(ids, texts, feats)
+    assert 9 in plain.track_ids[plain.select(plain.scores(feats["red apple"]), margin=0.05)]
+    bank = LabelBank.build(ids, texts, feats, background={9})
+    assert "red apple" not in bank.texts[bank.owner == 2]  # the copy is no row of the bank
+    assert list(bank.track_ids[bank.select(bank.scores(feats["red apple"]), margin=0.05)]) == [1]
+    # However wide the margin, an object query offers objects only; a surface query still gets the table.
+    assert sorted(bank.track_ids[bank.select(bank.scores(feats["apple"]), margin=2.0)]) == [1, 2]
+    assert bank.track_ids[bank.select(bank.scores(feats["table"]))[0]] == 9

@@ -7,6 +7,10 @@ labels (the labeller's ~60-100 texts, shared ones included) are a better witness
 the instances with a label close to it in the text encoder's space (recall 1.0, precision 0.97 there). The
 cut below the best instance is calibrated from the labels themselves (leave one label text out, recover its
 instances), never from evaluation queries.
+
+Background tracks (table, floor, walls: labels.json ``kind`` "background") are candidates only of a query
+that a background track answers best: an object query never offers the table, and a background track's
+copy of an object's label (a labeller's error) is no row of the bank, so it cannot pull the table in.
 """
 
 from __future__ import annotations
@@ -27,6 +31,7 @@ class LabelBank:
     owner:  [B] index into ``track_ids`` of the instance each row belongs to.
     track_ids: [T] instance (track) ids.
     margin: a candidate's score may be at most this far below the best instance's.
+    background: [T] bool, the instances that are background surfaces (None: none are).
     """
 
     feats: np.ndarray
@@ -34,12 +39,24 @@ class LabelBank:
     owner: np.ndarray
     track_ids: np.ndarray
     margin: float = 0.1
+    background: np.ndarray | None = None
 
     @classmethod
-    def build(cls, track_ids: np.ndarray, texts_of: dict[int, list[str]], feature_of: dict[str, np.ndarray]):
+    def build(
+        cls,
+        track_ids: np.ndarray,
+        texts_of: dict[int, list[str]],
+        feature_of: dict[str, np.ndarray],
+        background: set[int] | frozenset[int] = frozenset(),
+    ) -> LabelBank:
+        """The bank of ``texts_of`` {track id: label texts}; ``background``: the background tracks, whose
+        copies of an object track's label are left out (saaf.label.base.label_owners)."""
+        object_texts = {t for tid, ts in texts_of.items() if tid not in background for t in ts}
         rows, texts, owner = [], [], []
         for k, t in enumerate(track_ids):
             for text in texts_of.get(int(t), []):
+                if int(t) in background and text in object_texts:
+                    continue
                 rows.append(feature_of[text])
                 texts.append(text)
                 owner.append(k)
@@ -48,6 +65,7 @@ class LabelBank:
             np.asarray(texts),
             np.asarray(owner, np.int64),
             np.asarray(track_ids, np.int64),
+            background=np.isin(np.asarray(track_ids, np.int64), sorted(background)),
         )
         bank.margin = bank.calibrate_margin()
         return bank
@@ -63,10 +81,14 @@ class LabelBank:
         return np.where(np.isfinite(out), out, -1.0)
 
     def select(self, scores: np.ndarray, margin: float | None = None) -> np.ndarray:
-        """Indices into ``track_ids`` of the instances within ``margin`` of the best, best first."""
+        """Indices into ``track_ids`` of the instances within ``margin`` of the best, best first; when the
+        best is an object, objects only."""
         margin = self.margin if margin is None else margin
         order = np.argsort(-scores, kind="stable")
-        return order[scores[order] >= scores[order[0]] - margin]
+        keep = order[scores[order] >= scores[order[0]] - margin]
+        if self.background is not None and not self.background[order[0]]:
+            keep = keep[~self.background[keep]]
+        return keep
 
     def calibrate_margin(self) -> float:
         """The margin that best recovers each label's own instances with that label text left out.

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import time
 from collections import OrderedDict
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -143,6 +144,7 @@ class LanguageField:
         candidate_ratio: float = 0.5,
         text_bank: dict[str, np.ndarray] | None = None,
         candidate_source: str = "labels",
+        background_tracks: Iterable[int] = (),
     ) -> None:
         if candidate_source not in ("labels", "codes"):
             raise SaafError("candidate_source", f"{candidate_source!r}: choose 'labels' or 'codes'")
@@ -170,6 +172,8 @@ class LanguageField:
         self._text_bank = dict(text_bank or {})
         self.candidate_source = candidate_source
         self._label_bank: LabelBank | None = None
+        # labels.json "kind" per instance (absent = object): no background track is an object's candidate.
+        self.background_tracks = frozenset(int(t) for t in background_tracks)
 
     def label_texts(self, track_id: int) -> list[str]:
         """The label texts of ``track_id`` (its name when it has none), each encoded into the text bank
@@ -191,7 +195,9 @@ class LanguageField:
         """Every track's label features with the calibrated candidate margin (built on first use)."""
         if self._label_bank is None:
             texts_of = {int(t): self.label_texts(int(t)) for t in self.track_ids}
-            self._label_bank = LabelBank.build(self.track_ids, texts_of, self._text_bank)
+            self._label_bank = LabelBank.build(
+                self.track_ids, texts_of, self._text_bank, background=self.background_tracks
+            )
         return self._label_bank
 
     @classmethod
@@ -221,6 +227,7 @@ class LanguageField:
                 f"features are {feats.shape[1]}-d but the space '{autoencoder}' has {space.code_dim}-d codes",
             )
         labels = load_labels(run.require("labels") / "labels.json")
+        kinds = read_json(run.require("labels") / "labels.json")["instances"]
         text = read_npz(run.require("features") / "text.npz")
         bank = {str(t): f.astype(np.float32) for t, f in zip(text["texts"], text["feats"], strict=True)}
         return cls(
@@ -234,6 +241,7 @@ class LanguageField:
             run_path=run.path,
             rgb_renderer=_SplatRGB(run.stage_dir("splat")),
             text_bank=bank,
+            background_tracks=[int(i["track_id"]) for i in kinds if i.get("kind") == "background"],
         )
 
     # ---- rendering -------------------------------------------------------------------------------------
