@@ -1,25 +1,37 @@
 """``saaf serve``: a JSON HTTP API for robots on top of a language field (FastAPI).
 
-POST /query {text, view?} -> result with a session id; POST /clarify {session_id, reply} narrows a pending
-ambiguous query; GET /views/{i}.png?session_id=... renders view i with the session's mask; GET /health.
-Every request is validated (422), bodies over ``max_body`` bytes are refused (413), unknown sessions are 404,
-and an unexpected exception is logged and answered as a JSON error instead of a bare traceback.
+POST /query {text, view?} answers a query; an ambiguous one opens a dialogue session and returns its id and
+a clarification question. POST /clarify {session_id, reply} narrows the pending query of a session.
+GET /views/{i}.png?track_id=... renders view i with that track's mask. GET /health is open to anyone.
+
+Hardening (each limit is stated in the OpenAPI schema, so that clients and fuzzers can rely on it):
+- bodies are counted as they are read, chunked ones too, and refused past ``max_body`` bytes (413);
+- every validation error is a 422 with ``{"detail": [{"loc", "msg", "type"}]}`` that never echoes the
+  input (undecodable text, lone surrogates and 1e400 used to break the error response itself: HTTP 500);
+- sessions exist only for ambiguous answers, at most ``per_client`` pending ones per client address (429
+  beyond) and ``max_sessions`` in all (503 beyond); none is evicted before its TTL by anyone's traffic;
+- with a ``token`` every request but /health needs ``Authorization: Bearer <token>`` (401); ``serve``
+  refuses to bind beyond loopback without one.
 """
 
-from __future__ import annotations
-
 import io
+import ipaddress
 import logging
+import math
+import os
 import secrets
+import socket
 import threading
 import time
 from dataclasses import dataclass
-from typing import Any
+from typing import Annotated, Any, Literal
 
 import numpy as np
-from fastapi import FastAPI, HTTPException, Query, Request
+from fastapi import Depends, FastAPI, HTTPException, Path, Query, Request
+from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
-from pydantic import BaseModel, Field
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, field_validator
 
 from saaf.errors import SaafError
 from saaf.query.dialogue import Dialogue, Turn
@@ -28,52 +40,172 @@ from saaf.query.field import LanguageField
 log = logging.getLogger("saaf.server")
 
 MAX_TEXT = 1000
+SESSION_ID_PATTERN = r"^[0-9a-f]{32}$"  # secrets.token_hex(16)
+# A text must hold a character that Python's str.strip() keeps (the dialogue strips with it); the
+# pattern is evaluated with Python's re (regex_engine below), as hypothesis-based clients generate it.
+TEXT_PATTERN = r"\S"
 
 
-class QueryRequest(BaseModel):
-    """A query: the text and, optionally, the view to compute the mask in."""
+# ---- schema of requests and responses --------------------------------------------------------------
+class ErrorBody(BaseModel):
+    """Every error but a validation error: one line saying what is wrong."""
 
-    text: str = Field(..., min_length=1, max_length=MAX_TEXT, description="The object query.")
-    view: int | None = Field(None, ge=0, description="Scene view index for the mask (none: no mask).")
-
-
-class ClarifyRequest(BaseModel):
-    """The user's reply to a clarification question of session ``session_id``."""
-
-    session_id: str = Field(..., min_length=1, max_length=64, description="From the /query answer.")
-    reply: str = Field(..., min_length=1, max_length=MAX_TEXT, description="e.g. 'the green one' or '2'.")
+    detail: str
 
 
+class ValidationItem(BaseModel):
+    loc: list[str | int]
+    msg: str
+    type: str
+
+
+class ValidationBody(BaseModel):
+    """A 422: what failed validation, where (the input itself is never echoed)."""
+
+    detail: list[ValidationItem]
+
+
+class CandidateOut(BaseModel):
+    number: int = Field(..., description="1-based; a /clarify reply may name it ('2').")
+    track_id: int
+    label: str
+    score: float
+
+
+class MaskRLE(BaseModel):
+    size: list[int] = Field(..., description="[height, width]")
+    order: Literal["row-major"]
+    counts: list[int] = Field(..., description="Alternating run lengths, starting with a run of False.")
+
+
+class TurnOut(BaseModel):
+    """The system's turn. Result fields are null when the turn carries no query result."""
+
+    session_id: str | None = Field(..., description="Set while a dialogue is open (ambiguous queries).")
+    kind: Literal["answer", "question", "none"]
+    message: str
+    question: str | None
+    candidates: list[CandidateOut]
+    text: str | None = None
+    view: int | None = None
+    ambiguous: bool | None = None
+    norm: float | None = None
+    score: float | None = None
+    track_id: int | None = None
+    box: list[list[float]] | None = Field(None, description="[[xmin, ymin, zmin], [xmax, ymax, zmax]]")
+    centroid: list[float] | None = None
+    num_gaussians: int | None = None
+    timings_ms: dict[str, float] | None = None
+    mask: MaskRLE | None = None
+    mask_png: str | None = Field(None, description="Path of the view with this answer's mask.")
+
+
+class HealthOut(BaseModel):
+    status: Literal["ok"]
+    views: int
+    tracks: int
+    gaussians: int
+    sessions: int
+    simulated_encoder: bool
+
+
+def _valid_text(v: str) -> str:
+    """Text must be encodable (JSON allows lone surrogates such as "\\ud800", which nothing downstream
+    can encode) and hold a non-space character."""
+    try:
+        v.encode("utf-8")
+    except UnicodeEncodeError:
+        raise ValueError("text is not valid Unicode (it holds a lone surrogate)") from None
+    if not v.strip():
+        raise ValueError("text must contain a non-space character")
+    return v
+
+
+def _view_value(v: Any) -> Any:
+    """JSON Schema's integer: 3 and 3.0, never false or "3" (false used to be read as view 0)."""
+    if isinstance(v, bool) or isinstance(v, str):
+        raise ValueError("view must be an integer")
+    if isinstance(v, float) and v.is_integer():
+        return int(v)
+    return v
+
+
+def _text_field(description: str) -> Any:
+    return Field(..., min_length=1, max_length=MAX_TEXT, pattern=TEXT_PATTERN, description=description)
+
+
+def _request_models(num_views: int) -> tuple[type[BaseModel], type[BaseModel]]:
+    """Request bodies with the scene's view range in their schema."""
+
+    class QueryRequest(BaseModel):
+        """A query: the text and, optionally, the view to compute the mask in."""
+
+        model_config = ConfigDict(regex_engine="python-re")
+        text: str = _text_field("The object query, e.g. 'the green apple'.")
+        view: Annotated[int, Field(ge=0, le=num_views - 1), BeforeValidator(_view_value)] | None = Field(
+            None, description=f"View index 0..{num_views - 1} for the mask."
+        )
+        _check_text = field_validator("text")(_valid_text)
+
+    class ClarifyRequest(BaseModel):
+        """The user's reply to the clarification question of session ``session_id``."""
+
+        model_config = ConfigDict(regex_engine="python-re")
+        session_id: str = Field(..., pattern=SESSION_ID_PATTERN, description="From the /query answer.")
+        reply: str = _text_field("e.g. 'the green one' or '2'.")
+        _check_reply = field_validator("reply")(_valid_text)
+
+    return QueryRequest, ClarifyRequest
+
+
+# ---- sessions ---------------------------------------------------------------------------------------
 @dataclass
 class _Session:
     dialogue: Dialogue
     last: Turn | None
     used: float
+    client: str
 
 
 class Sessions:
-    """Dialogue sessions by id, safe for concurrent requests, dropped after ``ttl`` seconds unused."""
+    """Dialogue sessions by id, safe for concurrent requests, dropped ``ttl`` seconds after last use.
 
-    def __init__(self, ttl: float, max_sessions: int) -> None:
+    A session is only ever removed by its TTL: when a client holds ``per_client`` live sessions, its
+    next one is refused (429), and when ``max_sessions`` are live in all, anyone's next one is (503),
+    so that heavy traffic of one client can never end another client's pending dialogue.
+    """
+
+    def __init__(self, ttl: float, max_sessions: int, per_client: int) -> None:
         self.ttl = ttl
         self.max_sessions = max_sessions
+        self.per_client = per_client
         self._items: dict[str, _Session] = {}
         self._lock = threading.Lock()
 
     def _expire(self, now: float) -> None:
         for sid in [s for s, v in self._items.items() if now - v.used > self.ttl]:
             del self._items[sid]
-        while len(self._items) >= self.max_sessions:
-            del self._items[min(self._items, key=lambda s: self._items[s].used)]
 
-    def new(self, dialogue: Dialogue) -> tuple[str, _Session]:
+    def new(self, dialogue: Dialogue, client: str, turn: Turn) -> str:
         with self._lock:
             now = time.monotonic()
             self._expire(now)
-            sid = secrets.token_hex(8)
-            sess = _Session(dialogue, None, now)
-            self._items[sid] = sess
-            return sid, sess
+            if sum(v.client == client for v in self._items.values()) >= self.per_client:
+                raise HTTPException(
+                    429,
+                    f"this client has {self.per_client} open dialogue sessions; reply to one or wait "
+                    f"up to {self.ttl:g} s for one to expire",
+                    headers={"Retry-After": str(math.ceil(self.ttl))},
+                )
+            if len(self._items) >= self.max_sessions:
+                raise HTTPException(
+                    503,
+                    f"{self.max_sessions} dialogue sessions are open; try again later",
+                    headers={"Retry-After": str(math.ceil(self.ttl))},
+                )
+            sid = secrets.token_hex(16)
+            self._items[sid] = _Session(dialogue, turn, now, client)
+            return sid
 
     def get(self, sid: str) -> _Session:
         with self._lock:
@@ -81,120 +213,248 @@ class Sessions:
             self._expire(now)
             sess = self._items.get(sid)
             if sess is None:
-                raise HTTPException(404, f"unknown or expired session {sid!r}")
+                raise HTTPException(404, "unknown or expired session")
             sess.used = now
             return sess
 
     def __len__(self) -> int:
-        return len(self._items)
+        with self._lock:
+            self._expire(time.monotonic())
+            return len(self._items)
 
 
-def _turn_json(sid: str, turn: Turn) -> dict[str, Any]:
-    res = turn.result
-    body: dict[str, Any] = {
-        "session_id": sid,
-        "kind": turn.kind,
-        "message": turn.text,
-        "question": turn.text if turn.kind == "question" else None,
-        "candidates": [{"number": k, "track_id": c.track_id, "label": c.label, "score": round(c.score, 4)}
-                       for k, c in enumerate(turn.candidates, 1)],
-    }  # fmt: skip
-    if res is not None:
-        d = res.to_dict(mask="rle")
-        body.update(
-            {k: d[k] for k in ("text", "view", "ambiguous", "norm", "score", "track_id", "box", "centroid")}
+# ---- body limit -------------------------------------------------------------------------------------
+class BodyLimit:
+    """ASGI middleware that reads the request body itself, counting bytes as they arrive, and answers
+    413 as soon as the count passes ``max_body`` (a Content-Length check alone misses chunked bodies)."""
+
+    def __init__(self, app: Any, max_body: int) -> None:
+        self.app = app
+        self.max_body = max_body
+
+    async def __call__(self, scope: dict, receive: Any, send: Any) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        headers = dict(scope.get("headers") or [])
+        length = headers.get(b"content-length")
+        if length is not None and (not length.isdigit() or int(length) > self.max_body):
+            await self._refuse(send)
+            return
+        chunks, total = [], 0
+        while True:
+            message = await receive()
+            if message["type"] == "http.disconnect":
+                return
+            body = message.get("body", b"")
+            total += len(body)
+            if total > self.max_body:
+                await self._refuse(send)
+                return
+            chunks.append(body)
+            if not message.get("more_body", False):
+                break
+        body = b"".join(chunks)
+        replayed = False
+
+        async def replay() -> dict:
+            nonlocal replayed
+            if not replayed:
+                replayed = True
+                return {"type": "http.request", "body": body, "more_body": False}
+            return await receive()
+
+        await self.app(scope, replay, send)
+
+    async def _refuse(self, send: Any) -> None:
+        response = JSONResponse(
+            {"detail": f"request body over {self.max_body} bytes"},
+            status_code=413,
+            headers={"Connection": "close"},  # the rest of the body is never read
         )
-        body["num_gaussians"] = d["num_gaussians"]
-        body["timings_ms"] = d["timings_ms"]
-        body["mask"] = d.get("mask")
-        body["mask_png"] = None if res.view is None else f"/views/{res.view}.png?session_id={sid}"
-    return body
+        await response({"type": "http"}, _no_receive, send)
+
+
+async def _no_receive() -> dict:
+    return {"type": "http.disconnect"}
+
+
+def _safe(s: Any, limit: int = 200) -> str | int:
+    """A value fit for an error body: ints as they are, anything else as printable, encodable text."""
+    if isinstance(s, int) and not isinstance(s, bool):
+        return s
+    return str(s).encode("utf-8", "backslashreplace").decode("utf-8")[:limit]
+
+
+def _errors(status: int, *extra: int) -> dict[int | str, dict[str, Any]]:
+    """OpenAPI ``responses`` entries for the error statuses a route can answer."""
+    what = {
+        400: "The body is not UTF-8 JSON.",
+        401: "Missing or wrong bearer token.",
+        404: "Unknown or expired session, or unknown track.",
+        413: "Request body too large.",
+        422: "Validation error (the input is not echoed).",
+        429: "This client has too many open dialogue sessions.",
+        503: "Too many dialogue sessions are open.",
+    }
+    out: dict[int | str, dict[str, Any]] = {}
+    for code in (status, *extra):
+        model = ValidationBody if code == 422 else ErrorBody
+        out[code] = {"model": model, "description": what[code]}
+    return out
 
 
 def create_app(
-    field: LanguageField, session_ttl: float = 600.0, max_sessions: int = 1000, max_body: int = 64 * 1024
+    field: LanguageField,
+    session_ttl: float = 600.0,
+    max_sessions: int = 1000,
+    max_body: int = 64 * 1024,
+    per_client: int = 32,
+    token: str | None = None,
 ) -> FastAPI:
     """The FastAPI app serving ``field``. Field computations are serialised by one lock (torch renders and
     the feature-map cache are not shared safely between threads); sessions have their own lock."""
+    from saaf.pipeline import check_range
+
+    check_range("--session-ttl", session_ttl, above=0)
+    check_range("max_sessions", max_sessions, 1, integer=True)
+    check_range("per_client", per_client, 1, integer=True)
+    check_range("max_body", max_body, 1, integer=True)
+    if token is not None and not token.strip():
+        raise SaafError("--token", "must not be empty")
+    num_views = len(field.scene.frames)
+    if num_views < 1:
+        raise SaafError("field", "the scene has no views")
+    QueryRequest, ClarifyRequest = _request_models(num_views)
+    track_ids = {int(t) for t in field.track_ids}
+
     app = FastAPI(
         title="saaf",
         description="Ambiguity-aware 3D object retrieval on a Gaussian-splatting language field.",
         version="1",
     )
-    sessions = Sessions(session_ttl, max_sessions)
+    app.add_middleware(BodyLimit, max_body=max_body)
+    sessions = Sessions(session_ttl, max_sessions, per_client)
     field_lock = threading.Lock()
-    num_views = len(field.scene.frames)
 
-    def check_view(view: int | None) -> None:
-        if view is not None and not 0 <= view < num_views:
-            raise HTTPException(422, f"view {view} out of range; the scene has views 0..{num_views - 1}")
+    bearer = HTTPBearer(auto_error=False, description="Required when the server was given a token.")
 
-    @app.middleware("http")
-    async def limit_body(request: Request, call_next):
-        length = request.headers.get("content-length")
-        if length is not None and (not length.isdigit() or int(length) > max_body):
-            return JSONResponse({"detail": f"request body over {max_body} bytes"}, status_code=413)
-        return await call_next(request)
+    def require_token(creds: HTTPAuthorizationCredentials | None = Depends(bearer)) -> None:
+        ok = creds is not None and secrets.compare_digest(
+            creds.credentials.encode("utf-8", "surrogateescape"), token.encode("utf-8")
+        )
+        if not ok:
+            raise HTTPException(401, "missing or wrong bearer token", headers={"WWW-Authenticate": "Bearer"})
+
+    guarded = [Depends(require_token)] if token else []
+    auth = (401,) if token else ()
+
+    @app.exception_handler(RequestValidationError)
+    async def invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
+        items = [
+            {
+                "loc": [_safe(x) for x in e.get("loc", ())],
+                "msg": _safe(e.get("msg", "")),
+                "type": _safe(e.get("type", "")),
+            }
+            for e in exc.errors()
+        ]
+        return JSONResponse({"detail": items}, status_code=422)
 
     @app.exception_handler(SaafError)
     async def saaf_error(request: Request, exc: SaafError) -> JSONResponse:
-        return JSONResponse({"detail": str(exc)}, status_code=422)
+        item = {"loc": ["body"], "msg": _safe(str(exc), 500), "type": "value_error"}
+        return JSONResponse({"detail": [item]}, status_code=422)
 
     @app.exception_handler(Exception)
     async def unexpected(request: Request, exc: Exception) -> JSONResponse:
         log.exception("unexpected error on %s %s", request.method, request.url.path)
         return JSONResponse({"detail": f"internal error: {type(exc).__name__}"}, status_code=500)
 
-    @app.get("/health")
+    def client_of(request: Request) -> str:
+        return request.client.host if request.client is not None else "unknown"
+
+    def turn_json(sid: str | None, turn: Turn) -> dict[str, Any]:
+        res = turn.result
+        body: dict[str, Any] = {
+            "session_id": sid,
+            "kind": turn.kind,
+            "message": turn.text,
+            "question": turn.text if turn.kind == "question" else None,
+            "candidates": [
+                {"number": k, "track_id": c.track_id, "label": c.label, "score": round(c.score, 4)}
+                for k, c in enumerate(turn.candidates, 1)
+            ],
+        }
+        if res is not None:
+            d = res.to_dict(mask="rle")
+            keys = ("text", "view", "ambiguous", "norm", "score", "track_id", "box", "centroid")
+            body.update({k: d[k] for k in keys})
+            body["num_gaussians"] = d["num_gaussians"]
+            body["timings_ms"] = d["timings_ms"]
+            body["mask"] = d.get("mask")
+            if res.view is not None and turn.kind == "answer" and res.track_id is not None:
+                body["mask_png"] = f"/views/{res.view}.png?track_id={res.track_id}"
+        return body
+
+    @app.get("/health", response_model=HealthOut)
     def health() -> dict[str, Any]:
-        """Liveness and what is being served."""
+        """Liveness and what is being served (no token needed)."""
         return {
             "status": "ok",
             "views": num_views,
-            "tracks": len(field.track_ids),
+            "tracks": len(track_ids),
             "gaussians": int(len(field.features)),
             "sessions": len(sessions),
             "simulated_encoder": bool(getattr(field.encoder, "simulated", False)),
         }
 
-    @app.post("/query")
-    def query(req: QueryRequest) -> dict[str, Any]:
-        """Answer a query; an ambiguous one returns a clarification question and the candidates."""
-        check_view(req.view)
-        if not req.text.strip():
-            raise HTTPException(422, "empty query text")
+    @app.post(
+        "/query",
+        response_model=TurnOut,
+        dependencies=guarded,
+        responses=_errors(400, 413, 422, 429, 503, *auth),
+    )
+    def query(req: QueryRequest, request: Request) -> dict[str, Any]:  # type: ignore[valid-type]
+        """Answer a query. An ambiguous one returns a clarification question, the candidates and the
+        session id to reply to with /clarify; a specific one is answered at once, with no session."""
         dialogue = Dialogue(field, view=req.view)
         with field_lock:
             turn = dialogue.say(req.text)
-        sid, sess = sessions.new(dialogue)
-        sess.last = turn
-        return _turn_json(sid, turn)
+        sid = sessions.new(dialogue, client_of(request), turn) if turn.kind == "question" else None
+        return turn_json(sid, turn)
 
-    @app.post("/clarify")
-    def clarify(req: ClarifyRequest) -> dict[str, Any]:
+    @app.post(
+        "/clarify", response_model=TurnOut, dependencies=guarded, responses=_errors(400, 404, 413, 422, *auth)
+    )
+    def clarify(req: ClarifyRequest) -> dict[str, Any]:  # type: ignore[valid-type]
         """Reply to the pending question of a session (a number, a label, or a description)."""
         sess = sessions.get(req.session_id)
-        if not req.reply.strip():
-            raise HTTPException(422, "empty reply")
         with field_lock:
             turn = sess.dialogue.say(req.reply)
         sess.last = turn
-        return _turn_json(req.session_id, turn)
+        return turn_json(req.session_id, turn)
 
-    @app.get("/views/{view}.png", response_class=Response)
+    @app.get(
+        "/views/{view}.png",
+        response_class=Response,
+        dependencies=guarded,
+        responses={
+            200: {"content": {"image/png": {}}, "description": "The rendered view."},
+            **_errors(404, 422, *auth),
+        },
+    )
     def view_png(
-        view: int,
-        session_id: str | None = Query(None, max_length=64, description="Overlay this session's mask."),
+        view: int = Path(..., ge=0, le=num_views - 1, description=f"View index 0..{num_views - 1}."),
+        track_id: int | None = Query(None, ge=0, description="Overlay this track's mask."),
     ) -> Response:
-        """The rendered view, with the session's current mask overlaid when a session is given."""
-        check_view(view)
+        """The rendered view, with a track's mask overlaid when ``track_id`` is given."""
         mask = None
-        if session_id is not None:
-            sess = sessions.get(session_id)
-            res = sess.last.result if sess.last is not None else None
-            if res is not None:
-                with field_lock:
-                    mask = res.mask if res.view == view else field.query_code(res.code, view).mask
+        if track_id is not None:
+            if track_id not in track_ids:
+                raise HTTPException(404, f"unknown track {track_id}")
+            with field_lock:
+                mask = field.query_instance(track_id, view=view).mask
         with field_lock:
             img = field.overlay(view, mask)
         return Response(_png(img), media_type="image/png")
@@ -210,10 +470,66 @@ def _png(img: np.ndarray) -> bytes:
     return buf.getvalue()
 
 
+def is_loopback(host: str) -> bool:
+    """True when ``host`` names only this machine (127.0.0.0/8, ::1, localhost)."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def bind_socket(host: str, port: int) -> socket.socket:
+    """A listening socket on ``host:port``, or a SaafError naming the option at fault (a busy port or an
+    unknown host used to surface as uvicorn's own message and exit code 3)."""
+    if isinstance(port, bool) or not isinstance(port, int) or not 0 < port < 65536:
+        raise SaafError("--port", f"must be in 1..65535, got {port!r}")
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)
+    except (socket.gaierror, UnicodeError) as e:
+        raise SaafError("--host", f"cannot bind to {host!r}: {e}") from None
+    family, kind, proto, _, addr = infos[0]
+    sock = socket.socket(family, kind, proto)
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        sock.bind(addr)
+        sock.listen(128)
+    except OSError as e:
+        sock.close()
+        what = "--port" if e.errno in (98, 48, 10048, 13) else "--host"  # in use / permission denied
+        raise SaafError(what, f"cannot listen on {host}:{port}: {e.strerror or e}") from None
+    sock.set_inheritable(True)
+    return sock
+
+
+def resolve_token(host: str, token: str | None) -> str | None:
+    """The bearer token: ``token`` or $SAAF_TOKEN; binding beyond loopback without one is refused."""
+    token = token if token is not None else os.environ.get("SAAF_TOKEN") or None
+    if token is None and not is_loopback(host):
+        raise SaafError("--host", f"{host} is reachable from other machines: give --token or set SAAF_TOKEN")
+    return token
+
+
 def serve(
-    field: LanguageField, host: str = "127.0.0.1", port: int = 8000, session_ttl: float = 600.0
+    field: LanguageField,
+    host: str = "127.0.0.1",
+    port: int = 8000,
+    session_ttl: float = 600.0,
+    token: str | None = None,
+    sock: socket.socket | None = None,
 ) -> None:
-    """Run the API with uvicorn until interrupted."""
+    """Run the API with uvicorn until interrupted. ``sock``: an already bound socket (from
+    :func:`bind_socket`, so that the CLI reports a busy port before it prints anything else)."""
     import uvicorn
 
-    uvicorn.run(create_app(field, session_ttl=session_ttl), host=host, port=port, log_level="info")
+    token = resolve_token(host, token)
+    app = create_app(field, session_ttl=session_ttl, token=token)
+    sock = sock or bind_socket(host, port)
+    # Lazy loads (the text encoder: 10 s; the rasterizer extension) happen here, not inside a request.
+    warm = getattr(field.encoder, "encode_texts", None)
+    if warm is not None:
+        warm(["object"])
+    field.overlay(0, None)
+    server = uvicorn.Server(uvicorn.Config(app, log_level="info"))
+    server.run(sockets=[sock])
