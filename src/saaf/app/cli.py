@@ -9,6 +9,7 @@ import sys
 
 import typer
 
+from saaf import threads as thread_policy
 from saaf.errors import SaafError
 
 app = typer.Typer(
@@ -38,8 +39,17 @@ COMMAND_MODULES = [
 
 
 @app.callback()
-def _root() -> None:
+def _root(
+    threads: int | None = typer.Option(
+        None,
+        "--threads",
+        help="Threads for torch and the C++ rasterizer (0 = every usable CPU); default $SAAF_THREADS, "
+        "else 1, the measured safe choice on a shared machine (saaf.threads).",
+    ),
+) -> None:
     """Keeps ``saaf`` a command group even while only one command is registered."""
+    if threads is not None:
+        thread_policy.apply(threads)
 
 
 def _exists(module: str) -> bool:
@@ -56,6 +66,8 @@ def main() -> None:
     """Entry point: user errors print one line and exit 2, never a traceback."""
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     try:
+        # Before any parallel work: torch's inter-op pool can be sized only then (--threads resizes the rest).
+        thread_policy.apply()
         app()
     except SaafError as e:
         print(f"error: {e}", file=sys.stderr)

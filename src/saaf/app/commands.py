@@ -13,9 +13,10 @@ def register(app: typer.Typer) -> None:
         """Print the saaf version and the versions of the libraries it runs on."""
         import torch
 
-        from saaf import __version__
+        from saaf import __version__, threads
 
         typer.echo(f"saaf {__version__} (torch {torch.__version__})")
+        typer.echo(threads.current().describe())
 
     @app.command()
     def fit(
