@@ -7,34 +7,75 @@ import time
 import pytest
 from typer.testing import CliRunner
 
-from saaf.app.cli import app
+from saaf.app.cli import app, main
 from saaf.app.fit import fit
-from saaf.app.presets import build_config, preset_configs, preset_overrides
+from saaf.app.presets import preset_config
 from saaf.errors import SaafError
 from saaf.pipeline import STAGES, Run
 
 
 def test_presets_pick_backends_and_fast_budget():
-    off = preset_configs("offline")
-    assert (off["tracks"].backend, off["labels"].backend, off["features"].encoder) == (
-        "offline",
-        "offline",
-        "simulated",
-    )
-    real = preset_overrides("real")
-    assert (real["tracks"]["backend"], real["labels"]["backend"], real["features"]["encoder"]) == (
-        "sam2",
-        "vlm",
-        "clip",
-    )
-    fast = preset_configs("offline", fast=True)
-    assert fast["splat"].steps < off["splat"].steps
-    assert fast["splat"].max_gaussians <= off["splat"].max_gaussians
-    assert fast["field"].steps < off["field"].steps
+    off = preset_config("offline")
+    assert (off.track.backend, off.label.backend, off.features.encoder) == ("offline", "offline", "simulated")
+    real = preset_config("real")
+    assert (real.track.backend, real.label.backend, real.features.encoder) == ("sam2", "vlm", "clip")
+    fast = preset_config("offline", fast_mode=True)
+    assert fast.splat.steps < off.splat.steps
+    assert fast.splat.max_gaussians <= off.splat.max_gaussians
+    assert fast.field.steps < off.field.steps
+    assert fast.features == off.features and list(fast.by_stage()) == STAGES
     with pytest.raises(SaafError, match="unknown preset"):
-        preset_configs("online")
-    with pytest.raises(SaafError, match="no field"):
-        build_config("field", not_a_field=1)
+        preset_config("online")
+
+
+def test_fit_cli_overrides_any_stage_setting_on_top_of_the_preset(monkeypatch):
+    from saaf.app import fit as fit_module
+
+    got = {}
+    monkeypatch.setattr(fit_module, "fit_and_print", lambda scene, out, config: got.update(cfg=config))
+    args = ["fit", "S", "--out", "R", "--preset", "real", "--fast", "--splat.steps", "77"]
+    args += ["--track.min-frames", "4", "--track.sam2.points-per-side", "8", "--autoencoder.scorer", "gap"]
+    res = CliRunner().invoke(app, args)
+    assert res.exit_code == 0, res.output
+    cfg = got["cfg"]
+    assert (cfg.splat.steps, cfg.track.min_frames, cfg.track.sam2.points_per_side) == (77, 4, 8)
+    assert cfg.autoencoder.scorer == "gap" and cfg.track.backend == "sam2"  # the real preset's backend
+    assert cfg.field.steps == preset_config("real", fast_mode=True).field.steps  # --fast kept
+    assert cfg.splat.refine_start == preset_config("real", fast_mode=True).splat.refine_start
+
+
+def test_fit_help_lists_every_stage_setting_with_its_help():
+    res = CliRunner().invoke(app, ["fit", "--help"], terminal_width=200)
+    assert res.exit_code == 0
+    text = " ".join(res.output.split())
+    for flag in ("--splat.steps", "--track.min-frames", "--track.sam2.device", "--label.max-labels",
+                 "--features.encoder", "--autoencoder.code-dim", "--field.lr"):  # fmt: skip
+        assert flag in text
+    assert "optimisation steps, one train view each" in text  # the help comes from the config's docstring
+
+
+@pytest.mark.parametrize(
+    "args, where, problem",
+    [
+        (["--splat.stepz", "5"], "--splat.stepz", "did you mean --splat.steps"),
+        (["--splat.steps", "many"], "--splat.steps", "invalid literal"),
+        (["--preset", "online"], "--preset", "invalid choice"),
+        (["--track.min-frames", "-1"], "--min-frames", "must be"),
+    ],
+)
+def test_fit_cli_parse_errors_are_one_saaf_error(args, where, problem):
+    res = CliRunner().invoke(app, ["fit", "S", "--out", "R", *args])
+    assert isinstance(res.exception, SaafError), res.output
+    assert res.exception.where == where and problem in res.exception.problem
+
+
+def test_cli_missing_arguments_are_named(capsys, monkeypatch):
+    monkeypatch.setattr("sys.argv", ["saaf", "fit"])
+    with pytest.raises(SystemExit) as e:
+        main()
+    assert e.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["error: saaf fit: missing SCENE, --out (see saaf fit --help)"]
 
 
 def test_fit_wrote_every_stage(small_run):

@@ -148,7 +148,7 @@ def test_cli_splat_command(tiny_scene, tmp_path):
         str(out),
         "--steps",
         "20",
-        "--downscale",
+        "--downscale-factor",
         "2",
         "--test-every",
         "4",

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import importlib
 import importlib.util
-import os
 import sys
 
 import typer
@@ -34,6 +33,7 @@ COMMAND_MODULES = [
     "saaf.field.cli",
     "saaf.query.cli",
     "saaf.eval.cli",
+    "saaf.app.viewer",
     "saaf.app.commands",
 ]
 
@@ -64,7 +64,6 @@ for _name in COMMAND_MODULES:
 
 def main() -> None:
     """Entry point: user errors print one line and exit 2, never a traceback."""
-    os.environ.setdefault("HF_HUB_OFFLINE", "1")
     try:
         # Before any parallel work: torch's inter-op pool can be sized only then (--threads resizes the rest).
         thread_policy.apply()

@@ -2,9 +2,64 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
+from typing import Annotated, Any
 
 import typer
+import tyro
+
+from saaf.app.config_cli import Flat, add_command
+from saaf.app.presets import PipelineConfig, PresetName, offline, preset_config
+from saaf.errors import SaafError
+
+
+def fit(
+    scene: Annotated[Path, tyro.conf.arg(metavar="SCENE")],
+    /,
+    out: Annotated[Path, tyro.conf.arg(aliases=("-o",))],
+    preset: PresetName = "offline",
+    fast: bool = False,
+    config: Flat[PipelineConfig] = offline(),
+) -> None:
+    """Run every stage (splat, tracks, labels, features, autoencoder, field), skipping unchanged ones.
+
+    Every stage setting is an option under the stage's name (--splat.steps 500 --track.min-frames 4);
+    the defaults shown are those of the preset and --fast given on the same command line.
+
+    Args:
+        scene: Scene folder (docs/SCENE_FORMAT.md).
+        out: Run folder to write (created, or resumed if it exists).
+        preset: offline: offline tracker and labeller, SIMULATED image encoder (needs ground truth);
+            real: SAM2, VLM labeller, CLIP.
+        fast: Few optimisation steps and fewer Gaussians (tests, quick looks).
+        config: Every stage's settings.
+    """
+    from saaf.app.fit import fit_and_print
+
+    if config.features.encoder == "simulated":
+        typer.echo("the image encoder is SIMULATED from ground truth (offline preset; not recognition)")
+    fit_and_print(scene, out, config)
+
+
+def _preset_defaults(args: Sequence[str]) -> dict[str, Any]:
+    """The config tree of the preset (and --fast) named in ``args``, as the defaults of the stage options.
+
+    Read before parsing because the stage defaults depend on it; an unknown preset name keeps the
+    offline tree, and tyro then rejects the name among the choices.
+    """
+    name, fast = "offline", False
+    for k, a in enumerate(args):
+        if a == "--preset" and k + 1 < len(args):
+            name = args[k + 1]
+        elif a.startswith("--preset="):
+            name = a.split("=", 1)[1]
+        elif a in ("--fast", "--no-fast"):
+            fast = a == "--fast"
+    try:
+        return {"config": preset_config(name, fast)}
+    except SaafError:
+        return {"config": preset_config("offline", fast)}
 
 
 def register(app: typer.Typer) -> None:
@@ -18,28 +73,7 @@ def register(app: typer.Typer) -> None:
         typer.echo(f"saaf {__version__} (torch {torch.__version__})")
         typer.echo(threads.current().describe())
 
-    @app.command()
-    def fit(
-        scene: Path = typer.Argument(..., help="Scene folder (SCENE_FORMAT layout)."),
-        out: Path = typer.Option(
-            ..., "--out", help="Run folder to write (created, or resumed if it exists)."
-        ),
-        preset: str = typer.Option(
-            "offline",
-            "--preset",
-            help="offline: offline tracker and labeller, SIMULATED image encoder (needs ground truth); "
-            "real: SAM2, VLM labeller, CLIP.",
-        ),
-        fast: bool = typer.Option(
-            False, "--fast", help="Few steps and small resolution (tests, quick looks)."
-        ),
-    ) -> None:
-        """Run every stage (splat, tracks, labels, features, autoencoder, field), skipping unchanged ones."""
-        from saaf.app.fit import fit_and_print
-
-        if preset == "offline":
-            typer.echo("preset offline: the image encoder is SIMULATED from ground truth (not recognition)")
-        fit_and_print(scene, out, preset, fast)
+    add_command(app, "fit", fit, defaults=_preset_defaults)
 
     @app.command()
     def demo(
@@ -56,4 +90,5 @@ def register(app: typer.Typer) -> None:
         clarification dialogue and the evaluation; prints the transcript and where the report is."""
         from saaf.app.fit import demo as run_demo
 
-        run_demo(out, fast=not full)
+        res = run_demo(out, fast=not full)
+        typer.echo(f"look at it in a browser: saaf view {res['run']}")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -9,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from saaf.app.presets import preset_configs, stage_api
+from saaf.app.presets import PipelineConfig, preset_config, run_stage
 from saaf.errors import SaafError
 from saaf.pipeline import STAGES, Run, StageResult
 
@@ -20,12 +21,13 @@ def fit(
     preset: str = "offline",
     fast: bool = False,
     only: Sequence[str] | None = None,
-    configs: dict[str, Any] | None = None,
+    config: PipelineConfig | None = None,
 ) -> list[StageResult]:
     """Run the pipeline's stages on ``scene_root`` into the run folder ``out``.
 
-    ``only`` restricts the stages run (their upstream stages must already be in ``out``); ``configs``
-    replaces the preset's config of any stage it names. Returns one StageResult per stage run, in order.
+    ``config`` is the whole config tree (default: the preset ``preset``, shrunk by ``fast``);
+    ``only`` restricts the stages run (their upstream stages must already be in ``out``). Returns one
+    StageResult per stage run, in order.
     """
     if only is not None:
         unknown = [s for s in only if s not in STAGES]
@@ -35,16 +37,16 @@ def fit(
             )
     if not Path(scene_root).is_dir():
         raise SaafError(scene_root, "scene folder not found")
-    wanted = [s for s in (STAGES if only is None else only) if s not in (configs or {})]
-    cfgs = preset_configs(preset, fast, stages=wanted)
-    cfgs.update(configs or {})
+    cfg = config if config is not None else preset_config(preset, fast)
+    wanted = [s for s in STAGES if only is None or s in only]
+    configs = {s: c for s, c in cfg.by_stage().items() if s in wanted}
+    if importlib.util.find_spec("saaf.app.prerequisites") is not None:
+        # Missing weights, keys or packages are reported before the first stage spends minutes.
+        from saaf.app.prerequisites import check_prerequisites
+
+        check_prerequisites(configs)
     run = Run.create(out, scene_root)
-    results = []
-    for stage in STAGES:
-        if only is not None and stage not in only:
-            continue
-        results.append(stage_api(stage, "runner")(run, cfgs[stage]))
-    return results
+    return [run_stage(stage, run, configs[stage]) for stage in wanted]
 
 
 def summary_table(results: Sequence[StageResult], wall_seconds: float | None = None):
@@ -71,12 +73,12 @@ def _short(v: Any) -> str:
     return s if len(s) <= 24 else s[:21] + "..."
 
 
-def fit_and_print(scene_root: str | Path, out: str | Path, preset: str, fast: bool) -> list[StageResult]:
-    """``fit`` with the summary table printed at the end (what ``saaf fit`` and ``saaf demo`` show)."""
+def fit_and_print(scene_root: str | Path, out: str | Path, config: PipelineConfig) -> list[StageResult]:
+    """``fit`` with the summary table printed at the end (what ``saaf fit`` shows)."""
     from rich.console import Console
 
     t0 = time.perf_counter()
-    results = fit(scene_root, out, preset=preset, fast=fast)
+    results = fit(scene_root, out, config=config)
     Console().print(summary_table(results, time.perf_counter() - t0))
     return results
 

@@ -1,98 +1,117 @@
-"""Named sets of stage configs: ``offline`` (no model weights, simulated image encoder) and ``real``.
+"""Presets as typed config trees: one ``PipelineConfig`` holds every stage's config.
 
-``fast`` shrinks every stage (few steps, small resolution) so that a whole fit of the small built-in
-scene runs in about a minute on one CPU thread; the tests and the demo's quick mode use it.
+``offline`` picks the backends that need no model weights (the image encoder is simulated from ground
+truth); ``real`` picks SAM2, the VLM labeller and CLIP. Every other setting is the stage owner's default.
+``fast`` shrinks the optimisation stages so that a whole fit of the small built-in scene runs in about a
+minute on one CPU thread; the tests and the demo's quick mode use it. ``saaf fit`` parses this tree, so any
+preset value can be overridden on the command line (``--splat.steps 500 --track.min-frames 4``).
 """
 
 from __future__ import annotations
 
-import dataclasses
-import importlib
-from typing import Any
+from collections.abc import Callable
+from dataclasses import dataclass, field, fields, replace
+from typing import Any, Literal, get_args
 
+from saaf.encode.stage import FeaturesConfig, run_features
 from saaf.errors import SaafError
-from saaf.pipeline import STAGES
-
-PRESETS = ("offline", "real")
-
-# Stage name -> (module, config class, entry point ``run_<stage>(run, cfg) -> StageResult``). The configs'
-# defaults are the stage owners' full-quality settings.
-STAGE_API: dict[str, tuple[str, str, str]] = {
-    "splat": ("saaf.splat", "SplatConfig", "run_splat"),
-    "tracks": ("saaf.track", "TrackConfig", "run_track"),
-    "labels": ("saaf.label", "LabelConfig", "run_label"),
-    "features": ("saaf.encode", "FeaturesConfig", "run_features"),
-    "autoencoder": ("saaf.space", "SpaceConfig", "run_autoencoder"),
-    "field": ("saaf.field", "FieldConfig", "run_field"),
-}
-
-# Which backend each preset picks per stage.
-_BACKENDS: dict[str, dict[str, dict[str, Any]]] = {
-    "offline": {
-        "tracks": {"backend": "offline"},
-        "labels": {"backend": "offline"},
-        "features": {"encoder": "simulated"},
-    },
-    "real": {
-        "tracks": {"backend": "sam2"},
-        "labels": {"backend": "vlm"},
-        "features": {"encoder": "clip"},
-    },
-}
-
-# Stage settings both presets change from the stage defaults (none at present: each stage's defaults are
-# its owner's measured choice).
-_COMMON: dict[str, dict[str, Any]] = {}
-
-# What "fast" means per stage: few optimisation steps and fewer Gaussians.
-_FAST: dict[str, dict[str, Any]] = {
-    "splat": {"steps": 500, "init_points": 10_000, "max_gaussians": 20_000, "refine_start": 100},
-    "field": {"steps": 150},
-}
+from saaf.field.train import FieldConfig, run_field
+from saaf.label.stage import LabelConfig, run_label
+from saaf.pipeline import STAGES, Run, StageResult
+from saaf.space.train import SpaceConfig, run_autoencoder
+from saaf.splat.fit import SplatConfig, run_splat
+from saaf.track.tracker import TrackConfig, run_track
 
 
-def stage_api(stage: str, which: str) -> Any:
-    """The ``"config"`` class or the ``"runner"`` entry point of ``stage`` (imported on demand, so a
-    missing stage names itself)."""
-    if stage not in STAGE_API:
-        raise SaafError(stage, f"unknown stage; stages are {', '.join(STAGES)}")
-    module, config, runner = STAGE_API[stage]
-    name = config if which == "config" else runner
-    try:
-        return getattr(importlib.import_module(module), name)
-    except (ImportError, AttributeError) as e:
-        raise SaafError(module, f"stage '{stage}' is not available ({e})") from None
+@dataclass
+class PipelineConfig:
+    """Every stage's config, in pipeline order; a field is named as the command that runs the stage.
 
-
-def build_config(stage: str, **overrides: Any) -> Any:
-    """``<Stage>Config(**overrides)``, with a clear error when an override names no field of it."""
-    cls = stage_api(stage, "config")
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(overrides) - names)
-    if unknown:
-        raise SaafError(f"{cls.__name__}", f"has no field(s) {', '.join(unknown)}")
-    return cls(**overrides)
-
-
-def preset_overrides(preset: str, fast: bool = False) -> dict[str, dict[str, Any]]:
-    """Per-stage field overrides of a preset (plain dicts, no imports)."""
-    if preset not in PRESETS:
-        raise SaafError("--preset", f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
-    out: dict[str, dict[str, Any]] = {s: dict(_COMMON.get(s, {})) for s in STAGES}
-    for stage, kw in _BACKENDS[preset].items():
-        out[stage].update(kw)
-    if fast:
-        for stage, kw in _FAST.items():
-            out[stage].update(kw)
-    return out
-
-
-def preset_configs(
-    preset: str = "offline", fast: bool = False, stages: list[str] | tuple[str, ...] | None = None
-) -> dict[str, Any]:
-    """Stage name -> config instance for ``preset`` ("offline" | "real"); ``fast`` for tests and demos.
-
-    ``stages`` limits the configs built (and the stage packages imported) to those named.
+    Attributes:
+        splat: ``saaf splat``: Gaussians fitted to the train views.
+        track: ``saaf track``: instance tracks with stable ids.
+        label: ``saaf label``: labels per track, specific to supercategory.
+        features: ``saaf features``: image features per (track, frame), text features per label.
+        autoencoder: ``saaf autoencoder``: the metric-learning space and its calibration.
+        field: ``saaf field``: a language feature per Gaussian.
     """
-    overrides = preset_overrides(preset, fast)
-    return {s: build_config(s, **kw) for s, kw in overrides.items() if stages is None or s in stages}
+
+    splat: SplatConfig = field(default_factory=SplatConfig)
+    track: TrackConfig = field(default_factory=TrackConfig)
+    label: LabelConfig = field(default_factory=LabelConfig)
+    features: FeaturesConfig = field(default_factory=FeaturesConfig)
+    autoencoder: SpaceConfig = field(default_factory=SpaceConfig)
+    field: FieldConfig = field(default_factory=FieldConfig)
+
+    def by_stage(self) -> dict[str, Any]:
+        """Stage name (``STAGES``: splat, tracks, labels, ...) -> its config."""
+        return {stage: getattr(self, name) for stage, name in FIELD_OF.items()}
+
+
+# Stage name in the run folder -> the PipelineConfig field (and command) that makes it.
+FIELD_OF = {
+    "splat": "splat",
+    "tracks": "track",
+    "labels": "label",
+    "features": "features",
+    "autoencoder": "autoencoder",
+    "field": "field",
+}
+assert list(FIELD_OF) == STAGES and [f.name for f in fields(PipelineConfig)] == list(FIELD_OF.values())
+
+# Stage name -> ``run_<stage>(run, cfg, force=False) -> StageResult``.
+RUNNERS: dict[str, Callable[..., StageResult]] = {
+    "splat": run_splat,
+    "tracks": run_track,
+    "labels": run_label,
+    "features": run_features,
+    "autoencoder": run_autoencoder,
+    "field": run_field,
+}
+
+
+def offline() -> PipelineConfig:
+    """No model weights: geometric tracker, WordNet labeller, SIMULATED image encoder (needs ground truth)."""
+    return PipelineConfig(
+        track=TrackConfig(backend="offline"),
+        label=LabelConfig(backend="offline"),
+        features=FeaturesConfig(encoder="simulated"),
+    )
+
+
+def real() -> PipelineConfig:
+    """The models: SAM2 tracker, VLM labeller (OpenAI-compatible endpoint), CLIP encoder."""
+    return PipelineConfig(
+        track=TrackConfig(backend="sam2"),
+        label=LabelConfig(backend="vlm"),
+        features=FeaturesConfig(encoder="clip"),
+    )
+
+
+PRESETS: dict[str, Callable[[], PipelineConfig]] = {"offline": offline, "real": real}
+PresetName = Literal["offline", "real"]
+assert set(get_args(PresetName)) == set(PRESETS)
+
+
+def fast(cfg: PipelineConfig) -> PipelineConfig:
+    """``cfg`` with few optimisation steps and fewer Gaussians (tests, the demo, quick looks)."""
+    return replace(
+        cfg,
+        splat=replace(cfg.splat, steps=500, init_points=10_000, max_gaussians=20_000, refine_start=100),
+        field=replace(cfg.field, steps=150),
+    )
+
+
+def preset_config(name: str = "offline", fast_mode: bool = False) -> PipelineConfig:
+    """The config tree of preset ``name`` ("offline" | "real"), shrunk by ``fast`` when ``fast_mode``."""
+    if name not in PRESETS:
+        raise SaafError("--preset", f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}")
+    cfg = PRESETS[name]()
+    return fast(cfg) if fast_mode else cfg
+
+
+def run_stage(stage: str, run: Run, cfg: Any, force: bool = False) -> StageResult:
+    """Run pipeline stage ``stage`` (a name in ``STAGES``) of ``run`` with its config."""
+    if stage not in RUNNERS:
+        raise SaafError(stage, f"unknown stage; stages are {', '.join(STAGES)}")
+    return RUNNERS[stage](run, cfg, force=force)

@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
-import json
 import math
+from json import dumps
 from pathlib import Path
 
 import typer
+
+from saaf.app.config_cli import Flat, RunArg, add_command
+from saaf.eval.evaluate import EvalConfig
 
 
 def print_summary(metrics: dict, report: Path | None = None) -> None:
@@ -50,50 +53,26 @@ def print_summary(metrics: dict, report: Path | None = None) -> None:
         con.print(f"report: {report}")
 
 
-def register(app: typer.Typer) -> None:
-    @app.command("eval")
-    def eval_cmd(
-        run: Path = typer.Argument(..., help="Run folder written by 'saaf fit'."),
-        queries: Path = typer.Option(
-            None,
-            "--queries",
-            help="Queries file in the SCENE_FORMAT layout, anywhere (default: the scene's).",
-        ),
-        views: str = typer.Option(
-            "test", "--views", help="Which views to score: train, test (held out) or all."
-        ),
-        test_every: int = typer.Option(
-            8, "--test-every", help="Every n-th view is held out (as in training)."
-        ),
-        as_json: bool = typer.Option(
-            False, "--json", help="Print metrics.json instead of the summary table."
-        ),
-        ablation: bool = typer.Option(
-            False, "--ablation", help="Also train and score the paper's ablation (best frame x label sets)."
-        ),
-        no_baselines: bool = typer.Option(
-            False,
-            "--no-baselines",
-            help="Score SaaF only (skip the LangSplat-style and raw-feature baselines).",
-        ),
-    ) -> None:
-        """Score SaaF and its baselines against ground truth: retrieval mIoU, ambiguity, clarification,
-        3D boxes and query latency; writes RUN/eval/metrics.json and RUN/eval/report.html."""
-        from saaf.eval.evaluate import EvalConfig, run_eval
-        from saaf.io import read_json
-        from saaf.pipeline import Run
+def evaluate(run: RunArg, /, json: bool = False, config: Flat[EvalConfig] = EvalConfig()) -> None:
+    """Score SaaF and its baselines against ground truth: retrieval mIoU, ambiguity, clarification,
+    3D boxes and query latency; writes RUN/eval/metrics.json and RUN/eval/report.html.
 
-        r = Run.open(run)
-        cfg = EvalConfig(
-            views=views,
-            test_every=test_every,
-            queries=str(queries) if queries else None,
-            baselines=not no_baselines,
-            ablation=ablation,
-        )
-        res = run_eval(r, cfg)
-        metrics = read_json(res.dir / "metrics.json")
-        if as_json:
-            typer.echo(json.dumps(metrics, indent=2))
-        else:
-            print_summary(metrics, res.dir / "report.html")
+    Args:
+        run: Run folder written by 'saaf fit'.
+        json: Print metrics.json instead of the summary table.
+        config: The evaluation's settings.
+    """
+    from saaf.eval.evaluate import run_eval
+    from saaf.io import read_json
+    from saaf.pipeline import Run
+
+    res = run_eval(Run.open(run), config)
+    metrics = read_json(res.dir / "metrics.json")
+    if json:
+        typer.echo(dumps(metrics, indent=2))
+    else:
+        print_summary(metrics, res.dir / "report.html")
+
+
+def register(app: typer.Typer) -> None:
+    add_command(app, "eval", evaluate)

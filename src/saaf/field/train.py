@@ -23,23 +23,24 @@ LOSSES = ("l1", "cos", "l1+cos")
 class FieldConfig:
     """Config of the language-field stage.
 
-    targets:      "best-frame" (the code of each track's best-frame image feature in every frame; the paper)
-                  or "per-frame" (that frame's own image feature; the LangSplat-style target / ablation).
-    steps:        optimisation steps, one training view per step.
-    lr:           Adam learning rate of the per-Gaussian features.
-    loss:         "l1" on the codes, "cos" (1 - cosine), or "l1+cos", on supervised pixels only. L1 is the
-                  default by measurement (benchmarks/field_bench.py, small run, 300 steps): held-out mean
-                  IoU 0.89 vs 0.36 with either cosine variant, which leaves the field far from its targets.
-    normalize_targets: train towards unit-length codes. Queries score the field by cosine only, and the
-                  codes' norms (2-8 for the 8-d space) would otherwise take most of the steps to reach at
-                  Adam's fixed step size; measured on the small run, un-normalised targets left the lemon's
-                  rendered code at cosine 0.83 to its own prototype after 150 steps.
-    scale:        render resolution relative to the scene's images; None = the splat's training scale.
-    autoencoder:  run sub-folder of the space whose codes are the targets.
-    out_name:     run sub-folder (and stage name) written, so that baselines can sit beside "field".
-    test_every:   every n-th view is held out (never trained on).
-    checkpoint_every: steps between resumable checkpoints in the stage's work folder.
-    seed:         seed of the view order and the feature initialisation.
+    Attributes:
+        targets: "best-frame" (the code of each track's best-frame image feature in every frame; the paper)
+            or "per-frame" (that frame's own image feature; the LangSplat-style target / ablation).
+        steps: optimisation steps, one training view per step.
+        lr: Adam learning rate of the per-Gaussian features.
+        loss: "l1" on the codes, "cos" (1 - cosine), or "l1+cos", on supervised pixels only. L1 is the
+            default by measurement (benchmarks/field_bench.py, small run, 300 steps): held-out mean
+            IoU 0.89 vs 0.36 with either cosine variant, which leaves the field far from its targets.
+        normalize_targets: train towards unit-length codes. Queries score the field by cosine only, and the
+            codes' norms (2-8 for the 8-d space) would otherwise take most of the steps to reach at
+            Adam's fixed step size; measured on the small run, un-normalised targets left the lemon's
+            rendered code at cosine 0.83 to its own prototype after 150 steps.
+        scale: render resolution relative to the scene's images; None = the splat's training scale.
+        autoencoder: run sub-folder of the space whose codes are the targets.
+        out_name: run sub-folder (and stage name) written, so that baselines can sit beside "field".
+        test_every: every n-th view is held out (never trained on).
+        checkpoint_every: steps between resumable checkpoints in the stage's work folder.
+        seed: seed of the view order and the feature initialisation.
     """
 
     targets: str = "best-frame"

@@ -7,63 +7,34 @@ from pathlib import Path
 import numpy as np
 import typer
 
+from saaf.app.config_cli import Flat, RunArg, add_command
 from saaf.errors import SaafError
+from saaf.space.train import SpaceConfig
+
+
+def autoencoder(run: RunArg, /, force: bool = False, config: Flat[SpaceConfig] = SpaceConfig()) -> None:
+    """Train the metric-learning autoencoder and calibrate its ambiguity and retrieval thresholds.
+
+    Args:
+        run: Run folder with features/ and labels/.
+        force: Retrain even if inputs and config are unchanged.
+        config: The autoencoder stage's settings; None takes the variant's default.
+    """
+    from saaf.pipeline import Run
+    from saaf.space.train import run_autoencoder
+
+    res = run_autoencoder(Run.open(run), config, force=force)
+    s = res.summary
+    state = "unchanged, skipped" if res.skipped else f"trained in {res.seconds:.1f} s"
+    sim = " [simulated features]" if s.get("simulated") else ""
+    typer.echo(
+        f"{res.dir}: {state}; {s['variant']} d={s['code_dim']} scorer={s['scorer']} "
+        f"threshold={s['threshold']:.4f} tau={s['tau']:.4f} best epoch {s['best_epoch']}{sim}"
+    )
 
 
 def register(app: typer.Typer) -> None:
-    @app.command("autoencoder")
-    def autoencoder(
-        run: Path = typer.Argument(..., help="Run folder with features/ and labels/."),
-        variant: str = typer.Option(
-            "saaf", help="saaf (measured best) | paper (d=3, norm test) | langsplat."
-        ),
-        code_dim: int = typer.Option(None, help="Code dimension d (default: the variant's; paper 3)."),
-        labels: str = typer.Option("multiple", help="Training labels: none | specific | multiple."),
-        epochs: int = typer.Option(None, help="Training epochs (default: the variant's; paper 500)."),
-        lr: float = typer.Option(0.007, help="Adam learning rate."),
-        batch_size: int = typer.Option(None, help="Batch size (default: the variant's; paper 1024)."),
-        margin: float = typer.Option(0.5, help="Negative margin M of the contrastive loss."),
-        recon_weight: float = typer.Option(1.0, help="Weight lambda of the reconstruction loss."),
-        norm_weight: float = typer.Option(
-            None, help="Weight of the explicit norm term (default: variant's)."
-        ),
-        scorer: str = typer.Option(None, help="Ambiguity scorer: norm | gap | count | combined."),
-        threshold: float = typer.Option(None, help="Hand-set ambiguity threshold (on the scorer's scale)."),
-        tau: float = typer.Option(None, help="Hand-set retrieval threshold (cosine)."),
-        out_name: str = typer.Option(
-            "autoencoder", help="Run sub-folder to write (e.g. autoencoder_langsplat)."
-        ),
-        seed: int = typer.Option(0, help="Random seed."),
-        force: bool = typer.Option(False, help="Retrain even if inputs and config are unchanged."),
-    ) -> None:
-        """Train the metric-learning autoencoder and calibrate its ambiguity and retrieval thresholds."""
-        from saaf.pipeline import Run
-        from saaf.space.train import SpaceConfig, run_autoencoder
-
-        cfg = SpaceConfig(
-            variant=variant,
-            code_dim=code_dim,
-            labels=labels,
-            epochs=epochs,
-            lr=lr,
-            batch_size=batch_size,
-            neg_margin=margin,
-            recon_weight=recon_weight,
-            norm_weight=norm_weight,
-            scorer=scorer,
-            threshold=threshold,
-            tau=tau,
-            out_name=out_name,
-            seed=seed,
-        )
-        res = run_autoencoder(Run.open(run), cfg, force=force)
-        s = res.summary
-        state = "unchanged, skipped" if res.skipped else f"trained in {res.seconds:.1f} s"
-        sim = " [simulated features]" if s.get("simulated") else ""
-        typer.echo(
-            f"{res.dir}: {state}; {s['variant']} d={s['code_dim']} scorer={s['scorer']} "
-            f"threshold={s['threshold']:.4f} tau={s['tau']:.4f} best epoch {s['best_epoch']}{sim}"
-        )
+    add_command(app, "autoencoder", autoencoder)
 
     @app.command("space")
     def space(

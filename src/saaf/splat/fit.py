@@ -32,23 +32,32 @@ PARAM_KEYS = ("means", "quats", "scales", "opacities", "sh0", "shN")
 class SplatConfig:
     """Settings of ``saaf splat`` (defaults fit the built-in 320x240 scene at half size in minutes).
 
-    steps:            optimisation steps, one train view each.
-    downscale_factor: images and intrinsics are divided by this (2: 160x120 for the built-in scene).
-    max_gaussians:    densification never grows beyond this many Gaussians.
-    init_points:      Gaussians to start from (subsampled COLMAP points, depth points or random).
-    sh_degree:        degree of the view-dependent colour (0 = constant colour, fastest).
-    ssim_lambda:      weight of D-SSIM in the loss ``(1 - l) L1 + l (1 - SSIM)``.
-    lr_*:             Adam learning rates (3DGS values); ``lr_means`` is scaled by the scene size and
-                      decays exponentially to ``lr_means_final`` over the run.
-    init_opacity:     starting opacity of every Gaussian.
-    refine_*:         densification schedule (gsplat DefaultStrategy); refine_stop <= 0 means 70% of steps.
-    grow_grad2d:      image-plane gradient above which a Gaussian is cloned or split.
-    reset_every:      opacity reset period (steps).
-    checkpoint_every: a resumable checkpoint goes to the run's work folder this often.
-    test_every:       every ``test_every``-th view is held out (never trained on) and scored at the end.
-    backend:          rasterizer backend ("auto": gsplat on CUDA, the C++ kernel on CPU).
-    device:           "cpu" or "cuda".
-    seed:             seeds initialisation, view order and splits.
+    Attributes:
+        steps: optimisation steps, one train view each.
+        downscale_factor: images and intrinsics are divided by this (2: 160x120 for the built-in scene).
+        max_gaussians: densification never grows beyond this many Gaussians.
+        init_points: Gaussians to start from (subsampled COLMAP points, depth points or random).
+        sh_degree: degree of the view-dependent colour (0 = constant colour, fastest).
+        ssim_lambda: weight of D-SSIM in the loss ``(1 - l) L1 + l (1 - SSIM)``.
+        lr_means: Adam learning rate of the centres (3DGS value), scaled by the scene size; it decays
+            exponentially to ``lr_means_final`` over the run.
+        lr_means_final: the centres' learning rate at the last step.
+        lr_scales: Adam learning rate of the log-scales (3DGS value).
+        lr_quats: Adam learning rate of the rotations (3DGS value).
+        lr_opacities: Adam learning rate of the opacity logits (3DGS value).
+        lr_sh0: Adam learning rate of the constant colour (3DGS value).
+        lr_shN: Adam learning rate of the higher SH coefficients (3DGS value: lr_sh0 / 20).
+        init_opacity: starting opacity of every Gaussian.
+        refine_start: first step of densification (gsplat DefaultStrategy's refine_start_iter).
+        refine_stop: last step of densification; <= 0 means 70% of the steps.
+        refine_every: steps between densification rounds.
+        grow_grad2d: image-plane gradient above which a Gaussian is cloned or split.
+        reset_every: opacity reset period (steps).
+        checkpoint_every: a resumable checkpoint goes to the run's work folder this often.
+        test_every: every ``test_every``-th view is held out (never trained on) and scored at the end.
+        backend: rasterizer backend ("auto": gsplat on CUDA, the C++ kernel on CPU).
+        device: "cpu" or "cuda".
+        seed: seeds initialisation, view order and splits.
     """
 
     steps: int = 2000
