@@ -27,20 +27,21 @@ from saaf.track.base import FrameData, Masks, Propagator, Segmenter
 class OfflineSegmenterConfig:
     """Thresholds of the geometric segmenter (relative ones scale with depth, so scenes of any size work).
 
-    depth_jump: neighbouring pixels whose depths differ by more than this fraction of their depth are cut.
-    color_jump: RGB distance (0..sqrt 3) that, weighted with the depth jump, cuts an edge:
-        ``dz / depth_jump + drgb / color_jump > 1``; > sqrt 3 means colour alone never cuts.
-    plane_min_frac: a plane is a proposal when it holds at least this fraction of the image.
-    plane_dist: inlier distance to a plane as a fraction of depth.
-    plane_normal_deg: inliers' surface normals lie within this angle of the plane normal.
-    max_planes: at most this many planes per frame.
-    min_area: proposals smaller than this fraction of the image are dropped.
-    ransac_iters: RANSAC hypotheses per plane.
-    concave_fold: ``1 - cos`` of the angle between neighbours' normals at a concave crease that cuts
-        (0.3: about 45 degrees), weighted with the depth and colour terms.
-    bridge_px: regions joined by a neck thinner than about twice this many pixels are split there.
-    smooth_px: radius of the median filter applied to depth first (0: none).
-    seed: RANSAC seed (proposals are deterministic).
+    Attributes:
+        depth_jump: neighbouring pixels whose depths differ by more than this fraction of their depth are cut.
+        color_jump: RGB distance (0..sqrt 3) that, weighted with the depth jump, cuts an edge:
+            ``dz / depth_jump + drgb / color_jump > 1``; > sqrt 3 means colour alone never cuts.
+        plane_min_frac: a plane is a proposal when it holds at least this fraction of the image.
+        plane_dist: inlier distance to a plane as a fraction of depth.
+        plane_normal_deg: inliers' surface normals lie within this angle of the plane normal.
+        max_planes: at most this many planes per frame.
+        min_area: proposals smaller than this fraction of the image are dropped.
+        ransac_iters: RANSAC hypotheses per plane.
+        concave_fold: ``1 - cos`` of the angle between neighbours' normals at a concave crease that cuts
+            (0.3: about 45 degrees), weighted with the depth and colour terms.
+        bridge_px: regions joined by a neck thinner than about twice this many pixels are split there.
+        smooth_px: radius of the median filter applied to depth first (0: none).
+        seed: RANSAC seed (proposals are deterministic).
     """
 
     depth_jump: float = 0.03
@@ -263,9 +264,10 @@ def _merge_enclosed(regions: list[np.ndarray]) -> list[np.ndarray]:
 class OfflinePropagatorConfig:
     """Reprojection settings.
 
-    depth_tol: a target pixel takes a source id when the reprojected depth agrees with the source depth
-        within this fraction of the depth (the occlusion test).
-    close_px: radius of the morphological closing that fills pinholes of reprojected masks.
+    Attributes:
+        depth_tol: a target pixel takes a source id when the reprojected depth agrees with the source depth
+            within this fraction of the depth (the occlusion test).
+        close_px: radius of the morphological closing that fills pinholes of reprojected masks.
     """
 
     depth_tol: float = 0.03
