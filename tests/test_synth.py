@@ -542,3 +542,30 @@ def test_cli_variant_options(tmp_path: Path):
     assert v["style"] == "varied" and (out / "keep.txt").read_text() == "mine"
     res = runner.invoke(app, ["synth", str(tmp_path / "t"), "--layout", "heap"])
     assert isinstance(res.exception, SaafError) and res.exception.where == "--layout"
+
+
+def test_suite_query_sets_are_held_out():
+    """benchmarks/suite/: every object is a catalogue name (or a surface) and no wording copies a label,
+    a category, a description or a space-bench paraphrase."""
+    root = Path(__file__).resolve().parents[1] / "benchmarks"
+    files = sorted((root / "suite").glob("*.json"))
+    assert len(files) >= 8
+    used = set()
+    para = json.loads((root / "paraphrases.json").read_text())
+    taken = {
+        t.casefold()
+        for group in ("labels", "categories", "supercategories")
+        for v in para[group].values()
+        for t in v
+    }
+    taken |= {t.casefold() for g in para["groups"] for t in g["texts"]}
+    for s in CATALOGUE.values():
+        taken |= {x.casefold() for x in (s.label, s.category, s.description, *s.supercategories)}
+    for f in files:
+        data = json.loads(f.read_text())
+        assert data["family"] == f.stem and data["queries"]
+        for q in data["queries"]:
+            assert q["objects"] and set(q["objects"]) <= set(CATALOGUE) | {"table", "floor", "wall"}, q
+            assert q["text"].casefold() not in taken, q["text"]
+            used |= set(q["objects"])
+    assert len(used & set(CATALOGUE)) >= 20
