@@ -246,8 +246,8 @@ def test_gaussians_checkpoint_and_ply_round_trip(tmp_path):
 
     names = [p.name for p in PlyData.read(str(tmp_path / "gaussians.ply"))["vertex"].properties]
     assert names[:9] == ["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2"]
-    assert names[9:18] == [f"f_rest_{i}" for i in range(9)]
-    assert names[18:] == ["opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"]
+    assert names[9:54] == [f"f_rest_{i}" for i in range(45)]  # always 45, as the reference loader asserts
+    assert names[54:] == ["opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"]
     # f_rest is channel-major (3DGS): f_rest_0..2 are red's three degree-1 coefficients
     np.testing.assert_allclose(raw["shN"], g.shN.numpy(), rtol=1e-6)
     ply = Gaussians.load(tmp_path / "gaussians.ply")

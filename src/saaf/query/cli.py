@@ -53,12 +53,15 @@ def register(app: typer.Typer) -> None:
         autoencoder: str = typer.Option("autoencoder", help="Run sub-folder of the feature space."),
     ) -> None:
         """Answer one query: ambiguity, candidates, and for a specific query its mask and 3D box."""
+        from saaf.encode.text_cache import check_texts
         from saaf.io import write_png
 
+        check_texts([text])  # before anything is loaded or printed
         if out is not None and view is None:
             raise SaafError("--out", "needs --view to know which view to draw the mask in")
+        if out is not None and out.is_dir():
+            raise SaafError(out, "is a folder; --out names the PNG file to write")
         lf = _load(run, field, autoencoder)
-        _simulated_note(lf)
         res = lf.query(text, view=view)
         if out is not None:
             write_png(out, lf.overlay(view, res.mask))
@@ -68,6 +71,7 @@ def register(app: typer.Typer) -> None:
             typer.echo(_describe(res))
             if out is not None:
                 typer.echo(f"  wrote {out}")
+        _simulated_note(lf)  # after the answer: a later error line must not follow a note
 
     @app.command("chat")
     def chat_cmd(
@@ -83,18 +87,30 @@ def register(app: typer.Typer) -> None:
         """Interactive queries with clarification: ask for an object; an ambiguous one gets a question."""
         import readline
 
+        from saaf.encode.text_cache import check_texts
         from saaf.io import write_png
         from saaf.query.dialogue import Dialogue
 
-        lf = _load(run, field, autoencoder)
-        _simulated_note(lf)
         hist = history.expanduser()
+        if hist.exists() and not hist.is_file():
+            raise SaafError(history, "is not a file; --history names the readline history file")
+        if out is not None and Path(out).exists() and not Path(out).is_dir():
+            raise SaafError(out, "is a file; --out names the folder for mask PNGs")
+        lf = _load(run, field, autoencoder)
         if hist.exists():
-            readline.read_history_file(hist)
+            try:
+                readline.read_history_file(hist)
+            except OSError as e:
+                raise SaafError(history, f"unreadable history file ({e.strerror or e})") from None
         # Lines are added by hand so that piped (non-terminal) sessions are kept in the history too.
         readline.set_auto_history(False)
         dialogue = Dialogue(lf, view=view)
-        typer.echo(f"saaf chat on {run} (view {view}); empty line or Ctrl-D quits.")
+        sim = (
+            "; the image encoder is simulated from ground truth"
+            if getattr(lf.encoder, "simulated", False)
+            else ""
+        )
+        typer.echo(f"saaf chat on {run} (view {view}{sim}); empty line or Ctrl-D quits.")
         n = 0
         try:
             while True:
@@ -102,6 +118,9 @@ def register(app: typer.Typer) -> None:
                     line = input("you> ").strip()
                 except EOFError:
                     break
+                except UnicodeDecodeError:
+                    raise SaafError("stdin", "the input is not UTF-8 text") from None
+                check_texts([line])
                 if not line:
                     break
                 readline.add_history(line)
@@ -126,12 +145,19 @@ def register(app: typer.Typer) -> None:
         field: str = typer.Option("field", help="Run sub-folder of the language field."),
         autoencoder: str = typer.Option("autoencoder", help="Run sub-folder of the feature space."),
         session_ttl: float = typer.Option(600.0, help="Seconds an unused dialogue session is kept."),
+        token: str = typer.Option(
+            None,
+            help="Bearer token every request must carry (default $SAAF_TOKEN; required beyond loopback).",
+        ),
     ) -> None:
         """Serve the JSON HTTP API (POST /query, POST /clarify, GET /views/{i}.png, /docs, /openapi.json)."""
-        from saaf.app.server import serve
+        from saaf.app.server import bind_socket, resolve_token, serve
+        from saaf.pipeline import check_range
 
-        if not 0 < port < 65536:
-            raise SaafError("--port", f"must be in 1..65535, got {port}")
+        # Every option is checked, and the port bound, before anything is loaded or printed.
+        check_range("--session-ttl", session_ttl, above=0)
+        token = resolve_token(host, token)
+        sock = bind_socket(host, port)
         lf = _load(run, field, autoencoder)
         _simulated_note(lf)
-        serve(lf, host=host, port=port, session_ttl=session_ttl)
+        serve(lf, host=host, port=port, session_ttl=session_ttl, token=token, sock=sock)

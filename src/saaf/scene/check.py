@@ -107,7 +107,9 @@ def _check_map_file(path: Path, cam, kind: str, problems: list[Problem]) -> None
     try:
         with Image.open(path) as im:
             (w, h), mode = im.size, im.mode
-    except (UnidentifiedImageError, OSError) as e:
+            # Decoded in full: a truncated or garbled PNG has a sound header and fails only here.
+            im.load()
+    except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as e:
         problems.append(Problem(str(path), f"unreadable {kind} ({e})"))
         return
     if (w, h) != (cam.width, cam.height):
@@ -117,6 +119,25 @@ def _check_map_file(path: Path, cam, kind: str, problems: list[Problem]) -> None
     if kind != "image" and mode not in _SINGLE_CHANNEL_MODES:
         problems.append(
             Problem(str(path), f"{kind} map must be a single-channel integer PNG, got mode {mode}")
+        )
+
+
+def distorted_views(scene: Scene) -> list[int]:
+    """Indices of frames whose camera has lens distortion."""
+    return [f.index for f in scene.frames if np.any(np.asarray(f.camera.dist) != 0)]
+
+
+def require_pinhole(scene: Scene, purpose: str) -> None:
+    """A SaafError when a frame has lens distortion: saaf renders and reprojects pinhole cameras, and
+    fitting distorted images to them would silently misplace every Gaussian near the image border."""
+    bad = distorted_views(scene)
+    if bad:
+        f = scene.frames[bad[0]]
+        k = ", ".join(f"{n}={v:g}" for n, v in zip(("k1", "k2", "p1", "p2"), f.camera.dist, strict=False))
+        raise SaafError(
+            scene.extra.get("cameras_file", scene.root),
+            f"{len(bad)} of {len(scene.frames)} views have lens distortion (view {f.index}: {k}); {purpose} "
+            "needs pinhole cameras: undistort the images first (e.g. 'colmap image_undistorter')",
         )
 
 
@@ -239,7 +260,7 @@ def check_scene(
     if not report.ok:
         return report
     with_maps = [f.index for f in scene.frames if f.depth_path is not None and f.instance_path is not None]
-    distorted = [i for i in with_maps if np.any(scene.frames[i].camera.dist != 0)]
+    distorted = [i for i in distorted_views(scene) if i in set(with_maps)]
     if distorted:
         report.warnings.append(
             f"{len(distorted)} views with lens distortion left out of the reprojection check"

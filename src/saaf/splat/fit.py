@@ -304,6 +304,9 @@ def fit_scene(
     t0 = time.perf_counter()
     if len(scene.frames) == 0:
         raise SaafError(scene.root, "scene has no frames")
+    from saaf.scene.check import require_pinhole
+
+    require_pinhole(scene, "fitting Gaussians")  # the rasterizer would ignore the distortion
     train_idx, test_idx = scene.split(cfg.test_every)
     if not train_idx:
         raise SaafError("--test-every", "no train views are left after holding out the test views")

@@ -106,7 +106,8 @@ class Gaussians:
     def to_ply(self, path: str | Path) -> None:
         """Standard 3DGS PLY (opens in common splat viewers)."""
         c = self.to_checkpoint()
-        write_ply(path, *(c[k].numpy() for k in ("means", "quats", "scales", "opacities", "sh0", "shN")))
+        keys = ("means", "quats", "scales", "opacities", "sh0", "shN")
+        write_ply(path, *(c[k].numpy() for k in keys), background=self.background)
 
     @classmethod
     def from_ply(cls, path: str | Path) -> Gaussians:
@@ -116,6 +117,8 @@ class Gaussians:
             scales=torch.from_numpy(d["log_scales"]),
             opacities=torch.from_numpy(d["logit_opacities"]),
             sh_degree=int(d["sh_degree"]),
+            # A PLY from another tool has no background comment: black, as those tools render.
+            background=d["background"] or (0.0, 0.0, 0.0),
             **t,
         )
         g.validate(path)

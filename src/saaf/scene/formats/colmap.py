@@ -162,7 +162,7 @@ def _guard(path: Path, reader):
         return reader(path)
     except SaafError:
         raise
-    except (struct.error, ValueError, IndexError, UnicodeDecodeError) as e:
+    except (struct.error, ValueError, IndexError, UnicodeDecodeError, OverflowError) as e:
         raise SaafError(path, f"malformed COLMAP model file ({e})") from None
 
 
@@ -226,8 +226,15 @@ def _read_points_txt(path: Path) -> tuple[np.ndarray, np.ndarray]:
         el = ln.split()
         if not el:
             continue
-        xyz.append([float(x) for x in el[1:4]])
-        rgb.append([int(x) for x in el[4:7]])
+        if len(el) < 7:
+            raise SaafError(path, f"point line needs POINT3D_ID X Y Z R G B ...: {ln[:80]!r}")
+        p, c = [float(x) for x in el[1:4]], [int(x) for x in el[4:7]]
+        if not all(np.isfinite(p)):
+            raise SaafError(path, f"point {el[0]}: coordinates must be finite, got {el[1:4]}")
+        if not all(0 <= v <= 255 for v in c):
+            raise SaafError(path, f"point {el[0]}: colour must be 0..255 per channel, got {el[4:7]}")
+        xyz.append(p)
+        rgb.append(c)
     return np.asarray(xyz, np.float64).reshape(-1, 3), np.asarray(rgb, np.uint8).reshape(-1, 3)
 
 
@@ -244,6 +251,7 @@ def _read_cameras_bin(path: Path) -> dict[int, ColmapCamera]:
     cams = {}
     with open(path, "rb") as f:
         (count,) = _unpack(f, "Q")
+        _check_count(path, f, count, struct.calcsize("<iiQQ") + 3 * 8, "cameras")
         for _ in range(count):
             cam_id, model_id, width, height = _unpack(f, "iiQQ")
             if model_id not in MODEL_BY_ID:
@@ -262,6 +270,7 @@ def _read_images_bin(path: Path) -> dict[int, ColmapImage]:
     images = {}
     with open(path, "rb") as f:
         (count,) = _unpack(f, "Q")
+        _check_count(path, f, count, struct.calcsize("<idddddddi") + 1 + 8, "images")
         for _ in range(count):
             img_id, qw, qx, qy, qz, tx, ty, tz, cam_id = _unpack(f, "idddddddi")
             name = bytearray()
@@ -277,9 +286,24 @@ def _read_images_bin(path: Path) -> dict[int, ColmapImage]:
     return images
 
 
+# Bytes of one points3D.bin record without its track: id, xyz, rgb, error, track length.
+_POINT_RECORD = struct.calcsize("<QdddBBBdQ")
+
+
+def _check_count(path: Path, f: BinaryIO, count: int, min_record: int, what: str) -> None:
+    """A header count the rest of the file cannot hold is refused before anything is allocated for it
+    (a garbled count of 10^12 points once asked for terabytes)."""
+    left = os.fstat(f.fileno()).st_size - f.tell()
+    if count * min_record > left:
+        raise SaafError(
+            path, f"claims {count} {what} but its {left} remaining bytes hold at most {left // min_record}"
+        )
+
+
 def _read_points_bin(path: Path) -> tuple[np.ndarray, np.ndarray]:
     with open(path, "rb") as f:
         (count,) = _unpack(f, "Q")
+        _check_count(path, f, count, _POINT_RECORD, "points")
         xyz = np.empty((count, 3), np.float64)
         rgb = np.empty((count, 3), np.uint8)
         for k in range(count):
@@ -362,8 +386,13 @@ def model_cameras(model: ColmapModel) -> list[tuple[str, Camera]]:
     where = model.path / ("images.bin" if model.binary else "images.txt")
     out = []
     for im in sorted(model.images.values(), key=lambda im: im.name):
+        finite = np.all(np.isfinite(im.qvec)) and np.all(np.isfinite(im.tvec))
+        if not finite or np.linalg.norm(im.qvec) < 1e-12:  # scipy raises on a zero quaternion
+            raise SaafError(
+                where, f"image {im.id} ({im.name}): pose needs a finite, non-zero quaternion and translation"
+            )
         R = qvec_to_rotmat(im.qvec)
-        if not (np.all(np.isfinite(im.qvec)) and np.all(np.isfinite(im.tvec))) or not is_rotation(R):
+        if not is_rotation(R):
             raise SaafError(
                 where, f"image {im.id} ({im.name}): pose is not a finite rotation and translation"
             )

@@ -6,6 +6,7 @@ Poses are camera-to-world in OpenGL axes; they are converted to OpenCV world-to-
 
 from __future__ import annotations
 
+import logging
 import math
 import os
 from pathlib import Path
@@ -17,6 +18,9 @@ from saaf.errors import SaafError
 from saaf.io import read_json, write_json
 from saaf.scene.camera import Camera, is_rotation
 from saaf.scene.scene import Frame, Scene
+
+log = logging.getLogger(__name__)
+_NOTED: set[str] = set()  # scene roots whose split note was printed (scenes load many times a command)
 
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".PNG", ".JPG", ".JPEG")
 # Split files of the NeRF-synthetic layout, in the order their frames are concatenated.
@@ -215,7 +219,9 @@ def split_files(root: Path) -> dict[str, Path]:
 def read_split_transforms(root: Path, background: tuple[float, float, float]) -> Scene:
     """A NeRF-synthetic scene: frames of train, val and test files, in that order, with their split kept.
 
-    The test split is ``transforms_test.json``, or the val file when there is no test file.
+    The test split is ``transforms_test.json``, or the val file when there is no test file. With
+    neither, the scene keeps no split of its own, so that ``--test-every`` holds out views as for any
+    other scene (it used to be ignored silently, leaving no held-out view), and a note says so.
     """
     files = split_files(root)
     frames: list[Frame] = []
@@ -230,17 +236,26 @@ def read_split_transforms(root: Path, background: tuple[float, float, float]) ->
         # Blender exports reuse r_0, r_1, ... in every split; names must identify a frame.
         for f in frames:
             f.name = f"{Path(f.image_path).parent.name}_{f.name}"
-    test = by_split.get("test", by_split.get("val", []))
-    split = {"train": by_split.get("train", []), "test": test}
-    if "test" in by_split and "val" in by_split:
-        split["val"] = by_split["val"]
+    extra: dict[str, Any] = {"cameras_file": str(next(iter(files.values())).resolve())}
+    if "test" in by_split or "val" in by_split:
+        test = by_split.get("test", by_split.get("val", []))
+        split = {"train": by_split.get("train", []), "test": test}
+        if "test" in by_split and "val" in by_split:
+            split["val"] = by_split["val"]
+        extra["split"] = split
+    elif str(root) not in _NOTED:
+        _NOTED.add(str(root))
+        log.warning(
+            "note: %s has no transforms_test.json or transforms_val.json; --test-every holds out views",
+            root,
+        )
     return Scene(
         root=root.resolve(),
         frames=frames,
         source_format="nerf-synthetic",
         depth_unit_scale=scale,
         background_color=tuple(float(c) for c in background),
-        extra={"split": split, "cameras_file": str(next(iter(files.values())).resolve())},
+        extra=extra,
     )
 
 
