@@ -50,7 +50,7 @@ class OfflineSegmenterConfig:
     plane_dist: float = 0.008
     plane_normal_deg: float = 20.0
     max_planes: int = 4
-    min_area: float = 0.002
+    min_area: float = 0.001
     ransac_iters: int = 200
     concave_fold: float = 0.3
     bridge_px: int = 2
@@ -99,27 +99,45 @@ class OfflineSegmenter(Segmenter):
         normals = _normals(points, valid)
         has_normal = valid & np.any(normals != 0, -1)
         planes = self._planes(points, normals, has_normal, depth)
-        props = [m for m in planes]
         # Pixels without a normal (the image border, next to unknown depth) join a neighbour at the end.
         rest = has_normal.copy()
         for m in planes:
             rest &= ~m
-        props += self._regions(image, depth, points, normals, rest)
-        min_px = self.cfg.min_area * h * w
-        props = [m for m in props if m.sum() >= min_px]
-        props.sort(key=lambda m: -int(m.sum()))
-        return self._fill_gaps(props, valid)
+        regions = self._regions(image, depth, points, normals, rest)
+        min_px = self._min_px(h, w)
+        props = [(m, True) for m in planes] + [(m, False) for m in regions]
+        props = [p for p in props if p[0].sum() >= min_px]
+        props.sort(key=lambda p: -int(p[0].sum()))
+        return self._fill_gaps([m for m, _ in props], [flat for _, flat in props], valid)
 
-    def _fill_gaps(self, props: list[np.ndarray], valid: np.ndarray) -> list[np.ndarray]:
+    def _min_px(self, h: int, w: int) -> float:
+        """Smallest proposal in pixels: ``min_area`` of the image, and never less than a square of
+        ``2 bridge_px + 1`` pixels a side (normals come from differences 2 px either side; a smaller
+        region has no interior and is an edge artefact, as rendered depth shows on tiny images)."""
+        return max(self.cfg.min_area * h * w, (2 * self.cfg.bridge_px + 1) ** 2)
+
+    def _fill_gaps(
+        self, props: list[np.ndarray], is_plane: list[bool], valid: np.ndarray
+    ) -> list[np.ndarray]:
         """Give unclaimed pixels near a proposal (the image border, where normals are undefined, and
-        single-pixel cracks) to the nearest proposal."""
+        thin cracks) to the nearest proposal.
+
+        A plane never grows over an unclaimed blob thicker than a crack (it survives an opening of
+        ``bridge_px``): that is what was too small to propose here, typically a small object, and the
+        table's rim over it would hand it to the table's track in the next frames (measured: a sphere
+        of ~200 px at 320x240 went 95 % into the floor's track). An object's proposal still takes the
+        blobs beside it: its own small parts (a mug's handle cut off at the crease).
+        """
         if not props:
             return props
         lab = np.zeros(valid.shape, np.int32)
         for k, m in enumerate(props):
             lab[m] = k + 1
         dist, (ri, ci) = ndimage.distance_transform_edt(lab == 0, return_indices=True)
+        blobs = ndimage.binary_opening(valid & (lab == 0), iterations=self.cfg.bridge_px)
+        plane_lab = np.array([False, *is_plane])
         grow = valid & (lab == 0) & (dist <= self.cfg.bridge_px)
+        grow &= ~(blobs & plane_lab[lab[ri, ci]])
         lab[grow] = lab[ri[grow], ci[grow]]
         return [lab == k + 1 for k in range(len(props))]
 
@@ -208,12 +226,12 @@ class OfflineSegmenter(Segmenter):
         labels = labels.reshape(h, w)
         labels[~rest] = -1
         uniq, counts = np.unique(labels[rest], return_counts=True)
-        min_px = cfg.min_area * h * w
+        min_px = self._min_px(h, w)
         out = []
         for u, n in zip(uniq, counts, strict=True):
             if n >= min_px:
                 out += self._split_bridges(labels == u, min_px)
-        return _merge_enclosed(out)
+        return _merge_enclosed(out, points, depth, cfg.plane_dist)
 
     def _split_bridges(self, region: np.ndarray, min_px: float) -> list[np.ndarray]:
         """Cut thin bridges (two touching objects meet in a few pixels where depth is continuous).
@@ -237,16 +255,27 @@ class OfflineSegmenter(Segmenter):
         return [region & (owner == k) for k in big]
 
 
-def _merge_enclosed(regions: list[np.ndarray]) -> list[np.ndarray]:
+def _merge_enclosed(
+    regions: list[np.ndarray], points: np.ndarray, depth: np.ndarray, plane_dist: float
+) -> list[np.ndarray]:
     """Merge a region lying in a hole of another into it: the inside of a mug or bowl is cut from its
-    outside by the depth jump at the rim, yet it belongs to the same object (planes are not passed
-    here: every object lies in a hole of the table)."""
+    outside by the depth jump at the rim, yet it belongs to the same object.
+
+    Planes found by RANSAC are not passed here (every object lies in a hole of the table), and a region
+    that is itself flat (a surface RANSAC missed: a fifth plane, a patch of noisy depth) never takes in
+    what lies in its holes: a small object standing on it is not its cavity.
+    """
     regions = sorted(regions, key=lambda m: -int(m.sum()))
     filled = [ndimage.binary_fill_holes(m) for m in regions]
+    flat: dict[int, bool] = {}
     owner = list(range(len(regions)))
     for i in range(len(regions)):
         for j in range(len(regions)):
             if i != j and owner[j] == j and not np.any(regions[i] & ~filled[j]):
+                if j not in flat:
+                    flat[j] = _is_flat(points[regions[j]], depth[regions[j]], plane_dist)
+                if flat[j]:
+                    continue
                 owner[i] = j
                 break
     out = []
@@ -258,6 +287,35 @@ def _merge_enclosed(regions: list[np.ndarray]) -> list[np.ndarray]:
                     m |= regions[i]
             out.append(m)
     return out
+
+
+def _is_flat(points: np.ndarray, z: np.ndarray, plane_dist: float, min_on: float = 0.8) -> bool:
+    """Whether ``min_on`` of [N, 3] points lie within ``plane_dist`` x depth of one plane."""
+    return len(points) >= 10 and fit_plane(points, plane_dist * z)[2] >= min_on
+
+
+def fit_plane(points: np.ndarray, tol: np.ndarray, rounds: int = 2) -> tuple[np.ndarray, float, float, float]:
+    """Robust plane through [N, 3] points: (unit normal, offset, fraction of points within ``tol`` [N]
+    of it, in-plane spread of those inliers (second singular value per sqrt point, metres)).
+
+    Refit on the inliers a few times: a floor track with a strip of wall leaking into it would tilt
+    a plain least-squares fit off both.
+    """
+    inl = np.ones(len(points), bool)
+    n, d = np.array([0.0, 0.0, 1.0]), 0.0
+    for _ in range(rounds + 1):
+        q = points[inl]
+        centre = np.median(q, 0)
+        n = np.linalg.svd(q - centre, full_matrices=False)[2][2]
+        d = float(-n @ centre)
+        new = np.abs(points @ n + d) < tol
+        if new.sum() < 3 or np.array_equal(new, inl):
+            break
+        inl = new
+    on = np.abs(points @ n + d) < tol
+    q = points[on] if on.sum() >= 3 else points
+    sv = np.linalg.svd(q - q.mean(0), full_matrices=False)[1]
+    return n, d, float(on.mean()), float(sv[1] / np.sqrt(len(q)))
 
 
 @dataclass

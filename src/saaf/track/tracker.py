@@ -23,7 +23,7 @@ from saaf.io import read_json, read_npz, write_json, write_npz
 from saaf.pipeline import Run, StageResult, check_range, option_name
 from saaf.scene.scene import Scene
 from saaf.track.base import FrameData, Masks, Propagator, Segmenter
-from saaf.track.offline import OfflinePropagatorConfig, OfflineSegmenterConfig
+from saaf.track.offline import OfflinePropagatorConfig, OfflineSegmenterConfig, fit_plane
 from saaf.track.sam2 import Sam2Config
 
 
@@ -62,7 +62,7 @@ class TrackConfig:
     absorb_frac: float = 0.5
     num_sources: int = 3
     min_frames: int = 3
-    min_area: float = 0.003
+    min_area: float = 0.0015
     merge_overlap: float = 0.5
     merge_voxel: float = 0.01
     top_k: int = 5
@@ -558,8 +558,11 @@ def _merge_3d(maps: dict[int, np.ndarray], frames: FrameData, cfg: TrackConfig) 
             # A track lost (occluded, out of view) and found again from the other side covers other
             # surfaces of the same box in space, and never shares a frame with its first half.
             respawned = frames_of[a].isdisjoint(frames_of[b]) and _box_iou(boxes[a], boxes[b]) >= 0.3
+            # An object standing on a surface shares the voxels of its base with it, and a small one
+            # little else: a flat track takes in only what lies on its plane (same_plane above).
+            on_surface = planes[b] is not None and planes[a] is None
             shared = np.intersect1d(vox[a], vox[b], assume_unique=True).size
-            if same_plane or respawned or shared >= cfg.merge_overlap * vox[a].size:
+            if same_plane or respawned or (not on_surface and shared >= cfg.merge_overlap * vox[a].size):
                 parent[root(a)] = root(b)
                 merges += 1
     if merges:
@@ -577,39 +580,13 @@ def _box_iou(a: np.ndarray, b: np.ndarray) -> float:
     return float(inter / union) if union > 0 else 0.0
 
 
-def _fit_plane(
-    points: np.ndarray, tol: np.ndarray, rounds: int = 2
-) -> tuple[np.ndarray, float, float, float]:
-    """Robust plane through [N, 3] points: (unit normal, offset, fraction of points within ``tol`` [N]
-    of it, in-plane spread of those inliers (second singular value per sqrt point, metres)).
-
-    Refit on the inliers a few times: a floor track with a strip of wall leaking into it would tilt
-    a plain least-squares fit off both.
-    """
-    inl = np.ones(len(points), bool)
-    n, d = np.array([0.0, 0.0, 1.0]), 0.0
-    for _ in range(rounds + 1):
-        q = points[inl]
-        centre = np.median(q, 0)
-        n = np.linalg.svd(q - centre, full_matrices=False)[2][2]
-        d = float(-n @ centre)
-        new = np.abs(points @ n + d) < tol
-        if new.sum() < 3 or np.array_equal(new, inl):
-            break
-        inl = new
-    on = np.abs(points @ n + d) < tol
-    q = points[on] if on.sum() >= 3 else points
-    sv = np.linalg.svd(q - q.mean(0), full_matrices=False)[1]
-    return n, d, float(on.mean()), float(sv[1] / np.sqrt(len(q)))
-
-
 def _plane_of(points: np.ndarray, tol: np.ndarray) -> tuple[np.ndarray, float] | None:
     """(normal, offset) when [N, 3] points form a large flat patch (floor, wall, table top: seen
     piecewise from different views they must still become one track), else None. ``tol`` [N] is the
     flatness tolerance per point."""
     if len(points) < 50:
         return None
-    n, d, on_plane, spread = _fit_plane(points, tol)
+    n, d, on_plane, spread = fit_plane(points, tol)
     # Robust to a few stray pixels (a track's mask leaking over an edge): most points must be on it.
     if on_plane < 0.8 or spread < 3 * np.median(tol):
         return None
@@ -643,7 +620,7 @@ def mark_background(
         span = max((rows.max() - rows.min() + 1) / h, (cols.max() - cols.min() + 1) / w)
         if border.get(t, 0) < cfg.surface_border * len(a) or span < cfg.surface_span:
             continue
-        n, d, on_plane, _ = _fit_plane(pts[t], FLAT_TOL * zs[t])
+        n, d, on_plane, _ = fit_plane(pts[t], FLAT_TOL * zs[t])
         if on_plane >= cfg.surface_planar:
             surfaces[t] = (n, d)
     kinds = {t: "background" for t in surfaces}
