@@ -25,8 +25,8 @@ def _texts(data: dict, track_id: int) -> list[str]:
 
 
 def test_offline_labels_levels_shared_and_counts(tmp_path):
-    run = make_run(tmp_path)
-    res = run_label(run, LabelConfig(backend="offline", test_every=4))
+    run = make_run(tmp_path, test_every=4)
+    res = run_label(run, LabelConfig(backend="offline"))
     data = json.loads((run.path / "labels" / "labels.json").read_text())
     assert data["backend"] == "offline" and data["simulated"] is True and res.summary["simulated"]
     assert sorted(i["track_id"] for i in data["instances"]) == [3, 5, 7, 9]
@@ -48,7 +48,7 @@ def test_offline_labels_levels_shared_and_counts(tmp_path):
     assert level["edible fruit"] == "supercategory"  # a WordNet hypernym the scene does not name
     assert "crimson apple" in level or "reddish apple" in level  # WordNet colour synonyms
     # unchanged inputs and config: skipped
-    assert run_label(run, LabelConfig(backend="offline", test_every=4)).skipped
+    assert run_label(run, LabelConfig(backend="offline")).skipped
 
 
 def test_leaky_track_gets_its_dominant_objects_labels(tmp_path):
@@ -198,3 +198,19 @@ def test_mislabel_copies_object_names_onto_background_tracks_only(tmp_path):
         run_label(
             Run.open(tmp_path / "wrong" / "run"), LabelConfig(backend="offline", mislabel=1.5), force=True
         )
+
+
+def test_a_track_the_tracker_marks_background_gets_no_object_labels(tmp_path):
+    from saaf.label.offline import BACKGROUND_LABELS, OfflineLabeller
+    from saaf.label.stage import label_tracks, track_views
+    from saaf.track import TrackSet
+
+    run, _ = make_bg0_run(tmp_path)
+    tracks = TrackSet.load(run.path / "tracks")
+    for t in tracks.tracks:
+        if t.id == 5:  # the mug's own track, marked background by the tracker (tracks.json "kind")
+            t.kind = "background"
+    data = label_tracks(track_views(run.load_scene(), tracks, set(range(10))), OfflineLabeller())
+    mug = next(i for i in data["instances"] if i["track_id"] == 5)
+    assert mug["kind"] == "background" and {lab["text"] for lab in mug["labels"]} == set(BACKGROUND_LABELS)
+    assert "blue mug" not in data["shared"] and sorted(data["shared"]["surface"]) == [5, 9, 11]

@@ -212,19 +212,21 @@ class OfflineLabeller(Labeller):
         self.mislabel_seed = int(mislabel_seed)
         self.mislabelled: dict[int, list[str]] = {}  # track id -> the wrong texts it was given
         self.lex = WordNetLexicon()
-        self._counts: dict[tuple[int, int], dict[int, int]] = {}
+        self._counts: dict[int, tuple[object, dict[int, int]]] = {}  # track id -> (scene, counts)
 
     def pixel_counts(self, views: TrackViews) -> dict[int, int]:
         """{ground-truth id: pixels under the track's masks}, summed over its views, background included."""
-        key = (id(views.scene), views.track_id)
-        if key not in self._counts:
-            counts: dict[int, int] = {}
-            for f in views.areas:
-                ids, c = np.unique(views.scene.load_instance(f)[views.mask(f)], return_counts=True)
-                for i, n in zip(ids.tolist(), c.tolist(), strict=True):
-                    counts[i] = counts.get(i, 0) + n
-            self._counts[key] = counts
-        return self._counts[key]
+        # kind() and label() both need them: read each track's instance maps once.
+        hit = self._counts.get(views.track_id)
+        if hit is not None and hit[0] is views.scene:
+            return hit[1]
+        counts: dict[int, int] = {}
+        for f in views.areas:
+            ids, c = np.unique(views.scene.load_instance(f)[views.mask(f)], return_counts=True)
+            for i, n in zip(ids.tolist(), c.tolist(), strict=True):
+                counts[i] = counts.get(i, 0) + n
+        self._counts[views.track_id] = (views.scene, counts)
+        return counts
 
     def dominant_object(self, views: TrackViews) -> tuple[int | None, float]:
         """(the object that holds most of the track's pixels, background counted, and its share), or
