@@ -8,6 +8,11 @@ import sys
 
 import typer
 
+try:  # typer vendors its own click; its usage errors are these classes
+    from typer._click.exceptions import ClickException, NoArgsIsHelpError
+except ImportError:  # an older typer on the real click
+    from click.exceptions import ClickException, NoArgsIsHelpError
+
 from saaf import threads as thread_policy
 from saaf.errors import SaafError
 
@@ -67,13 +72,21 @@ def main() -> None:
     try:
         # Before any parallel work: torch's inter-op pool can be sized only then (--threads resizes the rest).
         thread_policy.apply()
-        app()
+        code = app(standalone_mode=False)  # click's usage errors come here instead of a boxed message
+    except NoArgsIsHelpError as e:  # plain 'saaf': the help, as before
+        if e.ctx is not None:
+            print(e.ctx.get_help(), file=sys.stderr)
+        sys.exit(2)
+    except ClickException as e:  # a bad option value or an unknown command: one line like the rest
+        print(f"error: {' '.join(e.format_message().split())}", file=sys.stderr)
+        sys.exit(2)
     except SaafError as e:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(2)
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, typer.Abort):
         print("interrupted", file=sys.stderr)
         sys.exit(130)
+    sys.exit(code if isinstance(code, int) else 0)
 
 
 if __name__ == "__main__":
