@@ -224,10 +224,11 @@ def bench_scene(family: str, seed: int, work: Path, fast: bool) -> dict[str, Any
     scene = work / "scenes" / key
     synth_args = {"seed": seed, **spec["synth"]}
     t0 = time.perf_counter()
-    have = scene / "scene.json"
-    meta = read_json(have)["synth"] if have.is_file() else None
-    if meta is None or meta["seed"] != seed or meta["objects"] != spec["synth"]["objects"]:
+    # The options a scene was made with sit beside it: a family whose definition changed is remade.
+    made_with = work / "scenes" / f".{key}.synth.json"
+    if not made_with.is_file() or read_json(made_with) != synth_args or not (scene / "scene.json").is_file():
         synthesize(scene, progress=False, **synth_args)
+        write_json(made_with, synth_args)
     synth_s = time.perf_counter() - t0
     scene_json = read_json(scene / "scene.json")
     stats = scene_stats(scene)
@@ -319,15 +320,29 @@ def write_results(path: Path, scenes: dict[str, dict], fast: bool, load_start: t
         "mean": means,
     }
     if means:
-        p, full_checks = means["paraphrases"], means["own"]
+        p, own = means["paraphrases"], means["own"]
         out["checks"] = {
             "paraphrase_saaf_miou_ge_0.85": p["saaf_miou"] >= 0.85,
             "paraphrase_saaf_ge_raw_plus_0.05": p["saaf_minus_raw_miou"] >= 0.05,
             "paraphrase_auroc_ge_0.93": p["auroc"] >= 0.93,
             "paraphrase_accuracy_ge_0.88": p["ambiguity_accuracy"] >= 0.88,
             "paraphrase_clarification_recall_ge_0.95": p["clarification_recall"] >= 0.95,
-            "own_saaf_ge_raw_plus_0.05": full_checks["saaf_minus_raw_miou"] >= 0.05,
+            "own_saaf_ge_raw_plus_0.05": own["saaf_minus_raw_miou"] >= 0.05,
         }
+    other = path.with_name(
+        path.name.replace("_fast", "_full") if fast else path.name.replace("_full", "_fast")
+    )
+    if means and other != path and other.is_file():
+        # The check that --fast stays within 0.05 of the full preset, on the scenes both ran.
+        theirs = read_json(other)["scenes"]
+        common = sorted(set(theirs) & set(scenes))
+        if common:
+            diffs = {
+                f"{qs}_{k}": mean(scenes[s][qs][k] - theirs[s][qs][k] for s in common)
+                for qs, k in (("paraphrases", "saaf_miou"), ("paraphrases", "auroc"), ("own", "saaf_miou"))
+            }
+            out["fast_minus_full"] = {"scenes": common, **diffs}
+            out["checks"]["fast_within_0.05_of_full"] = all(abs(v) <= 0.05 for v in diffs.values())
     write_json(path, out)
     return out
 
@@ -358,7 +373,11 @@ def main() -> None:
                 print(f"{key}: in {path.name} already (--force reruns it)")
                 continue
             t0 = time.perf_counter()
-            scenes[key] = bench_scene(family, seed, args.work, fast)
+            try:
+                scenes[key] = bench_scene(family, seed, args.work, fast)
+            except SaafError as e:  # e.g. an object fell off the table for this seed: say so, go on
+                print(f"{key}: skipped: {e}", flush=True)
+                continue
             out = write_results(path, scenes, fast, load_start)  # after every scene: resumable
             p = scenes[key]["paraphrases"]
             print(
