@@ -26,7 +26,7 @@ def test_field_artifact_and_fit(small_run):
 
 def test_resume_after_crash_matches_uninterrupted(small_run, monkeypatch):
     run = Run.open(small_run)
-    real = field_train.render_features
+    real = field_train.render_rows
     calls = {"n": 0, "crash_at": None}
 
     def counting(*a, **kw):
@@ -35,7 +35,7 @@ def test_resume_after_crash_matches_uninterrupted(small_run, monkeypatch):
             raise KeyboardInterrupt
         return real(*a, **kw)
 
-    monkeypatch.setattr(field_train, "render_features", counting)
+    monkeypatch.setattr(field_train, "render_rows", counting)
     straight = run_field(run, FieldConfig(steps=24, checkpoint_every=8, out_name="field_t_straight"))
     assert not straight.skipped
     renders_straight = calls["n"]

@@ -112,6 +112,50 @@ def render_features(
     return colors[0], alphas[0, ..., 0]
 
 
+@dataclass
+class ViewMatrix:
+    """The rendering matrix of one view's supervised pixels, ``matrix [P, N]``, and its transpose ``[N, P]``
+    (sparse CSR both): the backward pass is a product with the transpose, which torch's own CSR autograd
+    computes ~20x slower than a stored transpose (measured, 19200 x 9000, 0.9M non-zeros: 958 vs 54 ms)."""
+
+    matrix: torch.Tensor
+    transposed: torch.Tensor
+
+
+def view_matrix(gs: dict[str, torch.Tensor], camera: Any, pixels: np.ndarray) -> ViewMatrix:
+    """The :class:`ViewMatrix` whose product with features ``[N, d]`` is what :func:`render_features`
+    renders at ``pixels`` (flat ``y * width + x`` indices) of ``camera``.
+
+    Its entries are the compositing weights ``alpha_i T_i`` of the C++ rasterizer, which depend on the
+    (frozen) geometry only; the background is zero, as in :func:`render_features`.
+    """
+    from saaf.splat.cpu import render_weights
+
+    viewmat = torch.as_tensor(camera.w2c, dtype=torch.float32)
+    K = torch.as_tensor(camera.K, dtype=torch.float32)
+    matrix, transposed = render_weights(
+        gs["means"], gs["quats"], gs["scales"], gs["opacities"], viewmat, K, int(camera.width),
+        int(camera.height), torch.as_tensor(pixels, dtype=torch.long),
+    )  # fmt: skip
+    return ViewMatrix(matrix, transposed)
+
+
+class _Rows(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, features: torch.Tensor, matrix: torch.Tensor, transposed: torch.Tensor) -> torch.Tensor:
+        ctx.transposed = transposed
+        return matrix @ features
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        return ctx.transposed @ grad.contiguous(), None, None
+
+
+def render_rows(view: ViewMatrix, features: torch.Tensor) -> torch.Tensor:
+    """Rendered features ``[P, d]`` of a :class:`ViewMatrix`, differentiable in ``features [N, d]``."""
+    return _Rows.apply(features, view.matrix, view.transposed)
+
+
 def resample_ids(ids: np.ndarray, width: int, height: int) -> np.ndarray:
     """Nearest-neighbour resample of an [H, W] id map to [height, width], sampling at pixel centres."""
     h, w = ids.shape
@@ -199,7 +243,9 @@ def run_field(run: Run, cfg: FieldConfig | None = None, force: bool = False) -> 
         views = [i for i in train if i in set(trackset.frames)]
         if not views:
             raise SaafError(run.stage_dir("tracks"), "no tracked frame among the training views")
-        # Per view: the camera at training resolution, the supervised pixels and their target codes.
+        # Per view: the supervised pixels' rendering matrix at training resolution and their target codes.
+        # The Gaussians are frozen, so a render is linear in the features: one sparse product per step
+        # replaces a projection, a rasterization and its backward (same values, to float rounding).
         data = []
         for i in views:
             cam = scene.frames[i].camera.scaled(scale) if scale != 1.0 else scene.frames[i].camera
@@ -214,7 +260,7 @@ def run_field(run: Run, cfg: FieldConfig | None = None, force: bool = False) -> 
             present = np.array(sorted(table))
             stacked = np.stack([table[t] for t in present.tolist()])
             target = stacked[np.searchsorted(present, ids[sel])]
-            data.append((cam, torch.from_numpy(sel), torch.from_numpy(target)))
+            data.append((view_matrix(gs, cam, sel), torch.from_numpy(target)))
         if not data:
             raise SaafError(run.stage_dir("tracks"), "the training views have no tracked pixels to supervise")
 
@@ -236,9 +282,8 @@ def run_field(run: Run, cfg: FieldConfig | None = None, force: bool = False) -> 
 
         bar = tqdm(range(start, cfg.steps), desc=f"field ({cfg.targets})", initial=start, total=cfg.steps)
         for step in bar:
-            cam, sel, target = data[order[step]]
-            img, _ = render_features(gs, features, cam)
-            loss = _loss(img.reshape(-1, d)[sel], target, cfg.loss)
+            matrix, target = data[order[step]]
+            loss = _loss(render_rows(matrix, features), target, cfg.loss)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -258,7 +303,7 @@ def run_field(run: Run, cfg: FieldConfig | None = None, force: bool = False) -> 
         bar.close()
 
         with torch.no_grad():
-            agreement = _agreement(gs, features, data, d)
+            agreement = _agreement(features, data)
         feats = features.detach().clone()
         write_torch(
             out_dir / "language.pt",
@@ -287,10 +332,10 @@ def run_field(run: Run, cfg: FieldConfig | None = None, force: bool = False) -> 
     )
 
 
-def _agreement(gs: dict[str, torch.Tensor], features: torch.Tensor, data: list, d: int) -> float:
+def _agreement(features: torch.Tensor, data: list) -> float:
     """Mean cosine between rendered and target codes over the supervised pixels of up to 8 training views."""
     vals = []
-    for cam, sel, target in data[:: max(1, len(data) // 8)]:
-        img, _ = render_features(gs, features, cam)
-        vals.append(torch.nn.functional.cosine_similarity(img.reshape(-1, d)[sel], target, dim=-1).mean())
+    for matrix, target in data[:: max(1, len(data) // 8)]:
+        pred = render_rows(matrix, features)
+        vals.append(torch.nn.functional.cosine_similarity(pred, target, dim=-1).mean())
     return float(torch.stack(vals).mean())

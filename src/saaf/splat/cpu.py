@@ -141,3 +141,52 @@ def composite_cpu(
         int(height),
         bool(absgrad),
     )
+
+
+def render_weights(
+    means: Tensor,
+    quats: Tensor,
+    scales: Tensor,
+    opacities: Tensor,
+    viewmat: Tensor,
+    K: Tensor,
+    width: int,
+    height: int,
+    pixels: Tensor,
+) -> tuple[Tensor, Tensor]:
+    """The rendering matrix of one camera at ``pixels`` [P] (flat ``y * width + x``): sparse CSR ``[P, N]``
+    and its transpose ``[N, P]``.
+
+    ``rasterize(means, quats, scales, opacities, colors, viewmat[None], K[None], width, height)`` renders at
+    ``pixels[r]`` the product of row r with ``colors [N, D]`` (plus ``T * background``): the weights
+    ``alpha_i T_i`` depend on the geometry only, so for frozen Gaussians a render is one sparse matrix
+    product, which is what the language field trains through (no rasterization per step). Arguments as
+    :func:`saaf.splat.rasterize` (activated scales and opacities, [4, 4] OpenCV world-to-camera, [3, 3]
+    intrinsics); the projection uses its default near/far planes, eps2d and radius clip.
+    """
+    import warnings
+
+    from saaf.splat.torch_ref import project
+
+    with torch.no_grad():
+        radii, means2d, depths, conics = project(
+            means.float(), quats.float(), scales.float(), opacities.float(), viewmat[None].float(),
+            K[None].float(), int(width), int(height),
+        )  # fmt: skip
+        crow, cols, vals, tcrow, trows, tvals = load_extension().weights(
+            means2d.contiguous(),
+            conics.contiguous(),
+            opacities.float()[None].contiguous(),
+            radii,
+            depths,
+            int(width),
+            int(height),
+            pixels.long().contiguous(),
+        )
+    P, N = len(pixels), len(means)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # torch's "beta" and "invariant checks" notices for sparse CSR
+        return (
+            torch.sparse_csr_tensor(crow, cols, vals, (P, N)),
+            torch.sparse_csr_tensor(tcrow, trows, tvals, (N, P)),
+        )

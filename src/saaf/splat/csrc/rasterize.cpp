@@ -110,9 +110,19 @@ struct TilePixels {
 #define SAAF_CLONES
 #endif
 
+// One compositing weight w = alpha * T of a (pixel, Gaussian) pair; pixels are indices into the H x W image.
+struct Weight {
+  int32_t pixel;
+  int32_t gaussian;
+  float w;
+};
+
+// ``record`` (may be null) receives every non-zero weight: the render is sum_i w_i c_i + T bg with weights
+// that depend on the geometry only, so a frozen splat's render is linear in its colours.
 SAAF_CLONES void forward_tile(int tx, int ty, int W, int H, int D, const int32_t* ids, int64_t begin, int64_t end,
                   const float* m2d, const float* con, const float* col, const float* opa, const int32_t* radii,
-                  const float* bg, float* out, float* out_a, int32_t* ncon) {
+                  const float* bg, float* out, float* out_a, int32_t* ncon,
+                  std::vector<Weight>* record = nullptr) {
   const TilePixels tp(tx, ty, W, H);
   alignas(64) float T[TP], w[TP], done[TP], nc[TP];
   std::vector<float> acc(static_cast<size_t>(D) * TP, 0.0f);
@@ -150,6 +160,10 @@ SAAF_CLONES void forward_tile(int tx, int ty, int W, int H, int D, const int32_t
       nstop += stop != 0.0f ? 1 : 0;
     }
     ndone += nstop;
+    if (record != nullptr)
+      for (int p = p0; p < p1; ++p)
+        if (w[p] != 0.0f)
+          record->push_back({(ty * TS + p / TS) * W + (tx * TS + p % TS), g, w[p]});
     const float* cg = col + static_cast<int64_t>(g) * D;
     for (int d = 0; d < D; ++d) {
       const float cd = cg[d];
@@ -307,6 +321,97 @@ std::vector<torch::Tensor> forward(torch::Tensor means2d, torch::Tensor conics, 
   return {out, out_a, ncon, offsets, flat};
 }
 
+// The compositing weights of one camera at the pixels ``pixels`` [P] int64 (y * W + x), as a sparse matrix
+// [P, N] in CSR form and its transpose [N, P]: (crow [P+1], cols [M], vals [M], tcrow [N+1], trows [M],
+// tvals [M]), int64 indices, columns ascending within a row (rows within a column). render[pixels[r]] =
+// sum over row r of vals * colour[cols] (+ T bg). Same binning, order and stopping rules as forward(),
+// whose forward_tile it shares; counting sorts (two passes over the M weights) build both layouts.
+std::vector<torch::Tensor> weights(torch::Tensor means2d, torch::Tensor conics, torch::Tensor opacities,
+                                   torch::Tensor radii, torch::Tensor depths, int64_t width, int64_t height,
+                                   torch::Tensor pixels) {
+  auto colors = torch::empty({means2d.size(0), means2d.size(1), 0}, torch::kFloat32);
+  check_inputs(means2d, conics, colors, opacities);
+  TORCH_CHECK(means2d.size(0) == 1, "weights() takes one camera");
+  const int64_t N = means2d.size(1);
+  const int W = static_cast<int>(width), H = static_cast<int>(height);
+  TORCH_CHECK(static_cast<int64_t>(W) * H < (int64_t{1} << 31), "image too large for int32 pixel ids");
+  const int tw = (W + TS - 1) / TS, th = (H + TS - 1) / TS, T = tw * th;
+  radii = radii.to(torch::kInt32).contiguous();
+  depths = depths.to(torch::kFloat32).contiguous();
+  pixels = pixels.to(torch::kInt64).contiguous();
+  const int64_t P = pixels.numel();
+  std::vector<int32_t> row_of(static_cast<size_t>(W) * H, -1);
+  for (int64_t r = 0; r < P; ++r) {
+    const int64_t q = pixels.data_ptr<int64_t>()[r];
+    TORCH_CHECK(q >= 0 && q < static_cast<int64_t>(W) * H, "pixel index out of the image");
+    row_of[q] = static_cast<int32_t>(r);
+  }
+  std::vector<int64_t> offsets(T + 1);
+  std::vector<int32_t> ids;
+  bin_camera(means2d.data_ptr<float>(), radii.data_ptr<int32_t>(), depths.data_ptr<float>(), N, tw, th, 0,
+             offsets.data(), ids);
+  std::vector<std::vector<Weight>> per_tile(T);
+  std::vector<float> out_a(static_cast<size_t>(W) * H);
+  std::vector<int32_t> ncon(static_cast<size_t>(W) * H);
+  const float bg = 0.0f;
+  at::parallel_for(0, T, 1, [&](int64_t lo, int64_t hi) {
+    for (int64_t t = lo; t < hi; ++t)
+      forward_tile(static_cast<int>(t % tw), static_cast<int>(t / tw), W, H, 0, ids.data(), offsets[t],
+                   offsets[t + 1], means2d.data_ptr<float>(), conics.data_ptr<float>(), nullptr,
+                   opacities.data_ptr<float>(), radii.data_ptr<int32_t>(), &bg, nullptr, out_a.data(),
+                   ncon.data(), &per_tile[t]);
+  });
+  // Three counting-sort passes: entries by row (in tile order within a row), then by column visiting rows
+  // in order (rows ascending within each column), then by row again visiting columns in order (columns
+  // ascending within each row), which is what a CSR layout wants of both.
+  auto tcrow = torch::zeros({N + 1}, torch::kInt64);
+  int64_t* tc = tcrow.data_ptr<int64_t>();
+  int64_t M = 0;
+  for (const auto& v : per_tile)
+    for (const auto& e : v)
+      if (row_of[e.pixel] >= 0) ++tc[e.gaussian + 1], ++M;
+  for (int64_t g = 0; g < N; ++g) tc[g + 1] += tc[g];
+  auto crow = torch::zeros({P + 1}, torch::kInt64);
+  int64_t* rc = crow.data_ptr<int64_t>();
+  for (const auto& v : per_tile)
+    for (const auto& e : v)
+      if (row_of[e.pixel] >= 0) ++rc[row_of[e.pixel] + 1];
+  for (int64_t r = 0; r < P; ++r) rc[r + 1] += rc[r];
+  std::vector<int32_t> by_row_g(M);
+  std::vector<float> by_row_w(M);
+  {
+    std::vector<int64_t> cur(rc, rc + P);
+    for (const auto& v : per_tile)
+      for (const auto& e : v) {
+        const int32_t r = row_of[e.pixel];
+        if (r < 0) continue;
+        by_row_g[cur[r]] = e.gaussian, by_row_w[cur[r]++] = e.w;
+      }
+  }
+  auto trows = torch::empty({M}, torch::kInt64);
+  auto tvals = torch::empty({M}, torch::kFloat32);
+  {
+    std::vector<int64_t> cur(tc, tc + N);
+    for (int64_t r = 0; r < P; ++r)
+      for (int64_t k = rc[r]; k < rc[r + 1]; ++k) {
+        const int64_t at = cur[by_row_g[k]]++;
+        trows.data_ptr<int64_t>()[at] = r, tvals.data_ptr<float>()[at] = by_row_w[k];
+      }
+  }
+  auto cols = torch::empty({M}, torch::kInt64);
+  auto vals = torch::empty({M}, torch::kFloat32);
+  {
+    std::vector<int64_t> cur(rc, rc + P);
+    for (int64_t g = 0; g < N; ++g)
+      for (int64_t k = tc[g]; k < tc[g + 1]; ++k) {
+        const int64_t r = trows.data_ptr<int64_t>()[k];
+        const int64_t at = cur[r]++;
+        cols.data_ptr<int64_t>()[at] = g, vals.data_ptr<float>()[at] = tvals.data_ptr<float>()[k];
+      }
+  }
+  return {crow, cols, vals, tcrow, trows, tvals};
+}
+
 // Gradients w.r.t. means2d [C,N,2], |means2d| per pixel summed [C,N,2] (absgrad), conics [C,N,3],
 // colors [C,N,D] and opacities [C,N]. Each worker accumulates into its own buffers (no atomics).
 std::vector<torch::Tensor> backward(torch::Tensor means2d, torch::Tensor conics, torch::Tensor colors,
@@ -353,4 +458,5 @@ std::vector<torch::Tensor> backward(torch::Tensor means2d, torch::Tensor conics,
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("forward", &forward, "tile rasterizer forward (CPU)");
   m.def("backward", &backward, "tile rasterizer backward (CPU)");
+  m.def("weights", &weights, "per-pixel compositing weights of one camera (CPU)");
 }
