@@ -499,7 +499,8 @@ def resolve(
         return [CATALOGUE[n] for n in names]
     pool = [s.name for s in CATALOGUE.values() if extended or not s.extended]
     if not 1 <= count <= len(pool):
-        raise SaafError("--count", f"must be 1 to {len(pool)} (objects that can be drawn), got {count}")
+        more = "" if extended else f"; {len(CATALOGUE)} with --extended"
+        raise SaafError("--count", f"must be 1 to {len(pool)} (objects that can be drawn{more}), got {count}")
     if lookalikes is not None and lookalikes < 2:
         raise SaafError("--lookalikes", f"a look-alike group needs at least 2 objects, got {lookalikes}")
     by_cat: dict[str, list[str]] = {}
