@@ -1,55 +1,134 @@
-"""Offline tracker on the built-in synthetic scene and two other seeds: the issue's checks and timings.
+"""Offline tracker on synthetic scenes with background as instances and as id 0, and on scenes with more,
+smaller objects: the checks of issues 11 and 17 and timings.
 
-Writes benchmarks/results/track_bench.json. Run: ``.venv/bin/python benchmarks/track_bench.py``.
-The seeded scenes are synthesised into a temporary folder; the tracker reads RGB, depth and cameras only,
-the ground-truth instance maps are read afterwards by ``saaf.track.metrics`` for the scores.
+Writes benchmarks/results/track_bench.json. Run: ``.venv/bin/python benchmarks/track_bench.py``
+(``--scenes DIR`` keeps the synthesised scenes there and reuses them on the next run; ``--only NAME``
+runs the named cases). The tracker reads RGB, depth and cameras only; the ground-truth instance maps are
+read afterwards by ``saaf.track.metrics`` for the scores. Eligible objects cover >= 150 px at 320x240 in
+>= 3 tracked views (``saaf.track.metrics.MIN_OBJECT_FRAC``); with background as id 0 a track on the
+background is spurious unless the tracker marked it background.
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import platform
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
+import numpy as np
 import torch
 
+from saaf.io import write_json
 from saaf.scene.load import load_scene
 from saaf.scene.synth import builtin_scene, synthesize
 from saaf.track.metrics import format_table
 from saaf.track.tracker import TrackConfig, track_scene
 
-SEEDS = [1, 2]
-# new_track_iou is the paper's threshold; swept on the same scenes to choose the default.
-SWEEP = [0.1, 0.2, 0.3, 0.5]
+APPLES = ["red_apple", "green_apple", "red_mug", "blue_mug", "lemon", "bread", "duck"]
+SIXTEEN = [
+    "red_apple",
+    "green_apple",
+    "lemon",
+    "bread",
+    "red_mug",
+    "blue_mug",
+    "white_mug",
+    "duck",
+    "soccer_ball",
+    "tennis_ball",
+    "basketball",
+    "red_ball",
+    "water_bottle",
+    "wine_bottle",
+    "red_can",
+    "blue_can",
+]
+# name -> synthesize() arguments (None: the built-in scene). Background "zero" writes table, floor and
+# walls as id 0 with no instance entry, as scenes made by other tools are.
+CASES: dict[str, dict[str, Any] | None] = {
+    "builtin": None,
+    "seed 1": {"seed": 1},
+    "seed 2": {"seed": 2},
+    "bg0 seed 0": {"seed": 0, "background": "zero"},
+    "bg0 seed 1": {"seed": 1, "background": "zero"},
+    "bg0 seed 3": {"seed": 3, "background": "zero"},
+    "bg0 apples+mugs": {"seed": 5, "objects": APPLES, "background": "zero"},
+    "bg0 16 objects": {"seed": 5, "objects": SIXTEEN, "background": "zero"},
+    "bg0 10 objects, 5 shrunk": {"seed": 12, "count": 10, "small": 5, "extended": True, "background": "zero"},
+}
+
+
+def _load() -> float | None:
+    """The 1-minute load average (the machine is shared: timings depend on it)."""
+    try:
+        return os.getloadavg()[0]
+    except OSError:
+        return None
+
+
+def _scene(name: str, scenes_dir: Path) -> Path:
+    args = CASES[name]
+    if args is None:
+        return builtin_scene()
+    root = scenes_dir / name.replace(" ", "_").replace(",", "").replace("+", "_")
+    if not (root / "scene.json").is_file():
+        synthesize(root, progress=False, **args)
+    return root
 
 
 def _case(name: str, root: Path) -> dict:
     scene = load_scene(root)
-    cfg = TrackConfig()
+    load_before = _load()
     t0 = time.perf_counter()
-    ts, summary = track_scene(scene, cfg, progress=False)
+    ts, summary = track_scene(scene, TrackConfig(), progress=False)
     seconds = time.perf_counter() - t0
     m = ts.metrics
-    obj = m["summary"]["object"]
-    print(f"== {name}: {seconds:.1f} s for {len(ts.frames)} frames")
+    s = m["summary"]
+    obj = s["object"]
+    # The smallest eligible object: its median visible area (px) over the tracked views where it shows.
+    hw = scene.frames[0].camera.width * scene.frames[0].camera.height
+    sizes: dict[int, list[int]] = {}
+    for f in ts.frames:
+        ids, counts = np.unique(scene.load_instance(f), return_counts=True)
+        for i, c in zip(ids, counts, strict=True):
+            sizes.setdefault(int(i), []).append(int(c))
+    rows = [r for r in m["instances"] if r["kind"] == "object" and r["eligible"]]
+    smallest = min(rows, key=lambda r: np.median(sizes[r["gt_id"]])) if rows else None
+    print(f"== {name}: {seconds:.1f} s for {len(ts.frames)} frames (load {load_before})")
     print(format_table(m))
     return {
         "case": name,
+        "synth": CASES[name] or "builtin_scene()",
         "frames": len(ts.frames),
         "size": [scene.frames[0].camera.width, scene.frames[0].camera.height],
         "seconds": round(seconds, 2),
         "seconds_per_frame": round(seconds / len(ts.frames), 3),
-        "tracks": len(ts.tracks),
+        "load_average_at_start": load_before,
         "checks": {
             "objects_with_exactly_one_track": f"{obj['exactly_one_track']}/{obj['eligible']}",
             "mean_object_iou": round(obj["mean_iou"], 4),
-            "mean_object_iou_ge_0.85": obj["mean_iou"] >= 0.85,
-            "spurious_tracks": m["summary"]["spurious_tracks"],
+            "id_switches": obj["id_switches"],
+            "spurious_tracks": s["spurious_tracks"],
+            "background_tracks": s["background_tracks"],
+            "background_tracks_on_objects": s["background_tracks_on_objects"],
+            "object_tracks_on_background": s["object_tracks_on_background"],
+            "tracks": s["tracks"],
+            "smallest_eligible_object": None
+            if smallest is None
+            else {
+                "label": smallest["label"],
+                "median_px": int(np.median(sizes[smallest["gt_id"]])),
+                "median_px_at_320x240": int(np.median(sizes[smallest["gt_id"]]) * 320 * 240 / hw),
+                "own_track": smallest["tracks"] == 1,
+                "iou": round(smallest["iou"], 4),
+            },
         },
-        "summary": m["summary"],
+        "summary": s,
         "instances": [
             {k: (round(v, 4) if isinstance(v, float) else v) for k, v in r.items()} for r in m["instances"]
         ],
@@ -57,45 +136,43 @@ def _case(name: str, root: Path) -> dict:
     }
 
 
-def _sweep(scenes: dict[str, Path]) -> list[dict]:
-    rows = []
-    for thr in SWEEP:
-        per = {}
-        for name, root in scenes.items():
-            ts, _ = track_scene(load_scene(root), TrackConfig(new_track_iou=thr), progress=False)
-            s = ts.metrics["summary"]
-            per[name] = {
-                "objects_exactly_one": f"{s['object']['exactly_one_track']}/{s['object']['eligible']}",
-                "mean_object_iou": round(s["object"]["mean_iou"], 4),
-                "tracks": s["tracks"],
-                "duplicates": s["duplicate_tracks"],
-            }
-        print(f"new_track_iou {thr}: {per}")
-        rows.append({"new_track_iou": thr, "scenes": per})
-    return rows
-
-
 def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--scenes", type=Path, default=None, help="keep and reuse synthesised scenes here")
+    ap.add_argument("--only", nargs="*", default=None, help="case names to run (default: all)")
+    ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "track_bench.json")
+    args = ap.parse_args()
     torch.set_num_threads(1)
-    results = [_case("builtin (seed 0, 7 objects)", builtin_scene())]
+    names = args.only or list(CASES)
+    unknown = [n for n in names if n not in CASES]
+    if unknown:
+        raise SystemExit(f"error: unknown cases {unknown}; known: {list(CASES)}")
     with tempfile.TemporaryDirectory() as tmp:
-        scenes = {"builtin": builtin_scene()}
-        for seed in SEEDS:
-            scenes[f"seed {seed}"] = synthesize(Path(tmp) / f"seed{seed}", seed=seed, progress=False)
-            results.append(_case(f"seed {seed}", scenes[f"seed {seed}"]))
-        sweep = _sweep(scenes)
+        scenes_dir = args.scenes or Path(tmp)
+        results = [_case(n, _scene(n, scenes_dir)) for n in names]
+    bg0 = [r for r in results if r["case"].startswith("bg0")]
+    objs = [r["summary"]["object"] for r in results]
     out = {
-        "benchmark": "track (offline backend)",
-        "machine": f"{platform.machine()}, {os.cpu_count()} CPUs (shared)",
-        "date": time.strftime("%Y-%m-%d"),
+        "benchmark": "track (offline backend, no weights, no ground truth)",
+        "machine": f"{platform.machine()}, {os.cpu_count()} CPUs (shared), one torch thread",
+        "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
         "config": "TrackConfig() defaults",
+        "totals": {
+            "objects_with_exactly_one_track": f"{sum(o['exactly_one_track'] for o in objs)}"
+            f"/{sum(o['eligible'] for o in objs)}",
+            "mean_object_iou": round(float(np.mean([r["checks"]["mean_object_iou"] for r in results])), 4),
+            "id_switches": sum(r["checks"]["id_switches"] for r in results),
+            "spurious_tracks": sum(r["checks"]["spurious_tracks"] for r in results),
+            "background_tracks_per_bg0_scene": [r["checks"]["background_tracks"] for r in bg0],
+            "object_tracks_on_background": sum(r["checks"]["object_tracks_on_background"] for r in results),
+            "background_tracks_on_objects": sum(r["checks"]["background_tracks_on_objects"] for r in results),
+            "mean_seconds_per_scene": round(float(np.mean([r["seconds"] for r in results])), 2),
+        },
         "results": results,
-        "new_track_iou_sweep": sweep,
     }
-    path = Path(__file__).parent / "results" / "track_bench.json"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(out, indent=2) + "\n")
-    print(f"wrote {path}")
+    write_json(args.out, out)
+    print(json.dumps(out["totals"], indent=2))
+    print(f"wrote {args.out}")
 
 
 if __name__ == "__main__":

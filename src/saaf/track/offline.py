@@ -294,24 +294,42 @@ def _is_flat(points: np.ndarray, z: np.ndarray, plane_dist: float, min_on: float
     return len(points) >= 10 and fit_plane(points, plane_dist * z)[2] >= min_on
 
 
-def fit_plane(points: np.ndarray, tol: np.ndarray, rounds: int = 2) -> tuple[np.ndarray, float, float, float]:
+def fit_plane(
+    points: np.ndarray, tol: np.ndarray, rounds: int = 2, hypotheses: int = 64, seed: int = 0
+) -> tuple[np.ndarray, float, float, float]:
     """Robust plane through [N, 3] points: (unit normal, offset, fraction of points within ``tol`` [N]
     of it, in-plane spread of those inliers (second singular value per sqrt point, metres)).
 
-    Refit on the inliers a few times: a floor track with a strip of wall leaking into it would tilt
-    a plain least-squares fit off both.
+    RANSAC first (``hypotheses`` planes through random point triples and the least-squares plane,
+    scored on up to 2000 points; seeded, so deterministic), then least-squares refits on the inliers: a
+    track that went round a room's corner holds two walls, whose least-squares plane is neither.
     """
-    inl = np.ones(len(points), bool)
-    n, d = np.array([0.0, 0.0, 1.0]), 0.0
-    for _ in range(rounds + 1):
-        q = points[inl]
-        centre = np.median(q, 0)
-        n = np.linalg.svd(q - centre, full_matrices=False)[2][2]
-        d = float(-n @ centre)
-        new = np.abs(points @ n + d) < tol
-        if new.sum() < 3 or np.array_equal(new, inl):
+    rng = np.random.default_rng(seed)
+    num = len(points)
+    centre = points.mean(0)
+    cands = [np.linalg.svd(points - centre, full_matrices=False)[2][2]]
+    offsets = [float(-cands[0] @ centre)]
+    if num >= 3:
+        tri = points[rng.integers(0, num, size=(hypotheses, 3))]
+        nh = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        norm = np.linalg.norm(nh, axis=1)
+        ok = norm > 1e-12
+        nh = nh[ok] / norm[ok, None]
+        cands += list(nh)
+        offsets += list(-np.einsum("ij,ij->i", nh, tri[ok, 0]))
+    normals, offs = np.array(cands), np.array(offsets)
+    sub = rng.choice(num, size=min(num, 2000), replace=False)
+    score = (np.abs(points[sub] @ normals.T + offs) < tol[sub, None]).sum(0)
+    k = int(np.argmax(score))
+    n, d = normals[k], float(offs[k])
+    for _ in range(rounds):
+        on = np.abs(points @ n + d) < tol
+        if on.sum() < 3:
             break
-        inl = new
+        q = points[on]
+        c = q.mean(0)
+        n = np.linalg.svd(q - c, full_matrices=False)[2][2]
+        d = float(-n @ c)
     on = np.abs(points @ n + d) < tol
     q = points[on] if on.sum() >= 3 else points
     sv = np.linalg.svd(q - q.mean(0), full_matrices=False)[1]

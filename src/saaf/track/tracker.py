@@ -593,6 +593,22 @@ def _plane_of(points: np.ndarray, tol: np.ndarray) -> tuple[np.ndarray, float] |
     return n, d
 
 
+def _surface_planes(points: np.ndarray, tol: np.ndarray, planar: float) -> list[tuple[np.ndarray, float]]:
+    """The planes (normal, offset) of a surface track: one holding ``planar`` of its points, or two
+    (a track that went round a room's corner: two walls, wall and floor) holding that much together,
+    each at least a tenth; [] when the points are not that flat."""
+    n, d, on_plane, _ = fit_plane(points, tol)
+    if on_plane >= planar:
+        return [(n, d)]
+    off = np.abs(points @ n + d) >= tol
+    if on_plane < 0.1 or off.sum() < 0.1 * len(points):
+        return []
+    n2, d2, on2, _ = fit_plane(points[off], tol[off], rounds=3)
+    if on2 * off.mean() < 0.1 or on_plane + on2 * off.mean() < planar:
+        return []
+    return [(n, d), (n2, d2)]
+
+
 def mark_background(
     maps: dict[int, np.ndarray], frames: FrameData, order: list[int], cfg: TrackConfig
 ) -> tuple[dict[int, np.ndarray], dict[int, str], dict[str, int]]:
@@ -611,7 +627,7 @@ def mark_background(
     for m in maps.values():
         for t in np.unique(np.concatenate([m[0], m[-1], m[:, 0], m[:, -1]])):
             border[int(t)] = border.get(int(t), 0) + 1
-    surfaces: dict[int, tuple[np.ndarray, float]] = {}
+    surfaces: dict[int, list[tuple[np.ndarray, float]]] = {}
     for t, a in areas.items():
         if t not in pts or len(pts[t]) < 50:
             continue
@@ -620,16 +636,16 @@ def mark_background(
         span = max((rows.max() - rows.min() + 1) / h, (cols.max() - cols.min() + 1) / w)
         if border.get(t, 0) < cfg.surface_border * len(a) or span < cfg.surface_span:
             continue
-        n, d, on_plane, _ = fit_plane(pts[t], FLAT_TOL * zs[t])
-        if on_plane >= cfg.surface_planar:
-            surfaces[t] = (n, d)
+        planes = _surface_planes(pts[t], FLAT_TOL * zs[t], cfg.surface_planar)
+        if planes:
+            surfaces[t] = planes
     kinds = {t: "background" for t in surfaces}
     target: dict[int, int] = {}
     for t in areas:
         if t in surfaces or t not in pts or not surfaces:
             continue
         tol = FLAT_TOL * zs[t]
-        on = {s: np.abs(pts[t] @ n + d) < tol for s, (n, d) in surfaces.items()}
+        on = {s: np.any([np.abs(pts[t] @ n + d) < tol for n, d in ps], 0) for s, ps in surfaces.items()}
         s_best = max(on, key=lambda s: (on[s].mean(), -s))
         if on[s_best].mean() >= cfg.surface_planar:
             target[t] = s_best  # a piece of that surface tracked apart (a strip of floor between objects)
