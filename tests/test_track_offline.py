@@ -7,6 +7,7 @@ check of the issue on the shared ``small_scene``.
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +17,7 @@ from saaf.errors import SaafError
 from saaf.io import write_json, write_png
 from saaf.scene.camera import GL_TO_CV, Camera, look_at_gl
 from saaf.scene.formats.transforms import write_transforms
+from saaf.scene.load import SceneSpec
 from saaf.scene.scene import Frame, Instance, Scene
 
 # (id, kind, centre, radius, rgb, checkered) for spheres; boxes as (id, min, max, rgb).
@@ -33,7 +35,7 @@ def _look_at(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
     return look_at_gl(eye, target) @ GL_TO_CV
 
 
-def render_toy(cam: Camera) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def render_toy(cam: Camera, spheres: list = SPHERES) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Ray-cast the toy scene: rgb [H,W,3] float32, z-depth [H,W] metres, instance ids [H,W] int32."""
     h, w = cam.height, cam.width
     u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
@@ -52,7 +54,7 @@ def render_toy(cam: Camera) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
             t_best[hit], ids[hit] = t[hit], pid
             normal[hit] = 0.0
             normal[hit, axis] = sign
-        for sid, c, r, _, _ in SPHERES:
+        for sid, c, r, _, _ in spheres:
             oc = o - np.asarray(c)
             b = dirs @ oc
             a = np.sum(dirs * dirs, 1)
@@ -78,7 +80,7 @@ def render_toy(cam: Camera) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     stripes = (ids == FLOOR_ID) & (np.sin(p[:, 0] * 90) > 0.6)
     base[stripes] = (0.48, 0.38, 0.25)
     base[ids == WALL_ID] = (0.75, 0.75, 0.8)
-    for sid, c, _, rgb, checkered in SPHERES:
+    for sid, c, _, rgb, checkered in spheres:
         m = ids == sid
         base[m] = rgb
         if checkered:
@@ -99,9 +101,18 @@ def render_toy(cam: Camera) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def make_toy_scene(
-    root: Path, views: int = 12, size: tuple[int, int] = (96, 72), depth: bool = True
+    root: Path,
+    views: int = 12,
+    size: tuple[int, int] = (96, 72),
+    depth: bool = True,
+    spheres: list = SPHERES,
+    background_zero: bool = False,
 ) -> Scene:
-    """Write the toy scene's images (and depth / instance maps) under ``root`` and return its Scene."""
+    """Write the toy scene's images (and depth / instance maps) under ``root`` and return its Scene.
+
+    ``background_zero``: floor and wall are written as id 0 with no instance entry, as scenes from other
+    tools are (the tracker never reads them either way).
+    """
     w, h = size
     f = 0.9 * w
     K = Camera.intrinsics(f, f, w / 2, h / 2)
@@ -109,7 +120,9 @@ def make_toy_scene(
     for i, a in enumerate(np.linspace(-1.2, 1.2, views)):
         eye = np.array([0.55 * np.sin(a), -0.55 * np.cos(a), 0.32])
         cam = Camera(K=K, w2c=np.linalg.inv(_look_at(eye, np.array([0.0, -0.03, 0.04]))), width=w, height=h)
-        rgb, z, ids = render_toy(cam)
+        rgb, z, ids = render_toy(cam, spheres)
+        if background_zero:
+            ids[(ids == FLOOR_ID) | (ids == WALL_ID)] = 0
         name = f"frame_{i:03d}.png"
         write_png(root / "images" / name, (rgb * 255 + 0.5).astype(np.uint8))
         write_png(root / "instance" / name, ids.astype(np.uint16))
@@ -126,7 +139,9 @@ def make_toy_scene(
             )
         )
     instances = [Instance(FLOOR_ID, "floor", kind="background"), Instance(WALL_ID, "wall", kind="background")]
-    instances += [Instance(s[0], f"sphere {s[0]}") for s in SPHERES] + [Instance(b[0], "box") for b in BOXES]
+    if background_zero:
+        instances = []
+    instances += [Instance(s[0], f"sphere {s[0]}") for s in spheres] + [Instance(b[0], "box") for b in BOXES]
     scene = Scene(root=root, frames=frames, source_format="test", instances=instances)
     # Written too so that the folder loads like any scene (the CLI reads it through saaf.scene.load).
     write_transforms(scene, root)
@@ -192,7 +207,7 @@ def test_camera_order_is_a_chain_along_the_orbit(toy_scene):
 def test_tracking_gives_one_track_per_instance(toy_scene):
     from saaf.track.tracker import TrackConfig, track_scene
 
-    ts, summary = track_scene(toy_scene, TrackConfig(test_every=0), progress=False)
+    ts, summary = track_scene(replace(toy_scene, test_every=0), TrackConfig(), progress=False)
     s = ts.metrics["summary"]
     assert s["object"]["exactly_one_track"] == s["object"]["eligible"] == 4
     assert s["object"]["mean_iou"] >= 0.85 and s["spurious_tracks"] <= 1
@@ -210,7 +225,8 @@ def test_run_track_writes_artifacts_and_skips_when_unchanged(toy_scene, tmp_path
     from saaf.track import TrackConfig, TrackSet, run_track
 
     run = Run.create(tmp_path / "run", toy_scene.root)
-    res = run_track(run, TrackConfig(test_every=4), scene=toy_scene, progress=False)
+    scene = replace(toy_scene, test_every=4)
+    res = run_track(run, TrackConfig(), scene=scene, progress=False)
     meta = read_json(res.dir / "tracks.json")
     assert set(meta) == {"backend", "frames", "tracks", "metrics"}
     assert meta["frames"] == toy_scene.split(4)[0]
@@ -218,7 +234,7 @@ def test_run_track_writes_artifacts_and_skips_when_unchanged(toy_scene, tmp_path
     assert ts.frames == meta["frames"] and ts.id_map(1).dtype == np.int32
     with pytest.raises(SaafError, match="not tracked"):
         ts.id_map(0)  # a held-out view
-    again = run_track(run, TrackConfig(test_every=4), scene=toy_scene, progress=False)
+    again = run_track(run, TrackConfig(), scene=scene, progress=False)
     assert again.skipped
 
 
@@ -346,7 +362,7 @@ def test_scene_without_depth_uses_the_splat_depth(tmp_path):
     g = _toy_splat(scene)
     run = Run.create(tmp_path / "run", scene.root)
     run.run_stage("splat", {"test": True}, ["scene"], lambda out, work: g.save(out) or {})
-    res = run_track(run, TrackConfig(test_every=0, min_frames=2), scene=scene, progress=False)
+    res = run_track(run, TrackConfig(min_frames=2), scene=replace(scene, test_every=0), progress=False)
     metrics = TrackSet.load(res.dir).metrics
     # Rendered depth is biased on slanted surfaces (opaque splats sorted by centre depth), so this checks
     # that reprojection with it holds objects together, not the exact-depth quality of the other tests.
@@ -363,8 +379,8 @@ def test_cli_track_prints_the_table_and_errors_in_one_line(toy_scene, tmp_path, 
     from saaf.app.cli import app, main
     from saaf.pipeline import Run
 
-    run = Run.create(tmp_path / "run", toy_scene.root)
-    res = CliRunner().invoke(app, ["track", str(run.path), "--test-every", "4", "--min-frames", "2"])
+    run = Run.create(tmp_path / "run", SceneSpec(toy_scene.root, test_every=4))
+    res = CliRunner().invoke(app, ["track", str(run.path), "--min-frames", "2"])
     assert res.exit_code == 0, res.output
     assert "tracks over 9 frames" in res.output and "exactly one track" in res.output
     assert (run.path / "tracks" / "masks.npz").is_file()
@@ -374,3 +390,120 @@ def test_cli_track_prints_the_table_and_errors_in_one_line(toy_scene, tmp_path, 
     assert e.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "run folder not found" in err[0]
+
+
+# A sphere of ~150-215 px at 320x240 (0.0019-0.0028 of the image), on the floor beside the box: the size
+# of the ~220 px lemon that once went into the table's track.
+SMALL_ID = 7
+SMALL_SPHERE = (SMALL_ID, (0.16, -0.10, 0.013), 0.013, (0.9, 0.8, 0.2), False)
+
+
+@pytest.fixture(scope="module")
+def bg0_scene(tmp_path_factory) -> Scene:
+    """The toy scene with floor and wall as background id 0 (no instance entry) and a small sphere;
+    every view is tracked."""
+    scene = make_toy_scene(
+        tmp_path_factory.mktemp("bg0"),
+        views=12,
+        size=(192, 144),
+        spheres=[*SPHERES, SMALL_SPHERE],
+        background_zero=True,
+    )
+    return replace(scene, test_every=0)
+
+
+def test_background_as_zero_gives_surfaces_no_object_track_and_a_small_object_its_own(bg0_scene, tmp_path):
+    from saaf.io import read_json, write_json
+    from saaf.track.tracker import TrackConfig, TrackSet, track_scene
+
+    gt0 = bg0_scene.load_instance(6)
+    frac = [(bg0_scene.load_instance(f) == SMALL_ID).mean() for f in range(12)]
+    assert 0.0015 < max(frac) < 0.003 and (gt0 == 0).mean() > 0.5  # the scene is what the test claims
+
+    ts, summary = track_scene(bg0_scene, TrackConfig(), progress=False)
+    s = ts.metrics["summary"]
+    rows = {r["gt_id"]: r for r in ts.metrics["instances"]}
+    assert s["object"]["exactly_one_track"] == s["object"]["eligible"] == 5
+    assert rows[SMALL_ID]["tracks"] == 1 and rows[SMALL_ID]["iou"] > 0.9
+    # Floor and wall: one track per surface, each marked background; no object track lies on them.
+    assert summary["surfaces"] == 2 and ts.background_ids and len(ts.background_ids) == 2
+    assert s["background_tracks"] == 2 and s["background_tracks_on_objects"] == 0
+    assert s["spurious_tracks"] == 0 and s["object_tracks_on_background"] == 0
+    for t in ts.background_ids:
+        gt = np.concatenate([bg0_scene.load_instance(f)[ts.mask(t, f)] for f in ts.track(t).areas])
+        assert (gt == 0).mean() > 0.98 and ts.kind(t) == "background"
+    assert sorted(ts.object_ids + ts.background_ids) == ts.ids
+
+    ts.save(tmp_path / "tracks")
+    back = TrackSet.load(tmp_path / "tracks")
+    assert [back.kind(t) for t in back.ids] == [ts.kind(t) for t in ts.ids]
+    # tracks.json written before kinds existed reads as all objects.
+    meta = read_json(tmp_path / "tracks" / "tracks.json")
+    for t in meta["tracks"]:
+        del t["kind"]
+    write_json(tmp_path / "tracks" / "tracks.json", meta)
+    assert TrackSet.load(tmp_path / "tracks").object_ids == ts.ids
+
+
+def test_a_surface_never_takes_a_small_object_over_its_rim(bg0_scene):
+    """Where the small sphere is too small to be proposed (min_area raised above it), its pixels stay
+    unclaimed: the floor's plane must not grow over its rim (the old gap filling handed ~60 % of it to
+    the floor, and the floor's track then absorbed it view after view)."""
+    from saaf.track.offline import OfflineSegmenter, OfflineSegmenterConfig
+
+    f = int(np.argmax([(bg0_scene.load_instance(i) == SMALL_ID).sum() for i in range(12)]))
+    small = bg0_scene.load_instance(f) == SMALL_ID
+    args = (bg0_scene.load_image(f), bg0_scene.load_depth(f), bg0_scene.frames[f].camera)
+    props = OfflineSegmenter().propose(*args)
+    assert max(_iou(p, small) for p in props) > 0.8
+    hidden = OfflineSegmenter(OfflineSegmenterConfig(min_area=2.0 * small.mean())).propose(*args)
+    assert max(int((p & small).sum()) for p in hidden) < 0.15 * small.sum()
+
+
+def test_a_flat_region_does_not_swallow_what_lies_in_its_holes():
+    """_merge_enclosed joins a region lying in a hole of another (the inside of a mug) unless the
+    enclosing region is flat: a surface RANSAC missed, with a small object standing in it."""
+    from saaf.track.offline import _merge_enclosed
+
+    h = w = 40
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+    inner = (np.abs(v - 20) < 5) & (np.abs(u - 20) < 5)
+    outer = ~inner
+    x, y = (u - 20) * 0.01, (v - 20) * 0.01
+    for bumpy, expect in ((False, 2), (True, 1)):
+        z = 1.0 + 0.2 * y + (0.05 * np.sin(u / 2.0) * np.cos(v / 3.0) if bumpy else 0.0)
+        points = np.stack([x * z, y * z, z], -1)
+        out = _merge_enclosed([outer, inner], points, z, plane_dist=0.008)
+        assert len(out) == expect
+        assert sum(int(m.sum()) for m in out) == h * w
+
+
+def test_background_off_marks_nothing(bg0_scene):
+    from saaf.track.tracker import TrackConfig, track_scene
+
+    ts, _ = track_scene(bg0_scene, TrackConfig(background=False), progress=False)
+    assert ts.background_ids == [] and ts.metrics["summary"]["spurious_tracks"] == 2
+
+
+def test_merge_3d_tolerates_tracks_without_a_sampled_pixel(toy_scene):
+    """Issue 17: a track with no pixel on the every-other-pixel depth grid (a one-pixel SAM2 mask) and a
+    merge in the same scene once raised KeyError in _merge_3d's root()."""
+    from saaf.track.base import FrameData
+    from saaf.track.tracker import TrackConfig, _merge_3d, merge_and_filter
+
+    maps = {}
+    for f in range(4):
+        m = toy_scene.load_instance(f).astype(np.int32)
+        left = (m == FLOOR_ID) & (np.arange(m.shape[1]) < m.shape[1] // 2)
+        m[left] = 11  # the floor tracked as two halves: coplanar, they must merge
+        m[1, 1] = 12  # on no sampled pixel (odd row and column)
+        maps[f] = m
+    frames = FrameData(toy_scene)
+    merged_maps = {f: m.copy() for f, m in maps.items()}
+    assert _merge_3d(merged_maps, frames, TrackConfig()) >= 1
+    assert all(not np.any(m == 11) or not np.any(m == FLOOR_ID) for m in merged_maps.values())
+    assert all(m[1, 1] == 12 for m in merged_maps.values())
+    out, stats = merge_and_filter(maps, frames, [0, 1, 2, 3], TrackConfig(min_area=0.0))
+    # floor (its halves one track), wall, four objects and the one-pixel track, renumbered 1..7
+    assert stats["merged"] >= 1 and stats["tracks"] == 7
+    assert sorted(np.unique(out[0]).tolist()) == list(range(1, 8))
