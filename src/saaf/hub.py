@@ -212,9 +212,12 @@ def load_model(cls, ckpt: Checkpoint, option: str, what: str, dtype: str = "floa
 
     import transformers
 
-    # transformers prints a table of every missing key; the error below says it in one line.
+    # transformers prints a table of every missing key and a progress bar per load; the error below says
+    # what matters in one line (a fit's stderr stays one `error:` line).
     verbosity = transformers.logging.get_verbosity()
+    bars = transformers.logging.is_progress_bar_enabled()
     transformers.logging.set_verbosity_error()
+    transformers.logging.disable_progress_bar()
     logging.getLogger("transformers").setLevel(logging.ERROR)
     try:
         model, info = cls.from_pretrained(
@@ -225,6 +228,8 @@ def load_model(cls, ckpt: Checkpoint, option: str, what: str, dtype: str = "floa
         raise SaafError(ckpt.folder, f"{option}: cannot load it as {what} ({first})") from None
     finally:
         transformers.logging.set_verbosity(verbosity)
+        if bars:
+            transformers.logging.enable_progress_bar()
     missing = sorted(info.get("missing_keys") or [])
     unexpected = sorted(info.get("unexpected_keys") or [])
     mismatched = [str(m[0]) if isinstance(m, tuple) else str(m) for m in info.get("mismatched_keys") or []]

@@ -98,6 +98,9 @@ class VlmConfig:
         check_range(option_name("vlm.timeout"), self.timeout, above=0)
         for name in ("backoff", "rate_limit_wait", "temperature"):
             check_range(option_name(f"vlm.{name}"), getattr(self, name), 0)
+        # One spelling per value in the stage digest: timeout 10 and 10.0 must not rerun the stage.
+        for name in ("timeout", "backoff", "rate_limit_wait", "temperature"):
+            setattr(self, name, float(getattr(self, name)))
         if self.base_url is not None and not str(self.base_url).startswith(("http://", "https://")):
             raise SaafError(option_name("vlm.base_url"), f"must be an http(s) URL, got {self.base_url!r}")
 

@@ -79,6 +79,9 @@ class Sam2Config:
                 raise SaafError(f"sam2.{name}", f"must be at least 1, got {getattr(self, name)}")
         if not 0.0 <= float(self.min_mask_area) < 1.0:
             raise SaafError("sam2.min_mask_area", f"must be in [0, 1), got {self.min_mask_area}")
+        # One spelling per value in the stage digest: 0 and 0.0 must not rerun the stage.
+        for name in ("pred_iou_thresh", "mask_threshold", "dedupe_iou", "min_mask_area"):
+            setattr(self, name, float(getattr(self, name)))
 
 
 def _input_size(model) -> int:
