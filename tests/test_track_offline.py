@@ -383,6 +383,7 @@ def test_cli_track_prints_the_table_and_errors_in_one_line(toy_scene, tmp_path, 
     res = CliRunner().invoke(app, ["track", str(run.path), "--min-frames", "2"])
     assert res.exit_code == 0, res.output
     assert "tracks over 9 frames" in res.output and "exactly one track" in res.output
+    assert "2 of them background surfaces" in res.output  # floor and wall
     assert (run.path / "tracks" / "masks.npz").is_file()
     monkeypatch.setattr("sys.argv", ["saaf", "track", str(tmp_path / "missing")])
     with pytest.raises(SystemExit) as e:

@@ -23,8 +23,8 @@ def track(run: RunArg, /, force: bool = False, config: Flat[TrackConfig] = Track
     res = run_track(Run.open(run), config, force=force)
     ts = TrackSet.load(res.dir)
     typer.echo(
-        f"tracks: {len(ts.tracks)} tracks over {len(ts.frames)} frames "
-        f"({config.backend}; {stage_summary(res)})"
+        f"tracks: {len(ts.tracks)} tracks over {len(ts.frames)} frames, {len(ts.background_ids)} of them "
+        f"background surfaces ({config.backend}; {stage_summary(res)})"
     )
     if ts.metrics is not None:
         typer.echo(format_table(ts.metrics))
