@@ -171,7 +171,8 @@ def read_image(path: str | Path) -> np.ndarray:
             if im.mode not in ("RGB", "RGBA", "L"):
                 im = im.convert("RGBA" if "A" in im.mode else "RGB")
             return np.asarray(im)
-    except (UnidentifiedImageError, OSError) as e:
+    except (UnidentifiedImageError, OSError, SyntaxError, ValueError, Image.DecompressionBombError) as e:
+        # SyntaxError/ValueError: PIL's answer to some garbled headers; a bomb claims billions of pixels
         raise SaafError(path, f"unreadable image ({e})") from None
 
 

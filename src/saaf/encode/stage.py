@@ -55,13 +55,13 @@ class FeaturesConfig:
         check_range("--min-area", self.min_area, 0)
         check_range("--test-every", self.test_every, integer=True)
         if not isinstance(self.simulated, dict):
-            raise SaafError("--sim", f"must be KEY=VALUE options, got {self.simulated!r}")
+            raise SaafError("--simulated", f"must be KEY VALUE pairs, got {self.simulated!r}")
         for key, value in self.simulated.items():
             # gap_text_share is a cosine; full_visibility a fraction that divides; the rest are weights.
             lo, above, hi = {"gap_text_share": (-1.0, None, 1.0), "full_visibility": (None, 0.0, 1.0)}.get(
                 key, (0.0, None, None)
             )
-            check_range(f"--sim {key}", value, lo, hi, above=above)
+            check_range(f"--simulated {key}", value, lo, hi, above=above)
 
 
 def get_encoder(name: str, **options) -> Encoder:

@@ -112,6 +112,7 @@ def register(app: typer.Typer) -> None:
         )
         typer.echo(f"saaf chat on {run} (view {view}{sim}); empty line or Ctrl-D quits.")
         n = 0
+        bad_input = False
         try:
             while True:
                 try:
@@ -133,9 +134,13 @@ def register(app: typer.Typer) -> None:
                         path = Path(out) / f"answer_{n:03d}.png"
                         write_png(path, lf.overlay(view, turn.result.mask))
                         typer.echo(f"  wrote {path}")
+        except SaafError:
+            bad_input = True  # a bad input line leaves the history file as it was
+            raise
         finally:
-            hist.parent.mkdir(parents=True, exist_ok=True)
-            readline.write_history_file(hist)
+            if not bad_input:
+                hist.parent.mkdir(parents=True, exist_ok=True)
+                readline.write_history_file(hist)
 
     @app.command("serve")
     def serve_cmd(

@@ -109,7 +109,7 @@ def _check_map_file(path: Path, cam, kind: str, problems: list[Problem]) -> None
             (w, h), mode = im.size, im.mode
             # Decoded in full: a truncated or garbled PNG has a sound header and fails only here.
             im.load()
-    except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as e:
+    except (UnidentifiedImageError, OSError, SyntaxError, ValueError, Image.DecompressionBombError) as e:
         problems.append(Problem(str(path), f"unreadable {kind} ({e})"))
         return
     if (w, h) != (cam.width, cam.height):
