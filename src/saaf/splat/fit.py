@@ -258,22 +258,21 @@ def gaussian_window(size: int = 11, sigma: float = 1.5) -> Tensor:
 def ssim(a: Tensor, b: Tensor, window: int = 11, sigma: float = 1.5) -> Tensor:
     """Mean SSIM of images [B, C, H, W] in [0, 1] with an 11x11 Gaussian window (sigma 1.5), as 3DGS.
 
-    The window is applied as two 1D convolutions (it is separable): 22 taps a pixel instead of 121.
+    The window is applied as two 1D convolutions (it is separable): 22 taps a pixel instead of 121; the
+    five blurred maps go through those two convolutions together (one channel group each), which took a
+    splat step's SSIM from 32 to 26 ms forward + backward at 160x120 (same values to 1e-10).
     """
     C = a.shape[1]
     g = gaussian_window(window, sigma).to(a)
-    wx = g[None, None, None, :].expand(C, 1, 1, window)
-    wy = g[None, None, :, None].expand(C, 1, window, 1)
+    wx = g[None, None, None, :].expand(5 * C, 1, 1, window)
+    wy = g[None, None, :, None].expand(5 * C, 1, window, 1)
     pad = window // 2
-
-    def blur(x: Tensor) -> Tensor:
-        x = F.conv2d(x, wx, padding=(0, pad), groups=C)
-        return F.conv2d(x, wy, padding=(pad, 0), groups=C)
-
-    mu_a, mu_b = blur(a), blur(b)
-    s_aa = blur(a * a) - mu_a**2
-    s_bb = blur(b * b) - mu_b**2
-    s_ab = blur(a * b) - mu_a * mu_b
+    x = torch.cat([a, b, a * a, b * b, a * b], dim=1)
+    x = F.conv2d(F.conv2d(x, wx, padding=(0, pad), groups=5 * C), wy, padding=(pad, 0), groups=5 * C)
+    mu_a, mu_b, e_aa, e_bb, e_ab = x.split(C, dim=1)
+    s_aa = e_aa - mu_a**2
+    s_bb = e_bb - mu_b**2
+    s_ab = e_ab - mu_a * mu_b
     c1, c2 = 0.01**2, 0.03**2
     m = ((2 * mu_a * mu_b + c1) * (2 * s_ab + c2)) / ((mu_a**2 + mu_b**2 + c1) * (s_aa + s_bb + c2))
     return m.mean()
