@@ -132,3 +132,23 @@ def test_load_queries_from_any_path(tmp_path):
     f.write_text(json.dumps([{"ids": [1]}]))
     with pytest.raises(SaafError, match="entry 0"):
         load_queries(f)
+
+
+def test_failures_name_the_background_track_that_caused_them():
+    from saaf.eval.evaluate import _failures
+
+    saaf = {
+        "per_query_iou": {"lemon": 0.0, "red mug": 0.9, "bread": 0.01, "duck": float("nan")},
+        "answers": [
+            {"text": "lemon", "flagged": False, "track": 9},  # retrieved the table's track
+            {"text": "red mug", "flagged": False, "track": 4},
+            {"text": "bread", "flagged": True, "track": None},  # flagged ambiguous: no mask
+        ],
+    }
+    rows = _failures(saaf, frozenset({9}), {9: 0, 4: 3})
+    assert [(r["text"], r["background_track"], r["flagged"]) for r in rows] == [
+        ("lemon", True, False),
+        ("bread", False, True),
+    ]
+    # Without labels.json kinds, the ground-truth vote still names a track on no object as background.
+    assert _failures(saaf, frozenset(), {9: 0})[0]["background_track"] is True

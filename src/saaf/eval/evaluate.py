@@ -7,7 +7,9 @@ of the scene each pixel that some query selects takes the query that scores it h
 of the ambiguity score for ambiguous vs specific queries and accuracy of the calibrated decision.
 Clarification: for ambiguous queries, the share of their true instances among the offered candidates.
 3D: centroid error and box IoU against ``aabb_world``. Track ids map to ground-truth ids by majority overlap
-of the track masks with the ground-truth instance maps (evaluation only; no stage sees ground truth).
+of the track masks with the ground-truth instance maps, background counted as the offline labeller counts it
+(``saaf.eval.metrics.dominant_id``; evaluation only, no stage sees ground truth). ``specific_at_iou0`` lists
+the specific queries SaaF misses, flagged or with the track retrieved and whether it is a background one.
 """
 
 from __future__ import annotations
@@ -251,6 +253,9 @@ def evaluate(run: Run, cfg: EvalConfig, progress: bool = True) -> tuple[dict[str
         lf.query_code(q_codes[k], None, text=q.text, feature=text_feats[k]) for k, q in enumerate(queries)
     ]
     metrics["methods"]["saaf"].update(_saaf_answers(queries, answers, space, q_codes, track_to_gt, scene))
+    metrics["methods"]["saaf"]["specific_at_iou0"] = _failures(
+        metrics["methods"]["saaf"], lf.background_tracks, track_to_gt
+    )
     if raw is not None:
         metrics["methods"]["raw"].update(_raw_ambiguity(run, raw, queries, raw_cos))
         metrics["methods"]["langsplat"]["ambiguity"] = None  # LangSplat has no ambiguity test
@@ -291,6 +296,7 @@ def _saaf_answers(queries, answers, space, q_codes, track_to_gt, scene) -> dict[
             "text": q.text,
             "ambiguous_truth": q.ambiguous,
             "flagged": bool(a.ambiguous),
+            "track": None if a.track_id is None else int(a.track_id),
             "score": float(s),
             "norm": float(n),
             "candidate_ids": cand_gt,
@@ -324,6 +330,24 @@ def _saaf_answers(queries, answers, space, q_codes, track_to_gt, scene) -> dict[
         "box_answered": mean(answered),
         "answers": per_query,
     }
+
+
+def _failures(saaf: dict[str, Any], background_tracks, track_to_gt: dict[int, int]) -> list[dict[str, Any]]:
+    """The specific queries SaaF scores at IoU < 0.05, each with why: flagged ambiguous (no mask), or the
+    track it retrieved, and whether that track is a background one (labels.json kind, or mapped to no
+    object by the ground-truth vote) — the failure a background track causes."""
+    rows = {r["text"]: r for r in saaf["answers"]}
+    out = []
+    for text, iou in saaf["per_query_iou"].items():
+        if not iou < 0.05:
+            continue
+        r = rows.get(text, {})
+        tid = r.get("track")
+        bg = tid is not None and (tid in background_tracks or track_to_gt.get(tid, 0) == 0)
+        out.append(
+            {"text": text, "iou": iou, "flagged": r.get("flagged"), "track": tid, "background_track": bg}
+        )
+    return out
 
 
 def _raw_ambiguity(run: Run, raw: bl.RawFeatureMethod, queries, raw_cos: np.ndarray) -> dict[str, Any]:

@@ -2,9 +2,10 @@
 per specific query the mean mask IoU over views and the 3D centroid error, per ambiguous query whether it is
 flagged and the recall of its true ids among the candidates, and one scripted dialogue.
 
-Track ids map to ground-truth ids by majority overlap of the track masks with the instance maps; that
-mapping is used for scoring only. The full evaluation with baselines is ``saaf eval``; this is the small,
-fast subset that the query tests and the field benchmark assert and report.
+Track ids map to ground-truth ids by majority overlap of the track masks with the instance maps, background
+counted (``saaf.eval.metrics.dominant_id``); that mapping is used for scoring only. The full evaluation with
+baselines is ``saaf eval``; this is the small, fast subset that the query tests and the field benchmark
+assert and report.
 """
 
 from __future__ import annotations
