@@ -187,6 +187,13 @@ def test_every_real_stage_runs_and_records_its_models(real_run, models, vlm):
     )
     image = np.load(out / "features" / "image.npz")
     np.testing.assert_allclose(np.linalg.norm(image["feats"], axis=1), 1.0, atol=1e-5)
+    from saaf.eval.report import models_used
+    from saaf.pipeline import Run
+
+    named = models_used(Run.open(out))  # what the evaluation report prints
+    assert named["tracks"] == f"{sam2_id['model']} @ {sam2_id['sha1'][:12]}"
+    assert named["labels"] == f"stand-in at {vlm[0]} (prompts {labels['labeller']['prompts']})"
+    assert named["features"].startswith(str(models[0]) + " @ ")
     from saaf.query import LanguageField
 
     lf = LanguageField.load(out)

@@ -155,6 +155,37 @@ def latency_figure(lat: dict[str, Any]) -> str:
     return _png(fig)
 
 
+def models_used(run) -> dict[str, str]:
+    """What made the run's tracks, labels and features, as the stages recorded it (issue 17): SAM2 and CLIP
+    checkpoints with their hub commit or content hash, the VLM's model, endpoint and prompt version."""
+    from saaf.io import read_json
+
+    def ident(p: dict) -> str:
+        ref = p.get("commit") or p.get("sha1") or ""
+        return f"{p.get('model')}" + (f" @ {ref[:12]}" if ref else "")
+
+    out: dict[str, str] = {}
+    tracks = run.manifest("tracks") or {}
+    sam2 = tracks.get("config", {}).get("sam2_checkpoint")
+    out["tracks"] = ident(sam2) if sam2 else str(tracks.get("config", {}).get("backend", "")) or ""
+    for stage, name, key in (
+        ("labels", "labels.json", "labeller"),
+        ("features", "features.json", "checkpoint"),
+    ):
+        path = run.stage_dir(stage) / name
+        meta = read_json(path) if path.is_file() else {}
+        p = meta.get(key)
+        if stage == "labels" and p and p.get("backend") == "vlm":
+            out[stage] = f"{p['model']} at {p['base_url']} (prompts {p['prompts']})"
+        elif stage == "features" and p:
+            out[stage] = ident(p)
+        elif meta:
+            out[stage] = str(meta.get("backend") or meta.get("encoder") or "") + (
+                " (simulated)" if meta.get("simulated") else ""
+            )
+    return {k: v for k, v in out.items() if v}
+
+
 def write_report(metrics: dict[str, Any], view_data: list, run) -> str:
     """The report page as one HTML string."""
     scene = run.load_scene()
@@ -175,6 +206,13 @@ def write_report(metrics: dict[str, Any], view_data: list, run) -> str:
         f"views <b>{metrics['views']}</b> ({len(metrics['view_indices'])}) · queries "
         f"<code>{html.escape(metrics['queries_file'])}</code></p>"
     )
+    models = models_used(run)
+    if models:
+        parts.append(
+            '<p id="models">models: '
+            + " · ".join(f"{k} <code>{html.escape(v)}</code>" for k, v in models.items())
+            + "</p>"
+        )
     if metrics.get("simulated"):
         parts.append(
             '<p class="warn" id="simulated">The image encoder of this run is <b>SIMULATED</b> '
