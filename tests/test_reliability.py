@@ -355,6 +355,7 @@ CASES: list[tuple[str, Callable[[Ctx], list[str]], str]] = [
     ("query-not-a-run", _not_a_run, "run.json"),
     ("query-missing-field", _plain("query", "{run}", "apple", "--field", "field_nope"), "field_nope"),
     ("chat-history-is-folder", _chat_history_dir, "histdir"),
+    ("chat-view-out-of-range", _plain("chat", "{run}", "--view", "99", "--history", "{tmp}/h"), "--view"),
     ("chat-non-utf8-stdin", _chat_stdin, "UTF-8"),
     # --- a run's artifacts: missing, empty, truncated, garbled ----------------------------------------
     ("ply-truncated", _run_file("splat/gaussians.ply", truncate), "gaussians.ply"),

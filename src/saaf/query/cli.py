@@ -97,6 +97,10 @@ def register(app: typer.Typer) -> None:
         if out is not None and Path(out).exists() and not Path(out).is_dir():
             raise SaafError(out, "is a file; --out names the folder for mask PNGs")
         lf = _load(run, field, autoencoder)
+        if not 0 <= view < len(lf.scene.frames):  # else only the first answer would find out
+            raise SaafError(
+                "--view", f"view {view} out of range; the scene has views 0..{len(lf.scene.frames) - 1}"
+            )
         if hist.exists():
             try:
                 readline.read_history_file(hist)
