@@ -59,7 +59,23 @@ CASES: dict[str, dict[str, Any] | None] = {
     "bg0 seed 3": {"seed": 3, "background": "zero"},
     "bg0 apples+mugs": {"seed": 5, "objects": APPLES, "background": "zero"},
     "bg0 16 objects": {"seed": 5, "objects": SIXTEEN, "background": "zero"},
-    "bg0 10 objects, 5 shrunk": {"seed": 12, "count": 10, "small": 5, "extended": True, "background": "zero"},
+    # Five of ten objects shrunk to a 6 cm largest face: ~150-300 px at 320x240, the small objects.
+    "bg0 10 objects, 5 small": {
+        "seed": 12,
+        "count": 10,
+        "small": 5,
+        "small_size": 0.06,
+        "extended": True,
+        "background": "zero",
+    },
+    # Objects packed touching and hiding each other, other table/floor/wall textures and light.
+    "bg0 12 objects clutter": {
+        "seed": 21,
+        "count": 12,
+        "layout": "clutter",
+        "style": "varied",
+        "background": "zero",
+    },
 }
 
 
