@@ -91,8 +91,8 @@ def main() -> None:
     fit(scene_root, args.run, preset="offline", fast=args.fast, only=upstream)
     upstream_s = time.perf_counter() - t0
     run = Run.open(args.run)
-    scene = run.load_scene()
-    test_views = scene.split(FieldConfig.test_every)[1]
+    scene = run.scene()
+    test_views = scene.split()[1]
     trackset = TrackSet.load(run.stage_dir("tracks"))
 
     variants = {}

@@ -83,12 +83,12 @@ def bench_raster() -> list[dict]:
 
 
 def bench_fit(threads: int) -> dict:
-    from saaf.scene.load import load_scene
+    from saaf.scene.load import SceneSpec
     from saaf.scene.synth import builtin_scene
     from saaf.splat.fit import SplatConfig, fit_scene
 
     torch.set_num_threads(threads)
-    sc = load_scene(builtin_scene())
+    sc = SceneSpec(builtin_scene()).load()  # a run's default split and downscale
     cfg = SplatConfig()
     load_before = os.getloadavg()
     t = time.perf_counter()
@@ -98,7 +98,7 @@ def bench_fit(threads: int) -> dict:
         "scene": "built-in synthetic (24 views, 320x240), every 8th view held out",
         "config": {
             "steps": cfg.steps,
-            "downscale": cfg.downscale_factor,
+            "downscale": sc.downscale,
             "max_gaussians": cfg.max_gaussians,
             "sh_degree": cfg.sh_degree,
         },  # fmt: skip

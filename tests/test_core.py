@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import json
-
 import numpy as np
 import pytest
 
@@ -38,9 +36,9 @@ def test_read_json_names_the_file(tmp_path):
 
 
 def test_stage_skips_when_unchanged_and_keeps_old_artifacts_on_crash(tmp_path):
-    scene = tmp_path / "scene"
-    scene.mkdir()
-    (scene / "transforms.json").write_text(json.dumps({"frames": []}))
+    from test_scene_io import make_scene
+
+    scene = make_scene(tmp_path / "scene", n=2)
     run = Run.create(tmp_path / "run", scene)
     calls = []
 

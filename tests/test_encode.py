@@ -12,6 +12,7 @@ from saaf.encode import Crop, FeaturesConfig, get_encoder, load_encoder_for, run
 from saaf.encode.crops import square_crop
 from saaf.io import write_json, write_png
 from saaf.pipeline import Run
+from saaf.scene.load import SceneSpec
 
 W, H, FRAMES = 64, 48, 10
 OBJECTS = [
@@ -69,7 +70,9 @@ def make_scene(root: Path) -> Path:
     return root
 
 
-def make_run(tmp: Path, track_of_gt: dict[int, int] | None = None, leak: bool = False) -> Run:
+def make_run(
+    tmp: Path, track_of_gt: dict[int, int] | None = None, leak: bool = False, test_every: int = 8
+) -> Run:
     """A run of the tiny scene whose tracks stage holds the ground-truth maps under other ids.
 
     ``track_of_gt`` renames GT ids to track ids; ``leak`` merges the mug's pixels into the green apple's
@@ -78,7 +81,7 @@ def make_run(tmp: Path, track_of_gt: dict[int, int] | None = None, leak: bool = 
     from saaf.track import TrackSet
 
     scene_root = make_scene(tmp / "scene")
-    run = Run.create(tmp / "run", scene_root)
+    run = Run.create(tmp / "run", SceneSpec(scene_root, test_every=test_every))
     track_of_gt = track_of_gt or {1: 7, 2: 3, 3: 5, 4: 9}
 
     def build(out: Path, work: Path) -> dict:
@@ -203,9 +206,9 @@ def test_paraphrase_closer_than_unrelated(sim):
 def test_features_stage_writes_artifacts_and_reloads(tmp_path):
     from saaf.label import LabelConfig, run_label
 
-    run = make_run(tmp_path)
-    run_label(run, LabelConfig(backend="offline", test_every=4))
-    res = run_features(run, FeaturesConfig(encoder="simulated", test_every=4, batch_size=5))
+    run = make_run(tmp_path, test_every=4)
+    run_label(run, LabelConfig(backend="offline"))
+    res = run_features(run, FeaturesConfig(encoder="simulated", batch_size=5))
     assert not res.skipped and res.summary["simulated"] is True
     img = np.load(run.path / "features" / "image.npz")
     txt = np.load(run.path / "features" / "text.npz")
@@ -230,7 +233,7 @@ def test_features_stage_writes_artifacts_and_reloads(tmp_path):
     f = img["feats"][row]
     assert f @ txt["feats"][idx["red apple"]] > f @ txt["feats"][idx["blue mug"]]
     assert own and mug
-    assert run_features(run, FeaturesConfig(encoder="simulated", test_every=4, batch_size=5)).skipped
+    assert run_features(run, FeaturesConfig(encoder="simulated", batch_size=5)).skipped
 
 
 def test_features_cli_with_simulated_options(tmp_path):

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -15,7 +16,7 @@ from saaf.errors import SaafError
 from saaf.io import write_png
 from saaf.pipeline import Run
 from saaf.scene.camera import Camera, look_at_gl
-from saaf.scene.load import load_scene
+from saaf.scene.load import SceneSpec
 from saaf.scene.scene import Scene
 from saaf.splat import Gaussians, SplatConfig, rasterize, run_splat
 from saaf.splat.fit import fit_scene, ssim
@@ -63,15 +64,20 @@ def tiny_scene(tmp_path_factory):
     return root
 
 
+def spec(root: Path, **kw) -> SceneSpec:
+    """The tiny scene at full size with every 4th view held out."""
+    return SceneSpec(root, **{"test_every": 4, "downscale": 1, **kw})
+
+
 def small_cfg(**kw) -> SplatConfig:
-    base = dict(steps=150, downscale_factor=1, init_points=600, max_gaussians=2000, refine_start=40,
-                refine_every=40, test_every=4, checkpoint_every=0)  # fmt: skip
+    base = dict(steps=150, init_points=600, max_gaussians=2000, refine_start=40, refine_every=40,
+                checkpoint_every=0)  # fmt: skip
     base.update(kw)
     return SplatConfig(**base)
 
 
 def test_fit_reaches_good_held_out_psnr_from_depth(tiny_scene):
-    scene = load_scene(tiny_scene)
+    scene = spec(tiny_scene).load()
     g, m = fit_scene(scene, small_cfg())
     assert m["init"] == "depth"
     assert m["test_views"] == [0, 4, 8] and 0 not in m["train_views"]
@@ -82,7 +88,7 @@ def test_fit_reaches_good_held_out_psnr_from_depth(tiny_scene):
 
 
 def test_random_init_also_learns(tiny_scene):
-    scene = load_scene(tiny_scene)
+    scene = spec(tiny_scene).load()
     for f in scene.frames:
         f.depth_path = None
     _, m = fit_scene(scene, small_cfg(steps=60, refine_start=1000))
@@ -92,7 +98,7 @@ def test_random_init_also_learns(tiny_scene):
 
 
 def test_run_splat_writes_artifacts_and_skips_when_unchanged(tiny_scene, tmp_path):
-    run = Run.create(tmp_path / "run", tiny_scene)
+    run = Run.create(tmp_path / "run", spec(tiny_scene))
     cfg = small_cfg(steps=30, refine_start=1000)
     res = run_splat(run, cfg)
     assert not res.skipped
@@ -110,7 +116,7 @@ def test_run_splat_writes_artifacts_and_skips_when_unchanged(tiny_scene, tmp_pat
 
 
 def test_resume_after_a_crash_matches_an_uninterrupted_fit(tiny_scene, tmp_path, monkeypatch):
-    scene = load_scene(tiny_scene)
+    scene = spec(tiny_scene).load()
     cfg = small_cfg(steps=40, refine_start=5, refine_every=10, checkpoint_every=20)
     straight, _ = fit_scene(scene, cfg)
 
@@ -148,7 +154,7 @@ def test_cli_splat_command(tiny_scene, tmp_path):
         str(out),
         "--steps",
         "20",
-        "--downscale-factor",
+        "--downscale",
         "2",
         "--test-every",
         "4",
@@ -163,14 +169,14 @@ def test_cli_splat_command(tiny_scene, tmp_path):
 
 
 def test_bad_scenes_and_configs_raise_saaf_error(tiny_scene, tmp_path):
-    scene = load_scene(tiny_scene)
+    scene = spec(tiny_scene).load()
     empty = Scene(root=tmp_path, frames=[], source_format="transforms")
     with pytest.raises(SaafError, match="no frames"):
         fit_scene(empty, small_cfg())
     with pytest.raises(SaafError, match="no pixels"):
-        fit_scene(scene, small_cfg(downscale_factor=100))
+        fit_scene(spec(tiny_scene, downscale=100).load(), small_cfg())
     with pytest.raises(SaafError, match="--steps"):
-        run_splat(Run.create(tmp_path / "r", tiny_scene), small_cfg(steps=-1))
+        run_splat(Run.create(tmp_path / "r", spec(tiny_scene)), small_cfg(steps=-1))
     zero = Scene(root=tmp_path, frames=list(scene.frames), source_format="transforms")
     f0 = zero.frames[1]
     zero.frames[1] = type(f0)(
@@ -180,7 +186,7 @@ def test_bad_scenes_and_configs_raise_saaf_error(tiny_scene, tmp_path):
     with pytest.raises(SaafError, match="zero-size"):
         fit_scene(zero, small_cfg())
     with pytest.raises(SaafError, match="learning rate"):
-        run_splat(Run.create(tmp_path / "r", tiny_scene), small_cfg(lr_means=float("nan")))
+        run_splat(Run.create(tmp_path / "r", spec(tiny_scene)), small_cfg(lr_means=float("nan")))
     # a checkpoint whose parameters went non-finite: resuming names the bad parameter
     work = tmp_path / "work"
     work.mkdir()

@@ -21,6 +21,8 @@ from typing import Any
 from saaf import __version__
 from saaf.errors import SaafError
 from saaf.io import config_hash, file_hash, read_json, write_json
+from saaf.scene.load import SceneSpec
+from saaf.scene.scene import Scene
 
 # Stage order of the pipeline, and which command makes each stage.
 STAGES = ["splat", "tracks", "labels", "features", "autoencoder", "field"]
@@ -109,21 +111,27 @@ class StageResult:
     summary: dict[str, Any]
 
 
-def scene_digest(scene_root: str | Path) -> str:
-    """Hash of a scene folder's metadata files and the names and sizes of its images."""
-    root = Path(scene_root)
-    parts: dict[str, Any] = {}
-    for name in sorted(os.listdir(root)):
-        p = root / name
-        if p.is_file() and p.suffix == ".json":
-            parts[name] = config_hash(p.read_text(encoding="utf-8", errors="replace"))
-    for sub in ("images", "depth", "instance", "sparse"):
-        d = root / sub
-        if d.is_dir():
-            parts[sub] = sorted(
-                (str(q.relative_to(d)), q.stat().st_size) for q in d.rglob("*") if q.is_file()
-            )
-    return config_hash(parts)
+def scene_digest(scene: Scene) -> str:
+    """Hash of what a run reads of its scene: the contents of its metadata files (cameras, split,
+    scene.json, queries.json), the names and sizes of the files its frames name, and the run's split and
+    resolution. The list comes from the scene itself, so every format's files count (a NeRF-synthetic
+    scene's train/ test/ val/ images as much as a COLMAP scene's images/)."""
+    root = scene.root
+
+    def name(p: Path) -> str:
+        return p.relative_to(root).as_posix() if p.is_relative_to(root) else str(p)
+
+    meta = {name(p): file_hash(p) if p.suffix == ".json" else p.stat().st_size for p in scene.meta_files}
+    frames = [(name(p), p.stat().st_size) for p in scene.files()[len(scene.meta_files) :]]
+    return config_hash(
+        {
+            "meta": meta,
+            "frames": frames,
+            "split": scene.split(),
+            "downscale": scene.downscale,
+            "background": list(scene.background_color),
+        }
+    )
 
 
 class Run:
@@ -132,24 +140,34 @@ class Run:
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
         self._meta_path = self.path / "run.json"
+        self._scene: tuple[SceneSpec, Scene] | None = None
 
     @classmethod
-    def create(cls, path: str | Path, scene_root: str | Path) -> Run:
-        """Open ``path`` as the run of ``scene_root``, creating it if needed."""
+    def create(cls, path: str | Path, scene: SceneSpec | str | Path) -> Run:
+        """Open ``path`` as the run of ``scene``, creating it if needed.
+
+        A ``SceneSpec`` is recorded in run.json (replacing the one of an existing run of the same folder:
+        its stages then rerun, since the scene's digest includes the split and resolution); a bare path
+        opens an existing run as it is, or creates one with the default spec.
+        """
         run = cls(path)
-        scene_root = Path(scene_root).resolve()
+        spec = scene if isinstance(scene, SceneSpec) else SceneSpec(Path(scene))
+        spec = spec.resolved()
         if run._meta_path.exists():
             meta = run.meta
-            if Path(meta["scene"]) != scene_root:
+            old = SceneSpec.from_json(meta["scene"])
+            if old.path != spec.path:
                 raise SaafError(
-                    run.path,
-                    f"this run belongs to scene {meta['scene']}, not {scene_root}; use another --out",
+                    run.path, f"this run belongs to scene {old.path}, not {spec.path}; use another --out"
                 )
+            if isinstance(scene, SceneSpec) and old != spec:
+                meta["scene"] = spec.to_json()
+                write_json(run._meta_path, meta)
             return run
         if run.path.exists() and any(run.path.iterdir()):
             raise SaafError(run.path, "exists, is not empty and has no run.json; choose another --out")
         run.path.mkdir(parents=True, exist_ok=True)
-        write_json(run._meta_path, {"scene": str(scene_root), "saaf": __version__, "stages": {}})
+        write_json(run._meta_path, {"scene": spec.to_json(), "saaf": __version__, "stages": {}})
         return run
 
     @classmethod
@@ -169,13 +187,25 @@ class Run:
         return read_json(self._meta_path)
 
     @property
+    def spec(self) -> SceneSpec:
+        """How this run reads its scene (run.json's ``scene``)."""
+        return SceneSpec.from_json(self.meta["scene"])
+
+    @property
     def scene_root(self) -> Path:
-        return Path(self.meta["scene"])
+        return self.spec.path
 
-    def load_scene(self):
-        from saaf.scene.load import load_scene
+    def scene(self) -> Scene:
+        """The run's scene, read once per ``Run`` (and again only when run.json's spec changes); it carries
+        the run's split (``scene.split()``) and resolution (``scene.downscale``). Callers must not
+        modify it."""
+        spec = self.spec
+        if self._scene is None or self._scene[0] != spec:
+            self._scene = (spec, spec.load())
+        return self._scene[1]
 
-        return load_scene(self.scene_root)
+    # The name the stages used before the scene was cached; the same scene.
+    load_scene = scene
 
     def stage_dir(self, name: str) -> Path:
         return self.path / name
@@ -229,7 +259,7 @@ class Run:
         out = {}
         for name in upstream:
             if name == "scene":
-                out["scene"] = scene_digest(self.scene_root)
+                out["scene"] = scene_digest(self.scene())
             else:
                 self.require(name)
                 out[name] = self.manifest(name)["digest"]

@@ -9,14 +9,13 @@ from typing import Annotated, Any
 import typer
 import tyro
 
-from saaf.app.config_cli import Flat, add_command
+from saaf.app.config_cli import Flat, SceneArgs, add_command
 from saaf.app.presets import PipelineConfig, PresetName, offline, preset_config
 from saaf.errors import SaafError
 
 
 def fit(
-    scene: Annotated[Path, tyro.conf.arg(metavar="SCENE")],
-    /,
+    scene: Flat[SceneArgs],
     out: Annotated[Path, tyro.conf.arg(aliases=("-o",))],
     preset: PresetName = "offline",
     fast: bool = False,
@@ -28,7 +27,7 @@ def fit(
     the defaults shown are those of the preset and --fast given on the same command line.
 
     Args:
-        scene: Scene folder (docs/SCENE_FORMAT.md).
+        scene: The scene (docs/SCENE_FORMAT.md) and how the run reads it; recorded in RUN/run.json.
         out: Run folder to write (created, or resumed if it exists).
         preset: offline: offline tracker and labeller, SIMULATED image encoder (needs ground truth);
             real: SAM2, VLM labeller, CLIP.
@@ -39,7 +38,7 @@ def fit(
 
     if config.features.encoder == "simulated":
         typer.echo("the image encoder is SIMULATED from ground truth (offline preset; not recognition)")
-    fit_and_print(scene, out, config)
+    fit_and_print(scene.spec(), out, config)
 
 
 def _preset_defaults(args: Sequence[str]) -> dict[str, Any]:

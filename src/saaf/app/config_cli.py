@@ -11,6 +11,7 @@ line, exit 2) like every other user error.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import functools
 import inspect
 import io
@@ -24,6 +25,7 @@ import typer
 import tyro
 
 from saaf.errors import SaafError
+from saaf.scene.load import SceneSpec
 
 T = TypeVar("T")
 
@@ -32,6 +34,19 @@ T = TypeVar("T")
 Flat = Annotated[T, tyro.conf.arg(name="")]
 # The run folder as the first positional argument.
 RunArg = Annotated[Path, tyro.conf.arg(metavar="RUN")]
+
+
+@dataclasses.dataclass(frozen=True)
+class SceneArgs(SceneSpec):
+    """The scene options of ``saaf splat`` and ``saaf fit``: SceneSpec with the folder as the first
+    positional argument (SCENE) and the other fields as --format, --background, --test-every,
+    --downscale; their help is SceneSpec's."""
+
+    path: Annotated[Path, tyro.conf.arg(metavar="SCENE"), tyro.conf.Positional]
+
+    def spec(self) -> SceneSpec:
+        return SceneSpec(**{f.name: getattr(self, f.name) for f in dataclasses.fields(SceneSpec)})
+
 
 _BOX = str.maketrans("", "", "│╭╮╰╯─━┃╴╶┄┈")
 

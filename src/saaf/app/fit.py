@@ -13,17 +13,19 @@ import numpy as np
 from saaf.app.presets import PipelineConfig, preset_config, run_stage
 from saaf.errors import SaafError
 from saaf.pipeline import STAGES, Run, StageResult
+from saaf.scene.load import SceneSpec
 
 
 def fit(
-    scene_root: str | Path,
+    scene: SceneSpec | str | Path,
     out: str | Path,
     preset: str = "offline",
     fast: bool = False,
     only: Sequence[str] | None = None,
     config: PipelineConfig | None = None,
 ) -> list[StageResult]:
-    """Run the pipeline's stages on ``scene_root`` into the run folder ``out``.
+    """Run the pipeline's stages on ``scene`` (a folder, or a SceneSpec: how the run reads it) into the
+    run folder ``out``.
 
     ``config`` is the whole config tree (default: the preset ``preset``, shrunk by ``fast``);
     ``only`` restricts the stages run (their upstream stages must already be in ``out``). Returns one
@@ -35,8 +37,9 @@ def fit(
             raise SaafError(
                 "--only", f"unknown stage(s) {', '.join(unknown)}; stages are {', '.join(STAGES)}"
             )
-    if not Path(scene_root).is_dir():
-        raise SaafError(scene_root, "scene folder not found")
+    root = scene.path if isinstance(scene, SceneSpec) else Path(scene)
+    if not root.is_dir():
+        raise SaafError(root, "scene folder not found")
     cfg = config if config is not None else preset_config(preset, fast)
     wanted = [s for s in STAGES if only is None or s in only]
     configs = {s: c for s, c in cfg.by_stage().items() if s in wanted}
@@ -45,7 +48,7 @@ def fit(
         from saaf.app.prerequisites import check_prerequisites
 
         check_prerequisites(configs)
-    run = Run.create(out, scene_root)
+    run = Run.create(out, scene)
     return [run_stage(stage, run, configs[stage]) for stage in wanted]
 
 
@@ -73,12 +76,12 @@ def _short(v: Any) -> str:
     return s if len(s) <= 24 else s[:21] + "..."
 
 
-def fit_and_print(scene_root: str | Path, out: str | Path, config: PipelineConfig) -> list[StageResult]:
+def fit_and_print(scene: SceneSpec, out: str | Path, config: PipelineConfig) -> list[StageResult]:
     """``fit`` with the summary table printed at the end (what ``saaf fit`` shows)."""
     from rich.console import Console
 
     t0 = time.perf_counter()
-    results = fit(scene_root, out, config=config)
+    results = fit(scene, out, config=config)
     Console().print(summary_table(results, time.perf_counter() - t0))
     return results
 
@@ -150,7 +153,7 @@ def demo(out: str | Path, fast: bool = True) -> dict[str, Any]:
     con.print(summary_table(results, time.perf_counter() - t0))
     run = Run.open(out / "run")
     cfg = EvalConfig()
-    view = run.load_scene().split(cfg.test_every)[1][0]
+    view = run.scene().split()[1][0]
     transcript = run_dialogue(run, view, out)
     write_text(out / "transcript.txt", "\n".join(transcript) + "\n")
     res = run_eval(run, cfg)

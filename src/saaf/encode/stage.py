@@ -31,7 +31,6 @@ class FeaturesConfig:
         batch_size: crops / texts per forward pass.
         seed: seed of the simulated encoder's directions and noise (simulated only).
         min_area: masks with fewer pixels than this get no image feature (slivers at the image border).
-        test_every: every ``test_every``-th view is held out; only train views are encoded.
         simulated: extra options of the simulated encoder (see ``SimulatedEncoder``), e.g. {"noise": 2.0}.
     """
 
@@ -40,7 +39,6 @@ class FeaturesConfig:
     batch_size: int = 32
     seed: int = 0
     min_area: int = 20
-    test_every: int = 8
     simulated: dict[str, float] = dataclasses.field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -53,7 +51,6 @@ class FeaturesConfig:
         check_range("--batch-size", self.batch_size, 1, integer=True)
         check_range("--seed", self.seed, 0, integer=True)
         check_range("--min-area", self.min_area, 0)
-        check_range("--test-every", self.test_every, integer=True)
         if not isinstance(self.simulated, dict):
             raise SaafError("--simulated", f"must be KEY VALUE pairs, got {self.simulated!r}")
         for key, value in self.simulated.items():
@@ -142,7 +139,7 @@ def compute_features(
     Returns (image arrays: feats [K,D], track_ids [K], frame_idx [K], areas [K]; text arrays: texts [L],
     feats [L,D]).
     """
-    train = set(scene.split(cfg.test_every)[0])
+    train = set(scene.split()[0])
     frames = [f for f in tracks.frames if f in train]
     tag = " (simulated)" if encoder.simulated else ""
     # The field stage needs every track's best-frame feature, however small that mask is.

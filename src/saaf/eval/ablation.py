@@ -42,7 +42,7 @@ def run_ablation(
 
     scene = run.load_scene()
     queries = load_queries(cfg.queries) if cfg.queries else list(scene.queries)
-    views = select_views(scene, cfg.views, cfg.test_every)
+    views = select_views(scene, cfg.views)
     specific = [k for k, q in enumerate(queries) if not q.ambiguous and len(q.ids) == 1]
     rows = []
     for best_frame, labels in tqdm(GRID if cells is None else cells, desc="ablation", disable=not progress):

@@ -39,7 +39,7 @@ def stage_config(run: Run, stage: str) -> dict[str, Any]:
 
 # The training-budget fields a baseline copies from the run's own autoencoder config; the rest (code size,
 # scorer, loss weights) are the baseline variant's own defaults.
-SPACE_BUDGET = ("epochs", "lr", "batch_size", "test_every", "seed", "prototype", "criterion")
+SPACE_BUDGET = ("epochs", "lr", "batch_size", "seed", "prototype", "criterion")
 
 
 def derived_config(

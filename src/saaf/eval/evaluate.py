@@ -49,7 +49,6 @@ class EvalConfig:
 
     Attributes:
         views: "test" (held-out views, default), "train" or "all".
-        test_every: every n-th view is held out (must match the training stages').
         queries: a queries file in the SCENE_FORMAT layout, anywhere; None = the scene's queries.json.
         baselines: also train and score the LangSplat-style and raw-feature baselines.
         ablation: also train and score the paper's ablation grid (best frame x label set).
@@ -59,7 +58,6 @@ class EvalConfig:
     """
 
     views: str = "test"
-    test_every: int = 8
     queries: str | None = None
     baselines: bool = True
     ablation: bool = False
@@ -92,11 +90,11 @@ def load_queries(path: str | Path) -> list[Query]:
     return out
 
 
-def select_views(scene, views: str, test_every: int) -> list[int]:
-    train, test = scene.split(test_every)
+def select_views(scene, views: str) -> list[int]:
+    train, test = scene.split()
     chosen = {"train": train, "test": test, "all": sorted(train + test)}[views]
     if not chosen:
-        raise SaafError("--views", f"the scene has no {views} views (test_every={test_every})")
+        raise SaafError("--views", f"the scene has no {views} views (test_every={scene.test_every})")
     return chosen
 
 
@@ -182,7 +180,7 @@ def evaluate(run: Run, cfg: EvalConfig, progress: bool = True) -> tuple[dict[str
     queries = load_queries(cfg.queries) if cfg.queries else list(scene.queries)
     if not queries:
         raise SaafError(run.scene_root, "no queries: the scene has no queries.json; pass --queries FILE")
-    views = select_views(scene, cfg.views, cfg.test_every)
+    views = select_views(scene, cfg.views)
     specific = [k for k, q in enumerate(queries) if not q.ambiguous and len(q.ids) == 1]
 
     tracks = TrackSet.load(run.require("tracks"))

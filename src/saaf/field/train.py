@@ -35,10 +35,9 @@ class FieldConfig:
             codes' norms (2-8 for the 8-d space) would otherwise take most of the steps to reach at
             Adam's fixed step size; measured on the small run, un-normalised targets left the lemon's
             rendered code at cosine 0.83 to its own prototype after 150 steps.
-        scale: render resolution relative to the scene's images; None = the splat's training scale.
+        scale: render resolution relative to the scene's images; None = 1 / SceneSpec.downscale.
         autoencoder: run sub-folder of the space whose codes are the targets.
         out_name: run sub-folder (and stage name) written, so that baselines can sit beside "field".
-        test_every: every n-th view is held out (never trained on).
         checkpoint_every: steps between resumable checkpoints in the stage's work folder.
         seed: seed of the view order and the feature initialisation.
     """
@@ -51,7 +50,6 @@ class FieldConfig:
     scale: float | None = None
     autoencoder: str = "autoencoder"
     out_name: str = "field"
-    test_every: int = 8
     checkpoint_every: int = 100
     seed: int = 0
 
@@ -67,7 +65,6 @@ class FieldConfig:
         check_range("--steps", self.steps, 1, integer=True)
         check_range("--lr", self.lr, above=0)
         check_range("--scale", self.scale, None, 1, above=0)
-        check_range("--test-every", self.test_every, integer=True)
         check_range("--checkpoint-every", self.checkpoint_every, 1, integer=True)
         check_range("--seed", self.seed, 0, integer=True)
         check_out_name(self.out_name, "field")
@@ -166,16 +163,6 @@ def resample_ids(ids: np.ndarray, width: int, height: int) -> np.ndarray:
     return ids[ys[:, None], xs[None, :]]
 
 
-def splat_scale(run: Run) -> float:
-    """The resolution factor the splat was fitted at (its manifest's config), 1.0 when it does not say."""
-    manifest = run.manifest("splat") or {}
-    cfg = manifest.get("config", {})
-    for key in ("scale", "resolution_scale", "downscale_factor"):
-        if isinstance(cfg.get(key), int | float) and cfg[key] > 0:
-            value = float(cfg[key])
-            return 1.0 / value if key == "downscale_factor" else value
-    return 1.0
-
 
 def track_codes(
     image_feats: dict[str, np.ndarray], tracks: list[Any], space: Any, targets: str, normalize: bool = False
@@ -237,9 +224,9 @@ def run_field(run: Run, cfg: FieldConfig | None = None, force: bool = False) -> 
         image_feats = read_npz(run.stage_dir("features") / "image.npz")
         codes = track_codes(image_feats, trackset.tracks, space, cfg.targets, cfg.normalize_targets)
         d = int(space.code_dim)
-        scale = cfg.scale if cfg.scale is not None else splat_scale(run)
+        scale = cfg.scale if cfg.scale is not None else 1.0 / scene.downscale
 
-        train, _ = scene.split(cfg.test_every)
+        train, _ = scene.split()
         views = [i for i in train if i in set(trackset.frames)]
         if not views:
             raise SaafError(run.stage_dir("tracks"), "no tracked frame among the training views")

@@ -30,7 +30,6 @@ class LabelConfig:
         max_labels: labels per instance at most (offline backend).
         seed: seed of the VLM collage's frame choice (and of the offline labeller's mislabelling).
         min_area: frames where the track has fewer pixels are not shown to the labeller.
-        test_every: every ``test_every``-th view is held out; labellers see only train views.
         mislabel: offline backend: share of tracks that also get another object's specific labels (a
             labeller that errs on purpose, to measure robustness; 0 = never).
         mislabel_target: "background" (only background tracks are mislabelled) or "any".
@@ -41,7 +40,6 @@ class LabelConfig:
     max_labels: int = 100
     seed: int = 0
     min_area: int = 20
-    test_every: int = 8
     mislabel: float = 0.0
     mislabel_target: str = "background"
     vlm: VlmConfig = dataclasses.field(default_factory=VlmConfig)
@@ -49,7 +47,7 @@ class LabelConfig:
     def __post_init__(self) -> None:
         # Checked before the stage touches the run (--max-labels -1 once wrote a stage with no labels).
         for name, lo, hi in (
-            ("max_labels", 1, None), ("seed", 0, None), ("min_area", 0, None), ("test_every", None, None),
+            ("max_labels", 1, None), ("seed", 0, None), ("min_area", 0, None),
         ):  # fmt: skip
             check_range(option_name(name), getattr(self, name), lo, hi, integer=True)
         check_range("--mislabel", self.mislabel, 0, 1)
@@ -171,7 +169,7 @@ def run_label(run: Run, cfg: LabelConfig, force: bool = False) -> StageResult:
         if labeller.simulated:
             log.warning("labels: the offline labeller is simulated (it reads ground-truth names)")
         data = label_tracks(
-            track_views(scene, tracks, set(scene.split(cfg.test_every)[0]), cfg.min_area), labeller, work
+            track_views(scene, tracks, set(scene.split()[0]), cfg.min_area), labeller, work
         )
         write_json(out / "labels.json", data)
         n = [len(i["labels"]) for i in data["instances"]]

@@ -7,7 +7,9 @@ model are both present, the transforms file gives the cameras and COLMAP the spa
 
 from __future__ import annotations
 
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -24,7 +26,66 @@ from saaf.scene.scene import Scene
 
 FORMATS = ("transforms", "nerf-synthetic", "colmap")
 
-__all__ = ["FORMATS", "detect_format", "load_scene", "write_colmap", "write_transforms"]
+__all__ = ["FORMATS", "SceneSpec", "detect_format", "load_scene", "write_colmap", "write_transforms"]
+
+
+@dataclass(frozen=True)
+class SceneSpec:
+    """How a run reads its scene: the folder, and the choices every stage of the run shares.
+
+    Recorded in ``run.json``; a run's stages get the scene from ``Run.scene()``, so the split and the
+    resolution are decided once here and never per stage (see docs/SCENE_FORMAT.md).
+
+    Attributes:
+        path: the scene folder (or a transforms .json file inside it); stored absolute.
+        format: one of transforms, nerf-synthetic, colmap; None detects it (e.g. colmap reads the cameras
+            from sparse/0 of a folder that also has a transforms.json).
+        background: RGB in [0, 1] that RGBA images are composited on.
+        test_every: every test_every-th view (0, N, 2N, ...) is held out of every stage and scored by
+            eval; 0 holds out none. Scenes with split files (transforms_train.json, ...) keep their split.
+        downscale: the splat and the field train at 1/downscale of the image size (2: 160x120 for the
+            built-in 320x240 scene); tracking, labelling and encoding see the full images.
+    """
+
+    path: Path
+    format: str | None = None
+    background: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    test_every: int = 8
+    downscale: int = 2
+
+    def __post_init__(self) -> None:
+        if self.format is not None and self.format not in FORMATS:
+            raise SaafError("--format", f"unknown scene format {self.format!r}; choose {', '.join(FORMATS)}")
+        if len(self.background) != 3 or not all(0.0 <= float(c) <= 1.0 for c in self.background):
+            raise SaafError("--background", f"must be three numbers in [0, 1], got {self.background!r}")
+        for name, lo in (("test_every", 0), ("downscale", 1)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+                raise SaafError("--" + name.replace("_", "-"), f"must be a whole number >= {lo}, got {v!r}")
+
+    def resolved(self) -> SceneSpec:
+        """The same spec with an absolute path (what run.json records)."""
+        return replace(self, path=Path(self.path).resolve(), background=tuple(map(float, self.background)))
+
+    def load(self) -> Scene:
+        """The scene, read with this spec's format and background and carrying its split and downscale."""
+        scene = load_scene(self.path, background=self.background, format=self.format)
+        scene.test_every, scene.downscale = self.test_every, self.downscale
+        return scene
+
+    def to_json(self) -> dict[str, Any]:
+        return {**asdict(self), "path": str(self.path), "background": list(self.background)}
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any] | str) -> SceneSpec:
+        """A spec from run.json (a bare path string is what runs written before SceneSpec hold)."""
+        if isinstance(data, str):
+            return cls(Path(data))
+        known = {k: v for k, v in data.items() if k in cls.__dataclass_fields__}
+        known["path"] = Path(known["path"])
+        if "background" in known:
+            known["background"] = tuple(known["background"])
+        return cls(**known)
 
 
 def detect_format(root: Path) -> str:
@@ -62,22 +123,28 @@ def load_scene(
             raise SaafError(path, "not a scene folder or a transforms .json file")
         root = path.parent
         scene = read_transforms(path, background)
+        meta = [path]
     else:
         root = path
         fmt = format or detect_format(root)
         if fmt == "transforms":
             scene = read_transforms(root / "transforms.json", background)
+            meta = [root / "transforms.json"]
         elif fmt == "nerf-synthetic":
             if not split_files(root):
                 raise SaafError(root, "no transforms_train.json / transforms_test.json split files")
             scene = read_split_transforms(root, background)
+            meta = list(split_files(root).values())
         else:
             sparse = find_sparse_dir(root)
             if sparse is None:
                 raise SaafError(root / "sparse", "no COLMAP model (cameras and images) in sparse/0 or sparse")
             scene = read_colmap_scene(root, sparse, background)
+            meta = []
 
     sparse = find_sparse_dir(root)
+    if sparse is not None:
+        meta += sorted(p for p in sparse.iterdir() if p.is_file())
     if scene.points_xyz is None and sparse is not None:
         model = read_model(sparse)
         xyz = model.points_xyz
@@ -91,8 +158,11 @@ def load_scene(
 
     if (root / "scene.json").is_file():
         scene.instances, scene.background_id = read_instances(root / "scene.json")
+        meta.append(root / "scene.json")
     if (root / "queries.json").is_file():
         scene.queries = read_queries(root / "queries.json")
+        meta.append(root / "queries.json")
+    scene.meta_files = meta
     if scene.points_xyz is not None and not np.all(np.isfinite(scene.points_xyz)):
         raise SaafError(scene.extra.get("points_file", root), "sparse points contain non-finite coordinates")
     return scene

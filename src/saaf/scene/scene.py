@@ -106,6 +106,12 @@ class Scene:
     points_xyz: np.ndarray | None = None  # [P, 3] sparse points (COLMAP), for initialisation
     points_rgb: np.ndarray | None = None  # [P, 3] uint8
     extra: dict[str, Any] = field(default_factory=dict)
+    # The run's choices that every stage shares (SceneSpec, same defaults): the split, and the
+    # resolution divisor of the stages that render (splat, field).
+    test_every: int = 8
+    downscale: int = 2
+    # Cameras, split, COLMAP model, scene.json, queries.json: what the frames' paths do not name.
+    meta_files: list[Path] = field(default_factory=list)
 
     def __len__(self) -> int:
         return len(self.frames)
@@ -129,21 +135,31 @@ class Scene:
                 return inst
         raise SaafError("scene.json", f"no instance with id {instance_id}")
 
-    def split(self, test_every: int = 8) -> tuple[list[int], list[int]]:
+    def split(self, test_every: int | None = None) -> tuple[list[int], list[int]]:
         """Train and test frame indices: every ``test_every``-th view (0, 8, 16, ...) is held out.
 
-        ``test_every <= 0`` holds out nothing. A scene whose frames came from split files
-        (``transforms_train.json`` / ``transforms_test.json``) keeps that split instead.
+        ``test_every`` defaults to the scene's own (``SceneSpec.test_every`` for a run's scene), so every
+        stage of a run holds out the same views; ``<= 0`` holds out nothing. A scene whose frames came
+        from split files (``transforms_train.json`` / ``transforms_test.json``) keeps that split instead.
         """
         if "split" in self.extra:
             split = self.extra["split"]
             return list(split["train"]), list(split["test"])
+        every = self.test_every if test_every is None else test_every
         idx = list(range(len(self.frames)))
-        if test_every <= 0:
+        if every <= 0:
             return idx, []
-        test = [i for i in idx if i % test_every == 0]
-        train = [i for i in idx if i % test_every != 0]
+        test = [i for i in idx if i % every == 0]
+        train = [i for i in idx if i % every != 0]
         return train, test
+
+    def files(self) -> list[Path]:
+        """Every file the scene is read from: the metadata files and each frame's image, depth and
+        instance map (what a change of the scene must show in its digest)."""
+        out = list(self.meta_files)
+        for f in self.frames:
+            out += [p for p in (f.image_path, f.depth_path, f.instance_path) if p is not None]
+        return out
 
     def load_image(self, i: int) -> np.ndarray:
         return self.frames[i].load_image(self.background_color)

@@ -90,7 +90,6 @@ class SpaceConfig:
     tau: float | None = None  # hand-set retrieval threshold (cosine)
     prototype: str = "best_frame"  # per-instance reference code: best_frame | mean
     exclude_labels: tuple[str, ...] = ()  # label texts kept out of training and calibration
-    test_every: int = 8  # image features of held-out views (index % test_every == 0) are ignored
     seed: int = 0
     out_name: str = "autoencoder"  # run sub-folder, e.g. autoencoder_langsplat for a baseline
     checkpoint_every: int = 50  # epochs between resumable checkpoints in the stage's work_dir
@@ -105,7 +104,7 @@ class SpaceConfig:
             ("recon_weight", 0, None, None, False), ("metric_weight", 0, None, None, False),
             ("norm_weight", 0, None, None, False), ("norm_shared_max", 0, None, None, False),
             ("norm_single_min", 0, None, None, False), ("threshold", None, None, None, False),
-            ("tau", -1, None, 1, False), ("test_every", None, None, None, True),
+            ("tau", -1, None, 1, False),
             ("seed", 0, None, None, True), ("checkpoint_every", 1, None, None, True),
         ):  # fmt: skip
             check_range(option_name(name), getattr(self, name), lo, hi, above=above, integer=integer)
@@ -227,7 +226,8 @@ def build_samples(inputs: Inputs, cfg: SpaceConfig) -> Samples:
     """Image rows of train views plus the (label, track) text samples of ``cfg.labels``."""
     img = inputs.image
     frame = np.asarray(img["frame_idx"], np.int64)
-    keep = frame % cfg.test_every != 0 if cfg.test_every > 0 else np.ones(len(frame), bool)
+    # image.npz holds train views only: the features stage encodes the run's split (Scene.split).
+    keep = np.ones(len(frame), bool)
     feats = [np.asarray(img["feats"], np.float32)[keep]]
     classes = [np.asarray(img["track_ids"], np.int64)[keep]]
     n_img = int(keep.sum())
@@ -402,9 +402,8 @@ def calibrate_space(model: Autoencoder, prototypes: Prototypes, inputs: Inputs, 
         z = model.encode(torch.from_numpy(np.stack([inputs.text_index[t] for t in texts]).astype(np.float32)))
         z = z.numpy()
         img = inputs.image
-        keep = np.asarray(img["frame_idx"]) % cfg.test_every != 0 if cfg.test_every > 0 else slice(None)
-        zi = model.encode(torch.from_numpy(np.asarray(img["feats"], np.float32)[keep])).numpy()
-        ci = np.asarray(img["track_ids"])[keep]
+        zi = model.encode(torch.from_numpy(np.asarray(img["feats"], np.float32))).numpy()
+        ci = np.asarray(img["track_ids"])
     ref = prototypes.mean_codes if cfg.prototype == "mean" else prototypes.codes
 
     spec = [i for i, t in enumerate(texts) if not amb[t]]

@@ -8,13 +8,12 @@ from typing import Annotated
 import typer
 import tyro
 
-from saaf.app.config_cli import Flat, add_command, stage_summary
+from saaf.app.config_cli import Flat, SceneArgs, add_command, stage_summary
 from saaf.splat.fit import SplatConfig
 
 
 def splat(
-    scene: Annotated[Path, tyro.conf.arg(metavar="SCENE")],
-    /,
+    scene: Flat[SceneArgs],
     out: Annotated[Path, tyro.conf.arg(aliases=("-o",))],
     force: bool = False,
     config: Flat[SplatConfig] = SplatConfig(),
@@ -23,7 +22,8 @@ def splat(
     metrics.json}; reports the held-out PSNR.
 
     Args:
-        scene: Scene folder (docs/SCENE_FORMAT.md: transforms.json, NeRF-synthetic or COLMAP).
+        scene: The scene (docs/SCENE_FORMAT.md: transforms.json, NeRF-synthetic or COLMAP) and how the
+            run reads it; recorded in RUN/run.json for every later stage.
         out: Run folder to create or resume.
         force: Refit even when the config and scene are unchanged.
         config: The splat stage's settings.
@@ -32,9 +32,9 @@ def splat(
     from saaf.pipeline import Run
     from saaf.splat.fit import run_splat
 
-    if not scene.is_dir():
-        raise SaafError(scene, "scene folder not found")
-    res = run_splat(Run.create(out, scene), config, force=force)
+    if not scene.path.is_dir():
+        raise SaafError(scene.path, "scene folder not found")
+    res = run_splat(Run.create(out, scene.spec()), config, force=force)
     s = res.summary
     test = "n/a" if s.get("test_psnr") is None else f"{s['test_psnr']:.2f} dB"
     typer.echo(

@@ -34,7 +34,6 @@ class SplatConfig:
 
     Attributes:
         steps: optimisation steps, one train view each.
-        downscale_factor: images and intrinsics are divided by this (2: 160x120 for the built-in scene).
         max_gaussians: densification never grows beyond this many Gaussians.
         init_points: Gaussians to start from (subsampled COLMAP points, depth points or random).
         sh_degree: degree of the view-dependent colour (0 = constant colour, fastest).
@@ -54,14 +53,12 @@ class SplatConfig:
         grow_grad2d: image-plane gradient above which a Gaussian is cloned or split.
         reset_every: opacity reset period (steps).
         checkpoint_every: a resumable checkpoint goes to the run's work folder this often.
-        test_every: every ``test_every``-th view is held out (never trained on) and scored at the end.
         backend: rasterizer backend ("auto": gsplat on CUDA, the C++ kernel on CPU).
         device: "cpu" or "cuda".
         seed: seeds initialisation, view order and splits.
     """
 
     steps: int = 2000
-    downscale_factor: int = 2
     max_gaussians: int = 20_000
     init_points: int = 15_000
     sh_degree: int = 0
@@ -80,7 +77,6 @@ class SplatConfig:
     grow_grad2d: float = 0.0002
     reset_every: int = 3000
     checkpoint_every: int = 500
-    test_every: int = 8
     backend: str = "auto"
     device: str = "cpu"
     seed: int = 0
@@ -107,8 +103,6 @@ def run_splat(run: Run, cfg: SplatConfig | None = None, force: bool = False) -> 
 def _check_config(cfg: SplatConfig) -> None:
     if cfg.steps < 0:
         raise SaafError("--steps", f"must be >= 0, got {cfg.steps}")
-    if cfg.downscale_factor < 1:
-        raise SaafError("--downscale", f"must be a positive integer, got {cfg.downscale_factor}")
     if cfg.init_points < 1 or cfg.max_gaussians < 1:
         raise SaafError("--max-gaussians", "init_points and max_gaussians must be positive")
     for f in dataclasses.fields(cfg):
@@ -123,7 +117,6 @@ def _check_config(cfg: SplatConfig) -> None:
     for name in ("refine_start", "refine_every", "reset_every", "checkpoint_every", "seed"):
         check_range(option_name(name), getattr(cfg, name), 0 if name != "refine_every" else 1, integer=True)
     check_range("--refine-stop", cfg.refine_stop, integer=True)
-    check_range("--test-every", cfg.test_every, integer=True)
     if not isinstance(cfg.device, str) or not (cfg.device == "cpu" or cfg.device.startswith("cuda")):
         raise SaafError("--device", f"must be cpu or cuda, got {cfg.device!r}")
     if cfg.device.startswith("cuda") and not torch.cuda.is_available():
@@ -306,12 +299,12 @@ def fit_scene(
     from saaf.scene.check import require_pinhole
 
     require_pinhole(scene, "fitting Gaussians")  # the rasterizer would ignore the distortion
-    train_idx, test_idx = scene.split(cfg.test_every)
+    train_idx, test_idx = scene.split()
     if not train_idx:
         raise SaafError("--test-every", "no train views are left after holding out the test views")
     torch.manual_seed(cfg.seed)
     device = cfg.device
-    train = load_views(scene, train_idx, cfg.downscale_factor, device)
+    train = load_views(scene, train_idx, scene.downscale, device)
     scale = scene_scale([v.camera for v in train])
     bg = torch.tensor(scene.background_color, dtype=torch.float32, device=device)[None]
     refine_stop = cfg.refine_stop if cfg.refine_stop > 0 else int(0.7 * cfg.steps)
@@ -392,7 +385,7 @@ def fit_scene(
         train_psnr = float(
             np.mean([psnr(_render(params, v, cfg.sh_degree, bg, cfg.backend)[0], v.image) for v in train])
         )
-        test = load_views(scene, test_idx, cfg.downscale_factor, device)
+        test = load_views(scene, test_idx, scene.downscale, device)
         test_scores = [psnr(_render(params, v, cfg.sh_degree, bg, cfg.backend)[0], v.image) for v in test]
     g = Gaussians(
         **{k: params[k].detach().cpu() for k in PARAM_KEYS},

@@ -33,7 +33,6 @@ class TrackConfig:
 
     Attributes:
         backend: "offline" (geometry, no weights) or "sam2".
-        test_every: every test_every-th view is held out (only train views are tracked).
         new_track_iou: a proposal starts a new track when its IoU with every propagated track is below this.
         refine_iou: a proposal replaces the propagated mask of the track it overlaps with at least this IoU.
         absorb_frac: a proposal lying this much inside one track (a fragment of it) joins that track.
@@ -56,7 +55,6 @@ class TrackConfig:
     """
 
     backend: str = "offline"
-    test_every: int = 8
     new_track_iou: float = 0.3
     refine_iou: float = 0.5
     absorb_frac: float = 0.5
@@ -91,7 +89,6 @@ class TrackConfig:
         for name in ("num_sources", "min_frames", "top_k"):
             check_range(option_name(name), getattr(self, name), 1, integer=True)
         check_range("--merge-voxel", self.merge_voxel, above=0)
-        check_range("--test-every", self.test_every, integer=True)
         for group in ("offline", "offline_propagation"):
             sub = getattr(self, group)
             for f in fields(sub) if is_dataclass(sub) else ():
@@ -713,7 +710,7 @@ def track_scene(
 ) -> tuple[TrackSet, dict[str, Any]]:
     """Track the train views of ``scene``; returns the TrackSet (metrics added when ground truth
     exists) and a summary."""
-    train, _ = scene.split(cfg.test_every)
+    train, _ = scene.split()
     if not train:
         raise SaafError(scene.root, "the scene has no train views to track")
     depth_fn = depth_source(run, scene) if cfg.backend == "offline" or scene.has_depth else None
