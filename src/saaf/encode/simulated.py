@@ -1,4 +1,4 @@
-"""The *simulated* image encoder of the offline preset (DESIGN.md §2). It reads ground truth and is a
+"""The *simulated* image encoder of the offline preset (docs/DESIGN.md §6). It reads ground truth and is a
 development simulator, never recognition: every name, log line and artifact it touches says "simulated".
 
 Text features are real MiniLM sentence embeddings. The image feature of a crop (frame + mask) is

@@ -1,1 +1,1 @@
-"""Evaluation of a run (DESIGN.md §4): retrieval, ambiguity, clarification, 3D boxes, latency, baselines."""
+"""Evaluation (docs/DESIGN.md §7): retrieval, ambiguity, clarification, 3D boxes, latency, baselines."""

@@ -1,6 +1,6 @@
 """``saaf eval``: SaaF and its baselines on the same tracks and features, scored against ground truth.
 
-Protocol (DESIGN.md §4). Views are the held-out ones by default. For each view and *specific* query, the
+Protocol (docs/DESIGN.md §7). Views are the held-out ones by default. For each view and *specific* query, the
 IoU of the predicted mask with the union of the query's ground-truth instance masks, over the views where
 that union is visible; mean over queries per view, then over views. Closed-set: among the specific queries
 of the scene each pixel that some query selects takes the query that scores it highest. Ambiguity: AUROC
@@ -49,7 +49,7 @@ class EvalConfig:
 
     Attributes:
         views: "test" (held-out views, default), "train" or "all".
-        queries: a queries file in the SCENE_FORMAT layout, anywhere; None = the scene's queries.json.
+        queries: a queries file in the docs/SCENE_FORMAT.md layout, anywhere; None = the scene's queries.json.
         baselines: also train and score the LangSplat-style and raw-feature baselines.
         ablation: also train and score the paper's ablation grid (best frame x label set).
         examples: views per query shown with masks in the report.
@@ -73,7 +73,7 @@ class EvalConfig:
 
 
 def load_queries(path: str | Path) -> list[Query]:
-    """Queries from a file in the SCENE_FORMAT layout (a JSON list of {text, ids, ambiguous})."""
+    """Queries from a file in the docs/SCENE_FORMAT.md layout (a JSON list of {text, ids, ambiguous})."""
     data = read_json(path)
     if not isinstance(data, list):
         raise SaafError(path, "a queries file must hold a JSON list of {text, ids, ambiguous}")

@@ -59,7 +59,7 @@ class QueryResult:
 
     @property
     def scores(self) -> dict[int, float]:
-        """Track id -> cos(q, its prototype) of the candidates (DESIGN.md §3's ``scores``)."""
+        """Track id -> cos(q, its prototype) of the candidates (the result's ``scores``)."""
         return {c.track_id: c.score for c in self.candidates}
 
     @property

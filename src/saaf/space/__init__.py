@@ -1,4 +1,4 @@
-"""The SaaF feature space: metric-learning autoencoder, ambiguity scorers, calibration (DESIGN.md §1, §7)."""
+"""The SaaF feature space: metric-learning autoencoder, ambiguity scorers, calibration (docs/DESIGN.md §5)."""
 
 from saaf.space.calibrate import Threshold, auroc, calibrate_threshold
 from saaf.space.model import Autoencoder, ModelConfig

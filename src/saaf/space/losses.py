@@ -56,7 +56,7 @@ def norm_loss(
     the others (single-instance labels and image features), averaged over the batch.
 
     ``codes [N, d]``, ``shared [N] bool``. The cosine loss has no gradient on ``|z|``, so without this term
-    the paper's norm test relies on a side effect of reconstruction (DESIGN.md §7).
+    the paper's norm test relies on a side effect of reconstruction (docs/DESIGN.md §5).
     """
     n = torch.linalg.vector_norm(codes, dim=-1)
     per = torch.where(shared, F.relu(n - shared_max), F.relu(single_min - n))

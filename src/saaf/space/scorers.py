@@ -3,7 +3,7 @@
 - ``norm``: the paper's test, ``|z| < mu`` (score ``-|z|``).
 - ``gap``: how decisively the code points at one instance: the gap between its best and second-best cosine
   to the per-instance prototype codes (score ``-(c_1 - c_2)``). The cosine loss shapes directions, not norms,
-  so this reads what the loss actually trains (DESIGN.md §7).
+  so this reads what the loss actually trains (docs/DESIGN.md §5).
 - ``count``: how many prototypes the code points at with cosine above the retrieval threshold tau.
 - ``combined``: the sum of the norm and gap scores, each standardised on the calibration samples.
 

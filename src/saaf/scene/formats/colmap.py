@@ -462,7 +462,7 @@ def read_colmap_scene(root: Path, sparse_dir: Path, background: tuple[float, flo
 def write_colmap(scene: Scene, sparse_dir: str | Path, binary: bool = False) -> Path:
     """Write ``scene``'s cameras (and sparse points, if any) as a COLMAP model into ``sparse_dir``.
 
-    Image NAMEs are relative to ``scene.root/images`` (COLMAP's image folder), as SCENE_FORMAT.md asks.
+    Image NAMEs are relative to ``scene.root/images`` (COLMAP's image folder), as docs/SCENE_FORMAT.md says.
     """
     images_dir = (scene.root / "images").resolve()
     named = [(Path(os.path.relpath(f.image_path, images_dir)).as_posix(), f.camera) for f in scene.frames]

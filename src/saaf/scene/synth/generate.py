@@ -1,4 +1,4 @@
-"""Write a synthetic table-top scene with ground truth in the SCENE_FORMAT.md layout."""
+"""Write a synthetic table-top scene with ground truth in the docs/SCENE_FORMAT.md layout."""
 
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
 """A headless table-top world in pybullet: physics to settle objects, TinyRenderer for images.
 
-Conventions handled here, once (DESIGN.md §5):
+Conventions handled here, once (docs/SCENE_FORMAT.md):
 - ``getCameraImage`` takes column-major OpenGL matrices; we pass ``(GL_TO_CV @ w2c).T`` flattened.
 - TinyRenderer samples pixel (i, j) at integer viewport coordinates, i.e. at (i, j + 1) in corner-origin
   image coordinates for a symmetric frustum. We instead build an off-centre frustum from K so that every

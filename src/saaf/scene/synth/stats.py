@@ -1,6 +1,6 @@
 """What a written scene looks like from its cameras: object sizes in pixels and occlusion between objects.
 
-Read from the scene's own instance and depth maps (any scene in the SCENE_FORMAT layout with them), so a
+Read from the scene's own instance and depth maps (any scene in the docs/SCENE_FORMAT layout with them), so a
 benchmark or a test can state how small and how cluttered the scenes it ran on were.
 """
 
