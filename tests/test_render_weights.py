@@ -66,3 +66,15 @@ def test_view_matrix_rows_and_gradient_match_the_rasterizer():
     torch.testing.assert_close(rows, rendered, rtol=1e-5, atol=1e-5)
     torch.testing.assert_close(b.grad, a.grad, rtol=1e-4, atol=1e-7)
     assert float(a.grad.abs().sum()) > 0
+
+
+def test_views_past_the_memory_budget_render_the_same_rows():
+    from saaf.field.train import _predict
+
+    gs, cam = _gaussians(seed=4), _camera(30, 26)
+    pixels = np.arange(0, cam.width * cam.height, 3)
+    feats = torch.randn(len(gs["means"]), 3, generator=torch.Generator().manual_seed(5))
+    view = view_matrix(gs, cam, pixels)
+    assert view.nbytes == 24 * view.matrix.values().numel() + 8 * (len(pixels) + len(gs["means"]) + 2)
+    fallback = _predict(gs, (cam, torch.as_tensor(pixels)), feats)
+    torch.testing.assert_close(_predict(gs, view, feats), fallback, rtol=1e-5, atol=1e-5)

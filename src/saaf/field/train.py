@@ -16,6 +16,10 @@ from saaf.io import read_npz, read_torch, write_json, write_torch
 from saaf.pipeline import Run, StageResult, check_out_name, check_range
 
 TARGETS = ("best-frame", "per-frame")
+# Memory the views' rendering matrices may take (24 bytes per (pixel, Gaussian) pair with the transpose:
+# ~0.3 GB for the built-in scene's 21 views at 160x120 and 20k Gaussians); views beyond it are rasterized
+# at every step instead, as large captures would otherwise need tens of GB.
+MATRIX_BUDGET_BYTES = 2 << 30
 LOSSES = ("l1", "cos", "l1+cos")
 
 
@@ -118,6 +122,14 @@ class ViewMatrix:
     matrix: torch.Tensor
     transposed: torch.Tensor
 
+    @property
+    def nbytes(self) -> int:
+        return sum(
+            t.element_size() * t.numel()
+            for m in (self.matrix, self.transposed)
+            for t in (m.crow_indices(), m.col_indices(), m.values())
+        )
+
 
 def view_matrix(gs: dict[str, torch.Tensor], camera: Any, pixels: np.ndarray) -> ViewMatrix:
     """The :class:`ViewMatrix` whose product with features ``[N, d]`` is what :func:`render_features`
@@ -161,7 +173,6 @@ def resample_ids(ids: np.ndarray, width: int, height: int) -> np.ndarray:
     ys = np.minimum(((np.arange(height) + 0.5) * h / height).astype(np.int64), h - 1)
     xs = np.minimum(((np.arange(width) + 0.5) * w / width).astype(np.int64), w - 1)
     return ids[ys[:, None], xs[None, :]]
-
 
 
 def track_codes(
@@ -234,6 +245,7 @@ def run_field(run: Run, cfg: FieldConfig | None = None, force: bool = False) -> 
         # The Gaussians are frozen, so a render is linear in the features: one sparse product per step
         # replaces a projection, a rasterization and its backward (same values, to float rounding).
         data = []
+        budget = MATRIX_BUDGET_BYTES
         for i in views:
             cam = scene.frames[i].camera.scaled(scale) if scale != 1.0 else scene.frames[i].camera
             ids = resample_ids(np.asarray(trackset.id_map(i)), cam.width, cam.height).reshape(-1)
@@ -247,7 +259,13 @@ def run_field(run: Run, cfg: FieldConfig | None = None, force: bool = False) -> 
             present = np.array(sorted(table))
             stacked = np.stack([table[t] for t in present.tolist()])
             target = stacked[np.searchsorted(present, ids[sel])]
-            data.append((view_matrix(gs, cam, sel), torch.from_numpy(target)))
+            view: ViewMatrix | tuple[Any, torch.Tensor] | None = None
+            if budget > 0:
+                view = view_matrix(gs, cam, sel)
+                budget -= view.nbytes
+            if view is None or budget < 0:  # over the budget: this view and the rest render every step
+                view, budget = (cam, torch.from_numpy(sel)), 0
+            data.append((view, torch.from_numpy(target)))
         if not data:
             raise SaafError(run.stage_dir("tracks"), "the training views have no tracked pixels to supervise")
 
@@ -269,8 +287,8 @@ def run_field(run: Run, cfg: FieldConfig | None = None, force: bool = False) -> 
 
         bar = tqdm(range(start, cfg.steps), desc=f"field ({cfg.targets})", initial=start, total=cfg.steps)
         for step in bar:
-            matrix, target = data[order[step]]
-            loss = _loss(render_rows(matrix, features), target, cfg.loss)
+            view, target = data[order[step]]
+            loss = _loss(_predict(gs, view, features), target, cfg.loss)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -290,7 +308,7 @@ def run_field(run: Run, cfg: FieldConfig | None = None, force: bool = False) -> 
         bar.close()
 
         with torch.no_grad():
-            agreement = _agreement(features, data)
+            agreement = _agreement(gs, features, data)
         feats = features.detach().clone()
         write_torch(
             out_dir / "language.pt",
@@ -319,10 +337,19 @@ def run_field(run: Run, cfg: FieldConfig | None = None, force: bool = False) -> 
     )
 
 
-def _agreement(features: torch.Tensor, data: list) -> float:
+def _predict(gs: dict[str, torch.Tensor], view: Any, features: torch.Tensor) -> torch.Tensor:
+    """Rendered features ``[P, d]`` of a view's supervised pixels: ``view`` is a :class:`ViewMatrix`, or
+    ``(camera, pixels)`` for a view past the matrices' memory budget, which is rasterized instead."""
+    if isinstance(view, ViewMatrix):
+        return render_rows(view, features)
+    camera, pixels = view
+    return render_features(gs, features, camera)[0].reshape(-1, features.shape[1])[pixels]
+
+
+def _agreement(gs: dict[str, torch.Tensor], features: torch.Tensor, data: list) -> float:
     """Mean cosine between rendered and target codes over the supervised pixels of up to 8 training views."""
     vals = []
-    for matrix, target in data[:: max(1, len(data) // 8)]:
-        pred = render_rows(matrix, features)
+    for view, target in data[:: max(1, len(data) // 8)]:
+        pred = _predict(gs, view, features)
         vals.append(torch.nn.functional.cosine_similarity(pred, target, dim=-1).mean())
     return float(torch.stack(vals).mean())
