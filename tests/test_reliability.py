@@ -576,3 +576,16 @@ def test_files_follow_the_umask(tmp_path):
         os.umask(old)
     assert (tmp_path / "a.json").stat().st_mode & 0o777 == 0o640
     assert d.stat().st_mode & 0o777 == 0o750
+
+
+def test_scene_digest_sees_a_garbled_image_of_the_same_size(prepared, tmp_path):
+    """A stage fitted to a scene is redone when an image's bytes change, even at the same size."""
+    from saaf.pipeline import scene_digest
+    from saaf.scene.load import load_scene
+
+    s = Ctx(*prepared, tmp_path).scene_copy()
+    before = scene_digest(load_scene(s))
+    img = first_image(s)
+    size = img.stat().st_size
+    garble(img)
+    assert img.stat().st_size == size and scene_digest(load_scene(s)) != before

@@ -111,9 +111,22 @@ class StageResult:
     summary: dict[str, Any]
 
 
+_HASHES: dict[tuple[str, int, int], str] = {}  # (path, size, mtime_ns) -> sha1, for this process
+
+
+def _content_hash(path: Path) -> str:
+    """sha1 of a file, remembered while its size and mtime stay the same (a command digests its scene
+    several times; a real scene's images are read once per process)."""
+    st = path.stat()
+    key = (str(path), st.st_size, st.st_mtime_ns)
+    if key not in _HASHES:
+        _HASHES[key] = file_hash(path)
+    return _HASHES[key]
+
+
 def scene_digest(scene: Scene) -> str:
     """Hash of what a run reads of its scene: the contents of its metadata files (cameras, split,
-    scene.json, queries.json), the names and sizes of the files its frames name, and the run's split and
+    scene.json, queries.json), the names and contents of the files its frames name, and the run's split and
     resolution. The list comes from the scene itself, so every format's files count (a NeRF-synthetic
     scene's train/ test/ val/ images as much as a COLMAP scene's images/)."""
     root = scene.root
@@ -121,8 +134,9 @@ def scene_digest(scene: Scene) -> str:
     def name(p: Path) -> str:
         return p.relative_to(root).as_posix() if p.is_relative_to(root) else str(p)
 
-    meta = {name(p): file_hash(p) if p.suffix == ".json" else p.stat().st_size for p in scene.meta_files}
-    frames = [(name(p), p.stat().st_size) for p in scene.files()[len(scene.meta_files) :]]
+    # Contents, not sizes: a garbled image of the same size must not pass for the one a stage was fitted to.
+    meta = {name(p): _content_hash(p) for p in scene.meta_files}
+    frames = [(name(p), _content_hash(p)) for p in scene.files()[len(scene.meta_files) :]]
     return config_hash(
         {
             "meta": meta,
