@@ -175,7 +175,7 @@ def _wait(d, what, timeout: float = WAIT_S) -> str:
     """Wait until ``what(body text)`` holds; returns the body text."""
     from selenium.webdriver.support.ui import WebDriverWait
 
-    WebDriverWait(d, timeout, poll_frequency=0.5).until(lambda _: what(_body(d)))
+    WebDriverWait(d, timeout, poll_frequency=1.0).until(lambda _: what(_body(d)))
     return _body(d)
 
 

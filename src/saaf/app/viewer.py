@@ -27,11 +27,11 @@ from typing import Any
 import numpy as np
 import typer
 
+from saaf.app.config_cli import Flat, RunArg, add_command
 from saaf.errors import SaafError
 
 log = logging.getLogger("saaf.viewer")
 
-TOKEN_ENV = "SAAF_TOKEN"
 HIGHLIGHT = (255, 0, 255)  # the colour saaf's mask overlays use (LanguageField.overlay)
 MAX_SLOTS = 8  # candidate buttons kept ready; more candidates are still named in the question
 HISTORY_SHOWN = 20
@@ -39,14 +39,17 @@ HISTORY_SHOWN = 20
 
 @dataclass
 class ViewerConfig:
-    """Options of ``saaf view``.
+    """Settings of ``saaf view``.
 
-    port:   TCP port (0: any free one; a busy one is refused, as by ``saaf serve``).
-    host:   interface to bind; anything beyond loopback needs ``token``.
-    token:  the secret a browser must type before it sees anything (default: $SAAF_TOKEN).
-    view:   the camera the page opens in (default: the first held-out view, else 0).
-    field, autoencoder: run sub-folders of the language field and the feature space.
-    thumb:  side of the thumbnail crops in pixels.
+    Attributes:
+        port: TCP port (0: any free one); a busy one is refused, as by 'saaf serve'.
+        host: Interface to bind; anything beyond loopback needs a token.
+        token: The secret a browser must type before it sees anything (default: $SAAF_TOKEN); required
+            beyond loopback.
+        view: The camera the page opens in (default: the first held-out view).
+        field: Run sub-folder of the language field.
+        autoencoder: Run sub-folder of the feature space.
+        thumb: Side of the thumbnail crops in pixels.
     """
 
     port: int = 8080
@@ -448,7 +451,10 @@ class Session:
             label = v.labels.get(t.id, f"object {t.id}")
             if t.id in v.thumbs:
                 gui.add_image(v.thumbs[t.id], label=f"{label} · track {t.id}")
-            btn = gui.add_button(f"show {label} (track {t.id}, {t.num_frames} frames, best {t.best_frame})")
+            kind = ", background" if v.tracks.kind(t.id) == "background" else ""
+            btn = gui.add_button(
+                f"show {label} (track {t.id}, {t.num_frames} frames, best {t.best_frame}{kind})"
+            )
             btn.on_click(lambda _, tid=t.id: self.safely(self.on_instance, tid))
 
     def field_ready(self) -> None:
@@ -718,17 +724,15 @@ def serve_viewer(run: str | Path, cfg: ViewerConfig) -> None:
         viewer.stop()
 
 
+def view(run: RunArg, /, config: Flat[ViewerConfig] = ViewerConfig()) -> None:
+    """Web viewer on viser: the splat, the cameras, queries with clarification, instances, the space.
+
+    Args:
+        run: Run folder (a fitted splat at least; queries need the field).
+        config: The viewer's settings.
+    """
+    serve_viewer(run, config)
+
+
 def register(app: typer.Typer) -> None:
-    @app.command("view")
-    def view_cmd(
-        run: Path = typer.Argument(..., help="Run folder (a fitted splat at least; queries need the field)."),
-        port: int = typer.Option(8080, help="TCP port (0: any free one)."),
-        host: str = typer.Option("127.0.0.1", help="Interface to bind; beyond loopback needs --token."),
-        token: str = typer.Option(None, help=f"Token browsers must type (default ${TOKEN_ENV})."),
-        view: int = typer.Option(None, help="Camera to open in (default: the first held-out view)."),
-        field: str = typer.Option("field", help="Run sub-folder of the language field."),
-        autoencoder: str = typer.Option("autoencoder", help="Run sub-folder of the feature space."),
-    ) -> None:
-        """Web viewer: the splat, the cameras, queries with clarification, instances, the space."""
-        cfg = ViewerConfig(port=port, host=host, token=token, view=view, field=field, autoencoder=autoencoder)
-        serve_viewer(run, cfg)
+    add_command(app, "view", view)
