@@ -508,3 +508,27 @@ def test_merge_3d_tolerates_tracks_without_a_sampled_pixel(toy_scene):
     # floor (its halves one track), wall, four objects and the one-pixel track, renumbered 1..7
     assert stats["merged"] >= 1 and stats["tracks"] == 7
     assert sorted(np.unique(out[0]).tolist()) == list(range(1, 8))
+
+
+def test_what_holds_a_surface_up_is_background_what_stands_beside_or_on_it_is_not():
+    """_under_a_surface: points on the far side of a table top from the cameras and within its extent
+    (a leg) are background; an object on the floor beside the table, or on the table, is not."""
+    from saaf.track.tracker import _under_a_surface
+
+    rng = np.random.default_rng(0)
+    top = np.c_[rng.uniform(-0.5, 0.5, (2000, 2)), np.full(2000, 0.75)]
+    surfaces = {1: [(np.array([0.0, 0.0, 1.0]), -0.75)]}
+    centres = np.array([[1.5 * np.cos(a), 1.5 * np.sin(a), 1.4] for a in np.linspace(0, 6, 12)])
+
+    def column(x: float, y: float, z0: float, z1: float) -> np.ndarray:
+        return np.c_[rng.normal(x, 0.01, 300), rng.normal(y, 0.01, 300), rng.uniform(z0, z1, 300)]
+
+    tol = np.full(300, 0.01)
+    leg = column(0.42, 0.42, 0.0, 0.71)
+    beside = column(0.8, 0.0, 0.0, 0.3)  # on the floor, outside the table's extent
+    on_top = column(0.0, 0.0, 0.76, 0.85)
+    assert _under_a_surface(leg, tol, surfaces, {1: top}, centres, 0.8)
+    assert not _under_a_surface(beside, tol, surfaces, {1: top}, centres, 0.8)
+    assert not _under_a_surface(on_top, tol, surfaces, {1: top}, centres, 0.8)
+    # Seen from below (cameras under the plane) the same leg is in front of the surface: not marked.
+    assert not _under_a_surface(leg, tol, surfaces, {1: top}, centres * [1, 1, -1], 0.8)

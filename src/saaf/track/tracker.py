@@ -606,6 +606,39 @@ def _surface_planes(points: np.ndarray, tol: np.ndarray, planar: float) -> list[
     return [(n, d), (n2, d2)]
 
 
+def _under_a_surface(
+    points: np.ndarray,
+    tol: np.ndarray,
+    surfaces: dict[int, list[tuple[np.ndarray, float]]],
+    surface_points: dict[int, np.ndarray],
+    centres: np.ndarray,
+    frac: float,
+) -> bool:
+    """Whether ``frac`` of [N, 3] points lie on the far side of a surface's plane from the cameras and
+    inside that surface's extent (a table's legs, under its top): no camera can see an object standing
+    on that surface there, and what holds a surface up is part of the background."""
+    for s, planes in surfaces.items():
+        for n, d in planes:
+            side = np.sign(np.median(centres @ n + d))
+            if side == 0:
+                continue
+            below = side * (points @ n + d) < -tol
+            if below.mean() < frac:
+                continue
+            # The surface's extent in its plane: the 1st-99th percentile box of its points along two
+            # axes, grown by 5 % a side so that its own rim (a table top's edge face) is inside.
+            u = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
+            u /= np.linalg.norm(u)
+            axes = np.stack([u, np.cross(n, u)], 1)  # [3, 2]
+            lo, hi = np.percentile(surface_points[s] @ axes, [1, 99], axis=0)
+            lo, hi = lo - 0.05 * (hi - lo), hi + 0.05 * (hi - lo)
+            q = points @ axes
+            inside = np.all((q >= lo) & (q <= hi), 1)
+            if np.mean(below & inside) >= frac:
+                return True
+    return False
+
+
 def mark_background(
     maps: dict[int, np.ndarray], frames: FrameData, order: list[int], cfg: TrackConfig
 ) -> tuple[dict[int, np.ndarray], dict[int, str], dict[str, int]]:
@@ -637,6 +670,7 @@ def mark_background(
         if planes:
             surfaces[t] = planes
     kinds = {t: "background" for t in surfaces}
+    centres = np.array([frames.camera(f).center for f in maps])
     target: dict[int, int] = {}
     for t in areas:
         if t in surfaces or t not in pts or not surfaces:
@@ -648,6 +682,8 @@ def mark_background(
             target[t] = s_best  # a piece of that surface tracked apart (a strip of floor between objects)
         elif np.mean(np.any(np.stack(list(on.values())), 0)) >= cfg.surface_planar:
             kinds[t] = "background"  # on several surfaces at once: a room corner, a table edge on the floor
+        elif _under_a_surface(pts[t], tol, surfaces, pts, centres, cfg.surface_planar):
+            kinds[t] = "background"  # beneath a surface the cameras look down on: the table's legs
     if target:
         lut = np.arange(max(areas) + 1, dtype=np.int32)
         for t, s in target.items():
