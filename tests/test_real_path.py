@@ -97,7 +97,7 @@ def scene(tmp_path_factory):
 # no depth (as most captures): a random model's masks never carry over between views, and the 3-D merge
 # would fuse them all into one track.
 OPTIONS = {
-    "splat.steps": 30, "splat.init-points": 1000, "splat.max-gaussians": 2000,
+    "splat.steps": 30,
     "track.min-frames": 1, "track.sam2.points-per-side": 4, "track.sam2.pred-iou-thresh": -1e9,
     "track.sam2.min-mask-area": 0.01, "track.sam2.max-proposals": 3,
     "label.vlm.model": "stand-in", "label.vlm.timeout": 10, "label.vlm.retries": 0,
@@ -112,7 +112,7 @@ def _config(clip: Path, sam2: Path, url: str):
     cfg = preset_config("real", fast_mode=True)
     return replace(
         cfg,
-        splat=replace(cfg.splat, steps=30, init_points=1000, max_gaussians=2000),
+        splat=replace(cfg.splat, steps=30),
         track=replace(
             cfg.track,
             min_frames=1,

@@ -57,11 +57,8 @@ class Checkpoint:
 
 
 def _looks_local(source: str) -> bool:
-    return (
-        source.startswith(("/", "./", "../", "~", ".\\"))
-        or source.count("/") > 1
-        or os.sep + os.sep in source
-    )
+    """A path rather than a hub id (``org/name``): absolute, relative with ./ or ../, home, or deeper."""
+    return source.startswith(("/", "./", "../", "~", ".\\")) or source.count("/") > 1
 
 
 def resolve(source: str, revision: str | None, option: str, what: str) -> Checkpoint:
