@@ -99,7 +99,7 @@ def bench_fit(threads: int) -> dict:
         "config": {
             "steps": cfg.steps,
             "downscale": sc.downscale,
-            "max_gaussians": cfg.max_gaussians,
+            "max_gaussians": cfg.strategy.max_gaussians,
             "sh_degree": cfg.sh_degree,
         },  # fmt: skip
         "threads": threads,

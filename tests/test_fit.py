@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 
 import pytest
 from typer.testing import CliRunner
@@ -21,7 +22,7 @@ def test_presets_pick_backends_and_fast_budget():
     assert (real.track.backend, real.label.backend, real.features.encoder) == ("sam2", "vlm", "clip")
     fast = preset_config("offline", fast_mode=True)
     assert fast.splat.steps < off.splat.steps
-    assert fast.splat.max_gaussians <= off.splat.max_gaussians
+    assert fast.splat.strategy.max_gaussians <= off.splat.strategy.max_gaussians
     assert fast.field.steps < off.field.steps
     assert fast.features == off.features and list(fast.by_stage()) == STAGES
     with pytest.raises(SaafError, match="unknown preset"):
@@ -35,21 +36,29 @@ def test_fit_cli_overrides_any_stage_setting_on_top_of_the_preset(monkeypatch):
     monkeypatch.setattr(fit_module, "fit_and_print", lambda scene, out, config: got.update(cfg=config))
     args = ["fit", "S", "--out", "R", "--preset", "real", "--fast", "--splat.steps", "77"]
     args += ["--track.min-frames", "4", "--track.sam2.points-per-side", "8", "--autoencoder.scorer", "gap"]
+    args += ["--splat.strategy.refine-every", "50"]
     res = CliRunner().invoke(app, args)
     assert res.exit_code == 0, res.output
     cfg = got["cfg"]
     assert (cfg.splat.steps, cfg.track.min_frames, cfg.track.sam2.points_per_side) == (77, 4, 8)
     assert cfg.autoencoder.scorer == "gap" and cfg.track.backend == "sam2"  # the real preset's backend
     assert cfg.field.steps == preset_config("real", fast_mode=True).field.steps  # --fast kept
-    assert cfg.splat.refine_start == preset_config("real", fast_mode=True).splat.refine_start
+    fast_real = preset_config("real", fast_mode=True).splat.strategy
+    assert cfg.splat.strategy == replace(fast_real, refine_every=50)  # the nested strategy, --fast's start
 
 
 def test_fit_help_lists_every_stage_setting_with_its_help():
     res = CliRunner().invoke(app, ["fit", "--help"], terminal_width=200)
     assert res.exit_code == 0
     text = " ".join(res.output.split())
-    for flag in ("--splat.steps", "--track.min-frames", "--track.sam2.device", "--label.max-labels",
-                 "--features.encoder", "--autoencoder.code-dim", "--field.lr"):  # fmt: skip
+    flags = [
+        "--splat.steps",
+        "--splat.strategy.refine-start-iter",
+        "--track.min-frames",
+        "--track.sam2.device",
+    ]
+    flags += ["--label.max-labels", "--features.encoder", "--autoencoder.code-dim", "--field.lr"]
+    for flag in flags:
         assert flag in text
     assert "optimisation steps, one train view each" in text  # the help comes from the config's docstring
 

@@ -20,6 +20,7 @@ from saaf.scene.load import SceneSpec
 from saaf.scene.scene import Scene
 from saaf.splat import Gaussians, SplatConfig, rasterize, run_splat
 from saaf.splat.fit import fit_scene, ssim
+from saaf.splat.strategy import DefaultStrategy
 
 W, H, VIEWS = 48, 36, 9
 
@@ -69,11 +70,13 @@ def spec(root: Path, **kw) -> SceneSpec:
     return SceneSpec(root, **{"test_every": 4, "downscale": 1, **kw})
 
 
-def small_cfg(**kw) -> SplatConfig:
-    base = dict(steps=150, init_points=600, max_gaussians=2000, refine_start=40, refine_every=40,
-                checkpoint_every=0)  # fmt: skip
-    base.update(kw)
-    return SplatConfig(**base)
+def small_cfg(refine_start: int = 40, refine_every: int = 40, **kw) -> SplatConfig:
+    strategy = DefaultStrategy(
+        refine_start_iter=refine_start, refine_stop_iter=0, refine_every=refine_every, max_gaussians=2000
+    )
+    return SplatConfig(
+        **{"steps": 150, "init_points": 600, "checkpoint_every": 0, "strategy": strategy, **kw}
+    )
 
 
 def test_fit_reaches_good_held_out_psnr_from_depth(tiny_scene):

@@ -97,7 +97,12 @@ def fast(cfg: PipelineConfig) -> PipelineConfig:
     """``cfg`` with few optimisation steps and fewer Gaussians (tests, the demo, quick looks)."""
     return replace(
         cfg,
-        splat=replace(cfg.splat, steps=500, init_points=10_000, max_gaussians=20_000, refine_start=100),
+        splat=replace(
+            cfg.splat,
+            steps=500,
+            init_points=10_000,
+            strategy=replace(cfg.splat.strategy, refine_start_iter=100, max_gaussians=20_000),
+        ),
         field=replace(cfg.field, steps=150),
     )
 

@@ -34,7 +34,6 @@ class SplatConfig:
 
     Attributes:
         steps: optimisation steps, one train view each.
-        max_gaussians: densification never grows beyond this many Gaussians.
         init_points: Gaussians to start from (subsampled COLMAP points, depth points or random).
         sh_degree: degree of the view-dependent colour (0 = constant colour, fastest).
         ssim_lambda: weight of D-SSIM in the loss ``(1 - l) L1 + l (1 - SSIM)``.
@@ -47,11 +46,8 @@ class SplatConfig:
         lr_sh0: Adam learning rate of the constant colour (3DGS value).
         lr_shN: Adam learning rate of the higher SH coefficients (3DGS value: lr_sh0 / 20).
         init_opacity: starting opacity of every Gaussian.
-        refine_start: first step of densification (gsplat DefaultStrategy's refine_start_iter).
-        refine_stop: last step of densification; <= 0 means 70% of the steps.
-        refine_every: steps between densification rounds.
-        grow_grad2d: image-plane gradient above which a Gaussian is cloned or split.
-        reset_every: opacity reset period (steps).
+        strategy: densification (gsplat's DefaultStrategy rules and names), at saaf's schedule: from
+            step 300, every 100 steps, until 70% of the steps, at most 20000 Gaussians.
         checkpoint_every: a resumable checkpoint goes to the run's work folder this often.
         backend: rasterizer backend ("auto": gsplat on CUDA, the C++ kernel on CPU).
         device: "cpu" or "cuda".
@@ -59,7 +55,6 @@ class SplatConfig:
     """
 
     steps: int = 2000
-    max_gaussians: int = 20_000
     init_points: int = 15_000
     sh_degree: int = 0
     ssim_lambda: float = 0.2
@@ -71,11 +66,11 @@ class SplatConfig:
     lr_sh0: float = 2.5e-3
     lr_shN: float = 2.5e-3 / 20
     init_opacity: float = 0.1
-    refine_start: int = 300
-    refine_stop: int = 0
-    refine_every: int = 100
-    grow_grad2d: float = 0.0002
-    reset_every: int = 3000
+    strategy: DefaultStrategy = dataclasses.field(
+        default_factory=lambda: DefaultStrategy(
+            refine_start_iter=300, refine_stop_iter=0, max_gaussians=20_000
+        )
+    )
     checkpoint_every: int = 500
     backend: str = "auto"
     device: str = "cpu"
@@ -103,8 +98,8 @@ def run_splat(run: Run, cfg: SplatConfig | None = None, force: bool = False) -> 
 def _check_config(cfg: SplatConfig) -> None:
     if cfg.steps < 0:
         raise SaafError("--steps", f"must be >= 0, got {cfg.steps}")
-    if cfg.init_points < 1 or cfg.max_gaussians < 1:
-        raise SaafError("--max-gaussians", "init_points and max_gaussians must be positive")
+    if cfg.init_points < 1:
+        raise SaafError("--init-points", f"must be positive, got {cfg.init_points}")
     for f in dataclasses.fields(cfg):
         value = getattr(cfg, f.name)
         if f.name.startswith("lr_") and not (math.isfinite(value) and value >= 0):
@@ -113,10 +108,19 @@ def _check_config(cfg: SplatConfig) -> None:
         raise SaafError("--sh-degree", f"must be 0..3, got {cfg.sh_degree}")
     check_range("--ssim-lambda", cfg.ssim_lambda, 0, 1)
     check_range("--init-opacity", cfg.init_opacity, above=0, hi=0.999)
-    check_range("--grow-grad2d", cfg.grow_grad2d, 0)
-    for name in ("refine_start", "refine_every", "reset_every", "checkpoint_every", "seed"):
-        check_range(option_name(name), getattr(cfg, name), 0 if name != "refine_every" else 1, integer=True)
-    check_range("--refine-stop", cfg.refine_stop, integer=True)
+    st = cfg.strategy
+    for name in ("prune_opa", "grow_grad2d", "grow_scale3d", "prune_scale3d"):
+        check_range("--strategy." + option_name(name)[2:], getattr(st, name), 0)
+    for name in ("refine_start_iter", "refine_every", "reset_every", "max_gaussians"):
+        check_range(
+            "--strategy." + option_name(name)[2:],
+            getattr(st, name),
+            int(name == "refine_every"),
+            integer=True,
+        )
+    check_range("--strategy.refine-stop-iter", st.refine_stop_iter, integer=True)
+    for name in ("checkpoint_every", "seed"):
+        check_range(option_name(name), getattr(cfg, name), 0, integer=True)
     if not isinstance(cfg.device, str) or not (cfg.device == "cpu" or cfg.device.startswith("cuda")):
         raise SaafError("--device", f"must be cpu or cuda, got {cfg.device!r}")
     if cfg.device.startswith("cuda") and not torch.cuda.is_available():
@@ -307,15 +311,8 @@ def fit_scene(
     train = load_views(scene, train_idx, scene.downscale, device)
     scale = scene_scale([v.camera for v in train])
     bg = torch.tensor(scene.background_color, dtype=torch.float32, device=device)[None]
-    refine_stop = cfg.refine_stop if cfg.refine_stop > 0 else int(0.7 * cfg.steps)
-    strategy = DefaultStrategy(
-        grow_grad2d=cfg.grow_grad2d,
-        refine_start_iter=cfg.refine_start,
-        refine_stop_iter=refine_stop,
-        refine_every=cfg.refine_every,
-        reset_every=cfg.reset_every,
-        max_gaussians=cfg.max_gaussians,
-    )
+    stop = cfg.strategy.refine_stop_iter
+    strategy = dataclasses.replace(cfg.strategy, refine_stop_iter=stop if stop > 0 else int(0.7 * cfg.steps))
     ckpt_path = work_dir / "train.pt" if work_dir is not None else None
     start, init_source = 0, None
     if ckpt_path is not None and ckpt_path.is_file():

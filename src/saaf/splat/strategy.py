@@ -27,8 +27,21 @@ Optimizers = dict[str, torch.optim.Optimizer]
 class DefaultStrategy:
     """Clone small / split large Gaussians with high image-plane gradients, prune transparent or huge ones.
 
-    Defaults are gsplat's. ``max_gaussians`` (0 = no cap) limits growth: when more Gaussians qualify
-    than fit, the ones with the highest gradients grow.
+    Defaults are gsplat's (``SplatConfig.strategy`` holds saaf's). ``max_gaussians`` (0 = no cap) limits
+    growth: when more Gaussians qualify than fit, the ones with the highest gradients grow.
+
+    Attributes:
+        prune_opa: Gaussians below this opacity are pruned.
+        grow_grad2d: image-plane gradient above which a Gaussian is cloned (small) or split (large).
+        grow_scale3d: a growing Gaussian larger than this fraction of the scene size is split, else cloned.
+        prune_scale3d: Gaussians wider than this fraction of the scene size are pruned after step reset_every.
+        refine_start_iter: first step of densification.
+        refine_stop_iter: last step of densification (saaf splat: <= 0 means 70% of the steps).
+        reset_every: opacity reset period (steps).
+        refine_every: steps between densification rounds.
+        absgrad: accumulate absolute gradients (gsplat's absgrad mode).
+        max_gaussians: growth never exceeds this many Gaussians (0 = no cap).
+        key_for_gradient: the ``info`` entry whose gradient is accumulated.
     """
 
     prune_opa: float = 0.005
