@@ -43,14 +43,16 @@ class TrackConfig:
             other's (needs depth).
         merge_voxel: voxel edge for that test, as a fraction of the median scene depth.
         top_k: number of largest-area frames listed per track (for labelling).
-        background: mark background surfaces (needs depth): a track is a *surface* (table top, floor, wall)
-            when its 3-D points fused over all its frames lie on one plane (``surface_planar`` of them within
-            1 % of their depth), its mask touches the image border in ``surface_border`` of its frames and
-            spans ``surface_span`` of the image width or height in its largest frame; a track whose points
-            lie (``surface_planar``) on one surface's plane joins that surface, on several surfaces' planes
-            (a room corner) it is marked background too. Geometry only: an object's fused points are never
-            one plane (two faces of a box, a curved side), a flat patch of object never spans the view.
-        surface_planar, surface_border, surface_span: those fractions.
+        background: mark background surfaces (needs depth; geometry only, never ground truth). A track is a
+            surface (table top, floor, wall) when its 3-D points fused over all its frames lie on one plane,
+            or two (a track round a room's corner), its mask touches the image border and spans much of
+            the view; a track on one surface's plane joins it; one on several surfaces' planes, or beneath
+            a surface the cameras look down on (a table's legs), is marked background too. An object's
+            fused points are never one plane (two faces of a box, a curved side) and never span the view.
+        surface_planar: fraction of a surface's points within 1 % of their depth of its plane(s); the
+            same fraction decides joining a surface and lying beneath one.
+        surface_border: fraction of its frames in which a surface's mask touches the image border.
+        surface_span: fraction of the image width or height a surface's mask spans in its largest frame.
         offline, offline_propagation, sam2: backend settings.
     """
 
