@@ -96,11 +96,11 @@ def track_majority(run: Run, scene) -> dict[int, int]:
     return {t: max(v, key=v.get) for t, v in votes.items()}
 
 
-def write_gt_tracks(run: Run, scene, test_every: int = 8) -> None:
+def write_gt_tracks(run: Run, scene) -> None:
     """A tracks stage from the ground-truth instance maps (for --gt-tracks), in the tracker's format."""
     from saaf.io import write_npz
 
-    train, _ = scene.split(test_every)
+    train, _ = scene.split()
     objs = {o.id for o in scene.objects}
 
     def build(out: Path, work: Path) -> dict:
@@ -130,23 +130,22 @@ def write_gt_tracks(run: Run, scene, test_every: int = 8) -> None:
         )
         return {"tracks": len(tracks)}
 
-    run.run_stage("tracks", {"backend": "groundtruth", "test_every": test_every}, ["scene"], build)
+    run.run_stage("tracks", {"backend": "groundtruth"}, ["scene"], build)
 
 
 def prepare(name: str, scene_root: Path, cache: Path, gt_tracks: bool, paraphrases: dict) -> Prepared:
-    from saaf.app.fit import runner
-    from saaf.app.presets import build_config, preset_overrides
+    from saaf.app.presets import preset_config, run_stage
     from saaf.encode import load_encoder_for
 
     def stages(names: list[str]) -> None:
-        # The offline preset's configs of just these stages (fit() would also build the splat config).
-        kw = preset_overrides("offline")
+        # The offline preset's configs of just these stages (fit() would also run the splat).
+        cfgs = preset_config("offline").by_stage()
         for n in names:
-            runner(n)(run, build_config(n, **kw[n]))
+            run_stage(n, run, cfgs[n])
 
     run_dir = cache / f"run_{scene_root.name}{'_gt' if gt_tracks else ''}"
     run = Run.create(run_dir, scene_root)
-    scene = run.load_scene()
+    scene = run.scene()
     if gt_tracks:
         write_gt_tracks(run, scene)
         stages(["labels", "features"])
@@ -193,11 +192,11 @@ def evaluate(space, prep: Prepared, mask: np.ndarray | None = None) -> dict:
         ]
         out["retrieval_top1"] = float(np.mean(hits))
     img = prep.inputs.image
-    keep = np.asarray(img["frame_idx"]) % 8 != 0
-    z = space.encode(np.asarray(img["feats"], np.float32)[keep])
+    # image.npz holds the train views of the run's split only (the features stage encodes no others).
+    z = space.encode(np.asarray(img["feats"], np.float32))
     zn = z / np.maximum(np.linalg.norm(z, axis=1, keepdims=True), 1e-12)
     cos = zn @ zn.T
-    ids = np.asarray(img["track_ids"])[keep]
+    ids = np.asarray(img["track_ids"])
     same = ids[:, None] == ids[None, :]
     np.fill_diagonal(same, False)
     diff = ids[:, None] != ids[None, :]
