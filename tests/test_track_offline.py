@@ -274,7 +274,7 @@ def test_empty_frames_are_reported(toy_scene, capsys):
 
 
 def test_builtin_scene_check(small_scene):
-    """The issue's check on the built-in synthetic scene (objects; background reported, not asserted)."""
+    """The issue's check on the built-in synthetic scene; background surfaces marked, none on an object."""
     from saaf.scene.load import load_scene
     from saaf.track.tracker import TrackConfig, track_scene
 
@@ -285,6 +285,9 @@ def test_builtin_scene_check(small_scene):
     assert obj["exactly_one_track"] == obj["eligible"]
     assert obj["mean_iou"] >= 0.85
     assert summary["spurious_tracks"] <= 1
+    # Table, floor and walls are instances here: each of their tracks is marked, no object track is on one.
+    assert summary["background_tracks"] >= 3 and summary["background_tracks_on_objects"] == 0
+    assert summary["object_tracks_on_background"] <= 1
 
 
 def test_metrics_count_duplicates_spurious_tracks_and_switches(toy_scene):

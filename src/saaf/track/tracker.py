@@ -5,7 +5,9 @@ the first frame into tracks; for every next frame propagate the tracks from the 
 tracked, segment the frame, replace each propagated mask by the proposal that overlaps it well (masks
 would otherwise degrade), and start a new track for each proposal whose IoU with every propagated track is
 below ``new_track_iou``. At the end, tracks that cover the same 3-D region are merged, tracks seen in too
-few frames or too small are dropped, and ids are renumbered 1..T in order of first appearance.
+few frames or too small are dropped, and ids are renumbered 1..T in order of first appearance. With depth,
+background surfaces (table top, floor, walls, what holds the table up) are then found from geometry alone
+and marked ``kind: "background"`` (``mark_background``); every other track is an object.
 """
 
 from __future__ import annotations
