@@ -130,3 +130,21 @@ def test_bfloat16_runs(clip):
     assert f.dtype == np.float32 and f.shape == (2, 16)
     ref = clip.encode_images(_crops(2))
     assert float(np.min(np.sum(f * ref, axis=1))) > 0.95
+
+
+def test_hub_id_resolves_from_the_local_cache_and_records_the_commit(clip, tmp_path, monkeypatch):
+    """A hub id already in the Hugging Face cache loads offline; provenance names the snapshot's commit."""
+    import shutil
+
+    from huggingface_hub import constants
+
+    commit = "0123456789abcdef0123456789abcdef01234567"
+    repo = tmp_path / "hub" / "models--saaf-tests--tiny-clip"
+    shutil.copytree(clip.model_id, repo / "snapshots" / commit)
+    (repo / "refs").mkdir()
+    (repo / "refs" / "main").write_text(commit)
+    monkeypatch.setattr(constants, "HF_HUB_CACHE", str(tmp_path / "hub"))
+    enc = get_encoder("clip", model="saaf-tests/tiny-clip")
+    prov = enc.provenance()
+    assert prov["commit"] == commit and prov["sha1"] is None and prov["model"] == "saaf-tests/tiny-clip"
+    np.testing.assert_allclose(enc.encode_texts(["mug"]), clip.encode_texts(["mug"]), atol=1e-6)

@@ -77,6 +77,10 @@ class Sam2Config:
         for name in ("points_per_side", "points_per_batch", "max_proposals", "vision_cache"):
             if int(getattr(self, name)) < 1:
                 raise SaafError(f"sam2.{name}", f"must be at least 1, got {getattr(self, name)}")
+        from saaf.hub import DTYPES
+
+        if self.dtype not in DTYPES:
+            raise SaafError("sam2.dtype", f"unknown dtype '{self.dtype}'; choose one of {', '.join(DTYPES)}")
         if not 0.0 <= float(self.min_mask_area) < 1.0:
             raise SaafError("sam2.min_mask_area", f"must be in [0, 1), got {self.min_mask_area}")
         # One spelling per value in the stage digest: 0 and 0.0 must not rerun the stage.
