@@ -192,8 +192,11 @@ def test_sessions_capped_per_client_never_evicted(tmp_path):
     # Refused, not evicted: both pending dialogues can still be answered.
     for sid in sids:
         r = c.post("/clarify", json={"session_id": sid, "reply": "the green one"})
-        assert r.status_code == 200 and r.json()["track_id"] == 2
-    assert c.get("/health").json()["sessions"] == 2
+        assert r.status_code == 200 and r.json()["track_id"] == 2 and r.json()["session_id"] is None
+    # An answered question closes its session: the slots are free again, the old ids are gone.
+    assert c.get("/health").json()["sessions"] == 0
+    assert c.post("/clarify", json={"session_id": sids[0], "reply": "2"}).status_code == 404
+    assert c.post("/query", json={"text": "apple"}).json()["session_id"] is not None
 
 
 def test_bearer_token(tmp_path):

@@ -8,8 +8,9 @@ Hardening (each limit is stated in the OpenAPI schema, so that clients and fuzze
 - bodies are counted as they are read, chunked ones too, and refused past ``max_body`` bytes (413);
 - every validation error is a 422 with ``{"detail": [{"loc", "msg", "type"}]}`` that never echoes the
   input (undecodable text, lone surrogates and 1e400 used to break the error response itself: HTTP 500);
-- sessions exist only for ambiguous answers, at most ``per_client`` pending ones per client address (429
-  beyond) and ``max_sessions`` in all (503 beyond); none is evicted before its TTL by anyone's traffic;
+- a session exists only while an ambiguous query awaits its reply (it closes with the answer), at most
+  ``per_client`` per client address (429 beyond) and ``max_sessions`` in all (503 beyond); none is
+  evicted before its TTL by anyone's traffic;
 - with a ``token`` every request but /health needs ``Authorization: Bearer <token>`` (401); ``serve``
   refuses to bind beyond loopback without one.
 """
@@ -216,6 +217,10 @@ class Sessions:
                 raise HTTPException(404, "unknown or expired session")
             sess.used = now
             return sess
+
+    def close(self, sid: str) -> None:
+        with self._lock:
+            self._items.pop(sid, None)
 
     def __len__(self) -> int:
         with self._lock:
@@ -428,11 +433,16 @@ def create_app(
         "/clarify", response_model=TurnOut, dependencies=guarded, responses=_errors(400, 404, 413, 422, *auth)
     )
     def clarify(req: ClarifyRequest) -> dict[str, Any]:  # type: ignore[valid-type]
-        """Reply to the pending question of a session (a number, a label, or a description)."""
+        """Reply to the pending question of a session (a number, a label, or a description). The session
+        closes when the reply is answered (``session_id`` null); a reply that leads to another question
+        keeps it open."""
         sess = sessions.get(req.session_id)
         with field_lock:
             turn = sess.dialogue.say(req.reply)
         sess.last = turn
+        if turn.kind != "question":  # answered or cancelled: the session's slot is free again
+            sessions.close(req.session_id)
+            return turn_json(None, turn)
         return turn_json(req.session_id, turn)
 
     @app.get(
