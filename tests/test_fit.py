@@ -63,6 +63,16 @@ def test_fit_help_lists_every_stage_setting_with_its_help():
     assert "optimisation steps, one train view each" in text  # the help comes from the config's docstring
 
 
+def test_every_fit_option_has_a_help_text():
+    res = CliRunner().invoke(app, ["fit", "--help"])
+    lines = [ln.strip("│ ").strip() for ln in res.output.splitlines()]
+    options = [ln for ln in lines if ln.startswith("--")]
+    bare = [
+        a for a, b in zip(lines, lines[1:], strict=False) if a.startswith("--") and b.startswith("(default")
+    ]
+    assert len(options) > 120 and bare == []
+
+
 @pytest.mark.parametrize(
     "args, where, problem",
     [

@@ -90,7 +90,7 @@ class SpaceConfig:
     tau: float | None = None  # hand-set retrieval threshold (cosine)
     prototype: str = "best_frame"  # per-instance reference code: best_frame | mean
     exclude_labels: tuple[str, ...] = ()  # label texts kept out of training and calibration
-    seed: int = 0
+    seed: int = 0  # seeds the initialisation and the batch order
     out_name: str = "autoencoder"  # run sub-folder, e.g. autoencoder_langsplat for a baseline
     checkpoint_every: int = 50  # epochs between resumable checkpoints in the stage's work_dir
 
