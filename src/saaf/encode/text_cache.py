@@ -38,7 +38,7 @@ def check_texts(texts: list[str]) -> None:
     """A SaafError for a text that is not valid Unicode: a non-UTF-8 command-line argument arrives as
     lone surrogates (Python's surrogateescape), which neither the tokenizer nor the cache key can encode.
     The text itself is not echoed: it cannot be printed either."""
-    for k, t in enumerate(texts):
+    for t in texts:
         if not isinstance(t, str):
             raise SaafError("text", f"must be a string, got {type(t).__name__}")
         try:
