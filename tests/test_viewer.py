@@ -23,6 +23,7 @@ import torch
 from saaf.app.viewer import (
     Viewer,
     ViewerConfig,
+    box_edges,
     camera_pose,
     free_port,
     prototype_projection,
@@ -66,6 +67,14 @@ def test_splat_arrays_covariance_colour_opacity():
     np.testing.assert_allclose(a["rgbs"], [[0.2, 0.5, 0.9]] * 2, atol=1e-6)
     np.testing.assert_allclose(a["opacities"], 0.8, atol=1e-6)
     np.testing.assert_allclose(tinted(np.zeros((1, 3), np.float32)), [[0.4, 0.0, 0.4]], atol=1e-6)
+
+
+def test_box_edges():
+    e = box_edges(np.array([[0.0, 0.0, 0.0], [1.0, 2.0, 3.0]]))
+    assert e.shape == (12, 2, 3)
+    lengths = np.sort(np.linalg.norm(e[:, 1] - e[:, 0], axis=1))
+    np.testing.assert_allclose(lengths, [1.0] * 4 + [2.0] * 4 + [3.0] * 4)
+    assert len({tuple(sorted(map(tuple, seg))) for seg in e.tolist()}) == 12  # no edge twice
 
 
 def _ring(n=6, radius=1.0, height=0.6):

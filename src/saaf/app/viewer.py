@@ -131,6 +131,16 @@ def tinted(rgbs: np.ndarray) -> np.ndarray:
     return (0.6 * rgbs + 0.4 * np.asarray(HIGHLIGHT, np.float32) / 255.0).astype(np.float32)
 
 
+def box_edges(box: np.ndarray) -> np.ndarray:
+    """[12, 2, 3] end points of the edges of an axis-aligned box ``[[min], [max]]`` (world)."""
+    lo, hi = np.asarray(box, np.float64)
+    corners = np.array([[(hi if (k >> a) & 1 else lo)[a] for a in range(3)] for k in range(8)])
+    # Corners k and k | (1 << a) differ along axis a only: one edge per (corner without bit a, axis).
+    return np.array(
+        [[corners[k], corners[k | (1 << a)]] for a in range(3) for k in range(8) if not k >> a & 1]
+    )
+
+
 def camera_pose(camera: Any) -> tuple[np.ndarray, np.ndarray, float, float]:
     """(wxyz, position, vertical fov in radians, aspect) of a saaf camera. viser's frusta and viewport use
     OpenCV axes, as saaf's ``c2w`` does, so the rotation carries over unchanged."""
