@@ -75,6 +75,6 @@ def test_views_past_the_memory_budget_render_the_same_rows():
     pixels = np.arange(0, cam.width * cam.height, 3)
     feats = torch.randn(len(gs["means"]), 3, generator=torch.Generator().manual_seed(5))
     view = view_matrix(gs, cam, pixels)
-    assert view.nbytes == 24 * view.matrix.values().numel() + 8 * (len(pixels) + len(gs["means"]) + 2)
+    assert view.nbytes == 16 * view.matrix.values().numel() + 4 * (len(pixels) + len(gs["means"]) + 2)
     fallback = _predict(gs, (cam, torch.as_tensor(pixels)), feats)
     torch.testing.assert_close(_predict(gs, view, feats), fallback, rtol=1e-5, atol=1e-5)

@@ -16,8 +16,8 @@ from saaf.io import read_npz, read_torch, write_json, write_torch
 from saaf.pipeline import Run, StageResult, check_out_name, check_range
 
 TARGETS = ("best-frame", "per-frame")
-# Memory the views' rendering matrices may take (24 bytes per (pixel, Gaussian) pair with the transpose:
-# 0.42 GB for the built-in scene's 21 views at 160x120 with its fast splat's 9k Gaussians); views beyond it
+# Memory the views' rendering matrices may take (16 bytes per (pixel, Gaussian) pair with the transpose:
+# 0.28 GB for the built-in scene's 21 views at 160x120 with its fast splat's 9k Gaussians); views beyond it
 # are rasterized at every step instead, as large captures would otherwise need tens of GB.
 MATRIX_BUDGET_BYTES = 2 << 30
 LOSSES = ("l1", "cos", "l1+cos")

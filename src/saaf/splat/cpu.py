@@ -184,6 +184,10 @@ def render_weights(
             pixels.long().contiguous(),
         )
     P, N = len(pixels), len(means)
+    if len(vals) < 2**31 - 1:
+        # int32 indices: MKL's products run 2.5-3x faster with them (19200 x 20000, 0.9M non-zeros: 3.4 vs
+        # 10 ms, same values) and a (pixel, Gaussian) pair takes 16 bytes with the transpose instead of 24.
+        crow, cols, tcrow, trows = crow.int(), cols.int(), tcrow.int(), trows.int()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # torch's "beta" and "invariant checks" notices for sparse CSR
         return (
