@@ -356,5 +356,12 @@ def test_view_token_gate_and_missing_field_error(browser, small_run, tmp_path):
         assert "error:" in page and "field" in page
         assert viewer.field is None and "field" in viewer.field_error
         assert "Instances" in page  # the splat, cameras and tracks still served
+
+        # What a click on frustum 3 runs: the browser's camera moves into view 3 and the image follows.
+        sess = next(iter(viewer.sessions.values()))
+        sess.safely(sess.jump, 3)
+        np.testing.assert_allclose(sess.client.camera.position, viewer.cameras[3].center, atol=1e-6)
+        assert sess.view == 3
+        _wait(d, lambda b: "view 3" in b)
     finally:
         viewer.stop()
