@@ -77,9 +77,16 @@ def test_automatic_masks_are_disjoint_capped_and_batch_independent(models, tmp_p
         total += m
     assert total.max() == 1
     assert [int(m.sum()) for m in props] == sorted((int(m.sum()) for m in props), reverse=True)
-    # Prompts decoded in batches of 3 give the same masks as all 16 at once.
-    small = Sam2Segmenter(models[0], Sam2Config(**LOOSE, points_per_batch=3)).propose(image)
-    assert len(small) == len(props) and all(np.array_equal(a, b) for a, b in zip(small, props, strict=True))
+    # Every prompt kept (no skipping, no de-duplication, no cap): batches of 3 give the masks of one batch.
+    every = dict(LOOSE, skip_covered=False, dedupe_iou=1.01, max_proposals=99)
+    full = Sam2Segmenter(models[0], Sam2Config(**every))
+    big = full.propose(image)
+    small = Sam2Segmenter(models[0], Sam2Config(**every, points_per_batch=3)).propose(image)
+    assert full.decoded == 16 and len(big) >= 2
+    assert sorted(m.tobytes() for m in small) == sorted(m.tobytes() for m in big)
+    # Skipping points inside kept masks decodes fewer prompts.
+    skip = Sam2Segmenter(models[0], Sam2Config(**LOOSE, points_per_batch=2))
+    assert skip.propose(image) and skip.decoded < 16
     assert len(Sam2Segmenter(models[0], Sam2Config(**LOOSE, max_proposals=2)).propose(image)) <= 2
     assert Sam2Segmenter(models[0], Sam2Config(**{**LOOSE, "pred_iou_thresh": 1e9})).propose(image) == []
     big = dict(LOOSE, min_mask_area=0.99)

@@ -5,12 +5,14 @@ mask propagation with the video model's memory (``Sam2VideoModel`` + ``Sam2Video
 and point scaling are done here by hand with the processor's conventions (square input of
 ``image_size``, ImageNet mean/std, points in input pixels).
 
-Cost (measured on 2 CPU cores with a tiny model: 150-245 s a frame before): the image is encoded once per
-frame and the grid's prompts run in batches against that embedding; at most ``max_proposals`` masks are
-kept per frame; each propagation conditions every tracked object on one source frame only (the most
-trusted one showing it) and runs each object once at the target, in a session holding only those objects.
-Every frame's proposals and propagated masks are saved in the stage's work folder as they are made, so a
-killed stage replays them and resumes at the first frame not done.
+Cost: the image is encoded once per frame and the grid's prompts are decoded in batches against that
+encoding (the decoder, ~0.4 s a prompt with hiera-tiny on one CPU thread, is the cost), skipping points
+inside masks already kept; at most ``max_proposals`` masks are kept per frame; each propagation conditions
+every tracked object on one source frame only (the most trusted one showing it) and runs each object once
+at the target, in a session holding only those objects (the previous version re-ran every object ever
+added, twice a frame). Every frame's proposals and propagated masks are saved in the stage's work folder as
+they are made, so a killed stage replays them and resumes at the first frame not done. Figures:
+docs/REAL_MODELS.md.
 """
 
 from __future__ import annotations
@@ -57,6 +59,8 @@ class Sam2Config:
         min_mask_area: automatic masks smaller than this fraction of the image are dropped.
         max_proposals: at most this many automatic masks per frame (the best-scoring ones); bounds the
             cost of tracking, which grows with the number of tracks.
+        skip_covered: grid points are taken in a spread-out order and a point inside a mask already kept is
+            not decoded (it would give that mask again); decoding every point is what costs on a CPU.
         vision_cache: frames whose image encodings the video session keeps (each a few MB at 1024 px).
     """
 
@@ -71,6 +75,7 @@ class Sam2Config:
     dedupe_iou: float = 0.7
     min_mask_area: float = 0.001
     max_proposals: int = 24
+    skip_covered: bool = True
     vision_cache: int = 6
 
     def __post_init__(self) -> None:
@@ -189,6 +194,7 @@ class Sam2Segmenter(Segmenter):
         self.model = model.to(self.device).eval()
         self.cfg = cfg
         self.cache = cache or FrameCache(None)
+        self.decoded = 0  # prompts decoded for the last frame segmented
 
     def propose(
         self, image: np.ndarray, depth: np.ndarray | None = None, camera: Camera | None = None
@@ -209,40 +215,58 @@ class Sam2Segmenter(Segmenter):
         size = _input_size(self.model)
         n = self.cfg.points_per_side
         grid = (np.arange(n) + 0.5) / n
-        gx, gy = np.meshgrid(grid * size, grid * size)
-        points = torch.tensor(np.stack([gx.ravel(), gy.ravel()], -1), dtype=torch.float32)[None, :, None]
+        gx, gy = np.meshgrid(grid, grid)
+        cells = np.stack([gx.ravel(), gy.ravel()], -1)  # [n*n, 2] in [0, 1]
+        if self.cfg.skip_covered:
+            # A spread-out order, so that early batches find the large objects and later points that land
+            # on them are skipped.
+            cells = cells[np.random.default_rng(0).permutation(len(cells))]
         dtype = next(self.model.parameters()).dtype
-        logits_parts, score_parts = [], []
+        thresh = self.cfg.mask_threshold
+        kept_logits: list[torch.Tensor] = []
+        kept_masks: list[torch.Tensor] = []
+        cover = torch.zeros((h, w), dtype=torch.bool)
+        self.decoded = 0  # the decoder is the cost: ~0.4 s a prompt with hiera-tiny on one CPU thread
         with torch.no_grad():
             # The image is encoded once; the grid's prompts are decoded in batches against that encoding.
             emb = self.model.get_image_embeddings(pixel_values(image, size)[None].to(self.device, dtype))
-            for s in range(0, points.shape[1], self.cfg.points_per_batch):
-                pts = points[:, s : s + self.cfg.points_per_batch]
+            for s in range(0, len(cells), self.cfg.points_per_batch):
+                batch = cells[s : s + self.cfg.points_per_batch]
+                if self.cfg.skip_covered:
+                    px = np.minimum((batch * [w, h]).astype(int), [w - 1, h - 1])
+                    batch = batch[~cover.numpy()[px[:, 1], px[:, 0]]]
+                if not len(batch):
+                    continue
+                pts = torch.tensor(batch * size, dtype=torch.float32)[None, :, None]
                 out = self.model(
                     image_embeddings=emb,
                     input_points=pts.to(self.device, dtype),
                     input_labels=torch.ones(pts.shape[:3], dtype=torch.long, device=self.device),
                     multimask_output=False,
                 )
-                logits_parts.append(out.pred_masks[0, :, 0].float().cpu())
-                score_parts.append(out.iou_scores[0, :, 0].float().cpu())
-        logits = _upsample(torch.cat(logits_parts), h, w)  # [P, H, W]
-        scores = torch.cat(score_parts)
-        masks = logits > self.cfg.mask_threshold
-        areas = masks.flatten(1).sum(1)
-        keep = torch.zeros(len(scores), dtype=torch.bool)
-        kept: list[int] = []
-        for k in torch.argsort(scores, descending=True).tolist():
-            if len(kept) >= self.cfg.max_proposals:
-                break
-            if scores[k] < self.cfg.pred_iou_thresh or areas[k] <= self.cfg.min_mask_area * h * w:
-                continue
-            # Grid points on one object give near-identical masks: keep the best-scoring one.
-            if any(_iou(masks[k], masks[j]) > self.cfg.dedupe_iou for j in kept):
-                continue
-            kept.append(k)
-            keep[k] = True
-        props = [m for m in _exclusive(logits, keep, self.cfg.mask_threshold) if m.any()]
+                self.decoded += len(batch)
+                logits = _upsample(out.pred_masks[0, :, 0].float().cpu(), h, w)  # [P, H, W]
+                scores = out.iou_scores[0, :, 0].float().cpu()
+                for k in torch.argsort(scores, descending=True).tolist():
+                    m = logits[k] > thresh
+                    if scores[k] < self.cfg.pred_iou_thresh or m.sum() <= self.cfg.min_mask_area * h * w:
+                        continue
+                    # Grid points on one object give near-identical masks: keep the best-scoring one.
+                    if any(_iou(m, j) > self.cfg.dedupe_iou for j in kept_masks):
+                        continue
+                    kept_logits.append(logits[k])
+                    kept_masks.append(m)
+                    cover |= m
+                    if len(kept_masks) >= self.cfg.max_proposals:
+                        break
+                if len(kept_masks) >= self.cfg.max_proposals:
+                    break
+        if not kept_logits:
+            return []
+        stacked = torch.stack(kept_logits)
+        props = [
+            m for m in _exclusive(stacked, torch.ones(len(stacked), dtype=torch.bool), thresh) if m.any()
+        ]
         props.sort(key=lambda m: -int(m.sum()))
         return props
 
