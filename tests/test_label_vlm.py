@@ -40,7 +40,7 @@ class StandIn(BaseHTTPRequestHandler):
             _, _, after = mode.partition(":")
             self._send(429, {"error": {"message": "slow down", "type": "x", "code": 429}}, after)
             return
-        if mode in ("500", "401", "404"):
+        if mode in ("500", "401", "404", "400"):
             self._send(int(mode), {"error": {"message": f"stand-in {mode}", "type": "x", "code": mode}})
             return
         content = {"ok": json.dumps(GOOD), "fenced": "```json\n" + json.dumps(GOOD) + "\n```"}.get(
@@ -243,6 +243,13 @@ def test_404_hints_at_v1_and_probe_checks_the_endpoint(server):
     assert len(server.requests) == 1 and server.requests[0]["path"] == "/chat/completions"
     with pytest.raises(SaafError, match="one-token request.*/v1"):
         _labeller(server, path="").probe()
+    server.script, server.requests[:] = ["401"], []
+    with pytest.raises(SaafError, match="HTTP 401 to a one-token request.*api_key_env"):
+        _labeller(server).probe()
+    server.script = [
+        "400"
+    ]  # e.g. a model that refuses max_tokens: the endpoint, model and key still answered
+    _labeller(server).probe()
     server.script, server.requests[:] = ["ok"], []
     _labeller(server).probe()
     (req,) = server.requests

@@ -218,6 +218,9 @@ class VlmLabeller(Labeller):
         except openai.APIConnectionError as e:
             raise SaafError(self.where, f"unreachable ({e.__cause__ or e}); is the server running?") from None
         except openai.APIStatusError as e:
+            if e.status_code in (400, 422):
+                # The server parsed the request and took the key; some models refuse max_tokens itself.
+                return
             raise SaafError(
                 self.where,
                 f"HTTP {e.status_code} to a one-token request: {str(e.message)[:120]}"
