@@ -112,3 +112,25 @@ def test_splat_cli_records_the_scene_options(tmp_path, monkeypatch):
     res = CliRunner().invoke(app, [*args, "--steps", "3"])
     assert res.exit_code == 0, res.output
     assert got["run"].spec == SceneSpec(root.resolve(), test_every=2, downscale=1) and got["cfg"].steps == 3
+
+
+def test_changing_only_calibration_settings_recalibrates_without_retraining(tmp_path):
+    from saaf.space import Space, SpaceConfig, run_autoencoder
+    from test_space import Synth, make_run
+
+    run = make_run(tmp_path, Synth(seed=2, views=6, n_spec=3, n_shared=2))
+    first = run_autoencoder(run, SpaceConfig(epochs=20, seed=0))
+    assert first.summary["trained"] and first.summary["scorer"] == "norm"
+    trained = run.digest_of(["autoencoder"])  # what the field's digest reads
+    weights = (run.stage_dir("autoencoder") / "model.pt").read_bytes()
+    again = run_autoencoder(run, SpaceConfig(epochs=20, seed=0, scorer="gap", threshold=0.25, tau=0.4))
+    assert not again.skipped and not again.summary["trained"]
+    assert run.digest_of(["autoencoder"]) == trained
+    assert (run.stage_dir("autoencoder") / "model.pt").read_bytes() == weights
+    cal = json.loads((run.stage_dir("calibration") / "calibration.json").read_text())
+    assert (cal["scorer"], cal["threshold"], cal["tau"]["threshold"]) == ("gap", 0.25, 0.4)
+    assert not (run.stage_dir("autoencoder") / "calibration.json").exists()  # written once, by calibration
+    space = Space.load(run.stage_dir("autoencoder"))
+    assert (space.scorer.name, space.threshold, space.tau) == ("gap", 0.25, 0.4)
+    assert run_autoencoder(run, SpaceConfig(epochs=20, seed=0, scorer="gap", threshold=0.25, tau=0.4)).skipped
+    assert run_autoencoder(run, SpaceConfig(epochs=21, seed=0)).summary["trained"]

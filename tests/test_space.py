@@ -313,9 +313,9 @@ def test_run_autoencoder_writes_artifacts_skips_and_reloads(tmp_path):
     res = run_autoencoder(run, cfg)
     assert not res.skipped
     d = tmp_path / "run" / "autoencoder"
-    for f in ("model.pt", "history.json", "calibration.json", "prototypes.npz"):
+    for f in ("model.pt", "history.json", "prototypes.npz"):
         assert (d / f).is_file(), f
-    cal = json.loads((d / "calibration.json").read_text())
+    cal = json.loads((tmp_path / "run" / "calibration" / "calibration.json").read_text())
     assert cal["scorer"] == "norm" and set(cal["scorers"]) == {"norm", "gap", "count", "combined"}
     assert len(cal["tau"]["curve"]["thresholds"]) > 2 and cal["mu"] > 0
     assert run_autoencoder(run, cfg).skipped

@@ -22,6 +22,7 @@ from scipy import ndimage
 
 from saaf.io import read_npz, read_torch
 from saaf.pipeline import Run, StageResult
+from saaf.space.calibrate import calibration_stage
 
 CANONICAL_PHRASES = ("object", "things", "stuff", "texture")
 # LangSplat's relevancy temperature and its mask threshold on the min-max normalised relevancy map.
@@ -32,9 +33,14 @@ LANGSPLAT_SMOOTH_FRACTION = 30 / 1000
 
 
 def stage_config(run: Run, stage: str) -> dict[str, Any]:
-    """The config dict a finished stage of ``run`` ran with (from its manifest)."""
+    """The config dict a finished stage of ``run`` ran with (from its manifest); a space's includes the
+    settings of its calibration stage."""
     run.require(stage)
-    return dict(run.manifest(stage)["config"])
+    config = dict(run.manifest(stage)["config"])
+    calibrated = run.manifest(calibration_stage(stage))
+    if stage.startswith("autoencoder") and calibrated is not None:
+        config.update(calibrated["config"])
+    return config
 
 
 # The training-budget fields a baseline copies from the run's own autoencoder config; the rest (code size,

@@ -432,7 +432,7 @@ def run_eval(run: Run, cfg: EvalConfig) -> StageResult:
     from saaf.eval.report import write_report
 
     cfg.validate()
-    upstream = ["scene", "splat", "tracks", "labels", "features", "autoencoder", "field"]
+    upstream = ["scene", "splat", "tracks", "labels", "features", "autoencoder", "calibration", "field"]
     config = dataclasses.asdict(cfg)
     if cfg.queries:
         qpath = Path(cfg.queries).resolve()

@@ -25,7 +25,12 @@ def autoencoder(run: RunArg, /, force: bool = False, config: Flat[SpaceConfig] =
 
     res = run_autoencoder(Run.open(run), config, force=force)
     s = res.summary
-    state = "unchanged, skipped" if res.skipped else f"trained in {res.seconds:.1f} s"
+    if res.skipped:
+        state = "unchanged, skipped"
+    elif s["trained"]:
+        state = f"trained and calibrated in {res.seconds:.1f} s"
+    else:
+        state = f"recalibrated in {res.seconds:.1f} s (training unchanged)"
     sim = " [simulated features]" if s.get("simulated") else ""
     typer.echo(
         f"{res.dir}: {state}; {s['variant']} d={s['code_dim']} scorer={s['scorer']} "

@@ -15,6 +15,7 @@ import torch
 
 from saaf.errors import SaafError
 from saaf.io import read_json, read_npz, read_torch, write_json, write_npz, write_torch
+from saaf.space.calibrate import calibration_stage
 from saaf.space.model import Autoencoder, ModelConfig
 from saaf.space.scorers import AmbiguityScorer, make_scorer, prototype_cosines
 
@@ -121,34 +122,63 @@ class Space:
         return self.scorer.is_ambiguous(codes)
 
     def save(self, out_dir: str | Path, history: dict[str, Any] | None = None) -> None:
-        out = Path(out_dir)
-        write_torch(
-            out / "model.pt",
-            {
-                "state_dict": self.model.state_dict(),
-                "model_config": self.model.config.to_dict(),
-                "variant": self.variant,
-                "config": self.config,
-            },
-        )
-        p = self.prototypes
-        write_npz(out / "prototypes.npz", track_ids=p.track_ids, codes=p.codes, mean_codes=p.mean_codes)
+        """The model (model.pt, prototypes.npz, history.json) and its calibration.json, in one folder."""
+        save_model(out_dir, self.model, self.variant, self.prototypes, self.config, history)
+        self.save_calibration(out_dir)
+
+    def save_calibration(self, out_dir: str | Path) -> None:
         cal = dict(self.calibration)
         cal["scorers"] = {**cal.get("scorers", {}), **{k: s.state() for k, s in self._scorers.items()}}
-        write_json(out / "calibration.json", cal)
-        if history is not None:
-            write_json(out / "history.json", history)
+        write_json(Path(out_dir) / "calibration.json", cal)
 
     @classmethod
     def load(cls, path: str | Path) -> Space:
-        """Load ``RUN/autoencoder`` or another run_autoencoder folder (``autoencoder_langsplat``)."""
+        """Load ``RUN/autoencoder`` or another run_autoencoder folder (``autoencoder_langsplat``), with the
+        calibration of its calibration stage (``RUN/calibration``, ``RUN/calibration_langsplat``) or, in
+        a folder written by ``save``, its own."""
         path = Path(path)
-        if not path.is_dir():
-            raise SaafError(path, "autoencoder folder not found; run 'saaf autoencoder RUN' first")
-        ckpt = read_torch(path / "model.pt")
-        model = Autoencoder(ModelConfig.from_dict(ckpt["model_config"]))
-        model.load_state_dict(ckpt["state_dict"])
-        z = read_npz(path / "prototypes.npz")
-        protos = Prototypes(z["track_ids"], z["codes"], z.get("mean_codes", z["codes"]))
-        cal = read_json(path / "calibration.json")
-        return cls(model, ckpt["variant"], protos, cal, ckpt.get("config"))
+        model, variant, protos, config = load_model(path)
+        own = path / "calibration.json"
+        cal_path = own if own.is_file() else path.parent / calibration_stage(path.name) / "calibration.json"
+        if not cal_path.is_file():
+            raise SaafError(cal_path, "the space is not calibrated; run 'saaf autoencoder RUN' first")
+        return cls(model, variant, protos, read_json(cal_path), config)
+
+
+def save_model(
+    out_dir: str | Path,
+    model: Autoencoder,
+    variant: str,
+    prototypes: Prototypes,
+    config: dict[str, Any],
+    history: dict[str, Any] | None = None,
+) -> None:
+    """What training decides: ``model.pt`` (weights, model config, variant, training config),
+    ``prototypes.npz`` and ``history.json``."""
+    out = Path(out_dir)
+    write_torch(
+        out / "model.pt",
+        {
+            "state_dict": model.state_dict(),
+            "model_config": model.config.to_dict(),
+            "variant": variant,
+            "config": config,
+        },
+    )
+    p = prototypes
+    write_npz(out / "prototypes.npz", track_ids=p.track_ids, codes=p.codes, mean_codes=p.mean_codes)
+    if history is not None:
+        write_json(out / "history.json", history)
+
+
+def load_model(path: str | Path) -> tuple[Autoencoder, str, Prototypes, dict[str, Any]]:
+    """(model in eval mode, variant, prototypes, training config) of a trained space folder."""
+    path = Path(path)
+    if not path.is_dir():
+        raise SaafError(path, "autoencoder folder not found; run 'saaf autoencoder RUN' first")
+    ckpt = read_torch(path / "model.pt")
+    model = Autoencoder(ModelConfig.from_dict(ckpt["model_config"]))
+    model.load_state_dict(ckpt["state_dict"])
+    z = read_npz(path / "prototypes.npz")
+    protos = Prototypes(z["track_ids"], z["codes"], z.get("mean_codes", z["codes"]))
+    return model.eval(), ckpt["variant"], protos, ckpt.get("config") or {}

@@ -19,14 +19,14 @@ import torch
 from tqdm import tqdm
 
 from saaf.errors import SaafError
-from saaf.io import read_json, read_npz, read_torch, write_torch
+from saaf.io import read_json, read_npz, read_torch, write_json, write_torch
 from saaf.label.base import label_owners
 from saaf.pipeline import Run, StageResult, check_out_name, check_range, option_name
-from saaf.space.calibrate import calibrate_threshold
+from saaf.space.calibrate import CALIBRATION_FIELDS, calibrate_threshold, calibration_stage
 from saaf.space.losses import metric_loss, norm_loss, reconstruction_loss
 from saaf.space.model import Autoencoder, ModelConfig
 from saaf.space.scorers import SCORERS, make_scorer
-from saaf.space.space import Prototypes, Space
+from saaf.space.space import Prototypes, Space, load_model, save_model
 
 VARIANTS = ("saaf", "paper", "langsplat")
 LABEL_SETS = ("none", "specific", "multiple")
@@ -466,23 +466,50 @@ def fit_space(
 
 
 def run_autoencoder(run: Run, cfg: SpaceConfig, force: bool = False) -> StageResult:
-    """The autoencoder stage: writes ``RUN/<cfg.out_name>/`` (model.pt, history.json, calibration.json,
-    prototypes.npz); skipped when the features, labels and config are unchanged."""
-    cfg = cfg.resolved()
+    """The autoencoder stage and its calibration, as two stages of the run.
 
-    def build(out: Path, work: Path) -> dict[str, Any]:
-        space, history = fit_space(load_inputs(run), cfg, work)
-        space.save(out, history)
-        cal = space.calibration
+    Training writes ``RUN/<cfg.out_name>/`` (model.pt, prototypes.npz, history.json) and is skipped when
+    the features, labels and training settings are unchanged; calibration writes
+    ``RUN/<calibration_stage(out_name)>/calibration.json`` (the scorer, every scorer's threshold and tau,
+    decided once) and is the only step that reruns when only ``CALIBRATION_FIELDS`` change. The result
+    names the training folder and sums both steps.
+    """
+    cfg = cfg.resolved()
+    full = cfg.to_dict()
+    training = {k: v for k, v in full.items() if k not in CALIBRATION_FIELDS}
+
+    def train(out: Path, work: Path) -> dict[str, Any]:
+        inputs = load_inputs(run)
+        samples = build_samples(inputs, cfg)
+        model, history = train_model(samples, cfg, work)
+        save_model(out, model, cfg.variant, compute_prototypes(model, samples), training, history)
         return {
             "variant": cfg.variant,
-            "code_dim": space.code_dim,
+            "code_dim": int(model.config.code_dim),
+            "best_epoch": history["best_epoch"],
+            "train_seconds": round(history["seconds"], 2),
+        }
+
+    trained = run.run_stage(cfg.out_name, training, ["features", "labels"], train, force=force)
+
+    def calibrate(out: Path, work: Path) -> dict[str, Any]:
+        model, _, protos, _ = load_model(trained.dir)
+        cal = calibrate_space(model, protos, load_inputs(run), cfg)
+        write_json(out / "calibration.json", cal)
+        return {
             "scorer": cal["scorer"],
             "threshold": cal["threshold"],
             "tau": cal["tau"]["threshold"],
-            "best_epoch": history["best_epoch"],
-            "train_seconds": round(history["seconds"], 2),
             "simulated": cal["simulated"],
         }
 
-    return run.run_stage(cfg.out_name, cfg.to_dict(), ["features", "labels"], build, force=force)
+    calibration = {k: full[k] for k in CALIBRATION_FIELDS}
+    upstream = [cfg.out_name, "features", "labels"]
+    cal = run.run_stage(calibration_stage(cfg.out_name), calibration, upstream, calibrate, force=force)
+    return StageResult(
+        cfg.out_name,
+        trained.dir,
+        trained.skipped and cal.skipped,
+        trained.seconds + cal.seconds,
+        {**trained.summary, **cal.summary, "trained": not trained.skipped},
+    )
