@@ -168,9 +168,7 @@ def run_label(run: Run, cfg: LabelConfig, force: bool = False) -> StageResult:
         labeller = labeller_from_config(cfg)
         if labeller.simulated:
             log.warning("labels: the offline labeller is simulated (it reads ground-truth names)")
-        data = label_tracks(
-            track_views(scene, tracks, set(scene.split()[0]), cfg.min_area), labeller, work
-        )
+        data = label_tracks(track_views(scene, tracks, set(scene.split()[0]), cfg.min_area), labeller, work)
         write_json(out / "labels.json", data)
         n = [len(i["labels"]) for i in data["instances"]]
         return {
