@@ -116,9 +116,8 @@ def _retrieval_tau(space: Any, autoencoder_dir: Path) -> float:
     try:
         return float(space.tau)
     except (KeyError, TypeError) as e:
-        raise SaafError(
-            autoencoder_dir / "calibration.json", f"has no retrieval threshold tau ({e})"
-        ) from None
+        where = getattr(space, "calibration_path", None) or autoencoder_dir / "calibration.json"
+        raise SaafError(where, f"has no retrieval threshold tau ({e})") from None
 
 
 class LanguageField:

@@ -45,6 +45,7 @@ class Space:
         self.variant = variant
         self.prototypes = prototypes
         self.calibration = calibration
+        self.calibration_path: Path | None = None  # set by load(): where errors about thresholds point
         self.config = config or {}
         self._scorers: dict[str, AmbiguityScorer] = {}
         self.scorer = self.scorer_named(calibration["scorer"])
@@ -142,7 +143,9 @@ class Space:
         cal_path = own if own.is_file() else path.parent / calibration_stage(path.name) / "calibration.json"
         if not cal_path.is_file():
             raise SaafError(cal_path, "the space is not calibrated; run 'saaf autoencoder RUN' first")
-        return cls(model, variant, protos, read_json(cal_path), config)
+        space = cls(model, variant, protos, read_json(cal_path), config)
+        space.calibration_path = cal_path
+        return space
 
 
 def save_model(
