@@ -125,7 +125,9 @@ def fake_scene(root: Path, views: int = 2, size: tuple[int, int] = (32, 24)) -> 
     return Scene(root=root, frames=frames, source_format="test")
 
 
-def fake_field(root: Path, candidate_source: str = "labels", **kw) -> LanguageField:
+def fake_field(
+    root: Path, candidate_source: str = "labels", background_tracks: tuple[int, ...] = (), **kw
+) -> LanguageField:
     gs = fake_gaussians(**kw)
     feats = gs.pop("features")
     return LanguageField(
@@ -137,4 +139,5 @@ def fake_field(root: Path, candidate_source: str = "labels", **kw) -> LanguageFi
         labels=LABELS,
         tau=FakeSpace.tau,
         candidate_source=candidate_source,
+        background_tracks=background_tracks,
     )

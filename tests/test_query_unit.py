@@ -81,6 +81,17 @@ def test_query_specific_and_ambiguous(tmp_path):
         lf.query("duck", view=5)
 
 
+def test_query_whose_candidates_are_all_surfaces_is_answered(tmp_path):
+    """Surfaces are answered, never asked about: "apple" with both apple tracks marked background is answered
+    with them; with only one marked, its copy of the object label "apple" is no candidate row, the candidate
+    is the object and the question stays."""
+    both = fake_field(tmp_path, background_tracks=(1, 2)).query("apple")
+    assert not both.ambiguous and {c.track_id for c in both.candidates} == {1, 2}
+    assert both.track_id == 1
+    one = fake_field(tmp_path, background_tracks=(1,)).query("apple")
+    assert one.ambiguous and {c.track_id for c in one.candidates} == {2}
+
+
 def test_query_instance_closed_set(tmp_path):
     lf = fake_field(tmp_path)
     res = lf.query_instance(3)

@@ -367,6 +367,11 @@ class LanguageField:
         score = float(np.asarray(self.space.ambiguity(q[None]))[0])
         ambiguous = False if force_specific else bool(np.asarray(self.space.is_ambiguous(q[None]))[0])
         cands = self.candidates_for(q, feature)
+        # A surface split into several background tracks (one per wall plane, a table's top and edge) looks
+        # ambiguous between near-identical prototypes; clarification is for objects, so a query whose every
+        # candidate is a background surface is answered with them instead of asked about.
+        if ambiguous and cands and all(c.track_id in self.background_tracks for c in cands):
+            ambiguous = False
         t1 = time.perf_counter()
         mask = None
         render_ms = 0.0
