@@ -7,16 +7,13 @@ from __future__ import annotations
 import shutil
 import subprocess
 import sys
-import threading
-import time
 from pathlib import Path
 
 import pytest
-import uvicorn
 
 from saaf.app.server import create_app
 from test_query_fakes import fake_field
-from test_server import _free_port
+from test_server import serve
 
 SCHEMATHESIS = Path(sys.executable).with_name("schemathesis")
 pytestmark = pytest.mark.skipif(
@@ -25,23 +22,11 @@ pytestmark = pytest.mark.skipif(
 )
 
 
-def _serve(app):
-    port = _free_port()
-    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="error"))
-    thread = threading.Thread(target=server.run, daemon=True)
-    thread.start()
-    deadline = time.monotonic() + 20
-    while not server.started:
-        assert time.monotonic() < deadline, "server did not start"
-        time.sleep(0.05)
-    return server, thread, port
-
-
 @pytest.mark.parametrize("token", [None, "fuzz-token"])
 def test_schemathesis_checks_all(tmp_path, token):
     field = fake_field(tmp_path / "scene")
     field.overlay(0, None)  # build/load the rasterizer before the fuzzer's 10 s request timeout runs
-    server, thread, port = _serve(create_app(field, token=token))
+    server, thread, port = serve(create_app(field, token=token), log_level="error")
     exe = str(SCHEMATHESIS) if SCHEMATHESIS.is_file() else "schemathesis"
     cmd = [exe, "run", f"http://127.0.0.1:{port}/openapi.json", "--checks", "all", "--max-examples", "15",
            "--seed", "12", "--no-color", "--generation-deterministic", "--request-timeout", "60"]  # fmt: skip

@@ -23,17 +23,26 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-@pytest.fixture(scope="module")
-def base_url(tmp_path_factory):
-    app = create_app(fake_field(tmp_path_factory.mktemp("scene")), session_ttl=5.0)
+def serve(app, log_level: str = "warning") -> tuple[uvicorn.Server, threading.Thread, int]:
+    """Run ``app`` on a free loopback port in a daemon thread; return once it accepts connections."""
     port = _free_port()
-    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
+    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level=log_level))
     thread = threading.Thread(target=server.run, daemon=True)
     thread.start()
     deadline = time.monotonic() + 20
     while not server.started:
         assert time.monotonic() < deadline, "server did not start"
         time.sleep(0.05)
+    return server, thread, port
+
+
+@pytest.fixture(scope="module")
+def base_url(tmp_path_factory):
+    field = fake_field(tmp_path_factory.mktemp("scene"))
+    field.overlay(
+        0, None
+    )  # build/load the rasterizer before the clients' timeouts run (first use compiles it)
+    server, thread, port = serve(create_app(field, session_ttl=5.0))
     yield f"http://127.0.0.1:{port}"
     server.should_exit = True
     thread.join(timeout=10)

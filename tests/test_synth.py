@@ -360,7 +360,8 @@ def test_fetch_assets_reports_a_failed_download(tmp_path: Path, monkeypatch: pyt
     assert assets.robosuite_assets(tmp_path) is None
 
 
-def test_cli(tmp_path: Path):
+def _synth_cli():
+    """A typer app holding only ``synth`` (as a subcommand) and a runner for it."""
     import typer
     from typer.testing import CliRunner
 
@@ -373,7 +374,11 @@ def test_cli(tmp_path: Path):
         """Keeps 'synth' a subcommand."""
 
     register(app)
-    runner = CliRunner()
+    return app, CliRunner()
+
+
+def test_cli(tmp_path: Path):
+    app, runner = _synth_cli()
     out = tmp_path / "s"
     res = runner.invoke(
         app, ["synth", str(out), "--objects", "red_apple,duck", "--views", "2", "--size", "48x36"]
@@ -515,19 +520,7 @@ def test_foreign_files_are_kept(tmp_path: Path):
 
 
 def test_cli_variant_options(tmp_path: Path):
-    import typer
-    from typer.testing import CliRunner
-
-    from saaf.scene.synth.cli import register
-
-    app = typer.Typer()
-
-    @app.callback()
-    def _group() -> None:
-        """Keeps 'synth' a subcommand."""
-
-    register(app)
-    runner = CliRunner()
+    app, runner = _synth_cli()
     out = tmp_path / "s"
     out.mkdir()
     (out / "keep.txt").write_text("mine")
