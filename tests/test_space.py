@@ -417,3 +417,32 @@ def test_a_wrong_label_on_a_background_track_does_not_make_a_specific_query_ambi
             assert owners == {1, 7} and all(sh for t, _, sh in pairs if t in wrong)
     assert not flagged["background"][0].any() and flagged["background"][1].mean() <= 0.25
     assert flagged[None][0].all()  # without the track's kind the same error flips the query
+
+
+def test_scorer_registry_one_class_one_line():
+    from saaf.errors import SaafError
+    from saaf.space.scorers import SCORERS, AmbiguityScorer, get_scorer, register_scorer
+
+    assert list(SCORERS) == ["norm", "gap", "count", "combined"]
+    assert get_scorer("gap") is GapScorer and SCORERS["norm"].uses_norm and SCORERS["count"].needs_tau
+    with pytest.raises(SaafError, match="unknown scorer 'nope'; choose one of norm, gap, count, combined"):
+        get_scorer("nope")
+
+    @register_scorer
+    class FirstCoordinate(AmbiguityScorer):  # a new scorer: one class + one registration line
+        name = "first"
+
+        def _raw(self, z: np.ndarray) -> np.ndarray:
+            return -z[:, 0]
+
+    try:
+        codes = np.array([[2.0, 0.0], [0.1, 1.0], [3.0, 1.0], [0.2, 0.0]])
+        amb = np.array([False, True, False, True])
+        s = make_scorer("first")
+        assert s.calibrate(codes, amb).value == 1.0
+        restored = make_scorer("ignored", state=json.loads(json.dumps(s.state())))
+        assert isinstance(restored, FirstCoordinate) and restored.is_ambiguous(codes).tolist() == amb.tolist()
+        with pytest.raises(ValueError, match="registered already"):
+            register_scorer(type("Other", (AmbiguityScorer,), {"name": "first"}))
+    finally:
+        SCORERS.pop("first", None)

@@ -9,18 +9,23 @@
 
 Every scorer carries a calibrated :class:`~saaf.space.calibrate.Threshold`; ``is_ambiguous`` is
 ``score > threshold``. ``set_threshold`` overrides it by hand.
+
+Scorers live in one registry: a new scorer is one :class:`AmbiguityScorer` subclass with a ``name`` and the
+``@register_scorer`` line above it; ``SCORERS`` (name -> class, in registration order), ``get_scorer(name)``
+and ``make_scorer`` build it by name, and ``--scorer`` accepts it.
 """
 
 from __future__ import annotations
 
-from typing import Any, ClassVar
+from typing import Any, ClassVar, TypeVar
 
 import numpy as np
 
 from saaf.errors import SaafError
 from saaf.space.calibrate import Threshold, calibrate_threshold
 
-SCORERS = ("norm", "gap", "count", "combined")
+# name -> scorer class, in registration order (the order calibration.json lists them in).
+SCORERS: dict[str, type[AmbiguityScorer]] = {}
 
 
 def _np(codes: Any) -> np.ndarray:
@@ -41,9 +46,18 @@ def prototype_cosines(codes: Any, prototypes: np.ndarray) -> np.ndarray:
 
 
 class AmbiguityScorer:
-    """Base class: subclasses define ``_raw`` (higher = more ambiguous) and may fit statistics."""
+    """Base class: subclasses define ``_raw`` (higher = more ambiguous) and may fit statistics.
+
+    Class attributes a subclass sets: ``name`` (its registry key, the ``--scorer`` value), ``uses_norm``
+    (True when the score reads the code's length, so it means nothing on langsplat's unit-length codes) and
+    ``needs_tau`` (True when it takes the retrieval threshold tau). ``from_params`` builds one from the
+    prototypes, tau and what ``params()`` stored; override it when ``__init__`` takes more than
+    ``(prototypes, threshold)``.
+    """
 
     name: ClassVar[str] = ""
+    uses_norm: ClassVar[bool] = False
+    needs_tau: ClassVar[bool] = False
 
     def __init__(self, prototypes: np.ndarray | None = None, threshold: Threshold | None = None) -> None:
         self.prototypes = None if prototypes is None else np.asarray(prototypes, np.float64)
@@ -56,7 +70,19 @@ class AmbiguityScorer:
         """Fit score statistics on the calibration codes (only the combined scorer has any)."""
 
     def params(self) -> dict[str, Any]:
+        """What besides the threshold restores this scorer (calibration.json ``scorers[name].params``)."""
         return {}
+
+    @classmethod
+    def from_params(
+        cls,
+        prototypes: np.ndarray | None,
+        tau: float | None,
+        threshold: Threshold | None,
+        params: dict[str, Any],
+    ) -> AmbiguityScorer:
+        """Build this scorer from the space's reference codes, tau, a threshold and stored ``params``."""
+        return cls(prototypes, threshold)
 
     def score(self, codes: Any) -> np.ndarray:
         """Ambiguity score ``[N]`` of codes ``[N, d]``; higher = more ambiguous."""
@@ -87,10 +113,33 @@ class AmbiguityScorer:
         }
 
 
+_S = TypeVar("_S", bound=type[AmbiguityScorer])
+
+
+def register_scorer(cls: _S) -> _S:
+    """Class decorator: add an :class:`AmbiguityScorer` subclass to ``SCORERS`` under its ``name``."""
+    if not cls.name:
+        raise ValueError(f"{cls.__name__} needs a class attribute 'name' to be registered")
+    if cls.name in SCORERS and SCORERS[cls.name] is not cls:
+        raise ValueError(f"a scorer named {cls.name!r} is registered already ({SCORERS[cls.name].__name__})")
+    SCORERS[cls.name] = cls
+    return cls
+
+
+def get_scorer(name: str) -> type[AmbiguityScorer]:
+    """The registered scorer class called ``name``; a :class:`SaafError` listing the choices otherwise."""
+    try:
+        return SCORERS[name]
+    except (KeyError, TypeError):
+        raise SaafError("--scorer", f"unknown scorer {name!r}; choose one of {', '.join(SCORERS)}") from None
+
+
+@register_scorer
 class NormScorer(AmbiguityScorer):
     """The paper's test: a short code is ambiguous. Score ``-|z|``, so the threshold is ``-mu``."""
 
     name = "norm"
+    uses_norm = True
 
     def _raw(self, z: np.ndarray) -> np.ndarray:
         return -np.linalg.norm(z, axis=1)
@@ -100,6 +149,7 @@ class NormScorer(AmbiguityScorer):
         return None if self.threshold is None else -self.threshold.threshold
 
 
+@register_scorer
 class GapScorer(AmbiguityScorer):
     """Score ``-(c_1 - c_2)``: best minus second-best cosine to the instance prototypes, negated."""
 
@@ -112,10 +162,12 @@ class GapScorer(AmbiguityScorer):
         return -(c[:, -1] - c[:, -2])
 
 
+@register_scorer
 class CountScorer(AmbiguityScorer):
     """Score = number of prototypes with cosine above ``tau`` (the retrieval threshold)."""
 
     name = "count"
+    needs_tau = True
 
     def __init__(self, prototypes: np.ndarray, tau: float, threshold: Threshold | None = None) -> None:
         super().__init__(prototypes, threshold)
@@ -124,14 +176,29 @@ class CountScorer(AmbiguityScorer):
     def params(self) -> dict[str, Any]:
         return {"tau": self.tau}
 
+    @classmethod
+    def from_params(
+        cls,
+        prototypes: np.ndarray | None,
+        tau: float | None,
+        threshold: Threshold | None,
+        params: dict[str, Any],
+    ) -> AmbiguityScorer:
+        t = params.get("tau", tau)
+        if t is None:
+            raise SaafError("scorer 'count'", "needs the retrieval threshold tau")
+        return cls(prototypes, t, threshold)
+
     def _raw(self, z: np.ndarray) -> np.ndarray:
         return (prototype_cosines(z, self.prototypes) > self.tau).sum(axis=1).astype(np.float64)
 
 
+@register_scorer
 class CombinedScorer(AmbiguityScorer):
     """Standardised norm score + standardised gap score (mean and spread from the calibration codes)."""
 
     name = "combined"
+    uses_norm = True
 
     def __init__(
         self,
@@ -146,6 +213,16 @@ class CombinedScorer(AmbiguityScorer):
 
     def params(self) -> dict[str, Any]:
         return {"stats": dict(self.stats)}
+
+    @classmethod
+    def from_params(
+        cls,
+        prototypes: np.ndarray | None,
+        tau: float | None,
+        threshold: Threshold | None,
+        params: dict[str, Any],
+    ) -> AmbiguityScorer:
+        return cls(prototypes, threshold, params.get("stats"))
 
     def _fit(self, z: np.ndarray) -> None:
         n, g = self.norm._raw(z), self.gap._raw(z)
@@ -166,22 +243,12 @@ class CombinedScorer(AmbiguityScorer):
 def make_scorer(
     name: str, prototypes: np.ndarray | None = None, tau: float | None = None, state: dict | None = None
 ) -> AmbiguityScorer:
-    """Build a scorer by name; ``state`` (from :meth:`AmbiguityScorer.state`) restores a calibrated one."""
+    """Build a registered scorer by name; ``state`` (from :meth:`AmbiguityScorer.state`) restores a
+    calibrated one (its name wins over ``name``)."""
     thr = None
     params: dict[str, Any] = {}
     if state is not None:
         name = state["name"]
         params = state.get("params", {})
         thr = None if state.get("threshold") is None else Threshold.from_dict(state["threshold"])
-    if name == "norm":
-        return NormScorer(prototypes, thr)
-    if name == "gap":
-        return GapScorer(prototypes, thr)
-    if name == "count":
-        t = params.get("tau", tau)
-        if t is None:
-            raise SaafError("scorer 'count'", "needs the retrieval threshold tau")
-        return CountScorer(prototypes, t, thr)
-    if name == "combined":
-        return CombinedScorer(prototypes, thr, params.get("stats"))
-    raise SaafError("scorer", f"unknown scorer {name!r}; choose one of {', '.join(SCORERS)}")
+    return get_scorer(name).from_params(prototypes, tau, thr, params)
