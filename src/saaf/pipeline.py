@@ -102,6 +102,12 @@ def artifact_hashes(folder: str | Path) -> dict[str, str]:
     return {p.relative_to(folder).as_posix(): file_hash(p) for p in sorted(folder.rglob("*")) if p.is_file()}
 
 
+def stage_digest(config: dict[str, Any], inputs: dict[str, str]) -> str:
+    """The digest of a stage run with ``config`` on upstream stages (or the scene) whose digests are
+    ``inputs``; ``saaf fit`` predicts with it which stages a rerun will skip."""
+    return config_hash({"config": config, "inputs": inputs, "version": __version__})
+
+
 @dataclass
 class StageResult:
     name: str
@@ -279,6 +285,12 @@ class Run:
                 out[name] = self.manifest(name)["digest"]
         return out
 
+    def is_current(self, name: str, digest: str) -> bool:
+        """Whether stage ``name`` finished with ``digest`` and its artifacts are still the ones it wrote
+        (a truncated or garbled file is rebuilt rather than trusted): ``run_stage`` then skips it."""
+        old = self.manifest(name)
+        return old is not None and old.get("digest") == digest and not self.changed_artifacts(name)
+
     def run_stage(
         self,
         name: str,
@@ -295,12 +307,9 @@ class Run:
         stored in the manifest.
         """
         inputs = self.digest_of(upstream)
-        digest = config_hash({"config": config, "inputs": inputs, "version": __version__})
-        old = self.manifest(name)
-        # A stage is skipped only when its artifacts are still the ones it wrote, so that a truncated
-        # or garbled file is rebuilt rather than trusted.
-        if old is not None and old.get("digest") == digest and not force and not self.changed_artifacts(name):
-            return StageResult(name, self.stage_dir(name), True, 0.0, old.get("summary", {}))
+        digest = stage_digest(config, inputs)
+        if not force and self.is_current(name, digest):
+            return StageResult(name, self.stage_dir(name), True, 0.0, self.manifest(name).get("summary", {}))
 
         tmp = self.path / f".{name}.tmp"
         if tmp.exists():
