@@ -337,7 +337,8 @@ def test_catalogue_has_look_alikes():
     for s in CATALOGUE.values():
         cats.setdefault(s.category, []).append(s.name)
         assert s.description and s.color and s.supercategories
-    assert {"red_apple", "green_apple"} <= set(cats["apple"]) and len(cats["mug"]) == 3
+    assert {"red_apple", "green_apple"} <= set(cats["apple"])
+    assert sum(not CATALOGUE[n].room for n in cats["mug"]) == 3 and len(cats["mug"]) == 6
     assert len(cats["ball"]) >= 3
     # The extended entries make every look-alike group at least three strong.
     for cat in ("apple", "bottle", "can", "mug", "ball"):
@@ -562,3 +563,46 @@ def test_suite_query_sets_are_held_out():
             assert q["text"].casefold() not in taken, q["text"]
             used |= set(q["objects"])
     assert len(used & set(CATALOGUE)) >= 20
+
+
+def test_room_layout(tmp_path: Path):
+    """--layout room: 30 objects on table, counter, shelf (two boards) and floor, look-alike groups of 3-5,
+    sizes varied within a group, every object seen; each object's "surface" is the furniture right under
+    it; table-top draws never take the room-only entries."""
+    from saaf.scene.synth.room import SURFACES
+
+    root = synthesize(
+        tmp_path / "room", seed=1, layout="room", views=24, size=(80, 60), supersample=1, points=200,
+        progress=False,
+    )  # fmt: skip
+    meta = _meta(root)
+    objs = [i for i in meta["instances"] if i["kind"] == "object"]
+    bg = {i["name"] for i in meta["instances"] if i["kind"] == "background"}
+    assert len(objs) == 30 and len({o["name"] for o in objs}) == 30
+    assert bg == {"table", "counter", "sink", "shelf", "floor", "wall"}
+    cats: dict[str, list[dict]] = {}
+    for o in objs:
+        cats.setdefault(o["category"], []).append(o)
+    groups = [g for g in cats.values() if len(g) >= 3]
+    assert len(groups) >= 3 and all(len(g) <= 5 for g in groups), {c: len(g) for c, g in cats.items()}
+    heights = {s.name: set() for s in SURFACES}
+    for s in SURFACES:
+        heights[s.name].add(s.height)
+    on = {o["surface"] for o in objs}
+    assert on <= {"table", "counter", "shelf", "floor"} and len(on) >= 3
+    for o in objs:
+        bottom = o["aabb_world"][0][2]
+        assert min(abs(bottom - h) for h in heights[o["surface"]]) < 0.02, o["name"]
+    # Look-alikes differ in size too (each object scaled by 0.85-1.2).
+    vols = [np.prod(np.subtract(o["aabb_world"][1], o["aabb_world"][0])) for o in groups[0]]
+    assert max(vols) / min(vols) > 1.05
+    seen = set()
+    for i in range(24):
+        seen |= set(np.unique(_maps(root, i)[1]).tolist())
+    assert {o["id"] for o in objs} <= seen
+    for seed in range(20):
+        assert not any(s.room for s in resolve(None, np.random.default_rng(seed), count=25, extended=True))
+    with pytest.raises(SaafError, match="--views"):
+        synthesize(tmp_path / "few", layout="room", views=8, size=(48, 36), supersample=1, progress=False)
+    with pytest.raises(SaafError, match="--layout"):
+        synthesize(tmp_path / "st", layout="room", style="varied", views=24, progress=False)

@@ -61,6 +61,9 @@ class ObjectSpec:
     # Entries added for the scene suite (look-alike groups of three, naturally small objects) are drawn
     # only when asked for, so that the random draws of existing seeds stay what they were.
     extended: bool = False
+    # Entries added for the room layout (more mugs, books, bowls) are drawn only by it: table-top draws,
+    # extended ones included, stay what they were.
+    room: bool = False
 
 
 def _rot_x(deg: float) -> np.ndarray:
@@ -180,6 +183,29 @@ def _proc_lemon(ctx: BuildContext, rng: np.random.Generator) -> Shape:
 def _proc_bread(ctx: BuildContext, rng: np.random.Generator) -> Shape:
     m = meshes.sphere(0.06, squash=(1.0, 0.6, 0.5))
     return Shape(m, textures.mottled((0.78, 0.52, 0.25), rng, amount=0.2, speckle=0.08))
+
+
+def _book(rgb: tuple[float, float, float], size: tuple[float, float, float] = (0.15, 0.21, 0.035)):
+    """A closed book lying flat: a coloured cover box with a pale band of page edges round the sides."""
+
+    def make(ctx: BuildContext, rng: np.random.Generator) -> Shape:
+        tex = textures.label_band(
+            textures.mottled(rgb, rng, (128, 128), 0.04, 0.02), (0.2, 0.8), (0.93, 0.9, 0.82), rng
+        )
+        return Shape(meshes.box(size), tex)
+
+    return make
+
+
+def _bowl(rgb: tuple[float, float, float], radius: float = 0.075, height: float = 0.05):
+    """A solid bowl turned on a lathe (foot, flaring side, rim, a shallow well)."""
+
+    def make(ctx: BuildContext, rng: np.random.Generator) -> Shape:
+        r = np.array([0.0, 0.45, 0.5, 0.8, 0.97, 1.0, 0.92, 0.0]) * radius
+        z = np.array([0.0, 0.0, 0.08, 0.35, 0.8, 1.0, 1.0, 0.45]) * height
+        return Shape(meshes.lathe(r, z), textures.mottled(rgb, rng, amount=0.04, speckle=0.02))
+
+    return make
 
 
 def _proc_box(size: tuple, rgb: tuple, label: tuple):
@@ -465,6 +491,120 @@ CATALOGUE: dict[str, ObjectSpec] = {
             0.05,
             extended=True,
         ),
+        # Room-only entries (saaf synth --layout room): look-alike groups of up to six (mugs) and three
+        # (books, bowls), and one more fruit.
+        ObjectSpec(
+            "green_mug",
+            "green mug",
+            "mug",
+            ("drinkware", "container"),
+            "green",
+            "a green ceramic coffee mug",
+            _mug((0.15, 0.55, 0.2)),
+            0.3,
+            room=True,
+        ),
+        ObjectSpec(
+            "yellow_mug",
+            "yellow mug",
+            "mug",
+            ("drinkware", "container"),
+            "yellow",
+            "a yellow ceramic coffee mug",
+            _mug((0.9, 0.78, 0.15)),
+            0.3,
+            room=True,
+        ),
+        ObjectSpec(
+            "black_mug",
+            "black mug",
+            "mug",
+            ("drinkware", "container"),
+            "black",
+            "a black ceramic coffee mug",
+            _mug((0.1, 0.1, 0.11)),
+            0.3,
+            room=True,
+        ),
+        ObjectSpec(
+            "red_book",
+            "red book",
+            "book",
+            ("reading matter",),
+            "red",
+            "a closed book with a red cover",
+            _book((0.7, 0.1, 0.1)),
+            0.4,
+            room=True,
+        ),
+        ObjectSpec(
+            "blue_book",
+            "blue book",
+            "book",
+            ("reading matter",),
+            "blue",
+            "a closed book with a blue cover",
+            _book((0.12, 0.22, 0.6)),
+            0.4,
+            room=True,
+        ),
+        ObjectSpec(
+            "green_book",
+            "green book",
+            "book",
+            ("reading matter",),
+            "green",
+            "a closed book with a green cover",
+            _book((0.12, 0.45, 0.2)),
+            0.4,
+            room=True,
+        ),
+        ObjectSpec(
+            "red_bowl",
+            "red bowl",
+            "bowl",
+            ("tableware", "container"),
+            "red",
+            "a red ceramic bowl",
+            _bowl((0.72, 0.12, 0.1)),
+            0.3,
+            room=True,
+        ),
+        ObjectSpec(
+            "white_bowl",
+            "white bowl",
+            "bowl",
+            ("tableware", "container"),
+            "white",
+            "a white porcelain bowl",
+            _bowl((0.93, 0.93, 0.91)),
+            0.3,
+            room=True,
+        ),
+        ObjectSpec(
+            "blue_bowl",
+            "blue bowl",
+            "bowl",
+            ("tableware", "container"),
+            "blue",
+            "a blue ceramic bowl",
+            _bowl((0.15, 0.3, 0.7)),
+            0.3,
+            room=True,
+        ),
+        ObjectSpec(
+            "orange",
+            "orange",
+            "orange",
+            ("citrus", "fruit", "food"),
+            "orange",
+            "a round orange",
+            lambda ctx, rng: Shape(
+                meshes.sphere(0.037), textures.mottled((0.95, 0.5, 0.05), rng, amount=0.1, speckle=0.05)
+            ),
+            0.15,
+            room=True,
+        ),
     ]
 }
 
@@ -497,9 +637,9 @@ def resolve(
         if not names:
             raise SaafError("--objects", "no objects given")
         return [CATALOGUE[n] for n in names]
-    pool = [s.name for s in CATALOGUE.values() if extended or not s.extended]
+    pool = [s.name for s in CATALOGUE.values() if (extended or not s.extended) and not s.room]
     if not 1 <= count <= len(pool):
-        more = "" if extended else f"; {len(CATALOGUE)} with --extended"
+        more = "" if extended else f"; {sum(not s.room for s in CATALOGUE.values())} with --extended"
         raise SaafError("--count", f"must be 1 to {len(pool)} (objects that can be drawn{more}), got {count}")
     if lookalikes is not None and lookalikes < 2:
         raise SaafError("--lookalikes", f"a look-alike group needs at least 2 objects, got {lookalikes}")

@@ -64,7 +64,8 @@ def register(app: typer.Typer) -> None:
             "spread",
             "--layout",
             help="'spread' (default) or 'clutter': objects packed touching, partly hidden behind "
-            "each other from low views.",
+            "each other from low views; 'room': --count (default 30) objects on a table, a counter "
+            "with a sink, a two-board shelf and the floor, look-alike groups of 3-5 (use --views 96).",
         ),
         small: int = typer.Option(
             0, "--small", help="Shrink this many of the objects (picked by the seed) to --small-size."
@@ -96,7 +97,7 @@ def register(app: typer.Typer) -> None:
         if list_objects:
             for spec in CATALOGUE.values():
                 sup = ", ".join(spec.supercategories)
-                extra = " [extended]" if spec.extended else ""
+                extra = " [extended]" if spec.extended else " [room]" if spec.room else ""
                 typer.echo(f"{spec.name:14s} {spec.label:18s} category={spec.category:8s} ({sup}){extra}")
             return
         if out is None:
@@ -124,6 +125,10 @@ def register(app: typer.Typer) -> None:
         meta = read_json(path / "scene.json")
         n_obj = sum(1 for i in meta["instances"] if i.get("kind") == "object")
         n_q = len(read_json(path / "queries.json"))
+        if layout == "room":
+            from saaf.scene.synth.room import describe
+
+            typer.echo(f"room: {describe(path)}")
         typer.echo(
             f"wrote {path}: {views} views, {n_obj} objects, {n_q} queries, "
             f"assets: {meta['synth']['assets']}, "

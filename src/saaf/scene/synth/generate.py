@@ -20,6 +20,7 @@ from saaf.errors import SaafError
 from saaf.io import cache_root, make_temp_dir, read_image, read_json, write_json, write_png
 from saaf.scene.camera import Camera, look_at_gl
 from saaf.scene.synth import meshes, textures
+from saaf.scene.synth import room as room_layout
 from saaf.scene.synth.assets import robosuite_assets
 from saaf.scene.synth.catalogue import BUILTIN_OBJECTS, ObjectSpec, Shape, build_shapes, resolve
 from saaf.scene.synth.ground_truth import make_queries, write_colmap_text
@@ -408,7 +409,7 @@ def _transforms(cams: list[Camera], frames: list[dict]) -> dict[str, Any]:
     }
 
 
-LAYOUTS = ("spread", "clutter")
+LAYOUTS = ("spread", "clutter", "room")
 STYLES = ("default", "varied")
 # Shrunk objects are scaled until their largest bounding-box face is SMALL_SIZE squared (4.8 cm², a
 # 2.4 cm ball): ~150-400 px in their best 320x240 view of a 7-object scene (full size: 1300-5000 px).
@@ -449,7 +450,10 @@ def synthesize(
     count:       objects to draw (default 7) when ``objects`` is None, with two look-alike groups.
     lookalikes:  draw look-alike groups of exactly this many objects of one category (e.g. 3).
     extended:    also draw the catalogue's extended entries (third apple, can, bottle; lime, plum...).
-    layout:      "spread" (default) or "clutter": objects packed touching, partly hiding each other.
+    layout:      "spread" (default) or "clutter": objects packed touching, partly hiding each other;
+                 "room": ``count`` (default 30) objects on a table, a counter with a sink, a two-board
+                 shelf and the floor of a 6 x 6 m room, look-alike groups of 3-5, sizes varied
+                 (saaf.scene.synth.room; ask for >= 96 views).
     small:       this many of the objects (picked by the seed) are shrunk until their largest
                  bounding-box face is ``small_size`` metres squared (never enlarged).
     style:       "default" surfaces and light, or "varied": table, floor, wall and a tinted light
@@ -477,15 +481,27 @@ def synthesize(
         raise SaafError(
             "--objects", "names the objects; --count, --lookalikes and --extended only shape a draw"
         )
+    if layout == "room" and (style != "default" or extended):
+        raise SaafError(
+            "--layout",
+            "room has its own surfaces and draws from the whole catalogue; "
+            "--style and --extended shape the table-top layouts",
+        )
     if not (math.isfinite(small_size) and 0.01 <= small_size <= 0.2):
         raise SaafError("--small-size", f"must be 0.01 to 0.2 metres, got {small_size}")
     _check_out_dir(out_dir, force)  # before the work: fail fast
     t0 = time.perf_counter()
     rng = np.random.default_rng(seed)
-    specs = resolve(objects, rng, 7 if count is None else count, lookalikes, extended)
+    if layout == "room":
+        # The room draws from the whole catalogue (extended and room entries included).
+        specs = room_layout.resolve_room(objects, rng, 30 if count is None else count, lookalikes)
+    else:
+        specs = resolve(objects, rng, 7 if count is None else count, lookalikes, extended)
     if not 0 <= small <= len(specs):
         raise SaafError("--small", f"must be 0 to {len(specs)} (the number of objects), got {small}")
     shapes = build_shapes(specs, rng, Path(cache) if cache is not None else None)
+    if layout == "room":
+        shapes, _ = room_layout.build_room_shapes(shapes, np.random.default_rng([seed, 3]))
     # Variants draw from their own generators, so that the objects and placement of a seed stay those
     # of its default scene (and the default scene stays bit for bit what it was).
     shrunk = sorted(np.random.default_rng([seed, 2]).permutation(len(specs))[:small].tolist())
@@ -500,7 +516,7 @@ def synthesize(
         shapes[k] = Shape(sh.mesh.transformed(scale=scale), sh.texture, sh.rgba, sh.source)
     assets = robosuite_assets(cache)
     style_rng = np.random.default_rng([seed, 1]) if style == "varied" else None
-    room = _room(rng, assets, style_rng)
+    room = room_layout.room_furniture(rng) if layout == "room" else _room(rng, assets, style_rng)
     light = _light(rng)
     if style_rng is not None:
         light = _varied_light(style_rng)
@@ -509,13 +525,19 @@ def synthesize(
     tmp = make_temp_dir(out_dir.parent, f".{out_dir.name}.")  # umask modes, not mkdtemp's 0700
     try:
         with World() as world:
-            bodies, instances, verts = _settle(
-                world, specs, shapes, room, rng, seed, background, layout, footprints
-            )
-            allv = np.concatenate(verts)
-            target = np.array([*(allv[:, :2].min(0) + allv[:, :2].max(0)) / 2, TABLE_HEIGHT + 0.03])
-            box_corners = np.concatenate([_box_corners(v) for v in verts])
-            cams = _cameras(views, (w, h), target, box_corners, rng)
+            if layout == "room":
+                bodies, instances, verts, groups = room_layout.settle_room(
+                    world, specs, shapes, room, rng, seed, background
+                )
+                cams = room_layout.room_cameras(views, (w, h), verts, groups, rng)
+            else:
+                bodies, instances, verts = _settle(
+                    world, specs, shapes, room, rng, seed, background, layout, footprints
+                )
+                allv = np.concatenate(verts)
+                target = np.array([*(allv[:, :2].min(0) + allv[:, :2].max(0)) / 2, TABLE_HEIGHT + 0.03])
+                box_corners = np.concatenate([_box_corners(v) for v in verts])
+                cams = _cameras(views, (w, h), target, box_corners, rng)
             frames, xyz, rgb, obs = _render_views(
                 world, cams, light, bodies, tmp, supersample, points, rng, progress
             )
