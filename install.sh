@@ -4,7 +4,8 @@
 set -euo pipefail
 cd "$(dirname "$0")"
 PY=${PYTHON:-python3}
-EXTRAS=${SAAF_EXTRAS:-dev}
+# dev: test tools; ray: saaf fit-many (an 81 MB wheel, about 250 MB installed).
+EXTRAS=${SAAF_EXTRAS:-dev,ray}
 
 if [ "$(id -u)" = "0" ] && command -v apt-get >/dev/null 2>&1; then
   # wordnet-base: WordNet for the offline labeller; chromium: headless browser for report tests.

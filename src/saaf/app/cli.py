@@ -40,6 +40,7 @@ COMMAND_MODULES = [
     "saaf.eval.cli",
     "saaf.app.viewer",
     "saaf.app.commands",
+    "saaf.app.fleet",
 ]
 
 

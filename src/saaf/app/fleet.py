@@ -1,0 +1,388 @@
+"""``saaf fit-many``: many scenes fitted in parallel on Ray, one task per scene (docs/DESIGN.md).
+
+Each scene's task runs ``saaf fit``'s own function (:func:`saaf.app.fit.fit`) one stage at a time into
+``RUNS/<scene name>/``, so the run folder's stage digests make a rerun resume where a scene stopped and the
+driver can print a line as each stage finishes. A scene that fails reports its error line and the others go
+on; the command exits non-zero when any failed and prints a table of every scene.
+
+Why Ray rather than a process pool: the same command runs on a local Ray started for it (quiet, no
+dashboard) or on a cluster (``--address``), and Ray places each task by its declared resources (CPUs, and
+a GPU when the config's devices ask for CUDA). The scenes and ``RUNS`` must then be on a file system every
+node sees.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import logging
+import os
+import time
+import traceback
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+import tyro
+
+from saaf.app.config_cli import Flat, add_command
+from saaf.app.presets import PipelineConfig, PresetName, offline
+from saaf.errors import MissingDependency, SaafError
+from saaf.scene.load import SceneSpec
+
+log = logging.getLogger("saaf.fleet")
+
+
+@dataclasses.dataclass(frozen=True)
+class SceneOptions(SceneSpec):
+    """How every scene of ``saaf fit-many`` is read: SceneSpec's --format, --background, --test-every and
+    --downscale (their help is SceneSpec's), shared by all the scenes; the folders are the positional
+    SCENES."""
+
+    path: Annotated[Path, tyro.conf.Suppress] = Path(".")
+
+    def spec_for(self, scene: str | Path) -> SceneSpec:
+        """The SceneSpec of ``scene`` with these options."""
+        fields = {f.name: getattr(self, f.name) for f in dataclasses.fields(SceneSpec)}
+        return SceneSpec(**{**fields, "path": Path(scene)})
+
+
+@dataclasses.dataclass
+class SceneOutcome:
+    """What became of one scene: ``status`` "done" or "failed"; ``stages`` (name, skipped, seconds) in
+    order for those that finished; ``error`` the one-line error of a failed scene."""
+
+    scene_id: str
+    scene: Path
+    run: Path
+    status: str
+    stages: list[tuple[str, bool, float]]
+    seconds: float
+    error: str | None = None
+    log: Path | None = None
+
+
+def scene_id(scene: str | Path) -> str:
+    """The run name of a scene: its folder's name (a transforms .json file names its folder)."""
+    p = Path(scene).resolve()
+    return (p.parent if p.suffix == ".json" else p).name
+
+
+def run_ids(scenes: Sequence[str | Path]) -> list[str]:
+    """One distinct run name per scene, or a SaafError naming the scenes that would share a run folder."""
+    if not scenes:
+        raise SaafError("SCENES", "give at least one scene folder")
+    ids = [scene_id(s) for s in scenes]
+    seen: dict[str, str | Path] = {}
+    for s, i in zip(scenes, ids, strict=True):
+        if i in seen:
+            raise SaafError(
+                s, f"has the run name {i!r} of {seen[i]} too (runs are named after the scene folder)"
+            )
+        seen[i] = s
+    return ids
+
+
+def wants_gpu(config: Any) -> bool:
+    """True when any ``device`` setting anywhere in the config tree names CUDA."""
+    if dataclasses.is_dataclass(config) and not isinstance(config, type):
+        for f in dataclasses.fields(config):
+            v = getattr(config, f.name)
+            if f.name == "device" and isinstance(v, str) and v.startswith("cuda"):
+                return True
+            if wants_gpu(v):
+                return True
+    return False
+
+
+def fit_scene(
+    spec: SceneSpec,
+    run_dir: str | Path,
+    config: PipelineConfig,
+    threads: int,
+    name: str,
+    report: Callable[[str, str, bool, float], None] | None = None,
+    log_path: str | Path | None = None,
+) -> dict[str, Any]:
+    """One scene's task: ``saaf fit``'s pipeline, a stage at a time, with ``threads`` threads.
+
+    ``report(name, stage, skipped, seconds)`` is called as each stage finishes. Stage output goes to
+    ``log_path`` when given. Never raises: a failure is returned as ``{"status": "failed", "error": ...}``
+    (a SaafError's own line; anything else its type and message, with the traceback in the log).
+    """
+    from saaf import threads as thread_policy
+    from saaf.app.fit import fit
+    from saaf.pipeline import STAGES
+
+    t0 = time.perf_counter()
+    stages: list[tuple[str, bool, float]] = []
+    with contextlib.ExitStack() as stack:
+        if log_path is not None:
+            out = stack.enter_context(open(log_path, "a", encoding="utf-8"))
+            stack.enter_context(contextlib.redirect_stdout(out))
+            stack.enter_context(contextlib.redirect_stderr(out))
+        try:
+            thread_policy.apply(threads)
+            for stage in STAGES:
+                # fit() resumes the run folder; one stage per call so that progress is reported per stage.
+                (res,) = fit(spec, run_dir, config=config, only=[stage])
+                stages.append((res.name, res.skipped, res.seconds))
+                if report is not None:
+                    report(name, res.name, res.skipped, res.seconds)
+        except SaafError as e:
+            error = str(e)
+        except Exception as e:  # isolate the scene: the driver reports it and the others go on
+            traceback.print_exc()
+            error = f"{type(e).__name__}: {e}"
+        else:
+            error = None
+        if error is not None:
+            if log_path is not None:
+                print(f"error: {error}")
+            return {"status": "failed", "stages": stages, "seconds": time.perf_counter() - t0, "error": error}
+    return {"status": "done", "stages": stages, "seconds": time.perf_counter() - t0, "error": None}
+
+
+def _ray_task(
+    spec: SceneSpec,
+    run_dir: str,
+    config: PipelineConfig,
+    threads: int,
+    name: str,
+    queue: Any,
+    log_path: str,
+) -> dict[str, Any]:
+    """The Ray task of one scene: :func:`fit_scene`, reporting each stage on the driver's queue."""
+
+    def report(n: str, stage: str, skipped: bool, seconds: float) -> None:
+        queue.put((n, stage, skipped, seconds))
+
+    return fit_scene(spec, run_dir, config, threads, name, report=report, log_path=log_path)
+
+
+def start_ray(address: str | None, num_cpus: int | None) -> bool:
+    """Connect to the Ray at ``address``, or start a local one with ``num_cpus`` CPUs (default: the
+    usable ones); quiet and without the dashboard. Returns whether this call started it (and so should
+    shut it down). An already initialised Ray (a host program's) is used as it is."""
+    import ray
+
+    from saaf.threads import usable_cpus
+
+    if ray.is_initialized():
+        return False
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    quiet = {"include_dashboard": False, "log_to_driver": False, "logging_level": logging.WARNING}
+    if address is not None:
+        if num_cpus is not None:
+            raise SaafError("--num-cpus", "sizes a local Ray only; a cluster (--address) has its own CPUs")
+        try:
+            ray.init(address=address, **quiet)
+        except (ConnectionError, RuntimeError, ValueError) as e:
+            raise SaafError("--address", f"cannot connect to Ray at {address!r}: {e}") from None
+        return True
+    n = usable_cpus() if num_cpus is None else num_cpus
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise SaafError("--num-cpus", f"must be a whole number >= 1, got {num_cpus!r}")
+    ray.init(num_cpus=n, **quiet)
+    return True
+
+
+def fit_many(
+    scenes: Sequence[SceneSpec | str | Path],
+    out: str | Path,
+    config: PipelineConfig,
+    address: str | None = None,
+    num_cpus: int | None = None,
+    cpus_per_scene: int = 1,
+    gpus_per_scene: float | None = None,
+    progress: Callable[[str], None] | None = print,
+) -> list[SceneOutcome]:
+    """Fit every scene into ``out/<scene name>/`` on Ray, one task per scene; returns one outcome per
+    scene, in the order given.
+
+    ``address``: a Ray cluster (default: a local Ray of ``num_cpus`` CPUs, shut down at the end).
+    ``cpus_per_scene``: CPUs each task declares and the threads it runs with (saaf.threads);
+    ``gpus_per_scene``: GPUs each task declares (default: 1 when a device in ``config`` names CUDA, else
+    0). ``progress`` gets one line per finished stage and per finished scene.
+    """
+    from saaf.pipeline import STAGES, check_range
+
+    try:
+        import ray
+        from ray.util.queue import Empty, Queue
+    except ImportError:
+        raise MissingDependency("ray", "ray", "saaf fit-many") from None
+
+    check_range("--cpus-per-scene", cpus_per_scene, 1, integer=True)
+    check_range("--gpus-per-scene", gpus_per_scene, 0)
+    if num_cpus is not None:
+        check_range("--num-cpus", num_cpus, 1, integer=True)
+        if cpus_per_scene > num_cpus:
+            raise SaafError(
+                "--cpus-per-scene", f"{cpus_per_scene} is more than the local Ray's {num_cpus} CPUs"
+            )
+    specs = [s if isinstance(s, SceneSpec) else SceneSpec(Path(s)) for s in scenes]
+    ids = run_ids([s.path for s in specs])
+    out = Path(out).resolve()
+    if out.exists() and not out.is_dir():
+        raise SaafError(out, "is a file; --out names a folder for the runs")
+    if (out / "run.json").exists():
+        raise SaafError(out, "is a run folder; --out names the folder that holds one run per scene")
+    gpus = (1.0 if wants_gpu(config) else 0.0) if gpus_per_scene is None else float(gpus_per_scene)
+    out.mkdir(parents=True, exist_ok=True)
+    say = progress or (lambda line: None)
+
+    started = start_ray(address, num_cpus)
+    try:
+        total = ray.cluster_resources()
+        asks = (("CPU", cpus_per_scene, "--cpus-per-scene"), ("GPU", gpus, "--gpus-per-scene"))
+        for what, need, option in asks:
+            have = total.get(what, 0.0)
+            if need > have:
+                raise SaafError(option, f"each scene asks for {need:g} {what}s; the Ray cluster has {have:g}")
+        queue = Queue(actor_options={"num_cpus": 0})
+        task = ray.remote(_ray_task).options(
+            num_cpus=cpus_per_scene, num_gpus=gpus, max_retries=0, name="saaf-fit-scene"
+        )
+        t0 = time.perf_counter()
+        refs = {}
+        for spec, i in zip(specs, ids, strict=True):
+            logfile = out / f"{i}.log"
+            refs[task.remote(spec, str(out / i), config, cpus_per_scene, i, queue, str(logfile))] = i
+        say(
+            f"fit-many: {len(specs)} scene(s) into {out}, {cpus_per_scene} CPU(s)"
+            + (f" and {gpus:g} GPU(s)" if gpus else "")
+            + f" per scene, on {'Ray at ' + address if address else 'a local Ray'} "
+            f"({total.get('CPU', 0):g} CPUs); logs in {out}/<scene>.log"
+        )
+        done: dict[str, dict[str, Any]] = {}
+        counts = dict.fromkeys(ids, 0)
+
+        def drain() -> None:
+            while True:
+                try:
+                    name, stage, skipped, seconds = queue.get_nowait()
+                except Empty:
+                    return
+                counts[name] += 1
+                what = "unchanged, skipped" if skipped else f"ran {seconds:.1f} s"
+                say(f"[{name}] {stage} {what} ({counts[name]}/{len(STAGES)})")
+
+        pending = list(refs)
+        while pending:
+            ready, pending = ray.wait(pending, num_returns=1, timeout=0.5)
+            drain()
+            for ref in ready:
+                name = refs[ref]
+                try:
+                    done[name] = ray.get(ref)
+                except ray.exceptions.RayError as e:  # the worker died (killed, out of memory)
+                    first = str(e).strip().splitlines()[0] if str(e).strip() else ""
+                    done[name] = {"status": "failed", "stages": [], "seconds": 0.0,
+                                  "error": f"{type(e).__name__}: {first}"}  # fmt: skip
+                r = done[name]
+                if r["status"] == "done":
+                    say(f"[{name}] done in {r['seconds']:.1f} s")
+                else:
+                    say(f"[{name}] FAILED: error: {r['error']}")
+        drain()
+        say(f"fit-many: {len(specs)} scene(s) in {time.perf_counter() - t0:.1f} s")
+    finally:
+        if started:
+            ray.shutdown()
+    return [
+        SceneOutcome(
+            scene_id=i,
+            scene=Path(spec.path),
+            run=out / i,
+            status=done[i]["status"],
+            stages=[tuple(s) for s in done[i]["stages"]],
+            seconds=float(done[i]["seconds"]),
+            error=done[i]["error"],
+            log=out / f"{i}.log",
+        )
+        for spec, i in zip(specs, ids, strict=True)
+    ]
+
+
+def outcome_table(outcomes: Sequence[SceneOutcome]):
+    """A rich table: one row per scene with its status, stages run and skipped, time and run (or error)."""
+    from rich.table import Table
+
+    table = Table(title="saaf fit-many")
+    for col in ("scene", "status", "ran", "skipped", "seconds", "run / error"):
+        table.add_column(col, justify="right" if col in ("ran", "skipped", "seconds") else "left")
+    for o in outcomes:
+        ran = sum(not skipped for _, skipped, _ in o.stages)
+        table.add_row(
+            o.scene_id,
+            o.status,
+            str(ran),
+            str(len(o.stages) - ran),
+            f"{o.seconds:.1f}",
+            str(o.run) if o.status == "done" else f"error: {o.error} (log {o.log})",
+        )
+    return table
+
+
+def fit_many_cmd(
+    scenes: Annotated[tuple[Path, ...], tyro.conf.Positional, tyro.conf.arg(metavar="SCENES")],
+    out: Annotated[Path, tyro.conf.arg(aliases=("-o",))],
+    address: str | None = None,
+    num_cpus: int | None = None,
+    cpus_per_scene: int = 1,
+    gpus_per_scene: float | None = None,
+    preset: PresetName = "offline",
+    fast: bool = False,
+    scene: Flat[SceneOptions] = SceneOptions(),
+    config: Flat[PipelineConfig] = offline(),
+) -> None:
+    """Fit many scenes in parallel on Ray, one task per scene, into OUT/<scene name>/ (resumable).
+
+    Each scene runs the stages of 'saaf fit' with the same options (--preset, --fast, --splat.steps ...);
+    a line is printed as each stage of a scene finishes, a failed scene reports its error while the others
+    go on, and the command exits 2 when any scene failed. Rerunning skips every finished stage.
+
+    Args:
+        scenes: Scene folders (docs/SCENE_FORMAT.md); each run is named after its folder.
+        out: Folder for the runs, one sub-folder per scene (and a <scene>.log of each scene's stages).
+        address: Ray cluster to run on (e.g. ray://head:10001 or auto); default: a local Ray started for
+            this command. On a cluster, the scenes and OUT must be on a file system every node sees.
+        num_cpus: CPUs of the local Ray (default: every CPU this process may use).
+        cpus_per_scene: CPUs each scene's task declares, and the threads it runs with.
+        gpus_per_scene: GPUs each scene's task declares (default: 1 when a --*.device names cuda, else 0).
+        preset: offline: offline tracker and labeller, SIMULATED image encoder (needs ground truth);
+            real: SAM2, VLM labeller, CLIP.
+        fast: Few optimisation steps and fewer Gaussians (tests, quick looks).
+        scene: How every scene is read.
+        config: Every stage's settings, the same for every scene.
+    """
+    from rich.console import Console
+
+    specs = [scene.spec_for(s) for s in scenes]
+    if config.features.encoder == "simulated":
+        typer.echo("the image encoder is SIMULATED from ground truth (offline preset; not recognition)")
+    outcomes = fit_many(
+        specs,
+        out,
+        config,
+        address=address,
+        num_cpus=num_cpus,
+        cpus_per_scene=cpus_per_scene,
+        gpus_per_scene=gpus_per_scene,
+        progress=typer.echo,
+    )
+    Console().print(outcome_table(outcomes))
+    failed = [o for o in outcomes if o.status != "done"]
+    if failed:
+        raise SaafError(
+            "fit-many",
+            f"{len(failed)} of {len(outcomes)} scene(s) failed: " + ", ".join(o.scene_id for o in failed),
+        )
+
+
+def register(app: typer.Typer) -> None:
+    from saaf.app.commands import _preset_defaults
+
+    add_command(app, "fit-many", fit_many_cmd, defaults=_preset_defaults)
