@@ -6,6 +6,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+import torch
 
 from saaf.errors import SaafError
 from saaf.field import FieldConfig
@@ -76,3 +77,13 @@ def test_config_validation(kw):
     with pytest.raises(SaafError):
         FieldConfig(**kw).validate()
     FieldConfig().validate()
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the error on a machine without CUDA")
+def test_cuda_device_without_cuda_names_the_option():
+    with pytest.raises(SaafError, match="--device") as e:
+        FieldConfig(device="cuda")
+    assert "CUDA is not available" in str(e.value)
+    with pytest.raises(SaafError, match="--device"):
+        FieldConfig(device="gpu0")
+    assert FieldConfig(device="cpu").device == "cpu"

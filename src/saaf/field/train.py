@@ -12,6 +12,7 @@ import numpy as np
 import torch
 
 from saaf.errors import SaafError
+from saaf.hub import check_device
 from saaf.io import read_npz, read_torch, write_json, write_torch
 from saaf.pipeline import Run, StageResult, check_out_name, check_range
 
@@ -44,6 +45,8 @@ class FieldConfig:
         out_name: run sub-folder (and stage name) written, so that baselines can sit beside "field".
         checkpoint_every: steps between resumable checkpoints in the stage's work folder.
         seed: seed of the view order and the feature initialisation.
+        device: torch device of training (cpu, cuda, cuda:1): the features, targets and rendering
+            matrices live there (the matrices are built on the CPU); language.pt is saved on the CPU.
     """
 
     targets: str = "best-frame"
@@ -56,6 +59,7 @@ class FieldConfig:
     out_name: str = "field"
     checkpoint_every: int = 100
     seed: int = 0
+    device: str = "cpu"
 
     def __post_init__(self) -> None:
         # Before the stage touches the run: --out-name splat would otherwise replace the splat stage.
@@ -73,22 +77,17 @@ class FieldConfig:
         check_range("--seed", self.seed, 0, integer=True)
         check_out_name(self.out_name, "field")
         check_out_name(self.autoencoder, "autoencoder", "--autoencoder")
+        check_device(self.device, "--device")
 
 
 def load_splat(splat_dir: Path) -> dict[str, torch.Tensor]:
-    """Activated Gaussians from ``splat/checkpoint.pt``: means [N,3], quats [N,4] (unit, wxyz),
-    scales [N,3] (metres), opacities [N] in (0, 1)."""
-    ck = read_torch(Path(splat_dir) / "checkpoint.pt")
-    for key in ("means", "quats", "scales", "opacities"):
-        if key not in ck:
-            raise SaafError(Path(splat_dir) / "checkpoint.pt", f"has no '{key}' tensor")
-    quats = ck["quats"].float()
-    return {
-        "means": ck["means"].float(),
-        "quats": quats / quats.norm(dim=-1, keepdim=True).clamp_min(1e-12),
-        "scales": ck["scales"].float().exp(),
-        "opacities": torch.sigmoid(ck["opacities"].float().reshape(-1)),
-    }
+    """Activated Gaussians of the splat stage, read by :meth:`saaf.splat.gaussians.Gaussians.load` (the
+    one reader of ``splat/checkpoint.pt``): means [N,3], quats [N,4] (unit, wxyz), scales [N,3] (metres),
+    opacities [N] in (0, 1). The geometry is frozen, so nothing keeps a gradient."""
+    from saaf.splat.gaussians import Gaussians
+
+    with torch.no_grad():
+        return {k: v.detach() for k, v in Gaussians.load(splat_dir).activated().items()}
 
 
 def render_features(
@@ -121,6 +120,9 @@ class ViewMatrix:
 
     matrix: torch.Tensor
     transposed: torch.Tensor
+
+    def to(self, device: torch.device | str) -> ViewMatrix:
+        return ViewMatrix(self.matrix.to(device), self.transposed.to(device))
 
     @property
     def nbytes(self) -> int:
@@ -236,6 +238,7 @@ def run_field(run: Run, cfg: FieldConfig | None = None, force: bool = False) -> 
         codes = track_codes(image_feats, trackset.tracks, space, cfg.targets, cfg.normalize_targets)
         d = int(space.code_dim)
         scale = cfg.scale if cfg.scale is not None else 1.0 / scene.downscale
+        dev = torch.device(cfg.device)
 
         train, _ = scene.split()
         views = [i for i in train if i in set(trackset.frames)]
@@ -261,16 +264,17 @@ def run_field(run: Run, cfg: FieldConfig | None = None, force: bool = False) -> 
             target = stacked[np.searchsorted(present, ids[sel])]
             view: ViewMatrix | tuple[Any, torch.Tensor] | None = None
             if budget > 0:
-                view = view_matrix(gs, cam, sel)
+                view = view_matrix(gs, cam, sel).to(dev)  # the C++ kernel builds it on the CPU
                 budget -= view.nbytes
             if view is None or budget < 0:  # over the budget: this view and the rest render every step
-                view, budget = (cam, torch.from_numpy(sel)), 0
-            data.append((view, torch.from_numpy(target)))
+                view, budget = (cam, torch.from_numpy(sel).to(dev)), 0
+            data.append((view, torch.from_numpy(target).to(dev)))
         if not data:
             raise SaafError(run.stage_dir("tracks"), "the training views have no tracked pixels to supervise")
 
+        gs = {k: v.to(dev) for k, v in gs.items()}  # for views past the budget, rasterized on dev
         # Zero start: Gaussians that no supervised pixel sees keep a zero feature and never match a query.
-        features = torch.zeros(len(gs["means"]), d, requires_grad=True)
+        features = torch.zeros(len(gs["means"]), d, device=dev, requires_grad=True)
         opt = torch.optim.Adam([features], lr=cfg.lr)
         # The view order is fixed by the seed up front, so a resumed run visits the same views.
         order = np.random.default_rng(cfg.seed).integers(len(data), size=cfg.steps)
@@ -299,7 +303,7 @@ def run_field(run: Run, cfg: FieldConfig | None = None, force: bool = False) -> 
                 write_torch(
                     ckpt,
                     {
-                        "features": features.detach().clone(),
+                        "features": features.detach().cpu().clone(),
                         "optimizer": opt.state_dict(),
                         "step": torch.tensor(step + 1),
                         "history": torch.tensor(history),
@@ -309,7 +313,7 @@ def run_field(run: Run, cfg: FieldConfig | None = None, force: bool = False) -> 
 
         with torch.no_grad():
             agreement = _agreement(gs, features, data)
-        feats = features.detach().clone()
+        feats = features.detach().cpu().clone()
         write_torch(
             out_dir / "language.pt",
             {

@@ -19,6 +19,7 @@ import torch
 from tqdm import tqdm
 
 from saaf.errors import SaafError
+from saaf.hub import check_device
 from saaf.io import read_json, read_npz, read_torch, write_json, write_torch
 from saaf.label.base import label_owners
 from saaf.pipeline import Run, StageResult, check_out_name, check_range, option_name
@@ -93,6 +94,7 @@ class SpaceConfig:
     seed: int = 0  # seeds the initialisation and the batch order
     out_name: str = "autoencoder"  # run sub-folder, e.g. autoencoder_langsplat for a baseline
     checkpoint_every: int = 50  # epochs between resumable checkpoints in the stage's work_dir
+    device: str = "cpu"  # torch device of training (cpu, cuda, cuda:1); the saved model is on the CPU
 
     def __post_init__(self) -> None:
         # Options are checked before the stage touches the run: a NaN or negative value would otherwise
@@ -108,6 +110,7 @@ class SpaceConfig:
             ("seed", 0, None, None, True), ("checkpoint_every", 1, None, None, True),
         ):  # fmt: skip
             check_range(option_name(name), getattr(self, name), lo, hi, above=above, integer=integer)
+        check_device(self.device, "--device")
 
     def resolved(self) -> SpaceConfig:
         """A copy with every variant default filled in, validated."""
@@ -266,7 +269,8 @@ def train_model(
 ) -> tuple[Autoencoder, dict[str, Any]]:
     """Train the autoencoder on ``samples``; returns the lowest-loss epoch's model and the history.
 
-    Deterministic for a seed and a thread count. ``work_dir`` holds a checkpoint every
+    Deterministic for a seed, a thread count and a device (``cfg.device``: every training tensor lives
+    there; the returned model is on the CPU). ``work_dir`` holds a checkpoint every
     ``cfg.checkpoint_every`` epochs so an interrupted run resumes. ``progress=None`` shows the bar on a TTY.
     """
     cfg = cfg.resolved()
@@ -274,12 +278,14 @@ def train_model(
     mcfg = ModelConfig(
         in_dim=samples.feats.shape[1], code_dim=cfg.code_dim, normalize_code=cfg.variant == "langsplat"
     )
-    model = Autoencoder(mcfg)
+    dev = torch.device(cfg.device)
+    model = Autoencoder(mcfg).to(dev)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    # The batch order comes from a CPU generator on every device, so a seed gives the same batches.
     gen = torch.Generator().manual_seed(cfg.seed)
-    x = torch.from_numpy(samples.feats)
-    y = torch.from_numpy(samples.classes)
-    shared = torch.from_numpy(samples.shared)
+    x = torch.from_numpy(samples.feats).to(dev)
+    y = torch.from_numpy(samples.classes).to(dev)
+    shared = torch.from_numpy(samples.shared).to(dev)
     lmc = metric_loss(cfg.neg_margin)
     history: list[dict[str, float]] = []
     best = {"loss": float("inf"), "epoch": -1, "state": None}
@@ -303,7 +309,7 @@ def train_model(
     )
     for epoch in bar:
         model.train()
-        perm = torch.randperm(n, generator=gen)
+        perm = torch.randperm(n, generator=gen).to(dev)
         sums = {"loss": 0.0, "lmc": 0.0, "reconst": 0.0, "norm": 0.0}
         batches = 0
         for b0 in range(0, n, cfg.batch_size):
@@ -358,7 +364,7 @@ def train_model(
     bar.close()
     if best["state"] is not None:
         model.load_state_dict(best["state"])
-    model.eval()
+    model = model.cpu().eval()  # saved, calibrated and queried on the CPU
     return model, {
         "epochs": history,
         "best_epoch": best["epoch"],

@@ -1,0 +1,51 @@
+"""The autoencoder's training loop on a tiny hand-made sample set: device option, early stopping, resume."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from saaf.errors import SaafError
+from saaf.space.train import Samples, SpaceConfig, train_model
+
+
+def _samples(n_per: int = 12, classes: int = 4, dim: int = 16, seed: int = 0) -> Samples:
+    """``classes`` tight clusters of image rows plus one text row per class and one shared text."""
+    rng = np.random.default_rng(seed)
+    centres = rng.normal(size=(classes, dim)).astype(np.float32) * 3
+    img = np.concatenate([c + 0.1 * rng.normal(size=(n_per, dim)) for c in centres]).astype(np.float32)
+    cls = np.repeat(np.arange(1, classes + 1), n_per)
+    txt = centres + 0.1 * rng.normal(size=centres.shape).astype(np.float32)
+    shared_txt = centres[:2].mean(0, keepdims=True)
+    feats = np.concatenate([img, txt, shared_txt, shared_txt]).astype(np.float32)
+    n_img, n = len(img), len(feats)
+    return Samples(
+        feats=feats,
+        classes=np.concatenate([cls, np.arange(1, classes + 1), [1, 2]]),
+        is_text=np.arange(n) >= n_img,
+        shared=np.arange(n) >= n - 2,
+        texts=[None] * n_img + [f"t{i}" for i in range(classes)] + ["s", "s"],
+        frame_idx=np.concatenate([np.zeros(n_img, np.int64), -np.ones(n - n_img, np.int64)]),
+        areas=np.concatenate([np.ones(n_img, np.int64), np.zeros(n - n_img, np.int64)]),
+    )
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the error on a machine without CUDA")
+def test_cuda_device_without_cuda_names_the_option():
+    with pytest.raises(SaafError, match="--device") as e:
+        SpaceConfig(device="cuda")
+    assert "CUDA is not available" in str(e.value)
+    with pytest.raises(SaafError, match="--device"):
+        SpaceConfig(device="tpu")
+
+
+def test_training_on_the_cpu_device_returns_a_cpu_model_and_is_deterministic():
+    s = _samples()
+    cfg = SpaceConfig(code_dim=3, epochs=6, batch_size=16, device="cpu")
+    m1, h1 = train_model(s, cfg, progress=False)
+    m2, h2 = train_model(s, cfg, progress=False)
+    assert all(p.device.type == "cpu" for p in m1.parameters())
+    assert [e["loss"] for e in h1["epochs"]] == [e["loss"] for e in h2["epochs"]]
+    for a, b in zip(m1.state_dict().values(), m2.state_dict().values(), strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
