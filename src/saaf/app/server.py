@@ -20,10 +20,14 @@ import ipaddress
 import logging
 import math
 import os
+import pathlib
 import secrets
 import socket
 import threading
 import time
+import weakref
+from collections import OrderedDict
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Annotated, Any, Literal
 
@@ -35,6 +39,7 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, field_validator
 
 from saaf.errors import SaafError
+from saaf.pipeline import Run
 from saaf.query.dialogue import Dialogue, Turn
 from saaf.query.field import LanguageField
 
@@ -135,16 +140,19 @@ def _text_field(description: str) -> Any:
     return Field(..., min_length=1, max_length=MAX_TEXT, pattern=TEXT_PATTERN, description=description)
 
 
-def _request_models(num_views: int) -> tuple[type[BaseModel], type[BaseModel]]:
-    """Request bodies with the scene's view range in their schema."""
+def _request_models(num_views: int | None) -> tuple[type[BaseModel], type[BaseModel]]:
+    """Request bodies with the scene's view range in their schema (``None``: scenes of several sizes; the
+    range is checked per scene)."""
+    view_range = Field(ge=0) if num_views is None else Field(ge=0, le=num_views - 1)
+    views = "0..views-1 of the scene (GET /scenes)" if num_views is None else f"0..{num_views - 1}"
 
     class QueryRequest(BaseModel):
         """A query: the text and, optionally, the view to compute the mask in."""
 
         model_config = ConfigDict(regex_engine="python-re")
         text: str = _text_field("The object query, e.g. 'the green apple'.")
-        view: Annotated[int, Field(ge=0, le=num_views - 1), BeforeValidator(_view_value)] | None = Field(
-            None, description=f"View index 0..{num_views - 1} for the mask."
+        view: Annotated[int, view_range, BeforeValidator(_view_value)] | None = Field(
+            None, description=f"View index {views} for the mask."
         )
         _check_text = field_validator("text")(_valid_text)
 
@@ -166,6 +174,7 @@ class _Session:
     last: Turn | None
     used: float
     client: str
+    scene: str | None = None  # the run a many-runs server opened it on (its /clarify must name it)
 
 
 class Sessions:
@@ -187,7 +196,7 @@ class Sessions:
         for sid in [s for s, v in self._items.items() if now - v.used > self.ttl]:
             del self._items[sid]
 
-    def new(self, dialogue: Dialogue, client: str, turn: Turn) -> str:
+    def new(self, dialogue: Dialogue, client: str, turn: Turn, scene: str | None = None) -> str:
         with self._lock:
             now = time.monotonic()
             self._expire(now)
@@ -205,15 +214,15 @@ class Sessions:
                     headers={"Retry-After": str(math.ceil(self.ttl))},
                 )
             sid = secrets.token_hex(16)
-            self._items[sid] = _Session(dialogue, turn, now, client)
+            self._items[sid] = _Session(dialogue, turn, now, client, scene)
             return sid
 
-    def get(self, sid: str) -> _Session:
+    def get(self, sid: str, scene: str | None = None) -> _Session:
         with self._lock:
             now = time.monotonic()
             self._expire(now)
             sess = self._items.get(sid)
-            if sess is None:
+            if sess is None or sess.scene != scene:
                 raise HTTPException(404, "unknown or expired session")
             sess.used = now
             return sess
@@ -309,6 +318,73 @@ def _errors(status: int, *extra: int) -> dict[int | str, dict[str, Any]]:
     return out
 
 
+def _harden(app: FastAPI, max_body: int, token: str | None) -> tuple[list[Any], tuple[int, ...]]:
+    """The hardening both apps share: the body limit, error bodies that never echo the input, and the
+    bearer token. Returns the dependencies of a guarded route and the extra status it may answer."""
+    app.add_middleware(BodyLimit, max_body=max_body)
+    bearer = HTTPBearer(auto_error=False, description="Required when the server was given a token.")
+
+    def require_token(creds: HTTPAuthorizationCredentials | None = Depends(bearer)) -> None:
+        ok = creds is not None and secrets.compare_digest(
+            creds.credentials.encode("utf-8", "surrogateescape"), token.encode("utf-8")
+        )
+        if not ok:
+            raise HTTPException(401, "missing or wrong bearer token", headers={"WWW-Authenticate": "Bearer"})
+
+    @app.exception_handler(RequestValidationError)
+    async def invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
+        items = [
+            {
+                "loc": [_safe(x) for x in e.get("loc", ())],
+                "msg": _safe(e.get("msg", "")),
+                "type": _safe(e.get("type", "")),
+            }
+            for e in exc.errors()
+        ]
+        return JSONResponse({"detail": items}, status_code=422)
+
+    @app.exception_handler(SaafError)
+    async def saaf_error(request: Request, exc: SaafError) -> JSONResponse:
+        item = {"loc": ["body"], "msg": _safe(str(exc), 500), "type": "value_error"}
+        return JSONResponse({"detail": [item]}, status_code=422)
+
+    @app.exception_handler(Exception)
+    async def unexpected(request: Request, exc: Exception) -> JSONResponse:
+        log.exception("unexpected error on %s %s", request.method, request.url.path)
+        return JSONResponse({"detail": f"internal error: {type(exc).__name__}"}, status_code=500)
+
+    return ([Depends(require_token)] if token else []), ((401,) if token else ())
+
+
+def _client_of(request: Request) -> str:
+    return request.client.host if request.client is not None else "unknown"
+
+
+def _turn_json(sid: str | None, turn: Turn, prefix: str) -> dict[str, Any]:
+    """The TurnOut body of ``turn``; ``prefix`` is put before the mask's /views URL (a scene's routes)."""
+    res = turn.result
+    body: dict[str, Any] = {
+        "session_id": sid,
+        "kind": turn.kind,
+        "message": turn.text,
+        "question": turn.text if turn.kind == "question" else None,
+        "candidates": [
+            {"number": k, "track_id": c.track_id, "label": c.label, "score": round(c.score, 4)}
+            for k, c in enumerate(turn.candidates, 1)
+        ],
+    }
+    if res is not None:
+        d = res.to_dict(mask="rle")
+        keys = ("text", "view", "ambiguous", "norm", "score", "track_id", "box", "centroid")
+        body.update({k: d[k] for k in keys})
+        body["num_gaussians"] = d["num_gaussians"]
+        body["timings_ms"] = d["timings_ms"]
+        body["mask"] = d.get("mask")
+        if res.view is not None and turn.kind == "answer" and res.track_id is not None:
+            body["mask_png"] = f"{prefix}/views/{res.view}.png?track_id={res.track_id}"
+    return body
+
+
 def create_app(
     field: LanguageField,
     session_ttl: float = 600.0,
@@ -338,69 +414,12 @@ def create_app(
         description="Ambiguity-aware 3D object retrieval on a Gaussian-splatting language field.",
         version="1",
     )
-    app.add_middleware(BodyLimit, max_body=max_body)
+    guarded, auth = _harden(app, max_body, token)
     sessions = Sessions(session_ttl, max_sessions, per_client)
     field_lock = threading.Lock()
 
-    bearer = HTTPBearer(auto_error=False, description="Required when the server was given a token.")
-
-    def require_token(creds: HTTPAuthorizationCredentials | None = Depends(bearer)) -> None:
-        ok = creds is not None and secrets.compare_digest(
-            creds.credentials.encode("utf-8", "surrogateescape"), token.encode("utf-8")
-        )
-        if not ok:
-            raise HTTPException(401, "missing or wrong bearer token", headers={"WWW-Authenticate": "Bearer"})
-
-    guarded = [Depends(require_token)] if token else []
-    auth = (401,) if token else ()
-
-    @app.exception_handler(RequestValidationError)
-    async def invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
-        items = [
-            {
-                "loc": [_safe(x) for x in e.get("loc", ())],
-                "msg": _safe(e.get("msg", "")),
-                "type": _safe(e.get("type", "")),
-            }
-            for e in exc.errors()
-        ]
-        return JSONResponse({"detail": items}, status_code=422)
-
-    @app.exception_handler(SaafError)
-    async def saaf_error(request: Request, exc: SaafError) -> JSONResponse:
-        item = {"loc": ["body"], "msg": _safe(str(exc), 500), "type": "value_error"}
-        return JSONResponse({"detail": [item]}, status_code=422)
-
-    @app.exception_handler(Exception)
-    async def unexpected(request: Request, exc: Exception) -> JSONResponse:
-        log.exception("unexpected error on %s %s", request.method, request.url.path)
-        return JSONResponse({"detail": f"internal error: {type(exc).__name__}"}, status_code=500)
-
-    def client_of(request: Request) -> str:
-        return request.client.host if request.client is not None else "unknown"
-
     def turn_json(sid: str | None, turn: Turn) -> dict[str, Any]:
-        res = turn.result
-        body: dict[str, Any] = {
-            "session_id": sid,
-            "kind": turn.kind,
-            "message": turn.text,
-            "question": turn.text if turn.kind == "question" else None,
-            "candidates": [
-                {"number": k, "track_id": c.track_id, "label": c.label, "score": round(c.score, 4)}
-                for k, c in enumerate(turn.candidates, 1)
-            ],
-        }
-        if res is not None:
-            d = res.to_dict(mask="rle")
-            keys = ("text", "view", "ambiguous", "norm", "score", "track_id", "box", "centroid")
-            body.update({k: d[k] for k in keys})
-            body["num_gaussians"] = d["num_gaussians"]
-            body["timings_ms"] = d["timings_ms"]
-            body["mask"] = d.get("mask")
-            if res.view is not None and turn.kind == "answer" and res.track_id is not None:
-                body["mask_png"] = f"/views/{res.view}.png?track_id={res.track_id}"
-        return body
+        return _turn_json(sid, turn, "")
 
     @app.get("/health", response_model=HealthOut)
     def health() -> dict[str, Any]:
@@ -426,7 +445,7 @@ def create_app(
         dialogue = Dialogue(field, view=req.view)
         with field_lock:
             turn = dialogue.say(req.text)
-        sid = sessions.new(dialogue, client_of(request), turn) if turn.kind == "question" else None
+        sid = sessions.new(dialogue, _client_of(request), turn) if turn.kind == "question" else None
         return turn_json(sid, turn)
 
     @app.post(
@@ -467,6 +486,327 @@ def create_app(
                 mask = field.query_instance(track_id, view=view).mask
         with field_lock:
             img = field.overlay(view, mask)
+        return Response(_png(img), media_type="image/png")
+
+    return app
+
+
+# ---- many runs ----------------------------------------------------------------------------------------
+class SceneOut(BaseModel):
+    id: str = Field(..., description="The run's folder, relative to the served folder.")
+    objects: int = Field(..., description="Labelled instances that are not background surfaces.")
+    tracks: int
+    views: int
+    loaded: bool = Field(..., description="Whether its field is in memory now.")
+
+
+class ScenesOut(BaseModel):
+    scenes: list[SceneOut]
+
+
+class FleetHealthOut(BaseModel):
+    status: Literal["ok"]
+    scenes: int
+    loaded: list[str]
+    max_loaded: int
+    sessions: int
+
+
+_NOT_SERVED: set[pathlib.Path] = set()
+
+
+def find_runs(root: str | pathlib.Path, field: str = "field") -> dict[str, pathlib.Path]:
+    """Run folders under ``root`` whose stage ``field`` has run, by id (the folder relative to ``root``,
+    with '/'). A run folder is not searched further; hidden folders (.work) are skipped."""
+    root = pathlib.Path(root)
+    found: dict[str, pathlib.Path] = {}
+    for here, dirs, files in os.walk(root):
+        d = pathlib.Path(here)
+        if "run.json" in files and d != root:
+            dirs[:] = []
+            try:
+                done = Run(d).manifest(field) is not None
+            except (OSError, ValueError, KeyError, SaafError):  # an unreadable run.json: not servable
+                done = False
+            if done:
+                found[d.relative_to(root).as_posix()] = d
+            elif d not in _NOT_SERVED:  # said once per folder (the folder is searched again and again)
+                _NOT_SERVED.add(d)
+                log.warning("%s: stage %r has not run; not served", d, field)
+            continue
+        dirs[:] = sorted(x for x in dirs if not x.startswith("."))
+    return found
+
+
+@dataclass
+class _Loaded:
+    field: LanguageField
+    lock: threading.Lock  # computations on one field are serialised (see create_app)
+    num_views: int
+    track_ids: set[int]
+
+
+class RunCache:
+    """The runs under a folder, loaded on first use and kept in a least-recently-used cache of at most
+    ``max_loaded`` fields.
+
+    An evicted field that an open dialogue session still holds is reused when its scene is asked for
+    again (a weak reference finds it), so a scene is never in memory twice; memory is bounded by
+    ``max_loaded`` fields plus those of evicted scenes whose sessions are still pending (each released
+    when its question is answered or its TTL passes). Loads run one at a time, outside the cache's lock,
+    so loaded scenes keep answering meanwhile.
+    """
+
+    def __init__(
+        self,
+        root: str | pathlib.Path,
+        max_loaded: int = 2,
+        field: str = "field",
+        autoencoder: str = "autoencoder",
+        loader: Callable[[pathlib.Path], LanguageField] | None = None,
+        rescan_seconds: float = 2.0,
+    ) -> None:
+        from saaf.pipeline import check_range
+
+        check_range("--max-loaded", max_loaded, 1, integer=True)
+        self.root = pathlib.Path(root)
+        if not self.root.is_dir():
+            raise SaafError(self.root, "folder not found")
+        self.max_loaded = max_loaded
+        self.field_name = field
+        self._loader = loader or (lambda p: LanguageField.load(p, field=field, autoencoder=autoencoder))
+        self._items: OrderedDict[str, _Loaded] = OrderedDict()
+        self._pinned: weakref.WeakValueDictionary[str, LanguageField] = weakref.WeakValueDictionary()
+        # One lock per field object, kept as long as the field lives (a reused field keeps its lock).
+        self._locks: weakref.WeakKeyDictionary[LanguageField, threading.Lock] = weakref.WeakKeyDictionary()
+        self._info: dict[str, tuple[float, dict[str, int]]] = {}
+        self._lock = threading.Lock()
+        self._load_lock = threading.Lock()
+        self._rescan_seconds = rescan_seconds
+        self._scanned = -math.inf
+        self._runs: dict[str, pathlib.Path] = {}
+        self.loads = 0  # fields read from disk (tests and /health read it)
+        self.runs(rescan=True)
+        if not self._runs:
+            raise SaafError(
+                self.root, f"holds no run folder with a '{field}' stage (run.json and RUN/{field}/)"
+            )
+
+    def runs(self, rescan: bool = False) -> dict[str, pathlib.Path]:
+        """Id -> run folder; the folder is searched again at most every ``rescan_seconds`` when asked
+        (new runs appear without a restart)."""
+        with self._lock:
+            now = time.monotonic()
+            if rescan and now - self._scanned >= self._rescan_seconds:
+                self._runs = find_runs(self.root, self.field_name)
+                self._scanned = now
+            return dict(self._runs)
+
+    def path_of(self, scene_id: str) -> pathlib.Path:
+        runs = self.runs()
+        if scene_id not in runs:
+            runs = self.runs(rescan=True)
+        if scene_id not in runs:
+            raise HTTPException(404, "unknown scene; GET /scenes lists them")
+        return runs[scene_id]
+
+    def loaded(self) -> list[str]:
+        with self._lock:
+            return list(self._items)
+
+    def info(self, scene_id: str) -> dict[str, int]:
+        """Objects, tracks and views of a run, read from its labels and scene (not its field); cached
+        until its run.json changes."""
+        path = self.path_of(scene_id)
+        stamp = (path / "run.json").stat().st_mtime
+        cached = self._info.get(scene_id)
+        if cached is not None and cached[0] == stamp:
+            return cached[1]
+        from saaf.io import read_json
+
+        run = Run(path)
+        instances = read_json(run.stage_dir("labels") / "labels.json")["instances"]
+        info = {
+            "objects": sum(i.get("kind") != "background" for i in instances),
+            "tracks": len(instances),
+            "views": len(run.scene().frames),
+        }
+        self._info[scene_id] = (stamp, info)
+        return info
+
+    def get(self, scene_id: str) -> _Loaded:
+        """The loaded scene (loading it, and evicting the least recently used one, when needed)."""
+        path = self.path_of(scene_id)
+        with self._lock:
+            item = self._items.get(scene_id)
+            if item is not None:
+                self._items.move_to_end(scene_id)
+                return item
+        with self._load_lock:
+            with self._lock:
+                item = self._items.get(scene_id)
+                if item is not None:
+                    self._items.move_to_end(scene_id)
+                    return item
+                field = self._pinned.get(scene_id)
+            if field is None:
+                try:
+                    field = self._loader(path)
+                except SaafError as e:
+                    log.warning("scene %s cannot be loaded: %s", scene_id, e)
+                    raise HTTPException(503, f"scene {scene_id!r} cannot be loaded now: {e}") from None
+                self.loads += 1
+            n = len(field.scene.frames)
+            with self._lock:
+                item = _Loaded(field, self._locks.setdefault(field, threading.Lock()), n,
+                               {int(t) for t in field.track_ids})  # fmt: skip
+                self._items[scene_id] = item
+                self._pinned[scene_id] = field
+                while len(self._items) > self.max_loaded:
+                    old, _ = self._items.popitem(last=False)
+                    log.info("scene %s evicted (--max-loaded %d)", old, self.max_loaded)
+            return item
+
+
+def _bad_view(where: str, view: int, num_views: int) -> RequestValidationError:
+    """The 422 of a view index past this scene's views (in the schema's validation-error form)."""
+    return RequestValidationError(
+        [
+            {
+                "loc": [where, "view"],
+                "msg": f"view {view} out of range: the scene has views 0..{num_views - 1}",
+                "type": "less_than_equal",
+            }
+        ]  # fmt: skip
+    )
+
+
+def create_runs_app(
+    runs: RunCache,
+    session_ttl: float = 600.0,
+    max_sessions: int = 1000,
+    max_body: int = 64 * 1024,
+    per_client: int = 32,
+    token: str | None = None,
+) -> FastAPI:
+    """The FastAPI app serving every run of ``runs``: GET /scenes, and per scene POST
+    /scenes/{id}/query, POST /scenes/{id}/clarify and GET /scenes/{id}/views/{i}.png with the bodies of
+    the one-run app. Sessions belong to their scene; the limits and the token are those of the one-run
+    app (:func:`create_app`)."""
+    from saaf.pipeline import check_range
+
+    check_range("--session-ttl", session_ttl, above=0)
+    check_range("max_sessions", max_sessions, 1, integer=True)
+    check_range("per_client", per_client, 1, integer=True)
+    check_range("max_body", max_body, 1, integer=True)
+    if token is not None and not token.strip():
+        raise SaafError("--token", "must not be empty")
+    QueryRequest, ClarifyRequest = _request_models(None)
+    app = FastAPI(
+        title="saaf",
+        description="Ambiguity-aware 3D object retrieval on many Gaussian-splatting language fields.",
+        version="1",
+    )
+    guarded, auth = _harden(app, max_body, token)
+    sessions = Sessions(session_ttl, max_sessions, per_client)
+    scene_path = Path(..., description="A scene id from GET /scenes.")
+    unknown = {404: {"model": ErrorBody, "description": "Unknown scene (or session, or track)."}}
+    unloadable = {503: {"model": ErrorBody, "description": "The scene's run cannot be loaded, or too "
+                        "many dialogue sessions are open."}}  # fmt: skip
+
+    @app.get("/health", response_model=FleetHealthOut)
+    def health() -> dict[str, Any]:
+        """Liveness and what is being served (no token needed)."""
+        return {
+            "status": "ok",
+            "scenes": len(runs.runs()),
+            "loaded": runs.loaded(),
+            "max_loaded": runs.max_loaded,
+            "sessions": len(sessions),
+        }
+
+    @app.get(
+        "/scenes", response_model=ScenesOut, dependencies=guarded, responses=_errors(*auth) if auth else None
+    )
+    def scenes() -> dict[str, Any]:
+        """Every run served: its id, objects, tracks and views (read without loading its field)."""
+        loaded = set(runs.loaded())
+        out = []
+        for sid in runs.runs(rescan=True):
+            try:
+                out.append({"id": sid, **runs.info(sid), "loaded": sid in loaded})
+            except (OSError, ValueError, KeyError, SaafError) as e:
+                log.warning("scene %s left out of /scenes: %s", sid, e)
+        return {"scenes": out}
+
+    @app.post(
+        "/scenes/{scene_id:path}/query",
+        response_model=TurnOut,
+        dependencies=guarded,
+        responses={**_errors(400, 413, 422, 429, *auth), **unknown, **unloadable},
+    )
+    def query(
+        req: QueryRequest,  # type: ignore[valid-type]
+        request: Request,
+        scene_id: str = scene_path,
+    ) -> dict[str, Any]:
+        """Answer a query on one scene, as POST /query of a one-run server does."""
+        item = runs.get(scene_id)
+        if req.view is not None and req.view >= item.num_views:
+            raise _bad_view("body", req.view, item.num_views)
+        dialogue = Dialogue(item.field, view=req.view)
+        with item.lock:
+            turn = dialogue.say(req.text)
+        sid = sessions.new(dialogue, _client_of(request), turn, scene_id) if turn.kind == "question" else None
+        return _turn_json(sid, turn, f"/scenes/{scene_id}")
+
+    @app.post(
+        "/scenes/{scene_id:path}/clarify",
+        response_model=TurnOut,
+        dependencies=guarded,
+        responses={**_errors(400, 413, 422, *auth), **unknown, **unloadable},
+    )
+    def clarify(req: ClarifyRequest, scene_id: str = scene_path) -> dict[str, Any]:  # type: ignore[valid-type]
+        """Reply to the pending question of a session of this scene, as POST /clarify does."""
+        runs.path_of(scene_id)
+        sess = sessions.get(req.session_id, scene_id)
+        item = runs.get(scene_id)  # the session's field is the scene's (reused, never loaded twice)
+        with item.lock:
+            turn = sess.dialogue.say(req.reply)
+        sess.last = turn
+        prefix = f"/scenes/{scene_id}"
+        if turn.kind != "question":
+            sessions.close(req.session_id)
+            return _turn_json(None, turn, prefix)
+        return _turn_json(req.session_id, turn, prefix)
+
+    @app.get(
+        "/scenes/{scene_id:path}/views/{view}.png",
+        response_class=Response,
+        dependencies=guarded,
+        responses={
+            200: {"content": {"image/png": {}}, "description": "The rendered view."},
+            **_errors(422, *auth),
+            **unknown,
+            **unloadable,
+        },
+    )
+    def view_png(
+        scene_id: str = scene_path,
+        view: int = Path(..., ge=0, description="View index 0..views-1 of the scene."),
+        track_id: int | None = Query(None, ge=0, description="Overlay this track's mask."),
+    ) -> Response:
+        """A rendered view of the scene, with a track's mask overlaid when ``track_id`` is given."""
+        item = runs.get(scene_id)
+        if view >= item.num_views:
+            raise _bad_view("path", view, item.num_views)
+        mask = None
+        if track_id is not None and track_id not in item.track_ids:
+            raise HTTPException(404, f"unknown track {track_id}")
+        with item.lock:
+            if track_id is not None:
+                mask = item.field.query_instance(track_id, view=view).mask
+            img = item.field.overlay(view, mask)
         return Response(_png(img), media_type="image/png")
 
     return app
@@ -541,5 +881,24 @@ def serve(
     if warm is not None:
         warm(["object"])
     field.overlay(0, None)
+    server = uvicorn.Server(uvicorn.Config(app, log_level="info"))
+    server.run(sockets=[sock])
+
+
+def serve_runs(
+    runs: RunCache,
+    host: str = "127.0.0.1",
+    port: int = 8000,
+    session_ttl: float = 600.0,
+    token: str | None = None,
+    sock: socket.socket | None = None,
+) -> None:
+    """Run the many-runs API (:func:`create_runs_app`) with uvicorn until interrupted; fields load on
+    their first request."""
+    import uvicorn
+
+    token = resolve_token(host, token)
+    app = create_runs_app(runs, session_ttl=session_ttl, token=token)
+    sock = sock or bind_socket(host, port)
     server = uvicorn.Server(uvicorn.Config(app, log_level="info"))
     server.run(sockets=[sock])
