@@ -123,3 +123,56 @@ def locate(
     idx, w = idx[keep], w[keep]
     box = robust_box(means[idx], w)
     return Selection(idx, w, box, box.mean(axis=0))
+
+
+# ---- spatial relations between located instances (clarification that names where things are) ----------
+# A support's Gaussians are looked for in a band this far below / above an object's lowest point, and this
+# far around its footprint (the surface right under an object is hidden by it; its surroundings are not).
+SUPPORT_BELOW = 0.08
+SUPPORT_ABOVE = 0.03
+SUPPORT_MARGIN = 0.05
+# Fewer Gaussians than this in the band is no support.
+SUPPORT_MIN_POINTS = 5
+
+
+def box_volume(box: np.ndarray) -> float:
+    """Volume of a [2, 3] min / max box (0 for a degenerate one)."""
+    return float(np.prod(np.maximum(np.asarray(box[1]) - np.asarray(box[0]), 0.0)))
+
+
+def support_of(box: np.ndarray, surfaces: dict[int, np.ndarray]) -> int | None:
+    """The surface an object with ``box`` [2, 3] stands on: of ``surfaces`` {id: Gaussian centres [M, 3]},
+    the one with the most centres in the band just below the box's bottom, within its footprint widened by
+    SUPPORT_MARGIN; None when no surface has SUPPORT_MIN_POINTS there. A shelf's lower board is found even
+    though its posts reach above the object, which a comparison of box tops would get wrong."""
+    lo, hi = np.asarray(box[0], np.float64), np.asarray(box[1], np.float64)
+    best, best_n = None, SUPPORT_MIN_POINTS - 1
+    for sid, pts in surfaces.items():
+        if len(pts) == 0:
+            continue
+        inside = (
+            np.all(pts[:, :2] >= lo[:2] - SUPPORT_MARGIN, axis=1)
+            & np.all(pts[:, :2] <= hi[:2] + SUPPORT_MARGIN, axis=1)
+            & (pts[:, 2] >= lo[2] - SUPPORT_BELOW)
+            & (pts[:, 2] <= lo[2] + SUPPORT_ABOVE)
+        )
+        n = int(inside.sum())
+        if n > best_n:
+            best, best_n = int(sid), n
+    return best
+
+
+def to_camera(w2c: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """World points [N, 3] in a camera's OpenCV frame (x right, y down, z forward): [N, 3]."""
+    p = np.asarray(points, np.float64).reshape(-1, 3)
+    return p @ np.asarray(w2c)[:3, :3].T + np.asarray(w2c)[:3, 3]
+
+
+def nearest_other(centre: np.ndarray, others: dict[int, np.ndarray]) -> tuple[int | None, float]:
+    """The id in ``others`` {id: centre [3]} nearest to ``centre`` [3] and its distance (None, inf: none)."""
+    best, dist = None, float("inf")
+    for oid, c in others.items():
+        d = float(np.linalg.norm(np.asarray(c) - np.asarray(centre)))
+        if d < dist:
+            best, dist = int(oid), d
+    return best, dist

@@ -4,13 +4,14 @@ user's reply narrows the pending query among them."""
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from saaf.errors import SaafError
 from saaf.query.boxes import cosine_to
 from saaf.query.field import Candidate, LanguageField, QueryResult
+from saaf.query.spatial import Places, distinguish, parse_reply, places_for, resolve
 
 _ORDINALS = {"first": 1, "second": 2, "third": 3, "fourth": 4, "fifth": 5, "sixth": 6, "last": -1}
 # Words that carry no choice in a reply ("the green one, please" -> "green").
@@ -43,10 +44,14 @@ def _with_article(label: str) -> str:
     return ("an " if label[:1].lower() in "aeiou" else "a ") + label
 
 
-def clarification_question(candidates: list[Candidate]) -> str:
+def clarification_question(candidates: list[Candidate], details: list[str] | None = None) -> str:
     """ "I see a red apple and a green apple — which one?" for the candidates, numbered when there are more
-    than two."""
-    names = [_with_article(c.label) for c in candidates]
+    than two; ``details`` (one phrase per candidate, "" for none) follow the names: "a blue mug on the
+    shelf", "a red mug next to the lemon"."""
+    details = details or [""] * len(candidates)
+    names = [
+        " ".join(filter(None, [_with_article(c.label), d])) for c, d in zip(candidates, details, strict=True)
+    ]
     if len(names) == 1:
         return f"Do you mean {names[0]}?"
     if len(names) == 2:
@@ -62,17 +67,35 @@ def _words(text: str) -> list[str]:
 class Dialogue:
     """A conversation with one language field: ``say(text)`` returns a :class:`Turn`.
 
-    A specific query is answered directly. An ambiguous one becomes *pending*: the next utterance is taken as
-    the reply that picks a candidate — a number ("2", "the second one"), a candidate's label or words of it
-    ("green"), or any description, scored against the candidates as the reply's code combined with the pending
-    query's code, plus the reply's text similarity to each candidate's labels. A reply that clearly names an
-    object outside the candidates starts a new query instead.
+    A specific query is answered directly. An ambiguous one becomes *pending* and is asked about; when the
+    candidates' names do not tell them apart, the question says where each is (the surface it stands on,
+    the object it is next to, left to right in the asked view: saaf.query.spatial). The next utterance is
+    taken as the reply that picks a candidate: a number ("2", "the second one"); spatial words resolved in
+    3-D ("the one on the left", "the biggest", "the one nearest to me", "the one by the sink", "the blue
+    one on the shelf"); a candidate's label or words of it ("green"); or any description, scored against
+    the candidates' labels in the text encoder's space (with ``candidate_source="codes"``, the paper's
+    reading, also as the reply's code combined with the pending query's code). A reply that clearly names
+    an object outside the candidates starts a new query instead. A spatial reply that leaves several
+    candidates asks again about those. Left and right are those of the dialogue's ``view`` (view 0 when
+    none is set).
     """
 
     def __init__(self, field: LanguageField, view: int | None = None) -> None:
         self.field = field
         self.view = view
         self.pending: QueryResult | None = None
+        self._details: list[str] | None = None
+        self._places: Places | None = None
+
+    @property
+    def places(self) -> Places:
+        """Where every instance of the field is (located on first use)."""
+        if self._places is None:
+            self._places = places_for(self.field)
+        return self._places
+
+    def _w2c(self) -> np.ndarray:
+        return self.field.scene.frames[0 if self.view is None else int(self.view)].camera.w2c
 
     def say(self, text: str) -> Turn:
         """Take one user utterance and answer it."""
@@ -92,10 +115,20 @@ class Dialogue:
         res = self.field.query(text, view=self.view)
         return self._answer_or_ask(res)
 
+    def _question(self, res: QueryResult, candidates: list[Candidate], prefix: str = "") -> Turn:
+        self.pending = res
+        self._details = distinguish(
+            self.places, [c.track_id for c in candidates], self.field.names, self._w2c()
+        )
+        if candidates is not res.candidates:  # narrowed: the pending query keeps the remaining ones
+            self.pending = replace(res, candidates=list(candidates))
+        return Turn(
+            "question", prefix + clarification_question(candidates, self._details), self.pending, candidates
+        )
+
     def _answer_or_ask(self, res: QueryResult) -> Turn:
         if res.ambiguous and len(res.candidates) > 1:
-            self.pending = res
-            return Turn("question", clarification_question(res.candidates), res, res.candidates)
+            return self._question(res, res.candidates)
         self.pending = None
         if not res.candidates or (res.box is None and res.mask is not None and not res.mask.any()):
             return Turn("none", f"I could not find {res.text!r} here.", res, res.candidates)
@@ -104,13 +137,23 @@ class Dialogue:
         target = res.candidates[0]
         return Turn("answer", f"Here is {_with_article(target.label)}.", res, res.candidates)
 
-    def _pick(self, cand: Candidate) -> Turn:
+    def _pick(self, cand: Candidate, detail: str = "") -> Turn:
         self.pending = None
         res = self.field.query_instance(cand.track_id, view=self.view)
-        return Turn("answer", f"Here is {_with_article(cand.label)}.", res, [cand])
+        name = " ".join(filter(None, [_with_article(cand.label), detail]))
+        return Turn("answer", f"Here is {name}.", res, [cand])
 
-    def choose(self, reply: str, candidates: list[Candidate], pending_code: np.ndarray) -> int | None:
-        """Index into ``candidates`` that ``reply`` picks, or None when it names none of them."""
+    def choose(
+        self,
+        reply: str,
+        candidates: list[Candidate],
+        pending_code: np.ndarray,
+        feature: np.ndarray | None = None,
+    ) -> int | None:
+        """Index into ``candidates`` that ``reply`` picks, or None when it names none of them.
+
+        ``feature``: the reply's text feature when the caller has encoded it already (never encoded twice).
+        """
         words = _words(reply)
         # A number or an ordinal picks directly.
         for w in words:
@@ -123,50 +166,128 @@ class Dialogue:
         content = [w for w in words if w not in _FILLER]
         if not content:
             return None
-        # Words found in exactly one candidate's label pick it.
-        label_words = [set(_words(c.label)) for c in candidates]
-        hits = [k for k, lw in enumerate(label_words) if set(content) <= lw]
+        hits = _label_hits(content, candidates)
         if len(hits) == 1:
             return hits[0]
-        return self._score_reply(" ".join(content), candidates, pending_code)
+        return self._score_reply(
+            " ".join(content) if feature is None else reply, candidates, pending_code, feature
+        )
 
-    def _score_reply(self, reply: str, candidates: list[Candidate], pending_code: np.ndarray) -> int | None:
+    def _score_reply(
+        self,
+        reply: str,
+        candidates: list[Candidate],
+        pending_code: np.ndarray,
+        feature: np.ndarray | None = None,
+        code: np.ndarray | None = None,
+    ) -> int | None:
+        """The candidate a free-form reply means: the best cosine of the reply's text feature to one of
+        each candidate's labels; under ``candidate_source="codes"`` plus the cosine of the reply's code
+        combined with the pending query's to each prototype. ``feature`` / ``code``: the reply's, when
+        already encoded (they are not encoded again)."""
         f = self.field
-        feat = np.asarray(f.encoder.encode_texts([reply]), np.float32)
-        r = np.asarray(f.space.encode(feat), np.float32)[0]
+        feat = np.asarray(f.encoder.encode_texts([reply]), np.float32)[0] if feature is None else feature
         ids = [c.track_id for c in candidates]
-        rows = np.array([int(np.flatnonzero(f.track_ids == t)[0]) for t in ids])
-        protos = f.prototypes[rows]
-        # Code space: the reply combined with the pending query (each unit length, so neither dominates).
-        combined = r / max(np.linalg.norm(r), 1e-12) + pending_code / max(np.linalg.norm(pending_code), 1e-12)
-        code_score = cosine_to(protos, combined)
         # Text space: the reply against each candidate's own labels (e.g. "green" vs "green apple").
-        text_score = np.zeros(len(ids), np.float32)
-        for k, t in enumerate(ids):
-            text_score[k] = float(np.max(f.label_features(t) @ feat[0]))
-        total = code_score + text_score
+        total = np.array([float(np.max(f.label_features(t) @ feat)) for t in ids], np.float32)
+        if f.candidate_source == "codes":
+            # The paper's reading adds the code space: the reply combined with the pending query (each unit
+            # length, so neither dominates) against the candidates' prototypes.
+            r = np.asarray(f.space.encode(feat[None]), np.float32)[0] if code is None else code
+            rows = np.array([int(np.flatnonzero(f.track_ids == t)[0]) for t in ids])
+            combined = r / max(np.linalg.norm(r), 1e-12) + pending_code / max(
+                np.linalg.norm(pending_code), 1e-12
+            )
+            total = total + cosine_to(f.prototypes[rows], combined)
         return int(np.argmax(total))
+
+    def _reference(self, phrase: str, exclude: set[int]) -> int | None:
+        """The track a reference phrase ("lemon", "sink") names: one whose label holds its words, else the
+        best by label score, never one of ``exclude``."""
+        words = set(_words(phrase))
+        for t in self.field.track_ids:
+            if int(t) not in exclude and words <= set(_words(self.field.names[int(t)])):
+                return int(t)
+        feat, _, _ = self.field.encode(phrase)
+        bank = self.field.label_bank
+        scores = bank.scores(feat)
+        for k in np.argsort(-scores):
+            if int(bank.track_ids[k]) not in exclude:
+                return int(bank.track_ids[k])
+        return None
 
     def _narrow(self, reply: str) -> Turn | None:
         pending = self.pending
         assert pending is not None
-        # A reply that is itself a specific query for an object outside the candidates starts over.
+        cands = pending.candidates
         words = _words(reply)
-        if not any(w.isdigit() or w in _ORDINALS for w in words):
-            q, _ = self.field.encode_text(reply)
-            if not bool(np.asarray(self.field.space.is_ambiguous(q[None]))[0]):
-                best = self.field.candidates_for(q)[0]
-                if (
-                    best.track_id not in {c.track_id for c in pending.candidates}
-                    and best.score > self.field.tau
-                ):
-                    return None
-        k = self.choose(reply, pending.candidates, pending.code)
-        if k is None:
-            return Turn(
-                "question",
-                "Sorry, which one? " + clarification_question(pending.candidates),
-                pending,
-                pending.candidates,
-            )
-        return self._pick(pending.candidates[k])
+        if any(w.isdigit() or w in _ORDINALS for w in words):
+            k = self.choose(reply, cands, pending.code)
+            return self._again(pending) if k is None else self._pick(cands[k], self._detail(k))
+        ids = [c.track_id for c in cands]
+        surface_names = sorted(
+            {self.field.names[s] for s in (self.places.get(t).support for t in ids) if s is not None}
+        )
+        spatial = parse_reply(reply, surface_names, _FILLER)
+        rest = " ".join(spatial.rest) if spatial.any else " ".join(w for w in words if w not in _FILLER)
+        keep = list(range(len(cands)))
+        feat = None
+        if rest:
+            # The reply's own words, encoded once: a query of its own when it clearly names an object
+            # outside the candidates, else a filter or a pick among them.
+            feat, q, timings = self.field.encode(rest)
+            res = self.field.query_code(q, self.view, text=reply, timings=timings, feature=feat)
+            if self._starts_over(res, spatial.rest or words, cands):
+                return self._answer_or_ask(res)
+            hits = _label_hits(rest.split(), cands)
+            if hits:
+                keep = hits
+            elif not spatial.any:
+                k = self._score_reply(rest, cands, pending.code, feat, q)
+                return self._again(pending) if k is None else self._pick(cands[k], self._detail(k))
+        if spatial.any:
+            ref = None
+            if spatial.reference is not None:
+                ref = self._reference(spatial.reference, set(ids))
+            sub = resolve(self.places, [ids[k] for k in keep], spatial, self.field.names, self._w2c(), ref)
+            keep = [keep[k] for k in sub]
+        if len(keep) == 1:
+            return self._pick(cands[keep[0]], self._detail(keep[0]))
+        if not keep:
+            return self._again(pending)
+        if len(keep) < len(cands):
+            return self._question(pending, [cands[k] for k in keep], "Which of these? ")
+        if spatial.any or feat is None:
+            return self._again(pending)
+        k = self._score_reply(rest, cands, pending.code, feat, q)
+        return self._pick(cands[k], self._detail(k))
+
+    def _detail(self, k: int) -> str:
+        return self._details[k] if self._details is not None and k < len(self._details) else ""
+
+    def _again(self, pending: QueryResult) -> Turn:
+        return Turn(
+            "question",
+            "Sorry, which one? " + clarification_question(pending.candidates, self._details),
+            pending,
+            pending.candidates,
+        )
+
+    def _starts_over(self, res: QueryResult, words: list[str], candidates: list[Candidate]) -> bool:
+        """Whether a reply's own query ``res`` names an object outside the candidates: specific (the decision
+        the result carries), its target none of them and above the retrieval threshold, and its words not
+        all words of one candidate's label ("blue" picks the blue mug, it is not a query for the blue can)."""
+        if res.ambiguous or not res.candidates:
+            return False
+        best = res.candidates[0]
+        if best.track_id in {c.track_id for c in candidates} or best.score <= self.field.tau:
+            return False
+        content = [w for w in words if w not in _FILLER]
+        return not _label_hits(content, candidates)
+
+
+def _label_hits(content: list[str], candidates: list[Candidate]) -> list[int]:
+    """Indices of the candidates whose label holds every word of ``content`` (none for no words)."""
+    if not content:
+        return []
+    return [k for k, c in enumerate(candidates) if set(content) <= set(_words(c.label))]

@@ -1,0 +1,261 @@
+"""Where candidates are, in 3-D: what each stands on, what it is next to, left / right and near / far in the
+asked view, and how big it is; the words a question uses to tell look-alikes apart, and a reply's spatial
+words resolved back onto the candidates.
+
+Everything is read from the language field itself: an instance's box and Gaussians are those of its
+closed-set query (``LanguageField.query_instance``), a surface is a background track (labels.json kind
+"background": table, shelf, counter, floor), and "on" is the surface with the most Gaussians in a band
+just under the object's box (saaf.query.boxes.support_of). Scenes written with the background as id 0
+have no surface tracks: their questions and replies use the other relations only.
+"""
+
+from __future__ import annotations
+
+import re
+import threading
+import weakref
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from saaf.query.boxes import box_volume, nearest_other, support_of, to_camera
+
+# Reply words, each a superlative over the remaining candidates: (key along which, pick the max?).
+SUPERLATIVES: dict[str, tuple[str, bool]] = {
+    **dict.fromkeys(("left", "leftmost"), ("x", False)),
+    **dict.fromkeys(("right", "rightmost"), ("x", True)),
+    **dict.fromkeys(("nearest", "closest", "nearer", "closer", "front"), ("depth", False)),
+    **dict.fromkeys(("farthest", "furthest", "farther", "further", "back", "behind"), ("depth", True)),
+    **dict.fromkeys(("biggest", "largest", "bigger", "larger", "big", "large"), ("volume", True)),
+    **dict.fromkeys(("smallest", "smaller", "small", "little", "tiny"), ("volume", False)),
+    **dict.fromkeys(("top", "upper", "higher", "highest"), ("z", True)),
+    **dict.fromkeys(("bottom", "lower", "lowest"), ("z", False)),
+}
+MIDDLE = {"middle", "center", "centre"}
+# Words that introduce a reference object ("the one by the sink", "next to the lemon").
+_REFERENCE = re.compile(r"\b(?:next to|by|beside|near to|near|close to)\b\s+(?:the\s+|a\s+|an\s+)?(.+)$")
+_SELF = {"me", "you", "us", "camera", "robot"}
+# Words with no choice in them inside a spatial reply.
+SPATIAL_FILLER = {"on", "of", "in", "at", "to", "from", "most", "side", "one", "ones", "the", "a", "an"}
+# A neighbour farther than this (metres, centre to centre) is not "next to" anything.
+NEXT_TO_MAX = 0.4
+
+
+@dataclass
+class Place:
+    """One located instance: its box [2, 3] and centre [3] in world coordinates, its volume (m³), the
+    surface (a background track id) it stands on, and its Gaussians' centres [M, 3]."""
+
+    track_id: int
+    box: np.ndarray | None
+    centre: np.ndarray | None
+    volume: float
+    support: int | None
+    points: np.ndarray
+
+
+class Places:
+    """Per-track places of a language field, located on first use and kept (the field is frozen)."""
+
+    def __init__(self, field: Any) -> None:
+        self.field = field
+        self._raw: dict[int, tuple[np.ndarray | None, np.ndarray | None, np.ndarray]] = {}
+        self._places: dict[int, Place] = {}
+        self._means = np.asarray(field.gaussians["means"].numpy(), np.float64)
+
+    def _locate(self, track_id: int) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray]:
+        if track_id not in self._raw:
+            res = self.field.query_instance(track_id)
+            pts = self._means[np.asarray(res.gaussians, np.int64)]
+            self._raw[track_id] = (res.box, res.centroid, pts)
+        return self._raw[track_id]
+
+    @property
+    def surfaces(self) -> list[int]:
+        return sorted(int(t) for t in self.field.background_tracks)
+
+    def objects(self) -> list[int]:
+        return [int(t) for t in self.field.track_ids if int(t) not in self.field.background_tracks]
+
+    def get(self, track_id: int) -> Place:
+        track_id = int(track_id)
+        if track_id not in self._places:
+            box, centre, pts = self._locate(track_id)
+            support = None
+            if box is not None and track_id not in self.field.background_tracks:
+                support = support_of(box, {s: self._locate(s)[2] for s in self.surfaces if s != track_id})
+            vol = 0.0 if box is None else box_volume(box)
+            self._places[track_id] = Place(track_id, box, centre, vol, support, pts)
+        return self._places[track_id]
+
+    def key(self, track_id: int, along: str, w2c: np.ndarray) -> float:
+        """The value ``along`` ("x": camera right, "depth": distance from the camera, "volume", "z": height)
+        of a track's place in the camera ``w2c``."""
+        p = self.get(track_id)
+        if p.centre is None:
+            return float("nan")
+        if along == "volume":
+            return p.volume
+        if along == "z":
+            return float(p.centre[2])
+        c = to_camera(w2c, p.centre[None])[0]
+        return float(c[0]) if along == "x" else float(np.linalg.norm(c))
+
+    def neighbour(self, track_id: int, exclude: set[int]) -> int | None:
+        """The nearest object (not in ``exclude``, not a surface) within NEXT_TO_MAX of ``track_id``."""
+        p = self.get(track_id)
+        if p.centre is None:
+            return None
+        others = {}
+        for t in self.objects():
+            if t == track_id or t in exclude:
+                continue
+            c = self.get(t).centre
+            if c is not None:
+                others[t] = c
+        best, dist = nearest_other(p.centre, others)
+        return best if dist <= NEXT_TO_MAX else None
+
+
+_SHARED: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+_SHARED_LOCK = threading.Lock()
+
+
+def places_for(field: Any) -> Places:
+    """The one :class:`Places` of ``field``, shared by every dialogue on it (a server opens one dialogue a
+    session; each would otherwise locate every instance again)."""
+    with _SHARED_LOCK:
+        if field not in _SHARED:
+            _SHARED[field] = Places(field)
+        return _SHARED[field]
+
+
+def _order_words(n: int) -> list[str]:
+    if n == 2:
+        return ["on the left", "on the right"]
+    if n == 3:
+        return ["on the left", "in the middle", "on the right"]
+    ords = ["first", "second", "third", "fourth", "fifth", "sixth", "seventh", "eighth"]
+    return [f"{ords[k] if k < len(ords) else str(k + 1)} from the left" for k in range(n)]
+
+
+def distinguish(places: Places, track_ids: list[int], names: dict[int, str], w2c: np.ndarray) -> list[str]:
+    """A phrase per candidate that, with its name, tells it from the others ("" where the name does):
+    the surface it stands on when the candidates stand on different ones; then, among those still alike
+    (same name, same surface), the object each is next to when those differ, else left to right in the
+    camera ``w2c``."""
+    details = [""] * len(track_ids)
+    sup = [places.get(t).support for t in track_ids]
+    if len({s for s in sup}) > 1:
+        for k, s in enumerate(sup):
+            if s is not None:
+                details[k] = f"on the {names[s]}"
+    groups: dict[tuple[str, int | None], list[int]] = {}
+    for k, t in enumerate(track_ids):
+        groups.setdefault((names[t], sup[k]), []).append(k)
+    cand = set(int(t) for t in track_ids)
+    for ks in groups.values():
+        if len(ks) < 2:
+            continue
+        refs = [places.neighbour(track_ids[k], cand) for k in ks]
+        if None not in refs and len(set(refs)) == len(refs):
+            for k, r in zip(ks, refs, strict=True):
+                details[k] = " ".join(filter(None, [details[k], f"next to the {names[r]}"]))
+            continue
+        xs = [places.key(track_ids[k], "x", w2c) for k in ks]
+        for word, k in zip(
+            _order_words(len(ks)), [ks[i] for i in np.argsort(xs, kind="stable")], strict=True
+        ):
+            details[k] = " ".join(filter(None, [details[k], word]))
+    return details
+
+
+@dataclass
+class SpatialReply:
+    """The spatial part of a reply: superlatives in the order said, a surface word, a reference phrase,
+    and the words left over (colour, category...)."""
+
+    superlatives: list[tuple[str, bool]]
+    middle: bool
+    surface_words: list[str]
+    reference: str | None
+    nearest_self: bool
+    rest: list[str]
+
+    @property
+    def any(self) -> bool:
+        return bool(
+            self.superlatives or self.middle or self.surface_words or self.reference or self.nearest_self
+        )
+
+
+def parse_reply(text: str, surface_names: list[str], filler: set[str]) -> SpatialReply:
+    """Split a reply into its spatial words and the rest (``surface_names``: the labels of the surfaces the
+    candidates stand on; ``filler``: words that carry no choice)."""
+    low = " ".join(re.findall(r"[a-z0-9]+", text.lower()))
+    reference = None
+    nearest_self = False
+    m = _REFERENCE.search(low)
+    if m:
+        ref_words = [w for w in m.group(1).split() if w not in filler and w not in SPATIAL_FILLER]
+        low = low[: m.start()]
+        if ref_words and set(ref_words) <= _SELF:
+            nearest_self = True
+        elif ref_words:
+            reference = " ".join(ref_words)
+    surf_words = {w for n in surface_names for w in n.split()}
+    sup, middle, surfaces, rest = [], False, [], []
+    for w in low.split():
+        if w in SUPERLATIVES:
+            sup.append(SUPERLATIVES[w])
+        elif w in MIDDLE:
+            middle = True
+        elif w in surf_words:
+            surfaces.append(w)
+        elif w not in filler and w not in SPATIAL_FILLER and w not in _SELF:
+            rest.append(w)
+    return SpatialReply(sup, middle, surfaces, reference, nearest_self, rest)
+
+
+def resolve(
+    places: Places,
+    track_ids: list[int],
+    reply: SpatialReply,
+    names: dict[int, str],
+    w2c: np.ndarray,
+    reference_id: int | None = None,
+) -> list[int]:
+    """Indices into ``track_ids`` that the spatial ``reply`` leaves: those on the named surface, the one
+    nearest the reference object ``reference_id``, then each superlative in turn (a superlative picks one;
+    "middle" the median left to right)."""
+    keep = list(range(len(track_ids)))
+    if reply.surface_words:
+        on = [
+            k
+            for k in keep
+            if places.get(track_ids[k]).support is not None
+            and set(reply.surface_words) <= set(names[places.get(track_ids[k]).support].split())
+        ]
+        keep = on
+    if reference_id is not None and keep:
+        ref = places.get(reference_id).centre
+        if ref is not None:
+            d = [
+                np.inf
+                if places.get(track_ids[k]).centre is None
+                else np.linalg.norm(places.get(track_ids[k]).centre - ref)
+                for k in keep
+            ]
+            keep = [keep[int(np.argmin(d))]]
+    supers = list(reply.superlatives) + ([("depth", False)] if reply.nearest_self else [])
+    for along, pick_max in supers:
+        if len(keep) <= 1:
+            break
+        vals = np.array([places.key(track_ids[k], along, w2c) for k in keep])
+        vals = np.where(np.isnan(vals), -np.inf if pick_max else np.inf, vals)
+        keep = [keep[int(np.argmax(vals) if pick_max else np.argmin(vals))]]
+    if reply.middle and len(keep) >= 3:
+        xs = [places.key(track_ids[k], "x", w2c) for k in keep]
+        keep = [keep[int(np.argsort(xs, kind="stable")[len(keep) // 2])]]
+    return keep
