@@ -66,3 +66,25 @@ def test_background_tracks_are_no_candidates_of_an_object_query():
     # However wide the margin, an object query offers objects only; a surface query still gets the table.
     assert sorted(bank.track_ids[bank.select(bank.scores(feats["apple"]), margin=2.0)]) == [1, 2]
     assert bank.track_ids[bank.select(bank.scores(feats["table"]))[0]] == 9
+
+
+def test_one_candidate_is_answered_and_retrieved_with_the_target_prototype(tmp_path):
+    """ "red duck": the gap scorer flags the code (it sits between the red apple and the duck, 0.71 from
+    each, below tau 0.8) but the labels name one object, the duck: answered with it, and the mask and the
+    Gaussians come from the duck's prototype; the paper's reading (``retrieve_with="query"``) finds nothing
+    with the query's own code, and ``ask_one`` keeps the scorer's verdict."""
+    from test_query_fakes import fake_field
+
+    res = fake_field(tmp_path).query("red duck", view=0)
+    assert res.score > res.threshold and res.scorer == "gap"  # the scorer's verdict, carried in the result
+    assert not res.ambiguous and res.reason == "one candidate" and res.track_id == 3
+    assert np.allclose(res.retrieval_code, [0.0, 0.0, 1.0]) and not np.allclose(res.code, res.retrieval_code)
+    assert res.mask.sum() > 20 and len(res.gaussians) == 300
+    d = res.to_dict(mask="none")
+    assert (d["threshold"], d["scorer"], d["reason"]) == (-0.3, "gap", "one candidate")
+    paper = fake_field(tmp_path, retrieve_with="query").query("red duck", view=0)
+    assert paper.track_id == 3 and paper.mask.sum() == 0 and np.allclose(paper.retrieval_code, paper.code)
+    lf = fake_field(tmp_path)
+    lf.ask_one = True
+    kept = lf.query("red duck", view=0)
+    assert kept.ambiguous and kept.reason == "scorer" and kept.track_id is None and len(kept.gaussians) == 0

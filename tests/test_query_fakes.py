@@ -12,6 +12,7 @@ import torch
 from saaf.io import write_png
 from saaf.query.field import LanguageField
 from saaf.scene import Camera, Frame, Scene
+from saaf.space.space import Decision
 
 # Word vectors of the fake text encoder; the space's encoder is the identity, so codes are these sums.
 # Axis 0 = the red apple, 1 = the green apple, 2 = the duck.
@@ -78,8 +79,14 @@ class FakeSpace:
         cos = np.sort(z @ self.reference_codes.T, axis=1)
         return -(cos[:, -1] - cos[:, -2])
 
+    threshold = -0.3
+
     def is_ambiguous(self, codes) -> np.ndarray:
-        return self.ambiguity(codes) > -0.3
+        return self.ambiguity(codes) > self.threshold
+
+    def decide(self, codes) -> Decision:
+        score = self.ambiguity(codes)
+        return Decision("gap", self.threshold, self.tau, score, score > self.threshold)
 
 
 def fake_gaussians(seed: int = 0, per_object: int = 300, strays: int = 20) -> dict[str, torch.Tensor]:
@@ -126,7 +133,11 @@ def fake_scene(root: Path, views: int = 2, size: tuple[int, int] = (32, 24)) -> 
 
 
 def fake_field(
-    root: Path, candidate_source: str = "labels", background_tracks: tuple[int, ...] = (), **kw
+    root: Path,
+    candidate_source: str = "labels",
+    background_tracks: tuple[int, ...] = (),
+    retrieve_with: str = "target",
+    **kw,
 ) -> LanguageField:
     gs = fake_gaussians(**kw)
     feats = gs.pop("features")
@@ -137,7 +148,7 @@ def fake_field(
         space=FakeSpace(),
         encoder=FakeEncoder(),
         labels=LABELS,
-        tau=FakeSpace.tau,
         candidate_source=candidate_source,
         background_tracks=background_tracks,
+        retrieve_with=retrieve_with,
     )

@@ -446,3 +446,28 @@ def test_scorer_registry_one_class_one_line():
             register_scorer(type("Other", (AmbiguityScorer,), {"name": "first"}))
     finally:
         SCORERS.pop("first", None)
+
+
+def test_decide_scores_once_with_the_active_scorer_threshold_and_tau(trained):
+    import copy
+
+    from saaf.errors import SaafError
+
+    syn, space, _ = trained
+    feats, amb, _ = syn.held_out()
+    q = space.encode(feats)
+    d = space.decide(q)
+    assert (d.scorer, d.threshold, d.tau) == (space.scorer.name, space.threshold, space.tau)
+    assert np.array_equal(d.score, space.scorer.score(q))
+    assert np.array_equal(d.ambiguous, d.score > d.threshold)
+    assert (d.ambiguous == amb).mean() >= 0.85 and len(d) == len(q)
+    one = space.decide(q[0])  # a single code [d]
+    assert len(one) == 1 and one.at(0) == json.loads(json.dumps(d.at(0)))
+    assert set(d.at(0)) == {"scorer", "threshold", "tau", "score", "ambiguous"}
+    other = copy.copy(space)
+    other._scorers = {}
+    other.use_scorer("gap", threshold=-0.5)  # a hand-set threshold is the decision's threshold
+    g = other.decide(q)
+    assert (g.scorer, g.threshold) == ("gap", -0.5) and np.array_equal(g.ambiguous, g.score > -0.5)
+    with pytest.raises(SaafError, match="no retrieval threshold tau"):  # named, not a KeyError
+        Space(space.model, space.variant, space.prototypes, {**space.calibration, "tau": {}}).decide(q)

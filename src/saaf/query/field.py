@@ -36,9 +36,20 @@ class Candidate:
 class QueryResult:
     """The answer to one query in one view.
 
-    mask:      [H, W] bool at the scene's full resolution (pixels with cos(q, e_p) > tau); None without view.
+    ambiguous: the decision: the scorer's verdict (``score > threshold``), overruled as ``reason`` says.
+    score, threshold, scorer: the active scorer's ambiguity score of the code, its calibrated threshold and
+               its name (saaf.space.Space.decide), so that readers never score the query again.
+    reason:    why ``ambiguous`` is what it is: "scorer" (the scorer's verdict stands), "one candidate" (the
+               scorer said ambiguous but the labels offer a single object: nothing to ask about),
+               "surfaces" (every candidate is a background surface: answered with them), "instance"
+               (closed-set retrieval of one track, never ambiguous).
+    mask:      [H, W] bool at the scene's full resolution (pixels with cos(retrieval_code, e_p) > tau); None
+               without a view.
     gaussians: [M] int64 indices of the selected Gaussians (dominant cluster), empty when ambiguous.
     box:       [2, 3] world min / max corner, centroid [3] world; None when ambiguous or nothing matched.
+    code:      [d] the query's code; ``retrieval_code`` [d] the code the mask and Gaussians were selected
+               with: the target's prototype code for a specific answer about an object whose candidates
+               came from the labels (``LanguageField.retrieve_with="target"``), else the query's code.
     timings:   milliseconds per part: encode (text), compress (encoder of the space), score (ambiguity,
                candidates, per-pixel and per-Gaussian cosines), render (feature map; 0 when cached), locate.
     """
@@ -56,6 +67,10 @@ class QueryResult:
     code: np.ndarray
     timings: dict[str, float] = field(default_factory=dict)
     track_id: int | None = None
+    threshold: float = float("nan")
+    scorer: str = ""
+    reason: str = "scorer"
+    retrieval_code: np.ndarray | None = None
 
     @property
     def scores(self) -> dict[int, float]:
@@ -78,6 +93,9 @@ class QueryResult:
             "ambiguous": bool(self.ambiguous),
             "norm": float(self.norm),
             "score": float(self.score),
+            "threshold": float(self.threshold),
+            "scorer": self.scorer,
+            "reason": self.reason,
             "candidates": [
                 {"track_id": c.track_id, "label": c.label, "score": round(float(c.score), 4)}
                 for c in self.candidates
@@ -111,13 +129,7 @@ def rle_to_mask(rle: dict[str, Any]) -> np.ndarray:
     return np.repeat(values, rle["counts"]).reshape(h, w)
 
 
-def _retrieval_tau(space: Any, autoencoder_dir: Path) -> float:
-    """The space's calibrated retrieval threshold tau, naming calibration.json when it lacks one."""
-    try:
-        return float(space.tau)
-    except (KeyError, TypeError) as e:
-        where = getattr(space, "calibration_path", None) or autoencoder_dir / "calibration.json"
-        raise SaafError(where, f"has no retrieval threshold tau ({e})") from None
+RETRIEVE_WITH = ("target", "query")
 
 
 class LanguageField:
@@ -125,6 +137,17 @@ class LanguageField:
     feature space (encoder, prototypes, ambiguity scorer, tau), the text encoder and the track labels.
 
     Build it with :meth:`load`; the constructor takes the parts so that tests can hand in their own.
+    Thresholds are the space's, decided once at calibration (``space.decide``, ``space.tau``).
+
+    ``retrieve_with`` "target" (default) selects a specific answer's pixels and Gaussians with the code of
+    the instance the query's labels point at (its prototype) when that is an object; "query" with the
+    query's own code, as the paper does. Measured on the scene suite's held-out paraphrases (fast preset,
+    12 background-as-0 scenes): a paraphrase's code often sits between two instances or below tau (the
+    text encoder places "the cup in fire-engine red" 0.54 from the red mug's prototype), while the label
+    bank names the right instance for 101 of 106 specific paraphrases vs 95 of 106 for the code's nearest
+    prototype; benchmarks/suite_bench.py has the mIoU before and after. ``ask_one`` True keeps the
+    scorer's verdict when the labels offer a single object (the paper's test alone); by default such a
+    query is answered with that object.
     """
 
     def __init__(
@@ -135,7 +158,6 @@ class LanguageField:
         space: Any,
         encoder: Any,
         labels: dict[int, list[dict[str, str]]],
-        tau: float,
         run_path: Path | None = None,
         rgb_renderer: Any = None,
         cache_size: int = 32,
@@ -144,16 +166,21 @@ class LanguageField:
         text_bank: dict[str, np.ndarray] | None = None,
         candidate_source: str = "labels",
         background_tracks: Iterable[int] = (),
+        retrieve_with: str = "target",
+        ask_one: bool = False,
     ) -> None:
         if candidate_source not in ("labels", "codes"):
             raise SaafError("candidate_source", f"{candidate_source!r}: choose 'labels' or 'codes'")
+        if retrieve_with not in RETRIEVE_WITH:
+            raise SaafError("retrieve_with", f"{retrieve_with!r}: choose one of {', '.join(RETRIEVE_WITH)}")
         self.scene = scene
         self.gaussians = gaussians
         self.features = features.detach().float()
         self.space = space
         self.encoder = encoder
         self.labels = labels
-        self.tau = float(tau)
+        self.retrieve_with = retrieve_with
+        self.ask_one = ask_one
         self.run_path = run_path
         self._rgb_renderer = rgb_renderer
         self.track_ids = np.asarray(space.prototypes.track_ids, np.int64)
@@ -173,6 +200,11 @@ class LanguageField:
         self._label_bank: LabelBank | None = None
         # labels.json "kind" per instance (absent = object): no background track is an object's candidate.
         self.background_tracks = frozenset(int(t) for t in background_tracks)
+
+    @property
+    def tau(self) -> float:
+        """The retrieval threshold: the space's calibrated one (calibration.json), never a copy."""
+        return float(self.space.tau)
 
     def label_texts(self, track_id: int) -> list[str]:
         """The label texts of ``track_id`` (its name when it has none), each encoded into the text bank
@@ -218,8 +250,8 @@ class LanguageField:
                 run.stage_dir(field) / "language.pt",
                 f"has {feats.shape[0]} features for {gs['means'].shape[0]} Gaussians; re-run 'saaf field'",
             )
-        space_dir = run.require(autoencoder)
-        space = Space.load(space_dir)
+        space = Space.load(run.require(autoencoder))
+        space.tau  # noqa: B018 - a calibration without tau is named now, not at the first query
         if feats.shape[1] != space.code_dim:
             raise SaafError(
                 run.stage_dir(field) / "language.pt",
@@ -236,7 +268,6 @@ class LanguageField:
             space=space,
             encoder=load_encoder_for(run),
             labels=labels,
-            tau=_retrieval_tau(space, space_dir),
             run_path=run.path,
             rgb_renderer=_SplatRGB(run.stage_dir("splat")),
             text_bank=bank,
@@ -347,6 +378,7 @@ class LanguageField:
         q = self.prototypes[hits[0]]
         res = self.query_code(q, view, text=self.names[int(track_id)], force_specific=True)
         res.track_id = int(track_id)
+        res.reason = "instance"
         return res
 
     def query_code(
@@ -364,14 +396,33 @@ class LanguageField:
         if view is not None:
             self._check_view(view)
         t0 = time.perf_counter()
-        score = float(np.asarray(self.space.ambiguity(q[None]))[0])
-        ambiguous = False if force_specific else bool(np.asarray(self.space.is_ambiguous(q[None]))[0])
+        decision = self.space.decide(q[None])  # the one scoring of this code
+        score = float(decision.score[0])
+        ambiguous = False if force_specific else bool(decision.ambiguous[0])
         cands = self.candidates_for(q, feature)
-        # A surface split into several background tracks (one per wall plane, a table's top and edge) looks
-        # ambiguous between near-identical prototypes; clarification is for objects, so a query whose every
-        # candidate is a background surface is answered with them instead of asked about.
-        if ambiguous and cands and all(c.track_id in self.background_tracks for c in cands):
-            ambiguous = False
+        by_labels = feature is not None and self.candidate_source == "labels"
+        objects = [c for c in cands if c.track_id not in self.background_tracks]
+        reason = "scorer"
+        if ambiguous and cands and not objects:
+            # A surface split into several background tracks (one per wall plane, a table's top and edge)
+            # looks ambiguous between near-identical prototypes; clarification is for objects, so a query
+            # whose every candidate is a background surface is answered with them instead of asked about.
+            ambiguous, reason = False, "surfaces"
+        elif ambiguous and by_labels and len(objects) == 1 and not self.ask_one:
+            # The labels name one object within the calibrated margin: a question would offer one choice.
+            # On the suite's held-out paraphrases (12 background-as-0 scenes) 6 of the 17 specific ones
+            # the norm scorer flagged had a single candidate, none of the 52 ambiguous ones did.
+            ambiguous, reason = False, "one candidate"
+        target = cands[0] if cands and not ambiguous else None
+        r = q
+        if (
+            target is not None
+            and by_labels
+            and self.retrieve_with == "target"
+            and not force_specific
+            and target.track_id not in self.background_tracks
+        ):
+            r = self.prototypes[int(np.flatnonzero(self.track_ids == target.track_id)[0])]
         t1 = time.perf_counter()
         mask = None
         render_ms = 0.0
@@ -381,13 +432,13 @@ class LanguageField:
             fmap, _ = self.render_view(int(view))
             r1 = time.perf_counter()
             h, w, d = fmap.shape
-            mask = (cosine_to(fmap.reshape(-1, d), q) > self.tau).reshape(h, w)
+            mask = (cosine_to(fmap.reshape(-1, d), r) > self.tau).reshape(h, w)
             render_ms, pixel_ms = (r1 - r0) * 1e3, (time.perf_counter() - r1) * 1e3
         t2 = time.perf_counter()
         if ambiguous:
             sel_idx, box, centroid = np.zeros(0, np.int64), None, None
         else:
-            sel = locate(self._np_means, self._np_feats, self._np_opac, q, self.tau, self.voxel)
+            sel = locate(self._np_means, self._np_feats, self._np_opac, r, self.tau, self.voxel)
             sel_idx, box, centroid = sel.indices, sel.box, sel.centroid
         t3 = time.perf_counter()
         timings.update(score=(t1 - t0) * 1e3 + pixel_ms, render=render_ms, locate=(t3 - t2) * 1e3)
@@ -404,7 +455,11 @@ class LanguageField:
             centroid=centroid,
             code=q,
             timings=timings,
-            track_id=None if ambiguous or not cands else cands[0].track_id,
+            track_id=None if target is None else target.track_id,
+            threshold=float(decision.threshold),
+            scorer=decision.scorer,
+            reason=reason,
+            retrieval_code=r,
         )
 
 

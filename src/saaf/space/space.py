@@ -1,12 +1,14 @@
 """A trained feature space: the autoencoder, its per-instance prototypes and its calibrated scorers.
 
-``Space.load(RUN/autoencoder)`` restores what ``run_autoencoder`` wrote (docs/ARTIFACTS.md):
-``model.pt``, ``prototypes.npz``, ``calibration.json``, ``history.json``.
+``Space.load(RUN/autoencoder)`` restores what ``run_autoencoder`` wrote (docs/DESIGN.md §5):
+``model.pt``, ``prototypes.npz``, ``history.json`` and the calibration stage's ``calibration.json``.
+:meth:`Space.decide` is the one place a query code is scored: it returns a :class:`Decision` (the active
+scorer, its threshold, tau, and per code the score and the verdict) that query results carry.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -28,6 +30,37 @@ class Prototypes:
     track_ids: np.ndarray
     codes: np.ndarray
     mean_codes: np.ndarray
+
+
+@dataclass(frozen=True)
+class Decision:
+    """The calibrated decision on query codes ``[N, d]``, made once by :meth:`Space.decide`.
+
+    scorer:    name of the active ambiguity scorer (saaf.space.scorers.SCORERS).
+    threshold: its threshold; a code is ambiguous when ``score > threshold``.
+    tau:       the retrieval threshold on ``cos(code, feature)`` for pixels and Gaussians.
+    score:     ``[N]`` float64 ambiguity scores (higher = more ambiguous).
+    ambiguous: ``[N]`` bool verdicts, ``score > threshold``.
+    """
+
+    scorer: str
+    threshold: float
+    tau: float
+    score: np.ndarray = field(repr=False)
+    ambiguous: np.ndarray = field(repr=False)
+
+    def __len__(self) -> int:
+        return len(self.score)
+
+    def at(self, i: int) -> dict[str, Any]:
+        """The decision on code ``i`` as JSON-ready scalars: scorer, threshold, tau, score, ambiguous."""
+        return {
+            "scorer": self.scorer,
+            "threshold": float(self.threshold),
+            "tau": float(self.tau),
+            "score": float(self.score[i]),
+            "ambiguous": bool(self.ambiguous[i]),
+        }
 
 
 class Space:
@@ -67,12 +100,19 @@ class Space:
 
     @property
     def tau(self) -> float:
-        """Retrieval threshold on ``cos(q, e)`` for pixels and Gaussians."""
-        return float(self.calibration["tau"]["threshold"])
+        """Retrieval threshold on ``cos(q, e)`` for pixels and Gaussians (calibration.json ``tau``)."""
+        try:
+            return float(self.calibration["tau"]["threshold"])
+        except (KeyError, TypeError, ValueError) as e:
+            where = self.calibration_path or "calibration.json"
+            raise SaafError(where, f"has no retrieval threshold tau ({e})") from None
 
     @property
     def threshold(self) -> float:
         """The active scorer's ambiguity threshold (``score > threshold`` = ambiguous)."""
+        if self.scorer.threshold is None:
+            where = self.calibration_path or "calibration.json"
+            raise SaafError(where, f"scorer {self.scorer.name!r} has no calibrated threshold")
         return float(self.scorer.threshold.threshold)
 
     def scorer_named(self, name: str) -> AmbiguityScorer:
@@ -114,13 +154,19 @@ class Space:
         """Cosine of codes ``[N, d]`` to every instance prototype -> ``[N, T]`` (columns: track_ids)."""
         return prototype_cosines(codes, self.reference_codes)
 
+    def decide(self, codes: Any) -> Decision:
+        """Score codes ``[N, d]`` (or one code ``[d]``) once under the active scorer and its threshold."""
+        score = np.asarray(self.scorer.score(codes), np.float64)
+        threshold = self.threshold
+        return Decision(self.scorer.name, threshold, self.tau, score, score > threshold)
+
     def ambiguity(self, codes: Any) -> np.ndarray:
         """Ambiguity score ``[N]`` of codes ``[N, d]`` under the active scorer (higher = more ambiguous)."""
-        return self.scorer.score(codes)
+        return self.decide(codes).score
 
     def is_ambiguous(self, codes: Any) -> np.ndarray:
         """``[N] bool`` at the calibrated (or hand-set) threshold of the active scorer."""
-        return self.scorer.is_ambiguous(codes)
+        return self.decide(codes).ambiguous
 
     def save(self, out_dir: str | Path, history: dict[str, Any] | None = None) -> None:
         """The model (model.pt, prototypes.npz, history.json) and its calibration.json, in one folder."""
