@@ -83,13 +83,14 @@ def test_query_specific_and_ambiguous(tmp_path):
 
 def test_query_whose_candidates_are_all_surfaces_is_answered(tmp_path):
     """Surfaces are answered, never asked about: "apple" with both apple tracks marked background is answered
-    with them; with only one marked, its copy of the object label "apple" is no candidate row, the candidate
-    is the object and the question stays."""
+    with them; with only one marked, its copy of the object label "apple" is no candidate row, the only
+    candidate is the object, and one candidate is answered, not asked about."""
     both = fake_field(tmp_path, background_tracks=(1, 2)).query("apple")
     assert not both.ambiguous and {c.track_id for c in both.candidates} == {1, 2}
-    assert both.track_id == 1
+    assert both.track_id == 1 and both.reason == "surfaces"
     one = fake_field(tmp_path, background_tracks=(1,)).query("apple")
-    assert one.ambiguous and {c.track_id for c in one.candidates} == {2}
+    assert not one.ambiguous and {c.track_id for c in one.candidates} == {2}
+    assert one.track_id == 2 and one.reason == "one candidate" and one.score > one.threshold
 
 
 def test_query_instance_closed_set(tmp_path):
