@@ -21,12 +21,12 @@ import numpy as np
 import torch
 
 from saaf.app.fit import fit
+from saaf.eval.checks import query_checks, scripted_dialogue
 from saaf.field import FieldConfig, run_field
 from saaf.field.train import LOSSES, TARGETS
 from saaf.io import write_json
 from saaf.pipeline import Run
 from saaf.query import LanguageField
-from saaf.query.checks import query_checks, scripted_dialogue
 from saaf.scene.synth import builtin_scene
 from saaf.track import TrackSet
 

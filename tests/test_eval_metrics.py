@@ -7,10 +7,12 @@ import json
 import numpy as np
 import pytest
 
+from saaf.arrays import l2_normalise
 from saaf.errors import SaafError
 from saaf.eval import baselines as bl
-from saaf.eval.evaluate import _closed_set, _view_mean, load_queries
-from saaf.eval.metrics import accuracy, box_iou_3d, dominant_id, majority_map, mask_iou, mean, object_ids
+from saaf.eval.metrics import accuracy, box_iou_3d, mask_iou, mean
+from saaf.eval.protocol import closed_set, load_queries, view_mean
+from saaf.scene.truth import dominant_id, majority_map, object_ids
 
 
 def test_mask_iou_counts_overlap_over_union():
@@ -72,24 +74,24 @@ def test_mean_and_accuracy_ignore_nan():
 def test_view_mean_averages_queries_per_view_then_views():
     per_query = {"a": {0: 1.0, 8: 0.0}, "b": {0: 0.5}}
     # view 0: mean(1, .5) = .75; view 8: 0; view 16: nothing visible -> left out
-    assert _view_mean(per_query, [0, 8, 16]) == pytest.approx(0.375)
+    assert view_mean(per_query, [0, 8, 16]) == pytest.approx(0.375)
 
 
 def test_closed_set_gives_each_selected_pixel_to_best_query():
     scores = np.array([[[0.9, 0.2, 0.1]], [[0.5, 0.8, 0.1]]])  # [Q=2, H=1, W=3]
     opens = np.array([[[True, True, False]], [[True, True, False]]])
-    closed = _closed_set(scores, opens)
+    closed = closed_set(scores, opens)
     assert closed[0].tolist() == [[True, False, False]]
     assert closed[1].tolist() == [[False, True, False]]
     # Synonyms (same ground-truth ids) share their pixels instead of splitting them.
-    same = _closed_set(scores, opens, groups=[0, 0])
+    same = closed_set(scores, opens, groups=[0, 0])
     assert same[0].tolist() == same[1].tolist() == [[True, True, False]]
 
 
 def test_relevancy_prefers_the_query_over_canonical_phrases():
     rng = np.random.default_rng(0)
-    q = bl.normalise(rng.normal(size=8))
-    canon = bl.normalise(rng.normal(size=(4, 8)))
+    q = l2_normalise(rng.normal(size=8))
+    canon = l2_normalise(rng.normal(size=(4, 8)))
     feats = np.stack([q, canon[0]])
     rel = bl.relevancy(feats, q, canon)
     assert rel[0] > 0.5 > rel[1]
@@ -152,3 +154,44 @@ def test_failures_name_the_background_track_that_caused_them():
     ]
     # Without labels.json kinds, the ground-truth vote still names a track on no object as background.
     assert _failures(saaf, frozenset(), {9: 0})[0]["background_track"] is True
+
+
+def test_latency_parts_are_timed_apart_and_total_is_their_sum(monkeypatch):
+    """Each part of the latency is timed on its own and the total is text + compression + scoring
+    (rendering apart): fakes that advance a fake clock by known costs give exactly those figures."""
+    from types import SimpleNamespace as NS
+
+    from saaf.eval import evaluate as ev
+
+    clock = [0.0]
+
+    def costs(ms, value):
+        def fn(*args, **kwargs):
+            clock[0] += ms / 1e3
+            return value
+
+        return fn
+
+    monkeypatch.setattr(ev, "time", NS(perf_counter=lambda: clock[0]))
+    codes = np.ones((2, 2, 3), np.float32)
+    monkeypatch.setattr(
+        ev.bl, "FieldRenderer", lambda run, name: NS(render=costs(50, (codes, codes[..., 0])))
+    )
+    space = NS(encode=costs(2, np.ones((1, 3))), is_ambiguous=costs(1, np.zeros(1, bool)), tau=0.5)
+    lf = NS(encoder=NS(encode_texts=costs(3, np.ones((1, 4)))), space=space)
+    ls = NS(
+        renderer=NS(render=costs(40, (codes, codes[..., 0]))),
+        space=NS(decode=costs(7, np.ones((4, 4)))),
+        canon=np.eye(4)[:2],
+    )
+    scene = NS(frames=[NS(camera=NS(width=2, height=2))])
+    queries = [NS(text="red apple")]
+    out = ev._latency(None, scene, 0, queries, [0], lf, ls, NS(latency_repeats=3))
+    assert out["saaf"] == pytest.approx(
+        {"text_encoding": 3.0, "compression": 2.0, "scoring": 1.0, "total": 6.0, "render": 50.0}
+    )
+    assert out["langsplat"] == pytest.approx(
+        {"text_encoding": 3.0, "compression": 7.0, "scoring": 0.0, "total": 10.0, "render": 40.0}
+    )
+    assert out["ratio_langsplat_over_saaf"] == pytest.approx(10 / 6)
+    assert out["ratio_without_text"] == pytest.approx(7 / 3)

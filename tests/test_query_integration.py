@@ -7,9 +7,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from saaf.eval.checks import query_checks, scripted_dialogue
 from saaf.pipeline import Run
 from saaf.query import LanguageField
-from saaf.query.checks import query_checks, scripted_dialogue
 from saaf.track import TrackSet
 
 
@@ -64,16 +64,30 @@ def test_scripted_dialogue_ends_on_green_apple(field_and_checks):
     assert out["final_gt"] == green
 
 
-def test_mask_at_full_resolution_and_timings(field_and_checks):
+def test_mask_at_full_resolution_and_timings(field_and_checks, monkeypatch):
+    import saaf.field.train
+
     lf, _, views, _ = field_and_checks
+    renders = []
+    render = saaf.field.train.render_features
+
+    def counted(*args, **kwargs):
+        renders.append(args)
+        return render(*args, **kwargs)
+
+    monkeypatch.setattr(saaf.field.train, "render_features", counted)
+    lf._cache.clear()
     cam = lf.scene.frames[views[0]].camera
     res = lf.query("green apple", view=views[0])
     assert res.mask.shape == (cam.height, cam.width) and res.mask.dtype == bool
     assert res.mask.any()
     for part in ("encode", "compress", "score", "render", "locate"):
         assert res.timings[part] >= 0.0
+    assert len(renders) == 1  # the view's feature map, rendered once
     again = lf.query("green apple", view=views[0])
-    assert again.timings["render"] < res.timings["render"] or res.timings["render"] < 1.0  # cached map
+    assert len(renders) == 1  # the second query reads the cached map
+    lf.query("green apple", view=views[1])
+    assert len(renders) == 2  # another view is rendered
     np.testing.assert_array_equal(again.mask, res.mask)
     assert len(res.gaussians) > 0 and res.box.shape == (2, 3)
     assert np.all(res.box[0] <= res.centroid) and np.all(res.centroid <= res.box[1])

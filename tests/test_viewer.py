@@ -238,15 +238,15 @@ def _not_blank(png: Path) -> None:
 @pytest.fixture(scope="module")
 def expected(small_run):
     """What the dialogue answers on the viewer's start view, computed here through the Python API."""
+    from saaf.eval.protocol import track_to_gt
     from saaf.pipeline import Run
     from saaf.query import Dialogue, LanguageField
-    from saaf.query.checks import track_to_gt
     from saaf.track import TrackSet
 
     run = Run.open(small_run)
     lf = LanguageField.load(run)
     view = lf.scene.split(8)[1][0]
-    mapping = track_to_gt(lf, TrackSet.load(run.stage_dir("tracks")))
+    mapping = track_to_gt(lf.scene, TrackSet.load(run.stage_dir("tracks")))
     gt = {i.label: i for i in lf.scene.instances}
     d = Dialogue(lf, view=view)
     question = d.say("apple")

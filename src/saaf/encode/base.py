@@ -7,6 +7,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from saaf.arrays import l2_normalise
+
+__all__ = ["Crop", "Encoder", "l2_normalise"]
+
 
 @dataclass
 class Crop:
@@ -40,10 +44,3 @@ class Encoder(ABC):
     def options(self) -> dict:
         """JSON-serialisable options that rebuild this encoder with ``get_encoder(name, **options)``."""
         return {}
-
-
-def l2_normalise(x: np.ndarray, eps: float = 1e-12) -> np.ndarray:
-    """Rows of ``x`` [N, D] scaled to unit length (zero rows stay zero), as float32."""
-    x = np.asarray(x, dtype=np.float32)
-    n = np.linalg.norm(x, axis=-1, keepdims=True)
-    return (x / np.maximum(n, eps)).astype(np.float32)

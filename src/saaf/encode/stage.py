@@ -6,6 +6,7 @@ import dataclasses
 import logging
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from tqdm import tqdm
@@ -13,12 +14,13 @@ from tqdm import tqdm
 from saaf.encode.base import Crop, Encoder
 from saaf.encode.clip import ClipConfig
 from saaf.errors import SaafError
-from saaf.io import read_json, write_json, write_npz
+from saaf.io import read_json, read_npz, write_json, write_npz
+from saaf.label.base import label_texts, read_labels
 from saaf.pipeline import Run, StageResult, check_range
+from saaf.registry import Backend, Registry
+from saaf.scene.scene import Scene
 
 log = logging.getLogger(__name__)
-
-ENCODERS = ("clip", "simulated")
 
 
 @dataclass
@@ -44,10 +46,7 @@ class FeaturesConfig:
     def __post_init__(self) -> None:
         # Checked before the stage touches the run: e.g. noise=nan would write all-NaN image features
         # over a good features stage.
-        if self.encoder not in ENCODERS:
-            raise SaafError(
-                "--encoder", f"unknown encoder {self.encoder!r}; choose one of {', '.join(ENCODERS)}"
-            )
+        ENCODERS[self.encoder]  # a SaafError naming --encoder and the registered encoders
         check_range("--batch-size", self.batch_size, 1, integer=True)
         check_range("--seed", self.seed, 0, integer=True)
         check_range("--min-area", self.min_area, 0)
@@ -61,36 +60,52 @@ class FeaturesConfig:
             check_range(f"--simulated {key}", value, lo, hi, above=above)
 
 
-def get_encoder(name: str, **options) -> Encoder:
-    """Build an encoder by name: ``clip`` (``ClipEncoder`` options) or ``simulated`` (needs ``scene=``)."""
-    if name == "clip":
-        from saaf.encode.clip import ClipEncoder
+def _clip_checkpoint(cfg: FeaturesConfig) -> dict[str, Any]:
+    from saaf.encode.clip import clip_checkpoint
 
-        return ClipEncoder(**options)
-    if name == "simulated":
-        from saaf.encode.simulated import SimulatedEncoder
-
-        if options.get("scene") is None:
-            raise SaafError("simulated", "the simulated encoder is built with the scene: scene=...")
-        return SimulatedEncoder(**options)
-    raise SaafError("--encoder", f"unknown encoder '{name}'; choose one of {', '.join(ENCODERS)}")
+    return {"clip_checkpoint": clip_checkpoint(cfg.clip).provenance()}
 
 
-def encoder_from_config(cfg: FeaturesConfig, scene) -> Encoder:
-    """The encoder a FeaturesConfig names."""
-    if cfg.encoder == "clip":
-        c = cfg.clip
-        return get_encoder(
-            "clip",
-            model=c.model,
-            revision=c.revision,
-            device=c.device,
-            dtype=c.dtype,
-            batch_size=cfg.batch_size,
-        )
-    if cfg.encoder == "simulated":
-        return get_encoder("simulated", scene=scene, seed=cfg.seed, **cfg.simulated)
-    return get_encoder(cfg.encoder)
+# The encoders ``--encoder`` chooses from: a new one is its own module plus one line here.
+ENCODERS: Registry[Backend] = Registry("encoder", "--encoder")
+ENCODERS.register(
+    "clip",
+    Backend(
+        "saaf.encode.clip:ClipEncoder",
+        lambda cfg: {
+            "model": cfg.clip.model,
+            "revision": cfg.clip.revision,
+            "device": cfg.clip.device,
+            "dtype": cfg.clip.dtype,
+            "batch_size": cfg.batch_size,
+        },
+        digest=_clip_checkpoint,
+    ),
+)
+ENCODERS.register(
+    "simulated",
+    Backend(
+        "saaf.encode.simulated:SimulatedEncoder",
+        lambda cfg: {"seed": cfg.seed, **cfg.simulated},
+        needs_scene=True,
+        needs_ground_truth=True,
+    ),
+)
+
+
+def get_encoder(name: str, **options: Any) -> Encoder:
+    """Build a registered encoder by name with its constructor's ``options`` (``scene=`` where it needs
+    the scene): ``clip`` (``ClipEncoder``), ``simulated`` (``SimulatedEncoder``)."""
+    entry = ENCODERS[name]
+    if entry.needs_scene and options.get("scene") is None:
+        raise SaafError(name, f"the {name} encoder is built with the scene: scene=...")
+    return entry.build(**options)
+
+
+def encoder_from_config(cfg: FeaturesConfig, scene: Scene | None) -> Encoder:
+    """The encoder a FeaturesConfig names (``scene`` is passed to the encoders that need it)."""
+    entry = ENCODERS[cfg.encoder]
+    return get_encoder(cfg.encoder, **entry.options(cfg), **({"scene": scene} if entry.needs_scene else {}))
 
 
 def load_encoder_for(run: Run | str | Path) -> Encoder:
@@ -98,7 +113,7 @@ def load_encoder_for(run: Run | str | Path) -> Encoder:
     run = run if isinstance(run, Run) else Run.open(run)
     meta = read_json(run.require("features") / "features.json")
     options = dict(meta.get("options", {}))
-    if meta["encoder"] == "simulated":
+    if ENCODERS[meta["encoder"]].needs_scene:
         options["scene"] = run.load_scene()
     encoder = get_encoder(meta["encoder"], **options)
     made, now = meta.get("checkpoint"), _provenance(encoder)
@@ -115,19 +130,6 @@ def load_encoder_for(run: Run | str | Path) -> Encoder:
 def _provenance(encoder: Encoder) -> dict | None:
     own = getattr(encoder, "provenance", None)
     return own() if callable(own) else None
-
-
-def label_texts(labels_json: dict) -> list[str]:
-    """Every distinct label text of a labels.json, in first-seen order."""
-    seen: dict[str, None] = {}
-    for inst in labels_json["instances"]:
-        for lab in inst["labels"]:
-            seen.setdefault(lab["text"], None)
-    return list(seen)
-
-
-def _image_u8(scene, i: int) -> np.ndarray:
-    return (np.clip(scene.load_image(i), 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
 
 
 def compute_features(
@@ -159,7 +161,7 @@ def compute_features(
         for tid, area in zip(ids.tolist(), counts.tolist(), strict=True):
             if area < cfg.min_area and best.get(tid) != f:
                 continue
-            image = _image_u8(scene, f) if image is None else image
+            image = scene.load_image_u8(f) if image is None else image
             pending.append(Crop(image=image, mask=id_map == tid, frame_index=f))
             tids.append(tid)
             fidx.append(f)
@@ -183,15 +185,14 @@ def compute_features(
 
 def run_features(run: Run, cfg: FeaturesConfig, force: bool = False) -> StageResult:
     """Stage ``features``: writes RUN/features/{image.npz, text.npz, features.json}."""
-    if cfg.encoder not in ENCODERS:
-        raise SaafError("--encoder", f"unknown encoder '{cfg.encoder}'; choose one of {', '.join(ENCODERS)}")
+    entry = ENCODERS[cfg.encoder]
 
     def build(out: Path, work: Path) -> dict:
         scene = run.load_scene()
         from saaf.track import TrackSet
 
         tracks = TrackSet.load(run.require("tracks"))
-        labels = read_json(run.require("labels") / "labels.json")
+        labels = read_labels(run.require("labels"))
         encoder = encoder_from_config(cfg, scene)
         if encoder.simulated:
             log.warning("features: the simulated encoder simulates image features from ground truth")
@@ -212,8 +213,34 @@ def run_features(run: Run, cfg: FeaturesConfig, force: bool = False) -> StageRes
         return {k: meta[k] for k in ("encoder", "simulated", "dim", "num_image", "num_text")}
 
     config = dataclasses.asdict(cfg)
-    if cfg.encoder == "clip":  # other weights under the same name must rerun the stage
-        from saaf.encode.clip import clip_checkpoint
-
-        config["clip_checkpoint"] = clip_checkpoint(cfg.clip).provenance()
+    if entry.digest is not None:  # e.g. other weights under the same name must rerun the stage
+        config.update(entry.digest(cfg))
     return run.run_stage("features", config, ["scene", "tracks", "labels"], build, force=force)
+
+
+def read_text_features(path: Path) -> dict[str, np.ndarray]:
+    """``text.npz`` of a features stage folder (or the file): texts [L] and feats [L, D], checked to
+    match. The one reader of text.npz."""
+    path = Path(path)
+    path = path / "text.npz" if path.is_dir() else path
+    data = read_npz(path)
+    if "texts" not in data or "feats" not in data or len(data["texts"]) != len(data["feats"]):
+        raise SaafError(path, "not a text.npz of the documented layout (texts [L], feats [L, D])")
+    return data
+
+
+def text_table(text: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Text -> its feature [D] from ``read_text_features`` content."""
+    return {str(t): f for t, f in zip(text["texts"], text["feats"], strict=True)}
+
+
+def read_image_features(path: Path) -> dict[str, np.ndarray]:
+    """``image.npz`` of a features stage folder (or the file): feats [K, D], track_ids [K], frame_idx [K],
+    areas [K], checked to match. The one reader of image.npz."""
+    path = Path(path)
+    path = path / "image.npz" if path.is_dir() else path
+    data = read_npz(path)
+    keys = ("feats", "track_ids", "frame_idx")
+    if any(k not in data for k in keys) or len({len(data[k]) for k in keys}) != 1:
+        raise SaafError(path, "not an image.npz of the documented layout (feats, track_ids, frame_idx [K])")
+    return data

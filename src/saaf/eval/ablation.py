@@ -14,7 +14,15 @@ from tqdm import tqdm
 
 from saaf.errors import SaafError
 from saaf.eval import baselines as bl
-from saaf.eval.evaluate import EvalConfig, _view_mean, load_queries, saaf_view, score_views, select_views
+from saaf.eval.protocol import (
+    EvalConfig,
+    eval_queries,
+    saaf_view,
+    score_views,
+    select_views,
+    specific_indices,
+    view_mean,
+)
 from saaf.pipeline import Run
 
 LABEL_SETS = ("none", "specific", "multiple")
@@ -41,9 +49,9 @@ def run_ablation(
     from saaf.space.calibrate import auroc
 
     scene = run.load_scene()
-    queries = load_queries(cfg.queries) if cfg.queries else list(scene.queries)
+    queries = eval_queries(scene, cfg)
     views = select_views(scene, cfg.views)
-    specific = [k for k, q in enumerate(queries) if not q.ambiguous and len(q.ids) == 1]
+    specific = specific_indices(queries)
     rows = []
     for best_frame, labels in tqdm(GRID if cells is None else cells, desc="ablation", disable=not progress):
         space_name, field_name = cell_names(best_frame, labels)
@@ -71,8 +79,8 @@ def run_ablation(
                 "labels": labels,
                 "autoencoder": space_name,
                 "field": field_name,
-                "miou": _view_mean(iou, views),
-                "miou_closed": _view_mean(closed, views),
+                "miou": view_mean(iou, views),
+                "miou_closed": view_mean(closed, views),
                 "auroc": amb,
             }
         )

@@ -20,7 +20,9 @@ import numpy as np
 import torch
 from scipy import ndimage
 
-from saaf.io import read_npz, read_torch
+from saaf.arrays import l2_normalise
+from saaf.encode.stage import read_image_features
+from saaf.io import read_torch
 from saaf.pipeline import Run, StageResult
 from saaf.space.calibrate import calibration_stage
 
@@ -126,20 +128,14 @@ def _np(x: Any) -> np.ndarray:
     return np.asarray(x, np.float32)
 
 
-def normalise(x: np.ndarray) -> np.ndarray:
-    """Rows of ``x`` [..., k] at unit length (zero rows stay zero)."""
-    n = np.linalg.norm(x, axis=-1, keepdims=True)
-    return x / np.maximum(n, 1e-12)
-
-
 def relevancy(feats: np.ndarray, query: np.ndarray, canon: np.ndarray) -> np.ndarray:
     """LangSplat's relevancy: ``min_c softmax(T * [s_q, s_c])[0]`` per row.
 
     feats [P, D] (decoded, normalised here), query [D], canon [C, D] -> [P] in (0, 1).
     """
-    f = normalise(feats)
-    sq = f @ normalise(query)
-    sc = f @ normalise(canon).T
+    f = l2_normalise(feats)
+    sq = f @ l2_normalise(query)
+    sc = f @ l2_normalise(canon).T
     # softmax over the pair (s_q, s_c) taken at s_q equals sigmoid(T * (s_q - s_c)).
     return (1.0 / (1.0 + np.exp(-RELEVANCY_TEMPERATURE * (sq[:, None] - sc)))).min(axis=1)
 
@@ -184,7 +180,7 @@ class RawFeatureMethod:
     def __init__(self, run: Run) -> None:
         from saaf.track import TrackSet
 
-        image = read_npz(run.require("features") / "image.npz")
+        image = read_image_features(run.require("features"))
         tracks = TrackSet.load(run.require("tracks"))
         rows = []
         ids = []
@@ -195,11 +191,11 @@ class RawFeatureMethod:
             rows.append(image["feats"][sel[0]])
             ids.append(t.id)
         self.track_ids = np.asarray(ids, np.int64)
-        self.feats = normalise(np.asarray(rows, np.float32))
+        self.feats = l2_normalise(np.asarray(rows, np.float32))
 
     def cosines(self, text_feats: np.ndarray) -> np.ndarray:
         """[Q, T] cosine of each query text feature [Q, D] to each track feature."""
-        return normalise(np.atleast_2d(text_feats)) @ self.feats.T
+        return l2_normalise(np.atleast_2d(text_feats)) @ self.feats.T
 
 
 def instance_regions(
@@ -213,7 +209,7 @@ def instance_regions(
     """[H, W] track id per pixel from a rendered code map [H, W, d]: the prototype [T, d] it points at most,
     where that cosine exceeds ``tau`` and the splat is opaque (``alpha > min_alpha``); 0 elsewhere."""
     h, w, d = codes.shape
-    cos = normalise(codes.reshape(-1, d)) @ normalise(prototypes).T
+    cos = l2_normalise(codes.reshape(-1, d)) @ l2_normalise(prototypes).T
     best = cos.argmax(axis=1)
     keep = (cos.max(axis=1) > tau) & (alpha.reshape(-1) > min_alpha)
     return np.where(keep, track_ids[best], 0).reshape(h, w)

@@ -1,6 +1,17 @@
 """Text labels per instance at several ambiguity levels: a VLM over the OpenAI API, or offline."""
 
-from saaf.label.base import LEVELS, Label, Labeller, TrackViews
+from saaf.label.base import LEVELS, Label, Labeller, TrackViews, label_texts, labels_by_track, read_labels
 from saaf.label.stage import LabelConfig, get_labeller, run_label
 
-__all__ = ["LEVELS", "Label", "LabelConfig", "Labeller", "TrackViews", "get_labeller", "run_label"]
+__all__ = [
+    "LEVELS",
+    "Label",
+    "LabelConfig",
+    "Labeller",
+    "TrackViews",
+    "get_labeller",
+    "label_texts",
+    "labels_by_track",
+    "read_labels",
+    "run_label",
+]

@@ -5,10 +5,13 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from saaf.errors import SaafError
+from saaf.io import read_json
 
 LEVELS = ("specific", "attribute", "category", "supercategory")
 # What a track is: an object, or a background surface (table, floor, wall). tracks.json may say so per
@@ -101,3 +104,36 @@ def label_owners(labels: dict) -> dict[str, list[int]]:
             if tid not in ids:
                 ids.append(tid)
     return {**background, **objects}
+
+
+def read_labels(path: Path) -> dict[str, Any]:
+    """The content of a labels.json (``path``: the file or the labels stage folder holding it), checked
+    against the layout of docs/ARTIFACTS.md: every instance has an integer ``track_id`` and a list of
+    ``{"text", "level"}`` labels. The one reader of labels.json; a SaafError names the file otherwise."""
+    path = Path(path)
+    path = path / "labels.json" if path.is_dir() else path
+    data = read_json(path)
+    try:
+        for inst in data["instances"]:
+            int(inst["track_id"])
+            for lab in inst["labels"]:
+                if not isinstance(lab["text"], str):
+                    raise TypeError(f"label text {lab['text']!r} is not a string")
+        data.setdefault("shared", {})
+    except (KeyError, TypeError, ValueError) as e:
+        raise SaafError(path, f"not a labels.json of the documented layout ({e})") from None
+    return data
+
+
+def labels_by_track(data: dict[str, Any]) -> dict[int, list[dict[str, str]]]:
+    """Track id -> its labels (``[{"text", "level"}]``) of labels.json content from ``read_labels``."""
+    return {int(inst["track_id"]): list(inst["labels"]) for inst in data["instances"]}
+
+
+def label_texts(data: dict[str, Any]) -> list[str]:
+    """Every distinct label text of labels.json content, in first-seen order."""
+    seen: dict[str, None] = {}
+    for inst in data["instances"]:
+        for lab in inst["labels"]:
+            seen.setdefault(lab["text"], None)
+    return list(seen)

@@ -3,7 +3,7 @@ simulator of the VLM, so labels.json says ``simulated: true``.
 
 A track's dominant ground-truth object gives the names; WordNet adds synonyms, colour words and hypernyms;
 the scene gives supercategories. A leaky track still gets its dominant object's labels, as a VLM shown a
-mostly-apple collage would answer "apple". Background counts in that vote (``saaf.eval.metrics.dominant_id``:
+mostly-apple collage would answer "apple". Background counts in that vote (``saaf.scene.truth.dominant_id``:
 id 0, ids without an entry and kind-"background" instances pooled): a track that covers the table with a
 lemon on it is a background surface, named after a background instance of scene.json where one holds most
 of its background pixels ("wooden table"), else with generic background labels, never "lemon".
@@ -21,8 +21,8 @@ import warnings
 import numpy as np
 
 from saaf.errors import SaafError
-from saaf.eval.metrics import dominant_id, object_ids
 from saaf.label.base import Label, Labeller, TrackViews, dedupe
+from saaf.scene.truth import dominant_id, object_ids
 
 log = logging.getLogger(__name__)
 

@@ -6,6 +6,7 @@ import dataclasses
 import logging
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from tqdm import tqdm
@@ -15,10 +16,9 @@ from saaf.io import read_json, write_json
 from saaf.label.base import Label, Labeller, TrackViews, label_owners
 from saaf.label.vlm import VlmConfig
 from saaf.pipeline import Run, StageResult, check_range, option_name
+from saaf.registry import Backend, Registry
 
 log = logging.getLogger(__name__)
-
-BACKENDS = ("offline", "vlm")
 
 
 @dataclass
@@ -53,31 +53,40 @@ class LabelConfig:
         check_range("--mislabel", self.mislabel, 0, 1)
 
 
-def get_labeller(name: str, **options) -> Labeller:
-    """Build a labeller by name: ``offline`` (``OfflineLabeller``) or ``vlm`` (``VlmLabeller``)."""
-    if name == "offline":
-        from saaf.label.offline import OfflineLabeller
+# The labellers ``--backend`` chooses from: a new one is its own module plus one line here.
+LABELLERS: Registry[Backend] = Registry("labeller", "--backend")
+LABELLERS.register(
+    "offline",
+    Backend(
+        "saaf.label.offline:OfflineLabeller",
+        lambda cfg: {
+            "max_labels": cfg.max_labels,
+            "mislabel": cfg.mislabel,
+            "mislabel_target": cfg.mislabel_target,
+            "mislabel_seed": cfg.seed,
+        },
+        needs_ground_truth=True,
+    ),
+)
+LABELLERS.register(
+    "vlm",
+    Backend(
+        "saaf.label.vlm:VlmLabeller",
+        lambda cfg: {"cfg": cfg.vlm, "seed": cfg.seed},
+        # the environment picks endpoint and model when the config does not
+        digest=lambda cfg: {"vlm_resolved": cfg.vlm.provenance()},
+    ),
+)
 
-        return OfflineLabeller(**options)
-    if name == "vlm":
-        from saaf.label.vlm import VlmLabeller
 
-        return VlmLabeller(**options)
-    raise SaafError("--backend", f"unknown labeller '{name}'; choose one of {', '.join(BACKENDS)}")
+def get_labeller(name: str, **options: Any) -> Labeller:
+    """Build a registered labeller by name: ``offline`` (``OfflineLabeller``) or ``vlm`` (``VlmLabeller``)."""
+    return LABELLERS[name].build(**options)
 
 
 def labeller_from_config(cfg: LabelConfig) -> Labeller:
-    if cfg.backend == "offline":
-        return get_labeller(
-            "offline",
-            max_labels=cfg.max_labels,
-            mislabel=cfg.mislabel,
-            mislabel_target=cfg.mislabel_target,
-            mislabel_seed=cfg.seed,
-        )
-    if cfg.backend == "vlm":
-        return get_labeller("vlm", cfg=cfg.vlm, seed=cfg.seed)
-    return get_labeller(cfg.backend)
+    """The labeller a LabelConfig names."""
+    return get_labeller(cfg.backend, **LABELLERS[cfg.backend].options(cfg))
 
 
 def track_views(scene, tracks, train: set[int], min_area: int = 20) -> list[TrackViews]:
@@ -87,7 +96,7 @@ def track_views(scene, tracks, train: set[int], min_area: int = 20) -> list[Trac
     def image(f: int) -> np.ndarray:
         if f not in image_cache:
             image_cache.clear()  # labellers walk frame by frame; one frame in memory is enough
-            image_cache[f] = (np.clip(scene.load_image(f), 0, 1) * 255 + 0.5).astype(np.uint8)
+            image_cache[f] = scene.load_image_u8(f)
         return image_cache[f]
 
     out = []
@@ -155,13 +164,14 @@ def label_tracks(views: list[TrackViews], labeller: Labeller, work: Path | None 
 
 def run_label(run: Run, cfg: LabelConfig, force: bool = False) -> StageResult:
     """Stage ``labels``: writes RUN/labels/labels.json."""
-    if cfg.backend not in BACKENDS:
-        raise SaafError("--backend", f"unknown labeller '{cfg.backend}'; choose one of {', '.join(BACKENDS)}")
+    entry = LABELLERS[cfg.backend]
 
     def build(out: Path, work: Path) -> dict:
         scene = run.load_scene()
-        if cfg.backend == "offline" and not (scene.instances and scene.has_instances):
-            raise SaafError(scene.root, "the offline labeller needs ground truth (scene.json and instance/)")
+        if entry.needs_ground_truth and not (scene.instances and scene.has_instances):
+            raise SaafError(
+                scene.root, f"the {cfg.backend} labeller needs ground truth (scene.json and instance/)"
+            )
         from saaf.track import TrackSet
 
         tracks = TrackSet.load(run.require("tracks"))
@@ -180,6 +190,6 @@ def run_label(run: Run, cfg: LabelConfig, force: bool = False) -> StageResult:
         }
 
     config = dataclasses.asdict(cfg)
-    if cfg.backend == "vlm":  # the environment picks endpoint and model when the config does not
-        config["vlm_resolved"] = cfg.vlm.provenance()
+    if entry.digest is not None:
+        config.update(entry.digest(cfg))
     return run.run_stage("labels", config, ["scene", "tracks"], build, force=force)

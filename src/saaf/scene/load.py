@@ -1,8 +1,9 @@
 """``load_scene``: detect a scene folder's format and read it into the uniform ``Scene``.
 
-Detection order: ``transforms.json`` (nerfstudio / instant-ngp), ``transforms_{train,val,test}.json``
-(NeRF-synthetic), then a COLMAP model in ``sparse/0`` or ``sparse``. When a transforms file and a COLMAP
-model are both present, the transforms file gives the cameras and COLMAP the sparse points.
+Detection follows the registry ``saaf.scene.formats.FORMATS`` in its order: ``transforms.json``
+(nerfstudio / instant-ngp), ``transforms_{train,val,test}.json`` (NeRF-synthetic), then a COLMAP model in
+``sparse/0`` or ``sparse``. When a transforms file and a COLMAP model are both present, the transforms
+file gives the cameras and COLMAP the sparse points.
 """
 
 from __future__ import annotations
@@ -14,17 +15,11 @@ from typing import Any
 import numpy as np
 
 from saaf.errors import SaafError
-from saaf.scene.formats.colmap import find_sparse_dir, read_colmap_scene, read_model, write_colmap
+from saaf.scene.formats import FORMATS
+from saaf.scene.formats.colmap import find_sparse_dir, read_model, write_colmap
 from saaf.scene.formats.groundtruth import read_instances, read_queries
-from saaf.scene.formats.transforms import (
-    read_split_transforms,
-    read_transforms,
-    split_files,
-    write_transforms,
-)
+from saaf.scene.formats.transforms import read_transforms, write_transforms
 from saaf.scene.scene import Scene
-
-FORMATS = ("transforms", "nerf-synthetic", "colmap")
 
 __all__ = ["FORMATS", "SceneSpec", "detect_format", "load_scene", "write_colmap", "write_transforms"]
 
@@ -54,8 +49,8 @@ class SceneSpec:
     downscale: int = 2
 
     def __post_init__(self) -> None:
-        if self.format is not None and self.format not in FORMATS:
-            raise SaafError("--format", f"unknown scene format {self.format!r}; choose {', '.join(FORMATS)}")
+        if self.format is not None:
+            FORMATS[self.format]  # a SaafError naming --format and the registered formats
         if len(self.background) != 3 or not all(0.0 <= float(c) <= 1.0 for c in self.background):
             raise SaafError("--background", f"must be three numbers in [0, 1], got {self.background!r}")
         for name, lo in (("test_every", 0), ("downscale", 1)):
@@ -89,13 +84,11 @@ class SceneSpec:
 
 
 def detect_format(root: Path) -> str:
-    """The format of a scene folder: one of ``FORMATS``, or a SaafError saying what was expected."""
-    if (root / "transforms.json").is_file():
-        return "transforms"
-    if split_files(root):
-        return "nerf-synthetic"
-    if find_sparse_dir(root) is not None:
-        return "colmap"
+    """The format of a scene folder: the first of ``FORMATS`` that detects it, or a SaafError saying what
+    was expected."""
+    for name in FORMATS:
+        if FORMATS[name].detect(root):
+            return name
     raise SaafError(
         root,
         "unknown scene format: expected transforms.json, transforms_train.json or a COLMAP sparse/0/",
@@ -116,8 +109,8 @@ def load_scene(
     path = Path(path)
     if not path.exists():
         raise SaafError(path, "scene folder not found")
-    if format is not None and format not in FORMATS:
-        raise SaafError(format, f"unknown scene format; choose one of {', '.join(FORMATS)}")
+    if format is not None:
+        FORMATS[format]  # a SaafError naming --format and the registered formats
     if path.is_file():
         if path.suffix != ".json":
             raise SaafError(path, "not a scene folder or a transforms .json file")
@@ -126,21 +119,7 @@ def load_scene(
         meta = [path]
     else:
         root = path
-        fmt = format or detect_format(root)
-        if fmt == "transforms":
-            scene = read_transforms(root / "transforms.json", background)
-            meta = [root / "transforms.json"]
-        elif fmt == "nerf-synthetic":
-            if not split_files(root):
-                raise SaafError(root, "no transforms_train.json / transforms_test.json split files")
-            scene = read_split_transforms(root, background)
-            meta = list(split_files(root).values())
-        else:
-            sparse = find_sparse_dir(root)
-            if sparse is None:
-                raise SaafError(root / "sparse", "no COLMAP model (cameras and images) in sparse/0 or sparse")
-            scene = read_colmap_scene(root, sparse, background)
-            meta = []
+        scene, meta = FORMATS[format or detect_format(root)].read(root, background)
 
     sparse = find_sparse_dir(root)
     if sparse is not None:

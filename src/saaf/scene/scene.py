@@ -90,6 +90,11 @@ class Query:
     ids: list[int]
     ambiguous: bool
 
+    @property
+    def specific(self) -> bool:
+        """A specific query names one instance: the queries retrieval mIoU and the 3D answer are scored on."""
+        return not self.ambiguous and len(self.ids) == 1
+
 
 @dataclass
 class Scene:
@@ -163,6 +168,10 @@ class Scene:
 
     def load_image(self, i: int) -> np.ndarray:
         return self.frames[i].load_image(self.background_color)
+
+    def load_image_u8(self, i: int) -> np.ndarray:
+        """[H, W, 3] uint8 RGB of frame ``i`` (what trackers, labellers and encoders see)."""
+        return (np.clip(self.load_image(i), 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
 
     def load_depth(self, i: int) -> np.ndarray | None:
         return self.frames[i].load_depth(self.depth_unit_scale)

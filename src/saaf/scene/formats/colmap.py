@@ -468,3 +468,16 @@ def write_colmap(scene: Scene, sparse_dir: str | Path, binary: bool = False) -> 
     named = [(Path(os.path.relpath(f.image_path, images_dir)).as_posix(), f.camera) for f in scene.frames]
     model = model_from_cameras(named, scene.points_xyz, scene.points_rgb)
     return write_model(model, sparse_dir, binary=binary)
+
+
+def is_colmap(root: Path) -> bool:
+    """A COLMAP folder: a model in ``sparse/0`` or ``sparse``."""
+    return find_sparse_dir(root) is not None
+
+
+def read_colmap_folder(root: Path, background: tuple[float, float, float]) -> tuple[Scene, list[Path]]:
+    """(scene, metadata files) of a COLMAP folder (the model's files are added by ``load_scene``)."""
+    sparse = find_sparse_dir(root)
+    if sparse is None:
+        raise SaafError(root / "sparse", "no COLMAP model (cameras and images) in sparse/0 or sparse")
+    return read_colmap_scene(root, sparse, background), []

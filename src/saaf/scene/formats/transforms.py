@@ -308,3 +308,26 @@ def write_transforms(scene: Scene, path: str | Path) -> Path:
     out["frames"] = frames
     write_json(path, out)
     return path
+
+
+def is_transforms(root: Path) -> bool:
+    """A nerfstudio / instant-ngp folder: one ``transforms.json``."""
+    return (root / "transforms.json").is_file()
+
+
+def read_transforms_folder(root: Path, background: tuple[float, float, float]) -> tuple[Scene, list[Path]]:
+    """(scene, metadata files) of a ``transforms.json`` folder."""
+    return read_transforms(root / "transforms.json", background), [root / "transforms.json"]
+
+
+def is_split_transforms(root: Path) -> bool:
+    """A NeRF-synthetic folder: ``transforms_{train,val,test}.json``."""
+    return bool(split_files(root))
+
+
+def read_split_folder(root: Path, background: tuple[float, float, float]) -> tuple[Scene, list[Path]]:
+    """(scene, metadata files) of a NeRF-synthetic folder; its split files give the split."""
+    files = split_files(root)
+    if not files:
+        raise SaafError(root, "no transforms_train.json / transforms_test.json split files")
+    return read_split_transforms(root, background), list(files.values())

@@ -1,0 +1,177 @@
+"""The evaluation protocol (docs/DESIGN.md §7), the one place that says what is scored and how.
+
+Views are the held-out ones by default. For each view and *specific* query (``Query.specific``), the IoU
+of the predicted mask with the union of the query's ground-truth instance masks, over the views where that
+union covers at least ``min_visible`` pixels; mean over queries per view, then over views. Closed-set:
+among the specific queries of the scene each pixel that some query selects takes the query that scores it
+highest. Track ids map to ground-truth ids by majority overlap of the track masks with the instance maps,
+background counted (``saaf.scene.truth.dominant_id``; evaluation only, no stage sees ground truth).
+
+``saaf eval`` (``saaf.eval.evaluate``), the ablation grid (``saaf.eval.ablation``) and the query checks
+(``saaf.eval.checks``) all score through these functions.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from saaf.arrays import l2_normalise
+from saaf.errors import SaafError
+from saaf.eval.metrics import mask_iou, mean
+from saaf.io import read_json
+from saaf.scene.scene import Query
+from saaf.scene.truth import majority_map, object_ids
+
+VIEWS = ("train", "test", "all")
+
+# predict(view) -> (open masks [Q, H, W] bool, scores [Q, H, W]) over the specific queries, in order.
+Predictor = Callable[[int], tuple[np.ndarray, np.ndarray]]
+
+
+@dataclass
+class EvalConfig:
+    """Config of the evaluation.
+
+    Attributes:
+        views: "test" (held-out views, default), "train" or "all".
+        queries: a queries file in the docs/SCENE_FORMAT.md layout, anywhere; None = the scene's queries.json.
+        baselines: also train and score the LangSplat-style and raw-feature baselines.
+        ablation: also train and score the paper's ablation grid (best frame x label set).
+        examples: views per query shown with masks in the report.
+        latency_repeats: timed repetitions per latency figure (the median is reported).
+        min_visible: ground-truth pixels a query's objects need in a view for that view to be scored.
+    """
+
+    views: str = "test"
+    queries: str | None = None
+    baselines: bool = True
+    ablation: bool = False
+    examples: int = 2
+    latency_repeats: int = 5
+    min_visible: int = 20
+
+    def validate(self) -> None:
+        if self.views not in VIEWS:
+            raise SaafError("--views", f"unknown view set {self.views!r}; choose {', '.join(VIEWS)}")
+        if self.examples < 0 or self.latency_repeats < 1:
+            raise SaafError("EvalConfig", "examples must be >= 0 and latency_repeats >= 1")
+
+
+def load_queries(path: str | Path) -> list[Query]:
+    """Queries from a file in the docs/SCENE_FORMAT.md layout (a JSON list of {text, ids, ambiguous})."""
+    data = read_json(path)
+    if not isinstance(data, list):
+        raise SaafError(path, "a queries file must hold a JSON list of {text, ids, ambiguous}")
+    out = []
+    for k, q in enumerate(data):
+        if (
+            not isinstance(q, dict)
+            or not isinstance(q.get("text"), str)
+            or not isinstance(q.get("ids"), list)
+        ):
+            raise SaafError(path, f"entry {k} needs 'text' (string) and 'ids' (list of instance ids)")
+        ids = [int(i) for i in q["ids"]]
+        out.append(Query(text=q["text"], ids=ids, ambiguous=bool(q.get("ambiguous", len(ids) > 1))))
+    return out
+
+
+def eval_queries(scene, cfg: EvalConfig) -> list[Query]:
+    """The queries ``cfg`` names: its queries file, else the scene's queries.json (a SaafError if none)."""
+    queries = load_queries(cfg.queries) if cfg.queries else list(scene.queries)
+    if not queries:
+        raise SaafError(scene.root, "no queries: the scene has no queries.json; pass --queries FILE")
+    return queries
+
+
+def specific_indices(queries: list[Query]) -> list[int]:
+    """Indices of the specific queries (``Query.specific``), the ones retrieval is scored on."""
+    return [k for k, q in enumerate(queries) if q.specific]
+
+
+def select_views(scene, views: str) -> list[int]:
+    """The frame indices of the view set ``views`` (train, test or all) of the scene's one split."""
+    train, test = scene.split()
+    chosen = {"train": train, "test": test, "all": sorted(train + test)}[views]
+    if not chosen:
+        raise SaafError("--views", f"the scene has no {views} views (test_every={scene.test_every})")
+    return chosen
+
+
+def track_to_gt(scene, tracks) -> dict[int, int]:
+    """Track id -> ground-truth object id (0 = background) by majority pixel overlap over the tracks'
+    frames, background counted as the offline labeller counts it."""
+    if not scene.has_instances:
+        raise SaafError(scene.root, "evaluation needs ground-truth instance maps (instance/)")
+    return majority_map(
+        ((tracks.id_map(f), scene.load_instance(f)) for f in tracks.frames), object_ids(scene)
+    )
+
+
+def instance_kind(scene, instance_id: int) -> str | None:
+    """``kind`` of a ground-truth instance, None when the scene has no such id (a foreign queries file)."""
+    return next((i.kind for i in scene.instances if i.id == instance_id), None)
+
+
+def closed_set(scores: np.ndarray, opens: np.ndarray, groups: list[int] | None = None) -> np.ndarray:
+    """Closed-set masks [Q, H, W]: each pixel selected by any query (opens [Q, H, W]) goes to the query
+    that scores it highest (scores [Q, H, W]). Queries of the same ``groups`` value (synonyms: the same
+    ground-truth ids) share their pixels, so that "bread" and "loaf of bread" do not split the loaf."""
+    if not len(scores):
+        return opens
+    groups = list(range(len(scores))) if groups is None else groups
+    fg = opens.any(axis=0)
+    best = np.asarray(groups)[scores.argmax(axis=0)]
+    return np.stack([fg & (best == g) for g in groups])
+
+
+def saaf_view(lf, q_codes: np.ndarray, view: int) -> tuple[np.ndarray, np.ndarray]:
+    """SaaF's open-query masks [Q, H, W] (the query API's own) and cosine maps [Q, H, W] for ``view``."""
+    codes, _ = lf.render_view(view)
+    h, w, d = codes.shape
+    opens = np.stack([np.asarray(lf.query_code(q, view).mask, bool) for q in q_codes])
+    cos = (l2_normalise(codes.reshape(-1, d)) @ l2_normalise(q_codes).T).T.reshape(len(q_codes), h, w)
+    return opens, cos
+
+
+def score_views(
+    scene, views: list[int], queries: list[Query], specific: list[int], predict: Predictor, min_visible: int
+) -> tuple[dict[str, dict[int, float]], dict[str, dict[int, float]], dict[int, np.ndarray]]:
+    """Per-query, per-view IoU (open and closed-set) of ``predict(view) -> (opens, scores)`` over the
+    specific queries; also returns the open masks per view for the report."""
+    iou: dict[str, dict[int, float]] = {}
+    closed_iou: dict[str, dict[int, float]] = {}
+    masks = {}
+    targets = [tuple(sorted(queries[k].ids)) for k in specific]
+    groups = [targets.index(t) for t in targets]
+    for v in views:
+        gt = scene.load_instance(v)
+        opens, scores = predict(v)
+        closed = closed_set(scores, opens, groups)
+        masks[v] = opens
+        for j, k in enumerate(specific):
+            g = np.isin(gt, queries[k].ids)
+            if g.sum() < min_visible:
+                continue
+            iou.setdefault(queries[k].text, {})[v] = mask_iou(opens[j], g)
+            closed_iou.setdefault(queries[k].text, {})[v] = mask_iou(closed[j], g)
+    return iou, closed_iou, masks
+
+
+def view_mean(per_query: dict[str, dict[int, float]], views: list[int]) -> float:
+    """Mean over queries per view, then over views (views where no query is visible are left out)."""
+    return mean(mean(d[v] for d in per_query.values() if v in d) for v in views)
+
+
+def candidate_recall(candidate_gt: list[int], truth: list[int]) -> float:
+    """Share of an ambiguous query's true instances among the offered candidates' ground-truth ids."""
+    return len(set(candidate_gt) & set(truth)) / len(truth)
+
+
+def summary_of(per_query: dict[str, dict[int, float]]) -> dict[str, Any]:
+    """Mean IoU per query over its scored views, and how many views scored it."""
+    return {t: {"mean_iou": mean(d.values()), "views": len(d)} for t, d in per_query.items()}

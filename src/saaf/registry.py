@@ -1,0 +1,79 @@
+"""Registries of the extension points (scene formats, encoders, labellers): a new backend is its own file
+plus one registration line where its stage keeps the registry (docs/DESIGN.md §8).
+
+A backend is named by ``"module:Class"`` and imported only when built, so that a heavy one (transformers,
+a CUDA extension) costs nothing to a run that does not use it.
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from typing import Any, Generic, TypeVar
+
+from saaf.errors import SaafError
+
+E = TypeVar("E")
+
+
+def load_object(target: str) -> Any:
+    """The object ``"package.module:Name"`` names, imported now."""
+    module, _, name = target.partition(":")
+    try:
+        return getattr(importlib.import_module(module), name)
+    except (ImportError, AttributeError) as e:
+        raise SaafError(target, f"cannot import the registered backend ({e})") from None
+
+
+@dataclass(frozen=True)
+class Backend:
+    """One backend of a stage.
+
+    target:             ``"module:Class"`` of the backend, imported when first built.
+    options:            the stage's config -> the constructor's options (recorded in the stage's output
+                        where the backend must be rebuilt later, e.g. the encoder for query texts).
+    needs_scene:        the constructor takes the run's scene as ``scene=``.
+    needs_ground_truth: the backend reads ground truth (scene.json and instance/): a simulator of the
+                        offline preset; the stage refuses a scene without it.
+    digest:             the stage's config -> what else the stage's digest must cover (the weights' hash,
+                        the endpoint the environment picks), None when the config says it all.
+    """
+
+    target: str
+    options: Callable[[Any], dict[str, Any]] = lambda cfg: {}
+    needs_scene: bool = False
+    needs_ground_truth: bool = False
+    digest: Callable[[Any], dict[str, Any]] | None = None
+
+    def build(self, **options: Any) -> Any:
+        return load_object(self.target)(**options)
+
+
+class Registry(Generic[E]):
+    """Name -> entry in registration order; an unknown name is a SaafError naming the option and the
+    registered names."""
+
+    def __init__(self, kind: str, option: str) -> None:
+        self.kind, self.option = kind, option
+        self._entries: dict[str, E] = {}
+
+    def register(self, name: str, entry: E) -> E:
+        if name in self._entries:
+            raise SaafError(name, f"a {self.kind} of this name is registered already")
+        self._entries[name] = entry
+        return entry
+
+    def __getitem__(self, name: str) -> E:
+        if name not in self._entries:
+            raise SaafError(self.option, f"unknown {self.kind} {name!r}; choose one of {', '.join(self)}")
+        return self._entries[name]
+
+    def __contains__(self, name: object) -> bool:
+        return name in self._entries
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._entries)
+
+    def __len__(self) -> int:
+        return len(self._entries)
