@@ -213,9 +213,13 @@ def test_cli_with_the_model_and_endpoint_options_builds_the_same_run(real_run, s
     assert {s: m["finished"] for s, m in after.items()} == {s: m["finished"] for s, m in before.items()}
 
 
-def test_killed_tracking_resumes_from_saved_frames(real_run, scene, models, vlm, tmp_path):
-    """``saaf fit`` killed (SIGKILL) during tracking; the rerun replays the saved frames and ends with the
-    same tracks as an uninterrupted run."""
+def test_killed_tracking_resumes_from_saved_frames(real_run, scene, models, vlm, tmp_path, monkeypatch):
+    """``saaf fit`` killed (SIGKILL) during tracking; the rerun (the same command line, in this process so
+    that the model calls can be counted) replays every saved frame, runs SAM2 only on the frames not done
+    and ends with the same tracks as an uninterrupted run."""
+    from saaf.app.cli import app
+    from saaf.track import sam2 as sam2_mod
+
     out = tmp_path / "run"
     args = _cli_args(scene, out, *models, vlm[0])
     proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=_env())
@@ -228,10 +232,29 @@ def test_killed_tracking_resumes_from_saved_frames(real_run, scene, models, vlm,
         os.kill(proc.pid, signal.SIGKILL)
     finally:
         proc.wait(timeout=60)
-    done = {p.name for p in saved.glob("*.npz")}
-    assert len(done) >= 3 and not (out / "tracks").exists()
-    rerun = subprocess.run(args, capture_output=True, text=True, env=_env(), timeout=600)
-    assert rerun.returncode == 0, rerun.stderr[-2000:]
+    done = {kind: len(list(saved.glob(f"{kind}-*.npz"))) for kind in ("proposals", "propagated")}
+    assert sum(done.values()) >= 3 and done["proposals"] >= 1 and not (out / "tracks").exists()
+
+    replayed = {"proposals": 0, "propagated": 0}
+    segmented = []
+    get, propose = sam2_mod.FrameCache.get, sam2_mod.Sam2Segmenter._propose
+
+    def counting_get(self, kind, key):
+        hit = get(self, kind, key)
+        replayed[kind] += hit is not None
+        return hit
+
+    monkeypatch.setattr(sam2_mod.FrameCache, "get", counting_get)
+    monkeypatch.setattr(
+        sam2_mod.Sam2Segmenter, "_propose", lambda self, image: segmented.append(1) or propose(self, image)
+    )
+    monkeypatch.delenv("OPENAI_API_KEY", raising=False)
+    assert app(args[1:], standalone_mode=False) in (None, 0)
+    from saaf.pipeline import Run
+
+    train = len(Run.open(out).scene().split()[0])
+    assert replayed == done  # every frame saved before the kill, and nothing else, came from disk
+    assert len(segmented) == train - done["proposals"]  # SAM2 ran only on the frames not done
     ref = np.load(real_run[0] / "tracks" / "masks.npz")
     got = np.load(out / "tracks" / "masks.npz")
     assert sorted(ref.files) == sorted(got.files)
@@ -314,6 +337,114 @@ def test_prerequisites_name_each_problem(models, vlm, monkeypatch):
             check_prerequisites(
                 {"features": replace(cfg.features, clip=replace(cfg.features.clip, device="cuda"))}
             )
+
+
+def test_a_rerun_checks_only_the_stages_that_will_run(real_run, scene, models, vlm, tmp_path, monkeypatch):
+    """A finished stage skipped as unchanged needs neither its checkpoint loaded nor its endpoint probed:
+    the prerequisites are checked for the stages the rerun will run, predicted from their digests."""
+    import shutil
+
+    from saaf.app import prerequisites
+    from saaf.app.fit import fit, stages_to_run
+    from saaf.pipeline import Run
+
+    out = tmp_path / "run"
+    shutil.copytree(real_run[0], out)
+    checked: list[list[str]] = []
+    real_check = prerequisites.check_prerequisites
+    monkeypatch.setattr(
+        prerequisites,
+        "check_prerequisites",
+        lambda configs: checked.append(list(configs)) or real_check(configs),
+    )
+    monkeypatch.delenv("OPENAI_API_KEY", raising=False)
+    cfg = _config(*models, vlm[0])
+    assert stages_to_run(Run.open(out), cfg.by_stage()) == []
+    probes = len(vlm[1].requests)
+    assert all(r.skipped for r in fit(scene, out, config=cfg))
+    assert checked == [[]] and len(vlm[1].requests) == probes  # nothing loaded, nothing asked
+    # Only the field's setting changed: only the field reruns, and it needs no model.
+    steps = replace(cfg, field=replace(cfg.field, steps=11))
+    assert [r.name for r in fit(scene, out, config=steps) if not r.skipped] == ["field"]
+    assert checked[-1] == ["field"] and len(vlm[1].requests) == probes
+    # Another CLIP batch size: features and what reads them rerun; CLIP is checked, SAM2 and the VLM not.
+    batch = replace(steps, features=replace(steps.features, batch_size=7))
+    assert stages_to_run(Run.open(out), batch.by_stage()) == ["features", "autoencoder", "field"]
+    fit(scene, out, config=batch)
+    assert checked[-1] == ["features", "autoencoder", "field"] and len(vlm[1].requests) == probes
+    # A stage whose artifacts were damaged reruns (with the same digest: what reads it stays current), so
+    # its prerequisites are checked again.
+    (out / "labels" / "labels.json").write_text("{}")
+    assert stages_to_run(Run.open(out), batch.by_stage()) == ["labels"]
+
+
+def test_device_moves_every_stage_that_has_one(monkeypatch, tmp_path):
+    """``saaf fit --device D`` sets the splat's, SAM2's, CLIP's, the autoencoder's and the field's device
+    (CUDA pretended here: no GPU is lent to the tests); without CUDA it is one error line before any
+    stage."""
+    import torch
+
+    from saaf.app.commands import _preset_defaults
+    from saaf.app.commands import fit as fit_command
+    from saaf.app.config_cli import parse
+    from saaf.app.presets import device_fields
+
+    if not torch.cuda.is_available():
+        args = [
+            SAAF,
+            "fit",
+            str(tmp_path),
+            "--out",
+            str(tmp_path / "run"),
+            "--preset",
+            "real",
+            "--device",
+            "cuda",
+        ]
+        proc = subprocess.run(args, capture_output=True, text=True, env=_env(), timeout=300)
+        lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+        assert proc.returncode == 2 and len(lines) == 1, proc.stderr[-2000:]
+        assert lines[0].startswith("error: cuda: --device: CUDA is not available")
+        assert not (tmp_path / "run").exists()
+        monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+        monkeypatch.setattr(torch.cuda, "device_count", lambda: 2)
+    args = [str(tmp_path), "--out", str(tmp_path / "run"), "--preset", "real", "--device", "cuda:1"]
+    _, kw = parse(fit_command, args, "saaf fit", _preset_defaults(args))
+    devices = {s: device_fields(c) for s, c in kw["config"].by_stage().items()}
+    assert devices == {
+        "splat": {"device": "cuda:1"},
+        "tracks": {"sam2.device": "cuda:1"},
+        "labels": {},
+        "features": {"clip.device": "cuda:1"},
+        "autoencoder": {"device": "cuda:1"},
+        "field": {"device": "cuda:1"},
+    }
+    _, kw = parse(fit_command, args[:-2], "saaf fit", _preset_defaults(args[:-2]))
+    assert {d for c in kw["config"].by_stage().values() for d in device_fields(c).values()} == {"cpu"}
+
+
+def test_the_text_model_leaves_hub_downloads_allowed(tmp_path):
+    """MiniLM (the text cache's model) loads from its package without HF_HUB_OFFLINE and without the
+    network: huggingface_hub reads that variable once, so setting it would refuse every later download."""
+    script = tmp_path / "t.py"
+    script.write_text(
+        "import json, os, socket, sys\n"
+        "tried = []\n"
+        "def refuse(self, *a, **k):\n"
+        "    tried.append(1)\n"
+        "    raise OSError('no network here')\n"
+        "socket.socket.connect = refuse\n"
+        "from saaf.encode.text_cache import TextEmbedder\n"
+        "v = TextEmbedder(cache_file=sys.argv[1]).embed(['a red apple'])\n"
+        "import huggingface_hub.constants as c\n"
+        "print(json.dumps([list(v.shape), os.environ.get('HF_HUB_OFFLINE'), c.HF_HUB_OFFLINE, len(tried)]))\n"
+    )
+    env = {k: v for k, v in _env().items() if k not in ("HF_HUB_OFFLINE", "TRANSFORMERS_OFFLINE")}
+    proc = subprocess.run(
+        [sys.executable, str(script), str(tmp_path / "text.npz")], capture_output=True, text=True, env=env
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert json.loads(proc.stdout.splitlines()[-1]) == [[1, 384], None, False, 0]
 
 
 def test_extension_cache_is_keyed_by_content_not_by_checkout():

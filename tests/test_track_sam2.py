@@ -172,7 +172,8 @@ def test_sam2_tracking_through_merge_and_filter_gives_consistent_tracks(ckpt, tm
     raw, summary = track_frames(order, frames, backend.segmenter, backend.propagator, cfg, progress=False)
     assert summary["raw_tracks"] >= 1 and all(m.max() >= 1 for m in raw.values())
     maps, post = merge_and_filter(raw, frames, order, cfg)
-    assert post["tracks"] >= 1
+    # Random masks over one depth-mapped scene overlap in 3-D: the merge runs (it once raised KeyError).
+    assert post["tracks"] >= 1 and post["merged"] >= 1
     ids = sorted(set().union(*(set(np.unique(m).tolist()) for m in maps.values())) - {0})
     assert ids == list(range(1, post["tracks"] + 1))  # renumbered 1..T, nothing lost or invented
     ts = TrackSet.from_maps(maps, "sam2")
@@ -209,3 +210,33 @@ def test_checkpoint_checks_name_the_problem(ckpt, tmp_path):
         Sam2Config(max_proposals=0)
     prov = sam2_provenance(Sam2Config(model=str(ckpt)))
     assert prov["model_type"] == "sam2_video" and len(prov["sha1"]) == 40 and prov["commit"] is None
+
+
+def test_weights_missing_or_extra_beyond_a_few_are_refused(ckpt, tmp_path):
+    """The right model_type is not enough: weights that would leave SAM2 modules random, or that belong
+    to something else, are refused; a few (KEY_TOLERANCE: buffers that differ between versions) pass."""
+    import shutil
+
+    from safetensors.torch import load_file, save_file
+
+    from saaf.hub import KEY_TOLERANCE
+
+    weights = load_file(ckpt / "model.safetensors")
+    memory = sorted(k for k in weights if k.startswith("memory_attention."))
+    assert len(memory) > KEY_TOLERANCE
+
+    def variant(name: str, tensors: dict) -> str:
+        folder = tmp_path / name
+        shutil.copytree(ckpt, folder)
+        save_file(tensors, folder / "model.safetensors")
+        return str(folder)
+
+    no_memory = variant("no_memory", {k: v for k, v in weights.items() if k not in memory})
+    with pytest.raises(SaafError, match=rf"{len(memory)} missing, \d+ unexpected .*would be random"):
+        load_sam2(Sam2Config(model=no_memory))
+    extra = {f"other_model.layer{i}.weight": torch.zeros(2) for i in range(KEY_TOLERANCE + 1)}
+    with pytest.raises(SaafError, match=rf"0 missing, {KEY_TOLERANCE + 1} unexpected"):
+        load_sam2(Sam2Config(model=variant("extra", {**weights, **extra})))
+    one_short = variant("one_short", {k: v for k, v in weights.items() if k != memory[0]})
+    image, video, _ = load_sam2(Sam2Config(model=one_short))  # within the tolerance
+    assert video is not None and image is not None

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -12,7 +11,7 @@ import numpy as np
 
 from saaf.app.presets import PipelineConfig, preset_config, run_stage
 from saaf.errors import SaafError
-from saaf.pipeline import STAGES, Run, StageResult
+from saaf.pipeline import STAGES, Run, StageResult, stage_digest
 from saaf.scene.load import SceneSpec
 
 
@@ -43,13 +42,54 @@ def fit(
     cfg = config if config is not None else preset_config(preset, fast)
     wanted = [s for s in STAGES if only is None or s in only]
     configs = {s: c for s, c in cfg.by_stage().items() if s in wanted}
-    if importlib.util.find_spec("saaf.app.prerequisites") is not None:
-        # Missing weights, keys or packages are reported before the first stage spends minutes.
-        from saaf.app.prerequisites import check_prerequisites
+    will_run = list(configs)
+    if (Path(out) / "run.json").is_file():
+        will_run = stages_to_run(Run.create(out, scene), configs)
+    # Missing weights, keys or devices are reported before the first stage spends minutes; only for the
+    # stages that will run (a finished stage skipped as unchanged needs neither its model nor its endpoint).
+    from saaf.app.prerequisites import check_prerequisites
 
-        check_prerequisites(configs)
+    check_prerequisites({s: configs[s] for s in will_run})
     run = Run.create(out, scene)
     return [run_stage(stage, run, configs[stage]) for stage in wanted]
+
+
+class _Plan(Run):
+    """A run folder seen by the stages' own ``run_<stage>`` functions without running anything: each
+    stage's digest is computed as ``Run.run_stage`` computes it (from its config and its upstream stages'
+    digests, predicted for the stages planned before it) and compared with the finished stage's."""
+
+    def __init__(self, run: Run) -> None:
+        super().__init__(run.path)
+        self.digests: dict[str, str] = {}  # stage folder -> the digest it will have
+        self.runs: set[str] = set()  # stage folders that will (re)run
+
+    def manifest(self, name: str) -> dict[str, Any] | None:
+        if name in self.digests:
+            return {"digest": self.digests[name]}
+        return super().manifest(name)
+
+    def require(self, name: str) -> Path:
+        return self.stage_dir(name) if name in self.digests else super().require(name)
+
+    def digest_of(self, upstream: list[str]) -> dict[str, str]:
+        planned = {n: self.digests[n] for n in upstream if n in self.digests}
+        return {**super().digest_of([n for n in upstream if n not in planned]), **planned}
+
+    def run_stage(self, name, config, upstream, build, force=False) -> StageResult:
+        digest = stage_digest(config, self.digest_of(upstream))
+        skipped = not force and Run(self.path).is_current(name, digest)
+        self.digests[name] = digest
+        if not skipped:
+            self.runs.add(name)
+        return StageResult(name, self.stage_dir(name), skipped, 0.0, {})
+
+
+def stages_to_run(run: Run, configs: dict[str, Any]) -> list[str]:
+    """The stages of ``configs`` (stage name -> config, in pipeline order) that ``fit`` into ``run`` will
+    run rather than skip as unchanged; computes digests and hashes artifacts, loads no model."""
+    plan = _Plan(run)
+    return [stage for stage, cfg in configs.items() if not run_stage(stage, plan, cfg).skipped]
 
 
 def summary_table(results: Sequence[StageResult], wall_seconds: float | None = None):

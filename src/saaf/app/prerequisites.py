@@ -16,17 +16,18 @@ def check_prerequisites(configs: Mapping[str, object]) -> None:
     """Raise a SaafError for the first unmet prerequisite of the stages in ``configs``.
 
     ``configs``: stage name (``saaf.pipeline.STAGES``: splat, tracks, labels, features, ...) -> that
-    stage's config. Checked: every torch device named by a stage exists; SAM2 (tracks, backend
+    stage's config (only the stages that will run: ``saaf.app.fit.stages_to_run``). Checked: every torch
+    device named by a stage or a config nested in it exists; SAM2 (tracks, backend
     ``sam2``) and CLIP (features, encoder ``clip``) checkpoints resolve, have the right model_type and
     load with no more than a few missing or unexpected weights; the VLM (labels, backend ``vlm``) has its
     API key where the endpoint needs one and answers a one-token request.
     """
+    from saaf.app.presets import device_fields
     from saaf.hub import check_device
 
     for stage, cfg in configs.items():
-        device = getattr(cfg, "device", None)
-        if isinstance(device, str):
-            check_device(device, f"{_field(stage)}.device")
+        for option, device in device_fields(cfg).items():
+            check_device(device, f"{_field(stage)}.{option}")
     tracks = configs.get("tracks")
     if tracks is not None and getattr(tracks, "backend", None) == "sam2":
         from saaf.track.sam2 import load_sam2

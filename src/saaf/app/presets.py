@@ -10,7 +10,7 @@ preset value can be overridden on the command line (``--splat.steps 500 --track.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field, fields, is_dataclass, replace
 from typing import Any, Literal, get_args
 
 from saaf.encode.stage import FeaturesConfig, run_features
@@ -34,6 +34,9 @@ class PipelineConfig:
         features: ``saaf features``: image features per (track, frame), text features per label.
         autoencoder: ``saaf autoencoder``: the metric-learning space and its calibration.
         field: ``saaf field``: a language feature per Gaussian.
+        device: torch device of every stage that runs on one (the splat, SAM2, CLIP, the autoencoder and
+            the field), e.g. cuda or cuda:1; it replaces each stage's own device option. Unset: each
+            stage's own (cpu by default).
     """
 
     splat: SplatConfig = field(default_factory=SplatConfig)
@@ -42,10 +45,48 @@ class PipelineConfig:
     features: FeaturesConfig = field(default_factory=FeaturesConfig)
     autoencoder: SpaceConfig = field(default_factory=SpaceConfig)
     field: FieldConfig = field(default_factory=FieldConfig)
+    device: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.device is None:
+            return
+        from saaf.hub import check_device
+
+        check_device(self.device, "--device")  # before the stages' own checks, which name their option
+        for name in FIELD_OF.values():
+            setattr(self, name, with_device(getattr(self, name), self.device))
 
     def by_stage(self) -> dict[str, Any]:
         """Stage name (``STAGES``: splat, tracks, labels, ...) -> its config."""
         return {stage: getattr(self, name) for stage, name in FIELD_OF.items()}
+
+
+def device_fields(cfg: Any, prefix: str = "") -> dict[str, str]:
+    """Every ``device`` setting in a config and the configs nested in it, by option path
+    (``{"sam2.device": "cpu"}`` for a TrackConfig)."""
+    out: dict[str, str] = {}
+    if not is_dataclass(cfg):
+        return out
+    for f in fields(cfg):
+        value = getattr(cfg, f.name)
+        if f.name == "device" and isinstance(value, str):
+            out[prefix + f.name] = value
+        elif is_dataclass(value):
+            out.update(device_fields(value, f"{prefix}{f.name}."))
+    return out
+
+
+def with_device(cfg: Any, device: str) -> Any:
+    """``cfg`` with every ``device`` setting in it and its nested configs set to ``device``: a stage that
+    gains a device option is moved by ``saaf fit --device`` without a change here."""
+    changes: dict[str, Any] = {}
+    for f in fields(cfg):
+        value = getattr(cfg, f.name)
+        if f.name == "device" and isinstance(value, str):
+            changes[f.name] = device
+        elif is_dataclass(value) and device_fields(value):
+            changes[f.name] = with_device(value, device)
+    return replace(cfg, **changes) if changes else cfg
 
 
 # Stage name in the run folder -> the PipelineConfig field (and command) that makes it.
@@ -57,7 +98,7 @@ FIELD_OF = {
     "autoencoder": "autoencoder",
     "field": "field",
 }
-assert list(FIELD_OF) == STAGES and [f.name for f in fields(PipelineConfig)] == list(FIELD_OF.values())
+assert list(FIELD_OF) == STAGES and [f.name for f in fields(PipelineConfig)][:-1] == list(FIELD_OF.values())
 
 # Stage name -> ``run_<stage>(run, cfg, force=False) -> StageResult``.
 RUNNERS: dict[str, Callable[..., StageResult]] = {
