@@ -61,6 +61,9 @@ class SceneOutcome:
     seconds: float
     error: str | None = None
     log: Path | None = None
+    pid: int | None = None
+    started: float | None = None  # epoch seconds the task began and ended (None when its worker died)
+    finished: float | None = None
 
 
 def scene_id(scene: str | Path) -> str:
@@ -109,14 +112,16 @@ def fit_scene(
 
     ``report(name, stage, skipped, seconds)`` is called as each stage finishes. Stage output goes to
     ``log_path`` when given. Never raises: a failure is returned as ``{"status": "failed", "error": ...}``
-    (a SaafError's own line; anything else its type and message, with the traceback in the log).
+    (a SaafError's own line; anything else its type and message, with the traceback in the log). The
+    result also says which process ran it and when (``pid``, ``started``, ``finished``: epoch seconds).
     """
     from saaf import threads as thread_policy
     from saaf.app.fit import fit
     from saaf.pipeline import STAGES
 
-    t0 = time.perf_counter()
+    t0, started = time.perf_counter(), time.time()
     stages: list[tuple[str, bool, float]] = []
+    where = {"pid": os.getpid(), "started": started}
     with contextlib.ExitStack() as stack:
         if log_path is not None:
             out = stack.enter_context(open(log_path, "a", encoding="utf-8"))
@@ -140,8 +145,10 @@ def fit_scene(
         if error is not None:
             if log_path is not None:
                 print(f"error: {error}")
-            return {"status": "failed", "stages": stages, "seconds": time.perf_counter() - t0, "error": error}
-    return {"status": "done", "stages": stages, "seconds": time.perf_counter() - t0, "error": None}
+            return {"status": "failed", "stages": stages, "seconds": time.perf_counter() - t0, "error": error,
+                    "finished": time.time(), **where}  # fmt: skip
+    return {"status": "done", "stages": stages, "seconds": time.perf_counter() - t0, "error": None,
+            "finished": time.time(), **where}  # fmt: skip
 
 
 def _ray_task(
@@ -301,6 +308,9 @@ def fit_many(
             seconds=float(done[i]["seconds"]),
             error=done[i]["error"],
             log=out / f"{i}.log",
+            pid=done[i].get("pid"),
+            started=done[i].get("started"),
+            finished=done[i].get("finished"),
         )
         for spec, i in zip(specs, ids, strict=True)
     ]

@@ -1,0 +1,153 @@
+"""``saaf fit-many`` on a local Ray of 2 CPUs: two tiny scenes fitted in parallel, a broken third isolated
+(its error reported, the others done), then the CLI rerun that skips every finished stage and exits 2."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+from saaf.app.fleet import fit_many, run_ids, wants_gpu
+from saaf.errors import SaafError
+
+ray = pytest.importorskip("ray", reason="ray is not installed (pip install 'saaf[ray]')")
+pytestmark = pytest.mark.timeout(300)
+
+# The tiny fit of every scene, as options of saaf fit-many (the Python config below is the same tree).
+TINY = ["--fast", "--test-every", "4", "--downscale", "1", "--splat.steps", "40",
+        "--splat.init-points", "600", "--splat.strategy.max-gaussians", "1200", "--track.min-frames", "2",
+        "--autoencoder.epochs", "10", "--field.steps", "20"]  # fmt: skip
+
+
+def tiny_config():
+    from saaf.app.presets import preset_config
+
+    cfg = preset_config("offline", fast_mode=True)
+    return dataclasses.replace(
+        cfg,
+        splat=dataclasses.replace(
+            cfg.splat,
+            steps=40,
+            init_points=600,
+            strategy=dataclasses.replace(cfg.splat.strategy, max_gaussians=1200),
+        ),
+        track=dataclasses.replace(cfg.track, min_frames=2),
+        autoencoder=dataclasses.replace(cfg.autoencoder, epochs=10),
+        field=dataclasses.replace(cfg.field, steps=20),
+    )
+
+
+def tiny_scene(folder: Path, seed: int) -> Path:
+    from saaf.scene.synth.generate import synthesize
+
+    return synthesize(
+        folder, seed=seed, objects=["red_apple", "green_apple", "duck"], views=8, size=(64, 48),
+        supersample=1, points=800, progress=False,
+    )  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def local_ray():
+    """One cheap local Ray for the module (fit_many uses an initialised Ray as it is)."""
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, logging_level="WARNING")
+    yield
+    ray.shutdown()
+
+
+@pytest.fixture(scope="module")
+def scenes(tmp_path_factory) -> list[Path]:
+    root = tmp_path_factory.mktemp("fleet")
+    broken = root / "broken"
+    broken.mkdir()
+    (broken / "transforms.json").write_text("{not json")
+    return [tiny_scene(root / "kitchen", 5), tiny_scene(root / "office", 1), broken]
+
+
+@pytest.fixture(scope="module")
+def fitted(local_ray, scenes, tmp_path_factory):
+    from saaf.scene.load import SceneSpec
+
+    runs = tmp_path_factory.mktemp("runs") / "runs"
+    lines: list[str] = []
+    specs = [SceneSpec(s, test_every=4, downscale=1) for s in scenes]
+    outcomes = fit_many(specs, runs, tiny_config(), cpus_per_scene=1, progress=lines.append)
+    return runs, outcomes, lines
+
+
+def test_two_scenes_in_parallel_and_a_broken_one_isolated(fitted):
+    from saaf.pipeline import STAGES, Run
+
+    runs, outcomes, lines = fitted
+    by = {o.scene_id: o for o in outcomes}
+    assert [o.scene_id for o in outcomes] == ["kitchen", "office", "broken"]
+    for name in ("kitchen", "office"):
+        o = by[name]
+        assert o.status == "done", o.error
+        assert [s for s, skipped, _ in o.stages] == STAGES and not any(sk for _, sk, _ in o.stages)
+        assert Run.open(runs / name).manifest("field") is not None
+        # one progress line per finished stage of the scene
+        assert [ln for ln in lines if ln.startswith(f"[{name}] ") and "ran" in ln][-1].endswith("(6/6)")
+        assert f"[{name}] done in" in "\n".join(lines)
+    # parallel: two worker processes whose tasks overlapped in time
+    k, o = by["kitchen"], by["office"]
+    assert k.pid != o.pid
+    assert max(k.started, o.started) < min(k.finished, o.finished)
+    bad = by["broken"]
+    assert bad.status == "failed" and bad.stages == []
+    assert "broken/transforms.json" in bad.error and "JSON" in bad.error, bad.error
+    assert any(ln.startswith("[broken] FAILED: error: ") for ln in lines)
+    assert "error: " in bad.log.read_text()  # the scene's log keeps its error line
+    assert not (runs / "broken" / "field").exists()
+
+
+def run_cli(args: list[str], capsys) -> tuple[int, str, str]:
+    from saaf.app.cli import main
+
+    capsys.readouterr()
+    old, sys.argv = sys.argv, ["saaf", *args]
+    try:
+        main()
+        code = 0
+    except SystemExit as e:
+        code = e.code if isinstance(e.code, int) else 1
+    finally:
+        sys.argv = old
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_cli_rerun_skips_finished_stages_and_exits_2_on_a_failure(fitted, scenes, capsys):
+    runs, _, _ = fitted
+    before = json.loads((runs / "kitchen" / "run.json").read_text())["stages"]["field"]["digest"]
+    code, out, err = run_cli(["fit-many", *map(str, scenes), "--out", str(runs), *TINY], capsys)
+    assert code == 2
+    assert err.strip().splitlines()[-1] == "error: fit-many: 1 of 3 scene(s) failed: broken"
+    for name in ("kitchen", "office"):
+        assert out.count(f"[{name}] ") >= 6 and f"[{name}] field unchanged, skipped (6/6)" in out, out
+    assert "[broken] FAILED: error: " in out and "saaf fit-many" in out  # the progress and the table
+    assert json.loads((runs / "kitchen" / "run.json").read_text())["stages"]["field"]["digest"] == before
+
+
+def test_bad_requests_are_one_error(local_ray, scenes, tmp_path):
+    cfg = tiny_config()
+    with pytest.raises(SaafError, match="run name 'kitchen'"):
+        run_ids([scenes[0], tmp_path / "kitchen"])
+    with pytest.raises(SaafError, match="--cpus-per-scene.*the Ray cluster has 2"):
+        fit_many(scenes[:1], tmp_path / "runs", cfg, cpus_per_scene=3, progress=None)
+    with pytest.raises(SaafError, match="--gpus-per-scene"):
+        fit_many(scenes[:1], tmp_path / "runs", cfg, gpus_per_scene=1, progress=None)
+    assert not wants_gpu(cfg)
+
+    @dataclasses.dataclass
+    class Inner:  # a stage's config validates its device; the walk over the tree is what is tested
+        device: str = "cuda:1"
+
+    @dataclasses.dataclass
+    class Outer:
+        inner: Inner = dataclasses.field(default_factory=Inner)
+        device: str = "cpu"
+
+    assert wants_gpu(Outer()) and not wants_gpu(Outer(Inner("cpu")))
