@@ -37,6 +37,7 @@ COMMAND_MODULES = [
     "saaf.space.cli",
     "saaf.field.cli",
     "saaf.query.cli",
+    "saaf.app.serve_cli",
     "saaf.eval.cli",
     "saaf.app.viewer",
     "saaf.app.commands",
