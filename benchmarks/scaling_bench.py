@@ -1,13 +1,24 @@
-"""How the per-step costs grow with the number of Gaussians: a splat step (projection, C++ rasterizer
-forward + backward, one camera) and a language-field step (its view's sparse rendering matrix: build once,
-then product + transpose product per step), with each configuration's peak memory.
+"""Scaling curves: what the fit and a query cost as scenes grow.
 
-Every configuration runs in a fresh process (peak RSS is per process), one thread. The Gaussians are random,
-~1 cm, in a 2 x 1.5 x 1 m box 3 m in front of the camera (``splat_bench.scene``), so more Gaussians means more
-of them per pixel, as a denser splat of the same scene would.
+Parts (``--parts``, each in fresh processes, one thread; peak memory is each process's peak RSS):
 
-Run: ``.venv/bin/python benchmarks/scaling_bench.py [--counts 10000 50000 200000]``.
-Writes ``benchmarks/results/scaling_bench.json`` and ``scaling_bench.png``.
+- ``steps``: per-step costs vs Gaussians (10k/50k/200k at 160x120 and 320x240): a splat step (projection,
+  C++ rasterizer forward + backward, one camera) and a language-field step (its view's sparse rendering
+  matrix: build once, then product + transpose product). The Gaussians are random, ~1 cm, in a
+  2 x 1.5 x 1 m box 3 m in front of the camera (``splat_bench.scene``), so more Gaussians means more of them
+  per pixel, as a denser splat of the same scene would.
+- ``views``: ``saaf fit --fast`` (offline preset; the fast preset, so the splat's step count is fixed) of
+  the built-in scene's synthesis (seed 0, 320x240) with 12/24/48/96 views: time per stage, peak memory.
+- ``objects``: the same fit of scenes with 10/25 objects (``synth --count N --extended``; 25 is that
+  layout's catalogue limit) and of the room layout (``--layout room --count 30 --views 96``, if asked
+  for), then the query latency on each (median over its label texts, view 0, the view re-rendered).
+- ``gaussians``: query latency vs Gaussians on the 24-view fit: its Gaussians tiled (copies jittered by
+  1 mm, features copied) to 10k/50k/200k, the real query path on the bigger field.
+- ``text``: text encoding (MiniLM, ``saaf.encode.text_cache``) cold in a fresh process (model load + one
+  text), warm but uncached, and cached (from the disk cache in a fresh process; from memory).
+
+Run: ``.venv/bin/python benchmarks/scaling_bench.py [--parts steps views objects gaussians text]``.
+Writes ``benchmarks/results/scaling_bench.json`` (each part keeps its last run) and ``docs/scaling_*.png``.
 """
 
 from __future__ import annotations
@@ -22,12 +33,16 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
-RESULTS = Path(__file__).parent / "results"
+ROOT = Path(__file__).resolve().parent
+RESULTS = ROOT / "results"
+DOCS = ROOT.parent / "docs"
 SIZES = [(160, 120), (320, 240)]
+PARTS = ("steps", "views", "objects", "gaussians", "text")
 
 
-def child(n: int, width: int, height: int, reps: int) -> dict:
+def child_steps(n: int, width: int, height: int, reps: int) -> dict:
     """One configuration, in this (fresh) process."""
     from saaf import threads
 
@@ -72,80 +87,325 @@ def child(n: int, width: int, height: int, reps: int) -> dict:
         "field_step_ms": round(statistics.median(field[1:]), 2),
         "field_matrix_nnz": nnz,
         "field_matrix_mib": round((24 * nnz + 8 * (width * height + n + 2)) / 2**20, 1),
-        "peak_rss_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
+        "peak_rss_mib": _peak_mib(),
     }
 
 
-def plot(rows: list[dict], path: Path) -> None:
+def _peak_mib() -> float:
+    return round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
+
+
+def child_fit(scene: str, out: str) -> dict:
+    """``fit --fast`` (offline preset) of ``scene`` into ``out``, in this (fresh) process."""
+    from saaf import threads
+
+    threads.apply(1)
+    from saaf.app.fit import fit
+    from saaf.io import read_json, read_torch
+    from saaf.pipeline import Run
+
+    t = time.perf_counter()
+    results = fit(scene, out, preset="offline", fast=True)
+    total = time.perf_counter() - t
+    run = Run.open(out)
+    tracks = read_json(run.stage_dir("tracks") / "tracks.json")
+    return {
+        "fit_s": round(total, 1),
+        "stage_s": {r.name: round(r.seconds, 1) for r in results},
+        "peak_rss_mib": _peak_mib(),
+        "gaussians": int(read_torch(run.stage_dir("splat") / "checkpoint.pt")["means"].shape[0]),
+        "tracks": len(tracks["tracks"]) if isinstance(tracks, dict) and "tracks" in tracks else None,
+    }
+
+
+def _texts(run: Any) -> list[str]:
+    from saaf.io import read_json
+
+    labels = read_json(run.stage_dir("labels") / "labels.json")
+    texts = sorted({lab["text"] for inst in labels["instances"] for lab in inst["labels"]})
+    return texts[:: max(1, len(texts) // 12)][:12]
+
+
+def _latency(field: Any, texts: list[str]) -> dict:
+    """Median ms per part over ``texts`` (view 0), once re-rendering the view and once from its cache."""
+    field.query(texts[0], view=0)  # warm-up: first calls allocate
+    out = {}
+    for mode in ("render", "cached"):
+        parts: dict[str, list[float]] = {}
+        for t in texts:
+            if mode == "render":
+                field._cache.clear()
+            r = field.query(t, view=0)
+            for k, v in r.timings.items():
+                parts.setdefault(k, []).append(v)
+            parts.setdefault("total", []).append(sum(r.timings.values()))
+        out[mode] = {k: round(statistics.median(v), 2) for k, v in parts.items()}
+    return out
+
+
+def child_query(run_dir: str, gaussians: int) -> dict:
+    """Query latency on the field of ``run_dir``; ``gaussians`` > 0 tiles its Gaussians to that count."""
+    from saaf import threads
+
+    threads.apply(1)
+    import torch
+
+    from saaf.pipeline import Run
+    from saaf.query import LanguageField
+
+    run = Run.open(run_dir)
+    field = LanguageField.load(run)
+    n0 = len(field.features)
+    if gaussians > 0:
+        # A denser splat of the same surfaces: jittered copies of the fitted Gaussians, features copied.
+        # The field's derived arrays are rebuilt the way its constructor builds them.
+        reps = -(-gaussians // n0)
+        g = torch.Generator().manual_seed(0)
+        gs = {k: v.repeat(reps, *([1] * (v.dim() - 1)))[:gaussians] for k, v in field.gaussians.items()}
+        gs["means"] = gs["means"] + 1e-3 * torch.randn(gs["means"].shape, generator=g)
+        field.gaussians = gs
+        field.features = field.features.repeat(reps, 1)[:gaussians]
+        field._np_feats = field.features.numpy()
+        field._np_means = gs["means"].numpy()
+        field._np_opac = gs["opacities"].numpy()
+        field._cache.clear()
+    texts = _texts(run)
+    return {
+        "gaussians": len(field.features),
+        "fitted_gaussians": n0,
+        "objects": int(sum(1 for t in field.track_ids if int(t) not in field.background_tracks)),
+        "tracks": len(field.track_ids),
+        "queries": len(texts),
+        "latency_ms": _latency(field, texts),
+        "peak_rss_mib": _peak_mib(),
+    }
+
+
+def child_text(cache: str, texts: list[str]) -> dict:
+    """Embed ``texts`` with the MiniLM cache ``cache``: the first call (cold: model load if any text is
+    missing from the cache) and a second call on the same texts (from memory)."""
+    from saaf import threads
+
+    threads.apply(1)
+    from saaf.encode.text_cache import TextEmbedder
+
+    emb = TextEmbedder(cache)
+    t = time.perf_counter()
+    emb.embed(texts[:1])
+    first = (time.perf_counter() - t) * 1000
+    t = time.perf_counter()
+    emb.embed(texts[1:])
+    rest = (time.perf_counter() - t) * 1000 / max(1, len(texts) - 1)
+    t = time.perf_counter()
+    emb.embed(texts)
+    memory = (time.perf_counter() - t) * 1000 / len(texts)
+    return {
+        "first_ms": round(first, 1),
+        "next_ms_per_text": round(rest, 2),
+        "memory_ms_per_text": round(memory, 3),
+    }
+
+
+def _spawn(*args: str) -> dict:
+    cmd = [sys.executable, __file__, "--child", *args]
+    done = subprocess.run(cmd, capture_output=True, text=True)
+    if done.returncode != 0:
+        raise SystemExit(f"child {args} failed:\n{done.stderr[-3000:]}")
+    row = json.loads(done.stdout.strip().splitlines()[-1])
+    return row
+
+
+def _synth(path: Path, **kw: Any) -> Path:
+    from saaf.scene.synth import synthesize
+
+    if not (path / "transforms.json").is_file():
+        synthesize(path, progress=False, **kw)
+    return path
+
+
+def part_steps(args: argparse.Namespace) -> dict:
+    rows = []
+    for w, h in SIZES:
+        for n in args.counts:
+            load = os.getloadavg()[0]
+            row = _spawn("steps", str(n), str(w), str(h), str(args.reps))
+            row["load_1min_before"] = round(load, 2)
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+    return {"rows": rows}
+
+
+def part_views(args: argparse.Namespace) -> dict:
+    rows = []
+    for v in args.views:
+        scene = _synth(args.work / f"views_{v}", seed=0, views=v)
+        load = os.getloadavg()[0]
+        row = {"views": v, **_spawn("fit", str(scene), str(args.work / f"run_views_{v}"))}
+        row["load_1min_before"] = round(load, 2)
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+    return {"rows": rows, "preset": "offline, fast (500 splat steps, 150 field steps)"}
+
+
+def part_objects(args: argparse.Namespace) -> dict:
+    specs = [(n, {"count": n, "extended": True}, f"objects_{n}") for n in args.objects]
+    specs += [(n, {"count": n, "layout": "room", "views": 96}, f"room_{n}") for n in args.room_objects]
+    rows = []
+    for n, kw, name in specs:
+        scene = _synth(args.work / name, seed=0, **kw)
+        run = args.work / f"run_{name}"
+        load = os.getloadavg()[0]
+        fit_row = _spawn("fit", str(scene), str(run))
+        q = _spawn("query", str(run), "0")
+        row = {"objects_drawn": n, "scene": kw, "fit": fit_row, **q, "load_1min_before": round(load, 2)}
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+    return {"rows": rows, "preset": "offline, fast"}
+
+
+def part_gaussians(args: argparse.Namespace) -> dict:
+    run = args.work / "run_views_24"
+    if not (run / "field").is_dir():
+        _spawn("fit", str(_synth(args.work / "views_24", seed=0, views=24)), str(run))
+    rows = []
+    for n in [0, *args.counts]:
+        load = os.getloadavg()[0]
+        row = {**_spawn("query", str(run), str(n)), "load_1min_before": round(load, 2)}
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+    return {"rows": rows, "run": "built-in scene, 24 views, fast preset; Gaussians tiled"}
+
+
+def part_text(args: argparse.Namespace) -> dict:
+    import tempfile
+
+    texts = [
+        f"a {c} {o} on the table" for c in ("red", "green", "blue") for o in ("mug", "ball", "can", "box")
+    ]
+    with tempfile.TemporaryDirectory() as tmp:
+        cache = str(Path(tmp) / "minilm_text.npz")
+        cold = _spawn("text", cache, *texts)  # empty cache: model load + encoding
+        cached = _spawn("text", cache, *texts)  # every text on disk: no model
+    row = {
+        "texts": len(texts),
+        "cold_first_ms": cold["first_ms"],
+        "uncached_ms_per_text": cold["next_ms_per_text"],
+        "disk_cached_first_ms": cached["first_ms"],
+        "disk_cached_ms_per_text": cached["next_ms_per_text"],
+        "memory_cached_ms_per_text": cached["memory_ms_per_text"],
+        "load_1min": round(os.getloadavg()[0], 2),
+    }
+    print(json.dumps(row), flush=True)
+    return {"rows": [row]}
+
+
+def _axes(ax: Any, title: str, xlabel: str, ylabel: str, log: bool = True) -> None:
+    if log:
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+    ax.set_title(title, fontsize=10)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.legend(fontsize=8)
+
+
+def plot(result: dict) -> list[Path]:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
-    for w, h in SIZES:
-        sub = sorted((r for r in rows if (r["width"], r["height"]) == (w, h)), key=lambda r: r["gaussians"])
-        n = [r["gaussians"] for r in sub]
-        axes[0].plot(n, [r["splat_step_ms"] for r in sub], "o-", label=f"{w}x{h}")
-        axes[1].plot(n, [r["field_step_ms"] for r in sub], "o-", label=f"{w}x{h}")
-        axes[2].plot(n, [r["peak_rss_mib"] for r in sub], "o-", label=f"{w}x{h}")
-    titles = ("splat step (fwd+bwd, 1 camera)", "field step (sparse product + transpose)", "peak memory")
-    for ax, title, unit in zip(axes, titles, ("ms", "ms", "MiB"), strict=True):
-        ax.set_xscale("log")
-        ax.set_yscale("log")
-        ax.set_xlabel("Gaussians")
-        ax.set_ylabel(unit)
-        ax.set_title(title, fontsize=10)
-        ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    written = []
+    if "steps" in result:
+        rows = result["steps"]["rows"]
+        fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
+        for w, h in SIZES:
+            sub = sorted(
+                (r for r in rows if (r["width"], r["height"]) == (w, h)), key=lambda r: r["gaussians"]
+            )
+            n = [r["gaussians"] for r in sub]
+            for ax, key in zip(axes, ("splat_step_ms", "field_step_ms", "peak_rss_mib"), strict=True):
+                ax.plot(n, [r[key] for r in sub], "o-", label=f"{w}x{h}")
+        titles = ("splat step (fwd+bwd, 1 camera)", "field step (sparse product + transpose)", "peak memory")
+        for ax, title, unit in zip(axes, titles, ("ms", "ms", "MiB"), strict=True):
+            _axes(ax, title, "Gaussians", unit)
+        fig.tight_layout()
+        written.append(DOCS / "scaling_steps.png")
+        fig.savefig(written[-1], dpi=110)
+    if "views" in result:
+        rows = sorted(result["views"]["rows"], key=lambda r: r["views"])
+        v = [r["views"] for r in rows]
+        fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
+        axes[0].plot(v, [r["fit_s"] for r in rows], "ko-", label="whole fit")
+        for stage in rows[0]["stage_s"]:
+            axes[0].plot(v, [r["stage_s"].get(stage, 0) for r in rows], ".--", label=stage)
+        axes[1].plot(v, [r["peak_rss_mib"] for r in rows], "o-", label="peak RSS")
+        _axes(axes[0], "fit --fast time vs views (1 thread)", "views", "s")
+        _axes(axes[1], "fit --fast peak memory vs views", "views", "MiB")
+        fig.tight_layout()
+        written.append(DOCS / "scaling_views.png")
+        fig.savefig(written[-1], dpi=110)
+    if "gaussians" in result or "objects" in result:
+        fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
+        for key, ax, x in (("gaussians", axes[0], "gaussians"), ("objects", axes[1], "objects")):
+            if key not in result:
+                continue
+            rows = sorted(result[key]["rows"], key=lambda r: r[x])
+            for mode, style in (("render", "o-"), ("cached", "s--")):
+                ax.plot([r[x] for r in rows], [r["latency_ms"][mode]["total"] for r in rows], style,
+                        label=f"query, view {'re-rendered' if mode == 'render' else 'cached'}")  # fmt: skip
+            _axes(ax, f"query latency vs {x}", x if x == "gaussians" else "objects in the scene", "ms")
+        fig.tight_layout()
+        written.append(DOCS / "scaling_query.png")
+        fig.savefig(written[-1], dpi=110)
+    return written
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--counts", type=int, nargs="+", default=[10_000, 50_000, 200_000])
+    ap.add_argument("--parts", nargs="+", choices=PARTS, default=list(PARTS))
+    ap.add_argument("--counts", type=int, nargs="+", default=[10_000, 50_000, 200_000], help="Gaussians")
+    ap.add_argument("--views", type=int, nargs="+", default=[12, 24, 48, 96])
+    ap.add_argument("--objects", type=int, nargs="+", default=[10, 25])
+    ap.add_argument("--room-objects", type=int, nargs="*", default=[], help="room layouts (96 views each)")
     ap.add_argument("--reps", type=int, default=3)
-    ap.add_argument("--child", type=int, nargs=2, default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--work", type=Path, default=Path("/tmp/saaf_scaling"), help="scenes and runs")
+    ap.add_argument("--child", nargs="+", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child is not None:
-        print(json.dumps(child(args.counts[0], *args.child, args.reps)), flush=True)
+        kind, rest = args.child[0], args.child[1:]
+        if kind == "steps":
+            row = child_steps(int(rest[0]), int(rest[1]), int(rest[2]), int(rest[3]))
+        elif kind == "fit":
+            row = child_fit(rest[0], rest[1])
+        elif kind == "query":
+            row = child_query(rest[0], int(rest[1]))
+        else:
+            row = child_text(rest[0], rest[1:])
+        print(json.dumps(row), flush=True)
         return
 
-    from saaf.io import write_json
+    from saaf.io import read_json, write_json
 
-    rows = []
-    for w, h in SIZES:
-        for n in args.counts:
-            load = os.getloadavg()[0]
-            cmd = [
-                sys.executable,
-                __file__,
-                "--child",
-                str(w),
-                str(h),
-                "--counts",
-                str(n),
-                "--reps",
-                str(args.reps),
-            ]
-            done = subprocess.run(cmd, capture_output=True, text=True, check=True)
-            row = json.loads(done.stdout.strip().splitlines()[-1])
-            row["load_1min_before"] = round(load, 2)
-            rows.append(row)
-            print(json.dumps(row), flush=True)
-    result = {
-        "what": __doc__.split("\n\n")[0].replace("\n", " "),
-        "rows": rows,
-        "machine": {
+    args.work.mkdir(parents=True, exist_ok=True)
+    path = RESULTS / "scaling_bench.json"
+    result = read_json(path) if path.is_file() else {}
+    if "rows" in result:  # the first version held only the steps part
+        result = {"steps": {"rows": result["rows"], "machine": result.get("machine")}}
+    for part in args.parts:
+        result[part] = globals()[f"part_{part}"](args)
+        result[part]["machine"] = {
             "cpu": platform.processor() or platform.machine(),
             "cores": os.cpu_count(),
             "threads": 1,
             "load_avg_at_end": [round(x, 2) for x in os.getloadavg()],
             "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
-        },
-    }
-    write_json(RESULTS / "scaling_bench.json", result)
-    plot(rows, RESULTS / "scaling_bench.png")
+        }
+        write_json(path, result)  # after every part, so an interrupted run keeps what it measured
+    result["what"] = __doc__.split("\n\n")[0]
+    write_json(path, result)
+    for p in plot(result):
+        print("wrote", p)
 
 
 if __name__ == "__main__":
