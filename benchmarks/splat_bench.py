@@ -1,7 +1,13 @@
-"""Rasterizer speed (torch reference vs the C++ kernel) and a fit of the built-in scene.
+"""Rasterizer speed (torch reference vs the C++ kernel), one training step per op, and a fit of the
+built-in scene.
 
-Run: ``.venv/bin/python benchmarks/splat_bench.py [--only raster|fit] [--fit-threads 1]``.
-Writes ``benchmarks/results/splat_bench.json``.
+Run: ``.venv/bin/python benchmarks/splat_bench.py [--only raster|step|fit] [--fit-threads 1]
+[--gaussians RUN/splat]``. Writes ``benchmarks/results/splat_bench.json``.
+
+``step`` times each part of one training step of the built-in scene at 1 thread (activations, projection,
+SH, binning + compositing forward, loss, each backward, Adam, densification statistics and one refinement
+amortised over ``refine_every`` steps), with the projection once as torch ops (``torch_ref.project``, the
+code before the C++ projection) and once in C++, on the same Gaussians in the same process.
 """
 
 from __future__ import annotations
@@ -82,6 +88,160 @@ def bench_raster() -> list[dict]:
     return rows
 
 
+def _timed(fn, reps: int) -> tuple[float, object]:
+    """Median CPU milliseconds of ``fn()`` over ``reps`` calls after one warm-up, and its last result.
+
+    CPU time of this process (one thread), not wall time: on a shared machine the wall time of a short
+    call mostly measures the other jobs."""
+    out = fn()
+    times = []
+    for _ in range(reps):
+        t = time.process_time()
+        out = fn()
+        times.append((time.process_time() - t) * 1000)
+    return statistics.median(times), out
+
+
+def bench_step(gaussians: str | None, reps: int = 15) -> dict:
+    """Per-op milliseconds of one splat step on the built-in scene's Gaussians (1 thread)."""
+    import dataclasses
+
+    import torch.nn.functional as F
+
+    from saaf.scene.load import SceneSpec
+    from saaf.scene.synth import builtin_scene
+    from saaf.splat import Gaussians
+    from saaf.splat.cpu import composite_cpu, load_extension, project_cpu
+    from saaf.splat.fit import (
+        PARAM_KEYS,
+        SplatConfig,
+        fit_scene,
+        load_views,
+        make_optimizers,
+        scene_scale,
+        ssim,
+    )
+    from saaf.splat.sh import eval_sh
+    from saaf.splat.strategy import DefaultStrategy
+    from saaf.splat.torch_ref import project
+
+    torch.set_num_threads(1)
+    load_extension()
+    sc = SceneSpec(builtin_scene()).load()
+    if gaussians:
+        g = Gaussians.load(gaussians)
+    else:  # the full preset's Gaussians after its densification (cap 20000) from a short fit
+        st = DefaultStrategy(
+            refine_start_iter=20, refine_every=20, refine_stop_iter=140, max_gaussians=20_000
+        )
+        g, _ = fit_scene(sc, SplatConfig(steps=150, checkpoint_every=0, strategy=st))
+    train_idx, _ = sc.split()
+    views = load_views(sc, train_idx, sc.downscale)
+    cfg = SplatConfig()
+    params = {k: torch.nn.Parameter(getattr(g, k).clone()) for k in PARAM_KEYS}
+    optimizers = make_optimizers(params, cfg, scene_scale([v.camera for v in views]))
+    strategy = cfg.strategy
+    bg = torch.tensor(sc.background_color, dtype=torch.float32)[None]
+    view = views[0]
+    W, H = view.camera.width, view.camera.height
+    vm = torch.as_tensor(view.camera.w2c, dtype=torch.float32)[None]
+    K = torch.as_tensor(view.camera.K, dtype=torch.float32)[None]
+    target = view.image
+
+    def activations():
+        q = F.normalize(params["quats"], dim=-1)
+        return params["means"], q, torch.exp(params["scales"]), torch.sigmoid(params["opacities"])
+
+    def loss_of(img):
+        l1 = (img - target).abs().mean()
+        d = 1.0 - ssim(img.permute(2, 0, 1)[None], target.permute(2, 0, 1)[None])
+        return (1.0 - cfg.ssim_lambda) * l1 + cfg.ssim_lambda * d
+
+    def sh_colors(means):
+        colors = torch.cat([params["sh0"], params["shN"]], dim=1)
+        cam = torch.linalg.inv(vm)[:, :3, 3]
+        return eval_sh(cfg.sh_degree, colors[None], means[None] - cam[:, None])
+
+    def time_parts(proj) -> dict[str, float]:
+        ms = {}
+        ms["activations_fwd"], act = _timed(activations, reps)
+        leaves = [a.detach().requires_grad_(True) for a in act]
+        ms["projection_fwd"], pr = _timed(lambda: proj(*leaves, vm, K, W, H), reps)
+        radii = pr[0]
+        ms["sh_fwd"], col = _timed(lambda: sh_colors(act[0]), reps)
+        p2 = [t.detach().requires_grad_(True) for t in (pr[1], pr[3], col)]
+        opac = act[3].detach()[None].requires_grad_(True)
+
+        def raster():
+            return composite_cpu(p2[0], p2[1], p2[2], opac, radii, pr[2], W, H, bg)
+
+        ms["bin_raster_fwd"], (img, _) = _timed(raster, reps)
+        img_l = img[0].detach().requires_grad_(True)
+        ms["loss_fwd"], _ = _timed(lambda: loss_of(img_l), reps)
+
+        def loss_bwd():
+            img_l.grad = None
+            loss_of(img_l).backward()
+
+        ms["loss_bwd"] = _timed(loss_bwd, reps)[0] - ms["loss_fwd"]
+        g_img = img_l.grad[None]
+
+        def raster_bwd():
+            im, al = raster()
+            torch.autograd.backward([im, al], [g_img, torch.zeros_like(al)])
+
+        ms["raster_bwd"] = _timed(raster_bwd, reps)[0] - ms["bin_raster_fwd"]
+        grads = [p2[0].grad, p2[1].grad]
+
+        def proj_bwd():
+            out = proj(*leaves, vm, K, W, H)
+            torch.autograd.backward([out[1], out[3]], grads)
+
+        ms["projection_bwd"] = _timed(proj_bwd, reps)[0] - ms["projection_fwd"]
+
+        def act_bwd():
+            a = activations()
+            torch.autograd.backward(list(a), [torch.ones_like(t) for t in a])
+
+        ms["activations_bwd"] = _timed(act_bwd, reps)[0] - ms["activations_fwd"]
+
+        def adam():
+            for p in params.values():
+                p.grad = torch.zeros_like(p) if p.grad is None else p.grad
+            for opt in optimizers.values():
+                opt.step()
+                opt.zero_grad(set_to_none=False)
+
+        ms["adam"], _ = _timed(adam, reps)
+        info = {"means2d": p2[0], "radii": radii, "width": W, "height": H, "n_cameras": 1}
+        state = strategy.initialize_state(scene_scale=1.0)
+        ms["densify_stats"], _ = _timed(lambda: strategy._update_state(params, state, info, False), reps)
+        snap = {k: p.detach().clone() for k, p in params.items()}
+
+        def refine():
+            # One grow + prune round on copies, so every repetition starts from the same Gaussians.
+            st = dataclasses.replace(strategy, max_gaussians=len(g) + 2000)
+            ps = {k: torch.nn.Parameter(v.clone()) for k, v in snap.items()}
+            s2 = {"grad2d": state["grad2d"].clone(), "count": state["count"].clone(), "scene_scale": 1.0}
+            opts = make_optimizers(ps, cfg, 1.0)
+            st._grow(ps, opts, s2)
+            st._prune(ps, opts, s2, 1000)
+
+        ms["refine_round"], _ = _timed(refine, max(3, reps // 5))
+        ms["densify_amortised"] = ms["densify_stats"] + ms["refine_round"] / strategy.refine_every
+        parts = ("activations_fwd", "projection_fwd", "sh_fwd", "bin_raster_fwd", "loss_fwd")
+        parts += ("loss_bwd", "raster_bwd", "projection_bwd", "activations_bwd", "adam", "densify_amortised")
+        ms["step_sum"] = sum(ms[k] for k in parts)
+        return {k: round(v, 2) for k, v in ms.items()}
+
+    result = {"n_gaussians": len(g), "resolution": [W, H], "reps": reps}
+    for name, proj in (("torch_projection", project), ("cpp_projection", project_cpu)):
+        result[name] = time_parts(proj)
+        print(name, json.dumps(result[name]), flush=True)
+    result["load_avg"] = [round(x, 2) for x in os.getloadavg()]
+    return result
+
+
 def bench_fit(threads: int) -> dict:
     from saaf.scene.load import SceneSpec
     from saaf.scene.synth import builtin_scene
@@ -118,8 +278,9 @@ def bench_fit(threads: int) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument(
-        "--only", choices=["raster", "fit"], help="run one part only (the other is kept from the file)"
+        "--only", choices=["raster", "step", "fit"], help="run one part only (the others are kept)"
     )
+    ap.add_argument("--gaussians", help="step: Gaussians to time (RUN/splat; default: a short fit)")
     ap.add_argument(
         "--fit-threads", type=int, default=1, help="torch threads for the fit (1: the CPU is shared)"
     )
@@ -132,6 +293,11 @@ def main() -> None:
             "what": "forward+backward ms per step (median), one thread, one camera, random ~1 cm Gaussians",
             "torch_skipped": "combinations without torch_ms: the reference would take minutes per step",
             "rows": bench_raster(),
+        }
+    if args.only in (None, "step"):
+        result["step"] = {
+            "what": "CPU ms per op of one training step of the built-in scene (median), 1 thread",
+            **bench_step(args.gaussians),
         }
     if args.only in (None, "fit"):
         result["fit"] = bench_fit(args.fit_threads)

@@ -72,6 +72,51 @@ def test_cpu_matches_torch_reference(d):
         torch.testing.assert_close(gc, gr, rtol=1e-3, atol=1e-3 * float(gr.abs().max()), msg=name)
 
 
+def test_cpp_projection_matches_the_torch_reference_and_its_gradients():
+    """The C++ projection (and its hand-written backward) against torch_ref.project under autograd: Gaussians
+    behind the camera, far outside the view (the clamped Jacobian) and too transparent to draw included."""
+    from saaf.splat.cpu import project_cpu
+    from saaf.splat.torch_ref import project
+
+    width, height, n_cams = 41, 31, 3
+    means, quats, scales, opac, _ = random_gaussians(400, 1, seed=7)
+    means[:10, 2] = -1.0  # behind every camera
+    means[10:20, 0] = 12.0  # far to the side: the Jacobian's clamp
+    opac[20:30] = 1e-3  # below 1/255: culled
+    viewmats, Ks = cameras(n_cams, width, height)
+    outs = []
+    for fn in (project, project_cpu):
+        leaves = [t.clone().requires_grad_(True) for t in (means, quats, scales)]
+        radii, m2d, depths, conics = fn(*leaves, opac, viewmats, Ks, width, height)
+        g = torch.Generator().manual_seed(3)
+        loss = sum((t * torch.randn(t.shape, generator=g)).sum() for t in (m2d, depths, 0.01 * conics))
+        loss.backward()
+        outs.append((radii, m2d.detach(), depths.detach(), conics.detach(), [t.grad for t in leaves]))
+    ref, cpp = outs
+    assert torch.equal(cpp[0], ref[0])
+    visible = (ref[0] > 0).all(-1)
+    assert 0 < int(visible.sum()) < visible.numel(), "some pairs are culled, most are not"
+    for a, b in zip(cpp[1:4], ref[1:4], strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5 * float(b.abs().max()))
+    for name, gc, gr in zip(["means", "quats", "scales"], cpp[4], ref[4], strict=True):
+        assert float(gr.abs().max()) > 0, name
+        rel = float((gc - gr).norm() / gr.norm())
+        assert rel < 1e-5, f"{name}: relative gradient error {rel:.2e}"
+
+
+def test_cpp_projection_refuses_camera_gradients():
+    from saaf.splat.cpu import project_cpu
+
+    means, quats, scales, opac, _ = random_gaussians(20, 1, seed=1)
+    viewmats, Ks = cameras(1, 16, 12)
+    with pytest.raises(SaafError, match="camera gradients"):
+        project_cpu(means, quats, scales, opac, viewmats.requires_grad_(True), Ks, 16, 12)
+    # rasterize() then takes the torch projection, which does differentiate the cameras
+    out, _, _ = rasterize(means, quats, scales, opac, torch.rand(20, 3), viewmats, Ks, 16, 12, backend="cpu")
+    out.sum().backward()
+    assert viewmats.grad is not None and float(viewmats.grad.abs().sum()) > 0
+
+
 def test_shared_colors_and_modes_agree():
     width, height = 33, 21
     means, quats, scales, opac, colors = random_gaussians(80, 3, seed=1)

@@ -116,6 +116,56 @@ class _Composite(torch.autograd.Function):
         return v_m2d, v_con, v_col, v_opa, v_bg, None, None, None, None, None
 
 
+class _Project(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, means, quats, scales, opacities, viewmats, Ks, width, height, near, far, eps2d, clip):
+        args = [t.detach().float().contiguous() for t in (means, quats, scales, opacities, viewmats, Ks)]
+        radii, means2d, depths, conics = load_extension().project_forward(
+            *args, width, height, near, far, eps2d, clip
+        )
+        ctx.save_for_backward(*args[:3], *args[4:])
+        ctx.consts = (width, height, near, far, eps2d)
+        ctx.mark_non_differentiable(radii)
+        return radii, means2d, depths, conics
+
+    @staticmethod
+    def backward(ctx, _g_radii, g_means2d, g_depths, g_conics):
+        means, quats, scales, viewmats, Ks = ctx.saved_tensors
+        C, N = viewmats.shape[0], means.shape[0]
+        zeros = lambda *shape: means.new_zeros(shape)  # noqa: E731 (an output nobody used)
+        v_means, v_quats, v_scales = load_extension().project_backward(
+            means, quats, scales, viewmats, Ks, *ctx.consts,
+            zeros(C, N, 2) if g_means2d is None else g_means2d,
+            zeros(C, N) if g_depths is None else g_depths,
+            zeros(C, N, 3) if g_conics is None else g_conics,
+        )  # fmt: skip
+        return v_means, v_quats, v_scales, *([None] * 9)
+
+
+def project_cpu(
+    means: Tensor,
+    quats: Tensor,
+    scales: Tensor,
+    opacities: Tensor,
+    viewmats: Tensor,
+    Ks: Tensor,
+    width: int,
+    height: int,
+    near_plane: float = 0.01,
+    far_plane: float = 1e10,
+    eps2d: float = 0.3,
+    radius_clip: float = 0.0,
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """:func:`saaf.splat.torch_ref.project` in C++ (float32), differentiable w.r.t. means, quats and scales
+    (not the cameras: use the torch reference to optimise poses). Same arguments and outputs."""
+    if viewmats.requires_grad or Ks.requires_grad:
+        raise SaafError("viewmats", "the C++ projection has no camera gradients; use torch_ref.project")
+    return _Project.apply(
+        means, quats, scales, opacities, viewmats, Ks, int(width), int(height),
+        float(near_plane), float(far_plane), float(eps2d), float(radius_clip),
+    )  # fmt: skip
+
+
 def composite_cpu(
     means2d: Tensor,
     conics: Tensor,
@@ -136,7 +186,7 @@ def composite_cpu(
         opacities.float(),
         backgrounds,
         radii,
-        depths,
+        depths.detach(),  # the sort key only: no gradient flows back through it
         int(width),
         int(height),
         bool(absgrad),

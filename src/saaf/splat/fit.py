@@ -242,7 +242,10 @@ def make_optimizers(params: dict[str, torch.nn.Parameter], cfg: SplatConfig, sca
         "sh0": cfg.lr_sh0,
         "shN": cfg.lr_shN,
     }
-    return {k: torch.optim.Adam([params[k]], lr=lrs[k], eps=1e-15) for k in PARAM_KEYS}
+    # fused: one kernel per parameter instead of a dozen elementwise ops (20k Gaussians, 1 thread: the six
+    # steps take 0.54 instead of 1.5 ms; the same update up to float rounding).
+    fused = params["means"].device.type in ("cpu", "cuda")
+    return {k: torch.optim.Adam([params[k]], lr=lrs[k], eps=1e-15, fused=fused) for k in PARAM_KEYS}
 
 
 def gaussian_window(size: int = 11, sigma: float = 1.5) -> Tensor:

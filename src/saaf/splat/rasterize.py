@@ -93,7 +93,10 @@ def rasterize(
         raise SaafError("backend=cpu", "the C++ rasterizer needs CPU tensors; use backend='auto' on CUDA")
 
     C = viewmats.shape[0]
-    radii, means2d, depths, conics = project(
+    proj = project
+    if backend == "cpu" and not (viewmats.requires_grad or Ks.requires_grad):
+        from saaf.splat.cpu import project_cpu as proj  # the same arithmetic, fused (no camera gradients)
+    radii, means2d, depths, conics = proj(
         means,
         quats,
         scales,

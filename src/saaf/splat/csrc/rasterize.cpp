@@ -455,8 +455,272 @@ std::vector<torch::Tensor> backward(torch::Tensor means2d, torch::Tensor conics,
   return {v_m2d, v_abs, v_con, v_col, v_opa};
 }
 
+// ---------------------------------------------------------------------------------------------------------
+// EWA projection (torch_ref.project's arithmetic, in float32) and its backward, written out by hand: as
+// torch ops it was ~60 small [C,N,3,3] kernels per step (bmm on 3x3 matrices, stacks, autograd nodes),
+// which cost more than the compositor at 20k Gaussians; gsplat fuses it the same way on CUDA.
+
+namespace {
+
+struct Cam {
+  float R[9], t[3], fx, fy, cx, cy, lxp, lxn, lyp, lyn;
+  Cam(const float* vm, const float* K, int W, int H) {
+    for (int i = 0; i < 3; ++i) {
+      for (int j = 0; j < 3; ++j) R[3 * i + j] = vm[4 * i + j];
+      t[i] = vm[4 * i + 3];
+    }
+    fx = K[0], fy = K[4], cx = K[2], cy = K[5];
+    const float tfx = 0.5f * W / fx, tfy = 0.5f * H / fy;
+    lxp = (W - cx) / fx + 0.3f * tfx, lxn = cx / fx + 0.3f * tfx;
+    lyp = (H - cy) / fy + 0.3f * tfy, lyn = cy / fy + 0.3f * tfy;
+  }
+};
+
+// Normalised quaternion (wxyz) -> rotation matrix, row-major.
+inline void rotmat(const float* qr, float* q, float* R, float& inv_norm) {
+  const float n = std::sqrt(qr[0] * qr[0] + qr[1] * qr[1] + qr[2] * qr[2] + qr[3] * qr[3]);
+  inv_norm = 1.0f / std::max(n, 1e-12f);
+  for (int i = 0; i < 4; ++i) q[i] = qr[i] * inv_norm;
+  const float w = q[0], x = q[1], y = q[2], z = q[3];
+  R[0] = 1 - 2 * (y * y + z * z), R[1] = 2 * (x * y - w * z), R[2] = 2 * (x * z + w * y);
+  R[3] = 2 * (x * y + w * z), R[4] = 1 - 2 * (x * x + z * z), R[5] = 2 * (y * z - w * x);
+  R[6] = 2 * (x * z - w * y), R[7] = 2 * (y * z + w * x), R[8] = 1 - 2 * (x * x + y * y);
+}
+
+// World covariance M M^T with M = R diag(s) (symmetric, full 3x3).
+inline void world_cov(const float* R, const float* s, float* M, float* S) {
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 3; ++j) M[3 * i + j] = R[3 * i + j] * s[j];
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 3; ++j)
+      S[3 * i + j] = M[3 * i] * M[3 * j] + M[3 * i + 1] * M[3 * j + 1] + M[3 * i + 2] * M[3 * j + 2];
+}
+
+// Everything of one (camera, Gaussian) pair that the forward and backward passes share.
+struct Proj {
+  float pc[3], tz, txc, tyc, J00, J02, J11, J12, Sc[9], Tm[6], a, b, c, det;
+  bool in_depth, clamp_x, clamp_y;
+};
+
+inline void project_one(const Cam& k, const float* p, const float* S, float near, float far, float eps2d,
+                        Proj& o) {
+  for (int i = 0; i < 3; ++i)
+    o.pc[i] = k.R[3 * i] * p[0] + k.R[3 * i + 1] * p[1] + k.R[3 * i + 2] * p[2] + k.t[i];
+  o.in_depth = o.pc[2] > near && o.pc[2] < far;
+  o.tz = o.in_depth ? o.pc[2] : 1.0f;
+  const float ux = o.pc[0] / o.tz, uy = o.pc[1] / o.tz;
+  const float cxl = std::min(std::max(ux, -k.lxn), k.lxp), cyl = std::min(std::max(uy, -k.lyn), k.lyp);
+  o.clamp_x = !(ux > -k.lxn && ux < k.lxp), o.clamp_y = !(uy > -k.lyn && uy < k.lyp);
+  o.txc = o.tz * cxl, o.tyc = o.tz * cyl;
+  const float tz2 = o.tz * o.tz;
+  o.J00 = k.fx / o.tz, o.J02 = -k.fx * o.txc / tz2, o.J11 = k.fy / o.tz, o.J12 = -k.fy * o.tyc / tz2;
+  float RS[9];  // Rv S
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 3; ++j)
+      RS[3 * i + j] = k.R[3 * i] * S[j] + k.R[3 * i + 1] * S[3 + j] + k.R[3 * i + 2] * S[6 + j];
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 3; ++j)
+      o.Sc[3 * i + j] = RS[3 * i] * k.R[3 * j] + RS[3 * i + 1] * k.R[3 * j + 1] + RS[3 * i + 2] * k.R[3 * j + 2];
+  for (int j = 0; j < 3; ++j) {  // Tm = J Sc (2x3)
+    o.Tm[j] = o.J00 * o.Sc[j] + o.J02 * o.Sc[6 + j];
+    o.Tm[3 + j] = o.J11 * o.Sc[3 + j] + o.J12 * o.Sc[6 + j];
+  }
+  const float c00 = o.Tm[0] * o.J00 + o.Tm[2] * o.J02;
+  const float c01 = o.Tm[1] * o.J11 + o.Tm[2] * o.J12;
+  const float c10 = o.Tm[3] * o.J00 + o.Tm[5] * o.J02;
+  const float c11 = o.Tm[4] * o.J11 + o.Tm[5] * o.J12;
+  o.a = c00 + eps2d, o.b = 0.5f * (c01 + c10), o.c = c11 + eps2d;
+  o.det = o.a * o.c - o.b * o.b;
+}
+
+void check_projection_inputs(const torch::Tensor& means, const torch::Tensor& quats, const torch::Tensor& scales,
+                             const torch::Tensor& viewmats, const torch::Tensor& Ks) {
+  for (const auto* t : {&means, &quats, &scales, &viewmats, &Ks})
+    TORCH_CHECK(t->scalar_type() == torch::kFloat32 && t->is_contiguous() && t->device().is_cpu(),
+                "inputs must be contiguous float32 CPU tensors");
+  TORCH_CHECK(means.dim() == 2 && means.size(1) == 3, "means must be [N,3]");
+  TORCH_CHECK(quats.sizes() == torch::IntArrayRef({means.size(0), 4}), "quats must be [N,4]");
+  TORCH_CHECK(scales.sizes() == means.sizes(), "scales must be [N,3]");
+  TORCH_CHECK(viewmats.dim() == 3 && viewmats.size(1) == 4 && viewmats.size(2) == 4, "viewmats must be [C,4,4]");
+  TORCH_CHECK(Ks.dim() == 3 && Ks.size(0) == viewmats.size(0) && Ks.size(1) == 3 && Ks.size(2) == 3,
+              "Ks must be [C,3,3]");
+}
+
+}  // namespace
+
+// Returns radii [C,N,2] int32 (0 = culled), means2d [C,N,2], depths [C,N], conics [C,N,3].
+std::vector<torch::Tensor> project_forward(torch::Tensor means, torch::Tensor quats, torch::Tensor scales,
+                                           torch::Tensor opacities, torch::Tensor viewmats, torch::Tensor Ks,
+                                           int64_t width, int64_t height, double near_plane, double far_plane,
+                                           double eps2d, double radius_clip) {
+  check_projection_inputs(means, quats, scales, viewmats, Ks);
+  TORCH_CHECK(opacities.scalar_type() == torch::kFloat32 && opacities.is_contiguous() &&
+                  opacities.numel() == means.size(0), "opacities must be [N] float32");
+  const int64_t C = viewmats.size(0), N = means.size(0);
+  const int W = static_cast<int>(width), H = static_cast<int>(height);
+  auto radii = torch::empty({C, N, 2}, torch::kInt32);
+  auto m2d = torch::empty({C, N, 2}, torch::kFloat32);
+  auto depths = torch::empty({C, N}, torch::kFloat32);
+  auto conics = torch::empty({C, N, 3}, torch::kFloat32);
+  std::vector<Cam> cams;
+  for (int64_t ci = 0; ci < C; ++ci)
+    cams.emplace_back(viewmats.data_ptr<float>() + 16 * ci, Ks.data_ptr<float>() + 9 * ci, W, H);
+  const float near = static_cast<float>(near_plane), far = static_cast<float>(far_plane);
+  const float e2d = static_cast<float>(eps2d), rclip = static_cast<float>(radius_clip);
+  const float* P = means.data_ptr<float>();
+  const float* Q = quats.data_ptr<float>();
+  const float* Sd = scales.data_ptr<float>();
+  const float* O = opacities.data_ptr<float>();
+  float *conp = conics.data_ptr<float>(), *m2p = m2d.data_ptr<float>(), *dep = depths.data_ptr<float>();
+  int32_t* rad = radii.data_ptr<int32_t>();
+  at::parallel_for(0, N, 1024, [&](int64_t lo, int64_t hi) {
+    for (int64_t n = lo; n < hi; ++n) {
+      float q[4], R[9], M[9], S[9], inv;
+      rotmat(Q + 4 * n, q, R, inv);
+      world_cov(R, Sd + 3 * n, M, S);
+      const float op = O[n];
+      const float extend = std::min(
+          std::sqrt(2.0f * std::log(std::max(op, ALPHA_THRESHOLD) / ALPHA_THRESHOLD)), 3.33f);
+      for (int64_t ci = 0; ci < C; ++ci) {
+        const Cam& k = cams[ci];
+        Proj o;
+        project_one(k, P + 3 * n, S, near, far, e2d, o);
+        const float ds = o.det > 0 ? o.det : 1.0f;
+        const int64_t cn = ci * N + n;
+        float* con = conp + 3 * cn;
+        con[0] = o.c / ds, con[1] = -o.b / ds, con[2] = o.a / ds;
+        float* mm = m2p + 2 * cn;
+        mm[0] = k.fx * o.pc[0] / o.tz + k.cx, mm[1] = k.fy * o.pc[1] / o.tz + k.cy;
+        dep[cn] = o.pc[2];
+        const float rx = std::ceil(extend * std::sqrt(std::max(o.a, 0.0f)));
+        const float ry = std::ceil(extend * std::sqrt(std::max(o.c, 0.0f)));
+        bool valid = o.in_depth && o.det > 0 && op >= ALPHA_THRESHOLD && (rx > rclip || ry > rclip);
+        valid = valid && mm[0] + rx > 0 && mm[0] - rx < W && mm[1] + ry > 0 && mm[1] - ry < H;
+        int32_t* rr = rad + 2 * cn;
+        rr[0] = valid ? static_cast<int32_t>(rx) : 0, rr[1] = valid ? static_cast<int32_t>(ry) : 0;
+      }
+    }
+  });
+  return {radii, m2d, depths, conics};
+}
+
+// Gradients of the projection w.r.t. means [N,3], quats [N,4] (raw, through the normalisation) and scales
+// [N,3] (activated), given those of means2d [C,N,2], depths [C,N] and conics [C,N,3]. The forward pass is
+// recomputed per pair; each Gaussian's cameras are summed in one thread (no atomics).
+std::vector<torch::Tensor> project_backward(torch::Tensor means, torch::Tensor quats, torch::Tensor scales,
+                                            torch::Tensor viewmats, torch::Tensor Ks, int64_t width,
+                                            int64_t height, double near_plane, double far_plane, double eps2d,
+                                            torch::Tensor v_m2d, torch::Tensor v_depths, torch::Tensor v_conics) {
+  check_projection_inputs(means, quats, scales, viewmats, Ks);
+  const int64_t C = viewmats.size(0), N = means.size(0);
+  const int W = static_cast<int>(width), H = static_cast<int>(height);
+  v_m2d = v_m2d.to(torch::kFloat32).contiguous();
+  v_depths = v_depths.to(torch::kFloat32).contiguous();
+  v_conics = v_conics.to(torch::kFloat32).contiguous();
+  TORCH_CHECK(v_m2d.numel() == C * N * 2 && v_depths.numel() == C * N && v_conics.numel() == C * N * 3,
+              "gradient shapes do not match [C,N,...]");
+  auto v_means = torch::zeros({N, 3}, torch::kFloat32);
+  auto v_quats = torch::zeros({N, 4}, torch::kFloat32);
+  auto v_scales = torch::zeros({N, 3}, torch::kFloat32);
+  std::vector<Cam> cams;
+  for (int64_t ci = 0; ci < C; ++ci)
+    cams.emplace_back(viewmats.data_ptr<float>() + 16 * ci, Ks.data_ptr<float>() + 9 * ci, W, H);
+  const float near = static_cast<float>(near_plane), far = static_cast<float>(far_plane);
+  const float e2d = static_cast<float>(eps2d);
+  const float* P = means.data_ptr<float>();
+  const float* Qr = quats.data_ptr<float>();
+  const float* Sd = scales.data_ptr<float>();
+  const float* gm = v_m2d.data_ptr<float>();
+  const float* gd = v_depths.data_ptr<float>();
+  const float* gc = v_conics.data_ptr<float>();
+  float *vmp = v_means.data_ptr<float>(), *vqp = v_quats.data_ptr<float>(), *vsp = v_scales.data_ptr<float>();
+  at::parallel_for(0, N, 1024, [&](int64_t lo, int64_t hi) {
+    for (int64_t n = lo; n < hi; ++n) {
+      float q[4], R[9], M[9], S[9], inv;
+      rotmat(Qr + 4 * n, q, R, inv);
+      const float* s = Sd + 3 * n;
+      world_cov(R, s, M, S);
+      float vS[9] = {0, 0, 0, 0, 0, 0, 0, 0, 0}, vp[3] = {0, 0, 0};
+      for (int64_t ci = 0; ci < C; ++ci) {
+        const int64_t cn = ci * N + n;
+        const float v0 = gc[3 * cn], v1 = gc[3 * cn + 1], v2 = gc[3 * cn + 2];
+        const float vm0 = gm[2 * cn], vm1 = gm[2 * cn + 1], vdep = gd[cn];
+        if (v0 == 0 && v1 == 0 && v2 == 0 && vm0 == 0 && vm1 == 0 && vdep == 0) continue;
+        const Cam& k = cams[ci];
+        Proj o;
+        project_one(k, P + 3 * n, S, near, far, e2d, o);
+        // conics -> 2D covariance [[a, b], [b, c]] (b stands for both off-diagonal entries)
+        float va, vb, vc;
+        if (o.det > 0) {
+          const float q0 = o.c / o.det, q1 = -o.b / o.det, q2 = o.a / o.det;
+          const float m00 = q0 * v0 + q1 * 0.5f * v1, m01 = q0 * 0.5f * v1 + q1 * v2;
+          const float m10 = q1 * v0 + q2 * 0.5f * v1, m11 = q1 * 0.5f * v1 + q2 * v2;
+          va = -(m00 * q0 + m01 * q1), vb = -(m00 * q1 + m01 * q2), vc = -(m10 * q1 + m11 * q2);
+        } else {  // conics = (c, -b, a) with det_safe = 1
+          va = v2, vb = -0.5f * v1, vc = v0;
+        }
+        // cov2d = J Sc J^T: v_J = 2 vcov J Sc, v_Sc = J^T vcov J (J has entries 00, 02, 11, 12)
+        const float vJ00 = 2 * (va * o.Tm[0] + vb * o.Tm[3]), vJ02 = 2 * (va * o.Tm[2] + vb * o.Tm[5]);
+        const float vJ11 = 2 * (vb * o.Tm[1] + vc * o.Tm[4]), vJ12 = 2 * (vb * o.Tm[2] + vc * o.Tm[5]);
+        const float U[6] = {va * o.J00, vb * o.J11, va * o.J02 + vb * o.J12,
+                            vb * o.J00, vc * o.J11, vb * o.J02 + vc * o.J12};  // vcov J (2x3)
+        const float Jc0[3] = {o.J00, 0.0f, o.J02}, Jc1[3] = {0.0f, o.J11, o.J12};
+        float vSc[9];
+        for (int i = 0; i < 3; ++i)
+          for (int j = 0; j < 3; ++j) vSc[3 * i + j] = Jc0[i] * U[j] + Jc1[i] * U[3 + j];
+        // Sc = Rv S Rv^T -> v_S += Rv^T vSc Rv
+        float A[9];
+        for (int i = 0; i < 3; ++i)
+          for (int j = 0; j < 3; ++j)
+            A[3 * i + j] = k.R[i] * vSc[j] + k.R[3 + i] * vSc[3 + j] + k.R[6 + i] * vSc[6 + j];
+        for (int i = 0; i < 3; ++i)
+          for (int j = 0; j < 3; ++j)
+            vS[3 * i + j] += A[3 * i] * k.R[j] + A[3 * i + 1] * k.R[3 + j] + A[3 * i + 2] * k.R[6 + j];
+        // camera-space centre
+        const float tz = o.tz, tz2 = tz * tz, tz3 = tz2 * tz;
+        float vx = k.fx / tz * vm0, vy = k.fy / tz * vm1, vz = vdep;
+        float vtz = -k.fx * o.pc[0] / tz2 * vm0 - k.fy * o.pc[1] / tz2 * vm1;
+        vtz += -k.fx / tz2 * vJ00 + 2 * k.fx * o.txc / tz3 * vJ02 - k.fy / tz2 * vJ11 + 2 * k.fy * o.tyc / tz3 * vJ12;
+        const float vtxc = -k.fx / tz2 * vJ02, vtyc = -k.fy / tz2 * vJ12;
+        if (o.clamp_x) vtz += o.txc / tz * vtxc; else vx += vtxc;
+        if (o.clamp_y) vtz += o.tyc / tz * vtyc; else vy += vtyc;
+        if (o.in_depth) vz += vtz;
+        for (int j = 0; j < 3; ++j) vp[j] += k.R[j] * vx + k.R[3 + j] * vy + k.R[6 + j] * vz;
+      }
+      float* vmn = vmp + 3 * n;
+      vmn[0] = vp[0], vmn[1] = vp[1], vmn[2] = vp[2];
+      // S = M M^T -> v_M = (vS + vS^T) M; M = R diag(s)
+      float vM[9];
+      for (int i = 0; i < 3; ++i)
+        for (int j = 0; j < 3; ++j) {
+          float acc = 0;
+          for (int l = 0; l < 3; ++l) acc += (vS[3 * i + l] + vS[3 * l + i]) * M[3 * l + j];
+          vM[3 * i + j] = acc;
+        }
+      float vR[9];
+      float* vsc = vsp + 3 * n;
+      for (int j = 0; j < 3; ++j) {
+        vsc[j] = vM[j] * R[j] + vM[3 + j] * R[3 + j] + vM[6 + j] * R[6 + j];
+        for (int i = 0; i < 3; ++i) vR[3 * i + j] = vM[3 * i + j] * s[j];
+      }
+      const float w = q[0], x = q[1], y = q[2], z = q[3];
+      float vq[4];
+      vq[0] = 2 * (x * (vR[7] - vR[5]) + y * (vR[2] - vR[6]) + z * (vR[3] - vR[1]));
+      vq[1] = 2 * (-2 * x * (vR[4] + vR[8]) + y * (vR[3] + vR[1]) + z * (vR[6] + vR[2]) + w * (vR[7] - vR[5]));
+      vq[2] = 2 * (x * (vR[3] + vR[1]) - 2 * y * (vR[0] + vR[8]) + z * (vR[7] + vR[5]) + w * (vR[2] - vR[6]));
+      vq[3] = 2 * (x * (vR[6] + vR[2]) + y * (vR[7] + vR[5]) - 2 * z * (vR[0] + vR[4]) + w * (vR[3] - vR[1]));
+      const float dot = vq[0] * q[0] + vq[1] * q[1] + vq[2] * q[2] + vq[3] * q[3];
+      float* vqo = vqp + 4 * n;
+      for (int i = 0; i < 4; ++i) vqo[i] = (vq[i] - dot * q[i]) * inv;
+    }
+  });
+  return {v_means, v_quats, v_scales};
+}
+
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("forward", &forward, "tile rasterizer forward (CPU)");
   m.def("backward", &backward, "tile rasterizer backward (CPU)");
+  m.def("project_forward", &project_forward, "EWA projection of 3D Gaussians (CPU)");
+  m.def("project_backward", &project_backward, "backward of project_forward (CPU)");
   m.def("weights", &weights, "per-pixel compositing weights of one camera (CPU)");
 }
