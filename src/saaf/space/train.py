@@ -428,33 +428,28 @@ def calibrate_space(model: Autoencoder, prototypes: Prototypes, inputs: Inputs, 
         "curve": tau_thr.curve if tau_thr else {},
     }
 
-    states, summary = {}, {}
-    for name in SCORERS:
-        if cfg.variant == "langsplat" and name in ("norm", "combined"):
+    # Each value once (issue 13): the active scorer's threshold lives in scorers[scorer].threshold (the
+    # hand-set one when --threshold is given), read through Space.decide; no top-level copy, no mu.
+    states = {}
+    for name, cls in SCORERS.items():
+        if cfg.variant == "langsplat" and cls.uses_norm:
             continue
         s = make_scorer(name, ref, tau["threshold"])
-        thr = s.calibrate(z, amb_arr, cfg.criterion)
+        s.calibrate(z, amb_arr, cfg.criterion)
         if name == cfg.scorer and cfg.threshold is not None:
             s.set_threshold(cfg.threshold)
         states[name] = s.state()
-        summary[name] = {"auroc": thr.auroc, cfg.criterion: thr.value}
-    active = make_scorer(cfg.scorer, ref, tau["threshold"], state=states[cfg.scorer])
-    norms = np.linalg.norm(z, axis=1)
     return {
         "scorer": cfg.scorer,
-        "threshold": active.threshold.threshold,
-        "mu": -states["norm"]["threshold"]["threshold"] if "norm" in states else None,
+        "scorers": states,
         "tau": tau,
         "prototype": cfg.prototype,
         "criterion": cfg.criterion,
-        "train_label_fit": summary,
         "labels": {
             "texts": texts,
             "ambiguous": amb_arr.tolist(),
-            "norms": norms.tolist(),
-            "scores": active.score(z).tolist(),
+            "norms": np.linalg.norm(z, axis=1).tolist(),
         },
-        "scorers": states,
         "simulated": inputs.simulated,
     }
 
@@ -504,7 +499,7 @@ def run_autoencoder(run: Run, cfg: SpaceConfig, force: bool = False) -> StageRes
         write_json(out / "calibration.json", cal)
         return {
             "scorer": cal["scorer"],
-            "threshold": cal["threshold"],
+            "threshold": cal["scorers"][cal["scorer"]]["threshold"]["threshold"],
             "tau": cal["tau"]["threshold"],
             "simulated": cal["simulated"],
         }
