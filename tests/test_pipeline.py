@@ -128,7 +128,12 @@ def test_changing_only_calibration_settings_recalibrates_without_retraining(tmp_
     assert run.digest_of(["autoencoder"]) == trained
     assert (run.stage_dir("autoencoder") / "model.pt").read_bytes() == weights
     cal = json.loads((run.stage_dir("calibration") / "calibration.json").read_text())
-    assert (cal["scorer"], cal["threshold"], cal["tau"]["threshold"]) == ("gap", 0.25, 0.4)
+    assert (cal["scorer"], cal["scorers"]["gap"]["threshold"]["threshold"], cal["tau"]["threshold"]) == (
+        "gap",
+        0.25,
+        0.4,
+    )
+    assert "threshold" not in cal and "mu" not in cal  # the threshold is stored once, with its scorer
     assert not (run.stage_dir("autoencoder") / "calibration.json").exists()  # written once, by calibration
     space = Space.load(run.stage_dir("autoencoder"))
     assert (space.scorer.name, space.threshold, space.tau) == ("gap", 0.25, 0.4)

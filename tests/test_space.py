@@ -317,7 +317,8 @@ def test_run_autoencoder_writes_artifacts_skips_and_reloads(tmp_path):
         assert (d / f).is_file(), f
     cal = json.loads((tmp_path / "run" / "calibration" / "calibration.json").read_text())
     assert cal["scorer"] == "norm" and set(cal["scorers"]) == {"norm", "gap", "count", "combined"}
-    assert len(cal["tau"]["curve"]["thresholds"]) > 2 and cal["mu"] > 0
+    assert len(cal["tau"]["curve"]["thresholds"]) > 2 and cal["scorers"]["norm"]["threshold"]["threshold"] < 0
+    assert not {"threshold", "mu", "train_label_fit"} & set(cal)  # each value once: in scorers[name]
     assert run_autoencoder(run, cfg).skipped
     sp = Space.load(d)
     assert sp.code_dim == 8 and sp.variant == "saaf" and sp.prototypes.codes.shape == (6, 8)
