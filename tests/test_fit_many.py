@@ -12,6 +12,7 @@ import pytest
 
 from saaf.app.fleet import fit_many, run_ids, wants_gpu
 from saaf.errors import SaafError
+from tiny_runs import tiny_config, tiny_scene
 
 ray = pytest.importorskip("ray", reason="ray is not installed (pip install 'saaf[ray]')")
 pytestmark = pytest.mark.timeout(300)
@@ -20,33 +21,6 @@ pytestmark = pytest.mark.timeout(300)
 TINY = ["--fast", "--test-every", "4", "--downscale", "1", "--splat.steps", "40",
         "--splat.init-points", "600", "--splat.strategy.max-gaussians", "1200", "--track.min-frames", "2",
         "--autoencoder.epochs", "10", "--field.steps", "20"]  # fmt: skip
-
-
-def tiny_config():
-    from saaf.app.presets import preset_config
-
-    cfg = preset_config("offline", fast_mode=True)
-    return dataclasses.replace(
-        cfg,
-        splat=dataclasses.replace(
-            cfg.splat,
-            steps=40,
-            init_points=600,
-            strategy=dataclasses.replace(cfg.splat.strategy, max_gaussians=1200),
-        ),
-        track=dataclasses.replace(cfg.track, min_frames=2),
-        autoencoder=dataclasses.replace(cfg.autoencoder, epochs=10),
-        field=dataclasses.replace(cfg.field, steps=20),
-    )
-
-
-def tiny_scene(folder: Path, seed: int) -> Path:
-    from saaf.scene.synth.generate import synthesize
-
-    return synthesize(
-        folder, seed=seed, objects=["red_apple", "green_apple", "duck"], views=8, size=(64, 48),
-        supersample=1, points=800, progress=False,
-    )  # fmt: skip
 
 
 @pytest.fixture(scope="module")

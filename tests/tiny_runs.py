@@ -1,0 +1,34 @@
+"""Tiny scenes and the tiny fit config that the fit-many and serve-many tests share (3 objects, two
+of them apples, 8 views of 64x48; every stage in seconds)."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+
+def tiny_config():
+    from saaf.app.presets import preset_config
+
+    cfg = preset_config("offline", fast_mode=True)
+    return dataclasses.replace(
+        cfg,
+        splat=dataclasses.replace(
+            cfg.splat,
+            steps=40,
+            init_points=600,
+            strategy=dataclasses.replace(cfg.splat.strategy, max_gaussians=1200),
+        ),
+        track=dataclasses.replace(cfg.track, min_frames=2),
+        autoencoder=dataclasses.replace(cfg.autoencoder, epochs=10),
+        field=dataclasses.replace(cfg.field, steps=20),
+    )
+
+
+def tiny_scene(folder: Path, seed: int) -> Path:
+    from saaf.scene.synth.generate import synthesize
+
+    return synthesize(
+        folder, seed=seed, objects=["red_apple", "green_apple", "duck"], views=8, size=(64, 48),
+        supersample=1, points=800, progress=False,
+    )  # fmt: skip
