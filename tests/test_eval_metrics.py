@@ -7,10 +7,10 @@ import json
 import numpy as np
 import pytest
 
-from saaf.arrays import l2_normalise
+from saaf.arrays import box_iou, l2_normalise
 from saaf.errors import SaafError
 from saaf.eval import baselines as bl
-from saaf.eval.metrics import accuracy, box_iou_3d, mask_iou, mean
+from saaf.eval.metrics import accuracy, mask_iou, mean
 from saaf.eval.protocol import closed_set, load_queries, view_mean
 from saaf.scene.truth import dominant_id, majority_map, object_ids
 
@@ -26,12 +26,12 @@ def test_mask_iou_counts_overlap_over_union():
     assert mask_iou(np.zeros((2, 2), bool), np.zeros((2, 2), bool)) == 1.0
 
 
-def test_box_iou_3d():
+def test_box_iou():
     a = np.array([[0, 0, 0], [2, 2, 2]], float)
     b = np.array([[1, 0, 0], [3, 2, 2]], float)  # half of a, volume 8 each, overlap 4
-    assert box_iou_3d(a, b) == pytest.approx(4 / 12)
-    assert box_iou_3d(a, a) == pytest.approx(1.0)
-    assert box_iou_3d(a, a + 5) == 0.0
+    assert box_iou(a, b) == pytest.approx(4 / 12)
+    assert box_iou(a, a) == pytest.approx(1.0)
+    assert box_iou(a, a + 5) == 0.0
 
 
 def test_majority_map_sums_over_frames_and_drops_background():

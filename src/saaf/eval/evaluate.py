@@ -20,9 +20,9 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from saaf.arrays import l2_normalise
+from saaf.arrays import box_iou, l2_normalise
 from saaf.eval import baselines as bl
-from saaf.eval.metrics import accuracy, box_center, box_iou_3d, mean
+from saaf.eval.metrics import accuracy, box_center, mean
 from saaf.eval.protocol import (
     EvalConfig,
     candidate_recall,
@@ -186,7 +186,7 @@ def _saaf_answers(queries, answers, space, gt_of: dict[int, int], scene) -> dict
                 row["box"], row["centroid"] = np.asarray(a.box).tolist(), np.asarray(a.centroid).tolist()
                 row["gt_box"] = np.asarray(gt_box).tolist()
                 row["centroid_error_m"] = float(np.linalg.norm(np.asarray(a.centroid) - box_center(gt_box)))
-                row["box_iou"] = box_iou_3d(np.asarray(a.box), gt_box)
+                row["box_iou"] = box_iou(a.box, gt_box)
                 cerr.append(row["centroid_error_m"])
                 biou.append(row["box_iou"])
         per_query.append(row)

@@ -1,5 +1,5 @@
-"""Metric functions on plain arrays: mask IoU, accuracy, 3D box IoU, means (AUROC: saaf.space.calibrate;
-the track-to-ground-truth vote: saaf.scene.truth)."""
+"""Metric functions on plain arrays: mask IoU, accuracy, box centres, means. Elsewhere: box IoU in
+saaf.arrays, AUROC in saaf.space.calibrate, the track-to-ground-truth vote in saaf.scene.truth."""
 
 from __future__ import annotations
 
@@ -22,16 +22,6 @@ def accuracy(predicted: Iterable[bool], truth: Iterable[bool]) -> float:
     p = np.asarray(list(predicted), bool)
     t = np.asarray(list(truth), bool)
     return float((p == t).mean()) if p.size else float("nan")
-
-
-def box_iou_3d(a: np.ndarray, b: np.ndarray) -> float:
-    """IoU of two axis-aligned boxes given as [2, 3] (min corner, max corner)."""
-    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
-    inter = np.clip(np.minimum(a[1], b[1]) - np.maximum(a[0], b[0]), 0.0, None).prod()
-    vol_a = np.clip(a[1] - a[0], 0.0, None).prod()
-    vol_b = np.clip(b[1] - b[0], 0.0, None).prod()
-    union = vol_a + vol_b - inter
-    return float(inter / union) if union > 0 else 0.0
 
 
 def box_center(box: np.ndarray) -> np.ndarray:

@@ -43,21 +43,11 @@ class Camera:
     def intrinsics(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
         return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
 
-    @property
-    def fx(self) -> float:
-        return float(self.K[0, 0])
-
-    @property
-    def fy(self) -> float:
-        return float(self.K[1, 1])
-
-    @property
-    def cx(self) -> float:
-        return float(self.K[0, 2])
-
-    @property
-    def cy(self) -> float:
-        return float(self.K[1, 2])
+    # Focal lengths and principal point in pixels, read from K.
+    fx = property(lambda self: float(self.K[0, 0]))
+    fy = property(lambda self: float(self.K[1, 1]))
+    cx = property(lambda self: float(self.K[0, 2]))
+    cy = property(lambda self: float(self.K[1, 2]))
 
     @property
     def c2w(self) -> np.ndarray:

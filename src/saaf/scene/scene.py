@@ -41,23 +41,23 @@ class Frame:
 
     def load_depth(self, unit_scale: float) -> np.ndarray | None:
         """[H, W] float32 z-depth in metres (0 = unknown), or None when the frame has no depth."""
-        if self.depth_path is None:
-            return None
-        d = read_image(self.depth_path)
-        if d.ndim != 2:
-            raise SaafError(self.depth_path, f"depth must be a single-channel PNG, got shape {d.shape}")
-        self._check_size(d, self.depth_path)
-        return d.astype(np.float32) * np.float32(unit_scale)
+        d = self._read_map(self.depth_path, "depth must be a single-channel PNG")
+        return None if d is None else d.astype(np.float32) * np.float32(unit_scale)
 
     def load_instance(self) -> np.ndarray | None:
         """[H, W] int32 instance ids (0 = background), or None when the frame has none."""
-        if self.instance_path is None:
+        m = self._read_map(self.instance_path, "instance map must be single-channel")
+        return None if m is None else m.astype(np.int32)
+
+    def _read_map(self, path: Path | None, must: str) -> np.ndarray | None:
+        """A single-channel map of the frame's size, or None when the frame has none."""
+        if path is None:
             return None
-        m = read_image(self.instance_path)
+        m = read_image(path)
         if m.ndim != 2:
-            raise SaafError(self.instance_path, f"instance map must be single-channel, got shape {m.shape}")
-        self._check_size(m, self.instance_path)
-        return m.astype(np.int32)
+            raise SaafError(path, f"{must}, got shape {m.shape}")
+        self._check_size(m, path)
+        return m
 
     def _check_size(self, arr: np.ndarray, path: Path) -> None:
         h, w = arr.shape[:2]
