@@ -90,14 +90,45 @@ def test_fit_reaches_good_held_out_psnr_from_depth(tiny_scene):
     assert len(g) == m["n_gaussians"] and g.background == (1.0, 1.0, 1.0)
 
 
-def test_random_init_also_learns(tiny_scene):
+@pytest.mark.parametrize("rule", ["box", "rays"])
+def test_random_init_also_learns(tiny_scene, rule):
     scene = spec(tiny_scene).load()
     for f in scene.frames:
         f.depth_path = None
-    _, m = fit_scene(scene, small_cfg(steps=60, refine_start=1000))
-    assert m["init"] == "random"
+    _, m = fit_scene(scene, small_cfg(steps=60, refine_start=1000, random_init=rule))
+    assert m["init"] == f"random-{rule}"
     # a white image against these renders scores ~10 dB; even 60 steps from random points beat it
     assert m["train_psnr"] > 13.0, m
+
+
+def test_box_init_is_uniform_in_the_box_the_cameras_look_at(tiny_scene):
+    """Without points or depth the default (3DGS) starts from uniform points in a cube around the point the
+    orbit looks at (the origin here), about as wide as a camera sees there; an explicit box wins."""
+    from saaf.splat.fit import camera_box, initial_points
+
+    scene = spec(tiny_scene).load()
+    for f in scene.frames:
+        f.depth_path = None
+    train, _ = scene.split()
+    cams = [scene.frames[i].camera for i in train]
+    box = camera_box(cams)
+    centre, half = (box[:3] + box[3:]) / 2, (box[3:] - box[:3]) / 2
+    np.testing.assert_allclose(centre, 0.0, atol=1e-6)  # every optical axis passes through the origin
+    dist = np.linalg.norm(cams[0].center)  # all cameras are this far from it
+    np.testing.assert_allclose(half, dist * min(W / 2 / cams[0].fx, H / 2 / cams[0].fy), rtol=1e-6)
+    cfg = SplatConfig(init_points=4000)
+    xyz, rgb, source = initial_points(scene, train, cfg)
+    assert source == "random-box" and xyz.shape == (4000, 3) and rgb.shape == (4000, 3)
+    assert (xyz >= box[:3]).all() and (xyz <= box[3:]).all()
+    # uniform: each half of the box along each axis holds about half the points
+    assert np.abs((xyz > centre).mean(0) - 0.5).max() < 0.03
+    assert np.abs(xyz - centre).max(0).min() > 0.95 * half.min()  # it fills the box, not a corner of it
+    xyz, _, _ = initial_points(scene, train, SplatConfig(init_points=500, init_box=(0, 0, 0, 1, 2, 3)))
+    assert (xyz >= 0).all() and (xyz <= [1, 2, 3]).all() and xyz[:, 2].max() > 2.5
+    with pytest.raises(SaafError, match="init-box"):
+        SplatConfig(init_box=(0, 0, 0, 1, -1, 1))
+    with pytest.raises(SaafError, match="random-init"):
+        SplatConfig(random_init="sphere")
 
 
 def test_run_splat_writes_artifacts_and_skips_when_unchanged(tiny_scene, tmp_path):

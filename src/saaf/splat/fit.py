@@ -26,6 +26,7 @@ from saaf.splat.sh import num_sh_bases, rgb_to_sh0
 from saaf.splat.strategy import DefaultStrategy
 
 PARAM_KEYS = ("means", "quats", "scales", "opacities", "sh0", "shN")
+RANDOM_INITS = ("box", "rays")
 
 
 @dataclass
@@ -46,6 +47,12 @@ class SplatConfig:
         lr_sh0: Adam learning rate of the constant colour (3DGS value).
         lr_shN: Adam learning rate of the higher SH coefficients (3DGS value: lr_sh0 / 20).
         init_opacity: starting opacity of every Gaussian.
+        random_init: where a scene without sparse points or depth (NeRF-synthetic) starts: "box", uniform
+            random points in the scene box with grey colours (3DGS's initialisation of synthetic scenes), or
+            "rays", points on random rays of the train cameras (saaf's earlier rule).
+        init_box: the scene box of random_init "box", (xmin, ymin, zmin, xmax, ymax, zmax) in world units;
+            unset: a cube around the point the cameras look at, as wide as the median camera sees at its
+            distance (NeRF-synthetic: about +-1.45, where 3DGS uses +-1.3).
         strategy: densification (gsplat's DefaultStrategy rules and names), at saaf's schedule: from
             step 300, every 100 steps, until 70% of the steps, at most 20000 Gaussians.
         checkpoint_every: a resumable checkpoint goes to the run's work folder this often.
@@ -66,6 +73,8 @@ class SplatConfig:
     lr_sh0: float = 2.5e-3
     lr_shN: float = 2.5e-3 / 20
     init_opacity: float = 0.1
+    random_init: str = "box"
+    init_box: tuple[float, float, float, float, float, float] | None = None
     strategy: DefaultStrategy = dataclasses.field(
         default_factory=lambda: DefaultStrategy(
             refine_start_iter=300, refine_stop_iter=0, max_gaussians=20_000
@@ -108,6 +117,14 @@ def _check_config(cfg: SplatConfig) -> None:
         raise SaafError("--sh-degree", f"must be 0..3, got {cfg.sh_degree}")
     check_range("--ssim-lambda", cfg.ssim_lambda, 0, 1)
     check_range("--init-opacity", cfg.init_opacity, above=0, hi=0.999)
+    if cfg.random_init not in RANDOM_INITS:
+        raise SaafError("--random-init", f"must be one of {', '.join(RANDOM_INITS)}, got {cfg.random_init!r}")
+    if cfg.init_box is not None:
+        box = np.asarray(cfg.init_box, dtype=np.float64)
+        if box.shape != (6,) or not np.isfinite(box).all() or not (box[3:] > box[:3]).all():
+            raise SaafError(
+                "--init-box", f"must be xmin ymin zmin xmax ymax zmax with max > min, got {cfg.init_box}"
+            )
     st = cfg.strategy
     for name in ("prune_opa", "grow_grad2d", "grow_scale3d", "prune_scale3d"):
         check_range("--strategy." + option_name(name)[2:], getattr(st, name), 0)
@@ -167,7 +184,8 @@ def scene_scale(cameras: list[Camera]) -> float:
 
 
 def initial_points(scene: Scene, train: list[int], cfg: SplatConfig) -> tuple[np.ndarray, np.ndarray, str]:
-    """Starting points [P,3] and colours [P,3] in [0,1]: COLMAP points, else depth, else random."""
+    """Starting points [P,3] and colours [P,3] in [0,1]: COLMAP points, else depth, else random
+    (``cfg.random_init``); and which of them ("points", "depth", "random-box", "random-rays")."""
     rng = np.random.default_rng(cfg.seed)
     if scene.points_xyz is not None and len(scene.points_xyz) > 0:
         xyz = np.asarray(scene.points_xyz, np.float64)
@@ -195,9 +213,14 @@ def initial_points(scene: Scene, train: list[int], cfg: SplatConfig) -> tuple[np
             rgb_all.append(img.reshape(-1, 3)[pick])
         if xyz_all:
             return np.concatenate(xyz_all), np.concatenate(rgb_all).astype(np.float64), "depth"
+    cams = [scene.frames[i].camera for i in train]
+    if cfg.random_init == "box":
+        # 3DGS's synthetic-scene initialisation: uniform points in a box, colours near grey.
+        box = np.asarray(cfg.init_box, np.float64) if cfg.init_box is not None else camera_box(cams)
+        xyz = rng.uniform(box[:3], box[3:], size=(cfg.init_points, 3))
+        return xyz, rng.uniform(0.4, 0.6, size=xyz.shape), "random-box"
     # Random points on random rays of the train cameras, between 0.3x and 1.7x the distance from a
     # camera to the cameras' centroid (where an orbit capture puts the content).
-    cams = [scene.frames[i].camera for i in train]
     centroid = np.stack([c.center for c in cams]).mean(0)
     xyz = []
     for k in range(cfg.init_points):
@@ -207,7 +230,34 @@ def initial_points(scene: Scene, train: list[int], cfg: SplatConfig) -> tuple[np
         dist = max(np.linalg.norm(c.center - centroid), 1e-3) * rng.uniform(0.3, 1.7)
         xyz.append(c.c2w[:3, :3] @ (ray * dist) + c.c2w[:3, 3])
     xyz = np.stack(xyz)
-    return xyz, rng.uniform(0.3, 0.7, size=xyz.shape), "random"
+    return xyz, rng.uniform(0.3, 0.7, size=xyz.shape), "random-rays"
+
+
+def camera_box(cameras: list[Camera]) -> np.ndarray:
+    """A cube (xmin, ymin, zmin, xmax, ymax, zmax) around what inward-looking cameras look at.
+
+    Its centre is the point nearest to every optical axis (least squares); its half side the median, over
+    cameras, of the distance to it times the tangent of the narrower half field of view: the half width that
+    a camera sees at the content's distance. Cameras that do not converge (all axes parallel, or the point
+    behind most of them) give a cube around the point one scene radius in front of their mean position.
+    """
+    centres = np.stack([c.center for c in cameras])
+    axes = np.stack([c.c2w[:3, 2] for c in cameras])  # OpenCV: +z looks forward
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    proj = np.eye(3)[None] - axes[:, :, None] * axes[:, None, :]  # [C, 3, 3] off-axis projectors
+    A, b = proj.sum(0), np.einsum("cij,cj->i", proj, centres)
+    radius = scene_scale(cameras)
+    centre = None
+    if np.linalg.cond(A) < 1e6:
+        p = np.linalg.solve(A, b)
+        if np.mean(np.einsum("ci,ci->c", p - centres, axes) > 0) > 0.5:
+            centre = p
+    if centre is None:
+        centre = centres.mean(0) + radius * axes.mean(0) / max(np.linalg.norm(axes.mean(0)), 1e-9)
+    dist = np.linalg.norm(centres - centre, axis=1)
+    tan_half = np.array([min(0.5 * c.width / c.fx, 0.5 * c.height / c.fy) for c in cameras])
+    half = float(np.median(dist * tan_half)) or radius
+    return np.concatenate([centre - half, centre + half])
 
 
 def init_params(
