@@ -23,6 +23,7 @@ from saaf.scene.synth import meshes, textures
 from saaf.scene.synth import room as room_layout
 from saaf.scene.synth.assets import robosuite_assets
 from saaf.scene.synth.catalogue import BUILTIN_OBJECTS, ObjectSpec, Shape, build_shapes, resolve
+from saaf.scene.synth.framing import FOV_Y_DEG, _box_corners, _entry, _fit_distance
 from saaf.scene.synth.ground_truth import make_queries, write_colmap_text
 from saaf.scene.synth.render import Light, World
 
@@ -30,20 +31,11 @@ TABLE_SIZE = (1.2, 0.8)  # metres, x by y
 TABLE_HEIGHT = 0.75  # top surface above the floor
 ROOM_HALF = 2.2  # walls at +-ROOM_HALF in x and y
 WALL_HEIGHT = 2.4
-FOV_Y_DEG = 50.0
 RINGS = (24.0, 40.0, 58.0)  # camera elevations in degrees
 
 
 # How table, floor and walls are written: as instances of kind "background", or as id 0 (no entry).
 BACKGROUND_MODES = ("instances", "zero")
-
-
-def _box_corners(v: np.ndarray) -> np.ndarray:
-    """[8, 3] corners of the axis-aligned box of points [N, 3]."""
-    lo, hi = v.min(0), v.max(0)
-    return np.array(
-        [[(lo, hi)[i][0], (lo, hi)[j][1], (lo, hi)[k][2]] for i in (0, 1) for j in (0, 1) for k in (0, 1)]
-    )
 
 
 def _tiled(tex: np.ndarray, reps: int) -> np.ndarray:
@@ -184,31 +176,6 @@ def _place(
     raise SaafError("objects", f"{len(radii)} objects do not fit on the table; choose fewer")
 
 
-def _fit_distance(
-    direction: np.ndarray,
-    target: np.ndarray,
-    points: np.ndarray,
-    K: np.ndarray,
-    size: tuple[int, int],
-    margin: float = 0.06,
-) -> float:
-    """Smallest distance along ``direction`` from ``target`` at which all ``points`` [P, 3] project
-    inside the image with ``margin`` (fraction of the size) to spare (bisection on the distance)."""
-    w, h = size
-    lo, hi = 0.1, 5.0
-    for _ in range(30):
-        d = (lo + hi) / 2
-        cam = Camera.from_c2w_gl(look_at_gl(target + d * direction, target), K, w, h)
-        uv, z = cam.project(points)
-        inside = (
-            np.all(z > 0.05)
-            and np.all((uv[:, 0] > margin * w) & (uv[:, 0] < (1 - margin) * w))
-            and np.all((uv[:, 1] > margin * h) & (uv[:, 1] < (1 - margin) * h))
-        )
-        lo, hi = (lo, d) if inside else (d, hi)
-    return hi
-
-
 def _cameras(
     views: int, size: tuple[int, int], target: np.ndarray, points: np.ndarray, rng: np.random.Generator
 ) -> list[Camera]:
@@ -254,18 +221,6 @@ def _varied_light(rng: np.random.Generator) -> Light:
         diffuse=float(rng.uniform(0.4, 0.75)),
         color=tuple(float(c) for c in tint),
     )
-
-
-def _entry(id_: int, name: str, kind: str, text: dict[str, Any], v: np.ndarray, T: np.ndarray) -> dict:
-    """One scene.json instance; ``v`` [N, 3] are its world-space vertices, ``T`` [4, 4] its pose."""
-    return {
-        "id": id_,
-        "name": name,
-        **text,
-        "aabb_world": [v.min(0).round(5).tolist(), v.max(0).round(5).tolist()],
-        "pose_world": T.round(6).tolist(),
-        "kind": kind,
-    }
 
 
 def _settle(

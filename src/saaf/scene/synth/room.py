@@ -21,6 +21,7 @@ from saaf.errors import SaafError
 from saaf.scene.camera import Camera, look_at_gl
 from saaf.scene.synth import meshes, textures
 from saaf.scene.synth.catalogue import CATALOGUE, ObjectSpec, Shape
+from saaf.scene.synth.framing import FOV_Y_DEG, _box_corners, _entry, _fit_distance
 from saaf.scene.synth.render import World
 
 ROOM_HALF = 3.0  # walls at +-ROOM_HALF in x and y (a 6 x 6 m room)
@@ -256,8 +257,6 @@ def settle_room(
     furniture they stand on, ground truth for spatial questions), each object's world vertices and the
     camera group of each object.
     """
-    from saaf.scene.synth.generate import _entry
-
     radii = [0.5 * float(np.hypot(*s.mesh.extent[:2])) for s in shapes]
     per_surface = _assign(radii, rng)
     bodies: dict[int, int] = {}
@@ -324,8 +323,6 @@ def room_cameras(
     """``views`` cameras shared among the furniture groups in proportion to their objects (at least 6 a
     group that has any), each group's on three rings around its objects, framed to keep the group's object
     boxes in view, and pulled in where the ring would leave the room."""
-    from saaf.scene.synth.generate import FOV_Y_DEG, _box_corners, _fit_distance
-
     w, h = size
     f = (h / 2) / math.tan(math.radians(FOV_Y_DEG) / 2)
     K = Camera.intrinsics(f, f, w / 2, h / 2)
