@@ -3,10 +3,14 @@ smaller objects: the checks of issues 11 and 17 and timings.
 
 Writes benchmarks/results/track_bench.json. Run: ``.venv/bin/python benchmarks/track_bench.py``
 (``--scenes DIR`` keeps the synthesised scenes there and reuses them on the next run; ``--only NAME``
-runs the named cases). The tracker reads RGB, depth and cameras only; the ground-truth instance maps are
-read afterwards by ``saaf.track.metrics`` for the scores. Eligible objects cover >= 150 px at 320x240 in
->= 3 tracked views (``saaf.track.metrics.MIN_OBJECT_FRAC``); with background as id 0 a track on the
-background is spurious unless the tracker marked it background.
+runs the named cases). ``--suite DIR`` instead tracks every scene folder in DIR (the scenes
+``benchmarks/suite_bench.py`` made under ``WORK/scenes``) and writes
+benchmarks/results/track_bench_suite.json, with background surfaces -> tracks per scene
+(``saaf.track.metrics.surface_metrics``: the ground truth's background split into planes). The
+tracker reads RGB, depth and cameras only; the ground-truth instance maps are read afterwards by
+``saaf.track.metrics`` for the scores. Eligible objects cover >= 150 px at 320x240 in >= 3 tracked views
+(``saaf.track.metrics.MIN_OBJECT_FRAC``); with background as id 0 a track on the background is spurious
+unless the tracker marked it background.
 """
 
 from __future__ import annotations
@@ -26,7 +30,7 @@ import torch
 from saaf.io import write_json
 from saaf.scene.load import load_scene
 from saaf.scene.synth import builtin_scene, synthesize
-from saaf.track.metrics import format_table
+from saaf.track.metrics import format_table, surface_metrics
 from saaf.track.tracker import TrackConfig, track_scene
 
 APPLES = ["red_apple", "green_apple", "red_mug", "blue_mug", "lemon", "bread", "duck"]
@@ -152,13 +156,94 @@ def _case(name: str, root: Path) -> dict:
     }
 
 
+def _suite_case(root: Path) -> dict:
+    """One suite scene: the object checks and background surfaces -> tracks."""
+    scene = load_scene(root)
+    load_before = _load()
+    t0 = time.perf_counter()
+    ts, summary = track_scene(scene, TrackConfig(), progress=False)
+    seconds = time.perf_counter() - t0
+    s = ts.metrics["summary"]
+    obj = s["object"]
+    surf = surface_metrics(ts, scene)
+    sizes = [r for r in ts.metrics["instances"] if r["kind"] == "object" and r["eligible"]]
+    bad = [r["label"] for r in sizes if not (r["tracks"] == 1 and r["majority_track"])]
+    out = {
+        "scene": root.name,
+        "background": "instances" if any(i.kind == "background" for i in scene.instances) else "id 0",
+        "frames": len(ts.frames),
+        "seconds": round(seconds, 2),
+        "load_average_at_start": load_before,
+        "objects_with_exactly_one_track": f"{obj['exactly_one_track']}/{obj['eligible']}",
+        "objects_without_exactly_one_track": bad,
+        "id_switches": obj["id_switches"],
+        "spurious_tracks": s["spurious_tracks"],
+        "duplicate_object_tracks": s["duplicate_tracks"]["object"],
+        "object_tracks_on_background": s["object_tracks_on_background"],
+        "background_tracks_on_objects": s["background_tracks_on_objects"],
+        "background_tracks": s["background_tracks"],
+        "tracks": s["tracks"],
+        "surfaces_with_exactly_one_track": f"{surf['summary']['with_exactly_one_track']}"
+        f"/{surf['summary']['surfaces']}",
+        "tracks_on_surfaces": surf["summary"]["tracks_on_surfaces"],
+        "surfaces": surf["surfaces"],
+        "loop": {k: v for k, v in summary.items() if k != "seconds"},
+    }
+    print(
+        f"== {root.name}: {seconds:.1f} s (load {load_before}); objects "
+        f"{out['objects_with_exactly_one_track']} {bad}, switches {out['id_switches']}, "
+        f"spurious {out['spurious_tracks']}, surfaces {out['surfaces_with_exactly_one_track']} "
+        f"({out['tracks_on_surfaces']} tracks)"
+    )
+    return out
+
+
+def suite(directory: Path, out_path: Path) -> None:
+    roots = sorted(p for p in directory.iterdir() if (p / "scene.json").is_file())
+    if not roots:
+        raise SystemExit(f"error: no scene folders (with scene.json) in {directory}")
+    results = [_suite_case(r) for r in roots]
+
+    def frac(key: str) -> str:
+        parts = [r[key].split("/") for r in results]
+        return f"{sum(int(a) for a, _ in parts)}/{sum(int(b) for _, b in parts)}"
+
+    out = {
+        "benchmark": "track on the scene suite (offline backend, no weights, no ground truth)",
+        "machine": f"{platform.machine()}, {os.cpu_count()} CPUs (shared), one torch thread",
+        "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+        "config": "TrackConfig() defaults",
+        "scenes_from": str(directory),
+        "totals": {
+            "scenes": len(results),
+            "objects_with_exactly_one_track": frac("objects_with_exactly_one_track"),
+            "id_switches": sum(r["id_switches"] for r in results),
+            "spurious_tracks": sum(r["spurious_tracks"] for r in results),
+            "duplicate_object_tracks": sum(r["duplicate_object_tracks"] for r in results),
+            "surfaces_with_exactly_one_track": frac("surfaces_with_exactly_one_track"),
+            "tracks_on_surfaces": sum(r["tracks_on_surfaces"] for r in results),
+            "mean_seconds_per_scene": round(float(np.mean([r["seconds"] for r in results])), 2),
+        },
+        "results": results,
+    }
+    write_json(out_path, out)
+    print(json.dumps(out["totals"], indent=2))
+    print(f"wrote {out_path}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--scenes", type=Path, default=None, help="keep and reuse synthesised scenes here")
+    ap.add_argument("--suite", type=Path, default=None, help="track the suite's scene folders in DIR")
     ap.add_argument("--only", nargs="*", default=None, help="case names to run (default: all)")
     ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "track_bench.json")
     args = ap.parse_args()
     torch.set_num_threads(1)
+    if args.suite is not None:
+        default = Path(__file__).parent / "results" / "track_bench.json"
+        out = args.out if args.out != default else default.with_name("track_bench_suite.json")
+        suite(args.suite, out)
+        return
     names = args.only or list(CASES)
     unknown = [n for n in names if n not in CASES]
     if unknown:

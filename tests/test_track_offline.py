@@ -276,9 +276,11 @@ def test_empty_frames_are_reported(toy_scene, capsys):
 def test_builtin_scene_check(small_scene):
     """The issue's check on the built-in synthetic scene; background surfaces marked, none on an object."""
     from saaf.scene.load import load_scene
+    from saaf.track.metrics import surface_metrics
     from saaf.track.tracker import TrackConfig, track_scene
 
-    ts, _ = track_scene(load_scene(small_scene), TrackConfig(), progress=False)
+    scene = load_scene(small_scene)
+    ts, _ = track_scene(scene, TrackConfig(), progress=False)
     summary = ts.metrics["summary"]
     obj = summary["object"]
     assert obj["eligible"] >= 5
@@ -288,6 +290,10 @@ def test_builtin_scene_check(small_scene):
     # Table, floor and walls are instances here: each of their tracks is marked, no object track is on one.
     assert summary["background_tracks"] >= 3 and summary["background_tracks_on_objects"] == 0
     assert summary["object_tracks_on_background"] <= 1
+    # One track per surface: table top, floor and each wall seen (the "wall" instance is four planes).
+    surf = surface_metrics(ts, scene)["summary"]
+    assert surf["surfaces"] >= 5 and surf["with_exactly_one_track"] == surf["surfaces"]
+    assert surf["tracks_on_surfaces"] == surf["surfaces"] == summary["background_tracks"]
 
 
 def test_metrics_count_duplicates_spurious_tracks_and_switches(toy_scene):
@@ -535,3 +541,87 @@ def test_what_holds_a_surface_up_is_background_what_stands_beside_or_on_it_is_no
     assert not _under_a_surface(on_top, tol, surfaces, {1: top}, centres, 0.8)
     # Seen from below (cameras under the plane) the same leg is in front of the surface: not marked.
     assert not _under_a_surface(leg, tol, surfaces, {1: top}, centres * [1, 1, -1], 0.8)
+
+
+def test_background_pixels_regroup_into_one_track_per_plane(toy_scene):
+    """Two background tracks that each went round the room's corner (left and right halves of floor and
+    wall, as proposals at a corner do) become one floor track and one wall track; objects untouched."""
+    from saaf.track.base import FrameData
+    from saaf.track.tracker import TrackConfig, mark_background
+
+    frames = list(range(len(toy_scene.frames)))
+    gts = {f: toy_scene.load_instance(f) for f in frames}
+    maps = {}
+    for f, gt in gts.items():
+        m = np.where(gt > WALL_ID, gt, 0).astype(np.int32)  # objects keep their ids as track ids
+        left = np.zeros_like(m, bool)
+        left[:, : m.shape[1] // 2] = True
+        m[(gt >= FLOOR_ID) & (gt <= WALL_ID) & left] = 10
+        m[(gt >= FLOOR_ID) & (gt <= WALL_ID) & ~left] = 11
+        maps[f] = m
+
+    def check(cfg: TrackConfig) -> tuple[dict, dict]:
+        out, kinds, stats = mark_background(
+            {f: m.copy() for f, m in maps.items()}, FrameData(toy_scene), frames, cfg
+        )
+        bg = sorted(t for t, k in kinds.items() if k == "background")
+        share = {}
+        for t in bg:
+            gt = np.concatenate([gts[f][out[f] == t] for f in frames])
+            share[t] = {g: float((gt == g).mean()) for g in (FLOOR_ID, WALL_ID)}
+        return share, {"out": out, "kinds": kinds, "stats": stats}
+
+    share, info = check(TrackConfig())
+    assert info["stats"]["surface_planes"] == 2 and len(share) == 2
+    assert sorted(max(s, key=s.get) for s in share.values()) == [FLOOR_ID, WALL_ID]
+    assert all(max(s.values()) > 0.98 for s in share.values())
+    out = info["out"]
+    for g in [sp[0] for sp in SPHERES] + [b[0] for b in BOXES]:  # each object still exactly its own track
+        held = {int(x) for f in frames for x in np.unique(out[f][gts[f] == g])}
+        assert len(held) == 1 and info["kinds"].get(held.pop(), "object") == "object"
+        t = next(int(x) for f in frames for x in np.unique(out[f][gts[f] == g]))
+        assert all((gts[f][out[f] == t] == g).all() for f in frames)
+    # per_surface=False: the two corner tracks stay as tracked, each half floor, half wall.
+    share, _ = check(TrackConfig(per_surface=False))
+    assert len(share) == 2 and all(max(s.values()) < 0.9 for s in share.values())
+
+
+def test_a_pair_inside_one_proposal_merges_whichever_was_smaller():
+    """A duck tracked as head and body: one proposal held both in most frames, sometimes with the head
+    the smaller, sometimes the body; counted together that is enough, split apart it was not."""
+    from saaf.track.tracker import FrameEvents, _merge_contained
+
+    maps = {f: np.array([[1, 1, 2, 2], [3, 3, 0, 0]], np.int32) for f in range(10)}
+    events = [FrameEvents(contained=[(2, 1)], refined={1}) for _ in range(4)]
+    events += [FrameEvents(contained=[(1, 2)], refined={2}) for _ in range(4)]
+    events += [FrameEvents(refined={1, 2, 3}) for _ in range(2)]
+    assert _merge_contained(maps, events) == 1
+    assert all(set(np.unique(m)) == {0, 3, int(m[0, 0])} and m[0, 0] == m[0, 2] for m in maps.values())
+    # Seen apart as often as together: no merge.
+    maps = {f: np.array([[1, 1, 2, 2]], np.int32) for f in range(8)}
+    events = [FrameEvents(contained=[(2, 1)], refined={1}) for _ in range(2)]
+    events += [FrameEvents(contained=[(1, 2)], refined={2}) for _ in range(2)]
+    events += [FrameEvents(refined={1, 2}) for _ in range(4)]
+    assert _merge_contained(maps, events) == 0
+
+
+def test_a_large_second_proposal_inside_a_refined_track_starts_its_own():
+    """A loaf and the apple against it were one proposal in the first view: in the next, the loaf's
+    proposal refines the track and the apple's (a third of it) starts a track; a handle-sized fragment
+    still joins, and split_frac 0 keeps the old behaviour."""
+    from saaf.track.tracker import TrackConfig, associate
+
+    shape = (40, 40)
+    loaf = np.zeros(shape, bool)
+    loaf[5:25, 5:25] = True  # 400 px
+    apple = np.zeros(shape, bool)
+    apple[5:17, 25:35] = True  # 120 px
+    handle = np.zeros(shape, bool)
+    handle[27:31, 10:14] = True  # 16 px, below the loaf
+    track = loaf | apple | handle
+    cfg = TrackConfig(min_area=0.005)
+    id_map, next_id, stats, _ = associate({1: track}, [loaf, apple, handle], 2, cfg)
+    assert stats["split"] == 1 and next_id == 3
+    assert (id_map[apple] == 2).all() and (id_map[loaf] == 1).all() and (id_map[handle] == 1).all()
+    id_map, next_id, stats, _ = associate({1: track}, [loaf, apple, handle], 2, TrackConfig(split_frac=0.0))
+    assert stats["split"] == 0 and next_id == 2 and (id_map[track] == 1).all()

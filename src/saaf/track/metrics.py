@@ -170,3 +170,96 @@ def format_table(metrics: dict[str, Any]) -> str:
             f"object tracks on background: {s['object_tracks_on_background']}"
         )
     return "\n".join(lines)
+
+
+def surface_metrics(
+    tracks, scene: Scene, min_frac: float = 0.03, max_planes: int = 8, stride: int = 4
+) -> dict[str, Any]:
+    """Background surfaces -> tracks (reporting only; reads the ground truth and depth).
+
+    The ground truth names the background by instance (table, floor, "wall" for all four walls) or not
+    at all (id 0); the tracker should give one track per *surface*: per plane. So each background id's
+    pixels (every ``stride``-th, fused over the tracked frames) are split into planes by sequential
+    RANSAC (``fit_plane``, 1 % of depth; planes holding at least ``min_frac`` of that id's points), and
+    every background pixel belongs to its id's nearest plane. A surface's tracks are the tracks whose
+    own majority (objects and surfaces counted) is that surface. Needs depth; {} without.
+    """
+    from saaf.track.offline import fit_plane
+
+    frames = tracks.frames
+    bg_ids = sorted({i.id for i in scene.instances if i.kind == "background"} | {scene.background_id})
+    labels = {i.id: i.label for i in scene.instances}
+    world: dict[int, np.ndarray] = {}
+    gts: dict[int, np.ndarray] = {}
+    fused: dict[int, list[np.ndarray]] = {}
+    for f in frames:
+        d = scene.load_depth(f)
+        if d is None:
+            return {}
+        gts[f] = scene.load_instance(f).astype(np.int64)
+        world[f] = scene.frames[f].camera.unproject(d)
+        valid = d > 0
+        for b in bg_ids:
+            sel = (gts[f] == b) & valid
+            keep = np.zeros_like(sel)
+            keep[::stride, ::stride] = sel[::stride, ::stride]
+            if keep.any():
+                fused.setdefault(b, []).append(np.concatenate([world[f][keep], d[keep][:, None]], 1))
+    planes: dict[int, list[tuple[np.ndarray, float]]] = {}
+    for b, chunks in fused.items():
+        p = np.concatenate(chunks)
+        pts, tol = p[:, :3], 0.01 * p[:, 3]
+        left = np.ones(len(pts), bool)
+        found = []
+        while len(found) < max_planes and left.sum() >= max(min_frac * len(pts), 50):
+            n, d, _, _ = fit_plane(pts[left], tol[left])
+            on = left & (np.abs(pts @ n + d) < tol)
+            if on.sum() < max(min_frac * len(pts), 50):
+                break
+            found.append((n, d))
+            left &= ~on
+        if found:
+            planes[b] = found
+    # Surface code per pixel: object id * 16, or background id * 16 + 1 + plane index.
+    joint: dict[tuple[int, int], int] = {}
+    for f in frames:
+        code = gts[f] * 16
+        for b, ps in planes.items():
+            m = gts[f] == b
+            dist = np.stack([np.abs(world[f][m] @ n + d) for n, d in ps], 1)
+            code[m] = b * 16 + 1 + np.argmin(dist, 1)
+        pair = code * (1 << 20) + tracks.id_map(f)
+        keys, counts = np.unique(pair, return_counts=True)
+        for key, c in zip(keys, counts, strict=True):
+            k = (int(key >> 20), int(key & ((1 << 20) - 1)))
+            joint[k] = joint.get(k, 0) + int(c)
+    major: dict[int, int] = {}
+    for t in tracks.ids:
+        cands = {s: n for (s, tt), n in joint.items() if tt == t}
+        if cands:
+            major[t] = max(cands, key=lambda s: (cands[s], -s))
+    kind = {t.id: t.kind for t in tracks.tracks}
+    rows = []
+    for b, ps in planes.items():
+        for k in range(len(ps)):
+            s = b * 16 + 1 + k
+            area = sum(n for (ss, _), n in joint.items() if ss == s)
+            mine = [t for t, m in major.items() if m == s]
+            best = max((joint.get((s, t), 0) for t in tracks.ids), default=0)
+            rows.append(
+                {
+                    "surface": f"{labels.get(b, 'background id ' + str(b))} plane {k + 1}",
+                    "pixels": area,
+                    "tracks": len(mine),
+                    "marked_background": sum(1 for t in mine if kind[t] == "background"),
+                    "largest_track_share": round(best / area, 4) if area else 0.0,
+                }
+            )
+    return {
+        "surfaces": rows,
+        "summary": {
+            "surfaces": len(rows),
+            "with_exactly_one_track": sum(1 for r in rows if r["tracks"] == 1),
+            "tracks_on_surfaces": sum(r["tracks"] for r in rows),
+        },
+    }

@@ -45,6 +45,9 @@ class TrackConfig:
             other's (needs depth).
         merge_voxel: voxel edge for that test, as a fraction of the median scene depth.
         top_k: number of largest-area frames listed per track (for labelling).
+        split_frac: a proposal lying inside a track that another proposal of the same frame refines
+            starts a track of its own when its area is at least this fraction of the refining one's
+            (and at least ``min_area``); 0: never (such proposals join the track, as fragments do).
         background: mark background surfaces (needs depth; geometry only, never ground truth). A track is a
             surface (table top, floor, wall) when its 3-D points fused over all its frames lie on one plane,
             or two (a track round a room's corner), its mask touches the image border and spans much of
@@ -55,6 +58,8 @@ class TrackConfig:
             same fraction decides joining a surface and lying beneath one.
         surface_border: fraction of its frames in which a surface's mask touches the image border.
         surface_span: fraction of the image width or height a surface's mask spans in its largest frame.
+        per_surface: regroup the background tracks' pixels into one track per surface plane (table top,
+            floor, each wall; see ``_one_track_per_plane``); False keeps them as tracked.
         offline, offline_propagation, sam2: backend settings.
     """
 
@@ -68,10 +73,12 @@ class TrackConfig:
     merge_overlap: float = 0.5
     merge_voxel: float = 0.01
     top_k: int = 5
+    split_frac: float = 0.3
     background: bool = True
     surface_planar: float = 0.8
     surface_border: float = 0.5
     surface_span: float = 0.5
+    per_surface: bool = True
     offline: OfflineSegmenterConfig = field(default_factory=OfflineSegmenterConfig)
     offline_propagation: OfflinePropagatorConfig = field(default_factory=OfflinePropagatorConfig)
     sam2: Sam2Config = field(default_factory=Sam2Config)
@@ -85,6 +92,7 @@ class TrackConfig:
             "absorb_frac",
             "min_area",
             "merge_overlap",
+            "split_frac",
             "surface_planar",
             "surface_border",
             "surface_span",
@@ -304,7 +312,7 @@ def associate(
     Returns the [H, W] int32 id map (None when there is nothing in either), the next free track id,
     counts of what happened (refined, absorbed, new, ignored proposals) and the frame's merge evidence.
     """
-    stats = {"refined": 0, "absorbed": 0, "new": 0, "ignored": 0}
+    stats = {"refined": 0, "absorbed": 0, "split": 0, "new": 0, "ignored": 0}
     events = FrameEvents()
     shape = next(iter(propagated.values())).shape if propagated else proposals[0].shape if proposals else None
     if shape is None:
@@ -313,6 +321,8 @@ def associate(
     P = np.stack([p.reshape(-1) for p in proposals]).astype(np.float32) if proposals else None
     T = np.stack([propagated[t].reshape(-1) for t in tids]).astype(np.float32) if tids else None
     assigned: dict[int, list[int]] = {}
+    refining: dict[int, list[int]] = {}  # track -> the proposals that refined it (IoU >= refine_iou)
+    absorbed: set[int] = set()
     new: list[int] = []
     if P is not None:
         a_p = P.sum(1)
@@ -328,9 +338,11 @@ def associate(
             c = int(np.argmax(inter[k]))
             if iou[k, b] >= cfg.refine_iou:
                 assigned.setdefault(b, []).append(int(k))
+                refining.setdefault(b, []).append(int(k))
                 stats["refined"] += 1
             elif inter[k, c] >= cfg.absorb_frac * a_p[k]:
                 assigned.setdefault(c, []).append(int(k))
+                absorbed.add(int(k))
                 stats["absorbed"] += 1
             elif inter[k, c] >= 0.8 * a_t[c]:
                 # The track lies inside the proposal: the object came into view further.
@@ -340,6 +352,22 @@ def associate(
                 new.append(int(k))
             else:
                 stats["ignored"] += 1
+    if cfg.split_frac > 0 and P is not None:
+        # A proposal lying inside a track that another proposal of this frame already refines is a
+        # second thing when it is large: two touching objects that one proposal covered in the first
+        # view they were seen in (a loaf and the apple against it) stayed one track for all 21 frames,
+        # every later proposal of the apple absorbed into the loaf's track. A small one stays a
+        # fragment (a mug's handle cut off at the crease).
+        min_px = cfg.min_area * shape[0] * shape[1]
+        for j, ks in assigned.items():
+            ref_area = float(sum(a_p[k] for k in refining.get(j, [])))
+            if not ref_area:
+                continue
+            for k in [k for k in ks if k in absorbed and a_p[k] >= max(cfg.split_frac * ref_area, min_px)]:
+                ks.remove(k)
+                new.append(k)
+                stats["absorbed"] -= 1
+                stats["split"] += 1
     # Refined tracks take their proposals; tracks without a proposal keep their propagated masks on top
     # (an under-segmented proposal must not swallow them); new tracks only take unclaimed pixels.
     id_map = np.zeros(shape, np.int32)
@@ -381,7 +409,7 @@ def track_frames(
     scale = max(float(np.median(np.linalg.norm(centres - centres.mean(0), axis=1))), 1e-9)
     maps: dict[int, np.ndarray] = {}
     no_proposals: list[int] = []
-    totals = {"refined": 0, "absorbed": 0, "new": 0, "ignored": 0}
+    totals = {"refined": 0, "absorbed": 0, "split": 0, "new": 0, "ignored": 0}
     events: list[FrameEvents] = []
     next_id = 1
     for f in tqdm(order, desc=f"track ({segmenter.name})", unit="frame", disable=not progress):
@@ -411,36 +439,52 @@ def _merge_contained(
 ) -> int:
     """Relabel a track as the one whose proposals kept containing it (in place; returns merges).
 
-    Merged when that happened in at least ``min_votes`` frames, in ``min_share`` of the frames the small
-    track is in, and more often than the two were refined apart: one leaky proposal (a wall plane
+    Merged when one proposal held both in at least ``min_votes`` frames, in ``min_share`` of the frames
+    both are in, and more often than the two were refined apart: one leaky proposal (a wall plane
     reaching over a strip of floor) is no evidence, a handle inside its mug's proposal view after view is.
+
+    A vote counts for the pair whichever of the two was the smaller that frame, and the share is of the
+    frames both are in (votes can come from no other): a duck tracked as head and body lay inside one
+    whole-duck proposal in 17 of 21 frames, the head the smaller in 5 and the body in 12, and neither
+    direction alone reached 0.6 of 21 (measured on the suite's apples_mugs seed 12; on the built-in
+    scene the duck's second track, in 13 of the 21 frames, was inside the first's proposal in 11).
+    The one of the pair that was the smaller more often joins the other.
     """
-    votes: dict[tuple[int, int], int] = {}
+    directed: dict[tuple[int, int], int] = {}
     for ev in events:
         for pair in set(ev.contained):
-            votes[pair] = votes.get(pair, 0) + 1
-    present: dict[int, int] = {}
-    for m in maps.values():
+            directed[pair] = directed.get(pair, 0) + 1
+    votes: dict[tuple[int, int], int] = {}
+    for (a, b), n in directed.items():
+        back = directed.get((b, a), 0)
+        if n > back or (n == back and a < b):
+            votes[(a, b)] = n + back
+    frames_of: dict[int, set[int]] = {}
+    for f, m in maps.items():
         for t in np.unique(m):
-            present[int(t)] = present.get(int(t), 0) + 1
+            frames_of.setdefault(int(t), set()).add(f)
     target: dict[int, int] = {}
     for (small, big), n in sorted(votes.items(), key=lambda kv: -kv[1]):
+        if small in target or root_of(target, big) == small:
+            continue
         apart = sum(1 for ev in events if small in ev.refined and big in ev.refined)
-        enough = n >= min_votes and n >= min_share * present.get(small, 0)
-        if enough and n > apart and small not in target:
+        both = len(frames_of.get(small, set()) & frames_of.get(big, set()))
+        if n >= min_votes and n >= min_share * both and n > apart:
             target[small] = big
-
-    def root(t: int) -> int:
-        seen = set()
-        while t in target and t not in seen:
-            seen.add(t)
-            t = target[t]
-        return t
 
     for m in maps.values():
         for small in target:
-            m[m == small] = root(small)
+            m[m == small] = root_of(target, small)
     return len(target)
+
+
+def root_of(target: dict[int, int], t: int) -> int:
+    """Follow ``target`` (track -> the track it joins) from ``t`` to the end of the chain."""
+    seen = set()
+    while t in target and t not in seen:
+        seen.add(t)
+        t = target[t]
+    return t
 
 
 def merge_and_filter(
@@ -562,8 +606,14 @@ def _merge_3d(maps: dict[int, np.ndarray], frames: FrameData, cfg: TrackConfig) 
             # An object standing on a surface shares the voxels of its base with it, and a small one
             # little else: a flat track takes in only what lies on its plane (same_plane above).
             on_surface = planes[b] is not None and planes[a] is None
+            # Two tracks side by side in most of the smaller one's frames are two things: tracks of one
+            # thing share voxels because one was picked up again where the other was lost, never in the
+            # same frame. Without this test a blue can and the blue mug it touches, both tracked in all
+            # 21 frames, merged on the voxels of the few boundary pixels one leaked onto the other.
+            together = len(frames_of[a] & frames_of[b]) >= 0.5 * min(len(frames_of[a]), len(frames_of[b]))
             shared = np.intersect1d(vox[a], vox[b], assume_unique=True).size
-            if same_plane or respawned or (not on_surface and shared >= cfg.merge_overlap * vox[a].size):
+            overlap = not on_surface and not together and shared >= cfg.merge_overlap * vox[a].size
+            if same_plane or respawned or overlap:
                 parent[root(a)] = root(b)
                 merges += 1
     if merges:
@@ -617,10 +667,11 @@ def _under_a_surface(
     surface_points: dict[int, np.ndarray],
     centres: np.ndarray,
     frac: float,
-) -> bool:
-    """Whether ``frac`` of [N, 3] points lie on the far side of a surface's plane from the cameras and
-    inside that surface's extent (a table's legs, under its top): no camera can see an object standing
-    on that surface there, and what holds a surface up is part of the background."""
+) -> int | None:
+    """The surface (its track id) ``frac`` of [N, 3] points lie beneath: on the far side of its plane
+    from the cameras and inside its extent (a table's legs, under its top); None when there is none. No
+    camera can see an object standing on that surface there, and what holds a surface up is part of the
+    background."""
     for s, planes in surfaces.items():
         for n, d in planes:
             side = np.sign(np.median(centres @ n + d))
@@ -639,8 +690,8 @@ def _under_a_surface(
             q = points @ axes
             inside = np.all((q >= lo) & (q <= hi), 1)
             if np.mean(below & inside) >= frac:
-                return True
-    return False
+                return s
+    return None
 
 
 def mark_background(
@@ -674,6 +725,7 @@ def mark_background(
         if planes:
             surfaces[t] = planes
     kinds = {t: "background" for t in surfaces}
+    under: dict[int, int] = {}  # background track -> the surface it lies beneath
     centres = np.array([frames.camera(f).center for f in maps])
     target: dict[int, int] = {}
     for t in areas:
@@ -686,22 +738,151 @@ def mark_background(
             target[t] = s_best  # a piece of that surface tracked apart (a strip of floor between objects)
         elif np.mean(np.any(np.stack(list(on.values())), 0)) >= cfg.surface_planar:
             kinds[t] = "background"  # on several surfaces at once: a room corner, a table edge on the floor
-        elif _under_a_surface(pts[t], tol, surfaces, pts, centres, cfg.surface_planar):
+        elif (below := _under_a_surface(pts[t], tol, surfaces, pts, centres, cfg.surface_planar)) is not None:
             kinds[t] = "background"  # beneath a surface the cameras look down on: the table's legs
-    if target:
+            under[t] = below
+    planes_found = 0
+    if target or (cfg.per_surface and surfaces):
         lut = np.arange(max(areas) + 1, dtype=np.int32)
         for t, s in target.items():
             lut[t] = s
         maps = {f: lut[m] for f, m in maps.items()}
+        if cfg.per_surface and surfaces:
+            maps, kinds, planes_found = _one_track_per_plane(maps, kinds, frames, surfaces, pts, zs, under)
         areas = _areas(maps)
         maps, new_ids = _renumber(maps, areas, list(areas), order)
         kinds = {new_ids[t]: k for t, k in kinds.items() if t in new_ids}
     stats = {
         "surfaces": len(surfaces),
+        "surface_planes": planes_found,
         "joined_surface": len(target),
         "background": sum(1 for k in kinds.values() if k == "background"),
     }
     return maps, kinds, stats
+
+
+def _plane_clusters(
+    surfaces: dict[int, list[tuple[np.ndarray, float]]],
+    pts: dict[int, np.ndarray],
+    zs: dict[int, np.ndarray],
+    max_deg: float = 10.0,
+) -> tuple[list[tuple[np.ndarray, float]], dict[int, int]]:
+    """The distinct planes of the surface tracks: planes of different tracks (or of one track's two)
+    that are coplanar (normals within ``max_deg``, and each one's points within the flatness tolerance
+    of the other's plane in the median) are one; each is refitted on all their points. Returns the
+    planes and {surface track: index of its largest plane}."""
+    items = []  # (surface track, normal, offset, its points on that plane, their tolerances)
+    for s, planes in surfaces.items():
+        tol = FLAT_TOL * zs[s]
+        for n, d in planes:
+            on = np.abs(pts[s] @ n + d) < tol
+            if on.sum() >= 3:
+                items.append((s, n, d, pts[s][on], tol[on]))
+    parent = list(range(len(items)))
+
+    def root(i: int) -> int:
+        while parent[i] != i:
+            i = parent[i]
+        return i
+
+    cos_tol = np.cos(np.deg2rad(max_deg))
+    for i, (_, ni, di, pi, ti) in enumerate(items):
+        for j in range(i + 1, len(items)):
+            _, nj, dj, pj, tj = items[j]
+            if (
+                abs(ni @ nj) > cos_tol
+                and np.median(np.abs(pi @ nj + dj) / ti) < 1.0
+                and np.median(np.abs(pj @ ni + di) / tj) < 1.0
+            ):
+                parent[root(j)] = root(i)
+    roots = sorted({root(i) for i in range(len(items))})
+    planes = []
+    for r in roots:
+        members = [k for k in range(len(items)) if root(k) == r]
+        p = np.concatenate([items[k][3] for k in members])
+        t = np.concatenate([items[k][4] for k in members])
+        n, d, _, _ = fit_plane(p, t)
+        planes.append((n, d))
+    largest: dict[int, int] = {}
+    for s in surfaces:
+        mine = [k for k in range(len(items)) if items[k][0] == s]
+        if mine:
+            k = max(mine, key=lambda k: len(items[k][3]))
+            largest[s] = roots.index(root(k))
+    return planes, largest
+
+
+def _one_track_per_plane(
+    maps: dict[int, np.ndarray],
+    kinds: dict[int, str],
+    frames: FrameData,
+    surfaces: dict[int, list[tuple[np.ndarray, float]]],
+    pts: dict[int, np.ndarray],
+    zs: dict[int, np.ndarray],
+    under: dict[int, int],
+) -> tuple[dict[int, np.ndarray], dict[int, str], int]:
+    """Regroup the pixels of the background tracks into one track per surface plane (table top, floor,
+    each wall). Returns new maps, kinds and the number of planes.
+
+    Tracking follows the proposals, and a proposal at a room's corner or a far, grazing strip of floor
+    often spans two surfaces, or a surface is picked up again in a later view as a new track: measured
+    on the suite's instance-background scenes, a floor in two or three tracks, each also holding a
+    third of a wall. Geometry decides instead: every background pixel goes to the nearest distinct plane
+    of the surface tracks (``_plane_clusters``) whose flatness tolerance it is within (1 % of its depth);
+    a pixel on none of them (a table's edge face, a leg) goes to the plane most of its own track's
+    pixels went to, or, for a track with none on a plane, the plane of the surface it lies beneath.
+    A background track with neither keeps its own id. Object tracks are never touched.
+    """
+    planes, largest = _plane_clusters(surfaces, pts, zs)
+    bg = np.array(sorted(t for t, k in kinds.items() if k == "background"), np.int32)
+    if not planes or not bg.size:
+        return maps, kinds, 0
+    normals = np.stack([n for n, _ in planes])  # [C, 3]
+    offsets = np.array([d for _, d in planes])
+
+    def nearest(f: int, sel: np.ndarray) -> np.ndarray:
+        """Index of the plane each selected pixel of frame ``f`` lies on, -1 where none."""
+        depth = frames.require_depth(f)
+        world = frames.camera(f).unproject(depth)[sel]
+        z = depth[sel]
+        r = np.abs(world @ normals.T + offsets) / np.maximum(FLAT_TOL * z, 1e-9)[:, None]
+        best = np.argmin(r, 1)
+        best[(r[np.arange(len(r)), best] >= 1.0) | (z <= 0)] = -1
+        return best
+
+    votes = {int(t): np.zeros(len(planes), np.int64) for t in bg}
+    on_plane: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+    for f, m in maps.items():
+        sel = np.isin(m, bg)
+        best = nearest(f, sel)
+        on_plane[f] = (sel, best)
+        ids = m[sel]
+        for t in np.unique(ids):
+            b = best[ids == t]
+            votes[int(t)] += np.bincount(b[b >= 0], minlength=len(planes))
+    fallback: dict[int, int] = {}
+    for t in bg:
+        t = int(t)
+        if votes[t].sum():
+            fallback[t] = int(np.argmax(votes[t]))
+        elif t in under and under[t] in largest:
+            fallback[t] = largest[under[t]]
+    base = max(int(m.max()) for m in maps.values()) + 1
+    out = {}
+    for f, m in maps.items():
+        sel, best = on_plane[f]
+        ids = m[sel]
+        fb = np.array([fallback.get(int(t), -1) for t in ids], np.int64) if ids.size else ids
+        plane = np.where(best >= 0, best, fb)
+        new = m.copy()
+        new[sel] = np.where(plane >= 0, base + plane, ids)
+        out[f] = new
+    new_kinds = {t: k for t, k in kinds.items() if k != "background"}
+    present = set(np.unique(np.concatenate([np.unique(m) for m in out.values()])).tolist())
+    for t in present:
+        if t >= base or t in kinds and kinds[t] == "background":
+            new_kinds[int(t)] = "background"
+    return out, new_kinds, len(planes)
 
 
 def build_backends(
