@@ -256,3 +256,44 @@ def test_features_cli_with_simulated_options(tmp_path):
         app, ["features", str(run.path), "--encoder", "simulated", "--simulated", "nois", "1"]
     )
     assert isinstance(r.exception, SaafError) and "--sim" in str(r.exception)
+
+
+class ConstantEncoder:
+    """A third encoder for the registry test: every crop and text maps to the same unit vector."""
+
+    name, dim, simulated = "constant", 4, False
+
+    def __init__(self, value: float = 1.0) -> None:
+        self.value = value
+
+    def encode_images(self, crops):
+        return np.tile(np.float32([1, 0, 0, 0]), (len(crops), 1))
+
+    def encode_texts(self, texts):
+        return np.tile(np.float32([1, 0, 0, 0]), (len(texts), 1))
+
+    def options(self) -> dict:
+        return {"value": self.value}
+
+
+def test_a_registered_encoder_runs_the_stage_and_answers_query_texts(tmp_path, monkeypatch):
+    """A new encoder is its module plus one registration line: the stage builds it by name, records its
+    options, and load_encoder_for rebuilds it; an unknown name lists the registered ones."""
+    from saaf.encode.stage import ENCODERS
+    from saaf.errors import SaafError
+    from saaf.label import LabelConfig, run_label
+    from saaf.registry import Backend
+
+    monkeypatch.setitem(
+        ENCODERS, "constant", Backend(f"{__name__}:ConstantEncoder", lambda cfg: {"value": 2.0})
+    )
+    run = make_run(tmp_path)
+    run_label(run, LabelConfig(backend="offline"))
+    res = run_features(run, FeaturesConfig(encoder="constant"))
+    meta = json.loads((res.dir / "features.json").read_text())
+    assert meta["encoder"] == "constant" and meta["options"] == {"value": 2.0}
+    assert meta["num_image"] > 0 and meta["dim"] == 4
+    again = load_encoder_for(run)
+    assert isinstance(again, ConstantEncoder) and again.value == 2.0
+    with pytest.raises(SaafError, match="unknown encoder 'nope'; choose one of clip, simulated, constant"):
+        FeaturesConfig(encoder="nope")

@@ -214,3 +214,48 @@ def test_a_track_the_tracker_marks_background_gets_no_object_labels(tmp_path):
     mug = next(i for i in data["instances"] if i["track_id"] == 5)
     assert mug["kind"] == "background" and {lab["text"] for lab in mug["labels"]} == set(BACKGROUND_LABELS)
     assert "blue mug" not in data["shared"] and sorted(data["shared"]["surface"]) == [5, 9, 11]
+
+
+class FixedLabeller:
+    """A third labeller for the registry test: one specific label per track, 'thing <id>'."""
+
+    name, simulated = "fixed", False
+
+    def __init__(self, prefix: str) -> None:
+        self.prefix = prefix
+
+    def label(self, views):
+        from saaf.label import Label
+
+        return [Label(f"{self.prefix} {views.track_id}", "specific"), Label("thing", "category")]
+
+    def kind(self, views) -> str:
+        return "object"
+
+
+def test_a_registered_labeller_runs_the_stage(tmp_path, monkeypatch):
+    """A new labeller is its module plus one registration line; labels.json reads back through the one
+    reader (read_labels), and every track shares the category label."""
+    from saaf.label import labels_by_track, read_labels
+    from saaf.label.stage import LABELLERS
+    from saaf.registry import Backend
+
+    monkeypatch.setitem(
+        LABELLERS, "fixed", Backend(f"{__name__}:FixedLabeller", lambda cfg: {"prefix": "item"})
+    )
+    run = make_run(tmp_path)
+    run_label(run, LabelConfig(backend="fixed"))
+    data = read_labels(run.require("labels"))
+    by_track = labels_by_track(data)
+    assert sorted(by_track) == [3, 5, 7, 9]
+    assert by_track[7][0] == {"text": "item 7", "level": "specific"}
+    assert sorted(data["shared"]["thing"]) == [3, 5, 7, 9]
+
+
+def test_read_labels_names_the_file_of_a_bad_layout(tmp_path):
+    from saaf.label import read_labels
+
+    bad = tmp_path / "labels.json"
+    bad.write_text(json.dumps({"instances": [{"track_id": "x", "labels": []}]}))
+    with pytest.raises(SaafError, match=r"labels\.json: not a labels\.json of the documented layout"):
+        read_labels(tmp_path)

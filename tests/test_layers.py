@@ -34,10 +34,7 @@ APP = len(LAYERS) - 1
 
 # Edges that close a circle or run up the layers in code another change owns, left to it: each is
 # reported by test_known_edges_are_gone (xfail) until it is removed, and skipped by the tests above.
-KNOWN: set[tuple[str, str]] = {
-    # room.py imports generate's camera helpers lazily; generate.py imports room (scene/synth, in progress).
-    ("saaf.scene.synth.room", "saaf.scene.synth.generate"),
-}
+KNOWN: set[tuple[str, str]] = set()
 
 
 def module_name(path: Path) -> str:
@@ -125,6 +122,7 @@ def test_no_import_circles_between_modules() -> None:
 
 
 @pytest.mark.xfail(reason="edges owned by other changes (KNOWN); remove them from KNOWN once they are gone")
+@pytest.mark.skipif(not KNOWN, reason="no known edge left")
 def test_known_edges_are_gone() -> None:
     present = {(a, b) for a, b, _ in imports()}
     assert not KNOWN & present, sorted(KNOWN & present)

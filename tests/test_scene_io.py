@@ -398,3 +398,31 @@ def test_nerfstudio_applied_transform_moves_colmap_points(tmp_path):
     scene.points_rgb = np.array([[1, 2, 3]], np.uint8)
     write_colmap(scene, root / "sparse" / "0")
     np.testing.assert_allclose(load_scene(root).points_xyz, [[1.0, 3.0, -2.0]])
+
+
+def test_a_registered_format_is_detected_before_the_later_ones_and_read(tmp_path, monkeypatch):
+    """A new layout is a detect/read pair plus one registration line: load_scene detects it in registry
+    order, SceneSpec accepts its name, and an unknown name lists the registered ones."""
+    from saaf.scene.formats import FORMATS, SceneFormat
+    from saaf.scene.formats.transforms import read_transforms
+    from saaf.scene.load import SceneSpec
+
+    root = make_scene(tmp_path / "s")
+    (root / "transforms.json").rename(root / "cameras.mine.json")
+
+    def read(r: Path, background):
+        scene = read_transforms(r / "cameras.mine.json", background)
+        scene.source_format = "mine"
+        return scene, [r / "cameras.mine.json"]
+
+    with pytest.raises(SaafError, match="unknown scene format"):
+        load_scene(root)
+    monkeypatch.setitem(FORMATS, "mine", SceneFormat(lambda r: (r / "cameras.mine.json").is_file(), read))
+    scene = load_scene(root)
+    assert scene.source_format == "mine" and len(scene) == 4
+    assert root / "cameras.mine.json" in scene.meta_files
+    assert SceneSpec(root, format="mine").load().source_format == "mine"
+    with pytest.raises(
+        SaafError, match="unknown scene format 'nope'; choose one of transforms, nerf-synthetic"
+    ):
+        SceneSpec(root, format="nope")

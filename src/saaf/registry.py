@@ -8,9 +8,9 @@ a CUDA extension) costs nothing to a run that does not use it.
 from __future__ import annotations
 
 import importlib
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Generic, TypeVar
+from typing import Any, TypeVar
 
 from saaf.errors import SaafError
 
@@ -50,30 +50,20 @@ class Backend:
         return load_object(self.target)(**options)
 
 
-class Registry(Generic[E]):
-    """Name -> entry in registration order; an unknown name is a SaafError naming the option and the
-    registered names."""
+class Registry(dict[str, E]):
+    """Name -> entry in registration order (a dict); an unknown name is a SaafError naming the option
+    and the registered names."""
 
     def __init__(self, kind: str, option: str) -> None:
+        super().__init__()
         self.kind, self.option = kind, option
-        self._entries: dict[str, E] = {}
 
     def register(self, name: str, entry: E) -> E:
-        if name in self._entries:
+        """Add ``entry`` under ``name`` (a name registered already is an error, not a silent override)."""
+        if name in self:
             raise SaafError(name, f"a {self.kind} of this name is registered already")
-        self._entries[name] = entry
+        self[name] = entry
         return entry
 
-    def __getitem__(self, name: str) -> E:
-        if name not in self._entries:
-            raise SaafError(self.option, f"unknown {self.kind} {name!r}; choose one of {', '.join(self)}")
-        return self._entries[name]
-
-    def __contains__(self, name: object) -> bool:
-        return name in self._entries
-
-    def __iter__(self) -> Iterator[str]:
-        return iter(self._entries)
-
-    def __len__(self) -> int:
-        return len(self._entries)
+    def __missing__(self, name: str) -> E:
+        raise SaafError(self.option, f"unknown {self.kind} {name!r}; choose one of {', '.join(self)}")

@@ -114,7 +114,7 @@ def load_encoder_for(run: Run | str | Path) -> Encoder:
     meta = read_json(run.require("features") / "features.json")
     options = dict(meta.get("options", {}))
     if ENCODERS[meta["encoder"]].needs_scene:
-        options["scene"] = run.load_scene()
+        options["scene"] = run.scene()
     encoder = get_encoder(meta["encoder"], **options)
     made, now = meta.get("checkpoint"), _provenance(encoder)
     if made and now and any(made.get(k) != now.get(k) for k in ("commit", "sha1")):
@@ -188,7 +188,11 @@ def run_features(run: Run, cfg: FeaturesConfig, force: bool = False) -> StageRes
     entry = ENCODERS[cfg.encoder]
 
     def build(out: Path, work: Path) -> dict:
-        scene = run.load_scene()
+        scene = run.scene()
+        if entry.needs_ground_truth and not (scene.instances and scene.has_instances):
+            raise SaafError(
+                scene.root, f"the {cfg.encoder} encoder needs ground truth (scene.json and instance/)"
+            )
         from saaf.track import TrackSet
 
         tracks = TrackSet.load(run.require("tracks"))

@@ -48,7 +48,7 @@ def run_ablation(
     from saaf.query import LanguageField
     from saaf.space.calibrate import auroc
 
-    scene = run.load_scene()
+    scene = run.scene()
     queries = eval_queries(scene, cfg)
     views = select_views(scene, cfg.views)
     specific = specific_indices(queries)

@@ -69,7 +69,7 @@ def evaluate(run: Run, cfg: EvalConfig, progress: bool = True) -> tuple[dict[str
     from saaf.track import TrackSet
 
     cfg.validate()
-    scene = run.load_scene()
+    scene = run.scene()
     gt_of = track_to_gt(scene, TrackSet.load(run.require("tracks")))
     queries = eval_queries(scene, cfg)
     views = select_views(scene, cfg.views)

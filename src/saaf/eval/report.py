@@ -159,6 +159,7 @@ def models_used(run) -> dict[str, str]:
     """What made the run's tracks, labels and features, as the stages recorded it (issue 17): SAM2 and CLIP
     checkpoints with their hub commit or content hash, the VLM's model, endpoint and prompt version."""
     from saaf.io import read_json
+    from saaf.label.base import read_labels
 
     def ident(p: dict) -> str:
         ref = p.get("commit") or p.get("sha1") or ""
@@ -173,7 +174,7 @@ def models_used(run) -> dict[str, str]:
         ("features", "features.json", "checkpoint"),
     ):
         path = run.stage_dir(stage) / name
-        meta = read_json(path) if path.is_file() else {}
+        meta = (read_labels(path) if stage == "labels" else read_json(path)) if path.is_file() else {}
         p = meta.get(key)
         if stage == "labels" and p and p.get("backend") == "vlm":
             out[stage] = f"{p['model']} at {p['base_url']} (prompts {p['prompts']})"
@@ -188,7 +189,7 @@ def models_used(run) -> dict[str, str]:
 
 def write_report(metrics: dict[str, Any], view_data: list, run) -> str:
     """The report page as one HTML string."""
-    scene = run.load_scene()
+    scene = run.scene()
     methods = list(metrics["methods"])
     for vd in view_data:
         vd.gt_masks = {q["text"]: np.isin(vd.gt, q["ids"]) for q in metrics["queries"]}

@@ -167,7 +167,7 @@ def run_label(run: Run, cfg: LabelConfig, force: bool = False) -> StageResult:
     entry = LABELLERS[cfg.backend]
 
     def build(out: Path, work: Path) -> dict:
-        scene = run.load_scene()
+        scene = run.scene()
         if entry.needs_ground_truth and not (scene.instances and scene.has_instances):
             raise SaafError(
                 scene.root, f"the {cfg.backend} labeller needs ground truth (scene.json and instance/)"
