@@ -101,6 +101,15 @@ def test_wrong_or_partial_checkpoints_are_refused(clip, tmp_path):
     )
     with pytest.raises(SaafError, match=r"\d+ missing, 0 unexpected .*its parameters would be random"):
         get_encoder("clip", model=str(part))
+    # Weights of something else beside CLIP's, beyond the tolerance; a few differing keys still load.
+    from saaf.hub import KEY_TOLERANCE
+
+    extra = {f"other_model.layer{i}.weight": torch.zeros(2) for i in range(KEY_TOLERANCE + 1)}
+    save_file({**weights, **extra}, part / "model.safetensors")
+    with pytest.raises(SaafError, match=rf"0 missing, {KEY_TOLERANCE + 1} unexpected"):
+        get_encoder("clip", model=str(part))
+    save_file({**weights, **dict(list(extra.items())[:KEY_TOLERANCE])}, part / "model.safetensors")
+    assert get_encoder("clip", model=str(part)).dim == clip.dim
     if not torch.cuda.is_available():
         with pytest.raises(SaafError, match="CUDA is not available"):
             get_encoder("clip", model=clip.model_id, device="cuda")

@@ -1,8 +1,9 @@
 """The real preset as a user with weights runs it, on tiny random CLIP and SAM2 checkpoints saved locally and
-a local stand-in for an OpenAI-compatible VLM: every stage end to end through the Python API and through
-``saaf fit`` with the model and endpoint options, a tracking stage killed part-way resumes from its saved
-frames, and a wrong checkpoint stops the fit before the splat with one error line. Recognition quality
-cannot be tested with random weights."""
+a local stand-in for an OpenAI-compatible VLM: every stage end to end through ``saaf fit`` with the model
+and endpoint options (the same config through the Python API finds every stage unchanged), a tracking
+stage killed part-way resumes from its saved frames, a rerun checks only what it will run, and a wrong
+checkpoint stops the fit before the splat with one error line. Recognition quality cannot be tested with
+random weights."""
 
 from __future__ import annotations
 
@@ -149,27 +150,20 @@ def _env() -> dict[str, str]:
 
 
 @pytest.fixture(scope="module")
-def real_run(scene, models, vlm, tmp_path_factory, monkeypatch_module):
-    """A run of every real-preset stage through the Python API."""
-    from saaf.app.fit import fit
-
-    monkeypatch_module.delenv("OPENAI_API_KEY", raising=False)
+def real_run(scene, models, vlm, tmp_path_factory):
+    """Every real-preset stage run end to end by ``saaf fit`` with the model and endpoint options."""
     out = tmp_path_factory.mktemp("real_run") / "run"
-    results = fit(scene, out, config=_config(*models, vlm[0]))
-    return out, results
-
-
-@pytest.fixture(scope="module")
-def monkeypatch_module():
-    mp = pytest.MonkeyPatch()
-    yield mp
-    mp.undo()
+    args = _cli_args(scene, out, *models, vlm[0])
+    proc = subprocess.run(args, capture_output=True, text=True, env=_env(), timeout=900)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    return out, proc.stdout
 
 
 def test_every_real_stage_runs_and_records_its_models(real_run, models, vlm):
-    out, results = real_run
-    assert [r.name for r in results] == ["splat", "tracks", "labels", "features", "autoencoder", "field"]
+    out, stdout = real_run
     meta = json.loads((out / "run.json").read_text())["stages"]
+    stages = ["splat", "tracks", "labels", "features", "autoencoder", "calibration", "field"]
+    assert list(meta) == stages and "skipped" not in stdout
     tracks = json.loads((out / "tracks" / "tracks.json").read_text())
     assert tracks["backend"] == "sam2" and len(tracks["tracks"]) >= 2
     sam2_id = meta["tracks"]["config"]["sam2_checkpoint"]
@@ -201,13 +195,19 @@ def test_every_real_stage_runs_and_records_its_models(real_run, models, vlm):
     assert res.norm is not None and np.isfinite(res.norm)
 
 
-def test_cli_with_the_model_and_endpoint_options_builds_the_same_run(real_run, scene, models, vlm):
-    """The command line's options make the config the API run used: every stage is unchanged."""
+def test_the_api_with_the_same_settings_finds_every_stage_unchanged(
+    real_run, scene, models, vlm, monkeypatch
+):
+    """The command line's options make the config that ``saaf.app.fit.fit`` is given here: every stage of
+    the CLI's run is skipped as unchanged."""
+    from saaf.app.fit import fit
+
     out, _ = real_run
     before = json.loads((out / "run.json").read_text())["stages"]
-    args = _cli_args(scene, out, *models, vlm[0])
-    proc = subprocess.run(args, capture_output=True, text=True, env=_env(), timeout=600)
-    assert proc.returncode == 0, proc.stderr[-2000:]
+    monkeypatch.delenv("OPENAI_API_KEY", raising=False)
+    results = fit(scene, out, config=_config(*models, vlm[0]))
+    assert [r.name for r in results] == ["splat", "tracks", "labels", "features", "autoencoder", "field"]
+    assert all(r.skipped for r in results)
     after = json.loads((out / "run.json").read_text())["stages"]
     assert {s: m["digest"] for s, m in after.items()} == {s: m["digest"] for s, m in before.items()}
     assert {s: m["finished"] for s, m in after.items()} == {s: m["finished"] for s, m in before.items()}

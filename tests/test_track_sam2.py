@@ -206,8 +206,12 @@ def test_checkpoint_checks_name_the_problem(ckpt, tmp_path):
     if not torch.cuda.is_available():
         with pytest.raises(SaafError, match="CUDA is not available"):
             load_sam2(Sam2Config(model=str(ckpt), device="cuda"))
-    with pytest.raises(SaafError, match="sam2.max_proposals"):
+    with pytest.raises(SaafError, match="sam2.max-proposals"):
         Sam2Config(max_proposals=0)
+    with pytest.raises(SaafError, match="sam2.pred-iou-thresh: must be a finite number"):
+        Sam2Config(pred_iou_thresh=float("nan"))
+    with pytest.raises(SaafError, match="sam2.min-mask-area: must be >= 0 and <= 1"):
+        Sam2Config(min_mask_area=-0.1)
     prov = sam2_provenance(Sam2Config(model=str(ckpt)))
     assert prov["model_type"] == "sam2_video" and len(prov["sha1"]) == 40 and prov["commit"] is None
 

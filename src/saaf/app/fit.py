@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -62,7 +62,6 @@ class _Plan(Run):
     def __init__(self, run: Run) -> None:
         super().__init__(run.path)
         self.digests: dict[str, str] = {}  # stage folder -> the digest it will have
-        self.runs: set[str] = set()  # stage folders that will (re)run
 
     def manifest(self, name: str) -> dict[str, Any] | None:
         if name in self.digests:
@@ -73,15 +72,21 @@ class _Plan(Run):
         return self.stage_dir(name) if name in self.digests else super().require(name)
 
     def digest_of(self, upstream: list[str]) -> dict[str, str]:
-        planned = {n: self.digests[n] for n in upstream if n in self.digests}
-        return {**super().digest_of([n for n in upstream if n not in planned]), **planned}
+        finished = super().digest_of([n for n in upstream if n not in self.digests])
+        return {n: self.digests[n] if n in self.digests else finished[n] for n in upstream}
 
-    def run_stage(self, name, config, upstream, build, force=False) -> StageResult:
+    def run_stage(
+        self,
+        name: str,
+        config: dict[str, Any],
+        upstream: list[str],
+        build: Callable[[Path, Path], dict[str, Any] | None],
+        force: bool = False,
+    ) -> StageResult:
         digest = stage_digest(config, self.digest_of(upstream))
+        # Judged on the run folder as it is (this plan's own manifest() answers for planned stages).
         skipped = not force and Run(self.path).is_current(name, digest)
         self.digests[name] = digest
-        if not skipped:
-            self.runs.add(name)
         return StageResult(name, self.stage_dir(name), skipped, 0.0, {})
 
 

@@ -79,15 +79,18 @@ class Sam2Config:
     vision_cache: int = 6
 
     def __post_init__(self) -> None:
-        for name in ("points_per_side", "points_per_batch", "max_proposals", "vision_cache"):
-            if int(getattr(self, name)) < 1:
-                raise SaafError(f"sam2.{name}", f"must be at least 1, got {getattr(self, name)}")
         from saaf.hub import DTYPES
+        from saaf.pipeline import check_range, option_name
 
+        for name in ("points_per_side", "points_per_batch", "max_proposals", "vision_cache"):
+            check_range(option_name(f"sam2.{name}"), getattr(self, name), 1, integer=True)
+        # Thresholds may be any finite number (a NaN would silently keep no mask, or every duplicate).
+        check_range(option_name("sam2.pred_iou_thresh"), self.pred_iou_thresh)
+        check_range(option_name("sam2.mask_threshold"), self.mask_threshold)
+        check_range(option_name("sam2.dedupe_iou"), self.dedupe_iou, 0)
+        check_range(option_name("sam2.min_mask_area"), self.min_mask_area, 0, 1)
         if self.dtype not in DTYPES:
             raise SaafError("sam2.dtype", f"unknown dtype '{self.dtype}'; choose one of {', '.join(DTYPES)}")
-        if not 0.0 <= float(self.min_mask_area) < 1.0:
-            raise SaafError("sam2.min_mask_area", f"must be in [0, 1), got {self.min_mask_area}")
         # One spelling per value in the stage digest: 0 and 0.0 must not rerun the stage.
         for name in ("pred_iou_thresh", "mask_threshold", "dedupe_iou", "min_mask_area"):
             setattr(self, name, float(getattr(self, name)))
