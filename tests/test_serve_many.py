@@ -96,8 +96,11 @@ def test_bad_requests(server):
     r = httpx.post(f"{url}/scenes/nowhere/query", json={"text": "apple"})
     assert r.status_code == 404 and "GET /scenes" in r.json()["detail"]
     r = httpx.post(f"{url}/scenes/office/query", json={"text": "apple", "view": 8}, timeout=120)
-    assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "view"]
+    # the schema cannot bound a view (scenes differ): past the scene's views is a 404 naming them
+    assert r.status_code == 404 and r.json()["detail"] == "scene 'office' has views 0..7, not 8"
     r = httpx.get(f"{url}/scenes/office/views/8.png", timeout=120)
+    assert r.status_code == 404
+    r = httpx.post(f"{url}/scenes/office/query", json={"text": "\x85\u3000"})  # Python's whitespace
     assert r.status_code == 422
     r = httpx.post(f"{url}/scenes/office/query", json={"text": "   "})
     assert r.status_code == 422

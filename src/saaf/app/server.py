@@ -47,9 +47,11 @@ log = logging.getLogger("saaf.server")
 
 MAX_TEXT = 1000
 SESSION_ID_PATTERN = r"^[0-9a-f]{32}$"  # secrets.token_hex(16)
-# A text must hold a character that Python's str.strip() keeps (the dialogue strips with it); the
-# pattern is evaluated with Python's re (regex_engine below), as hypothesis-based clients generate it.
-TEXT_PATTERN = r"\S"
+# A text must hold a character that Python's str.strip() keeps (the dialogue strips with it). The class
+# lists those whitespace characters instead of writing \S, whose set differs between Python's re (which
+# counts \x1c-\x1f and \x85) and the ECMA-262 regexes of JSON Schema clients (which count \ufeff): the
+# fuzzer sent "\x85" as valid and got a 422. Listed, it means the same in both engines.
+TEXT_PATTERN = r"[^\t-\r\x1c-\x20\x85\xa0\u1680\u2000-\u200a\u2028\u2029\u202f\u205f\u3000]"
 
 
 # ---- schema of requests and responses --------------------------------------------------------------
@@ -668,17 +670,9 @@ class RunCache:
             return item
 
 
-def _bad_view(where: str, view: int, num_views: int) -> RequestValidationError:
-    """The 422 of a view index past this scene's views (in the schema's validation-error form)."""
-    return RequestValidationError(
-        [
-            {
-                "loc": [where, "view"],
-                "msg": f"view {view} out of range: the scene has views 0..{num_views - 1}",
-                "type": "less_than_equal",
-            }
-        ]  # fmt: skip
-    )
+def _no_view(scene_id: str, view: int, num_views: int) -> HTTPException:
+    """The 404 of a view index past this scene's views (the schema cannot bound it: scenes differ)."""
+    return HTTPException(404, f"scene {scene_id!r} has views 0..{num_views - 1}, not {view}")
 
 
 def create_runs_app(
@@ -710,7 +704,7 @@ def create_runs_app(
     guarded, auth = _harden(app, max_body, token)
     sessions = Sessions(session_ttl, max_sessions, per_client)
     scene_path = Path(..., description="A scene id from GET /scenes.")
-    unknown = {404: {"model": ErrorBody, "description": "Unknown scene (or session, or track)."}}
+    unknown = {404: {"model": ErrorBody, "description": "Unknown scene, or view, session or track of it."}}
     unloadable = {503: {"model": ErrorBody, "description": "The scene's run cannot be loaded, or too "
                         "many dialogue sessions are open."}}  # fmt: skip
 
@@ -753,7 +747,7 @@ def create_runs_app(
         """Answer a query on one scene, as POST /query of a one-run server does."""
         item = runs.get(scene_id)
         if req.view is not None and req.view >= item.num_views:
-            raise _bad_view("body", req.view, item.num_views)
+            raise _no_view(scene_id, req.view, item.num_views)
         dialogue = Dialogue(item.field, view=req.view)
         with item.lock:
             turn = dialogue.say(req.text)
@@ -799,7 +793,7 @@ def create_runs_app(
         """A rendered view of the scene, with a track's mask overlaid when ``track_id`` is given."""
         item = runs.get(scene_id)
         if view >= item.num_views:
-            raise _bad_view("path", view, item.num_views)
+            raise _no_view(scene_id, view, item.num_views)
         mask = None
         if track_id is not None and track_id not in item.track_ids:
             raise HTTPException(404, f"unknown track {track_id}")
