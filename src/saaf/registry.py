@@ -49,6 +49,11 @@ class Backend:
     def build(self, **options: Any) -> Any:
         return load_object(self.target)(**options)
 
+    def check_scene(self, scene: Any, what: str) -> None:
+        """A SaafError naming the scene when this backend reads ground truth and ``scene`` has none."""
+        if self.needs_ground_truth and not (scene.instances and scene.has_instances):
+            raise SaafError(scene.root, f"the {what} needs ground truth (scene.json and instance/)")
+
 
 class Registry(dict[str, E]):
     """Name -> entry in registration order (a dict); an unknown name is a SaafError naming the option

@@ -35,8 +35,9 @@ def fit(
         config: Every stage's settings.
     """
     from saaf.app.fit import fit_and_print
+    from saaf.encode.stage import ENCODERS
 
-    if config.features.encoder == "simulated":
+    if ENCODERS[config.features.encoder].needs_ground_truth:  # a simulator of the offline preset
         typer.echo("the image encoder is SIMULATED from ground truth (offline preset; not recognition)")
     fit_and_print(scene.spec(), out, config)
 

@@ -19,6 +19,7 @@ from saaf.label.base import label_texts, read_labels
 from saaf.pipeline import Run, StageResult, check_range
 from saaf.registry import Backend, Registry
 from saaf.scene.scene import Scene
+from saaf.track import TrackSet
 
 log = logging.getLogger(__name__)
 
@@ -103,8 +104,11 @@ def get_encoder(name: str, **options: Any) -> Encoder:
 
 
 def encoder_from_config(cfg: FeaturesConfig, scene: Scene | None) -> Encoder:
-    """The encoder a FeaturesConfig names (``scene`` is passed to the encoders that need it)."""
+    """The encoder a FeaturesConfig names (``scene`` is passed to the encoders that need it, and checked
+    for ground truth where the encoder reads it)."""
     entry = ENCODERS[cfg.encoder]
+    if scene is not None:
+        entry.check_scene(scene, f"{cfg.encoder} encoder")
     return get_encoder(cfg.encoder, **entry.options(cfg), **({"scene": scene} if entry.needs_scene else {}))
 
 
@@ -189,15 +193,9 @@ def run_features(run: Run, cfg: FeaturesConfig, force: bool = False) -> StageRes
 
     def build(out: Path, work: Path) -> dict:
         scene = run.scene()
-        if entry.needs_ground_truth and not (scene.instances and scene.has_instances):
-            raise SaafError(
-                scene.root, f"the {cfg.encoder} encoder needs ground truth (scene.json and instance/)"
-            )
-        from saaf.track import TrackSet
-
-        tracks = TrackSet.load(run.require("tracks"))
-        labels = read_labels(run.require("labels"))
         encoder = encoder_from_config(cfg, scene)
+        labels = read_labels(run.require("labels"))
+        tracks = TrackSet.load(run.require("tracks"))
         if encoder.simulated:
             log.warning("features: the simulated encoder simulates image features from ground truth")
         img, txt = compute_features(scene, tracks, label_texts(labels), encoder, cfg)

@@ -11,12 +11,13 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from saaf.errors import SaafError
 from saaf.io import read_json, write_json
 from saaf.label.base import Label, Labeller, TrackViews, label_owners
 from saaf.label.vlm import VlmConfig
 from saaf.pipeline import Run, StageResult, check_range, option_name
 from saaf.registry import Backend, Registry
+from saaf.scene.scene import Scene
+from saaf.track import TrackSet
 
 log = logging.getLogger(__name__)
 
@@ -84,9 +85,13 @@ def get_labeller(name: str, **options: Any) -> Labeller:
     return LABELLERS[name].build(**options)
 
 
-def labeller_from_config(cfg: LabelConfig) -> Labeller:
-    """The labeller a LabelConfig names."""
-    return get_labeller(cfg.backend, **LABELLERS[cfg.backend].options(cfg))
+def labeller_from_config(cfg: LabelConfig, scene: Scene | None = None) -> Labeller:
+    """The labeller a LabelConfig names; ``scene``, when given, is checked for the ground truth that a
+    simulated labeller reads."""
+    entry = LABELLERS[cfg.backend]
+    if scene is not None:
+        entry.check_scene(scene, f"{cfg.backend} labeller")
+    return get_labeller(cfg.backend, **entry.options(cfg))
 
 
 def track_views(scene, tracks, train: set[int], min_area: int = 20) -> list[TrackViews]:
@@ -164,18 +169,11 @@ def label_tracks(views: list[TrackViews], labeller: Labeller, work: Path | None 
 
 def run_label(run: Run, cfg: LabelConfig, force: bool = False) -> StageResult:
     """Stage ``labels``: writes RUN/labels/labels.json."""
-    entry = LABELLERS[cfg.backend]
 
     def build(out: Path, work: Path) -> dict:
         scene = run.scene()
-        if entry.needs_ground_truth and not (scene.instances and scene.has_instances):
-            raise SaafError(
-                scene.root, f"the {cfg.backend} labeller needs ground truth (scene.json and instance/)"
-            )
-        from saaf.track import TrackSet
-
+        labeller = labeller_from_config(cfg, scene)
         tracks = TrackSet.load(run.require("tracks"))
-        labeller = labeller_from_config(cfg)
         if labeller.simulated:
             log.warning("labels: the offline labeller is simulated (it reads ground-truth names)")
         data = label_tracks(track_views(scene, tracks, set(scene.split()[0]), cfg.min_area), labeller, work)
@@ -190,6 +188,7 @@ def run_label(run: Run, cfg: LabelConfig, force: bool = False) -> StageResult:
         }
 
     config = dataclasses.asdict(cfg)
-    if entry.digest is not None:
-        config.update(entry.digest(cfg))
+    digest = LABELLERS[cfg.backend].digest
+    if digest is not None:
+        config.update(digest(cfg))
     return run.run_stage("labels", config, ["scene", "tracks"], build, force=force)
