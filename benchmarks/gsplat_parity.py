@@ -1,14 +1,24 @@
 """gsplat (CUDA) vs saaf's C++ CPU rasterizer: images and gradients on random scenes, and the CUDA fit
-time of the built-in scene. Needs a CUDA GPU and ``pip install 'saaf[cuda]'``.
+time of the built-in scene. One prepared script for a CUDA machine with ``pip install 'saaf[cuda]'``.
 
-Run: ``.venv/bin/python benchmarks/gsplat_parity.py [--no-fit]``; writes
-``benchmarks/results/gsplat_parity.json``.
+Run: ``.venv/bin/python benchmarks/gsplat_parity.py [--no-fit] [--cpu-fit]``.
+
+It always runs its CPU half first: saaf's C++ kernel against the PyTorch reference (``backend="torch"``) on
+the same scenes the CUDA half uses (images, alphas, depths and every gradient) and the C++ kernel's
+forward + backward times, written to ``benchmarks/results/gsplat_parity_cpu.json`` (with ``--cpu-fit``
+also the CPU fit of the built-in scene). Then, only where ``torch.cuda.is_available()`` and gsplat imports,
+the CUDA half: gsplat against the C++ kernel, gsplat's times and the CUDA fit of the built-in scene (the
+full preset's splat settings) into ``benchmarks/results/gsplat_parity.json``. Without CUDA or gsplat it
+exits with status 1 and says which is missing, after the CPU half is written.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
+import os
+import platform
 import time
 from pathlib import Path
 
@@ -17,7 +27,13 @@ import torch
 from saaf.splat import rasterize
 
 OUT = Path(__file__).parent / "results" / "gsplat_parity.json"
+OUT_CPU = Path(__file__).parent / "results" / "gsplat_parity_cpu.json"
 NAMES = ["means", "quats", "scales", "opacities", "colors"]
+# (width, height, Gaussians, channels): odd sizes (partial tiles), one to sixteen channels.
+CASES = [(37, 29, 500, 1), (64, 48, 2000, 3), (128, 96, 20000, 8), (129, 97, 5000, 16)]
+# The torch reference keeps every (pixel, Gaussian) pair of a tile for autograd: 20k at 128x96 with 8
+# channels takes minutes and GBs, so the CPU half compares it on the smaller cases only.
+TORCH_CASES = CASES[:2] + CASES[3:]
 
 
 def random_scene(n: int, d: int, width: int, height: int, seed: int):
@@ -47,81 +63,138 @@ def render(backend: str, device: str, params, viewmats, Ks, width, height):
     return out.detach().cpu(), alpha.detach().cpu(), [p.grad.cpu() for p in leaves]
 
 
-def parity() -> list[dict]:
+def compare(a, b) -> dict:
+    """Largest differences of images, depths (relative), alphas and relative gradient errors, a vs b."""
+    image, depth = (a[0][..., :-1], b[0][..., :-1]), (a[0][..., -1], b[0][..., -1])
+    return {
+        "image_max_abs": float((image[0] - image[1]).abs().max()),
+        "depth_max_rel": float(((depth[0] - depth[1]).abs() / depth[1].abs().clamp_min(1e-3)).max()),
+        "alpha_max_abs": float((a[1] - b[1]).abs().max()),
+        "grad_rel": {
+            k: float((x - y).norm() / y.norm().clamp_min(1e-12))
+            for k, x, y in zip(NAMES, a[2], b[2], strict=True)
+        },
+    }
+
+
+def parity(against: str, cases: list[tuple[int, int, int, int]]) -> list[dict]:
+    """The C++ kernel against ``against`` ("torch": the PyTorch reference on the CPU; "gsplat": CUDA)."""
     rows = []
-    for width, height, n, d in [
-        (37, 29, 500, 1),
-        (64, 48, 2000, 3),
-        (128, 96, 20000, 8),
-        (129, 97, 5000, 16),
-    ]:
+    for width, height, n, d in cases:
         params, vm, K = random_scene(n, d, width, height, seed=n + d)
         c = render("cpu", "cpu", params, vm, K, width, height)
-        g = render("gsplat", "cuda", params, vm, K, width, height)
-        image, depth = (c[0][..., :-1], g[0][..., :-1]), (c[0][..., -1], g[0][..., -1])
-        row = {
-            "size": [width, height],
-            "n": n,
-            "d": d,
-            "image_max_abs": float((image[0] - image[1]).abs().max()),
-            "depth_max_rel": float(((depth[0] - depth[1]).abs() / depth[1].abs().clamp_min(1e-3)).max()),
-            "alpha_max_abs": float((c[1] - g[1]).abs().max()),
-            "grad_rel": {
-                k: float((a - b).norm() / b.norm().clamp_min(1e-12))
-                for k, a, b in zip(NAMES, c[2], g[2], strict=True)
-            },
-        }
+        o = render(against, "cuda" if against == "gsplat" else "cpu", params, vm, K, width, height)
+        row = {"size": [width, height], "n": n, "d": d, "against": against, **compare(c, o)}
         rows.append(row)
         print(json.dumps(row), flush=True)
     return rows
 
 
-def timing() -> dict:
+def timing(backends: list[tuple[str, str]]) -> dict:
+    """Median wall ms (CPU: also CPU ms) of forward + backward, one camera, 20k Gaussians (5 runs after a
+    warm-up)."""
     out = {}
     for width, height, n in [(128, 96, 20000), (256, 192, 20000)]:
         params, vm, K = random_scene(n, 3, width, height, seed=0)
-        for backend, device in [("gsplat", "cuda"), ("cpu", "cpu")]:
+        for backend, device in backends:
             leaves = [p.to(device).clone().requires_grad_(True) for p in params]
             vmd, Kd = vm.to(device), K.to(device)
-            ts = []
+            ts, cs = [], []
             for _ in range(6):
                 if device == "cuda":
                     torch.cuda.synchronize()
-                t = time.perf_counter()
+                t, c = time.perf_counter(), time.process_time()
                 o, a, _ = rasterize(*leaves, vmd, Kd, width, height, backend=backend)
                 (o.sum() + a.sum()).backward()
                 if device == "cuda":
                     torch.cuda.synchronize()
                 ts.append((time.perf_counter() - t) * 1000)
+                cs.append((time.process_time() - c) * 1000)
             out[f"{backend}_{width}x{height}_{n}_ms"] = round(sorted(ts[1:])[len(ts[1:]) // 2], 2)
+            if device == "cpu":  # CPU time too: on a shared machine the wall time measures the other jobs
+                out[f"{backend}_{width}x{height}_{n}_cpu_ms"] = round(sorted(cs[1:])[len(cs[1:]) // 2], 2)
     return out
 
 
-def cuda_fit() -> dict:
-    from saaf.scene.load import load_scene
+def fit_builtin(device: str) -> dict:
+    """The splat stage of the built-in scene with the full preset's settings (a run's split and size)."""
+    from saaf.app.presets import preset_config
+    from saaf.scene.load import SceneSpec
     from saaf.scene.synth import builtin_scene
-    from saaf.splat.fit import SplatConfig, fit_scene
+    from saaf.splat.fit import fit_scene
 
-    sc = load_scene(builtin_scene())
-    t = time.perf_counter()
-    _, m = fit_scene(sc, SplatConfig(device="cuda"))
+    sc = SceneSpec(builtin_scene()).load()
+    cfg = preset_config("offline").splat
+    cfg = dataclasses.replace(cfg, device=device, checkpoint_every=0)
+    t, cpu = time.perf_counter(), time.process_time()
+    _, m = fit_scene(sc, cfg)
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
     return {
+        "device": device,
+        "backend": "gsplat" if device.startswith("cuda") else "cpu",
+        "steps": cfg.steps,
+        "resolution": m["resolution"],
         "wall_s": round(time.perf_counter() - t, 1),
+        "process_cpu_s": round(time.process_time() - cpu, 1),
         "test_psnr": m["test_psnr"],
+        "train_psnr": m["train_psnr"],
         "n_gaussians": m["n_gaussians"],
     }
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--no-fit", action="store_true", help="skip the CUDA fit of the built-in scene")
-    args = ap.parse_args()
+def machine() -> dict:
+    return {
+        "cpu": platform.processor() or platform.machine(),
+        "cores": os.cpu_count(),
+        "torch": torch.__version__,
+        "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+        "load_avg": [round(x, 2) for x in os.getloadavg()],
+    }
+
+
+def cuda_missing() -> str | None:
+    """Why the CUDA half cannot run here, or None."""
     if not torch.cuda.is_available():
-        raise SystemExit("needs a CUDA GPU")
-    result = {"device": torch.cuda.get_device_name(0), "parity": parity(), "timing_ms": timing()}
+        return "no CUDA device (torch.cuda.is_available() is False; torch " + torch.__version__ + ")"
+    try:
+        import gsplat  # noqa: F401
+    except ImportError as e:
+        return f"gsplat does not import ({e}); pip install 'saaf[cuda]'"
+    return None
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--no-fit", action="store_true", help="skip the CUDA fit of the built-in scene")
+    ap.add_argument("--cpu-fit", action="store_true", help="also fit the built-in scene on the CPU")
+    args = ap.parse_args()
+    from saaf import threads
+
+    threads.apply(int(os.environ.get("SAAF_THREADS", "1")))
+    cpu = {"machine": machine(), "threads": torch.get_num_threads()}
+    cpu["parity_vs_torch"] = parity("torch", TORCH_CASES)
+    cpu["timing_ms"] = timing([("cpu", "cpu")])
+    print(json.dumps(cpu["timing_ms"]), flush=True)
+    if args.cpu_fit:
+        cpu["cpu_fit"] = fit_builtin("cpu")
+        print(json.dumps(cpu["cpu_fit"]), flush=True)
+    OUT_CPU.parent.mkdir(parents=True, exist_ok=True)
+    OUT_CPU.write_text(json.dumps(cpu, indent=2) + "\n")
+    missing = cuda_missing()
+    if missing:
+        raise SystemExit(
+            f"gsplat_parity: CPU half written to {OUT_CPU}; the CUDA half needs CUDA and gsplat: {missing}"
+        )
+    result = {
+        "device": torch.cuda.get_device_name(0),
+        "machine": machine(),
+        "parity": parity("gsplat", CASES),
+    }
+    result["timing_ms"] = timing([("gsplat", "cuda"), ("cpu", "cpu")])
     print(json.dumps(result["timing_ms"]), flush=True)
     if not args.no_fit:
-        result["cuda_fit"] = cuda_fit()
+        result["cuda_fit"] = fit_builtin("cuda")
         print(json.dumps(result["cuda_fit"]), flush=True)
     OUT.parent.mkdir(parents=True, exist_ok=True)
     OUT.write_text(json.dumps(result, indent=2) + "\n")
