@@ -3,7 +3,7 @@
 ``saaf synth --layout room`` writes the same scene folder as the table-top layouts (docs/SCENE_FORMAT.md):
 each piece of furniture is a background instance (or id 0 with ``--background zero``); the cameras are
 spread over the furniture groups in proportion to their objects, on rings around each group, as close as
-keeps the group's objects in the frame and never outside the walls. Objects of one draw are scaled by
+keeps an object and its neighbours in the frame and never outside the walls. Objects of one draw are scaled by
 0.85-1.2 each, so look-alikes also differ in size (a "biggest" reply has an answer). Everything random
 follows the seed through generators of its own, so the table-top layouts stay bit for bit what they were.
 """
@@ -26,6 +26,10 @@ from saaf.scene.synth.render import World
 
 ROOM_HALF = 3.0  # walls at +-ROOM_HALF in x and y (a 6 x 6 m room)
 WALL_HEIGHT = 2.6
+# A view frames its object with the group's objects this close to it (metres, centre to centre), from no
+# nearer than MIN_DISTANCE.
+NEAR_FRAME = 0.3
+MIN_DISTANCE = 0.45
 # Scale drawn per object: look-alikes of one category differ in size too.
 SCALE_RANGE = (0.85, 1.2)
 
@@ -321,8 +325,12 @@ def room_cameras(
     rng: np.random.Generator,
 ) -> list[Camera]:
     """``views`` cameras shared among the furniture groups in proportion to their objects (at least 6 a
-    group that has any), each group's on three rings around its objects, framed to keep the group's object
-    boxes in view, and pulled in where the ring would leave the room."""
+    group that has any). Each view looks at one object of its group (round robin, so every object is
+    the centre of some views) and frames it with the group's objects within NEAR_FRAME metres of it, from
+    a ring elevation of the group and an azimuth spread over that object's views, as close as keeps
+    those boxes in the frame (never nearer than MIN_DISTANCE) and never outside the walls. Framing a
+    whole 1.2 m table from one view leaves a 6 cm mug ~10 px wide at 320x240, below what the tracker
+    proposes; framed by neighbourhood it is ~25-40 px, as on the table-top scenes."""
     w, h = size
     f = (h / 2) / math.tan(math.radians(FOV_Y_DEG) / 2)
     K = Camera.intrinsics(f, f, w / 2, h / 2)
@@ -340,26 +348,33 @@ def room_cameras(
         share[int(np.argmax(counts / share))] += 1
     cams: list[Camera] = []
     limit = ROOM_HALF - 0.15
+    centres = [0.5 * (v.min(0) + v.max(0)) for v in verts]
     for g, n in zip(names, share, strict=True):
-        v = np.concatenate([vv for vv, gg in zip(verts, groups, strict=True) if gg == g])
-        corners = np.concatenate([_box_corners(vv) for vv, gg in zip(verts, groups, strict=True) if gg == g])
-        target = np.array([*(v[:, :2].min(0) + v[:, :2].max(0)) / 2, v[:, 2].min() + 0.03])
+        members = [k for k, gg in enumerate(groups) if gg == g]
+        order = [members[i] for i in rng.permutation(len(members))]
         rings = GROUP_RINGS[g]
-        per_ring = [n // len(rings) + (k < n % len(rings)) for k in range(len(rings))]
-        az0 = rng.uniform(0, 2 * np.pi)
-        for k, (elev, m) in enumerate(zip(rings, per_ring, strict=True)):
-            step = 2 * np.pi / max(m, 1)
-            for j in range(m):
-                az = az0 + j * step + k * step / len(rings) + rng.uniform(-0.1, 0.1) * step
-                el = math.radians(elev + rng.uniform(-3, 3))
-                u = np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
-                d = _fit_distance(u, target, corners, K, (w, h)) * rng.uniform(1.0, 1.06)
-                # Stay inside the walls (and below the ceiling): closer is a tighter frame, never a wall.
-                for a in (0, 1):
-                    if abs(u[a]) > 1e-9:
-                        d = min(d, (math.copysign(limit, u[a]) - target[a]) / u[a])
-                d = min(d, (WALL_HEIGHT - 0.2 - target[2]) / max(u[2], 1e-9))
-                cams.append(Camera.from_c2w_gl(look_at_gl(target + d * u, target), K, w, h))
+        az0 = {k: rng.uniform(0, 2 * np.pi) for k in order}
+        seen = {k: 0 for k in order}
+        per_object = {k: n // len(order) + (i < n % len(order)) for i, k in enumerate(order)}
+        for j in range(n):
+            k = order[j % len(order)]
+            near = [m for m in members if np.linalg.norm(centres[m][:2] - centres[k][:2]) <= NEAR_FRAME]
+            v = np.concatenate([verts[m] for m in near])
+            corners = np.concatenate([_box_corners(verts[m]) for m in near])
+            target = np.array([*(v[:, :2].min(0) + v[:, :2].max(0)) / 2, v[:, 2].min() + 0.03])
+            t = seen[k]
+            seen[k] += 1
+            elev = rings[(t + j // len(order)) % len(rings)]
+            az = az0[k] + 2 * np.pi * t / max(per_object[k], 1) + rng.uniform(-0.15, 0.15)
+            el = math.radians(elev + rng.uniform(-3, 3))
+            u = np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
+            d = max(MIN_DISTANCE, _fit_distance(u, target, corners, K, (w, h)) * rng.uniform(1.0, 1.06))
+            # Stay inside the walls (and below the ceiling): closer is a tighter frame, never a wall.
+            for a in (0, 1):
+                if abs(u[a]) > 1e-9:
+                    d = min(d, (math.copysign(limit, u[a]) - target[a]) / u[a])
+            d = min(d, (WALL_HEIGHT - 0.2 - target[2]) / max(u[2], 1e-9))
+            cams.append(Camera.from_c2w_gl(look_at_gl(target + d * u, target), K, w, h))
     return cams
 
 
