@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import re
 import threading
-import weakref
 from dataclasses import dataclass
 from typing import Any
 
@@ -118,17 +117,22 @@ class Places:
         return best if dist <= NEXT_TO_MAX else None
 
 
-_SHARED: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 _SHARED_LOCK = threading.Lock()
 
 
 def places_for(field: Any) -> Places:
     """The one :class:`Places` of ``field``, shared by every dialogue on it (a server opens one dialogue a
-    session; each would otherwise locate every instance again)."""
+    session; each would otherwise locate every instance again).
+
+    Kept on the field itself: a WeakKeyDictionary whose value (the Places) holds its key (the field) keeps
+    every field alive for good, so a server's evicted runs were never freed; field -> Places -> field is a
+    cycle the garbage collector frees with the field."""
     with _SHARED_LOCK:
-        if field not in _SHARED:
-            _SHARED[field] = Places(field)
-        return _SHARED[field]
+        places = getattr(field, "_shared_places", None)
+        if places is None:
+            places = Places(field)
+            field._shared_places = places
+        return places
 
 
 def _order_words(n: int) -> list[str]:
