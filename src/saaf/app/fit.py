@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -75,14 +75,7 @@ class _Plan(Run):
         finished = super().digest_of([n for n in upstream if n not in self.digests])
         return {n: self.digests[n] if n in self.digests else finished[n] for n in upstream}
 
-    def run_stage(
-        self,
-        name: str,
-        config: dict[str, Any],
-        upstream: list[str],
-        build: Callable[[Path, Path], dict[str, Any] | None],
-        force: bool = False,
-    ) -> StageResult:
+    def run_stage(self, name: str, config: dict, upstream: list, build: Any, force=False) -> StageResult:
         digest = stage_digest(config, self.digest_of(upstream))
         # Judged on the run folder as it is (this plan's own manifest() answers for planned stages).
         skipped = not force and Run(self.path).is_current(name, digest)
