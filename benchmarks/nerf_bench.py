@@ -143,7 +143,18 @@ def child(scene: str, size: int, steps: int, seed: int) -> dict:
         "load_avg_before": [round(x, 2) for x in load0],
         "load_avg_after": [round(x, 2) for x in os.getloadavg()],
         "torch": torch.__version__,
+        "commit": _commit(),
     }
+
+
+def _commit() -> str:
+    """The checkout's commit ("+dirty" when src/saaf/splat differs from it): which code a row measured."""
+    root = Path(__file__).resolve().parents[1]
+    git = ["git", "-C", str(root)]
+    head = subprocess.run([*git, "rev-parse", "--short", "HEAD"], capture_output=True, text=True)
+    dirty = subprocess.run([*git, "diff", "--quiet", "HEAD", "--", "src/saaf/splat"]).returncode != 0
+    head = head.stdout.strip()
+    return (head or "unknown") + ("+dirty" if dirty else "")
 
 
 def main() -> None:

@@ -258,3 +258,27 @@ def test_ssim_matches_a_direct_2d_window():
         ((2 * mu_a * mu_b + c1) * (2 * s_ab + c2)) / ((mu_a**2 + mu_b**2 + c1) * (s_aa + s_bb + c2))
     ).mean()
     assert float(ssim(a, b)) == pytest.approx(float(direct), abs=1e-6)
+
+
+def test_cpp_ssim_matches_the_torch_ssim_and_its_gradient():
+    """The C++ SSIM a training step uses (one float32 CPU pair) against the grouped-convolution version:
+    values and gradients, on an image smaller than the window too (zero padding everywhere)."""
+    from saaf.splat.cpu import ssim_cpu
+    from saaf.splat.fit import gaussian_window, ssim_torch
+
+    g = torch.Generator().manual_seed(0)
+    for h, w in [(29, 37), (5, 7)]:
+        b = torch.rand(1, 3, h, w, generator=g)
+        a0 = (b + 0.2 * torch.randn(b.shape, generator=g)).clamp(0, 1)
+        out = []
+        for fn in (ssim_torch, ssim):
+            a = a0.clone().requires_grad_(True)
+            v = fn(a, b)
+            (3.0 * v).backward()
+            out.append((float(v.detach()), a.grad))
+        assert 0.2 < out[0][0] < 0.99
+        assert abs(out[0][0] - out[1][0]) < 1e-6
+        rel = float((out[0][1] - out[1][1]).norm() / out[0][1].norm())
+        assert rel < 1e-5, rel
+    with pytest.raises(SaafError, match="first image only"):
+        ssim_cpu(a0[0], b[0].requires_grad_(True), gaussian_window())

@@ -166,6 +166,28 @@ def project_cpu(
     )  # fmt: skip
 
 
+class _Ssim(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, a, b, window):
+        a, b = a.detach().contiguous(), b.detach().contiguous()
+        value, maps = load_extension().ssim_forward(a, b, window)
+        ctx.save_for_backward(a, b, window, maps)
+        return value
+
+    @staticmethod
+    def backward(ctx, g):
+        a, b, window, maps = ctx.saved_tensors
+        return load_extension().ssim_backward(a, b, window, maps, float(g)), None, None
+
+
+def ssim_cpu(a: Tensor, b: Tensor, window: Tensor) -> Tensor:
+    """Mean SSIM of two float32 CPU images [C, H, W] with the separable window ``window`` [k] (zero
+    padding), differentiable w.r.t. ``a`` only; :func:`saaf.splat.fit.ssim_torch`'s arithmetic."""
+    if b.requires_grad:
+        raise SaafError("ssim", "the C++ SSIM differentiates its first image only; use ssim_torch")
+    return _Ssim.apply(a, b, window.float().contiguous())
+
+
 def composite_cpu(
     means2d: Tensor,
     conics: Tensor,

@@ -308,6 +308,26 @@ def gaussian_window(size: int = 11, sigma: float = 1.5) -> Tensor:
 def ssim(a: Tensor, b: Tensor, window: int = 11, sigma: float = 1.5) -> Tensor:
     """Mean SSIM of images [B, C, H, W] in [0, 1] with an 11x11 Gaussian window (sigma 1.5), as 3DGS.
 
+    One float32 CPU image pair whose target needs no gradient (a training step) goes to the C++ SSIM
+    (:func:`saaf.splat.cpu.ssim_cpu`: fwd + bwd 10 -> ~2 ms per 160x120 step, values and gradient those
+    of :func:`ssim_torch` to float rounding); anything else to :func:`ssim_torch`.
+    """
+    if (
+        a.shape[0] == 1
+        and a.device.type == "cpu"
+        and a.dtype == torch.float32
+        and b.dtype == torch.float32
+        and not b.requires_grad
+    ):
+        from saaf.splat.cpu import ssim_cpu
+
+        return ssim_cpu(a[0], b[0], gaussian_window(window, sigma))
+    return ssim_torch(a, b, window, sigma)
+
+
+def ssim_torch(a: Tensor, b: Tensor, window: int = 11, sigma: float = 1.5) -> Tensor:
+    """Mean SSIM of images [B, C, H, W] in [0, 1] with an 11x11 Gaussian window (sigma 1.5), as 3DGS.
+
     The window is applied as two 1D convolutions (it is separable): 22 taps a pixel instead of 121; the
     five blurred maps go through those two convolutions together (one channel group each), which took a
     splat step's SSIM from 32 to 26 ms forward + backward at 160x120 (same values to 1e-10).

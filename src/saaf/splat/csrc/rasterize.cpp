@@ -717,10 +717,126 @@ std::vector<torch::Tensor> project_backward(torch::Tensor means, torch::Tensor q
   return {v_means, v_quats, v_scales};
 }
 
+// ---------------------------------------------------------------------------------------------------------
+// SSIM of one image pair [C,H,W] with a separable Gaussian window and zero padding (the arithmetic of
+// fit.ssim_torch, which runs it as grouped convolutions) and its gradient w.r.t. the first image. As torch
+// ops it was ~10 ms per 160x120 step, forward and backward (depthwise convolutions are slow on one
+// thread); a direct separable blur of the five maps is a few 11-tap loops.
+
+namespace {
+
+// out = G * in (same size, zero padding), G = w (x) w; tmp is a [H, W + 2 pad] scratch row buffer.
+SAAF_CLONES void blur(const float* in, float* out, int H, int W, const float* w, int k, std::vector<float>& tmp) {
+  const int pad = k / 2, Wp = W + 2 * pad;
+  tmp.assign(static_cast<size_t>(H) * W, 0.0f);
+  std::vector<float> row(Wp, 0.0f);
+  for (int y = 0; y < H; ++y) {  // along x
+    std::copy(in + static_cast<int64_t>(y) * W, in + static_cast<int64_t>(y + 1) * W, row.begin() + pad);
+    float* t = tmp.data() + static_cast<int64_t>(y) * W;
+    for (int j = 0; j < k; ++j) {
+      const float wj = w[j];
+      const float* r = row.data() + j;
+      for (int x = 0; x < W; ++x) t[x] += wj * r[x];
+    }
+  }
+  for (int y = 0; y < H; ++y) {  // along y
+    float* o = out + static_cast<int64_t>(y) * W;
+    std::fill(o, o + W, 0.0f);
+    for (int j = 0; j < k; ++j) {
+      const int yy = y + j - pad;
+      if (yy < 0 || yy >= H) continue;
+      const float wj = w[j];
+      const float* t = tmp.data() + static_cast<int64_t>(yy) * W;
+      for (int x = 0; x < W; ++x) o[x] += wj * t[x];
+    }
+  }
+}
+
+constexpr float SSIM_C1 = 0.01f * 0.01f, SSIM_C2 = 0.03f * 0.03f;
+
+}  // namespace
+
+// Mean SSIM of a and b ([C,H,W] float32) with window w [k]; returns {ssim (scalar), blurred maps [5,C,H,W]}.
+std::vector<torch::Tensor> ssim_forward(torch::Tensor a, torch::Tensor b, torch::Tensor w) {
+  TORCH_CHECK(a.dim() == 3 && a.sizes() == b.sizes(), "a and b must be [C,H,W] of one size");
+  for (const auto* t : {&a, &b, &w})
+    TORCH_CHECK(t->scalar_type() == torch::kFloat32 && t->is_contiguous() && t->device().is_cpu(),
+                "inputs must be contiguous float32 CPU tensors");
+  const int64_t C = a.size(0);
+  const int H = static_cast<int>(a.size(1)), W = static_cast<int>(a.size(2));
+  const int64_t P = static_cast<int64_t>(H) * W;
+  const int k = static_cast<int>(w.numel());
+  auto maps = torch::empty({5, C, H, W}, torch::kFloat32);
+  float* mp = maps.data_ptr<float>();
+  const float *pa = a.data_ptr<float>(), *pb = b.data_ptr<float>(), *pw = w.data_ptr<float>();
+  double total = 0.0;
+  std::vector<float> tmp, prod(P);
+  for (int64_t c = 0; c < C; ++c) {
+    const float *ac = pa + c * P, *bc = pb + c * P;
+    float* m[5];
+    for (int i = 0; i < 5; ++i) m[i] = mp + (i * C + c) * P;
+    blur(ac, m[0], H, W, pw, k, tmp);
+    blur(bc, m[1], H, W, pw, k, tmp);
+    for (int64_t p = 0; p < P; ++p) prod[p] = ac[p] * ac[p];
+    blur(prod.data(), m[2], H, W, pw, k, tmp);
+    for (int64_t p = 0; p < P; ++p) prod[p] = bc[p] * bc[p];
+    blur(prod.data(), m[3], H, W, pw, k, tmp);
+    for (int64_t p = 0; p < P; ++p) prod[p] = ac[p] * bc[p];
+    blur(prod.data(), m[4], H, W, pw, k, tmp);
+    double sum = 0.0;
+    for (int64_t p = 0; p < P; ++p) {
+      const float mua = m[0][p], mub = m[1][p];
+      const float saa = m[2][p] - mua * mua, sbb = m[3][p] - mub * mub, sab = m[4][p] - mua * mub;
+      sum += ((2 * mua * mub + SSIM_C1) * (2 * sab + SSIM_C2)) /
+             ((mua * mua + mub * mub + SSIM_C1) * (saa + sbb + SSIM_C2));
+    }
+    total += sum;
+  }
+  return {torch::tensor(static_cast<float>(total / static_cast<double>(C * P))), maps};
+}
+
+// d(mean SSIM)/da times g (a scalar), from forward's blurred maps.
+torch::Tensor ssim_backward(torch::Tensor a, torch::Tensor b, torch::Tensor w, torch::Tensor maps, double g) {
+  const int64_t C = a.size(0);
+  const int H = static_cast<int>(a.size(1)), W = static_cast<int>(a.size(2));
+  const int64_t P = static_cast<int64_t>(H) * W;
+  const int k = static_cast<int>(w.numel());
+  auto grad = torch::empty_like(a);
+  const float *pa = a.data_ptr<float>(), *pb = b.data_ptr<float>(), *pw = w.data_ptr<float>();
+  const float* mp = maps.data_ptr<float>();
+  const float scale = static_cast<float>(g / static_cast<double>(C * P));
+  std::vector<float> tmp, gmu(P), gaa(P), gab(P), bmu(P), baa(P), bab(P);
+  for (int64_t c = 0; c < C; ++c) {
+    const float* m[5];
+    for (int i = 0; i < 5; ++i) m[i] = mp + (i * C + c) * P;
+    for (int64_t p = 0; p < P; ++p) {
+      const float mua = m[0][p], mub = m[1][p];
+      const float saa = m[2][p] - mua * mua, sbb = m[3][p] - mub * mub, sab = m[4][p] - mua * mub;
+      const float A1 = 2 * mua * mub + SSIM_C1, A2 = 2 * sab + SSIM_C2;
+      const float B1 = mua * mua + mub * mub + SSIM_C1, B2 = saa + sbb + SSIM_C2;
+      const float inv = 1.0f / (B1 * B2), val = A1 * A2 * inv;
+      // through mu_a (with s_aa and s_ab depending on it), e_aa and e_ab
+      gmu[p] = scale * ((2 * mub * A2 - 2 * mub * A1) * inv - val * (2 * mua / B1 - 2 * mua / B2));
+      gaa[p] = scale * (-val / B2);
+      gab[p] = scale * (2 * A1 * inv);
+    }
+    // the adjoint of a zero-padded blur with a symmetric window is the same blur
+    blur(gmu.data(), bmu.data(), H, W, pw, k, tmp);
+    blur(gaa.data(), baa.data(), H, W, pw, k, tmp);
+    blur(gab.data(), bab.data(), H, W, pw, k, tmp);
+    const float *ac = pa + c * P, *bc = pb + c * P;
+    float* gc = grad.data_ptr<float>() + c * P;
+    for (int64_t p = 0; p < P; ++p) gc[p] = bmu[p] + 2 * ac[p] * baa[p] + bc[p] * bab[p];
+  }
+  return grad;
+}
+
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("forward", &forward, "tile rasterizer forward (CPU)");
   m.def("backward", &backward, "tile rasterizer backward (CPU)");
   m.def("project_forward", &project_forward, "EWA projection of 3D Gaussians (CPU)");
   m.def("project_backward", &project_backward, "backward of project_forward (CPU)");
+  m.def("ssim_forward", &ssim_forward, "mean SSIM of two [C,H,W] images (CPU)");
+  m.def("ssim_backward", &ssim_backward, "gradient of ssim_forward w.r.t. its first image (CPU)");
   m.def("weights", &weights, "per-pixel compositing weights of one camera (CPU)");
 }
