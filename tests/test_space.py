@@ -472,3 +472,32 @@ def test_decide_scores_once_with_the_active_scorer_threshold_and_tau(trained):
     assert (g.scorer, g.threshold) == ("gap", -0.5) and np.array_equal(g.ambiguous, g.score > -0.5)
     with pytest.raises(SaafError, match="no retrieval threshold tau"):  # named, not a KeyError
         Space(space.model, space.variant, space.prototypes, {**space.calibration, "tau": {}}).decide(q)
+
+
+def test_fit_with_only_a_new_threshold_reruns_only_the_calibration(small_run, tmp_path):
+    """``saaf fit --autoencoder.threshold X`` on a fitted run: the calibration stage reruns (seconds), the
+    autoencoder is not retrained, the field is skipped, and queries read the new threshold."""
+    import shutil
+    from dataclasses import replace
+
+    from saaf.app.fit import fit
+    from saaf.app.presets import preset_config
+    from saaf.query import LanguageField
+
+    run_dir = tmp_path / "run"
+    shutil.copytree(small_run, run_dir)
+    scene = Run.open(run_dir).scene_root
+    before = {
+        s: (run_dir / s / f).read_bytes() for s, f in (("autoencoder", "model.pt"), ("field", "language.pt"))
+    }
+    old = LanguageField.load(run_dir).query("apple")
+    cfg = preset_config("offline", fast_mode=True)
+    cfg = replace(cfg, autoencoder=replace(cfg.autoencoder, threshold=old.score + 1.0))
+    results = {r.name: r for r in fit(scene, run_dir, config=cfg)}
+    assert all(results[s].skipped for s in ("splat", "tracks", "labels", "features", "field"))
+    assert not results["autoencoder"].skipped and not results["autoencoder"].summary["trained"]
+    assert {
+        s: (run_dir / s / f).read_bytes() for s, f in (("autoencoder", "model.pt"), ("field", "language.pt"))
+    } == before
+    new = LanguageField.load(run_dir).query("apple")
+    assert new.threshold == old.score + 1.0 and new.score == old.score and not new.ambiguous
