@@ -5,6 +5,10 @@ and fetching masks, plus a share of abusive requests that must all be refused wi
     locust -f benchmarks/locustfile.py --host http://127.0.0.1:8000 --headless -u 20 -r 5 -t 60s \\
         --csv benchmarks/results/locust
 
+A server of many runs (``saaf serve RUNS_DIR``) is recognised by its /health: each task then draws one
+of the scenes of GET /scenes (routes under /scenes/{id}/), so that with more scenes than
+``--max-loaded`` the run cache's evictions and reloads are part of what is measured.
+
 Queries come from the scene's own labels (GET /health gives the view count; texts are read from
 ``SAAF_LOCUST_TEXTS``, a comma-separated list, default a few table-top objects). A request counts as a
 failure when a well-formed one gets anything but 200 (or 429/503: the server's documented session
@@ -32,13 +36,28 @@ class Robot(HttpUser):
         if token:
             self.client.headers["Authorization"] = f"Bearer {token}"
         with self.client.get("/health", catch_response=True) as r:
-            self.views = int(r.json()["views"]) if r.status_code == 200 else 1
+            health = r.json() if r.status_code == 200 else {}
+        if "scenes" in health:  # saaf serve RUNS_DIR: (route prefix, views) of every scene
+            scenes = self.client.get("/scenes", name="/scenes").json()["scenes"]
+            self.scenes = [(f"/scenes/{s['id']}", int(s["views"])) for s in scenes]
+            self.name = "/scenes/[id]"
+        else:
+            self.scenes = [("", int(health.get("views", 1)))]
+            self.name = ""
+        self.pick()
+
+    def pick(self) -> None:
+        """The scene of the next task (a server of many runs: any of them, so the run cache works)."""
+        self.prefix, self.views = random.choice(self.scenes)
 
     @task(6)
     def query_and_clarify(self) -> None:
+        self.pick()
         view = random.randrange(self.views)
         body = {"text": random.choice(TEXTS), "view": view}
-        with self.client.post("/query", json=body, name="/query", catch_response=True) as r:
+        with self.client.post(
+            f"{self.prefix}/query", json=body, name=f"{self.name}/query", catch_response=True
+        ) as r:
             if r.status_code in LIMITED:
                 r.success()
                 return
@@ -51,17 +70,22 @@ class Robot(HttpUser):
                 "session_id": answer["session_id"],
                 "reply": str(random.randint(1, len(answer["candidates"]))),
             }
-            with self.client.post("/clarify", json=reply, name="/clarify", catch_response=True) as r:
+            with self.client.post(
+                f"{self.prefix}/clarify", json=reply, name=f"{self.name}/clarify", catch_response=True
+            ) as r:
                 if r.status_code != 200:
                     r.failure(f"status {r.status_code}")
                     return
                 answer = r.json()
         if answer.get("mask_png"):
-            self.client.get(answer["mask_png"], name="/views/[i].png?track_id")
+            self.client.get(answer["mask_png"], name=f"{self.name}/views/[i].png?track_id")
 
     @task(1)
     def view_png(self) -> None:
-        self.client.get(f"/views/{random.randrange(self.views)}.png", name="/views/[i].png")
+        self.pick()
+        self.client.get(
+            f"{self.prefix}/views/{random.randrange(self.views)}.png", name=f"{self.name}/views/[i].png"
+        )
 
     @task(1)
     def abuse(self) -> None:
@@ -78,8 +102,9 @@ class Robot(HttpUser):
         )
         path, data = bad
         headers = {"content-type": "application/json"}
+        name = f"{self.name}{path} (bad)"
         with self.client.post(
-            path, data=data, headers=headers, name=f"{path} (bad)", catch_response=True
+            self.prefix + path, data=data, headers=headers, name=name, catch_response=True
         ) as r:
             if 400 <= r.status_code < 500:
                 r.success()

@@ -90,6 +90,13 @@ def test_queries_on_two_scenes_and_eviction(server):
     assert ans["track_id"] == q["candidates"][0]["track_id"]
     assert cache.loads == 2 and httpx.get(f"{url}/health").json()["loaded"] == ["kitchen"]
 
+    # with its session answered nothing holds the kitchen: evicted again, it is freed and read again
+    httpx.post(f"{url}/scenes/office/query", json={"text": "rubber duck"}, timeout=120)
+    loads = cache.loads
+    r = httpx.post(f"{url}/scenes/kitchen/query", json={"text": "rubber duck"}, timeout=120)
+    assert r.status_code == 200 and cache.loads == loads + 1
+    assert httpx.get(f"{url}/health").json()["loads"] == cache.loads
+
 
 def test_bad_requests(server):
     _, url = server

@@ -15,6 +15,7 @@ Hardening (each limit is stated in the OpenAPI schema, so that clients and fuzze
   refuses to bind beyond loopback without one.
 """
 
+import gc
 import io
 import ipaddress
 import logging
@@ -511,6 +512,7 @@ class FleetHealthOut(BaseModel):
     scenes: int
     loaded: list[str]
     max_loaded: int
+    loads: int = Field(..., description="Fields read from disk since the start (evictions cost reloads).")
     sessions: int
 
 
@@ -552,8 +554,9 @@ class RunCache:
     """The runs under a folder, loaded on first use and kept in a least-recently-used cache of at most
     ``max_loaded`` fields.
 
-    An evicted field that an open dialogue session still holds is reused when its scene is asked for
-    again (a weak reference finds it), so a scene is never in memory twice; memory is bounded by
+    An evicted field is freed at once (a garbage collection follows each eviction) unless an open
+    dialogue session or a request still holds it; such a field is reused when its scene is asked for
+    again (a weak reference finds it), so a scene is never in memory twice. Memory is bounded by
     ``max_loaded`` fields plus those of evicted scenes whose sessions are still pending (each released
     when its question is answered or its TTL passes). Loads run one at a time, outside the cache's lock,
     so loaded scenes keep answering meanwhile.
@@ -659,14 +662,20 @@ class RunCache:
                     raise HTTPException(503, f"scene {scene_id!r} cannot be loaded now: {e}") from None
                 self.loads += 1
             n = len(field.scene.frames)
+            evicted = []
             with self._lock:
                 item = _Loaded(field, self._locks.setdefault(field, threading.Lock()), n,
                                {int(t) for t in field.track_ids})  # fmt: skip
                 self._items[scene_id] = item
                 self._pinned[scene_id] = field
                 while len(self._items) > self.max_loaded:
-                    old, _ = self._items.popitem(last=False)
-                    log.info("scene %s evicted (--max-loaded %d)", old, self.max_loaded)
+                    evicted.append(self._items.popitem(last=False)[0])
+            if evicted:
+                log.info("scenes %s evicted (--max-loaded %d)", ", ".join(evicted), self.max_loaded)
+                del field
+                # A field holds reference cycles (its dialogues' shared Places): without a collection
+                # an evicted one would stay in memory until the collector's next full pass.
+                gc.collect()
             return item
 
 
@@ -716,6 +725,7 @@ def create_runs_app(
             "scenes": len(runs.runs()),
             "loaded": runs.loaded(),
             "max_loaded": runs.max_loaded,
+            "loads": runs.loads,
             "sessions": len(sessions),
         }
 
@@ -894,5 +904,13 @@ def serve_runs(
     token = resolve_token(host, token)
     app = create_runs_app(runs, session_ttl=session_ttl, token=token)
     sock = sock or bind_socket(host, port)
+    # The C++ rasterizer is built (once per kernel version) here, not by the first requests: two requests
+    # on two scenes at once each started the ~30 s build, and nothing was answered meanwhile.
+    try:
+        from saaf.splat.cpu import load_extension
+
+        load_extension()
+    except SaafError as e:  # renders fall back as the splat's backend decides; say why here
+        log.warning("%s", e)
     server = uvicorn.Server(uvicorn.Config(app, log_level="info"))
     server.run(sockets=[sock])
