@@ -177,7 +177,7 @@ def test_latency_parts_are_timed_apart_and_total_is_their_sum(monkeypatch):
     monkeypatch.setattr(
         ev.bl, "FieldRenderer", lambda run, name: NS(render=costs(50, (codes, codes[..., 0])))
     )
-    space = NS(encode=costs(2, np.ones((1, 3))), is_ambiguous=costs(1, np.zeros(1, bool)), tau=0.5)
+    space = NS(encode=costs(2, np.ones((1, 3))), decide=costs(1, None), tau=0.5)
     lf = NS(encoder=NS(encode_texts=costs(3, np.ones((1, 4)))), space=space)
     ls = NS(
         renderer=NS(render=costs(40, (codes, codes[..., 0]))),

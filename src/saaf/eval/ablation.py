@@ -16,7 +16,9 @@ from saaf.errors import SaafError
 from saaf.eval import baselines as bl
 from saaf.eval.protocol import (
     EvalConfig,
+    answer_queries,
     eval_queries,
+    retrieval_codes,
     saaf_view,
     score_views,
     select_views,
@@ -59,20 +61,22 @@ def run_ablation(
         if field_name != "field":  # the SaaF cell is the run's own field: scored, never retrained here
             bl.train_space_and_field(run, space_name, field_name, {"labels": labels}, field_changes)
         lf = LanguageField.load(run, field=field_name, autoencoder=space_name)
-        feats = np.asarray(lf.encoder.encode_texts([q.text for q in queries]), np.float32)
-        q_codes = np.asarray(lf.space.encode(feats), np.float32)
+        try:
+            answers, _, q_codes = answer_queries(lf, queries)
+            amb = auroc(np.asarray([a.score for a in answers]), np.asarray([q.ambiguous for q in queries]))
+        except SaafError:  # a space trained without labels has no calibrated ambiguity decision
+            answers, amb = None, None
+            feats = np.asarray(lf.encoder.encode_texts([q.text for q in queries]), np.float32)
+            q_codes = np.asarray(lf.space.encode(feats), np.float32)
+        r_codes = retrieval_codes(answers, q_codes, specific)
         iou, closed, _ = score_views(
             scene,
             views,
             queries,
             specific,
-            lambda v, lf=lf, c=q_codes: saaf_view(lf, c[specific], v),
+            lambda v, lf=lf, c=r_codes: saaf_view(lf, c, v),
             cfg.min_visible,
         )
-        try:
-            amb = auroc(lf.space.ambiguity(q_codes), np.asarray([q.ambiguous for q in queries]))
-        except SaafError:  # a space trained without labels has no calibrated ambiguity scorer
-            amb = None
         rows.append(
             {
                 "best_frame": best_frame,

@@ -14,7 +14,14 @@ from typing import Any
 import numpy as np
 
 from saaf.eval.metrics import box_center, mean
-from saaf.eval.protocol import candidate_recall, saaf_view, score_views, specific_indices, track_to_gt
+from saaf.eval.protocol import (
+    candidate_recall,
+    retrieval_codes,
+    saaf_view,
+    score_views,
+    specific_indices,
+    track_to_gt,
+)
 from saaf.query.dialogue import Dialogue
 from saaf.query.field import LanguageField
 
@@ -27,7 +34,7 @@ def query_checks(lf: LanguageField, trackset: Any, views: list[int], min_pixels:
     queries = list(scene.queries)
     results = [lf.query(q.text) for q in queries]
     specific = specific_indices(queries)
-    codes = np.stack([results[k].code for k in specific]) if specific else np.zeros((0, 1), np.float32)
+    codes = retrieval_codes(results, np.stack([r.code for r in results]), specific)
     iou, _, _ = score_views(scene, views, queries, specific, lambda v: saaf_view(lf, codes, v), min_pixels)
     timings: dict[str, list[float]] = {}
     rows_specific, rows_ambiguous = [], []

@@ -25,9 +25,11 @@ from saaf.eval import baselines as bl
 from saaf.eval.metrics import accuracy, box_center, mean
 from saaf.eval.protocol import (
     EvalConfig,
+    answer_queries,
     candidate_recall,
     eval_queries,
     instance_kind,
+    retrieval_codes,
     saaf_view,
     score_views,
     select_views,
@@ -77,11 +79,12 @@ def evaluate(run: Run, cfg: EvalConfig, progress: bool = True) -> tuple[dict[str
 
     lf = LanguageField.load(run)
     space = lf.space
-    text_feats = np.asarray(lf.encoder.encode_texts([q.text for q in queries]), np.float32)  # [Q, D]
-    q_codes = np.asarray(space.encode(text_feats), np.float32)  # [Q, d]
+    # The answers as the query API gives them: one decision per query (score, threshold, reason) and the
+    # code each retrieves with; every SaaF figure below reads them.
+    answers, text_feats, q_codes = answer_queries(lf, queries)
     protos, proto_ids = np.asarray(space.reference_codes), np.asarray(space.prototypes.track_ids)
-
-    predictors = {"saaf": lambda v: saaf_view(lf, q_codes[specific], v)}
+    r_codes = retrieval_codes(answers, q_codes, specific)
+    predictors = {"saaf": lambda v: saaf_view(lf, r_codes, v)}
     ls = raw = None
     if cfg.baselines:
         bl.ensure_langsplat(run)
@@ -133,9 +136,6 @@ def evaluate(run: Run, cfg: EvalConfig, progress: bool = True) -> tuple[dict[str
             "per_query_iou": {t: mean(d.values()) for t, d in iou.items()},
             "per_query_iou_closed": {t: mean(d.values()) for t, d in closed.items()},
         }
-    answers = [
-        lf.query_code(q_codes[k], None, text=q.text, feature=text_feats[k]) for k, q in enumerate(queries)
-    ]
     metrics["methods"]["saaf"].update(_saaf_answers(queries, answers, space, gt_of, scene))
     metrics["methods"]["saaf"]["specific_at_iou0"] = _failures(
         metrics["methods"]["saaf"], lf.background_tracks, gt_of
@@ -170,6 +170,7 @@ def _saaf_answers(queries, answers, space, gt_of: dict[int, int], scene) -> dict
             "text": q.text,
             "ambiguous_truth": q.ambiguous,
             "flagged": bool(a.ambiguous),
+            "reason": a.reason,
             "track": None if a.track_id is None else int(a.track_id),
             "score": float(s),
             "norm": float(n),
@@ -192,8 +193,8 @@ def _saaf_answers(queries, answers, space, gt_of: dict[int, int], scene) -> dict
         per_query.append(row)
     return {
         "ambiguity": {
-            "scorer": space.scorer.name,
-            "threshold": space.threshold,
+            "scorer": answers[0].scorer if answers else space.scorer.name,
+            "threshold": answers[0].threshold if answers else space.threshold,
             "auroc": auroc(scores, np.asarray(truth)),
             "auroc_norm": auroc(-norms, np.asarray(truth)),
             "accuracy": accuracy(flagged, truth),
@@ -266,7 +267,7 @@ def _latency(run: Run, scene, view, queries, specific, lf, ls, cfg) -> dict[str,
     e = codes.reshape(-1, codes.shape[-1])
 
     def saaf_score() -> np.ndarray:
-        space.is_ambiguous(q[None])  # the ambiguity test is part of every SaaF answer
+        space.decide(q[None])  # the ambiguity decision is part of every SaaF answer
         return (l2_normalise(e) @ l2_normalise(q)) > space.tau
 
     _, t_score = _timed(saaf_score, r)

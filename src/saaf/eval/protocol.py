@@ -20,7 +20,6 @@ from typing import Any
 
 import numpy as np
 
-from saaf.arrays import l2_normalise
 from saaf.errors import SaafError
 from saaf.eval.metrics import mask_iou, mean
 from saaf.io import read_json
@@ -129,13 +128,34 @@ def closed_set(scores: np.ndarray, opens: np.ndarray, groups: list[int] | None =
     return np.stack([fg & (best == g) for g in groups])
 
 
-def saaf_view(lf, q_codes: np.ndarray, view: int) -> tuple[np.ndarray, np.ndarray]:
-    """SaaF's open-query masks [Q, H, W] (the query API's own) and cosine maps [Q, H, W] for ``view``."""
-    codes, _ = lf.render_view(view)
-    h, w, d = codes.shape
-    opens = np.stack([np.asarray(lf.query_code(q, view).mask, bool) for q in q_codes])
-    cos = (l2_normalise(codes.reshape(-1, d)) @ l2_normalise(q_codes).T).T.reshape(len(q_codes), h, w)
-    return opens, cos
+def answer_queries(lf, queries: list[Query]) -> tuple[list[Any], np.ndarray, np.ndarray]:
+    """Every query answered once, as the query API answers it (no view): (answers [QueryResult], text
+    features [Q, D], codes [Q, d]). A SaafError when the space has no calibrated decision."""
+    feats = np.asarray(lf.encoder.encode_texts([q.text for q in queries]), np.float32)
+    codes = np.asarray(lf.space.encode(feats), np.float32)
+    answers = [lf.query_code(codes[k], None, text=q.text, feature=feats[k]) for k, q in enumerate(queries)]
+    return answers, feats, codes
+
+
+def retrieval_codes(answers: list[Any] | None, codes: np.ndarray, specific: list[int]) -> np.ndarray:
+    """[S, d] the codes the specific queries' masks are selected with: each answer's retrieval code (the
+    target's prototype where the query API retrieves with it), or the query's own code without answers."""
+    if answers is None or not specific:
+        return codes[specific]
+    return np.stack([answers[k].retrieval_code for k in specific])
+
+
+def saaf_view(lf, codes: np.ndarray, view: int) -> tuple[np.ndarray, np.ndarray]:
+    """SaaF's masks [Q, H, W] and cosine maps [Q, H, W] on ``view`` for ``codes`` [Q, d]: the codes the
+    answers retrieve with (``QueryResult.retrieval_code``), selected as the query API selects a mask
+    (cosine of the rendered code > tau, ``saaf.query.boxes.cosine_to``)."""
+    from saaf.query.boxes import cosine_to
+
+    fmap, _ = lf.render_view(view)
+    h, w, d = fmap.shape
+    flat = fmap.reshape(-1, d)
+    cos = np.stack([cosine_to(flat, c) for c in codes]).reshape(len(codes), h, w)
+    return cos > lf.tau, cos
 
 
 def score_views(
