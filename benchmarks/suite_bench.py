@@ -214,6 +214,11 @@ def query_set_metrics(metrics: dict[str, Any]) -> dict[str, Any]:
         "iou0_queries": {
             t: ("flagged ambiguous" if answers.get(t, {}).get("flagged") else "wrong region") for t in at_zero
         },  # fmt: skip
+        # Why each answer's verdict is what it is (QueryResult.reason: scorer, one candidate, surfaces).
+        "reasons": {
+            r: sum(a.get("reason") == r for a in answers.values())
+            for r in sorted({str(a.get("reason")) for a in answers.values() if a.get("reason")})
+        },
         "per_query_iou": per_query,
     }
 
