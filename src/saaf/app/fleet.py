@@ -1,4 +1,4 @@
-"""``saaf fit-many``: many scenes fitted in parallel on Ray, one task per scene (docs/DESIGN.md).
+"""``saaf fit-many``: many scenes fitted in parallel on Ray, one task per scene.
 
 Each scene's task runs ``saaf fit``'s own function (:func:`saaf.app.fit.fit`) one stage at a time into
 ``RUNS/<scene name>/``, so the run folder's stage digests make a rerun resume where a scene stopped and the
@@ -257,6 +257,8 @@ def fit_many(
         for spec, i in zip(specs, ids, strict=True):
             logfile = out / f"{i}.log"
             refs[task.remote(spec, str(out / i), config, cpus_per_scene, i, queue, str(logfile))] = i
+        if getattr(config.features, "encoder", None) == "simulated":  # said once every input is checked
+            say("the image encoder is SIMULATED from ground truth (offline preset; not recognition)")
         say(
             f"fit-many: {len(specs)} scene(s) into {out}, {cpus_per_scene} CPU(s)"
             + (f" and {gpus:g} GPU(s)" if gpus else "")
@@ -371,8 +373,6 @@ def fit_many_cmd(
     from rich.console import Console
 
     specs = [scene.spec_for(s) for s in scenes]
-    if config.features.encoder == "simulated":
-        typer.echo("the image encoder is SIMULATED from ground truth (offline preset; not recognition)")
     outcomes = fit_many(
         specs,
         out,
