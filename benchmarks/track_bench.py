@@ -30,8 +30,8 @@ import torch
 from saaf.io import write_json
 from saaf.scene.load import load_scene
 from saaf.scene.synth import builtin_scene, synthesize
-from saaf.track.metrics import format_table, surface_metrics
-from saaf.track.tracker import TrackConfig, track_scene
+from saaf.track.metrics import format_table, surface_metrics, track_metrics
+from saaf.track.tracker import TrackConfig, TrackSet, track_scene
 
 APPLES = ["red_apple", "green_apple", "red_mug", "blue_mug", "lemon", "bread", "duck"]
 SIXTEEN = [
@@ -156,12 +156,18 @@ def _case(name: str, root: Path) -> dict:
     }
 
 
-def _suite_case(root: Path) -> dict:
-    """One suite scene: the object checks and background surfaces -> tracks."""
+def _suite_case(root: Path, run: Path | None = None) -> dict:
+    """One suite scene: the object checks and background surfaces -> tracks, of tracks made now or of
+    those a fitted ``run`` folder holds (``RUN/tracks``)."""
     scene = load_scene(root)
     load_before = _load()
     t0 = time.perf_counter()
-    ts, summary = track_scene(scene, TrackConfig(), progress=False)
+    if run is None:
+        ts, summary = track_scene(scene, TrackConfig(), progress=False)
+    else:
+        ts = TrackSet.load(run / "tracks")
+        ts.metrics = track_metrics(ts, scene)
+        summary = {}  # the loop counts of a past run are in its stage manifest, not needed here
     seconds = time.perf_counter() - t0
     s = ts.metrics["summary"]
     obj = s["object"]
@@ -172,6 +178,7 @@ def _suite_case(root: Path) -> dict:
         "scene": root.name,
         "background": "instances" if any(i.kind == "background" for i in scene.instances) else "id 0",
         "frames": len(ts.frames),
+        "tracks_from": str(run / "tracks") if run is not None else "tracked now",
         "seconds": round(seconds, 2),
         "load_average_at_start": load_before,
         "objects_with_exactly_one_track": f"{obj['exactly_one_track']}/{obj['eligible']}",
@@ -198,11 +205,15 @@ def _suite_case(root: Path) -> dict:
     return out
 
 
-def suite(directory: Path, out_path: Path) -> None:
+def suite(directory: Path, out_path: Path, runs: Path | None = None) -> None:
     roots = sorted(p for p in directory.iterdir() if (p / "scene.json").is_file())
     if not roots:
         raise SystemExit(f"error: no scene folders (with scene.json) in {directory}")
-    results = [_suite_case(r) for r in roots]
+    if runs is None:
+        results = [_suite_case(r) for r in roots]
+    else:  # the tracks of fitted runs (suite_bench names them SCENE_fast / SCENE_full)
+        pairs = [(r, runs / f"{r.name}_{runs_preset}") for r in roots for runs_preset in ("fast", "full")]
+        results = [_suite_case(r, run) for r, run in pairs if (run / "tracks" / "tracks.json").is_file()]
 
     def frac(key: str) -> str:
         parts = [r[key].split("/") for r in results]
@@ -214,6 +225,7 @@ def suite(directory: Path, out_path: Path) -> None:
         "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
         "config": "TrackConfig() defaults",
         "scenes_from": str(directory),
+        "tracks": "tracked now" if runs is None else f"read from the runs in {runs}",
         "totals": {
             "scenes": len(results),
             "objects_with_exactly_one_track": frac("objects_with_exactly_one_track"),
@@ -235,6 +247,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--scenes", type=Path, default=None, help="keep and reuse synthesised scenes here")
     ap.add_argument("--suite", type=Path, default=None, help="track the suite's scene folders in DIR")
+    ap.add_argument(
+        "--runs", type=Path, default=None, help="with --suite: score the tracks of the fitted runs in DIR"
+    )
     ap.add_argument("--only", nargs="*", default=None, help="case names to run (default: all)")
     ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "track_bench.json")
     args = ap.parse_args()
@@ -242,7 +257,7 @@ def main() -> None:
     if args.suite is not None:
         default = Path(__file__).parent / "results" / "track_bench.json"
         out = args.out if args.out != default else default.with_name("track_bench_suite.json")
-        suite(args.suite, out)
+        suite(args.suite, out, args.runs)
         return
     names = args.only or list(CASES)
     unknown = [n for n in names if n not in CASES]

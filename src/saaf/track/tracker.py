@@ -591,6 +591,7 @@ def _merge_3d(maps: dict[int, np.ndarray], frames: FrameData, cfg: TrackConfig) 
     merges = 0
     ids = sorted(vox, key=lambda t: len(vox[t]))
     for i, a in enumerate(ids):
+        best, best_shared = None, 0
         for b in ids[i + 1 :]:
             if root(a) == root(b) or not vox[a].size:
                 continue
@@ -603,19 +604,24 @@ def _merge_3d(maps: dict[int, np.ndarray], frames: FrameData, cfg: TrackConfig) 
             # A track lost (occluded, out of view) and found again from the other side covers other
             # surfaces of the same box in space, and never shares a frame with its first half.
             respawned = frames_of[a].isdisjoint(frames_of[b]) and _box_iou(boxes[a], boxes[b]) >= 0.3
+            if same_plane or respawned:
+                parent[root(a)] = root(b)
+                merges += 1
+                continue
             # An object standing on a surface shares the voxels of its base with it, and a small one
             # little else: a flat track takes in only what lies on its plane (same_plane above).
             on_surface = planes[b] is not None and planes[a] is None
-            # Two tracks side by side in most of the smaller one's frames are two things: tracks of one
-            # thing share voxels because one was picked up again where the other was lost, never in the
-            # same frame. Without this test a blue can and the blue mug it touches, both tracked in all
-            # 21 frames, merged on the voxels of the few boundary pixels one leaked onto the other.
-            together = len(frames_of[a] & frames_of[b]) >= 0.5 * min(len(frames_of[a]), len(frames_of[b]))
             shared = np.intersect1d(vox[a], vox[b], assume_unique=True).size
-            overlap = not on_surface and not together and shared >= cfg.merge_overlap * vox[a].size
-            if same_plane or respawned or overlap:
-                parent[root(a)] = root(b)
-                merges += 1
+            if not on_surface and shared >= cfg.merge_overlap * vox[a].size and shared > best_shared:
+                best, best_shared = b, shared
+        # A fragment (a mug's handle tracked apart in some views) shares most of its voxels with the
+        # track that covered it in the others, and joins that one only: joining every track it shares
+        # that much with bridged two touching objects (a 353-px sliver between a blue can and a blue mug
+        # shared 68 % and 70 % of its voxels with them, and can and mug became one track; the suite's
+        # kitchen_clutter_styled seed 11).
+        if best is not None and root(a) == a and root(best) != a:
+            parent[a] = root(best)
+            merges += 1
     if merges:
         for m in maps.values():
             for t in np.unique(m):
