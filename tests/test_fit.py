@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import time
 from dataclasses import replace
 
 import pytest
@@ -105,13 +104,41 @@ def test_fit_wrote_every_stage(small_run):
         assert (small_run / stage).is_dir()
 
 
-def test_fit_again_skips_every_stage(small_run):
+def test_fit_again_skips_every_stage(small_run, monkeypatch):
+    """A rerun with nothing changed does no stage's work: no build runs, no feature map is rendered and no
+    image decoded (counted, not timed: a shared CPU's wall clock says nothing)."""
+    import saaf.field.train
+    import saaf.scene.load
+
+    counts = {"build": 0, "load_scene": 0, "render_features": 0, "load_image": 0}
+
+    def counted(name, fn):
+        def wrapper(*args, **kwargs):
+            counts[name] += 1
+            return fn(*args, **kwargs)
+
+        return wrapper
+
+    run_stage = Run.run_stage
+
+    def run_stage_counted(self, name, config, upstream, build, force=False):
+        return run_stage(self, name, config, upstream, counted("build", build), force)
+
+    monkeypatch.setattr(Run, "run_stage", run_stage_counted)
+    monkeypatch.setattr(saaf.scene.load, "load_scene", counted("load_scene", saaf.scene.load.load_scene))
+    monkeypatch.setattr(
+        saaf.field.train, "render_features", counted("render_features", saaf.field.train.render_features)
+    )
+    from saaf.scene.scene import Frame
+
+    monkeypatch.setattr(Frame, "load_image", counted("load_image", Frame.load_image))
     scene = Run.open(small_run).scene_root
-    t0 = time.perf_counter()
     results = fit(scene, small_run, preset="offline", fast=True)
     assert [r.name for r in results] == STAGES
     assert all(r.skipped for r in results)
-    assert time.perf_counter() - t0 < 30
+    # The scene folder is parsed twice: once by the plan of what will run (app/fit.py's _Plan is a Run of
+    # its own, with its own scene cache) and once by the run; no stage parses it again.
+    assert counts == {"build": 0, "load_scene": 2, "render_features": 0, "load_image": 0}
 
 
 def test_fit_only_checks_stage_names(small_run):

@@ -319,6 +319,10 @@ CASES: list[tuple[str, Callable[[Ctx], list[str]], str]] = [
     ("features-noise-inf", _plain("features", "{run}", "--simulated", "noise", "inf"), "inf"),
     ("features-noise-negative", _plain("features", "{run}", "--simulated", "noise", "-1"), "noise"),
     ("features-batch-zero", _plain("features", "{run}", "--batch-size", "0"), "--batch-size"),
+    # --- registry names: an unknown one lists the registered ones ------------------------------
+    ("features-encoder-unknown", _plain("features", "{run}", "--encoder", "nope"), "choose one of clip"),
+    ("label-backend-unknown", _plain("label", "{run}", "--backend", "nope"), "choose one of offline"),
+    ("splat-format-unknown", _plain("splat", "{scene}", "--out", "{tmp}/r", "--format", "nope"), "--format"),
     ("label-max-labels-negative", _plain("label", "{run}", "--max-labels", "-1"), "--max-labels"),
     ("label-mislabel-out-of-range", _plain("label", "{run}", "--mislabel", "1.5"), "--mislabel"),
     ("track-min-frames-iou", _plain("track", "{run}", "--min-frames", "-1", "--new-track-iou", "5"), "--"),
