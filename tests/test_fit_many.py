@@ -125,3 +125,19 @@ def test_bad_requests_are_one_error(local_ray, scenes, tmp_path):
         device: str = "cpu"
 
     assert wants_gpu(Outer()) and not wants_gpu(Outer(Inner("cpu")))
+
+
+def test_every_fit_many_option_has_a_help_text():
+    from typer.testing import CliRunner
+
+    from saaf.app.cli import app
+
+    res = CliRunner().invoke(app, ["fit-many", "--help"])
+    lines = [ln.strip("│ ").strip() for ln in res.output.splitlines()]
+    options = [ln for ln in lines if ln.startswith("--")]
+    bare = [
+        a for a, b in zip(lines, lines[1:], strict=False) if a.startswith("--") and b.startswith("(default")
+    ]
+    assert len(options) > 120 and bare == []
+    for flag in ("--address", "--num-cpus", "--cpus-per-scene", "--gpus-per-scene", "--test-every"):
+        assert any(ln.startswith(flag) for ln in options), flag
