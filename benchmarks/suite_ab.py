@@ -1,0 +1,151 @@
+"""A/B of the query-side decision on fitted suite runs, without refitting (results/suite_bench_fast_ab.json).
+
+Run: .venv/bin/python benchmarks/suite_ab.py --work /tmp/x/suite [--scenes apples_mugs_s11 ...]
+
+``benchmarks/suite_bench.py`` fits and evaluates; this script takes the run folders it left in ``--work``
+(``runs/<scene>_fast``, with ``queries/<scene>.json`` the paraphrases it resolved) and answers every query
+of both query sets under each ``LanguageField`` setting of ``VARIANTS`` on the same fit: ambiguity
+accuracy, clarification recall and the SaaF mIoU of specific queries on the held-out views, through the
+evaluation protocol (``saaf.eval.protocol``: views, per-view IoU, view mean). Only the query side differs
+between variants, so a difference is the decision's, never the fit's. The offline preset SIMULATES the
+image encoder.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from saaf.eval.protocol import (
+    load_queries,
+    score_views,
+    select_views,
+    specific_indices,
+    track_to_gt,
+    view_mean,
+)
+from saaf.io import write_json
+from saaf.pipeline import Run
+from saaf.query import LanguageField
+from saaf.query.boxes import cosine_to
+from saaf.track import TrackSet
+
+ROOT = Path(__file__).resolve().parent
+# name -> (retrieve_with, ask_one): "paper" is the paper's reading of a specific answer and its verdict.
+VARIANTS: dict[str, tuple[str, bool]] = {
+    "paper": ("query", True),
+    "one_candidate": ("query", False),
+    "target": ("target", True),
+    "saaf": ("target", False),
+}
+
+
+def score_set(lf: LanguageField, scene, queries, views: list[int], gt_of: dict[int, int]) -> dict[str, Any]:
+    """Every variant's figures on one query set (answers computed once per variant, masks per view)."""
+    feats = np.asarray(lf.encoder.encode_texts([q.text for q in queries]), np.float32)
+    codes = np.asarray(lf.space.encode(feats), np.float32)
+    specific = specific_indices(queries)
+    fmaps = {v: lf.render_view(v)[0] for v in views}
+    out: dict[str, Any] = {}
+    for name, (retrieve_with, ask_one) in VARIANTS.items():
+        lf.retrieve_with, lf.ask_one = retrieve_with, ask_one
+        answers = [
+            lf.query_code(c, None, text=q.text, feature=f)
+            for c, q, f in zip(codes, queries, feats, strict=True)
+        ]
+        rcodes = [answers[k].retrieval_code for k in specific]
+
+        def predict(v: int, rcodes=rcodes) -> tuple[np.ndarray, np.ndarray]:
+            h, w, d = fmaps[v].shape
+            flat = fmaps[v].reshape(-1, d)
+            cos = np.stack([cosine_to(flat, c) for c in rcodes]).reshape(len(rcodes), h, w)
+            return cos > lf.tau, cos
+
+        iou, _, _ = score_views(scene, views, queries, specific, predict, 20)
+        recall = [
+            len({gt_of.get(c.track_id, 0) for c in a.candidates} & set(q.ids)) / len(q.ids)
+            for a, q in zip(answers, queries, strict=True)
+            if q.ambiguous
+        ]
+        per_query = {t: float(np.mean(list(d.values()))) for t, d in iou.items()}
+        out[name] = {
+            "saaf_miou": view_mean(iou, views),
+            "ambiguity_accuracy": float(
+                np.mean([a.ambiguous == q.ambiguous for a, q in zip(answers, queries, strict=True)])
+            ),
+            "clarification_recall": float(np.mean(recall)) if recall else float("nan"),
+            "specific_at_iou0": sum(v <= 1e-6 for v in per_query.values()),
+            "reasons": {
+                r: sum(a.reason == r for a in answers) for r in ("scorer", "one candidate", "surfaces")
+            },
+        }
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--work", type=Path, required=True, help="suite_bench.py's --work folder")
+    ap.add_argument("--scenes", nargs="+", default=None, help="scene keys (default: every runs/*_fast)")
+    ap.add_argument("--out", type=Path, default=ROOT / "results" / "suite_bench_fast_ab.json")
+    args = ap.parse_args()
+    keys = args.scenes or sorted(p.name[: -len("_fast")] for p in (args.work / "runs").glob("*_fast"))
+    load_start = os.getloadavg()
+    scenes: dict[str, Any] = {}
+    for key in keys:
+        t0 = time.perf_counter()
+        run = Run.open(args.work / "runs" / f"{key}_fast")
+        lf = LanguageField.load(run)
+        scene = lf.scene
+        views = select_views(scene, "test")
+        gt_of = track_to_gt(scene, TrackSet.load(run.require("tracks")))
+        sets = {
+            "own": list(scene.queries),
+            "paraphrases": load_queries(args.work / "queries" / f"{key}.json"),
+        }
+        scenes[key] = {qs: score_set(lf, scene, q, views, gt_of) for qs, q in sets.items()}
+        p = scenes[key]["paraphrases"]
+        print(
+            f"{key}: {time.perf_counter() - t0:.0f} s, paraphrase mIoU / accuracy "
+            + " ".join(f"{n} {p[n]['saaf_miou']:.3f}/{p[n]['ambiguity_accuracy']:.2f}" for n in VARIANTS),
+            flush=True,
+        )
+    mean = {
+        qs: {
+            n: {
+                k: float(np.nanmean([s[qs][n][k] for s in scenes.values()]))
+                for k in ("saaf_miou", "ambiguity_accuracy", "clarification_recall", "specific_at_iou0")
+            }
+            for n in VARIANTS
+        }
+        for qs in ("own", "paraphrases")
+    }
+    write_json(
+        args.out,
+        {
+            "benchmark": "suite_ab",
+            "preset": "offline (SIMULATED image encoder) fast, fits of benchmarks/suite_bench.py",
+            "views": "held-out (every 8th)",
+            "variants": {n: {"retrieve_with": r, "ask_one": a} for n, (r, a) in VARIANTS.items()},
+            "machine": {
+                "platform": platform.platform(),
+                "nproc": os.cpu_count(),
+                "load_at_start": list(load_start),
+                "load_now": list(os.getloadavg()),
+            },
+            "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+            "scenes": scenes,
+            "mean": mean,
+        },
+    )
+    for qs in ("own", "paraphrases"):
+        print(qs, {n: {k: round(v, 3) for k, v in m.items()} for n, m in mean[qs].items()})
+
+
+if __name__ == "__main__":
+    main()
