@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from saaf.app.fleet import fit_many, run_ids, wants_gpu
+from saaf.app.fleet import _check_reachable, fit_many, run_ids, wants_gpu
 from saaf.errors import SaafError
 from tiny_runs import tiny_config, tiny_scene
 
@@ -113,6 +113,8 @@ def test_bad_requests_are_one_error(local_ray, scenes, tmp_path):
         fit_many(scenes[:1], tmp_path / "runs", cfg, cpus_per_scene=3, progress=None)
     with pytest.raises(SaafError, match="--gpus-per-scene"):
         fit_many(scenes[:1], tmp_path / "runs", cfg, gpus_per_scene=1, progress=None)
+    with pytest.raises(SaafError, match="--address: nothing answers at 127.0.0.1:1"):
+        _check_reachable("ray://127.0.0.1:1")  # Ray itself would retry for minutes
     assert not wants_gpu(cfg)
 
     @dataclasses.dataclass

@@ -183,6 +183,7 @@ def start_ray(address: str | None, num_cpus: int | None) -> bool:
     if address is not None:
         if num_cpus is not None:
             raise SaafError("--num-cpus", "sizes a local Ray only; a cluster (--address) has its own CPUs")
+        _check_reachable(address)
         try:
             ray.init(address=address, **quiet)
         except (ConnectionError, RuntimeError, ValueError) as e:
@@ -193,6 +194,23 @@ def start_ray(address: str | None, num_cpus: int | None) -> bool:
         raise SaafError("--num-cpus", f"must be a whole number >= 1, got {num_cpus!r}")
     ray.init(num_cpus=n, **quiet)
     return True
+
+
+def _check_reachable(address: str) -> None:
+    """A SaafError unless something listens at a ``host:port`` (or ``ray://host:port``) address: Ray
+    itself retries an unreachable head for minutes, printing a warning every few seconds. ``auto`` and
+    other forms are left to Ray."""
+    import socket
+
+    host, sep, port = address.removeprefix("ray://").rpartition(":")
+    if not sep or not port.isdigit() or not host:
+        return
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=5).close()
+    except OSError as e:
+        raise SaafError(
+            "--address", f"nothing answers at {address} ({e.strerror or e}); is the Ray head running?"
+        ) from None
 
 
 def fit_many(
