@@ -113,7 +113,7 @@ def test_bad_requests_are_one_error(local_ray, scenes, tmp_path):
         fit_many(scenes[:1], tmp_path / "runs", cfg, cpus_per_scene=3, progress=None)
     with pytest.raises(SaafError, match="--gpus-per-scene"):
         fit_many(scenes[:1], tmp_path / "runs", cfg, gpus_per_scene=1, progress=None)
-    with pytest.raises(SaafError, match="--address: nothing answers at 127.0.0.1:1"):
+    with pytest.raises(SaafError, match="--address: nothing answers at ray://127.0.0.1:1"):
         _check_reachable("ray://127.0.0.1:1")  # Ray itself would retry for minutes
     assert not wants_gpu(cfg)
 
