@@ -2,12 +2,13 @@
 built-in scene.
 
 Run: ``.venv/bin/python benchmarks/splat_bench.py [--only raster|step|fit] [--fit-threads 1]
-[--gaussians RUN/splat]``. Writes ``benchmarks/results/splat_bench.json``.
+[--gaussians RUN/splat]``, or ``--stage fast|full SEED TAG`` for one splat stage with a preset's settings
+(appended to the ``stage`` rows). Writes ``benchmarks/results/splat_bench.json``.
 
 ``step`` times each part of one training step of the built-in scene at 1 thread (activations, projection,
 SH, binning + compositing forward, loss, each backward, Adam, densification statistics and one refinement
-amortised over ``refine_every`` steps), with the projection once as torch ops (``torch_ref.project``, the
-code before the C++ projection) and once in C++, on the same Gaussians in the same process.
+amortised over ``refine_every`` steps) in CPU milliseconds, "before" (projection and SSIM as torch ops,
+Adam's foreach kernels) and "after" (both in C++, fused Adam), on the same Gaussians in the same process.
 """
 
 from __future__ import annotations
@@ -118,8 +119,8 @@ def bench_step(gaussians: str | None, reps: int = 15) -> dict:
         fit_scene,
         load_views,
         make_optimizers,
-        scene_scale,
         ssim,
+        ssim_torch,
     )
     from saaf.splat.sh import eval_sh
     from saaf.splat.strategy import DefaultStrategy
@@ -139,7 +140,6 @@ def bench_step(gaussians: str | None, reps: int = 15) -> dict:
     views = load_views(sc, train_idx, sc.downscale)
     cfg = SplatConfig()
     params = {k: torch.nn.Parameter(getattr(g, k).clone()) for k in PARAM_KEYS}
-    optimizers = make_optimizers(params, cfg, scene_scale([v.camera for v in views]))
     strategy = cfg.strategy
     bg = torch.tensor(sc.background_color, dtype=torch.float32)[None]
     view = views[0]
@@ -152,7 +152,7 @@ def bench_step(gaussians: str | None, reps: int = 15) -> dict:
         q = F.normalize(params["quats"], dim=-1)
         return params["means"], q, torch.exp(params["scales"]), torch.sigmoid(params["opacities"])
 
-    def loss_of(img):
+    def loss_of(img, ssim=ssim):
         l1 = (img - target).abs().mean()
         d = 1.0 - ssim(img.permute(2, 0, 1)[None], target.permute(2, 0, 1)[None])
         return (1.0 - cfg.ssim_lambda) * l1 + cfg.ssim_lambda * d
@@ -162,7 +162,8 @@ def bench_step(gaussians: str | None, reps: int = 15) -> dict:
         cam = torch.linalg.inv(vm)[:, :3, 3]
         return eval_sh(cfg.sh_degree, colors[None], means[None] - cam[:, None])
 
-    def time_parts(proj) -> dict[str, float]:
+    def time_parts(proj, ssim_fn, fused: bool) -> dict[str, float]:
+        optimizers = {k: torch.optim.Adam([p], lr=1e-4, eps=1e-15, fused=fused) for k, p in params.items()}
         ms = {}
         ms["activations_fwd"], act = _timed(activations, reps)
         leaves = [a.detach().requires_grad_(True) for a in act]
@@ -177,11 +178,11 @@ def bench_step(gaussians: str | None, reps: int = 15) -> dict:
 
         ms["bin_raster_fwd"], (img, _) = _timed(raster, reps)
         img_l = img[0].detach().requires_grad_(True)
-        ms["loss_fwd"], _ = _timed(lambda: loss_of(img_l), reps)
+        ms["loss_fwd"], _ = _timed(lambda: loss_of(img_l, ssim_fn), reps)
 
         def loss_bwd():
             img_l.grad = None
-            loss_of(img_l).backward()
+            loss_of(img_l, ssim_fn).backward()
 
         ms["loss_bwd"] = _timed(loss_bwd, reps)[0] - ms["loss_fwd"]
         g_img = img_l.grad[None]
@@ -235,11 +236,46 @@ def bench_step(gaussians: str | None, reps: int = 15) -> dict:
         return {k: round(v, 2) for k, v in ms.items()}
 
     result = {"n_gaussians": len(g), "resolution": [W, H], "reps": reps}
-    for name, proj in (("torch_projection", project), ("cpp_projection", project_cpu)):
-        result[name] = time_parts(proj)
+    variants = {
+        "before": (project, ssim_torch, False),  # torch projection and SSIM, Adam's foreach kernels
+        "after": (project_cpu, ssim, True),  # C++ projection and SSIM, fused Adam
+    }
+    for name, args in variants.items():
+        result[name] = time_parts(*args)
         print(name, json.dumps(result[name]), flush=True)
     result["load_avg"] = [round(x, 2) for x in os.getloadavg()]
     return result
+
+
+def bench_stage(mode: str, seed: int) -> dict:
+    """The splat stage of the built-in scene with a preset's splat settings (``fast`` or ``full``), one
+    thread: held-out PSNR, wall and CPU seconds (the CPU time is what a shared machine cannot inflate)."""
+    import dataclasses
+
+    from saaf.app.presets import preset_config
+    from saaf.scene.load import SceneSpec
+    from saaf.scene.synth import builtin_scene
+    from saaf.splat.cpu import load_extension
+    from saaf.splat.fit import fit_scene
+
+    torch.set_num_threads(1)
+    load_extension()
+    cfg = dataclasses.replace(preset_config("offline", mode == "fast").splat, seed=seed, checkpoint_every=0)
+    sc = SceneSpec(builtin_scene()).load()
+    load0, cpu0, t = os.getloadavg(), time.process_time(), time.perf_counter()
+    _, m = fit_scene(sc, cfg)
+    return {
+        "mode": mode,
+        "seed": seed,
+        "steps": cfg.steps,
+        "wall_s": round(time.perf_counter() - t, 1),
+        "cpu_s": round(time.process_time() - cpu0, 1),
+        "test_psnr": m["test_psnr"],
+        "train_psnr": m["train_psnr"],
+        "n": m["n_gaussians"],
+        "load_before": [round(x, 2) for x in load0],
+        "load_after": [round(x, 2) for x in os.getloadavg()],
+    }
 
 
 def bench_fit(threads: int) -> dict:
@@ -282,12 +318,25 @@ def main() -> None:
     )
     ap.add_argument("--gaussians", help="step: Gaussians to time (RUN/splat; default: a short fit)")
     ap.add_argument(
+        "--stage",
+        nargs=3,
+        metavar=("MODE", "SEED", "TAG"),
+        help="time one splat stage (MODE fast|full) and append it to the stage rows",
+    )
+    ap.add_argument(
         "--fit-threads", type=int, default=1, help="torch threads for the fit (1: the CPU is shared)"
     )
     args = ap.parse_args()
     result = json.loads(OUT.read_text()) if OUT.is_file() else {}
     result["machine"] = {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
                          "torch": torch.__version__, "date": time.strftime("%Y-%m-%d")}  # fmt: skip
+    if args.stage:
+        mode, seed, tag = args.stage
+        row = {"tag": tag, **bench_stage(mode, int(seed))}
+        print(json.dumps(row), flush=True)
+        result.setdefault("stage", {"rows": []})["rows"].append(row)
+        OUT.write_text(json.dumps(result, indent=2) + "\n")
+        return
     if args.only in (None, "raster"):
         result["raster"] = {
             "what": "forward+backward ms per step (median), one thread, one camera, random ~1 cm Gaussians",
