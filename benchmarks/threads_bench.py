@@ -50,9 +50,9 @@ def child(threads: int, steps: int, epochs: int) -> dict:
         init_points=5000,
         strategy=DefaultStrategy(refine_start_iter=10_000, refine_stop_iter=0, max_gaussians=5000),
     )
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     _, m = fit_scene(scene, cfg)
-    splat_s = time.perf_counter() - t
+    splat_s, splat_cpu = time.perf_counter() - t, time.process_time() - c
 
     rng = np.random.default_rng(0)
     n, d, k = 3000, 384, 20
@@ -67,9 +67,9 @@ def child(threads: int, steps: int, epochs: int) -> dict:
         texts=[None] * n,
         frame_idx=np.zeros(n, np.int64),
     )
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     train_model(samples, SpaceConfig(epochs=epochs), progress=False)
-    ae_s = time.perf_counter() - t
+    ae_s, ae_cpu = time.perf_counter() - t, time.process_time() - c
     return {
         "threads": policy.threads,
         "torch_threads": torch.get_num_threads(),
@@ -77,6 +77,11 @@ def child(threads: int, steps: int, epochs: int) -> dict:
         "splat_s": round(splat_s, 2),
         "autoencoder_s": round(ae_s, 2),
         "total_s": round(splat_s + ae_s, 2),
+        # CPU time of the process (all its threads): unchanged beside the hog means the slowdown is the
+        # scheduler sharing the cores out, not extra work (spinning OpenMP barriers, oversubscription).
+        "splat_cpu_s": round(splat_cpu, 2),
+        "autoencoder_cpu_s": round(ae_cpu, 2),
+        "total_cpu_s": round(splat_cpu + ae_cpu, 2),
         "splat_train_psnr": m["train_psnr"],
     }
 
@@ -124,6 +129,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=40, help="splat steps per measurement")
     ap.add_argument("--epochs", type=int, default=8, help="autoencoder epochs per measurement")
     ap.add_argument("--limit", type=float, default=240.0, help="seconds before a measurement is stopped")
+    ap.add_argument("--threads", type=int, nargs="+", default=None, help="thread counts (default 1 and all)")
     ap.add_argument("--child", type=int, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child is not None:
@@ -134,7 +140,7 @@ def main() -> None:
     from saaf.threads import usable_cpus
 
     cpus = usable_cpus()
-    counts = sorted({1, cpus})
+    counts = sorted(set(args.threads or {1, cpus}))
     rows = []
     for rep in range(args.repeats):
         for threads in counts:
@@ -148,7 +154,8 @@ def main() -> None:
         alone = [r for r in rows if r["threads"] == threads and r["hog_processes"] == 0]
         busy = [r for r in rows if r["threads"] == threads and r["hog_processes"] > 0]
         entry = {}
-        for part in ("splat_s", "autoencoder_s", "total_s"):  # measured only by runs that finished
+        # Measured only by runs that finished.
+        for part in ("splat_s", "autoencoder_s", "total_s", "total_cpu_s"):
             a = [r[part] for r in alone if part in r]
             b = [r[part] for r in busy if part in r]
             if a and b:
