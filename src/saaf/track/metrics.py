@@ -173,16 +173,19 @@ def format_table(metrics: dict[str, Any]) -> str:
 
 
 def surface_metrics(
-    tracks, scene: Scene, min_frac: float = 0.03, max_planes: int = 8, stride: int = 4
+    tracks, scene: Scene, min_frac: float = 0.01, max_planes: int = 8, stride: int = 4
 ) -> dict[str, Any]:
     """Background surfaces -> tracks (reporting only; reads the ground truth and depth).
 
     The ground truth names the background by instance (table, floor, "wall" for all four walls) or not
     at all (id 0); the tracker should give one track per *surface*: per plane. So each background id's
     pixels (every ``stride``-th, fused over the tracked frames) are split into planes by sequential
-    RANSAC (``fit_plane``, 1 % of depth; planes holding at least ``min_frac`` of that id's points), and
-    every background pixel belongs to its id's nearest plane. A surface's tracks are the tracks whose
-    own majority (objects and surfaces counted) is that surface. Needs depth; {} without.
+    RANSAC (``fit_plane``, 1 % of depth; planes holding at least ``min_frac`` of the sampled pixels), and
+    every background pixel belongs to its id's nearest plane. ``min_frac`` is of all sampled pixels of
+    all tracked frames (a wall seen in a few views holds ~3 % of them; thin parts such as a table top's
+    edge faces stay with the nearest plane): 3 % of that id's own points instead missed a wall on
+    background-as-0 scenes, where the table top holds ~70 % of the background. A surface's tracks are
+    the tracks whose own majority (objects and surfaces counted) is that surface. Needs depth; {} without.
     """
     from saaf.track.offline import fit_plane
 
@@ -192,6 +195,7 @@ def surface_metrics(
     world: dict[int, np.ndarray] = {}
     gts: dict[int, np.ndarray] = {}
     fused: dict[int, list[np.ndarray]] = {}
+    sampled = 0
     for f in frames:
         d = scene.load_depth(f)
         if d is None:
@@ -199,6 +203,7 @@ def surface_metrics(
         gts[f] = scene.load_instance(f).astype(np.int64)
         world[f] = scene.frames[f].camera.unproject(d)
         valid = d > 0
+        sampled += valid[::stride, ::stride].sum()
         for b in bg_ids:
             sel = (gts[f] == b) & valid
             keep = np.zeros_like(sel)
@@ -206,15 +211,16 @@ def surface_metrics(
             if keep.any():
                 fused.setdefault(b, []).append(np.concatenate([world[f][keep], d[keep][:, None]], 1))
     planes: dict[int, list[tuple[np.ndarray, float]]] = {}
+    min_pts = max(min_frac * sampled, 50)
     for b, chunks in fused.items():
         p = np.concatenate(chunks)
         pts, tol = p[:, :3], 0.01 * p[:, 3]
         left = np.ones(len(pts), bool)
         found = []
-        while len(found) < max_planes and left.sum() >= max(min_frac * len(pts), 50):
+        while len(found) < max_planes and left.sum() >= min_pts:
             n, d, _, _ = fit_plane(pts[left], tol[left])
             on = left & (np.abs(pts @ n + d) < tol)
-            if on.sum() < max(min_frac * len(pts), 50):
+            if on.sum() < min_pts:
                 break
             found.append((n, d))
             left &= ~on
