@@ -40,8 +40,8 @@ LABELS = {
     3: ["blue mug", "mug"],
     4: ["green mug", "mug"],
     5: ["lemon", "fruit"],
-    6: ["table"],
-    7: ["shelf"],
+    6: ["a light wooden table", "table"],
+    7: ["an open dark wooden shelf", "shelf"],
 }
 E = np.eye(T)
 WORDS = {

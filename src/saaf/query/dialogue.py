@@ -118,7 +118,7 @@ class Dialogue:
     def _question(self, res: QueryResult, candidates: list[Candidate], prefix: str = "") -> Turn:
         self.pending = res
         self._details = distinguish(
-            self.places, [c.track_id for c in candidates], self.field.names, self._w2c()
+            self.places, [c.track_id for c in candidates], self.places.names(), self._w2c()
         )
         if candidates is not res.candidates:  # narrowed: the pending query keeps the remaining ones
             self.pending = replace(res, candidates=list(candidates))
@@ -225,9 +225,8 @@ class Dialogue:
             k = self.choose(reply, cands, pending.code)
             return self._again(pending) if k is None else self._pick(cands[k], self._detail(k))
         ids = [c.track_id for c in cands]
-        surface_names = sorted(
-            {self.field.names[s] for s in (self.places.get(t).support for t in ids) if s is not None}
-        )
+        names = self.places.names()
+        surface_names = sorted({names[s] for s in (self.places.get(t).support for t in ids) if s is not None})
         spatial = parse_reply(reply, surface_names, _FILLER)
         rest = " ".join(spatial.rest) if spatial.any else " ".join(w for w in words if w not in _FILLER)
         keep = list(range(len(cands)))
@@ -249,7 +248,7 @@ class Dialogue:
             ref = None
             if spatial.reference is not None:
                 ref = self._reference(spatial.reference, set(ids))
-            sub = resolve(self.places, [ids[k] for k in keep], spatial, self.field.names, self._w2c(), ref)
+            sub = resolve(self.places, [ids[k] for k in keep], spatial, names, self._w2c(), ref)
             keep = [keep[k] for k in sub]
         if len(keep) == 1:
             return self._pick(cands[keep[0]], self._detail(keep[0]))

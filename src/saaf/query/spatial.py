@@ -88,6 +88,24 @@ class Places:
             self._places[track_id] = Place(track_id, box, centre, vol, support, pts)
         return self._places[track_id]
 
+    def surface_name(self, track_id: int) -> str:
+        """A surface's short name for "on the ...": its category-level label ("table"), else its most
+        specific one without an article (a labeller's specific text may read "a light wooden table")."""
+        labels = self.field.labels.get(int(track_id), [])
+        for lab in labels:
+            if lab.get("level") == "category" and lab.get("text"):
+                return str(lab["text"])
+        name = str(self.field.names[int(track_id)])
+        return re.sub(r"^(?:the|a|an)\s+", "", name, flags=re.IGNORECASE)
+
+    def names(self) -> dict[int, str]:
+        """Track id -> the name a question and a reply use: surfaces by their short name, objects by their
+        most specific label."""
+        out = {int(t): str(n) for t, n in self.field.names.items()}
+        for s in self.surfaces:
+            out[s] = self.surface_name(s)
+        return out
+
     def key(self, track_id: int, along: str, w2c: np.ndarray) -> float:
         """The value ``along`` ("x": camera right, "depth": distance from the camera, "volume", "z": height)
         of a track's place in the camera ``w2c``."""
