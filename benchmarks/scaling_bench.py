@@ -102,16 +102,24 @@ def child_fit(scene: str, out: str) -> dict:
     threads.apply(1)
     from saaf.app.fit import fit
     from saaf.io import read_json, read_torch
-    from saaf.pipeline import Run
+    from saaf.pipeline import STAGES, Run
 
+    # Stage by stage, for each one's CPU time beside its wall time: on a shared machine the wall time
+    # mostly measures the other jobs, the CPU time what an idle machine would take (one thread).
+    results, cpu = [], {}
     t = time.perf_counter()
-    results = fit(scene, out, preset="offline", fast=True)
+    for stage in STAGES:
+        c = time.process_time()
+        results += fit(scene, out, preset="offline", fast=True, only=[stage])
+        cpu[stage] = round(time.process_time() - c, 1)
     total = time.perf_counter() - t
     run = Run.open(out)
     tracks = read_json(run.stage_dir("tracks") / "tracks.json")
     return {
         "fit_s": round(total, 1),
+        "cpu_s": round(sum(cpu.values()), 1),
         "stage_s": {r.name: round(r.seconds, 1) for r in results},
+        "stage_cpu_s": cpu,
         "peak_rss_mib": _peak_mib(),
         "gaussians": int(read_torch(run.stage_dir("splat") / "checkpoint.pt")["means"].shape[0]),
         "tracks": len(tracks["tracks"]) if isinstance(tracks, dict) and "tracks" in tracks else None,
@@ -135,7 +143,11 @@ def _latency(field: Any, texts: list[str]) -> dict:
         for t in texts:
             if mode == "render":
                 field._cache.clear()
+            c = time.process_time()
             r = field.query(t, view=0)
+            # CPU ms of the whole call beside its wall parts: on a shared machine the wall time mostly
+            # measures the other jobs (one thread, so CPU time is what an idle machine would take).
+            parts.setdefault("cpu_total", []).append((time.process_time() - c) * 1e3)
             for k, v in r.timings.items():
                 parts.setdefault(k, []).append(v)
             parts.setdefault("total", []).append(sum(r.timings.values()))
@@ -336,11 +348,11 @@ def plot(result: dict) -> list[Path]:
         rows = sorted(result["views"]["rows"], key=lambda r: r["views"])
         v = [r["views"] for r in rows]
         fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
-        axes[0].plot(v, [r["fit_s"] for r in rows], "ko-", label="whole fit")
-        for stage in rows[0]["stage_s"]:
-            axes[0].plot(v, [r["stage_s"].get(stage, 0) for r in rows], ".--", label=stage)
+        axes[0].plot(v, [r["cpu_s"] for r in rows], "ko-", label="whole fit")
+        for stage in rows[0]["stage_cpu_s"]:
+            axes[0].plot(v, [max(r["stage_cpu_s"].get(stage, 0), 0.05) for r in rows], ".--", label=stage)
         axes[1].plot(v, [r["peak_rss_mib"] for r in rows], "o-", label="peak RSS")
-        _axes(axes[0], "fit --fast time vs views (1 thread)", "views", "s")
+        _axes(axes[0], "fit --fast CPU time vs views (1 thread)", "views", "CPU s")
         _axes(axes[1], "fit --fast peak memory vs views", "views", "MiB")
         fig.tight_layout()
         written.append(DOCS / "scaling_views.png")
@@ -352,9 +364,9 @@ def plot(result: dict) -> list[Path]:
                 continue
             rows = sorted(result[key]["rows"], key=lambda r: r[x])
             for mode, style in (("render", "o-"), ("cached", "s--")):
-                ax.plot([r[x] for r in rows], [r["latency_ms"][mode]["total"] for r in rows], style,
+                ax.plot([r[x] for r in rows], [r["latency_ms"][mode]["cpu_total"] for r in rows], style,
                         label=f"query, view {'re-rendered' if mode == 'render' else 'cached'}")  # fmt: skip
-            _axes(ax, f"query latency vs {x}", x if x == "gaussians" else "objects in the scene", "ms")
+            _axes(ax, f"query CPU time vs {x}", x if x == "gaussians" else "objects in the scene", "CPU ms")
         fig.tight_layout()
         written.append(DOCS / "scaling_query.png")
         fig.savefig(written[-1], dpi=110)
@@ -363,13 +375,15 @@ def plot(result: dict) -> list[Path]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--parts", nargs="+", choices=PARTS, default=list(PARTS))
+    ap.add_argument("--parts", nargs="*", choices=PARTS, default=list(PARTS))
+    ap.add_argument("--out", type=Path, default=RESULTS / "scaling_bench.json", help="results JSON")
     ap.add_argument("--counts", type=int, nargs="+", default=[10_000, 50_000, 200_000], help="Gaussians")
     ap.add_argument("--views", type=int, nargs="+", default=[12, 24, 48, 96])
     ap.add_argument("--objects", type=int, nargs="+", default=[10, 25])
     ap.add_argument("--room-objects", type=int, nargs="*", default=[], help="room layouts (96 views each)")
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--work", type=Path, default=Path("/tmp/saaf_scaling"), help="scenes and runs")
+    ap.add_argument("--merge", type=Path, nargs="*", default=[], help="results of other runs to fold in")
     ap.add_argument("--child", nargs="+", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child is not None:
@@ -388,10 +402,12 @@ def main() -> None:
     from saaf.io import read_json, write_json
 
     args.work.mkdir(parents=True, exist_ok=True)
-    path = RESULTS / "scaling_bench.json"
+    path = args.out
     result = read_json(path) if path.is_file() else {}
     if "rows" in result:  # the first version held only the steps part
         result = {"steps": {"rows": result["rows"], "machine": result.get("machine")}}
+    for other in args.merge:  # parts measured by another run (e.g. in parallel, into another --out)
+        result.update({k: v for k, v in read_json(other).items() if k in PARTS})
     for part in args.parts:
         result[part] = globals()[f"part_{part}"](args)
         result[part]["machine"] = {
