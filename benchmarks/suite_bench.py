@@ -342,8 +342,9 @@ def write_results(path: Path, scenes: dict[str, dict], fast: bool, load_start: t
         theirs = read_json(other)["scenes"]
         common = sorted(set(theirs) & set(scenes))
         if common:
+            sign = 1.0 if fast else -1.0  # always fast minus full, whichever file this is
             diffs = {
-                f"{qs}_{k}": mean(scenes[s][qs][k] - theirs[s][qs][k] for s in common)
+                f"{qs}_{k}": mean(sign * (scenes[s][qs][k] - theirs[s][qs][k]) for s in common)
                 for qs, k in (("paraphrases", "saaf_miou"), ("paraphrases", "auroc"), ("own", "saaf_miou"))
             }
             out["fast_minus_full"] = {"scenes": common, **diffs}
