@@ -1,7 +1,9 @@
-// CPU tile rasterizer for 3D Gaussian splatting: binning, front-to-back compositing and its backward.
+// CPU tile rasterizer for 3D Gaussian splatting: binning, front-to-back compositing and its backward; at the
+// end of the file the EWA projection (torch_ref.project's arithmetic) and a training step's SSIM, each with
+// its hand-written backward (the tests hold both to the PyTorch versions under autograd).
 //
-// Inputs are the projected Gaussians (means2d, conics, per-camera opacities and colours); the projection
-// itself runs in PyTorch so that autograd differentiates it. The rules match gsplat 1.5
+// The compositor's inputs are the projected Gaussians (means2d, conics, per-camera opacities and colours).
+// The rules match gsplat 1.5
 // (RasterizeToPixels3DGSFwd.cu): pixel centres at +0.5, alpha = min(0.999, o * exp(-sigma)), skip
 // alpha < 1/255 and sigma < 0, stop a pixel (exclusively) when T would reach 1e-4.
 //
