@@ -59,12 +59,13 @@ def score_set(lf: LanguageField, scene, queries, views: list[int], gt_of: dict[i
             lf.query_code(c, None, text=q.text, feature=f)
             for c, q, f in zip(codes, queries, feats, strict=True)
         ]
-        rcodes = [answers[k].retrieval_code for k in specific]
+        rcodes = [np.atleast_2d(answers[k].retrieval_codes) for k in specific]  # [k, d]: the mask's union
 
         def predict(v: int, rcodes=rcodes) -> tuple[np.ndarray, np.ndarray]:
             h, w, d = fmaps[v].shape
             flat = fmaps[v].reshape(-1, d)
-            cos = np.stack([cosine_to(flat, c) for c in rcodes]).reshape(len(rcodes), h, w)
+            cos = np.stack([np.max([cosine_to(flat, c) for c in cs], axis=0) for cs in rcodes])
+            cos = cos.reshape(len(rcodes), h, w)
             return cos > lf.tau, cos
 
         iou, _, _ = score_views(scene, views, queries, specific, predict, 20)
@@ -91,15 +92,17 @@ def score_set(lf: LanguageField, scene, queries, views: list[int], gt_of: dict[i
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--work", type=Path, required=True, help="suite_bench.py's --work folder")
-    ap.add_argument("--scenes", nargs="+", default=None, help="scene keys (default: every runs/*_fast)")
+    ap.add_argument("--scenes", nargs="+", default=None, help="scene keys (default: every runs/*_<preset>)")
+    ap.add_argument("--preset", choices=("fast", "full"), default="fast", help="which fits to score")
     ap.add_argument("--out", type=Path, default=ROOT / "results" / "suite_bench_fast_ab.json")
     args = ap.parse_args()
-    keys = args.scenes or sorted(p.name[: -len("_fast")] for p in (args.work / "runs").glob("*_fast"))
+    suffix = f"_{args.preset}"
+    keys = args.scenes or sorted(p.name[: -len(suffix)] for p in (args.work / "runs").glob(f"*{suffix}"))
     load_start = os.getloadavg()
     scenes: dict[str, Any] = {}
     for key in keys:
         t0 = time.perf_counter()
-        run = Run.open(args.work / "runs" / f"{key}_fast")
+        run = Run.open(args.work / "runs" / f"{key}{suffix}")
         lf = LanguageField.load(run)
         scene = lf.scene
         views = select_views(scene, "test")
@@ -129,7 +132,7 @@ def main() -> None:
         args.out,
         {
             "benchmark": "suite_ab",
-            "preset": "offline (SIMULATED image encoder) fast, fits of benchmarks/suite_bench.py",
+            "preset": f"offline (SIMULATED image encoder) {args.preset}, fits of benchmarks/suite_bench.py",
             "views": "held-out (every 8th)",
             "variants": {n: {"retrieve_with": r, "ask_one": a} for n, (r, a) in VARIANTS.items()},
             "machine": {

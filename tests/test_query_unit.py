@@ -88,6 +88,14 @@ def test_query_whose_candidates_are_all_surfaces_is_answered(tmp_path):
     both = fake_field(tmp_path, background_tracks=(1, 2)).query("apple")
     assert not both.ambiguous and {c.track_id for c in both.candidates} == {1, 2}
     assert both.track_id == 1 and both.reason == "surfaces"
+    # The answer is the union of the surfaces it names: the query's code lies between their prototypes
+    # (cos 0.71 < tau 0.8 to each, as "wall" between four walls' prototypes) and alone selects nothing.
+    assert len(both.retrieval_codes) == 2 and np.allclose(both.retrieval_code, [1.0, 0.0, 0.0], atol=1e-5)
+    near = [np.linalg.norm(both.centroid - CENTRES[t]) for t in (1, 2)]
+    assert both.box is not None and min(near) > 0.05 and max(near) < 0.15  # between the two, not one
+    assert np.all(both.box[0] <= np.minimum(CENTRES[1], CENTRES[2]) + 1e-3)
+    assert np.all(both.box[1] >= np.maximum(CENTRES[1], CENTRES[2]) - 1e-3)
+    assert len(both.gaussians) >= 500  # both clouds of 300, the strays 0.5 m away dropped
     one = fake_field(tmp_path, background_tracks=(1,)).query("apple")
     assert not one.ambiguous and {c.track_id for c in one.candidates} == {2}
     assert one.track_id == 2 and one.reason == "one candidate" and one.score > one.threshold

@@ -13,7 +13,7 @@ background counted (``saaf.scene.truth.dominant_id``; evaluation only, no stage 
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -137,24 +137,34 @@ def answer_queries(lf, queries: list[Query]) -> tuple[list[Any], np.ndarray, np.
     return answers, feats, codes
 
 
-def retrieval_codes(answers: list[Any] | None, codes: np.ndarray, specific: list[int]) -> np.ndarray:
-    """[S, d] the codes the specific queries' masks are selected with: each answer's retrieval code (the
-    target's prototype where the query API retrieves with it), or the query's own code without answers."""
-    if answers is None or not specific:
-        return codes[specific]
-    return np.stack([answers[k].retrieval_code for k in specific])
+def retrieval_codes(answers: list[Any] | None, codes: np.ndarray, specific: list[int]) -> list[np.ndarray]:
+    """Per specific query, the codes [k, d] its mask is the union over: each answer's retrieval codes (the
+    target's prototype where the query API retrieves with it, every named surface's prototype for a
+    surface query), or the query's own code without answers."""
+    if answers is None:
+        return [codes[k][None] for k in specific]
+    return [
+        np.atleast_2d(
+            answers[k].retrieval_codes
+            if answers[k].retrieval_codes is not None
+            else answers[k].retrieval_code
+        )
+        for k in specific
+    ]
 
 
-def saaf_view(lf, codes: np.ndarray, view: int) -> tuple[np.ndarray, np.ndarray]:
-    """SaaF's masks [Q, H, W] and cosine maps [Q, H, W] on ``view`` for ``codes`` [Q, d]: the codes the
-    answers retrieve with (``QueryResult.retrieval_code``), selected as the query API selects a mask
-    (cosine of the rendered code > tau, ``saaf.query.boxes.cosine_to``)."""
+def saaf_view(lf, codes: Sequence[np.ndarray], view: int) -> tuple[np.ndarray, np.ndarray]:
+    """SaaF's masks [Q, H, W] and cosine maps [Q, H, W] on ``view`` for ``codes`` (per query [d] or [k, d]):
+    the codes the answers retrieve with (``QueryResult.retrieval_codes``), selected as the query API
+    selects a mask (cosine of the rendered code > tau, ``saaf.query.boxes.cosine_to``; the best of a
+    query's k codes, so the mask is the union over them)."""
     from saaf.query.boxes import cosine_to
 
     fmap, _ = lf.render_view(view)
     h, w, d = fmap.shape
     flat = fmap.reshape(-1, d)
-    cos = np.stack([cosine_to(flat, c) for c in codes]).reshape(len(codes), h, w)
+    cos = np.stack([np.max([cosine_to(flat, c) for c in np.atleast_2d(cs)], axis=0) for cs in codes])
+    cos = cos.reshape(len(codes), h, w)
     return cos > lf.tau, cos
 
 

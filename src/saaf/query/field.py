@@ -43,13 +43,15 @@ class QueryResult:
                scorer said ambiguous but the labels offer a single object: nothing to ask about),
                "surfaces" (every candidate is a background surface: answered with them), "instance"
                (closed-set retrieval of one track, never ambiguous).
-    mask:      [H, W] bool at the scene's full resolution (pixels with cos(retrieval_code, e_p) > tau); None
-               without a view.
+    mask:      [H, W] bool at the scene's full resolution (pixels with cos(c, e_p) > tau for a retrieval
+               code c); None without a view.
     gaussians: [M] int64 indices of the selected Gaussians (dominant cluster), empty when ambiguous.
     box:       [2, 3] world min / max corner, centroid [3] world; None when ambiguous or nothing matched.
     code:      [d] the query's code; ``retrieval_code`` [d] the code the mask and Gaussians were selected
                with: the target's prototype code for a specific answer about an object whose candidates
-               came from the labels (``LanguageField.retrieve_with="target"``), else the query's code.
+               came from the labels (``LanguageField.retrieve_with="target"``), else the query's code;
+               ``retrieval_codes`` [k, d] every code the mask and Gaussians are the union over (k > 1 only
+               for "surfaces": the prototypes of every surface the query names, e.g. each wall).
     timings:   milliseconds per part: encode (text), compress (encoder of the space), score (ambiguity,
                candidates, per-pixel and per-Gaussian cosines), render (feature map; 0 when cached), locate.
     """
@@ -71,6 +73,7 @@ class QueryResult:
     scorer: str = ""
     reason: str = "scorer"
     retrieval_code: np.ndarray | None = None
+    retrieval_codes: np.ndarray | None = None  # [k, d] the mask is the union over: k > 1 only for surfaces
 
     @property
     def scores(self) -> dict[int, float]:
@@ -423,6 +426,16 @@ class LanguageField:
             and target.track_id not in self.background_tracks
         ):
             r = self.prototypes[int(np.flatnonzero(self.track_ids == target.track_id)[0])]
+        rs = r[None]
+        if reason == "surfaces":
+            # A surface named alike on several planes ("wall": one background track per wall) is the union
+            # of their prototypes: the query's own code, shrunk as ambiguous between them, points at none
+            # (cos 0.99 of wall pixels to their own wall's prototype; "wall" was at IoU 0 on 5 of the 6
+            # suite scenes with background written as instances).
+            rs = np.stack(
+                [self.prototypes[int(np.flatnonzero(self.track_ids == c.track_id)[0])] for c in cands]
+            )
+            r = rs[0]
         t1 = time.perf_counter()
         mask = None
         render_ms = 0.0
@@ -432,14 +445,24 @@ class LanguageField:
             fmap, _ = self.render_view(int(view))
             r1 = time.perf_counter()
             h, w, d = fmap.shape
-            mask = (cosine_to(fmap.reshape(-1, d), r) > self.tau).reshape(h, w)
+            flat = fmap.reshape(-1, d)
+            mask = np.any([cosine_to(flat, c) > self.tau for c in rs], axis=0).reshape(h, w)
             render_ms, pixel_ms = (r1 - r0) * 1e3, (time.perf_counter() - r1) * 1e3
         t2 = time.perf_counter()
         if ambiguous:
             sel_idx, box, centroid = np.zeros(0, np.int64), None, None
         else:
-            sel = locate(self._np_means, self._np_feats, self._np_opac, r, self.tau, self.voxel)
-            sel_idx, box, centroid = sel.indices, sel.box, sel.centroid
+            sels = [
+                locate(self._np_means, self._np_feats, self._np_opac, c, self.tau, self.voxel) for c in rs
+            ]
+            sel_idx = np.unique(np.concatenate([s.indices for s in sels])).astype(np.int64)
+            boxes = [s.box for s in sels if s.box is not None]
+            box = (
+                np.stack([np.min([b[0] for b in boxes], 0), np.max([b[1] for b in boxes], 0)])
+                if boxes
+                else None
+            )
+            centroid = None if box is None else box.mean(axis=0)
         t3 = time.perf_counter()
         timings.update(score=(t1 - t0) * 1e3 + pixel_ms, render=render_ms, locate=(t3 - t2) * 1e3)
         return QueryResult(
@@ -460,6 +483,7 @@ class LanguageField:
             scorer=decision.scorer,
             reason=reason,
             retrieval_code=r,
+            retrieval_codes=rs,
         )
 
 
