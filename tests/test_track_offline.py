@@ -625,3 +625,25 @@ def test_a_large_second_proposal_inside_a_refined_track_starts_its_own():
     assert (id_map[apple] == 2).all() and (id_map[loaf] == 1).all() and (id_map[handle] == 1).all()
     id_map, next_id, stats, _ = associate({1: track}, [loaf, apple, handle], 2, TrackConfig(split_frac=0.0))
     assert stats["split"] == 0 and next_id == 2 and (id_map[track] == 1).all()
+
+
+def _fake_backends(cfg, frames, work_dir):
+    return ("segmenter", cfg.backend), ("propagator", frames)
+
+
+def test_a_tracker_is_one_registration(monkeypatch):
+    """A new tracking backend is its builder plus one TRACKERS line: the config accepts its name, the stage
+    builds it, and its digest hook adds to the stage digest; an unknown name lists the registered ones."""
+    from saaf.errors import SaafError
+    from saaf.track.tracker import TRACKERS, TrackConfig, TrackerBackend, build_backends
+
+    with pytest.raises(SaafError, match="choose one of offline, sam2"):
+        TrackConfig(backend="fake")
+    monkeypatch.setitem(
+        TRACKERS, "fake", TrackerBackend(f"{__name__}:_fake_backends", digest=lambda cfg: {"weights": "abc"})
+    )
+    cfg = TrackConfig(backend="fake")
+    seg, prop = build_backends(cfg, frames="FRAMES")
+    assert seg == ("segmenter", "fake") and prop == ("propagator", "FRAMES")
+    assert not TRACKERS["fake"].needs_depth and TRACKERS["offline"].needs_depth
+    assert TRACKERS["fake"].digest(cfg) == {"weights": "abc"}

@@ -13,6 +13,7 @@ and marked ``kind: "background"`` (``mark_background``); every other track is an
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, fields, is_dataclass
 from pathlib import Path
 from typing import Any
@@ -23,6 +24,7 @@ from tqdm import tqdm
 from saaf.errors import SaafError
 from saaf.io import read_json, read_npz, write_json, write_npz
 from saaf.pipeline import Run, StageResult, check_range, option_name
+from saaf.registry import Registry, load_object
 from saaf.scene.scene import Scene
 from saaf.track.base import FrameData, Masks, Propagator, Segmenter
 from saaf.track.offline import OfflinePropagatorConfig, OfflineSegmenterConfig, fit_plane
@@ -101,6 +103,7 @@ class TrackConfig:
         for name in ("num_sources", "min_frames", "top_k"):
             check_range(option_name(name), getattr(self, name), 1, integer=True)
         check_range("--merge-voxel", self.merge_voxel, above=0)
+        TRACKERS[self.backend]  # an unknown name: one error listing the registered backends
         for group in ("offline", "offline_propagation"):
             sub = getattr(self, group)
             for f in fields(sub) if is_dataclass(sub) else ():
@@ -891,21 +894,57 @@ def _one_track_per_plane(
     return out, new_kinds, len(planes)
 
 
+@dataclass(frozen=True)
+class TrackerBackend:
+    """One tracking backend of the ``TRACKERS`` registry.
+
+    target:      ``"module:function"`` building ``(segmenter, propagator)`` from ``(cfg, frames,
+                 work_dir)``, imported when first built (SAM2 pulls in transformers).
+    needs_depth: the backend reprojects with depth, rendered from the fitted splat when the scene has none
+                 (so the stage then depends on the splat).
+    digest:      the stage's config -> what else the stage's digest covers (the weights' hash), or None.
+    """
+
+    target: str
+    needs_depth: bool = False
+    digest: Callable[[TrackConfig], dict[str, Any]] | None = None
+
+
+def _offline_backends(
+    cfg: TrackConfig, frames: FrameData, work_dir: Path | None
+) -> tuple[Segmenter, Propagator]:
+    from saaf.track.offline import OfflinePropagator, OfflineSegmenter
+
+    return OfflineSegmenter(cfg.offline), OfflinePropagator(frames, cfg.offline_propagation)
+
+
+def _sam2_backends(
+    cfg: TrackConfig, frames: FrameData, work_dir: Path | None
+) -> tuple[Segmenter, Propagator]:
+    from saaf.track.sam2 import Sam2Backend
+
+    backend = Sam2Backend.from_config(cfg.sam2, frames, work_dir)
+    return backend.segmenter, backend.propagator
+
+
+def _sam2_digest(cfg: TrackConfig) -> dict[str, Any]:
+    from saaf.track.sam2 import sam2_provenance
+
+    return {"sam2_checkpoint": sam2_provenance(cfg.sam2)}  # other weights under the same name rerun
+
+
+# A new tracker is its module plus one line here (docs/DESIGN.md §8).
+TRACKERS: Registry[TrackerBackend] = Registry("tracking backend", "--backend")
+TRACKERS.register("offline", TrackerBackend("saaf.track.tracker:_offline_backends", needs_depth=True))
+TRACKERS.register("sam2", TrackerBackend("saaf.track.tracker:_sam2_backends", digest=_sam2_digest))
+
+
 def build_backends(
     cfg: TrackConfig, frames: FrameData, work_dir: Path | None = None
 ) -> tuple[Segmenter, Propagator]:
     """The segmenter and propagator a config names (``work_dir``: where a backend may save per-frame
     results to resume from)."""
-    if cfg.backend == "offline":
-        from saaf.track.offline import OfflinePropagator, OfflineSegmenter
-
-        return OfflineSegmenter(cfg.offline), OfflinePropagator(frames, cfg.offline_propagation)
-    if cfg.backend == "sam2":
-        from saaf.track.sam2 import Sam2Backend
-
-        backend = Sam2Backend.from_config(cfg.sam2, frames, work_dir)
-        return backend.segmenter, backend.propagator
-    raise SaafError("--backend", f"unknown tracking backend '{cfg.backend}' (choose offline or sam2)")
+    return load_object(TRACKERS[cfg.backend].target)(cfg, frames, work_dir)
 
 
 def depth_source(run: Run | None, scene: Scene):
@@ -940,7 +979,7 @@ def track_scene(
     train, _ = scene.split()
     if not train:
         raise SaafError(scene.root, "the scene has no train views to track")
-    depth_fn = depth_source(run, scene) if cfg.backend == "offline" or scene.has_depth else None
+    depth_fn = depth_source(run, scene) if TRACKERS[cfg.backend].needs_depth or scene.has_depth else None
     frames = FrameData(scene, depth_fn)
     segmenter, propagator = build_backends(cfg, frames, run.work_dir("tracks") if run is not None else None)
     t0 = time.perf_counter()
@@ -973,7 +1012,8 @@ def run_track(
     """The ``track`` stage: writes ``RUN/tracks/masks.npz`` and ``tracks.json`` (docs/ARTIFACTS.md)."""
     cfg = cfg or TrackConfig()
     scene = scene if scene is not None else run.load_scene()
-    upstream = ["scene"] if scene.has_depth or cfg.backend != "offline" else ["scene", "splat"]
+    backend = TRACKERS[cfg.backend]
+    upstream = ["scene", "splat"] if backend.needs_depth and not scene.has_depth else ["scene"]
     if "splat" in upstream and run.manifest("splat") is None:
         raise SaafError(scene.root, "scene has no depth maps: run saaf splat first (its depth is used)")
 
@@ -985,8 +1025,6 @@ def run_track(
         return summary
 
     config = asdict(cfg)
-    if cfg.backend == "sam2":  # other weights under the same name must rerun the stage
-        from saaf.track.sam2 import sam2_provenance
-
-        config["sam2_checkpoint"] = sam2_provenance(cfg.sam2)
+    if backend.digest is not None:
+        config.update(backend.digest(cfg))
     return run.run_stage("tracks", config, upstream, build, force=force)
