@@ -12,14 +12,15 @@ from typing import Any
 import numpy as np
 import torch
 
+from saaf.encode import read_text_features
 from saaf.errors import SaafError
-from saaf.io import read_json, read_npz, read_torch
+from saaf.io import read_torch
+from saaf.label import LEVELS, labels_by_track, read_labels
 from saaf.pipeline import Run
 from saaf.query.boxes import cosine_to, default_voxel, locate
 from saaf.query.candidates import LabelBank
 
 # Label levels from most to least specific: a candidate is named by its most specific label.
-LEVELS = ("specific", "attribute", "category", "supercategory")
 
 
 @dataclass
@@ -260,9 +261,9 @@ class LanguageField:
                 run.stage_dir(field) / "language.pt",
                 f"features are {feats.shape[1]}-d but the space '{autoencoder}' has {space.code_dim}-d codes",
             )
-        labels = load_labels(run.require("labels") / "labels.json")
-        kinds = read_json(run.require("labels") / "labels.json")["instances"]
-        text = read_npz(run.require("features") / "text.npz")
+        label_data = read_labels(run.require("labels"))
+        labels, kinds = labels_by_track(label_data), label_data["instances"]
+        text = read_text_features(run.require("features"))
         bank = {str(t): f.astype(np.float32) for t, f in zip(text["texts"], text["feats"], strict=True)}
         return cls(
             scene=run.load_scene(),
@@ -505,12 +506,8 @@ class _SplatRGB:
 
 
 def load_labels(path: Path) -> dict[int, list[dict[str, str]]]:
-    """Track id -> its labels (``[{"text", "level"}]``) from ``labels.json``."""
-    data = read_json(path)
-    try:
-        return {int(inst["track_id"]): list(inst["labels"]) for inst in data["instances"]}
-    except (KeyError, TypeError, ValueError) as e:
-        raise SaafError(path, f"not a labels.json of the documented layout ({e})") from None
+    """Track id -> its labels (``[{"text", "level"}]``) from ``labels.json`` (saaf.label's one reader)."""
+    return labels_by_track(read_labels(path))
 
 
 def most_specific_label(labels: list[dict[str, str]], track_id: int) -> str:
