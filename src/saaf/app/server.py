@@ -627,10 +627,10 @@ class RunCache:
         cached = self._info.get(scene_id)
         if cached is not None and cached[0] == stamp:
             return cached[1]
-        from saaf.io import read_json
+        from saaf.label import read_labels
 
         run = Run(path)
-        instances = read_json(run.stage_dir("labels") / "labels.json")["instances"]
+        instances = read_labels(run.stage_dir("labels"))["instances"]
         info = {
             "objects": sum(i.get("kind") != "background" for i in instances),
             "tracks": len(instances),

@@ -11,9 +11,10 @@ from typing import Any
 import numpy as np
 import torch
 
+from saaf.encode.stage import read_image_features
 from saaf.errors import SaafError
 from saaf.hub import check_device
-from saaf.io import read_npz, read_torch, write_json, write_torch
+from saaf.io import read_torch, write_json, write_torch
 from saaf.pipeline import Run, StageResult, check_out_name, check_range
 
 TARGETS = ("best-frame", "per-frame")
@@ -234,7 +235,7 @@ def run_field(run: Run, cfg: FieldConfig | None = None, force: bool = False) -> 
         gs = load_splat(run.stage_dir("splat"))
         trackset = TrackSet.load(run.stage_dir("tracks"))
         space = Space.load(run.stage_dir(cfg.autoencoder))
-        image_feats = read_npz(run.stage_dir("features") / "image.npz")
+        image_feats = read_image_features(run.stage_dir("features"))
         codes = track_codes(image_feats, trackset.tracks, space, cfg.targets, cfg.normalize_targets)
         d = int(space.code_dim)
         scale = cfg.scale if cfg.scale is not None else 1.0 / scene.downscale

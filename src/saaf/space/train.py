@@ -17,10 +17,11 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from saaf.encode.stage import read_image_features, read_text_features, text_table
 from saaf.errors import SaafError
 from saaf.hub import check_device
-from saaf.io import read_json, read_npz, read_torch, write_json, write_torch
-from saaf.label.base import label_owners
+from saaf.io import read_json, read_torch, write_json, write_torch
+from saaf.label.base import label_owners, read_labels
 from saaf.pipeline import Run, StageResult, check_out_name, check_range, option_name
 from saaf.space.calibrate import CALIBRATION_FIELDS, calibrate_threshold, calibration_stage
 from saaf.space.losses import metric_loss, norm_loss, reconstruction_loss
@@ -181,16 +182,11 @@ def load_inputs(run: Run) -> Inputs:
     """Read ``RUN/features/{image,text}.npz``, ``features.json`` and ``RUN/labels/labels.json``."""
     fdir = run.require("features")
     ldir = run.require("labels")
-    image = read_npz(fdir / "image.npz")
-    text = read_npz(fdir / "text.npz")
+    image = read_image_features(fdir)
+    text = read_text_features(fdir)
     meta = read_json(fdir / "features.json") if (fdir / "features.json").is_file() else {}
-    labels = read_json(ldir / "labels.json")
+    labels = read_labels(ldir)
     return Inputs(image, text_table(text), labels, bool(meta.get("simulated", False)))
-
-
-def text_table(text_npz: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """``texts [L]`` + ``feats [L, D]`` as a dict text -> feature."""
-    return {str(t): f for t, f in zip(text_npz["texts"], text_npz["feats"], strict=True)}
 
 
 def label_pairs(
