@@ -11,6 +11,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from saaf.arrays import l2_normalise
 from saaf.encode.stage import read_image_features
 from saaf.errors import SaafError
 from saaf.hub import check_device
@@ -188,7 +189,7 @@ def track_codes(
     """
     codes = np.asarray(space.encode(image_feats["feats"].astype(np.float32)), np.float32)
     if normalize:
-        codes = codes / np.maximum(np.linalg.norm(codes, axis=1, keepdims=True), 1e-12)
+        codes = l2_normalise(codes, dtype=codes.dtype)
     row = {
         (int(t), int(f)): k
         for k, (t, f) in enumerate(zip(image_feats["track_ids"], image_feats["frame_idx"], strict=True))

@@ -21,6 +21,7 @@ from typing import Any, ClassVar, TypeVar
 
 import numpy as np
 
+from saaf.arrays import l2_normalise
 from saaf.errors import SaafError
 from saaf.space.calibrate import Threshold, calibrate_threshold
 
@@ -40,8 +41,7 @@ def prototype_cosines(codes: Any, prototypes: np.ndarray) -> np.ndarray:
     """Cosine of each code ``[N, d]`` to each prototype ``[T, d]`` -> ``[N, T]``."""
     z = _np(codes)
     p = np.asarray(prototypes, np.float64)
-    zn = z / np.maximum(np.linalg.norm(z, axis=1, keepdims=True), 1e-12)
-    pn = p / np.maximum(np.linalg.norm(p, axis=1, keepdims=True), 1e-12)
+    zn, pn = l2_normalise(z, dtype=np.float64), l2_normalise(p, dtype=np.float64)
     return zn @ pn.T
 
 

@@ -17,6 +17,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from saaf.arrays import l2_normalise
 from saaf.encode.stage import read_image_features, read_text_features, text_table
 from saaf.errors import SaafError
 from saaf.hub import check_device
@@ -414,8 +415,7 @@ def calibrate_space(model: Autoencoder, prototypes: Prototypes, inputs: Inputs, 
 
     spec = [i for i, t in enumerate(texts) if not amb[t]]
     if spec:
-        zs = z[spec] / np.maximum(np.linalg.norm(z[spec], axis=1, keepdims=True), 1e-12)
-        zin = zi / np.maximum(np.linalg.norm(zi, axis=1, keepdims=True), 1e-12)
+        zs, zin = l2_normalise(z[spec], dtype=z.dtype), l2_normalise(zi, dtype=zi.dtype)
         cos = zs @ zin.T  # [S, K]
         own = np.array([owner[texts[i]] for i in spec])[:, None] == ci[None, :]
         tau_thr = calibrate_threshold(cos.ravel(), own.ravel(), cfg.criterion)
