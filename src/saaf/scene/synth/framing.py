@@ -58,3 +58,24 @@ def _entry(id_: int, name: str, kind: str, text: dict[str, Any], v: np.ndarray, 
         "pose_world": T.round(6).tolist(),
         "kind": kind,
     }
+
+
+def _background_entry(id_: int, name: str, bg_text: tuple, v: np.ndarray) -> dict:
+    """The scene.json instance of a background surface (table, floor, wall) written as an instance:
+    ``bg_text`` is (label, supercategories, colour, description); its category is its label."""
+    label, sup, color, desc = bg_text
+    text = {"label": label, "category": label, "supercategories": sup, "color": color, "description": desc}
+    return _entry(id_, name, "background", text, v, np.eye(4))
+
+
+def _object_entry(id_: int, spec: Any, v: np.ndarray, T: np.ndarray, source: str) -> dict:
+    """The scene.json instance of a placed catalogue object ``spec`` (its names and colour from the
+    catalogue), with the mesh ``source`` it was built from."""
+    text = {
+        "label": spec.label,
+        "category": spec.category,
+        "supercategories": list(spec.supercategories),
+        "color": spec.color,
+        "description": spec.description,
+    }
+    return {**_entry(id_, spec.name, "object", text, v, T), "source": source}

@@ -23,7 +23,7 @@ from saaf.scene.synth import meshes, textures
 from saaf.scene.synth import room as room_layout
 from saaf.scene.synth.assets import robosuite_assets
 from saaf.scene.synth.catalogue import BUILTIN_OBJECTS, ObjectSpec, Shape, build_shapes, resolve
-from saaf.scene.synth.framing import FOV_Y_DEG, _box_corners, _entry, _fit_distance
+from saaf.scene.synth.framing import FOV_Y_DEG, _background_entry, _box_corners, _fit_distance, _object_entry
 from saaf.scene.synth.ground_truth import make_queries, write_colmap_text
 from saaf.scene.synth.render import Light, World
 
@@ -271,26 +271,11 @@ def _settle(
         if v[:, 2].min() < TABLE_HEIGHT - 0.03:
             raise SaafError(spec.name, f"fell off the table while settling (seed {seed}); try another seed")
         verts.append(v)
-        text = {
-            "label": spec.label,
-            "category": spec.category,
-            "supercategories": list(spec.supercategories),
-            "color": spec.color,
-            "description": spec.description,
-        }
-        instances.append({**_entry(k + 1, spec.name, "object", text, v, T), "source": shape.source})
+        instances.append(_object_entry(k + 1, spec, v, T, shape.source))
     for name, (shape, _, bg_text) in room.items():
         if background == "zero":
             break
-        label, sup, color, desc = bg_text
-        text = {
-            "label": label,
-            "category": label,
-            "supercategories": sup,
-            "color": color,
-            "description": desc,
-        }
-        instances.append(_entry(bg_ids[name], name, "background", text, shape.mesh.vertices, np.eye(4)))
+        instances.append(_background_entry(bg_ids[name], name, bg_text, shape.mesh.vertices))
     return bodies, instances, verts
 
 

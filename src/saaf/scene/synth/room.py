@@ -21,7 +21,7 @@ from saaf.errors import SaafError
 from saaf.scene.camera import Camera, look_at_gl
 from saaf.scene.synth import meshes, textures
 from saaf.scene.synth.catalogue import CATALOGUE, ObjectSpec, Shape
-from saaf.scene.synth.framing import FOV_Y_DEG, _box_corners, _entry, _fit_distance
+from saaf.scene.synth.framing import FOV_Y_DEG, _background_entry, _box_corners, _fit_distance, _object_entry
 from saaf.scene.synth.render import World
 
 ROOM_HALF = 3.0  # walls at +-ROOM_HALF in x and y (a 6 x 6 m room)
@@ -294,26 +294,10 @@ def settle_room(
             )
         verts.append(v)
         groups.append(s.group)
-        text = {
-            "label": spec.label,
-            "category": spec.category,
-            "supercategories": list(spec.supercategories),
-            "color": spec.color,
-            "description": spec.description,
-        }
-        inst = {**_entry(k + 1, spec.name, "object", text, v, T), "source": shape.source, "surface": s.name}
-        instances.append(inst)
+        instances.append({**_object_entry(k + 1, spec, v, T, shape.source), "surface": s.name})
     if background != "zero":
         for name, (shape, _, bg_text) in furniture.items():
-            label, sup, color, desc = bg_text
-            text = {
-                "label": label,
-                "category": label,
-                "supercategories": sup,
-                "color": color,
-                "description": desc,
-            }
-            instances.append(_entry(bg_ids[name], name, "background", text, shape.mesh.vertices, np.eye(4)))
+            instances.append(_background_entry(bg_ids[name], name, bg_text, shape.mesh.vertices))
     return bodies, instances, verts, groups
 
 
