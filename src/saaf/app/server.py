@@ -481,15 +481,7 @@ def create_app(
         track_id: int | None = Query(None, ge=0, description="Overlay this track's mask."),
     ) -> Response:
         """The rendered view, with a track's mask overlaid when ``track_id`` is given."""
-        mask = None
-        if track_id is not None:
-            if track_id not in track_ids:
-                raise HTTPException(404, f"unknown track {track_id}")
-            with field_lock:
-                mask = field.query_instance(track_id, view=view).mask
-        with field_lock:
-            img = field.overlay(view, mask)
-        return Response(_png(img), media_type="image/png")
+        return _view_png(field, field_lock, track_ids, view, track_id)
 
     return app
 
@@ -804,16 +796,20 @@ def create_runs_app(
         item = runs.get(scene_id)
         if view >= item.num_views:
             raise _no_view(scene_id, view, item.num_views)
-        mask = None
-        if track_id is not None and track_id not in item.track_ids:
-            raise HTTPException(404, f"unknown track {track_id}")
-        with item.lock:
-            if track_id is not None:
-                mask = item.field.query_instance(track_id, view=view).mask
-            img = item.field.overlay(view, mask)
-        return Response(_png(img), media_type="image/png")
+        return _view_png(item.field, item.lock, item.track_ids, view, track_id)
 
     return app
+
+
+def _view_png(field: LanguageField, lock: Any, track_ids: Any, view: int, track_id: int | None) -> Response:
+    """View ``view`` of ``field`` as a PNG, with track ``track_id``'s mask overlaid when given (404 for a
+    track not in ``track_ids``); the field is used under ``lock``. Shared by the one-run and many-run apps."""
+    if track_id is not None and track_id not in track_ids:
+        raise HTTPException(404, f"unknown track {track_id}")
+    with lock:
+        mask = None if track_id is None else field.query_instance(track_id, view=view).mask
+        img = field.overlay(view, mask)
+    return Response(_png(img), media_type="image/png")
 
 
 def _png(img: np.ndarray) -> bytes:
