@@ -125,6 +125,30 @@ def locate(
     return Selection(idx, w, box, box.mean(axis=0))
 
 
+def locate_union(
+    means: np.ndarray,
+    features: np.ndarray,
+    opacities: np.ndarray,
+    codes: np.ndarray,
+    tau: float,
+    voxel: float,
+) -> Selection:
+    """:func:`locate` for each of ``codes`` [k, d] and their union: every selected Gaussian once, the box
+    around all boxes (a query for a surface named alike on several planes, e.g. each wall). One code is
+    exactly ``locate``."""
+    sels = [locate(means, features, opacities, c, tau, voxel) for c in np.atleast_2d(codes)]
+    if len(sels) == 1:
+        return sels[0]
+    idx = np.concatenate([s.indices for s in sels])
+    idx, first = np.unique(idx, return_index=True)
+    w = np.concatenate([s.weights for s in sels])[first]
+    boxes = [s.box for s in sels if s.box is not None]
+    if not boxes:
+        return Selection(idx.astype(np.int64), w, None, None)
+    box = np.stack([np.min([b[0] for b in boxes], 0), np.max([b[1] for b in boxes], 0)])
+    return Selection(idx.astype(np.int64), w, box, box.mean(axis=0))
+
+
 # ---- spatial relations between located instances (clarification that names where things are) ----------
 # A support's Gaussians are looked for in a band this far below / above an object's lowest point, and this
 # far around its footprint (the surface right under an object is hidden by it; its surroundings are not).

@@ -17,7 +17,7 @@ from saaf.errors import SaafError
 from saaf.io import read_torch
 from saaf.label import LEVELS, labels_by_track, read_labels
 from saaf.pipeline import Run
-from saaf.query.boxes import cosine_to, default_voxel, locate
+from saaf.query.boxes import cosine_to, default_voxel, locate_union
 from saaf.query.candidates import LabelBank
 
 # Label levels from most to least specific: a candidate is named by its most specific label.
@@ -453,17 +453,8 @@ class LanguageField:
         if ambiguous:
             sel_idx, box, centroid = np.zeros(0, np.int64), None, None
         else:
-            sels = [
-                locate(self._np_means, self._np_feats, self._np_opac, c, self.tau, self.voxel) for c in rs
-            ]
-            sel_idx = np.unique(np.concatenate([s.indices for s in sels])).astype(np.int64)
-            boxes = [s.box for s in sels if s.box is not None]
-            box = (
-                np.stack([np.min([b[0] for b in boxes], 0), np.max([b[1] for b in boxes], 0)])
-                if boxes
-                else None
-            )
-            centroid = None if box is None else box.mean(axis=0)
+            sel = locate_union(self._np_means, self._np_feats, self._np_opac, rs, self.tau, self.voxel)
+            sel_idx, box, centroid = sel.indices, sel.box, sel.centroid
         t3 = time.perf_counter()
         timings.update(score=(t1 - t0) * 1e3 + pixel_ms, render=render_ms, locate=(t3 - t2) * 1e3)
         return QueryResult(
