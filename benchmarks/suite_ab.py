@@ -24,6 +24,7 @@ import numpy as np
 
 from saaf.eval.protocol import (
     load_queries,
+    retrieval_codes,
     score_views,
     select_views,
     specific_indices,
@@ -59,7 +60,7 @@ def score_set(lf: LanguageField, scene, queries, views: list[int], gt_of: dict[i
             lf.query_code(c, None, text=q.text, feature=f)
             for c, q, f in zip(codes, queries, feats, strict=True)
         ]
-        rcodes = [np.atleast_2d(answers[k].retrieval_codes) for k in specific]  # [k, d]: the mask's union
+        rcodes = retrieval_codes(answers, codes, specific)  # per query [k, d]: the mask's union
 
         def predict(v: int, rcodes=rcodes) -> tuple[np.ndarray, np.ndarray]:
             h, w, d = fmaps[v].shape

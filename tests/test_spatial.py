@@ -10,7 +10,6 @@ tops) picks another mug.
 from __future__ import annotations
 
 import inspect
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -22,6 +21,7 @@ from saaf.query.boxes import support_of, to_camera
 from saaf.query.field import LanguageField
 from saaf.scene import Camera, Frame, Scene
 from saaf.scene.camera import look_at_gl
+from test_query_fakes import FakeSpace
 
 # Tracks: 1 red mug (table, left), 2 small blue mug (table, right), 3 big blue mug (shelf), 4 green mug
 # (shelf), 5 lemon (table, beside the red mug), 6 table, 7 shelf.
@@ -84,12 +84,11 @@ class Prototypes:
     codes = np.eye(T, dtype=np.float32)
 
 
-class OneHotSpace:
-    """Identity encoder; ambiguous when the two best prototype cosines are within 0.3."""
+class OneHotSpace(FakeSpace):
+    """test_query_fakes' space (identity encoder, gap scorer: ambiguous when the two best prototype
+    cosines are within 0.3) over T one-hot prototypes, counting its encodes."""
 
     code_dim = T
-    variant = "saaf"
-    tau = 0.8
 
     def __init__(self) -> None:
         self.prototypes = Prototypes()
@@ -98,28 +97,7 @@ class OneHotSpace:
 
     def encode(self, feats):
         self.encodes += 1
-        return np.asarray(feats, np.float32)
-
-    def ambiguity(self, codes) -> np.ndarray:
-        z = np.asarray(codes, np.float64)
-        z = z / np.maximum(np.linalg.norm(z, axis=1, keepdims=True), 1e-12)
-        cos = np.sort(z @ self.reference_codes.T, axis=1)
-        return -(cos[:, -1] - cos[:, -2])
-
-    threshold = -0.3
-
-    def is_ambiguous(self, codes) -> np.ndarray:
-        return self.ambiguity(codes) > self.threshold
-
-    def decide(self, codes) -> SimpleNamespace:
-        score = self.ambiguity(codes)
-        return SimpleNamespace(
-            scorer="gap",
-            threshold=self.threshold,
-            tau=self.tau,
-            score=score,
-            ambiguous=score > self.threshold,
-        )
+        return super().encode(feats)
 
 
 def _gaussians(rng: np.random.Generator) -> tuple[dict[str, torch.Tensor], np.ndarray]:
