@@ -38,6 +38,10 @@ class Backend:
                         offline preset; the stage refuses a scene without it.
     digest:             the stage's config -> what else the stage's digest must cover (the weights' hash,
                         the endpoint the environment picks), None when the config says it all.
+    check:              ``"module:function"`` taking the stage's config and raising a SaafError when the
+                        backend cannot run here (weights missing or of another architecture, an API key
+                        not set, an endpoint that does not answer); ``saaf fit`` calls it before the first
+                        stage runs (``check_backend``). Imported only then; None: nothing to check.
     """
 
     target: str
@@ -45,6 +49,7 @@ class Backend:
     needs_scene: bool = False
     needs_ground_truth: bool = False
     digest: Callable[[Any], dict[str, Any]] | None = None
+    check: str | None = None
 
     def build(self, **options: Any) -> Any:
         return load_object(self.target)(**options)
@@ -72,3 +77,28 @@ class Registry(dict[str, E]):
 
     def __missing__(self, name: str) -> E:
         raise SaafError(self.option, f"unknown {self.kind} {name!r}; choose one of {', '.join(self)}")
+
+    @property
+    def field(self) -> str:
+        """The config field that names the entry (``--backend`` -> ``backend``)."""
+        return self.option.lstrip("-").replace("-", "_")
+
+    def selected(self, cfg: Any) -> E:
+        """The entry a stage's config names in its ``field`` (``cfg.backend``, ``cfg.encoder``)."""
+        return self[getattr(cfg, self.field)]
+
+
+def check_backend(entry: Any, cfg: Any) -> None:
+    """Run the prerequisite check a registry entry brings (its ``check``, see :class:`Backend`) on the
+    stage's config ``cfg``; entries without one pass."""
+    target = getattr(entry, "check", None)
+    if target is not None:
+        load_object(target)(cfg)
+
+
+def require_module(module: str, purpose: str) -> None:
+    """For a backend's ``check``: a SaafError saying how to install ``module`` when it is not importable."""
+    import importlib.util
+
+    if importlib.util.find_spec(module) is None:
+        raise SaafError(module, f"not installed; {purpose} needs it: pip install {module}")

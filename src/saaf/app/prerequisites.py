@@ -3,13 +3,25 @@
 A real-preset fit spends minutes on the splat before it reaches the first model; a missing checkpoint,
 a checkpoint of another architecture, a device this machine lacks, an API key not set or an endpoint
 that does not answer must stop it at once, with one ``error:`` line each, not after the splat.
+
+The checks are the backends' own: every registry entry (``saaf.registry.Backend``, the tracker's
+``TrackerBackend``) may name a ``check`` function of the stage's config, so a new backend brings its
+prerequisites in its one registration line and nothing here names a backend (docs/DESIGN.md §8).
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping
 
-from saaf.errors import SaafError
+from saaf.registry import Registry, check_backend, load_object
+
+# Stage name -> the registry whose entry that stage's config selects (by the registry's option field:
+# ``backend`` or ``encoder``). A stage without a choice of backend has no entry here.
+STAGE_REGISTRIES = {
+    "tracks": "saaf.track.tracker:TRACKERS",
+    "labels": "saaf.label.stage:LABELLERS",
+    "features": "saaf.encode.stage:ENCODERS",
+}
 
 
 def check_prerequisites(configs: Mapping[str, object]) -> None:
@@ -17,10 +29,10 @@ def check_prerequisites(configs: Mapping[str, object]) -> None:
 
     ``configs``: stage name (``saaf.pipeline.STAGES``: splat, tracks, labels, features, ...) -> that
     stage's config (only the stages that will run: ``saaf.app.fit.stages_to_run``). Checked: every torch
-    device named by a stage or a config nested in it exists; SAM2 (tracks, backend
-    ``sam2``) and CLIP (features, encoder ``clip``) checkpoints resolve, have the right model_type and
-    load with no more than a few missing or unexpected weights; the VLM (labels, backend ``vlm``) has its
-    API key where the endpoint needs one and answers a one-token request.
+    device named by a stage or a config nested in it exists; then, stage by stage, the check of the
+    backend the config selects (e.g. SAM2's and CLIP's checkpoints resolve, have the right model_type and
+    load with no more than a few missing or unexpected weights; the VLM has its API key where the
+    endpoint needs one and answers a one-token request).
     """
     from saaf.app.presets import device_fields
     from saaf.hub import check_device
@@ -28,31 +40,14 @@ def check_prerequisites(configs: Mapping[str, object]) -> None:
     for stage, cfg in configs.items():
         for option, device in device_fields(cfg).items():
             check_device(device, f"{_field(stage)}.{option}")
-    tracks = configs.get("tracks")
-    if tracks is not None and getattr(tracks, "backend", None) == "sam2":
-        from saaf.track.sam2 import load_sam2
-
-        load_sam2(tracks.sam2)
-    features = configs.get("features")
-    if features is not None and getattr(features, "encoder", None) == "clip":
-        from saaf.encode.stage import encoder_from_config
-
-        encoder_from_config(features, scene=None)
-    labels = configs.get("labels")
-    if labels is not None and getattr(labels, "backend", None) == "vlm":
-        _require("openai", "the VLM labeller")
-        from saaf.label.vlm import VlmLabeller
-
-        VlmLabeller(labels.vlm, seed=getattr(labels, "seed", 0)).probe()
+    for stage, cfg in configs.items():
+        if stage in STAGE_REGISTRIES:
+            registry: Registry = load_object(STAGE_REGISTRIES[stage])
+            check_backend(registry.selected(cfg), cfg)
 
 
 def _field(stage: str) -> str:
     """The fit option prefix of a stage (``tracks`` -> ``track``), for error messages."""
-    return {"tracks": "track", "labels": "label"}.get(stage, stage)
+    from saaf.app.presets import FIELD_OF
 
-
-def _require(module: str, purpose: str) -> None:
-    import importlib.util
-
-    if importlib.util.find_spec(module) is None:
-        raise SaafError(module, f"not installed; {purpose} needs it: pip install {module}")
+    return FIELD_OF.get(stage, stage)

@@ -81,6 +81,7 @@ ENCODERS.register(
             "batch_size": cfg.batch_size,
         },
         digest=_clip_checkpoint,
+        check="saaf.encode.stage:check_encoder",
     ),
 )
 ENCODERS.register(
@@ -110,6 +111,12 @@ def encoder_from_config(cfg: FeaturesConfig, scene: Scene | None) -> Encoder:
     if scene is not None:
         entry.check_scene(scene, f"{cfg.encoder} encoder")
     return get_encoder(cfg.encoder, **entry.options(cfg), **({"scene": scene} if entry.needs_scene else {}))
+
+
+def check_encoder(cfg: FeaturesConfig) -> None:
+    """The prerequisite check of an encoder built from weights (``clip``'s ``check``): it builds here, so
+    its checkpoint resolves, has the right architecture and loads, on a device this machine has."""
+    encoder_from_config(cfg, scene=None)
 
 
 def load_encoder_for(run: Run | str | Path) -> Encoder:

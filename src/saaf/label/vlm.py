@@ -284,3 +284,13 @@ class VlmLabeller(Labeller):
         raise SaafError(
             self.where, f"track {views.track_id}: {problem} after {self.cfg.retries + 1} attempt(s)"
         )
+
+
+def check_vlm(cfg: Any) -> None:
+    """The ``vlm`` labeller's prerequisite check (``LABELLERS``' ``check``), on the label stage's config:
+    the openai client is installed, the API key is set where the endpoint needs one, and the endpoint
+    answers a one-token request for the model."""
+    from saaf.registry import require_module
+
+    require_module("openai", "the VLM labeller")
+    VlmLabeller(cfg.vlm, seed=cfg.seed).probe()

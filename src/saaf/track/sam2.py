@@ -398,6 +398,12 @@ def load_sam2(cfg: Sam2Config) -> tuple[Any, Any, Checkpoint]:
     return image_model, video_model, ckpt
 
 
+def check_sam2(cfg: Any) -> None:
+    """The ``sam2`` tracker's prerequisite check (``TRACKERS``' ``check``), on the track stage's config:
+    the device exists and ``cfg.sam2`` names a SAM2 video checkpoint whose weights load."""
+    load_sam2(cfg.sam2)
+
+
 def sam2_provenance(cfg: Sam2Config) -> dict[str, Any]:
     """What identifies the SAM2 weights (id, revision, hub commit or content hash), for the stage digest."""
     from saaf.hub import resolve
