@@ -903,11 +903,14 @@ class TrackerBackend:
     needs_depth: the backend reprojects with depth, rendered from the fitted splat when the scene has none
                  (so the stage then depends on the splat).
     digest:      the stage's config -> what else the stage's digest covers (the weights' hash), or None.
+    check:       ``"module:function"`` of the stage's config raising a SaafError when the backend cannot
+                 run here (``saaf.registry.Backend.check``: ``saaf fit`` runs it first), or None.
     """
 
     target: str
     needs_depth: bool = False
     digest: Callable[[TrackConfig], dict[str, Any]] | None = None
+    check: str | None = None
 
 
 def _offline_backends(
@@ -936,7 +939,12 @@ def _sam2_digest(cfg: TrackConfig) -> dict[str, Any]:
 # A new tracker is its module plus one line here (docs/DESIGN.md §8).
 TRACKERS: Registry[TrackerBackend] = Registry("tracking backend", "--backend")
 TRACKERS.register("offline", TrackerBackend("saaf.track.tracker:_offline_backends", needs_depth=True))
-TRACKERS.register("sam2", TrackerBackend("saaf.track.tracker:_sam2_backends", digest=_sam2_digest))
+TRACKERS.register(
+    "sam2",
+    TrackerBackend(
+        "saaf.track.tracker:_sam2_backends", digest=_sam2_digest, check="saaf.track.sam2:check_sam2"
+    ),
+)
 
 
 def build_backends(
