@@ -76,6 +76,7 @@ LABELLERS.register(
         lambda cfg: {"cfg": cfg.vlm, "seed": cfg.seed},
         # the environment picks endpoint and model when the config does not
         digest=lambda cfg: {"vlm_resolved": cfg.vlm.provenance()},
+        check="saaf.label.vlm:check_vlm",
     ),
 )
 
