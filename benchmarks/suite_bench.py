@@ -21,6 +21,7 @@ import json
 import os
 import platform
 import shutil
+import subprocess
 import time
 from pathlib import Path
 from typing import Any
@@ -189,6 +190,28 @@ def training_labels(run: Run) -> set[str]:
     return {lab["text"].casefold() for inst in labels["instances"] for lab in inst["labels"]}
 
 
+def split_objects(run: Run) -> dict[str, list[int]]:
+    """Object tracks sharing their first label (an object split in two, or two named alike): label -> ids."""
+    labels = read_json(run.require("labels") / "labels.json")
+    by_label: dict[str, list[int]] = {}
+    for inst in labels["instances"]:
+        if inst.get("kind", "object") == "object" and inst["labels"]:
+            by_label.setdefault(inst["labels"][0]["text"].casefold(), []).append(inst["track_id"])
+    return {t: ids for t, ids in sorted(by_label.items()) if len(ids) > 1}
+
+
+def code_commit() -> str:
+    """HEAD's short hash, '+dirty' when src/ differs from it (the code a row was fitted with)."""
+    try:
+        head = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True, check=True
+        ).stdout.strip()
+        dirty = subprocess.run(["git", "diff", "--quiet", "HEAD", "--", "src"], cwd=ROOT.parent).returncode
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return head + ("+dirty" if dirty else "")
+
+
 def query_set_metrics(metrics: dict[str, Any]) -> dict[str, Any]:
     """The suite's figures from one eval's metrics.json."""
     m = metrics["methods"]
@@ -239,9 +262,11 @@ def bench_scene(family: str, seed: int, work: Path, fast: bool) -> dict[str, Any
     stats = scene_stats(scene)
 
     run_dir = work / "runs" / f"{key}_{'fast' if fast else 'full'}"
+    load_before = [round(x, 2) for x in os.getloadavg()]
     t0 = time.perf_counter()
     results = fit(scene, run_dir, preset="offline", fast=fast)
     fit_s = time.perf_counter() - t0
+    load_after = [round(x, 2) for x in os.getloadavg()]
     run = Run.open(run_dir)
 
     sets: dict[str, Any] = {}
@@ -261,6 +286,10 @@ def bench_scene(family: str, seed: int, work: Path, fast: bool) -> dict[str, Any
     return {
         "family": family,
         "seed": seed,
+        "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+        "commit": code_commit(),
+        "load_1min": {"fit_start": load_before[0], "fit_end": load_after[0]},
+        "split_objects": split_objects(run),
         "synth": {k: v for k, v in scene_json["synth"].items() if k not in ("light",)},
         "background": spec["synth"]["background"],
         "scene_stats": {k: v for k, v in stats.items() if k != "per_object"},
@@ -323,6 +352,11 @@ def write_results(path: Path, scenes: dict[str, dict], fast: bool, load_start: t
         "families": {f: FAMILIES[f] for f in sorted({r["family"] for r in scenes.values()})},
         "scenes": scenes,
         "mean": means,
+        # The suite mean per seed (a seed's scenes only), beside the mean over every scene above.
+        "mean_per_seed": {
+            str(seed): suite_mean({k: r for k, r in scenes.items() if r["seed"] == seed})
+            for seed in sorted({r["seed"] for r in scenes.values()})
+        },
     }
     if means:
         p, own = means["paraphrases"], means["own"]
