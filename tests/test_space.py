@@ -471,7 +471,7 @@ def test_decide_scores_once_with_the_active_scorer_threshold_and_tau(trained):
     g = other.decide(q)
     assert (g.scorer, g.threshold) == ("gap", -0.5) and np.array_equal(g.ambiguous, g.score > -0.5)
     with pytest.raises(SaafError, match="no retrieval threshold tau"):  # named, not a KeyError
-        Space(space.model, space.variant, space.prototypes, {**space.calibration, "tau": {}}).decide(q)
+        Space(space.trained, {**space.calibration, "tau": {}}).decide(q)
 
 
 def test_fit_with_only_a_new_threshold_reruns_only_the_calibration(small_run, tmp_path):

@@ -50,9 +50,9 @@ class AmbiguityScorer:
 
     Class attributes a subclass sets: ``name`` (its registry key, the ``--scorer`` value), ``uses_norm``
     (True when the score reads the code's length, so it means nothing on langsplat's unit-length codes) and
-    ``needs_tau`` (True when it takes the retrieval threshold tau). ``from_params`` builds one from the
-    prototypes, tau and what ``params()`` stored; override it when ``__init__`` takes more than
-    ``(prototypes, threshold)``.
+    ``needs_tau`` (True when it takes the retrieval threshold tau, as ``__init__``'s ``tau``). A scorer whose
+    ``__init__`` takes more than ``(prototypes, threshold)`` returns those keyword arguments from
+    ``params()``; ``from_params`` passes them back, so no subclass writes its own restore.
     """
 
     name: ClassVar[str] = ""
@@ -70,7 +70,8 @@ class AmbiguityScorer:
         """Fit score statistics on the calibration codes (only the combined scorer has any)."""
 
     def params(self) -> dict[str, Any]:
-        """What besides the threshold restores this scorer (calibration.json ``scorers[name].params``)."""
+        """The keyword arguments of ``__init__`` besides prototypes and threshold that restore this scorer
+        (calibration.json ``scorers[name].params``)."""
         return {}
 
     @classmethod
@@ -81,8 +82,14 @@ class AmbiguityScorer:
         threshold: Threshold | None,
         params: dict[str, Any],
     ) -> AmbiguityScorer:
-        """Build this scorer from the space's reference codes, tau, a threshold and stored ``params``."""
-        return cls(prototypes, threshold)
+        """Build this scorer from the space's reference codes, a threshold and the stored ``params`` (what
+        ``params()`` returned); one that ``needs_tau`` takes the space's ``tau`` where none was stored."""
+        kwargs = dict(params)
+        if cls.needs_tau:
+            kwargs.setdefault("tau", tau)
+            if kwargs["tau"] is None:
+                raise SaafError(f"scorer '{cls.name}'", "needs the retrieval threshold tau")
+        return cls(prototypes, threshold=threshold, **kwargs)
 
     def score(self, codes: Any) -> np.ndarray:
         """Ambiguity score ``[N]`` of codes ``[N, d]``; higher = more ambiguous."""
@@ -176,19 +183,6 @@ class CountScorer(AmbiguityScorer):
     def params(self) -> dict[str, Any]:
         return {"tau": self.tau}
 
-    @classmethod
-    def from_params(
-        cls,
-        prototypes: np.ndarray | None,
-        tau: float | None,
-        threshold: Threshold | None,
-        params: dict[str, Any],
-    ) -> AmbiguityScorer:
-        t = params.get("tau", tau)
-        if t is None:
-            raise SaafError("scorer 'count'", "needs the retrieval threshold tau")
-        return cls(prototypes, t, threshold)
-
     def _raw(self, z: np.ndarray) -> np.ndarray:
         return (prototype_cosines(z, self.prototypes) > self.tau).sum(axis=1).astype(np.float64)
 
@@ -213,16 +207,6 @@ class CombinedScorer(AmbiguityScorer):
 
     def params(self) -> dict[str, Any]:
         return {"stats": dict(self.stats)}
-
-    @classmethod
-    def from_params(
-        cls,
-        prototypes: np.ndarray | None,
-        tau: float | None,
-        threshold: Threshold | None,
-        params: dict[str, Any],
-    ) -> AmbiguityScorer:
-        return cls(prototypes, threshold, params.get("stats"))
 
     def _fit(self, z: np.ndarray) -> None:
         n, g = self.norm._raw(z), self.gap._raw(z)

@@ -63,25 +63,65 @@ class Decision:
         }
 
 
-class Space:
-    """Encoder/decoder plus prototypes and calibrated ambiguity and retrieval thresholds."""
+@dataclass
+class TrainedModel:
+    """What training decides and a space folder saves beside the calibration: ``model.pt`` (the weights,
+    the model config, the variant and the training ``config``) and ``prototypes.npz``; ``history.json``
+    is written beside them when given (docs/DESIGN.md §5)."""
 
-    def __init__(
-        self,
-        model: Autoencoder,
-        variant: str,
-        prototypes: Prototypes,
-        calibration: dict[str, Any],
-        config: dict[str, Any] | None = None,
-    ) -> None:
-        self.model = model.eval()
-        self.variant = variant
-        self.prototypes = prototypes
+    model: Autoencoder
+    variant: str
+    prototypes: Prototypes
+    config: dict[str, Any] = field(default_factory=dict)
+
+    def save(self, out_dir: str | Path, history: dict[str, Any] | None = None) -> None:
+        out = Path(out_dir)
+        write_torch(
+            out / "model.pt",
+            {
+                "state_dict": self.model.state_dict(),
+                "model_config": self.model.config.to_dict(),
+                "variant": self.variant,
+                "config": self.config,
+            },
+        )
+        p = self.prototypes
+        write_npz(out / "prototypes.npz", track_ids=p.track_ids, codes=p.codes, mean_codes=p.mean_codes)
+        if history is not None:
+            write_json(out / "history.json", history)
+
+    @classmethod
+    def load(cls, path: str | Path) -> TrainedModel:
+        """The trained model of a space folder (the model in eval mode)."""
+        path = Path(path)
+        if not path.is_dir():
+            raise SaafError(path, "autoencoder folder not found; run 'saaf autoencoder RUN' first")
+        ckpt = read_torch(path / "model.pt")
+        model = Autoencoder(ModelConfig.from_dict(ckpt["model_config"]))
+        model.load_state_dict(ckpt["state_dict"])
+        z = read_npz(path / "prototypes.npz")
+        protos = Prototypes(z["track_ids"], z["codes"], z.get("mean_codes", z["codes"]))
+        return cls(model.eval(), ckpt["variant"], protos, ckpt.get("config") or {})
+
+
+class Space:
+    """A :class:`TrainedModel` (encoder/decoder, variant, prototypes, training config) plus its calibrated
+    ambiguity and retrieval thresholds."""
+
+    def __init__(self, trained: TrainedModel, calibration: dict[str, Any]) -> None:
+        self.model = trained.model.eval()
+        self.variant = trained.variant
+        self.prototypes = trained.prototypes
+        self.config = trained.config
         self.calibration = calibration
         self.calibration_path: Path | None = None  # set by load(): where errors about thresholds point
-        self.config = config or {}
         self._scorers: dict[str, AmbiguityScorer] = {}
         self.scorer = self.scorer_named(calibration["scorer"])
+
+    @property
+    def trained(self) -> TrainedModel:
+        """What this space saves besides its calibration."""
+        return TrainedModel(self.model, self.variant, self.prototypes, self.config)
 
     @property
     def code_dim(self) -> int:
@@ -170,7 +210,7 @@ class Space:
 
     def save(self, out_dir: str | Path, history: dict[str, Any] | None = None) -> None:
         """The model (model.pt, prototypes.npz, history.json) and its calibration.json, in one folder."""
-        save_model(out_dir, self.model, self.variant, self.prototypes, self.config, history)
+        self.trained.save(out_dir, history)
         self.save_calibration(out_dir)
 
     def save_calibration(self, out_dir: str | Path) -> None:
@@ -184,50 +224,11 @@ class Space:
         calibration of its calibration stage (``RUN/calibration``, ``RUN/calibration_langsplat``) or, in
         a folder written by ``save``, its own."""
         path = Path(path)
-        model, variant, protos, config = load_model(path)
+        trained = TrainedModel.load(path)
         own = path / "calibration.json"
         cal_path = own if own.is_file() else path.parent / calibration_stage(path.name) / "calibration.json"
         if not cal_path.is_file():
             raise SaafError(cal_path, "the space is not calibrated; run 'saaf autoencoder RUN' first")
-        space = cls(model, variant, protos, read_json(cal_path), config)
+        space = cls(trained, read_json(cal_path))
         space.calibration_path = cal_path
         return space
-
-
-def save_model(
-    out_dir: str | Path,
-    model: Autoencoder,
-    variant: str,
-    prototypes: Prototypes,
-    config: dict[str, Any],
-    history: dict[str, Any] | None = None,
-) -> None:
-    """What training decides: ``model.pt`` (weights, model config, variant, training config),
-    ``prototypes.npz`` and ``history.json``."""
-    out = Path(out_dir)
-    write_torch(
-        out / "model.pt",
-        {
-            "state_dict": model.state_dict(),
-            "model_config": model.config.to_dict(),
-            "variant": variant,
-            "config": config,
-        },
-    )
-    p = prototypes
-    write_npz(out / "prototypes.npz", track_ids=p.track_ids, codes=p.codes, mean_codes=p.mean_codes)
-    if history is not None:
-        write_json(out / "history.json", history)
-
-
-def load_model(path: str | Path) -> tuple[Autoencoder, str, Prototypes, dict[str, Any]]:
-    """(model in eval mode, variant, prototypes, training config) of a trained space folder."""
-    path = Path(path)
-    if not path.is_dir():
-        raise SaafError(path, "autoencoder folder not found; run 'saaf autoencoder RUN' first")
-    ckpt = read_torch(path / "model.pt")
-    model = Autoencoder(ModelConfig.from_dict(ckpt["model_config"]))
-    model.load_state_dict(ckpt["state_dict"])
-    z = read_npz(path / "prototypes.npz")
-    protos = Prototypes(z["track_ids"], z["codes"], z.get("mean_codes", z["codes"]))
-    return model.eval(), ckpt["variant"], protos, ckpt.get("config") or {}

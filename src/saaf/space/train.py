@@ -28,7 +28,7 @@ from saaf.space.calibrate import CALIBRATION_FIELDS, calibrate_threshold, calibr
 from saaf.space.losses import metric_loss, norm_loss, reconstruction_loss
 from saaf.space.model import Autoencoder, ModelConfig
 from saaf.space.scorers import SCORERS, make_scorer
-from saaf.space.space import Prototypes, Space, load_model, save_model
+from saaf.space.space import Prototypes, Space, TrainedModel
 
 VARIANTS = ("saaf", "paper", "langsplat")
 LABEL_SETS = ("none", "specific", "multiple")
@@ -463,7 +463,7 @@ def fit_space(
     model, history = train_model(samples, cfg, work_dir, progress)
     protos = compute_prototypes(model, samples)
     cal = calibrate_space(model, protos, inputs, cfg)
-    return Space(model, cfg.variant, protos, cal, cfg.to_dict()), history
+    return Space(TrainedModel(model, cfg.variant, protos, cfg.to_dict()), cal), history
 
 
 def run_autoencoder(run: Run, cfg: SpaceConfig, force: bool = False) -> StageResult:
@@ -483,7 +483,7 @@ def run_autoencoder(run: Run, cfg: SpaceConfig, force: bool = False) -> StageRes
         inputs = load_inputs(run)
         samples = build_samples(inputs, cfg)
         model, history = train_model(samples, cfg, work)
-        save_model(out, model, cfg.variant, compute_prototypes(model, samples), training, history)
+        TrainedModel(model, cfg.variant, compute_prototypes(model, samples), training).save(out, history)
         return {
             "variant": cfg.variant,
             "code_dim": int(model.config.code_dim),
@@ -494,8 +494,8 @@ def run_autoencoder(run: Run, cfg: SpaceConfig, force: bool = False) -> StageRes
     trained = run.run_stage(cfg.out_name, training, ["features", "labels"], train, force=force)
 
     def calibrate(out: Path, work: Path) -> dict[str, Any]:
-        model, _, protos, _ = load_model(trained.dir)
-        cal = calibrate_space(model, protos, load_inputs(run), cfg)
+        saved = TrainedModel.load(trained.dir)
+        cal = calibrate_space(saved.model, saved.prototypes, load_inputs(run), cfg)
         write_json(out / "calibration.json", cal)
         return {
             "scorer": cal["scorer"],
