@@ -136,9 +136,9 @@ def test_fit_again_skips_every_stage(small_run, monkeypatch):
     results = fit(scene, small_run, preset="offline", fast=True)
     assert [r.name for r in results] == STAGES
     assert all(r.skipped for r in results)
-    # The scene folder is parsed twice: once by the plan of what will run (app/fit.py's _Plan is a Run of
-    # its own, with its own scene cache) and once by the run; no stage parses it again.
-    assert counts == {"build": 0, "load_scene": 2, "render_features": 0, "load_image": 0}
+    # The scene folder is parsed once: the plan of what will run (app/fit.py's _Plan) reads the run's own
+    # cached scene, and no stage parses it again.
+    assert counts == {"build": 0, "load_scene": 1, "render_features": 0, "load_image": 0}
 
 
 def test_fit_only_checks_stage_names(small_run):

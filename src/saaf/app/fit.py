@@ -13,6 +13,7 @@ from saaf.app.presets import PipelineConfig, preset_config, run_stage
 from saaf.errors import SaafError
 from saaf.pipeline import STAGES, Run, StageResult, stage_digest
 from saaf.scene.load import SceneSpec
+from saaf.scene.scene import Scene
 
 
 def fit(
@@ -43,14 +44,18 @@ def fit(
     wanted = [s for s in STAGES if only is None or s in only]
     configs = {s: c for s, c in cfg.by_stage().items() if s in wanted}
     will_run = list(configs)
+    run = None
     if (Path(out) / "run.json").is_file():
-        will_run = stages_to_run(Run.create(out, scene), configs)
+        # The plan and the stages share this Run, so the scene is parsed once per fit.
+        run = Run.create(out, scene)
+        will_run = stages_to_run(run, configs)
     # Missing weights, keys or devices are reported before the first stage spends minutes; only for the
     # stages that will run (a finished stage skipped as unchanged needs neither its model nor its endpoint).
+    # A new run folder is created only after they pass.
     from saaf.app.prerequisites import check_prerequisites
 
     check_prerequisites({s: configs[s] for s in will_run})
-    run = Run.create(out, scene)
+    run = run or Run.create(out, scene)
     return [run_stage(stage, run, configs[stage]) for stage in wanted]
 
 
@@ -61,7 +66,14 @@ class _Plan(Run):
 
     def __init__(self, run: Run) -> None:
         super().__init__(run.path)
+        self.run = run
         self.digests: dict[str, str] = {}  # stage folder -> the digest it will have
+
+    def scene(self) -> Scene:
+        """The planned run's own cached scene: planning parses no scene the run has not parsed."""
+        return self.run.scene()
+
+    load_scene = scene
 
     def manifest(self, name: str) -> dict[str, Any] | None:
         if name in self.digests:
