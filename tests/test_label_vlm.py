@@ -17,7 +17,7 @@ from saaf.errors import SaafError
 from saaf.label.base import TrackViews
 from saaf.label.collage import make_collage, pick_frames
 from saaf.label.prompts import AMBIGUOUS_PROMPT, LABEL_PROMPT
-from saaf.label.vlm import VlmConfig, VlmLabeller, parse_labels
+from saaf.label.vlm import HttpConfig, VlmConfig, VlmLabeller, parse_labels
 
 GOOD = {"labels": [{"text": "red apple", "level": "specific"}, {"text": "fruit", "level": "supercategory"}]}
 
@@ -104,8 +104,10 @@ def _url(srv, path: str = "/v1") -> str:
     return f"http://127.0.0.1:{srv.server_address[1]}{path}"
 
 
-def _labeller(srv, path: str = "/v1", **kw) -> VlmLabeller:
-    return VlmLabeller(VlmConfig(base_url=_url(srv, path), model="stand-in", backoff=0.01, **kw), api_key="k")
+def _labeller(srv, path: str = "/v1", **http) -> VlmLabeller:
+    """A labeller of the stand-in server; ``http``: HttpConfig settings (timeout, retries, ...)."""
+    cfg = VlmConfig(base_url=_url(srv, path), model="stand-in", http=HttpConfig(**{"backoff": 0.01, **http}))
+    return VlmLabeller(cfg, api_key="k")
 
 
 def test_success_sends_prompts_and_collage(server):
@@ -162,7 +164,9 @@ def test_unreachable_endpoint():
     s.bind(("127.0.0.1", 0))
     port = s.getsockname()[1]
     s.close()
-    lab = VlmLabeller(VlmConfig(base_url=f"http://127.0.0.1:{port}/v1", retries=0, timeout=2), api_key="k")
+    lab = VlmLabeller(
+        VlmConfig(base_url=f"http://127.0.0.1:{port}/v1", http=HttpConfig(retries=0, timeout=2)), api_key="k"
+    )
     with pytest.raises(SaafError, match="unreachable"):
         lab.label(_views())
     with pytest.raises(SaafError, match="unreachable.*is the server running"):
@@ -203,7 +207,7 @@ def test_missing_api_key_without_base_url(monkeypatch):
     with pytest.raises(SaafError, match="OPENAI_API_KEY"):
         VlmLabeller()
     monkeypatch.setenv("MY_KEY", "k2")
-    assert VlmLabeller(VlmConfig(api_key_env="MY_KEY")).client.api_key == "k2"
+    assert VlmLabeller(VlmConfig(api_key_env="MY_KEY")).client.openai.api_key == "k2"
 
 
 def test_label_stage_with_vlm_backend(server, tmp_path, monkeypatch):
@@ -214,7 +218,11 @@ def test_label_stage_with_vlm_backend(server, tmp_path, monkeypatch):
     run = make_run(tmp_path)
     url = f"http://127.0.0.1:{server.server_address[1]}/v1"
     res = run_label(
-        run, LabelConfig(backend="vlm", vlm=VlmConfig(base_url=url, model="stand-in", timeout=5, retries=0))
+        run,
+        LabelConfig(
+            backend="vlm",
+            vlm=VlmConfig(base_url=url, model="stand-in", http=HttpConfig(timeout=5, retries=0)),
+        ),
     )
     data = json.loads((run.path / "labels" / "labels.json").read_text())
     assert data["backend"] == "vlm" and data["simulated"] is False and not res.summary["simulated"]
@@ -267,6 +275,12 @@ def test_config_checks_and_provenance(monkeypatch):
         VlmConfig(base_url="localhost:8000")
     with pytest.raises(SaafError, match="vlm.num-frames"):
         VlmConfig(num_frames=0)
+    # The transport settings are one nested config the client owns, checked and spelled once.
+    with pytest.raises(SaafError, match="vlm.http.timeout"):
+        HttpConfig(timeout=0)
+    with pytest.raises(SaafError, match="vlm.http.retries"):
+        HttpConfig(retries=-1)
+    assert VlmConfig(http=HttpConfig(timeout=10)).http.timeout == 10.0 and VlmConfig().http.retries == 3
 
 
 def test_label_stage_saves_each_answer_and_resumes(server, tmp_path, monkeypatch):
@@ -276,7 +290,8 @@ def test_label_stage_saves_each_answer_and_resumes(server, tmp_path, monkeypatch
     monkeypatch.delenv("OPENAI_API_KEY", raising=False)
     run = make_run(tmp_path)
     cfg = LabelConfig(
-        backend="vlm", vlm=VlmConfig(base_url=_url(server), model="stand-in", timeout=5, retries=0)
+        backend="vlm",
+        vlm=VlmConfig(base_url=_url(server), model="stand-in", http=HttpConfig(timeout=5, retries=0)),
     )
     server.script = ["ok", "ok", "401"]  # the third track fails: the first two answers must survive
     with pytest.raises(SaafError, match="track 7: HTTP 401"):
@@ -297,7 +312,9 @@ def test_label_stage_saves_each_answer_and_resumes(server, tmp_path, monkeypatch
     assert not res.skipped and run_label(run, cfg).skipped
     # The model picked by the environment is part of the digest: another model reruns the stage.
     monkeypatch.setenv("SAAF_VLM_MODEL", "another")
-    env_cfg = LabelConfig(backend="vlm", vlm=VlmConfig(base_url=_url(server), timeout=5, retries=0))
+    env_cfg = LabelConfig(
+        backend="vlm", vlm=VlmConfig(base_url=_url(server), http=HttpConfig(timeout=5, retries=0))
+    )
     server.requests[:] = []
     assert not run_label(run, env_cfg).skipped and len(server.requests) == 4
     assert {r["body"]["model"] for r in server.requests} == {"another"}

@@ -23,6 +23,7 @@ import numpy as np
 import pytest
 
 from saaf.errors import SaafError
+from saaf.label.vlm import HttpConfig
 
 VIEWS, SIZE = 6, (64, 48)
 SAAF = str(Path(sys.executable).with_name("saaf"))
@@ -101,7 +102,7 @@ OPTIONS = {
     "splat.steps": 30,
     "track.min-frames": 1, "track.sam2.points-per-side": 4, "track.sam2.pred-iou-thresh": -1e9,
     "track.sam2.min-mask-area": 0.01, "track.sam2.max-proposals": 3,
-    "label.vlm.model": "stand-in", "label.vlm.timeout": 10, "label.vlm.retries": 0,
+    "label.vlm.model": "stand-in", "label.vlm.http.timeout": 10, "label.vlm.http.retries": 0,
     "autoencoder.epochs": 3, "field.steps": 10,
 }  # fmt: skip
 
@@ -127,7 +128,10 @@ def _config(clip: Path, sam2: Path, url: str):
             ),  # fmt: skip
         ),
         label=replace(
-            cfg.label, vlm=replace(cfg.label.vlm, base_url=url, model="stand-in", timeout=10, retries=0)
+            cfg.label,
+            vlm=replace(
+                cfg.label.vlm, base_url=url, model="stand-in", http=HttpConfig(timeout=10, retries=0)
+            ),
         ),
         features=replace(cfg.features, clip=replace(cfg.features.clip, model=str(clip))),
         autoencoder=replace(cfg.autoencoder, epochs=3),
@@ -317,7 +321,9 @@ def test_prerequisites_name_each_problem(models, vlm, monkeypatch):
     configs = cfg.by_stage()
     check_prerequisites(configs)  # all present: no error
     assert any(r["body"].get("max_tokens") == 1 for r in vlm[1].requests)  # the endpoint was probed
-    bad = replace(cfg.label, vlm=replace(cfg.label.vlm, base_url="http://127.0.0.1:9/v1", timeout=2))
+    bad = replace(
+        cfg.label, vlm=replace(cfg.label.vlm, base_url="http://127.0.0.1:9/v1", http=HttpConfig(timeout=2))
+    )
     with pytest.raises(SaafError, match="unreachable"):
         check_prerequisites({"labels": bad})
     monkeypatch.delenv("OPENAI_BASE_URL", raising=False)

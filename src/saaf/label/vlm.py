@@ -9,8 +9,9 @@ import logging
 import os
 import re
 import time
-from dataclasses import dataclass
-from typing import Any
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, TypeVar
 
 from saaf.errors import SaafError
 from saaf.label.base import LEVELS, Label, Labeller, TrackViews, dedupe
@@ -23,6 +24,7 @@ log = logging.getLogger(__name__)
 DEFAULT_VLM_MODEL = "gpt-4o"
 OPENAI_BASE_URL = "https://api.openai.com/v1"
 _FENCE = re.compile(r"^```(?:json)?\s*(.*?)\s*```$", re.DOTALL)
+T = TypeVar("T")
 
 
 def parse_labels(content: str | None) -> list[Label]:
@@ -56,6 +58,34 @@ def parse_labels(content: str | None) -> list[Label]:
 
 
 @dataclass
+class HttpConfig:
+    """How the VLM client talks to its endpoint: the time a request gets and what a failure costs. The
+    labels do not depend on it; :class:`ChatClient` owns it.
+
+    Attributes:
+        timeout: seconds per request.
+        retries: retries per instance after transport errors, HTTP 408/409/5xx and malformed answers, with
+            exponential backoff from ``backoff`` seconds.
+        backoff: see retries.
+        rate_limit_wait: seconds an instance may wait in total on HTTP 429 (rate limited), honouring the
+            server's Retry-After; 429s do not use up ``retries``.
+    """
+
+    timeout: float = 120.0
+    retries: int = 3
+    backoff: float = 1.0
+    rate_limit_wait: float = 600.0
+
+    def __post_init__(self) -> None:
+        check_range(option_name("vlm.http.retries"), self.retries, 0, integer=True)
+        check_range(option_name("vlm.http.timeout"), self.timeout, above=0)
+        for name in ("timeout", "backoff", "rate_limit_wait"):
+            check_range(option_name(f"vlm.http.{name}"), getattr(self, name), 0)
+            # One spelling per value in the stage digest: timeout 10 and 10.0 must not rerun the stage.
+            setattr(self, name, float(getattr(self, name)))
+
+
+@dataclass
 class VlmConfig:
     """The VLM labeller's settings (any OpenAI-compatible chat endpoint that takes images).
 
@@ -68,12 +98,7 @@ class VlmConfig:
         num_frames: views in the collage, drawn at random among the ``pool`` largest-area views.
         pool: see num_frames.
         tile: pixels per collage tile.
-        timeout: seconds per request.
-        retries: retries per instance after transport errors, HTTP 408/409/5xx and malformed answers, with
-            exponential backoff from ``backoff`` seconds.
-        backoff: see retries.
-        rate_limit_wait: seconds an instance may wait in total on HTTP 429 (rate limited), honouring the
-            server's Retry-After; 429s do not use up ``retries``.
+        http: how requests are made: timeout, retries, backoff and the rate-limit budget.
         temperature: sampling temperature.
         json_mode: ask for ``response_format={"type": "json_object"}`` (off for servers without it).
     """
@@ -84,23 +109,15 @@ class VlmConfig:
     num_frames: int = 4
     pool: int = 8
     tile: int = 256
-    timeout: float = 120.0
-    retries: int = 3
-    backoff: float = 1.0
-    rate_limit_wait: float = 600.0
+    http: HttpConfig = field(default_factory=HttpConfig)
     temperature: float = 0.7
     json_mode: bool = True
 
     def __post_init__(self) -> None:
         for name in ("num_frames", "pool", "tile"):
             check_range(option_name(f"vlm.{name}"), getattr(self, name), 1, integer=True)
-        check_range(option_name("vlm.retries"), self.retries, 0, integer=True)
-        check_range(option_name("vlm.timeout"), self.timeout, above=0)
-        for name in ("backoff", "rate_limit_wait", "temperature"):
-            check_range(option_name(f"vlm.{name}"), getattr(self, name), 0)
-        # One spelling per value in the stage digest: timeout 10 and 10.0 must not rerun the stage.
-        for name in ("timeout", "backoff", "rate_limit_wait", "temperature"):
-            setattr(self, name, float(getattr(self, name)))
+        check_range(option_name("vlm.temperature"), self.temperature, 0)
+        self.temperature = float(self.temperature)  # one spelling per value in the stage digest
         if self.base_url is not None and not str(self.base_url).startswith(("http://", "https://")):
             raise SaafError(option_name("vlm.base_url"), f"must be an http(s) URL, got {self.base_url!r}")
 
@@ -153,15 +170,114 @@ def _status_hint(status: int, base_url: str, model: str) -> str:
     return ""
 
 
+class ChatClient:
+    """One OpenAI-compatible chat endpoint and model, behind the retry policy of an :class:`HttpConfig`.
+
+    ``complete`` retries transport errors, HTTP 408/409/5xx and answers its ``parse`` rejects with
+    exponential backoff (``retries`` times), waits on HTTP 429 as the server's Retry-After says (within
+    ``rate_limit_wait``, without using up retries), and stops at once on any other HTTP error; every
+    failure is one SaafError naming the endpoint, the model and what was asked.
+    """
+
+    def __init__(self, base_url: str, model: str, api_key: str, http: HttpConfig) -> None:
+        from openai import OpenAI
+
+        self.base_url, self.model, self.http = base_url, model, http
+        # Transport retries are our own loop below, so that malformed answers share the same backoff.
+        self.openai = OpenAI(base_url=base_url, api_key=api_key, timeout=http.timeout, max_retries=0)
+
+    @property
+    def where(self) -> str:
+        return f"VLM {self.model} at {self.base_url}"
+
+    def probe(self) -> None:
+        """One request of one output token: the endpoint answers, knows the model and takes the key."""
+        import openai
+
+        try:
+            self.openai.chat.completions.create(
+                model=self.model, messages=[{"role": "user", "content": "Say OK."}], max_tokens=1
+            )
+        except openai.APITimeoutError:
+            raise SaafError(
+                self.where, f"did not answer a one-token request within {self.http.timeout:g} s"
+            ) from None
+        except openai.APIConnectionError as e:
+            raise SaafError(self.where, f"unreachable ({e.__cause__ or e}); is the server running?") from None
+        except openai.APIStatusError as e:
+            if e.status_code in (400, 422):
+                # The server parsed the request and took the key; some models refuse max_tokens itself.
+                return
+            raise SaafError(
+                self.where,
+                f"HTTP {e.status_code} to a one-token request: {str(e.message)[:120]}"
+                + _status_hint(e.status_code, self.base_url, self.model),
+            ) from None
+
+    def complete(self, messages: list[dict], parse: Callable[[str | None], T], what: str, **create: Any) -> T:
+        """``parse`` of the answer to ``messages`` (``create``: further chat-completion arguments), under the
+        retry policy; ``what`` names the request in log lines and errors ("track 7")."""
+        import openai
+
+        http = self.http
+        problem = ""
+        attempt, waited = 0, 0.0
+        delay = 0.0
+        while True:
+            if delay:
+                time.sleep(delay)
+            delay = 0.0
+            try:
+                resp = self.openai.chat.completions.create(model=self.model, messages=messages, **create)
+                content = resp.choices[0].message.content
+            except openai.APITimeoutError:
+                problem = "timed out"
+            except openai.APIConnectionError as e:
+                problem = f"unreachable ({e.__cause__ or e})"
+            except openai.APIStatusError as e:
+                problem = f"HTTP {e.status_code}: {str(e.message)[:120]}"
+                asked = _retry_after(e)
+                if e.status_code == 429:
+                    # Rate limits are the server's pace, not a fault: wait as told, within the budget.
+                    wait = asked if asked is not None else min(60.0, http.backoff * 2 ** min(attempt, 6))
+                    if waited + wait <= http.rate_limit_wait:
+                        waited += wait
+                        delay = wait
+                        log.info("%s: rate limited, waiting %.1f s", what, wait)
+                        continue
+                    raise SaafError(
+                        self.where,
+                        f"{what}: still rate limited (HTTP 429) after waiting {waited:.0f} s "
+                        f"(vlm.http.rate_limit_wait {http.rate_limit_wait:g} s)",
+                    ) from None
+                if not (e.status_code in (408, 409) or e.status_code >= 500):
+                    hint = _status_hint(e.status_code, self.base_url, self.model)
+                    raise SaafError(self.where, f"{what}: {problem}{hint}") from None
+                if asked is not None:
+                    delay = min(asked, http.rate_limit_wait)
+            except (AttributeError, IndexError, TypeError, ValueError) as e:
+                problem = f"answer is not a chat completion ({e})"
+            else:
+                try:
+                    return parse(content)
+                except ValueError as e:
+                    problem = f"malformed answer: {e}"
+                    log.warning("%s: %s (attempt %d)", what, problem, attempt + 1)
+            attempt += 1
+            if attempt > http.retries:
+                break
+            delay = delay or http.backoff * 2 ** (attempt - 1)
+        raise SaafError(self.where, f"{what}: {problem} after {http.retries + 1} attempt(s)")
+
+
 class VlmLabeller(Labeller):
-    """Labels from a VLM over the OpenAI chat-completions protocol (settings: ``VlmConfig``)."""
+    """Labels from a VLM over the OpenAI chat-completions protocol (settings: ``VlmConfig``; requests go
+    through a :class:`ChatClient`)."""
 
     name = "vlm"
     simulated = False
 
     def __init__(self, cfg: VlmConfig | None = None, seed: int = 0, api_key: str | None = None) -> None:
-        from openai import OpenAI
-
         self.cfg = cfg or VlmConfig()
         self.base_url = self.cfg.endpoint()
         self.model = self.cfg.model_name()
@@ -175,14 +291,11 @@ class VlmLabeller(Labeller):
                     "for a local server without one)",
                 )
             key = "none"  # local OpenAI-compatible servers ignore the key, the client needs a value
-        # Transport retries are our own loop below, so that malformed answers share the same backoff.
-        self.client = OpenAI(
-            base_url=self.base_url, api_key=key, timeout=float(self.cfg.timeout), max_retries=0
-        )
+        self.client = ChatClient(self.base_url, self.model, key, self.cfg.http)
 
     @property
     def where(self) -> str:
-        return f"VLM {self.model} at {self.base_url}"
+        return self.client.where
 
     def provenance(self) -> dict[str, Any]:
         return self.cfg.provenance()
@@ -205,84 +318,16 @@ class VlmLabeller(Labeller):
 
     def probe(self) -> None:
         """One request of one output token: the endpoint answers, knows the model and takes the key."""
-        import openai
-
-        try:
-            self.client.chat.completions.create(
-                model=self.model, messages=[{"role": "user", "content": "Say OK."}], max_tokens=1
-            )
-        except openai.APITimeoutError:
-            raise SaafError(
-                self.where, f"did not answer a one-token request within {self.cfg.timeout:g} s"
-            ) from None
-        except openai.APIConnectionError as e:
-            raise SaafError(self.where, f"unreachable ({e.__cause__ or e}); is the server running?") from None
-        except openai.APIStatusError as e:
-            if e.status_code in (400, 422):
-                # The server parsed the request and took the key; some models refuse max_tokens itself.
-                return
-            raise SaafError(
-                self.where,
-                f"HTTP {e.status_code} to a one-token request: {str(e.message)[:120]}"
-                + _status_hint(e.status_code, self.base_url, self.model),
-            ) from None
+        self.client.probe()
 
     def label(self, views: TrackViews) -> list[Label]:
-        import openai
-
-        messages = self.messages(views)
         extra = {"response_format": {"type": "json_object"}} if self.cfg.json_mode else {}
-        problem = ""
-        attempt, waited = 0, 0.0
-        delay = 0.0
-        while True:
-            if delay:
-                time.sleep(delay)
-            delay = 0.0
-            try:
-                resp = self.client.chat.completions.create(
-                    model=self.model, messages=messages, temperature=self.cfg.temperature, **extra
-                )
-                content = resp.choices[0].message.content
-            except openai.APITimeoutError:
-                problem = "timed out"
-            except openai.APIConnectionError as e:
-                problem = f"unreachable ({e.__cause__ or e})"
-            except openai.APIStatusError as e:
-                problem = f"HTTP {e.status_code}: {str(e.message)[:120]}"
-                asked = _retry_after(e)
-                if e.status_code == 429:
-                    # Rate limits are the server's pace, not a fault: wait as told, within the budget.
-                    wait = asked if asked is not None else min(60.0, self.cfg.backoff * 2 ** min(attempt, 6))
-                    if waited + wait <= self.cfg.rate_limit_wait:
-                        waited += wait
-                        delay = wait
-                        log.info("track %d: rate limited, waiting %.1f s", views.track_id, wait)
-                        continue
-                    raise SaafError(
-                        self.where,
-                        f"track {views.track_id}: still rate limited (HTTP 429) after waiting {waited:.0f} s "
-                        f"(vlm.rate_limit_wait {self.cfg.rate_limit_wait:g} s)",
-                    ) from None
-                if not (e.status_code in (408, 409) or e.status_code >= 500):
-                    hint = _status_hint(e.status_code, self.base_url, self.model)
-                    raise SaafError(self.where, f"track {views.track_id}: {problem}{hint}") from None
-                if asked is not None:
-                    delay = min(asked, self.cfg.rate_limit_wait)
-            except (AttributeError, IndexError, TypeError, ValueError) as e:
-                problem = f"answer is not a chat completion ({e})"
-            else:
-                try:
-                    return parse_labels(content)
-                except ValueError as e:
-                    problem = f"malformed answer: {e}"
-                    log.warning("track %d: %s (attempt %d)", views.track_id, problem, attempt + 1)
-            attempt += 1
-            if attempt > self.cfg.retries:
-                break
-            delay = delay or self.cfg.backoff * 2 ** (attempt - 1)
-        raise SaafError(
-            self.where, f"track {views.track_id}: {problem} after {self.cfg.retries + 1} attempt(s)"
+        return self.client.complete(
+            self.messages(views),
+            parse_labels,
+            f"track {views.track_id}",
+            temperature=self.cfg.temperature,
+            **extra,
         )
 
 
