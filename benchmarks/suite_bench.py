@@ -212,6 +212,10 @@ def code_commit() -> str:
     return head + ("+dirty" if dirty else "")
 
 
+# The code the rows are fitted with: taken once, when the bench starts (a later commit is not loaded).
+COMMIT = {"code": "unknown"}
+
+
 def query_set_metrics(metrics: dict[str, Any]) -> dict[str, Any]:
     """The suite's figures from one eval's metrics.json."""
     m = metrics["methods"]
@@ -287,7 +291,7 @@ def bench_scene(family: str, seed: int, work: Path, fast: bool) -> dict[str, Any
         "family": family,
         "seed": seed,
         "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
-        "commit": code_commit(),
+        "commit": COMMIT["code"],
         "load_1min": {"fit_start": load_before[0], "fit_end": load_after[0]},
         "split_objects": split_objects(run),
         "synth": {k: v for k, v in scene_json["synth"].items() if k not in ("light",)},
@@ -406,6 +410,7 @@ def main() -> None:
     path = args.out or ROOT / "results" / f"suite_bench_{'fast' if fast else 'full'}.json"
     scenes: dict[str, dict] = read_json(path)["scenes"] if path.is_file() else {}
     load_start = os.getloadavg()
+    COMMIT["code"] = code_commit()
     for family in args.families:
         for seed in args.seeds:
             key = f"{family}_s{seed}"
