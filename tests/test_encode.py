@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -190,7 +191,7 @@ def test_simulated_unnamed_background_counts_by_pixel_share(tmp_path):
         [Crop(np.zeros((H, W, 3), np.uint8), m, 0) for m in (table | apple, table, apple)]
     )
     assert f_mix @ f_table > 0.8 and f_mix @ f_table > f_mix @ f_apple + 0.2
-    t = enc.encode_texts([enc.background_text, "a shiny red apple"])
+    t = enc.encode_texts([enc.settings.background_text, "a shiny red apple"])
     assert f_mix @ t[0] > f_apple @ t[0] + 0.1  # measured 0.26 vs 0.04: the surface's text shows
 
 
@@ -297,3 +298,26 @@ def test_a_registered_encoder_runs_the_stage_and_answers_query_texts(tmp_path, m
     assert isinstance(again, ConstantEncoder) and again.value == 2.0
     with pytest.raises(SaafError, match="unknown encoder 'nope'; choose one of clip, simulated, constant"):
         FeaturesConfig(encoder="nope")
+
+
+def test_simulated_settings_are_declared_once_with_their_ranges():
+    """The simulator's settings, defaults and ranges live in SimulatedSettings: FeaturesConfig checks
+    ``--simulated`` through it and features.json records it as the encoder's options (same keys as ever)."""
+    from saaf.encode.simulated import SimulatedSettings
+    from saaf.errors import SaafError
+
+    assert list(dataclasses.asdict(SimulatedSettings())) == [
+        "seed", "text_weight", "gap_weight", "gap_text_share", "visual_weight", "noise", "full_visibility",
+        "text_cache", "background_text",
+    ]  # fmt: skip
+    assert SimulatedSettings.of({"noise": 2, "seed": 3}).noise == 2.0  # one spelling per value
+    FeaturesConfig(encoder="simulated", simulated={"gap_text_share": -0.5, "full_visibility": 1.0})
+    for bad, where in (
+        ({"gap_text_share": 1.5}, "--simulated gap_text_share"),
+        ({"full_visibility": 0.0}, "--simulated full_visibility"),
+        ({"noise": -1.0}, "--simulated noise"),
+        ({"noise": float("nan")}, "--simulated noise"),
+        ({"nois": 1.0}, "unknown setting.*nois.*choose from seed"),
+    ):
+        with pytest.raises(SaafError, match=where):
+            FeaturesConfig(encoder="simulated", simulated=bad)

@@ -10,7 +10,7 @@ are refused (transformers only warns about them).
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -46,14 +46,10 @@ class Checkpoint:
     model_type: str
 
     def provenance(self) -> dict[str, Any]:
-        """What a stage records so that other weights under the same name rerun it."""
-        return {
-            "model": self.source,
-            "revision": self.revision,
-            "commit": self.commit,
-            "sha1": self.sha1,
-            "model_type": self.model_type,
-        }
+        """What a stage records so that other weights under the same name rerun it: every field but the
+        local folder (which differs between machines), ``source`` recorded as ``model``."""
+        identity = {k: v for k, v in asdict(self).items() if k != "folder"}
+        return {"model": identity.pop("source"), **identity}
 
 
 def _looks_local(source: str) -> bool:

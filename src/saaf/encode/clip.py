@@ -7,7 +7,7 @@ and weights that would leave CLIP's parameters random are refused by their missi
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -91,12 +91,11 @@ class ClipEncoder(Encoder):
 
         from saaf.hub import check_device, load_model
 
-        cfg = ClipConfig(model=str(model), revision=revision, device=str(device), dtype=dtype)
+        self.cfg = cfg = ClipConfig(model=str(model), revision=revision, device=str(device), dtype=dtype)
         if batch_size < 1:
             raise SaafError("--batch-size", "must be at least 1")
         check_device(cfg.device, "clip.device")
-        self.model_id, self.revision = cfg.model, cfg.revision
-        self.device, self.dtype = cfg.device, cfg.dtype
+        self.model_id, self.device, self.dtype = cfg.model, cfg.device, cfg.dtype
         self.batch_size = int(batch_size)
         self.checkpoint = clip_checkpoint(cfg)
         folder = self.checkpoint.folder
@@ -119,13 +118,7 @@ class ClipEncoder(Encoder):
         self.input_size = int(self.model.config.vision_config.image_size)
 
     def options(self) -> dict:
-        return {
-            "model": self.model_id,
-            "revision": self.revision,
-            "device": self.device,
-            "dtype": self.dtype,
-            "batch_size": self.batch_size,
-        }
+        return {**asdict(self.cfg), "batch_size": self.batch_size}
 
     def provenance(self) -> dict[str, Any]:
         """The weights' id, revision, hub commit or content hash (features.json records it)."""

@@ -25,7 +25,8 @@ from __future__ import annotations
 
 import hashlib
 import logging
-from pathlib import Path
+from dataclasses import asdict, dataclass, field, fields
+from typing import Any
 
 import numpy as np
 
@@ -46,39 +47,72 @@ def _unit(rng: np.random.Generator, dim: int) -> np.ndarray:
     return v / np.linalg.norm(v)
 
 
+@dataclass
+class SimulatedSettings:
+    """The simulated encoder's settings (``FeaturesConfig.simulated`` overrides them by name; features.json
+    records them as the encoder's options). Every number is a weight (>= 0) unless its field says otherwise.
+
+    Attributes:
+        seed: seeds the gap, visual and noise directions.
+        text_weight: ``a``, weight of the mixed description embedding.
+        gap_weight: ``b``, weight of the shared modality-gap offset.
+        gap_text_share: cosine of the gap direction with the scene's mean description embedding.
+        visual_weight: ``c``, weight of the per-object visual direction.
+        noise: ``e``, weight of the per-view noise.
+        full_visibility: visible area (fraction of the object's best frame) from which an object is
+            described fully; below it the description drifts linearly towards the category.
+        text_cache: npz file memoising text embeddings (default ``~/.cache/saaf/minilm_text.npz``).
+        background_text: what unnamed background pixels look like to the text side (no scene.json entry).
+    """
+
+    seed: int = 0
+    text_weight: float = 1.1
+    gap_weight: float = 4.0
+    gap_text_share: float = field(default=0.3, metadata={"lo": -1.0, "hi": 1.0})  # a cosine
+    visual_weight: float = 3.6
+    noise: float = 2.0
+    full_visibility: float = field(default=0.5, metadata={"lo": None, "above": 0.0, "hi": 1.0})  # divides
+    text_cache: str | None = None
+    background_text: str = "a plain background surface"
+
+    def __post_init__(self) -> None:
+        from saaf.pipeline import check_range
+
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if f.type in ("int", "float"):
+                bounds = {"lo": 0.0, **f.metadata}
+                check_range(
+                    f"--simulated {f.name}", value, bounds["lo"], bounds.get("hi"), above=bounds.get("above")
+                )
+                # One spelling per value in features.json: noise 2 and 2.0 are the same setting.
+                setattr(self, f.name, int(value) if f.type == "int" else float(value))
+        if self.text_cache is not None:
+            self.text_cache = str(self.text_cache)
+        self.background_text = str(self.background_text)
+
+    @classmethod
+    def of(cls, options: dict[str, Any]) -> SimulatedSettings:
+        """The settings ``options`` name; an unknown name is one SaafError listing the known ones."""
+        unknown = sorted(set(options) - {f.name for f in fields(cls)})
+        if unknown:
+            known = ", ".join(f.name for f in fields(cls))
+            raise SaafError("--simulated", f"unknown setting(s) {', '.join(unknown)}; choose from {known}")
+        return cls(**options)
+
+
 class SimulatedEncoder(Encoder):
     """Simulated CLIP-like image features from ground truth, real MiniLM text features (384-d).
 
-    scene:           the Scene whose ``instance/`` maps and ``scene.json`` descriptions are read.
-    seed:            seeds the gap, visual and noise directions.
-    text_weight:     ``a``, weight of the mixed description embedding.
-    gap_weight:      ``b``, weight of the shared modality-gap offset.
-    gap_text_share:  cosine of the gap direction with the scene's mean description embedding.
-    visual_weight:   ``c``, weight of the per-object visual direction.
-    noise:           ``e``, weight of the per-view noise.
-    full_visibility: visible area (fraction of the object's best frame) from which an object is described
-                     fully; below it the description drifts linearly towards the category.
-    text_cache:      npz file memoising text embeddings (default ``~/.cache/saaf/minilm_text.npz``).
-    background_text: what unnamed background pixels look like to the text side (no scene.json entry).
+    scene:     the Scene whose ``instance/`` maps and ``scene.json`` descriptions are read.
+    settings:  :class:`SimulatedSettings` by name (seed, weights, visibility, text cache, background text).
     """
 
     name = "simulated"
     dim = MINILM_DIM
     simulated = True
 
-    def __init__(
-        self,
-        scene,
-        seed: int = 0,
-        text_weight: float = 1.1,
-        gap_weight: float = 4.0,
-        gap_text_share: float = 0.3,
-        visual_weight: float = 3.6,
-        noise: float = 2.0,
-        full_visibility: float = 0.5,
-        text_cache: str | Path | None = None,
-        background_text: str = "a plain background surface",
-    ) -> None:
+    def __init__(self, scene, **settings: Any) -> None:
         if not scene.instances:
             raise SaafError(scene.root, "the simulated encoder needs ground truth (scene.json instances)")
         if not scene.has_instances:
@@ -86,16 +120,8 @@ class SimulatedEncoder(Encoder):
                 scene.root / "instance", "the simulated encoder needs instance maps of every frame"
             )
         self.scene = scene
-        self.seed = int(seed)
-        self.text_weight = float(text_weight)
-        self.gap_weight = float(gap_weight)
-        self.gap_text_share = float(gap_text_share)
-        self.visual_weight = float(visual_weight)
-        self.noise = float(noise)
-        self.full_visibility = float(full_visibility)
-        self.text_cache = None if text_cache is None else str(text_cache)
-        self.background_text = str(background_text)
-        self._texts = TextEmbedder(text_cache)
+        self.settings = SimulatedSettings.of(settings)
+        self._texts = TextEmbedder(self.settings.text_cache)
         self._ids = [inst.id for inst in scene.instances]
         self._areas: np.ndarray | None = None  # [F, K] visible pixels of each GT object per frame
         self._obj: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = {}
@@ -105,17 +131,7 @@ class SimulatedEncoder(Encoder):
         log.info("simulated encoder: image features are simulated from ground truth (not recognition)")
 
     def options(self) -> dict:
-        return {
-            "seed": self.seed,
-            "text_weight": self.text_weight,
-            "gap_weight": self.gap_weight,
-            "gap_text_share": self.gap_text_share,
-            "visual_weight": self.visual_weight,
-            "noise": self.noise,
-            "full_visibility": self.full_visibility,
-            "text_cache": self.text_cache,
-            "background_text": self.background_text,
-        }
+        return asdict(self.settings)
 
     def encode_texts(self, texts: list[str]) -> np.ndarray:
         """[M, 384] real MiniLM embeddings (the simulated encoder's text side is not simulated)."""
@@ -130,19 +146,19 @@ class SimulatedEncoder(Encoder):
         t_desc = self._texts.embed(desc)
         t_cat = self._texts.embed(cat)
         for k, inst in enumerate(insts):
-            v_obj = _unit(_rng(self.seed, "visual", inst.id), self.dim)
-            v_cat = _unit(_rng(self.seed, "visual-category", cat[k]), self.dim)
+            v_obj = _unit(_rng(self.settings.seed, "visual", inst.id), self.dim)
+            v_cat = _unit(_rng(self.settings.seed, "visual-category", cat[k]), self.dim)
             self._obj[inst.id] = (t_desc[k], t_cat[k], v_obj, v_cat)
         self._background = (
-            self._texts.embed([self.background_text])[0],
-            _unit(_rng(self.seed, "visual-background"), self.dim),
+            self._texts.embed([self.settings.background_text])[0],
+            _unit(_rng(self.settings.seed, "visual-background"), self.dim),
         )
         mean = t_desc.mean(axis=0)
         mean /= np.linalg.norm(mean)
-        r = _unit(_rng(self.seed, "gap"), self.dim)
+        r = _unit(_rng(self.settings.seed, "gap"), self.dim)
         r -= (r @ mean) * mean
         r /= np.linalg.norm(r)
-        s = float(np.clip(self.gap_text_share, -1.0, 1.0))
+        s = float(np.clip(self.settings.gap_text_share, -1.0, 1.0))
         self._gap = s * mean + np.sqrt(1.0 - s * s) * r
         areas = np.zeros((len(self.scene.frames), len(self._ids)), np.int64)
         for f in range(len(self.scene.frames)):
@@ -172,6 +188,7 @@ class SimulatedEncoder(Encoder):
         return l2_normalise(out)
 
     def _encode_one(self, crop: Crop) -> np.ndarray:
+        st = self.settings
         f = int(crop.frame_index)
         if not 0 <= f < len(self.scene.frames):
             raise SaafError("crop", f"frame index {f} is outside the scene's {len(self.scene.frames)} frames")
@@ -191,10 +208,10 @@ class SimulatedEncoder(Encoder):
         v = w_bg * self._background[1]
         for i, c in zip(ids.tolist(), counts.tolist(), strict=True):
             t_desc, t_cat, v_obj, v_cat = self._obj[i]
-            clarity = min(1.0, vis[i] / self.full_visibility) if self.full_visibility > 0 else 1.0
+            clarity = min(1.0, vis[i] / st.full_visibility) if st.full_visibility > 0 else 1.0
             w = c / total
             m += w * (clarity * t_desc + (1.0 - clarity) * t_cat)
             v += w * (clarity * v_obj + (1.0 - clarity) * v_cat)
         mask_key = hashlib.sha1(np.packbits(mask).tobytes()).hexdigest()
-        n = _unit(_rng(self.seed, "noise", f, mask.shape, mask_key), self.dim)
-        return self.text_weight * m + self.gap_weight * self._gap + self.visual_weight * v + self.noise * n
+        n = _unit(_rng(st.seed, "noise", f, mask.shape, mask_key), self.dim)
+        return st.text_weight * m + st.gap_weight * self._gap + st.visual_weight * v + st.noise * n

@@ -13,6 +13,7 @@ from tqdm import tqdm
 
 from saaf.encode.base import Crop, Encoder
 from saaf.encode.clip import ClipConfig
+from saaf.encode.simulated import SimulatedSettings
 from saaf.errors import SaafError
 from saaf.io import read_json, read_npz, write_json, write_npz
 from saaf.label.base import label_texts, read_labels
@@ -34,7 +35,7 @@ class FeaturesConfig:
         batch_size: crops / texts per forward pass.
         seed: seed of the simulated encoder's directions and noise (simulated only).
         min_area: masks with fewer pixels than this get no image feature (slivers at the image border).
-        simulated: extra options of the simulated encoder (see ``SimulatedEncoder``), e.g. {"noise": 2.0}.
+        simulated: settings of the simulated encoder by name (``SimulatedSettings``), e.g. {"noise": 2.0}.
     """
 
     encoder: str = "clip"
@@ -53,12 +54,7 @@ class FeaturesConfig:
         check_range("--min-area", self.min_area, 0)
         if not isinstance(self.simulated, dict):
             raise SaafError("--simulated", f"must be KEY VALUE pairs, got {self.simulated!r}")
-        for key, value in self.simulated.items():
-            # gap_text_share is a cosine; full_visibility a fraction that divides; the rest are weights.
-            lo, above, hi = {"gap_text_share": (-1.0, None, 1.0), "full_visibility": (None, 0.0, 1.0)}.get(
-                key, (0.0, None, None)
-            )
-            check_range(f"--simulated {key}", value, lo, hi, above=above)
+        SimulatedSettings.of({"seed": self.seed, **self.simulated})  # its names and ranges say them
 
 
 def _clip_checkpoint(cfg: FeaturesConfig) -> dict[str, Any]:
@@ -73,13 +69,7 @@ ENCODERS.register(
     "clip",
     Backend(
         "saaf.encode.clip:ClipEncoder",
-        lambda cfg: {
-            "model": cfg.clip.model,
-            "revision": cfg.clip.revision,
-            "device": cfg.clip.device,
-            "dtype": cfg.clip.dtype,
-            "batch_size": cfg.batch_size,
-        },
+        lambda cfg: {**dataclasses.asdict(cfg.clip), "batch_size": cfg.batch_size},
         digest=_clip_checkpoint,
         check="saaf.encode.stage:check_encoder",
     ),
