@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import typer
 
-from saaf.app.config_cli import Flat, RunArg, add_command, stage_summary
+from saaf.app.config_cli import Flat, RunArg, add_command, report_stage
 from saaf.encode.stage import FeaturesConfig
 
 
@@ -21,12 +21,9 @@ def features(run: RunArg, /, force: bool = False, config: Flat[FeaturesConfig] =
     from saaf.pipeline import Run
 
     res = run_features(Run.open(run), config, force=force)
-    tag = " (SIMULATED image features from ground truth)" if res.summary.get("simulated") else ""
-    typer.echo(
-        f"features [{res.summary.get('encoder')}]{tag}: {res.summary.get('num_image')} image, "
-        f"{res.summary.get('num_text')} text, dim {res.summary.get('dim')} -> {res.dir} "
-        f"({stage_summary(res)})"
-    )
+    s = res.summary
+    figures = f"{s.get('num_image')} image, {s.get('num_text')} text, dim {s.get('dim')}"
+    report_stage(res, f"features [{s.get('encoder')}]", figures, "image features from ground truth")
 
 
 def register(app: typer.Typer) -> None:

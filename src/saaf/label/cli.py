@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import typer
 
-from saaf.app.config_cli import Flat, RunArg, add_command, stage_summary
+from saaf.app.config_cli import Flat, RunArg, add_command, report_stage
 from saaf.label.stage import LabelConfig
 
 
@@ -23,12 +23,11 @@ def label(run: RunArg, /, force: bool = False, config: Flat[LabelConfig] = Label
 
     res = run_label(Run.open(run), config, force=force)
     s = res.summary
-    tag = " (SIMULATED from ground truth)" if s.get("simulated") else ""
-    typer.echo(
-        f"labels [{s.get('backend')}]{tag}: {s.get('instances')} instances, "
-        f"{s.get('labels_per_instance', 0):.0f} labels each on average, {s.get('shared')} shared "
-        f"-> {res.dir} ({stage_summary(res)})"
+    figures = (
+        f"{s.get('instances')} instances, {s.get('labels_per_instance', 0):.0f} labels each on average, "
+        f"{s.get('shared')} shared"
     )
+    report_stage(res, f"labels [{s.get('backend')}]", figures, "from ground truth")
 
 
 def register(app: typer.Typer) -> None:
