@@ -1,25 +1,31 @@
 """The catalogue of table-top objects: names, ground-truth text, and how to build each one's mesh.
 
-Look-alikes share a ``category`` (two apples, three mugs, two bottles, two cans, several balls) so that a
-category query is ambiguous; ``supercategories`` go from specific to general and are shared across
-categories ("fruit", "container", "toy"). ``description`` is the sentence the simulated image encoder
-embeds for the object.
+The entries are data, one row each in ``catalogue.json`` (name, label, category, supercategories,
+colour, description, mass, and a ``shape`` that names a builder of ``SHAPES`` with its parameters);
+``object_spec`` turns a row into an ``ObjectSpec``. Look-alikes share a ``category`` (apples, mugs,
+bottles, cans, balls) so that a category query is ambiguous; ``supercategories`` go from specific to
+general and are shared across categories ("fruit", "container", "toy"). ``description`` is the sentence
+the simulated image encoder embeds for the object.
 """
 
 from __future__ import annotations
 
+import functools
+import inspect
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from saaf.errors import SaafError
-from saaf.io import read_image
+from saaf.io import read_image, read_json
 from saaf.scene.synth import meshes, textures
 from saaf.scene.synth.assets import pybullet_data_dir, robosuite_assets
 from saaf.scene.synth.meshes import Mesh
+from saaf.scene.synth.textures import RGB
 
 
 @dataclass
@@ -80,533 +86,193 @@ def cylindrical_uvs(mesh: Mesh) -> Mesh:
     return Mesh(v, uv, mesh.normals, mesh.faces)
 
 
-def _apple(rgb: tuple[float, float, float], radius: float):
-    def make(ctx: BuildContext, rng: np.random.Generator) -> Shape:
-        return Shape(meshes.apple(radius), textures.apple_skin(rgb, rng))
-
-    return make
-
-
-def _mug(rgb: tuple[float, float, float], scale: float = 1.0):
-    def make(ctx: BuildContext, rng: np.random.Generator) -> Shape:
-        m = meshes.load_obj(ctx.pybullet / "objects" / "mug.obj").transformed(scale=scale)
-        # The shipped mug has no texture coordinates: map one so the glaze can carry some variation.
-        m = cylindrical_uvs(m.rest_on_ground())
-        return Shape(m, textures.mottled(rgb, rng, amount=0.05, speckle=0.03), source="pybullet_data")
-
-    return make
+# ---- shape builders: a catalogue row's "shape" names one ("kind") and gives its parameters ------------
+# Each takes the build context, a generator and the row's parameters, and returns the object's Shape.
+def _apple(ctx: BuildContext, rng: np.random.Generator, color: RGB, radius: float) -> Shape:
+    return Shape(meshes.apple(radius), textures.apple_skin(color, rng))
 
 
-def _duck(ctx: BuildContext, rng: np.random.Generator) -> Shape:
-    # duck.obj is y-up; its URDF scales it by 0.05.
-    m = meshes.load_obj(ctx.pybullet / "duck.obj").transformed(_rot_x(90), 0.055).rest_on_ground()
-    return Shape(m, read_image(ctx.pybullet / "duckCM.png")[..., :3], source="pybullet_data")
+def _mug(ctx: BuildContext, rng: np.random.Generator, color: RGB, scale: float = 1.0) -> Shape:
+    m = meshes.load_obj(ctx.pybullet / "objects" / "mug.obj").transformed(scale=scale)
+    # The shipped mug has no texture coordinates: map one so the glaze can carry some variation.
+    m = cylindrical_uvs(m.rest_on_ground())
+    return Shape(m, textures.mottled(color, rng, amount=0.05, speckle=0.03), source="pybullet_data")
 
 
-def _soccer_ball(ctx: BuildContext, rng: np.random.Generator) -> Shape:
-    m = meshes.load_obj(ctx.pybullet / "soccerball.obj").transformed(scale=0.1).rest_on_ground()
-    return Shape(m, read_image(ctx.pybullet / "colors16.png")[..., :3], source="pybullet_data")
+def _pybullet(
+    ctx: BuildContext,
+    rng: np.random.Generator,
+    obj: str,
+    texture: str,
+    scale: float,
+    rot_x: float | None = None,
+) -> Shape:
+    """A mesh shipped with pybullet with its own texture, scaled (and turned about x: duck.obj is y-up)."""
+    m = meshes.load_obj(ctx.pybullet / obj).transformed(None if rot_x is None else _rot_x(rot_x), scale)
+    return Shape(m.rest_on_ground(), read_image(ctx.pybullet / texture)[..., :3], source="pybullet_data")
 
 
-def _ball(kind: str, radius: float):
-    def make(ctx: BuildContext, rng: np.random.Generator) -> Shape:
-        return Shape(meshes.sphere(radius), textures.ball_pattern(kind, rng))
-
-    return make
-
-
-def _plain_ball(rgb: tuple[float, float, float], radius: float):
-    def make(ctx: BuildContext, rng: np.random.Generator) -> Shape:
-        return Shape(meshes.sphere(radius), textures.mottled(rgb, rng, amount=0.06, speckle=0.04))
-
-    return make
+# Skins of a sphere: a texture function of saaf.scene.synth.textures, called with the row's arguments.
+SKINS: dict[str, Callable[..., np.ndarray]] = {
+    "mottled": textures.mottled,
+    "dimpled": textures.dimpled,
+    "ball_pattern": textures.ball_pattern,
+}
 
 
-def _bottle(body: tuple, cap: tuple, label: tuple, height: float, radius: float, neck: float):
-    def make(ctx: BuildContext, rng: np.random.Generator) -> Shape:
-        m = meshes.bottle(radius, height, neck, height * 0.3)
-        tex = textures.banded([(0.03, body), (0.93, body), (1.0, cap)], rng)
-        tex = textures.label_band(tex, (0.25, 0.5), label, rng)
-        return Shape(m, tex)
+def _sphere(
+    ctx: BuildContext,
+    rng: np.random.Generator,
+    radius: float,
+    skin: str,
+    squash: tuple[float, float, float] = (1.0, 1.0, 1.0),
+    **texture: Any,
+) -> Shape:
+    """Fruit, balls and the stand-in lemon and loaf: a (squashed) sphere whose texture is
+    ``SKINS[skin](rng=rng, **texture)``."""
+    return Shape(meshes.sphere(radius, squash=squash), SKINS[skin](rng=rng, **texture))
 
-    return make
+
+def _bottle(
+    ctx: BuildContext,
+    rng: np.random.Generator,
+    body: RGB,
+    cap: RGB,
+    label: RGB,
+    height: float,
+    radius: float,
+    neck: float,
+) -> Shape:
+    m = meshes.bottle(radius, height, neck, height * 0.3)
+    tex = textures.banded([(0.03, body), (0.93, body), (1.0, cap)], rng)
+    return Shape(m, textures.label_band(tex, (0.25, 0.5), label, rng))
+
+
+def _can(ctx: BuildContext, rng: np.random.Generator, body: RGB, label: RGB) -> Shape:
+    """The stand-in soda can (robosuite's can when its assets are fetched)."""
+    tex = textures.banded([(0.08, (0.75, 0.75, 0.78)), (0.92, body), (1.0, (0.75, 0.75, 0.78))], rng)
+    return Shape(meshes.cylinder(0.031, 0.1), textures.label_band(tex, (0.4, 0.6), label, rng))
+
+
+def _box(ctx: BuildContext, rng: np.random.Generator, size: tuple, color: RGB, label: RGB) -> Shape:
+    """A printed box (the stand-in cereal box and milk carton)."""
+    tex = textures.label_band(textures.mottled(color, rng, (128, 128), 0.05, 0.03), (0.3, 0.7), label, rng)
+    return Shape(meshes.box(size), tex)
+
+
+def _book(
+    ctx: BuildContext, rng: np.random.Generator, color: RGB, size: tuple = (0.15, 0.21, 0.035)
+) -> Shape:
+    """A closed book lying flat: a coloured cover box with a pale band of page edges round the sides."""
+    tex = textures.label_band(
+        textures.mottled(color, rng, (128, 128), 0.04, 0.02), (0.2, 0.8), (0.93, 0.9, 0.82), rng
+    )
+    return Shape(meshes.box(size), tex)
+
+
+def _bowl(
+    ctx: BuildContext, rng: np.random.Generator, color: RGB, radius: float = 0.075, height: float = 0.05
+) -> Shape:
+    """A solid bowl turned on a lathe (foot, flaring side, rim, a shallow well)."""
+    r = np.array([0.0, 0.45, 0.5, 0.8, 0.97, 1.0, 0.92, 0.0]) * radius
+    z = np.array([0.0, 0.0, 0.08, 0.35, 0.8, 1.0, 1.0, 0.45]) * height
+    return Shape(meshes.lathe(r, z), textures.mottled(color, rng, amount=0.04, speckle=0.02))
+
+
+# Channel swaps turn the red soda livery blue or green while keeping its print: same-shape look-alikes.
+_RECOLOR: dict[str, Callable[[np.ndarray], np.ndarray]] = {
+    "swap_red_blue": lambda tex: np.ascontiguousarray(tex[..., ::-1]),
+    "swap_red_green": lambda tex: np.ascontiguousarray(tex[..., [1, 0, 2]]),
+}
 
 
 def _robosuite(
+    ctx: BuildContext,
+    rng: np.random.Generator,
     mesh: str,
     texture: str,
     scale: float | tuple,
-    fallback: Callable[[BuildContext, np.random.Generator], Shape],
-    recolor: Callable[[np.ndarray], np.ndarray] | None = None,
-):
-    """A robosuite mesh with its photo texture, or ``fallback`` (with a warning) when not fetched."""
-
-    def make(ctx: BuildContext, rng: np.random.Generator) -> Shape:
-        if ctx.robosuite is None:
-            ctx.fallbacks.append(mesh)
-            return fallback(ctx, rng)
-        m = meshes.load_obj(ctx.robosuite / "objects" / "meshes" / f"{mesh}.obj")
-        tex = read_image(ctx.robosuite / "textures" / texture)[..., :3]
-        if recolor is not None:
-            tex = recolor(tex)
-        return Shape(m.transformed(scale=np.asarray(scale)).rest_on_ground(), tex, source="robosuite")
-
-    return make
+    fallback: dict[str, Any],
+    recolor: str | None = None,
+) -> Shape:
+    """A robosuite mesh with its photo texture, or the ``fallback`` shape (with a warning) when missing."""
+    if ctx.robosuite is None:
+        ctx.fallbacks.append(mesh)
+        return build_shape(fallback, ctx, rng)
+    m = meshes.load_obj(ctx.robosuite / "objects" / "meshes" / f"{mesh}.obj")
+    tex = read_image(ctx.robosuite / "textures" / texture)[..., :3]
+    if recolor is not None:
+        tex = _RECOLOR[recolor](tex)
+    return Shape(m.transformed(scale=np.asarray(scale)).rest_on_ground(), tex, source="robosuite")
 
 
-def _swap_red_blue(tex: np.ndarray) -> np.ndarray:
-    # Swapping channels turns the red soda livery blue while keeping its print: a same-shape look-alike.
-    return np.ascontiguousarray(tex[..., ::-1])
-
-
-def _swap_red_green(tex: np.ndarray) -> np.ndarray:
-    # The same trick for a third, green can: red and green channels exchanged.
-    return np.ascontiguousarray(tex[..., [1, 0, 2]])
-
-
-def _golf_ball(ctx: BuildContext, rng: np.random.Generator) -> Shape:
-    return Shape(meshes.sphere(0.0215), textures.dimpled((0.95, 0.95, 0.93), rng))
-
-
-def _proc_can(body: tuple, label: tuple):
-    def make(ctx: BuildContext, rng: np.random.Generator) -> Shape:
-        tex = textures.banded([(0.08, (0.75, 0.75, 0.78)), (0.92, body), (1.0, (0.75, 0.75, 0.78))], rng)
-        return Shape(meshes.cylinder(0.031, 0.1), textures.label_band(tex, (0.4, 0.6), label, rng))
-
-    return make
-
-
-def _proc_lemon(ctx: BuildContext, rng: np.random.Generator) -> Shape:
-    return Shape(meshes.sphere(0.028, squash=(1.35, 1.0, 1.0)), textures.mottled((0.95, 0.85, 0.2), rng))
-
-
-def _proc_bread(ctx: BuildContext, rng: np.random.Generator) -> Shape:
-    m = meshes.sphere(0.06, squash=(1.0, 0.6, 0.5))
-    return Shape(m, textures.mottled((0.78, 0.52, 0.25), rng, amount=0.2, speckle=0.08))
-
-
-def _book(rgb: tuple[float, float, float], size: tuple[float, float, float] = (0.15, 0.21, 0.035)):
-    """A closed book lying flat: a coloured cover box with a pale band of page edges round the sides."""
-
-    def make(ctx: BuildContext, rng: np.random.Generator) -> Shape:
-        tex = textures.label_band(
-            textures.mottled(rgb, rng, (128, 128), 0.04, 0.02), (0.2, 0.8), (0.93, 0.9, 0.82), rng
-        )
-        return Shape(meshes.box(size), tex)
-
-    return make
-
-
-def _bowl(rgb: tuple[float, float, float], radius: float = 0.075, height: float = 0.05):
-    """A solid bowl turned on a lathe (foot, flaring side, rim, a shallow well)."""
-
-    def make(ctx: BuildContext, rng: np.random.Generator) -> Shape:
-        r = np.array([0.0, 0.45, 0.5, 0.8, 0.97, 1.0, 0.92, 0.0]) * radius
-        z = np.array([0.0, 0.0, 0.08, 0.35, 0.8, 1.0, 1.0, 0.45]) * height
-        return Shape(meshes.lathe(r, z), textures.mottled(rgb, rng, amount=0.04, speckle=0.02))
-
-    return make
-
-
-def _proc_box(size: tuple, rgb: tuple, label: tuple):
-    def make(ctx: BuildContext, rng: np.random.Generator) -> Shape:
-        tex = textures.label_band(textures.mottled(rgb, rng, (128, 128), 0.05, 0.03), (0.3, 0.7), label, rng)
-        return Shape(meshes.box(size), tex)
-
-    return make
-
-
-CATALOGUE: dict[str, ObjectSpec] = {
-    s.name: s
-    for s in [
-        ObjectSpec(
-            "red_apple",
-            "red apple",
-            "apple",
-            ("fruit", "food"),
-            "red",
-            "a shiny red apple",
-            _apple((0.72, 0.08, 0.06), 0.04),
-            0.18,
-        ),
-        ObjectSpec(
-            "green_apple",
-            "green apple",
-            "apple",
-            ("fruit", "food"),
-            "green",
-            "a green apple with a short brown stem",
-            _apple((0.45, 0.75, 0.18), 0.04),
-            0.18,
-        ),
-        ObjectSpec(
-            "lemon",
-            "lemon",
-            "lemon",
-            ("citrus", "fruit", "food"),
-            "yellow",
-            "a bright yellow lemon",
-            _robosuite("lemon", "lemon.png", (2.2, 1.5, 1.5), _proc_lemon),
-            0.1,
-        ),
-        ObjectSpec(
-            "bread",
-            "loaf of bread",
-            "bread",
-            ("baked goods", "food"),
-            "brown",
-            "a golden-brown loaf of bread",
-            _robosuite("bread", "bread.png", 1.7, _proc_bread),
-            0.25,
-        ),
-        ObjectSpec(
-            "red_mug",
-            "red mug",
-            "mug",
-            ("drinkware", "container"),
-            "red",
-            "a red ceramic coffee mug",
-            _mug((0.75, 0.1, 0.1)),
-            0.3,
-        ),
-        ObjectSpec(
-            "blue_mug",
-            "blue mug",
-            "mug",
-            ("drinkware", "container"),
-            "blue",
-            "a blue ceramic coffee mug",
-            _mug((0.12, 0.25, 0.75)),
-            0.3,
-        ),
-        ObjectSpec(
-            "white_mug",
-            "white mug",
-            "mug",
-            ("drinkware", "container"),
-            "white",
-            "a plain white ceramic mug",
-            _mug((0.92, 0.92, 0.9)),
-            0.3,
-        ),
-        ObjectSpec(
-            "duck",
-            "rubber duck",
-            "duck",
-            ("toy",),
-            "yellow",
-            "a yellow rubber duck with an orange beak",
-            _duck,
-            0.1,
-        ),
-        ObjectSpec(
-            "soccer_ball",
-            "soccer ball",
-            "ball",
-            ("sports equipment", "toy"),
-            "black and white",
-            "a small black and white soccer ball",
-            _soccer_ball,
-            0.2,
-        ),
-        ObjectSpec(
-            "tennis_ball",
-            "tennis ball",
-            "ball",
-            ("sports equipment", "toy"),
-            "yellow-green",
-            "a fuzzy yellow-green tennis ball",
-            _ball("tennis", 0.034),
-            0.06,
-        ),
-        ObjectSpec(
-            "basketball",
-            "small basketball",
-            "ball",
-            ("sports equipment", "toy"),
-            "orange",
-            "a small orange basketball with black ribs",
-            _ball("basket", 0.045),
-            0.15,
-        ),
-        ObjectSpec(
-            "red_ball",
-            "red rubber ball",
-            "ball",
-            ("toy",),
-            "red",
-            "a glossy red rubber ball",
-            _plain_ball((0.8, 0.1, 0.12), 0.035),
-            0.08,
-        ),
-        ObjectSpec(
-            "water_bottle",
-            "water bottle",
-            "bottle",
-            ("container",),
-            "clear blue",
-            "a clear plastic water bottle with a blue cap",
-            _bottle((0.7, 0.82, 0.9), (0.1, 0.3, 0.8), (0.2, 0.5, 0.9), 0.2, 0.032, 0.012),
-            0.3,
-        ),
-        ObjectSpec(
-            "wine_bottle",
-            "wine bottle",
-            "bottle",
-            ("container",),
-            "dark green",
-            "a dark green wine bottle with a cream label",
-            _bottle((0.08, 0.22, 0.1), (0.45, 0.05, 0.08), (0.92, 0.88, 0.75), 0.24, 0.035, 0.013),
-            0.5,
-        ),
-        ObjectSpec(
-            "red_can",
-            "red soda can",
-            "can",
-            ("drink", "container"),
-            "red",
-            "a red aluminium soda can",
-            _robosuite("can", "soda.png", 1.25, _proc_can((0.75, 0.08, 0.08), (0.95, 0.95, 0.95))),
-            0.1,
-        ),
-        ObjectSpec(
-            "blue_can",
-            "blue soda can",
-            "can",
-            ("drink", "container"),
-            "blue",
-            "a blue aluminium soda can",
-            _robosuite(
-                "can", "soda.png", 1.25, _proc_can((0.1, 0.2, 0.75), (0.95, 0.95, 0.95)), _swap_red_blue
-            ),
-            0.1,
-        ),
-        ObjectSpec(
-            "cereal",
-            "cereal box",
-            "box",
-            ("food", "container"),
-            "colourful",
-            "a colourful box of breakfast cereal",
-            _robosuite(
-                "cereal", "cereal.png", 1.0, _proc_box((0.1, 0.035, 0.15), (0.9, 0.7, 0.1), (0.8, 0.1, 0.1))
-            ),
-            0.3,
-        ),
-        ObjectSpec(
-            "milk",
-            "milk carton",
-            "carton",
-            ("drink", "container"),
-            "white",
-            "a white carton of milk",
-            _robosuite(
-                "milk",
-                "ceramic.png",
-                1.0,
-                _proc_box((0.05, 0.05, 0.16), (0.95, 0.95, 0.95), (0.2, 0.4, 0.85)),
-            ),
-            0.3,
-        ),
-        # Extended entries: a third apple, can, bottle and rubber ball (look-alike groups of 3+) and
-        # naturally small objects (lime, plum, golf ball: 2-3 cm across).
-        ObjectSpec(
-            "yellow_apple",
-            "yellow apple",
-            "apple",
-            ("fruit", "food"),
-            "yellow",
-            "a golden yellow apple",
-            _apple((0.88, 0.74, 0.16), 0.039),
-            0.18,
-            extended=True,
-        ),
-        ObjectSpec(
-            "green_can",
-            "green soda can",
-            "can",
-            ("drink", "container"),
-            "green",
-            "a green aluminium soda can",
-            _robosuite(
-                "can", "soda.png", 1.25, _proc_can((0.1, 0.6, 0.15), (0.95, 0.95, 0.95)), _swap_red_green
-            ),
-            0.1,
-            extended=True,
-        ),
-        ObjectSpec(
-            "beer_bottle",
-            "beer bottle",
-            "bottle",
-            ("container",),
-            "brown",
-            "a brown glass beer bottle with a gold label",
-            _bottle((0.32, 0.16, 0.05), (0.8, 0.65, 0.2), (0.85, 0.7, 0.25), 0.21, 0.03, 0.012),
-            0.4,
-            extended=True,
-        ),
-        ObjectSpec(
-            "blue_ball",
-            "blue rubber ball",
-            "ball",
-            ("toy",),
-            "blue",
-            "a glossy blue rubber ball",
-            _plain_ball((0.12, 0.25, 0.8), 0.035),
-            0.08,
-            extended=True,
-        ),
-        ObjectSpec(
-            "lime",
-            "lime",
-            "lime",
-            ("citrus", "fruit", "food"),
-            "green",
-            "a small green lime",
-            lambda ctx, rng: Shape(
-                meshes.sphere(0.022, squash=(1.2, 1.0, 1.0)), textures.mottled((0.4, 0.68, 0.16), rng)
-            ),
-            0.06,
-            extended=True,
-        ),
-        ObjectSpec(
-            "plum",
-            "plum",
-            "plum",
-            ("fruit", "food"),
-            "purple",
-            "a dark purple plum",
-            lambda ctx, rng: Shape(meshes.sphere(0.023), textures.mottled((0.35, 0.1, 0.3), rng, amount=0.1)),
-            0.06,
-            extended=True,
-        ),
-        ObjectSpec(
-            "golf_ball",
-            "golf ball",
-            "ball",
-            ("sports equipment", "toy"),
-            "white",
-            "a small white dimpled golf ball",
-            _golf_ball,
-            0.05,
-            extended=True,
-        ),
-        # Room-only entries (saaf synth --layout room): look-alike groups of up to six (mugs) and three
-        # (books, bowls), and one more fruit.
-        ObjectSpec(
-            "green_mug",
-            "green mug",
-            "mug",
-            ("drinkware", "container"),
-            "green",
-            "a green ceramic coffee mug",
-            _mug((0.15, 0.55, 0.2)),
-            0.3,
-            room=True,
-        ),
-        ObjectSpec(
-            "yellow_mug",
-            "yellow mug",
-            "mug",
-            ("drinkware", "container"),
-            "yellow",
-            "a yellow ceramic coffee mug",
-            _mug((0.9, 0.78, 0.15)),
-            0.3,
-            room=True,
-        ),
-        ObjectSpec(
-            "black_mug",
-            "black mug",
-            "mug",
-            ("drinkware", "container"),
-            "black",
-            "a black ceramic coffee mug",
-            _mug((0.1, 0.1, 0.11)),
-            0.3,
-            room=True,
-        ),
-        ObjectSpec(
-            "red_book",
-            "red book",
-            "book",
-            ("reading matter",),
-            "red",
-            "a closed book with a red cover",
-            _book((0.7, 0.1, 0.1)),
-            0.4,
-            room=True,
-        ),
-        ObjectSpec(
-            "blue_book",
-            "blue book",
-            "book",
-            ("reading matter",),
-            "blue",
-            "a closed book with a blue cover",
-            _book((0.12, 0.22, 0.6)),
-            0.4,
-            room=True,
-        ),
-        ObjectSpec(
-            "green_book",
-            "green book",
-            "book",
-            ("reading matter",),
-            "green",
-            "a closed book with a green cover",
-            _book((0.12, 0.45, 0.2)),
-            0.4,
-            room=True,
-        ),
-        ObjectSpec(
-            "red_bowl",
-            "red bowl",
-            "bowl",
-            ("tableware", "container"),
-            "red",
-            "a red ceramic bowl",
-            _bowl((0.72, 0.12, 0.1)),
-            0.3,
-            room=True,
-        ),
-        ObjectSpec(
-            "white_bowl",
-            "white bowl",
-            "bowl",
-            ("tableware", "container"),
-            "white",
-            "a white porcelain bowl",
-            _bowl((0.93, 0.93, 0.91)),
-            0.3,
-            room=True,
-        ),
-        ObjectSpec(
-            "blue_bowl",
-            "blue bowl",
-            "bowl",
-            ("tableware", "container"),
-            "blue",
-            "a blue ceramic bowl",
-            _bowl((0.15, 0.3, 0.7)),
-            0.3,
-            room=True,
-        ),
-        ObjectSpec(
-            "orange",
-            "orange",
-            "orange",
-            ("citrus", "fruit", "food"),
-            "orange",
-            "a round orange",
-            lambda ctx, rng: Shape(
-                meshes.sphere(0.037), textures.mottled((0.95, 0.5, 0.05), rng, amount=0.1, speckle=0.05)
-            ),
-            0.15,
-            room=True,
-        ),
-    ]
+SHAPES: dict[str, Callable[..., Shape]] = {
+    "apple": _apple,
+    "mug": _mug,
+    "pybullet": _pybullet,
+    "sphere": _sphere,
+    "bottle": _bottle,
+    "can": _can,
+    "box": _box,
+    "book": _book,
+    "bowl": _bowl,
+    "robosuite": _robosuite,
 }
+
+
+def _tuples(v: Any) -> Any:
+    """JSON lists as tuples (colours, sizes), nested parameter tables kept as they are."""
+    return tuple(_tuples(x) for x in v) if isinstance(v, list) else v
+
+
+def build_shape(shape: dict[str, Any], ctx: BuildContext, rng: np.random.Generator) -> Shape:
+    """The Shape a catalogue row's ``shape`` table describes: ``SHAPES[kind](ctx, rng, **parameters)``."""
+    params = {k: _tuples(v) for k, v in shape.items() if k != "kind"}
+    return SHAPES[shape["kind"]](ctx, rng, **params)
+
+
+def _check_shape(name: str, shape: dict[str, Any]) -> None:
+    """Refuse a row whose shape kind, parameters or recolouring do not exist, when the catalogue is
+    read rather than when an object is first rendered."""
+    fn = SHAPES.get(shape.get("kind", ""))
+    if fn is None:
+        raise SaafError(CATALOGUE_FILE, f"{name}: unknown shape kind {shape.get('kind')!r}")
+    params = {k: v for k, v in shape.items() if k != "kind"}
+    try:
+        inspect.signature(fn).bind(None, None, **params)
+    except TypeError as e:
+        raise SaafError(CATALOGUE_FILE, f"{name}: shape {shape['kind']!r}: {e}") from None
+    if "skin" in shape and shape["skin"] not in SKINS:
+        raise SaafError(CATALOGUE_FILE, f"{name}: unknown skin {shape['skin']!r}")
+    if shape.get("recolor") not in (None, *_RECOLOR):
+        raise SaafError(CATALOGUE_FILE, f"{name}: unknown recolor {shape['recolor']!r}")
+    if "fallback" in shape:
+        _check_shape(name, shape["fallback"])
+
+
+def object_spec(row: dict[str, Any]) -> ObjectSpec:
+    """One catalogue row (an entry of catalogue.json) as an ObjectSpec."""
+    shape = row["shape"]
+    _check_shape(row["name"], shape)
+    return ObjectSpec(
+        name=row["name"],
+        label=row["label"],
+        category=row["category"],
+        supercategories=tuple(row["supercategories"]),
+        color=row["color"],
+        description=row["description"],
+        make=functools.partial(build_shape, shape),
+        mass=row["mass"],
+        extended=row.get("extended", False),
+        room=row.get("room", False),
+    )
+
+
+# The catalogue is data: one row per object in catalogue.json, in draw order (the order is part of what
+# a seed draws, so new rows go at the end). Rows marked "extended" (a third apple, can, bottle and rubber
+# ball; lime, plum, golf ball) and "room" (more mugs, books, bowls, an orange) are drawn only when asked.
+CATALOGUE_FILE = Path(__file__).with_name("catalogue.json")
+CATALOGUE: dict[str, ObjectSpec] = {s.name: s for s in map(object_spec, read_json(CATALOGUE_FILE))}
 
 # The built-in scene: two same-category pairs (apples, mugs) plus lemon, duck and bread; "fruit" and
 # "food" are shared by three and four objects.

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import math
@@ -10,7 +11,7 @@ import re
 import shutil
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, get_args
 
 import numpy as np
 from PIL import Image
@@ -23,6 +24,7 @@ from saaf.scene.synth import meshes, textures
 from saaf.scene.synth import room as room_layout
 from saaf.scene.synth.assets import robosuite_assets
 from saaf.scene.synth.catalogue import BUILTIN_OBJECTS, ObjectSpec, Shape, build_shapes, resolve
+from saaf.scene.synth.config import Background, Layout, Style, SynthConfig
 from saaf.scene.synth.framing import FOV_Y_DEG, _background_entry, _box_corners, _fit_distance, _object_entry
 from saaf.scene.synth.ground_truth import make_queries, write_colmap_text
 from saaf.scene.synth.render import Light, World
@@ -32,10 +34,6 @@ TABLE_HEIGHT = 0.75  # top surface above the floor
 ROOM_HALF = 2.2  # walls at +-ROOM_HALF in x and y
 WALL_HEIGHT = 2.4
 RINGS = (24.0, 40.0, 58.0)  # camera elevations in degrees
-
-
-# How table, floor and walls are written: as instances of kind "background", or as id 0 (no entry).
-BACKGROUND_MODES = ("instances", "zero")
 
 
 def _tiled(tex: np.ndarray, reps: int) -> np.ndarray:
@@ -349,102 +347,81 @@ def _transforms(cams: list[Camera], frames: list[dict]) -> dict[str, Any]:
     }
 
 
-LAYOUTS = ("spread", "clutter", "room")
-STYLES = ("default", "varied")
 # Shrunk objects are scaled until their largest bounding-box face is SMALL_SIZE squared (4.8 cm², a
 # 2.4 cm ball): ~150-400 px in their best 320x240 view of a 7-object scene (full size: 1300-5000 px).
-SMALL_SIZE = 0.024
+SMALL_SIZE = SynthConfig.small_size
+_DEFAULT = SynthConfig()
+
+
+def _check_choice(option: str, value: str, choices: Any) -> None:
+    if value not in get_args(choices):
+        raise SaafError(option, f"must be one of {', '.join(get_args(choices))}, got {value!r}")
 
 
 def synthesize(
     out_dir: str | Path,
-    seed: int = 0,
-    objects: list[str] | None = None,
-    views: int = 24,
-    size: tuple[int, int] = (320, 240),
-    supersample: int = 2,
-    points: int = 4000,
+    config: SynthConfig | None = None,
+    *,
     cache: str | Path | None = None,
     progress: bool = True,
-    background: str = "instances",
-    count: int | None = None,
-    lookalikes: int | None = None,
-    extended: bool = False,
-    layout: str = "spread",
-    small: int = 0,
-    small_size: float = SMALL_SIZE,
-    style: str = "default",
     force: bool = False,
+    **settings: Any,
 ) -> Path:
     """Write a synthetic table-top scene to ``out_dir`` and return its path.
 
-    seed:        everything random (object choice, placement, yaw, lighting, camera jitter) follows it.
-    objects:     catalogue names (``saaf.scene.synth.CATALOGUE``); None draws ``count`` objects.
-    views:       number of cameras, spread over three rings around the objects.
-    size:        (width, height) of the images in pixels.
-    supersample: RGB is rendered at this factor and area-averaged.
-    points:      number of surface points (from depth) written to sparse/0/points3D.txt.
-    cache:       cache folder with the fetched assets (default ``$SAAF_CACHE`` or ``~/.cache/saaf``).
-    background:  "instances" writes table, floor and walls as instances of kind "background"; "zero"
-                 writes them as id 0 with no instance entry (as scenes made by other tools do).
-    count:       objects to draw (default 7) when ``objects`` is None, with two look-alike groups.
-    lookalikes:  draw look-alike groups of exactly this many objects of one category (e.g. 3).
-    extended:    also draw the catalogue's extended entries (third apple, can, bottle; lime, plum...).
-    layout:      "spread" (default) or "clutter": objects packed touching, partly hiding each other;
-                 "room": ``count`` (default 30) objects on a table, a counter with a sink, a two-board
-                 shelf and the floor of a 6 x 6 m room, look-alike groups of 3-5, sizes varied
-                 (saaf.scene.synth.room; ask for >= 96 views).
-    small:       this many of the objects (picked by the seed) are shrunk until their largest
-                 bounding-box face is ``small_size`` metres squared (never enlarged).
-    style:       "default" surfaces and light, or "varied": table, floor, wall and a tinted light
-                 drawn from the seed (the objects and their placement stay those of the default).
-    force:       write into a folder holding files ``synth`` did not write (they are kept).
+    config:   the scene's settings (``SynthConfig``; its fields' docstrings say what each does); default
+              ``SynthConfig()``. ``settings`` replace single fields of it: ``synthesize(out, seed=3,
+              layout="room")``; ``objects`` may be any sequence of catalogue names (None: draw).
+    cache:    cache folder with the fetched assets (default ``$SAAF_CACHE`` or ``~/.cache/saaf``).
+    progress: show a progress bar over the views.
+    force:    write into a folder holding files ``synth`` did not write (they are kept).
 
     An existing ``out_dir`` that holds an earlier synthetic scene and nothing else is replaced; any
     other file there makes this a ``SaafError`` unless ``force``. Other files are never removed.
     """
+    if "objects" in settings:
+        settings["objects"] = tuple(settings["objects"] or ())
+    cfg = dataclasses.replace(config or SynthConfig(), **settings)
+    objects = list(cfg.objects) or None
     out_dir = Path(out_dir)
-    w, h = (int(v) for v in size)
-    if views < 2:
-        raise SaafError("--views", f"need at least 2 views, got {views}")
+    w, h = (int(v) for v in cfg.size)
+    if cfg.views < 2:
+        raise SaafError("--views", f"need at least 2 views, got {cfg.views}")
     if w < 16 or h < 16:
         raise SaafError("--size", f"image size {w}x{h} is too small (at least 16x16)")
-    if supersample < 1:
-        raise SaafError("supersample", f"must be >= 1, got {supersample}")
-    if background not in BACKGROUND_MODES:
-        raise SaafError("--background", f"must be one of {', '.join(BACKGROUND_MODES)}, got {background!r}")
-    if layout not in LAYOUTS:
-        raise SaafError("--layout", f"must be one of {', '.join(LAYOUTS)}, got {layout!r}")
-    if style not in STYLES:
-        raise SaafError("--style", f"must be one of {', '.join(STYLES)}, got {style!r}")
-    if objects is not None and (count is not None or lookalikes is not None or extended):
+    if cfg.supersample < 1:
+        raise SaafError("--supersample", f"must be >= 1, got {cfg.supersample}")
+    _check_choice("--background", cfg.background, Background)
+    _check_choice("--layout", cfg.layout, Layout)
+    _check_choice("--style", cfg.style, Style)
+    if objects is not None and (cfg.count is not None or cfg.lookalikes is not None or cfg.extended):
         raise SaafError(
             "--objects", "names the objects; --count, --lookalikes and --extended only shape a draw"
         )
-    if layout == "room" and (style != "default" or extended):
+    if cfg.layout == "room" and (cfg.style != "default" or cfg.extended):
         raise SaafError(
             "--layout",
             "room has its own surfaces and draws from the whole catalogue; "
             "--style and --extended shape the table-top layouts",
         )
-    if not (math.isfinite(small_size) and 0.01 <= small_size <= 0.2):
-        raise SaafError("--small-size", f"must be 0.01 to 0.2 metres, got {small_size}")
+    if not (math.isfinite(cfg.small_size) and 0.01 <= cfg.small_size <= 0.2):
+        raise SaafError("--small-size", f"must be 0.01 to 0.2 metres, got {cfg.small_size}")
     _check_out_dir(out_dir, force)  # before the work: fail fast
     t0 = time.perf_counter()
-    rng = np.random.default_rng(seed)
-    if layout == "room":
+    rng = np.random.default_rng(cfg.seed)
+    if cfg.layout == "room":
         # The room draws from the whole catalogue (extended and room entries included).
-        specs = room_layout.resolve_room(objects, rng, 30 if count is None else count, lookalikes)
+        specs = room_layout.resolve_room(objects, rng, 30 if cfg.count is None else cfg.count, cfg.lookalikes)
     else:
-        specs = resolve(objects, rng, 7 if count is None else count, lookalikes, extended)
-    if not 0 <= small <= len(specs):
-        raise SaafError("--small", f"must be 0 to {len(specs)} (the number of objects), got {small}")
+        specs = resolve(objects, rng, 7 if cfg.count is None else cfg.count, cfg.lookalikes, cfg.extended)
+    if not 0 <= cfg.small <= len(specs):
+        raise SaafError("--small", f"must be 0 to {len(specs)} (the number of objects), got {cfg.small}")
     shapes = build_shapes(specs, rng, Path(cache) if cache is not None else None)
-    if layout == "room":
-        shapes, _ = room_layout.build_room_shapes(shapes, np.random.default_rng([seed, 3]))
+    if cfg.layout == "room":
+        shapes, _ = room_layout.build_room_shapes(shapes, np.random.default_rng([cfg.seed, 3]))
     # Variants draw from their own generators, so that the objects and placement of a seed stay those
     # of its default scene (and the default scene stays bit for bit what it was).
-    shrunk = sorted(np.random.default_rng([seed, 2]).permutation(len(specs))[:small].tolist())
+    shrunk = sorted(np.random.default_rng([cfg.seed, 2]).permutation(len(specs))[: cfg.small].tolist())
     # Shrunk objects keep their full-size room on the table: the layout and the camera framing stay
     # those of the full-size scene, so the shrunk objects really are small in the images.
     footprints = [sh.mesh.extent[:2].copy() for sh in shapes]
@@ -452,11 +429,11 @@ def synthesize(
         sh = shapes[k]
         e = sh.mesh.extent
         # The largest face, not the longest side: a shrunk bottle stays as visible as a shrunk ball.
-        scale = min(1.0, small_size / float(np.sqrt(max(e[0] * e[2], e[1] * e[2], e[0] * e[1]))))
+        scale = min(1.0, cfg.small_size / float(np.sqrt(max(e[0] * e[2], e[1] * e[2], e[0] * e[1]))))
         shapes[k] = Shape(sh.mesh.transformed(scale=scale), sh.texture, sh.rgba, sh.source)
     assets = robosuite_assets(cache)
-    style_rng = np.random.default_rng([seed, 1]) if style == "varied" else None
-    room = room_layout.room_furniture(rng) if layout == "room" else _room(rng, assets, style_rng)
+    style_rng = np.random.default_rng([cfg.seed, 1]) if cfg.style == "varied" else None
+    room = room_layout.room_furniture(rng) if cfg.layout == "room" else _room(rng, assets, style_rng)
     light = _light(rng)
     if style_rng is not None:
         light = _varied_light(style_rng)
@@ -465,51 +442,51 @@ def synthesize(
     tmp = make_temp_dir(out_dir.parent, f".{out_dir.name}.")  # umask modes, not mkdtemp's 0700
     try:
         with World() as world:
-            if layout == "room":
+            if cfg.layout == "room":
                 bodies, instances, verts, groups = room_layout.settle_room(
-                    world, specs, shapes, room, rng, seed, background
+                    world, specs, shapes, room, rng, cfg.seed, cfg.background
                 )
-                cams = room_layout.room_cameras(views, (w, h), verts, groups, rng)
+                cams = room_layout.room_cameras(cfg.views, (w, h), verts, groups, rng)
             else:
                 bodies, instances, verts = _settle(
-                    world, specs, shapes, room, rng, seed, background, layout, footprints
+                    world, specs, shapes, room, rng, cfg.seed, cfg.background, cfg.layout, footprints
                 )
                 allv = np.concatenate(verts)
                 target = np.array([*(allv[:, :2].min(0) + allv[:, :2].max(0)) / 2, TABLE_HEIGHT + 0.03])
                 box_corners = np.concatenate([_box_corners(v) for v in verts])
-                cams = _cameras(views, (w, h), target, box_corners, rng)
+                cams = _cameras(cfg.views, (w, h), target, box_corners, rng)
             frames, xyz, rgb, obs = _render_views(
-                world, cams, light, bodies, tmp, supersample, points, rng, progress
+                world, cams, light, bodies, tmp, cfg.supersample, cfg.points, rng, progress
             )
         write_json(tmp / "transforms.json", _transforms(cams, frames))
         write_colmap_text(
-            tmp / "sparse" / "0", cams, [f"frame_{i:03d}.png" for i in range(views)], xyz, rgb, obs
+            tmp / "sparse" / "0", cams, [f"frame_{i:03d}.png" for i in range(cfg.views)], xyz, rgb, obs
         )
         synth_meta = {
-            "seed": seed,
+            "seed": cfg.seed,
             "objects": [s.name for s in specs],
-            "views": views,
+            "views": cfg.views,
             "size": [w, h],
-            "supersample": supersample,
-            "background": background,
+            "supersample": cfg.supersample,
+            "background": cfg.background,
             "assets": "robosuite" if assets is not None else "procedural stand-ins",
             "light": {"direction": list(light.direction), "ambient": light.ambient, "diffuse": light.diffuse},
             "seconds": round(time.perf_counter() - t0, 2),
         }
         variant = {
             k: v
-            for k, v, default in [
-                ("count", count, None),
-                ("lookalikes", lookalikes, None),
-                ("extended", extended, False),
-                ("layout", layout, "spread"),
-                ("small", [specs[k].name for k in shrunk], []),
-                ("style", style, "default"),
+            for k, v in [
+                ("count", cfg.count),
+                ("lookalikes", cfg.lookalikes),
+                ("extended", cfg.extended),
+                ("layout", cfg.layout),
+                ("small", [specs[k].name for k in shrunk]),
+                ("style", cfg.style),
             ]
-            if v != default
+            if v != ([] if k == "small" else getattr(_DEFAULT, k))
         }
         if shrunk:
-            variant["small_size"] = small_size
+            variant["small_size"] = cfg.small_size
         if style_rng is not None:
             variant["surfaces"] = {name: text[3] for name, (_, _, text) in room.items()}
             synth_meta["light"]["color"] = list(light.color)
@@ -615,9 +592,10 @@ def _move_into(tmp: Path, out_dir: Path, force: bool) -> None:
 
 
 def _code_key() -> str:
-    """Hash of this package's source: a changed generator invalidates cached built-in scenes."""
+    """Hash of this package's source and data: a changed generator or catalogue invalidates cached
+    built-in scenes."""
     h = hashlib.sha1()
-    for p in sorted(Path(__file__).parent.glob("*.py")):
+    for p in sorted([*Path(__file__).parent.glob("*.py"), *Path(__file__).parent.glob("*.json")]):
         h.update(p.name.encode())
         h.update(p.read_bytes())
     return h.hexdigest()[:12]

@@ -10,12 +10,15 @@ from __future__ import annotations
 
 import numpy as np
 
+RGB = tuple[float, float, float]  # linear 0..1 colour
+HW = tuple[int, int]  # a texture's (height, width) in pixels
 
-def _rgb(color: tuple[float, float, float]) -> np.ndarray:
+
+def _rgb(color: RGB) -> np.ndarray:
     return np.asarray(color, np.float64).reshape(1, 1, 3)
 
 
-def smooth_noise(shape: tuple[int, int], rng: np.random.Generator, scale: int = 8) -> np.ndarray:
+def smooth_noise(shape: HW, rng: np.random.Generator, scale: int = 8) -> np.ndarray:
     """[H, W] value noise in [-1, 1]: a coarse random grid upsampled bilinearly (wraps around in u)."""
     h, w = shape
     gh, gw = max(2, h // scale), max(2, w // scale)
@@ -37,11 +40,7 @@ def _finish(img: np.ndarray) -> np.ndarray:
 
 
 def mottled(
-    color: tuple[float, float, float],
-    rng: np.random.Generator,
-    size: tuple[int, int] = (128, 256),
-    amount: float = 0.12,
-    speckle: float = 0.05,
+    color: RGB, rng: np.random.Generator, size: HW = (128, 256), amount: float = 0.12, speckle: float = 0.05
 ) -> np.ndarray:
     """A colour with soft blotches and fine speckles (fruit skin, plastic, bread crust)."""
     base = _rgb(color)
@@ -51,9 +50,7 @@ def mottled(
     return _finish(img)
 
 
-def apple_skin(
-    color: tuple[float, float, float], rng: np.random.Generator, size: tuple[int, int] = (128, 256)
-) -> np.ndarray:
+def apple_skin(color: RGB, rng: np.random.Generator, size: HW = (128, 256)) -> np.ndarray:
     """Apple skin with vertical streaks and lenticel dots; the top band (v > 0.9) is a brown stem."""
     h, w = size
     img = mottled(color, rng, size, 0.15, 0.03).astype(np.float64) / 255.0
@@ -68,10 +65,7 @@ def apple_skin(
 
 
 def banded(
-    bands: list[tuple[float, tuple[float, float, float]]],
-    rng: np.random.Generator,
-    size: tuple[int, int] = (256, 128),
-    amount: float = 0.06,
+    bands: list[tuple[float, RGB]], rng: np.random.Generator, size: HW = (256, 128), amount: float = 0.06
 ) -> np.ndarray:
     """Horizontal bands for lathe meshes: ``bands`` = [(v_top, colour), ...] from v = 0 upwards."""
     h, w = size
@@ -88,10 +82,7 @@ def banded(
 
 
 def label_band(
-    base: np.ndarray,
-    v_range: tuple[float, float],
-    color: tuple[float, float, float],
-    rng: np.random.Generator,
+    base: np.ndarray, v_range: tuple[float, float], color: RGB, rng: np.random.Generator
 ) -> np.ndarray:
     """Paint a printed label (colour with darker text-like strokes) over rows of ``base`` in ``v_range``."""
     img = base.astype(np.float64) / 255.0
@@ -108,11 +99,7 @@ def label_band(
     return _finish(img)
 
 
-def wood(
-    rng: np.random.Generator,
-    size: tuple[int, int] = (256, 256),
-    color: tuple[float, float, float] = (0.72, 0.55, 0.36),
-) -> np.ndarray:
+def wood(rng: np.random.Generator, size: HW = (256, 256), color: RGB = (0.72, 0.55, 0.36)) -> np.ndarray:
     """Wood grain, light by default (the table when robosuite's wood photo is missing)."""
     h, w = size
     y = np.arange(h)[:, None] / h
@@ -124,11 +111,7 @@ def wood(
 
 
 def tiles(
-    color: tuple[float, float, float],
-    rng: np.random.Generator,
-    size: tuple[int, int] = (256, 256),
-    n: int = 4,
-    grout: tuple[float, float, float] = (0.5, 0.5, 0.5),
+    color: RGB, rng: np.random.Generator, size: HW = (256, 256), n: int = 4, grout: RGB = (0.5, 0.5, 0.5)
 ) -> np.ndarray:
     """Square tiles with grout lines and per-tile shade (floor)."""
     h, w = size
@@ -143,13 +126,7 @@ def tiles(
     return _finish(img)
 
 
-def checker(
-    a: tuple[float, float, float],
-    b: tuple[float, float, float],
-    rng: np.random.Generator,
-    size: tuple[int, int] = (256, 256),
-    n: int = 16,
-) -> np.ndarray:
+def checker(a: RGB, b: RGB, rng: np.random.Generator, size: HW = (256, 256), n: int = 16) -> np.ndarray:
     """A woven check (table cloth): two colours in n x n squares with thread-like speckle."""
     h, w = size
     sq = ((np.arange(h)[:, None] * n // h) + (np.arange(w)[None, :] * n // w)) % 2
@@ -162,12 +139,7 @@ def checker(
     return _finish(img)
 
 
-def marble(
-    color: tuple[float, float, float],
-    vein: tuple[float, float, float],
-    rng: np.random.Generator,
-    size: tuple[int, int] = (256, 256),
-) -> np.ndarray:
+def marble(color: RGB, vein: RGB, rng: np.random.Generator, size: HW = (256, 256)) -> np.ndarray:
     """Stone with soft veins (a table top): a sine of warped coordinates picks out thin bands."""
     h, w = size
     y, x = np.mgrid[0:h, 0:w] / h
@@ -178,12 +150,7 @@ def marble(
     return _finish(img)
 
 
-def planks(
-    color: tuple[float, float, float],
-    rng: np.random.Generator,
-    size: tuple[int, int] = (256, 256),
-    n: int = 6,
-) -> np.ndarray:
+def planks(color: RGB, rng: np.random.Generator, size: HW = (256, 256), n: int = 6) -> np.ndarray:
     """A plank floor: ``n`` boards of wood grain with their own shade and dark joints."""
     h, w = size
     img = wood(rng, size, color).astype(np.float64) / 255.0
@@ -193,9 +160,7 @@ def planks(
     return _finish(img)
 
 
-def dimpled(
-    color: tuple[float, float, float], rng: np.random.Generator, size: tuple[int, int] = (128, 256)
-) -> np.ndarray:
+def dimpled(color: RGB, rng: np.random.Generator, size: HW = (128, 256)) -> np.ndarray:
     """A golf ball's dimples: a regular grid of small darker dots on a bright shell."""
     h, w = size
     yy, xx = np.mgrid[0:h, 0:w]
@@ -206,19 +171,19 @@ def dimpled(
     return _finish(img)
 
 
-def ball_pattern(kind: str, rng: np.random.Generator, size: tuple[int, int] = (128, 256)) -> np.ndarray:
+def ball_pattern(pattern: str, rng: np.random.Generator, size: HW = (128, 256)) -> np.ndarray:
     """Sphere textures (u = longitude, v = latitude): 'tennis' (seam curve), 'basket' (ribs), plain."""
     h, w = size
     lat = (0.5 - (np.arange(h)[:, None] + 0.5) / h) * np.pi
     lon = (np.arange(w)[None, :] + 0.5) / w * 2 * np.pi
-    if kind == "tennis":
+    if pattern == "tennis":
         img = mottled((0.8, 0.88, 0.2), rng, size, 0.1, 0.12).astype(np.float64) / 255.0
         seam = np.abs(lat - 0.6 * np.sin(2 * lon)) < 0.06
         img[seam] = (0.95, 0.95, 0.9)
-    elif kind == "basket":
+    elif pattern == "basket":
         img = mottled((0.85, 0.42, 0.12), rng, size, 0.06, 0.1).astype(np.float64) / 255.0
         ribs = (np.abs(np.sin(2 * lon)) < 0.05) | (np.abs(lat) < 0.03)
         img[np.broadcast_to(ribs, (h, w))] = (0.1, 0.08, 0.06)
     else:
-        raise ValueError(f"unknown ball pattern {kind!r}")
+        raise ValueError(f"unknown ball pattern {pattern!r}")
     return _finish(img)
