@@ -62,6 +62,8 @@ class TrackConfig:
         surface_span: fraction of the image width or height a surface's mask spans in its largest frame.
         per_surface: regroup the background tracks' pixels into one track per surface plane (table top,
             floor, each wall; see ``_one_track_per_plane``); False keeps them as tracked.
+        reclaim: give an object track back its pixels in the frames it is missing from, where its surface
+            went to another track (needs depth; see ``reclaim_hidden``); False keeps the loop's maps.
         offline, offline_propagation, sam2: backend settings.
     """
 
@@ -81,6 +83,7 @@ class TrackConfig:
     surface_border: float = 0.5
     surface_span: float = 0.5
     per_surface: bool = True
+    reclaim: bool = True
     offline: OfflineSegmenterConfig = field(default_factory=OfflineSegmenterConfig)
     offline_propagation: OfflinePropagatorConfig = field(default_factory=OfflinePropagatorConfig)
     sam2: Sam2Config = field(default_factory=Sam2Config)
@@ -132,14 +135,8 @@ class Track:
     kind: str = "object"
 
     def to_json(self) -> dict[str, Any]:
-        return {
-            "id": self.id,
-            "areas": {str(k): int(v) for k, v in sorted(self.areas.items())},
-            "best_frame": self.best_frame,
-            "top_frames": self.top_frames,
-            "num_frames": self.num_frames,
-            "kind": self.kind,
-        }
+        # asdict keeps the fields' order, so tracks.json reads as it always did; JSON keys are strings.
+        return {**asdict(self), "areas": {str(k): int(v) for k, v in sorted(self.areas.items())}}
 
     @classmethod
     def from_json(cls, d: dict[str, Any]) -> Track:
@@ -276,7 +273,7 @@ def camera_order(frames: FrameData, indices: list[int]) -> list[int]:
     cams = [frames.camera(i) for i in indices]
     centres = np.array([c.center for c in cams])
     dirs = np.array([c.c2w[:3, 2] for c in cams])
-    scale = max(float(np.median(np.linalg.norm(centres - centres.mean(0), axis=1))), 1e-9)
+    scale = _camera_scale(frames, indices)
     dist = np.linalg.norm(centres[:, None] - centres[None], axis=-1) / scale + (1.0 - dirs @ dirs.T)
     order = [0]
     left = set(range(1, len(indices)))
@@ -286,6 +283,12 @@ def camera_order(frames: FrameData, indices: list[int]) -> list[int]:
         order.append(nxt)
         left.remove(nxt)
     return [indices[k] for k in order]
+
+
+def _camera_scale(frames: FrameData, indices: list[int]) -> float:
+    """Median distance of the cameras of ``indices`` to their centroid (the unit of ``_view_distance``)."""
+    centres = np.array([frames.camera(i).center for i in indices])
+    return max(float(np.median(np.linalg.norm(centres - centres.mean(0), axis=1))), 1e-9)
 
 
 def _view_distance(frames: FrameData, a: int, b: int, scale: float) -> float:
@@ -407,9 +410,7 @@ def track_frames(
     if not order:
         raise SaafError("track", "no train frames to track (the scene has no views left after the split)")
     propagator.start(order)
-    cams = [frames.camera(i) for i in order]
-    centres = np.array([c.center for c in cams])
-    scale = max(float(np.median(np.linalg.norm(centres - centres.mean(0), axis=1))), 1e-9)
+    scale = _camera_scale(frames, order)
     maps: dict[int, np.ndarray] = {}
     no_proposals: list[int] = []
     totals = {"refined": 0, "absorbed": 0, "split": 0, "new": 0, "ignored": 0}
@@ -770,6 +771,62 @@ def mark_background(
     return maps, kinds, stats
 
 
+def reclaim_hidden(
+    maps: dict[int, np.ndarray], frames: FrameData, kinds: dict[int, str], cfg: TrackConfig
+) -> tuple[dict[int, np.ndarray], dict[str, int]]:
+    """Give each object track its pixels back in the frames it is missing from (see ``TrackConfig.reclaim``).
+
+    The loop is greedy in camera order: an object first seen touching another (a tennis ball against a
+    loaf) is covered by the other's proposal, and a track of its own starts only in a later view where a
+    proposal cuts it apart; the frames tracked before stay the other's. Measured on the suite's clutter15
+    seed 11: the ball sat whole in the loaf's track in 8 of its 20 train frames (0.64 of its pixels in its
+    own track, held-out IoU 0.25); kitchen_clutter_styled seed 11: a green apple, 0.19 of it in the loaf's
+    track. Propagation in the loop cannot fix it: a propagated track that a proposal covers is absorbed.
+
+    Here, for every object track B, the frames it is missing from are visited nearest first (to the frames
+    that show it); B is reprojected into each (``OfflinePropagator``: depth and the occlusion test) from
+    the ``num_sources`` nearest frames that show it by then, reclaimed ones included, so that B's surface
+    reaches views far from where it was cut apart step by step, as in the loop. The pixels any source puts
+    on B go to B, from each other track A only when they are at most ``absorb_frac`` of A's pixels in that
+    frame (B was a part of A's mask; where B's surface is most of A, the two are one thing there, left to
+    the merge), and only when B gets at least ``min_area`` of the image. Geometry only, never ground
+    truth; needs depth. Returns new maps (ids unchanged) and counts.
+    """
+    from saaf.track.offline import OfflinePropagator
+
+    stats = {"reclaimed": 0, "reclaimed_px": 0}
+    if not maps:
+        return maps, stats
+    propagator = OfflinePropagator(frames, cfg.offline_propagation)
+    out = {f: m.copy() for f, m in maps.items()}
+    areas = _areas(out)
+    scale = _camera_scale(frames, list(out))
+    h, w = next(iter(out.values())).shape
+    min_px = cfg.min_area * h * w
+    for t in sorted(t for t in areas if kinds.get(t, "object") == "object"):
+        shown = set(areas[t])
+
+        def gap(f: int, shown: set[int] = shown) -> float:
+            return min(_view_distance(frames, s, f, scale) for s in shown)
+
+        for f in sorted((f for f in out if f not in shown), key=lambda f: (gap(f), f)):
+            near = sorted(shown, key=lambda s: (_view_distance(frames, s, f, scale), s))[: cfg.num_sources]
+            got = propagator.propagate({s: {t: out[s] == t} for s in near}, f).get(t)
+            if got is None:
+                continue
+            m = out[f]
+            owners, counts = np.unique(m[got], return_counts=True)
+            area = dict(zip(*np.unique(m, return_counts=True), strict=True))
+            ok = [a for a, n in zip(owners, counts, strict=True) if a == 0 or n <= cfg.absorb_frac * area[a]]
+            take = got & np.isin(m, ok)
+            if take.sum() >= min_px:
+                m[take] = t
+                shown.add(f)
+                stats["reclaimed"] += 1
+                stats["reclaimed_px"] += int(take.sum())
+    return out, stats
+
+
 def _plane_clusters(
     surfaces: dict[int, list[tuple[np.ndarray, float]]],
     pts: dict[int, np.ndarray],
@@ -1000,6 +1057,9 @@ def track_scene(
     if has_depth and maps:
         maps, kinds, bg = mark_background(maps, frames, order, cfg)
         summary.update(bg)
+        if cfg.reclaim:
+            maps, reclaimed = reclaim_hidden(maps, frames, kinds, cfg)
+            summary.update(reclaimed)
         summary["tracks"] = len(_areas(maps))
     summary["seconds"] = round(time.perf_counter() - t0, 3)
     ts = TrackSet.from_maps(maps, cfg.backend, cfg.top_k, kinds)
