@@ -124,7 +124,7 @@ def bench_step(gaussians: str | None, reps: int = 15) -> dict:
     )
     from saaf.splat.sh import eval_sh
     from saaf.splat.strategy import DefaultStrategy
-    from saaf.splat.torch_ref import project
+    from saaf.splat.torch_ref import Cameras, Splats2D, project
 
     torch.set_num_threads(1)
     load_extension()
@@ -167,14 +167,15 @@ def bench_step(gaussians: str | None, reps: int = 15) -> dict:
         ms = {}
         ms["activations_fwd"], act = _timed(activations, reps)
         leaves = [a.detach().requires_grad_(True) for a in act]
-        ms["projection_fwd"], pr = _timed(lambda: proj(*leaves, vm, K, W, H), reps)
+        cams = Cameras(vm, K, W, H)
+        ms["projection_fwd"], pr = _timed(lambda: proj(*leaves, cams), reps)
         radii = pr[0]
         ms["sh_fwd"], col = _timed(lambda: sh_colors(act[0]), reps)
         p2 = [t.detach().requires_grad_(True) for t in (pr[1], pr[3], col)]
         opac = act[3].detach()[None].requires_grad_(True)
 
         def raster():
-            return composite_cpu(p2[0], p2[1], p2[2], opac, radii, pr[2], W, H, bg)
+            return composite_cpu(Splats2D(p2[0], p2[1], p2[2], opac, radii, pr[2]), W, H, bg)
 
         ms["bin_raster_fwd"], (img, _) = _timed(raster, reps)
         img_l = img[0].detach().requires_grad_(True)
@@ -195,7 +196,7 @@ def bench_step(gaussians: str | None, reps: int = 15) -> dict:
         grads = [p2[0].grad, p2[1].grad]
 
         def proj_bwd():
-            out = proj(*leaves, vm, K, W, H)
+            out = proj(*leaves, cams)
             torch.autograd.backward([out[1], out[3]], grads)
 
         ms["projection_bwd"] = _timed(proj_bwd, reps)[0] - ms["projection_fwd"]

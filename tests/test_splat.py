@@ -76,7 +76,7 @@ def test_cpp_projection_matches_the_torch_reference_and_its_gradients():
     """The C++ projection (and its hand-written backward) against torch_ref.project under autograd: Gaussians
     behind the camera, far outside the view (the clamped Jacobian) and too transparent to draw included."""
     from saaf.splat.cpu import project_cpu
-    from saaf.splat.torch_ref import project
+    from saaf.splat.torch_ref import Cameras, project
 
     width, height, n_cams = 41, 31, 3
     means, quats, scales, opac, _ = random_gaussians(400, 1, seed=7)
@@ -87,7 +87,7 @@ def test_cpp_projection_matches_the_torch_reference_and_its_gradients():
     outs = []
     for fn in (project, project_cpu):
         leaves = [t.clone().requires_grad_(True) for t in (means, quats, scales)]
-        radii, m2d, depths, conics = fn(*leaves, opac, viewmats, Ks, width, height)
+        radii, m2d, depths, conics = fn(*leaves, opac, Cameras(viewmats, Ks, width, height))
         g = torch.Generator().manual_seed(3)
         loss = sum((t * torch.randn(t.shape, generator=g)).sum() for t in (m2d, depths, 0.01 * conics))
         loss.backward()
@@ -106,11 +106,12 @@ def test_cpp_projection_matches_the_torch_reference_and_its_gradients():
 
 def test_cpp_projection_refuses_camera_gradients():
     from saaf.splat.cpu import project_cpu
+    from saaf.splat.torch_ref import Cameras
 
     means, quats, scales, opac, _ = random_gaussians(20, 1, seed=1)
     viewmats, Ks = cameras(1, 16, 12)
     with pytest.raises(SaafError, match="camera gradients"):
-        project_cpu(means, quats, scales, opac, viewmats.requires_grad_(True), Ks, 16, 12)
+        project_cpu(means, quats, scales, opac, Cameras(viewmats.requires_grad_(True), Ks, 16, 12))
     # rasterize() then takes the torch projection, which does differentiate the cameras
     out, _, _ = rasterize(means, quats, scales, opac, torch.rand(20, 3), viewmats, Ks, 16, 12, backend="cpu")
     out.sum().backward()
@@ -333,24 +334,30 @@ def test_corrupt_checkpoint_and_ply_errors(tmp_path):
         Gaussians.load(tmp_path / "nothing")
 
 
-def test_strategy_grows_and_prunes_with_optimizer_state():
-    torch.manual_seed(0)
-    n = 40
+def strategy_inputs(n: int, scale: float):
+    """N Gaussians of one size with Adam optimizers; a one-camera ``info`` whose means2d has a gradient."""
     params = {
         "means": torch.nn.Parameter(torch.randn(n, 3)),
         "quats": torch.nn.Parameter(torch.randn(n, 4)),
-        "scales": torch.nn.Parameter(torch.log(torch.full((n, 3), 0.005))),
+        "scales": torch.nn.Parameter(torch.log(torch.full((n, 3), scale))),
         "opacities": torch.nn.Parameter(torch.zeros(n)),
     }
-    params["scales"].data[:10] = math.log(0.5)  # large ones split
-    params["opacities"].data[-5:] = -10.0  # transparent ones pruned
     opts = {k: torch.optim.Adam([p], lr=1e-3) for k, p in params.items()}
-    strat = DefaultStrategy(refine_start_iter=0, refine_every=1, grow_grad2d=0.0, max_gaussians=0)
-    strat.check_sanity(params, opts)
-    state = strat.initialize_state(scene_scale=1.0)
     m2d = torch.randn(1, n, 2, requires_grad=True)
     info = {"means2d": m2d * 1.0, "radii": torch.ones(1, n, 2, dtype=torch.int32), "width": 10, "height": 10,
             "n_cameras": 1, "gaussian_ids": None}  # fmt: skip
+    return params, opts, info
+
+
+def test_strategy_grows_and_prunes_with_optimizer_state():
+    torch.manual_seed(0)
+    n = 40
+    params, opts, info = strategy_inputs(n, 0.005)
+    params["scales"].data[:10] = math.log(0.5)  # large ones split
+    params["opacities"].data[-5:] = -10.0  # transparent ones pruned
+    strat = DefaultStrategy(refine_start_iter=0, refine_every=1, grow_grad2d=0.0, max_gaussians=0)
+    strat.check_sanity(params, opts)
+    state = strat.initialize_state(scene_scale=1.0)
     strat.step_pre_backward(params, opts, state, 1, info)
     (info["means2d"] ** 2).sum().backward()
     for p in params.values():
@@ -370,19 +377,9 @@ def test_strategy_grows_and_prunes_with_optimizer_state():
 
 
 def test_strategy_respects_max_gaussians():
-    n = 20
-    params = {
-        "means": torch.nn.Parameter(torch.randn(n, 3)),
-        "quats": torch.nn.Parameter(torch.randn(n, 4)),
-        "scales": torch.nn.Parameter(torch.log(torch.full((n, 3), 0.001))),
-        "opacities": torch.nn.Parameter(torch.zeros(n)),
-    }
-    opts = {k: torch.optim.Adam([p], lr=1e-3) for k, p in params.items()}
+    params, opts, info = strategy_inputs(20, 0.001)
     strat = DefaultStrategy(refine_start_iter=0, refine_every=1, grow_grad2d=0.0, max_gaussians=25)
     state = strat.initialize_state()
-    m2d = torch.randn(1, n, 2, requires_grad=True)
-    info = {"means2d": m2d * 1.0, "radii": torch.ones(1, n, 2, dtype=torch.int32), "width": 10, "height": 10,
-            "n_cameras": 1, "gaussian_ids": None}  # fmt: skip
     strat.step_pre_backward(params, opts, state, 1, info)
     info["means2d"].sum().backward()
     done = strat.step_post_backward(params, opts, state, 1, info)

@@ -3,6 +3,7 @@ ninja on first use and cached, wrapped in an autograd Function with its hand-wri
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import sys
 from pathlib import Path
@@ -13,6 +14,7 @@ from torch import Tensor
 
 from saaf.errors import SaafError
 from saaf.io import cache_root, write_bytes
+from saaf.splat.torch_ref import Cameras, Splats2D
 
 _SOURCE = Path(__file__).parent / "csrc" / "rasterize.cpp"
 _EXT: ModuleType | None = None
@@ -61,70 +63,52 @@ def load_extension() -> ModuleType:
     return _EXT
 
 
+def _inputs(*tensors: Tensor) -> list[Tensor]:
+    """The kernel's view of autograd inputs: detached, contiguous float32."""
+    return [t.detach().float().contiguous() for t in tensors]
+
+
 class _Composite(torch.autograd.Function):
     @staticmethod
     def forward(ctx, means2d, conics, colors, opacities, backgrounds, radii, depths, width, height, absgrad):
         ext = load_extension()
-        bg = backgrounds.detach().contiguous() if backgrounds is not None else torch.empty(0)
-        render, alpha, ncon, offsets, flat = ext.forward(
-            means2d.detach().contiguous(),
-            conics.detach().contiguous(),
-            colors.detach().contiguous(),
-            opacities.detach().contiguous(),
-            bg,
-            radii,
-            depths.detach(),
-            width,
-            height,
-        )
+        splats = _inputs(means2d, conics, colors, opacities)  # the projected Gaussians, [C, N, ...]
+        bg = _inputs(backgrounds)[0] if backgrounds is not None else torch.empty(0)
+        render, alpha, ncon, offsets, flat = ext.forward(*splats, bg, radii, depths.detach(), width, height)
         radii = radii.to(torch.int32).contiguous()
-        ctx.save_for_backward(
-            means2d, conics, colors, opacities, backgrounds, radii, render, alpha, ncon, offsets, flat
-        )
+        ctx.save_for_backward(*splats, radii, render, alpha, ncon, offsets, flat)
+        ctx.means2d = means2d if absgrad else None  # the tensor whose .absgrad densification reads
         ctx.size = (width, height)
-        ctx.absgrad = absgrad
+        ctx.has_bg = backgrounds is not None
         return render, alpha
 
     @staticmethod
     def backward(ctx, g_render, g_alpha):
-        means2d, conics, colors, opacities, backgrounds, radii, render, alpha, ncon, offsets, flat = (
-            ctx.saved_tensors
-        )
-        width, height = ctx.size
+        saved = ctx.saved_tensors
+        alpha = saved[6]
         v_m2d, v_abs, v_con, v_col, v_opa = load_extension().backward(
-            means2d.detach().contiguous(),
-            conics.detach().contiguous(),
-            colors.detach().contiguous(),
-            opacities.detach().contiguous(),
-            radii,
-            render,
-            alpha,
-            ncon,
-            offsets,
-            flat,
-            g_render.contiguous(),
-            g_alpha.contiguous(),
-            width,
-            height,
+            *saved, g_render.contiguous(), g_alpha.contiguous(), *ctx.size
         )
-        if ctx.absgrad:
+        if ctx.means2d is not None:
             # gsplat's convention: the summed per-pixel |dL/dmeans2d| is exposed as means2d.absgrad.
-            means2d.absgrad = v_abs
+            ctx.means2d.absgrad = v_abs
         v_bg = None
-        if backgrounds is not None and ctx.needs_input_grad[4]:
+        if ctx.has_bg and ctx.needs_input_grad[4]:
             v_bg = (g_render * (1.0 - alpha)).sum(dim=(1, 2))
         return v_m2d, v_con, v_col, v_opa, v_bg, None, None, None, None, None
 
 
 class _Project(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, means, quats, scales, opacities, viewmats, Ks, width, height, near, far, eps2d, clip):
-        args = [t.detach().float().contiguous() for t in (means, quats, scales, opacities, viewmats, Ks)]
+    def forward(ctx, means, quats, scales, opacities, cams):
+        gaussians = _inputs(means, quats, scales, opacities)
+        frame = _inputs(cams.viewmats, cams.Ks)
+        rules = (cams.width, cams.height, cams.near_plane, cams.far_plane, cams.eps2d)
         radii, means2d, depths, conics = load_extension().project_forward(
-            *args, width, height, near, far, eps2d, clip
+            *gaussians, *frame, *rules, cams.radius_clip
         )
-        ctx.save_for_backward(*args[:3], *args[4:])
-        ctx.consts = (width, height, near, far, eps2d)
+        ctx.save_for_backward(*gaussians[:3], *frame)
+        ctx.rules = rules
         ctx.mark_non_differentiable(radii)
         return radii, means2d, depths, conics
 
@@ -134,36 +118,26 @@ class _Project(torch.autograd.Function):
         C, N = viewmats.shape[0], means.shape[0]
         zeros = lambda *shape: means.new_zeros(shape)  # noqa: E731 (an output nobody used)
         v_means, v_quats, v_scales = load_extension().project_backward(
-            means, quats, scales, viewmats, Ks, *ctx.consts,
+            means, quats, scales, viewmats, Ks, *ctx.rules,
             zeros(C, N, 2) if g_means2d is None else g_means2d,
             zeros(C, N) if g_depths is None else g_depths,
             zeros(C, N, 3) if g_conics is None else g_conics,
         )  # fmt: skip
-        return v_means, v_quats, v_scales, *([None] * 9)
+        return v_means, v_quats, v_scales, None, None
 
 
 def project_cpu(
-    means: Tensor,
-    quats: Tensor,
-    scales: Tensor,
-    opacities: Tensor,
-    viewmats: Tensor,
-    Ks: Tensor,
-    width: int,
-    height: int,
-    near_plane: float = 0.01,
-    far_plane: float = 1e10,
-    eps2d: float = 0.3,
-    radius_clip: float = 0.0,
+    means: Tensor, quats: Tensor, scales: Tensor, opacities: Tensor, cams: Cameras
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """:func:`saaf.splat.torch_ref.project` in C++ (float32), differentiable w.r.t. means, quats and scales
     (not the cameras: use the torch reference to optimise poses). Same arguments and outputs."""
-    if viewmats.requires_grad or Ks.requires_grad:
+    if cams.viewmats.requires_grad or cams.Ks.requires_grad:
         raise SaafError("viewmats", "the C++ projection has no camera gradients; use torch_ref.project")
-    return _Project.apply(
-        means, quats, scales, opacities, viewmats, Ks, int(width), int(height),
-        float(near_plane), float(far_plane), float(eps2d), float(radius_clip),
+    cams = dataclasses.replace(
+        cams, width=int(cams.width), height=int(cams.height), near_plane=float(cams.near_plane),
+        far_plane=float(cams.far_plane), eps2d=float(cams.eps2d), radius_clip=float(cams.radius_clip),
     )  # fmt: skip
+    return _Project.apply(means, quats, scales, opacities, cams)
 
 
 class _Ssim(torch.autograd.Function):
@@ -189,30 +163,16 @@ def ssim_cpu(a: Tensor, b: Tensor, window: Tensor) -> Tensor:
 
 
 def composite_cpu(
-    means2d: Tensor,
-    conics: Tensor,
-    colors: Tensor,
-    opacities: Tensor,
-    radii: Tensor,
-    depths: Tensor,
-    width: int,
-    height: int,
-    backgrounds: Tensor | None = None,
-    absgrad: bool = False,
+    splats: Splats2D, width: int, height: int, backgrounds: Tensor | None = None, absgrad: bool = False
 ) -> tuple[Tensor, Tensor]:
-    """Same contract as :func:`saaf.splat.torch_ref.composite_torch`, in C++ (float32)."""
+    """Same contract as :func:`saaf.splat.torch_ref.composite_torch`, in C++ (float32); ``absgrad`` sets
+    ``splats.means2d.absgrad`` in the backward pass."""
+    means2d, conics, colors, opacities, radii, depths = splats
     return _Composite.apply(
-        means2d.float(),
-        conics.float(),
-        colors.float(),
-        opacities.float(),
-        backgrounds,
-        radii,
+        means2d.float(), conics.float(), colors.float(), opacities.float(), backgrounds, radii,
         depths.detach(),  # the sort key only: no gradient flows back through it
-        int(width),
-        int(height),
-        bool(absgrad),
-    )
+        int(width), int(height), bool(absgrad),
+    )  # fmt: skip
 
 
 def render_weights(
@@ -240,11 +200,11 @@ def render_weights(
 
     from saaf.splat.torch_ref import project
 
+    cams = Cameras(viewmat[None].float(), K[None].float(), int(width), int(height))
     with torch.no_grad():
         radii, means2d, depths, conics = project(
-            means.float(), quats.float(), scales.float(), opacities.float(), viewmat[None].float(),
-            K[None].float(), int(width), int(height),
-        )  # fmt: skip
+            means.float(), quats.float(), scales.float(), opacities.float(), cams
+        )
         crow, cols, vals, tcrow, trows, tvals = load_extension().weights(
             means2d.contiguous(),
             conics.contiguous(),

@@ -9,27 +9,15 @@ from torch import Tensor
 from saaf.errors import MissingDependency, SaafError
 
 
-def rasterize_gsplat(
-    means: Tensor,
-    quats: Tensor,
-    scales: Tensor,
-    opacities: Tensor,
-    colors: Tensor,
-    viewmats: Tensor,
-    Ks: Tensor,
-    width: int,
-    height: int,
-    **kwargs: Any,
-) -> tuple[Tensor, Tensor, dict[str, Any]]:
-    """Call ``gsplat.rasterization`` with the same arguments; failures become one SaafError."""
+def rasterize_gsplat(*args: Any, **kwargs: Any) -> tuple[Tensor, Tensor, dict[str, Any]]:
+    """Call ``gsplat.rasterization`` with exactly the caller's arguments (:func:`saaf.splat.rasterize`'s,
+    which are gsplat's); failures become one SaafError."""
     try:
         import gsplat
     except ImportError:
         raise MissingDependency("gsplat", "cuda", "rendering CUDA tensors") from None
     try:
-        colors_out, alphas, meta = gsplat.rasterization(
-            means, quats, scales, opacities, colors, viewmats, Ks, width, height, **kwargs
-        )
+        colors_out, alphas, meta = gsplat.rasterization(*args, **kwargs)
     except (RuntimeError, ImportError, OSError, AssertionError, AttributeError) as e:
         # gsplat imports on machines without a working CUDA toolkit and fails only here (JIT build or
         # missing kernels); say so once instead of a long traceback.

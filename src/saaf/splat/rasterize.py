@@ -10,7 +10,7 @@ from torch import Tensor
 
 from saaf.errors import SaafError
 from saaf.splat.sh import eval_sh
-from saaf.splat.torch_ref import TILE_SIZE, composite_torch, project
+from saaf.splat.torch_ref import TILE_SIZE, Cameras, Splats2D, composite_torch, project
 
 RenderMode = Literal["RGB", "D", "ED", "RGB+D", "RGB+ED"]
 Backend = Literal["auto", "torch", "cpu", "gsplat"]
@@ -93,23 +93,11 @@ def rasterize(
         raise SaafError("backend=cpu", "the C++ rasterizer needs CPU tensors; use backend='auto' on CUDA")
 
     C = viewmats.shape[0]
+    cams = Cameras(viewmats, Ks, width, height, near_plane, far_plane, eps2d, radius_clip)
     proj = project
     if backend == "cpu" and not (viewmats.requires_grad or Ks.requires_grad):
         from saaf.splat.cpu import project_cpu as proj  # the same arithmetic, fused (no camera gradients)
-    radii, means2d, depths, conics = proj(
-        means,
-        quats,
-        scales,
-        opacities,
-        viewmats,
-        Ks,
-        width,
-        height,
-        near_plane,
-        far_plane,
-        eps2d,
-        radius_clip,
-    )
+    radii, means2d, depths, conics = proj(means, quats, scales, opacities, cams)
     if sh_degree is not None:
         cam_centres = torch.linalg.inv(viewmats)[:, :3, 3]  # [C, 3]
         dirs = means[None] - cam_centres[:, None]  # [C, N, 3]
@@ -129,14 +117,13 @@ def rasterize(
     if bg is not None and bg.shape != (C, colors.shape[-1]):
         raise SaafError("backgrounds", f"must be [C, D] = [{C}, {colors.shape[-1]}], got {list(bg.shape)}")
 
+    splats = Splats2D(means2d, conics, colors, opac, radii, depths)
     if backend == "torch":
-        render, alphas = composite_torch(means2d, conics, colors, opac, radii, depths, width, height, bg)
+        render, alphas = composite_torch(splats, width, height, bg)
     else:
         from saaf.splat.cpu import composite_cpu
 
-        render, alphas = composite_cpu(
-            means2d, conics, colors, opac, radii, depths, width, height, bg, absgrad
-        )
+        render, alphas = composite_cpu(splats, width, height, bg, absgrad)
     if render_mode in ("ED", "RGB+ED"):
         render = torch.cat([render[..., :-1], render[..., -1:] / alphas.clamp(min=1e-10)], dim=-1)
     meta = {

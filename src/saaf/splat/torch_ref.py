@@ -11,6 +11,8 @@ and a pixel stops (exclusively) once its transmittance would fall to 1e-4 or bel
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -44,27 +46,40 @@ def quat_to_rotmat(quats: Tensor) -> Tensor:
     return R.reshape(quats.shape[:-1] + (3, 3))
 
 
-def project(
-    means: Tensor,
-    quats: Tensor,
-    scales: Tensor,
-    opacities: Tensor,
-    viewmats: Tensor,
-    Ks: Tensor,
-    width: int,
-    height: int,
-    near_plane: float = 0.01,
-    far_plane: float = 1e10,
-    eps2d: float = 0.3,
-    radius_clip: float = 0.0,
-) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """EWA projection of N Gaussians into C pinhole cameras (differentiable by autograd).
+@dataclass(frozen=True)
+class Cameras:
+    """C pinhole cameras and the projection's culling rules: what every backend's EWA projection takes
+    besides the Gaussians (the defaults are gsplat's ``rasterization`` defaults).
 
-    Args: means [N,3], quats [N,4] wxyz, scales [N,3] (activated), opacities [N] (activated),
-    viewmats [C,4,4] world-to-camera (OpenCV), Ks [C,3,3].
+    Attributes:
+        viewmats: [C, 4, 4] world-to-camera, OpenCV axes.
+        Ks: [C, 3, 3] pixel intrinsics (pixel centres at +0.5).
+        width, height: image size in pixels.
+        near_plane, far_plane: Gaussians with camera z outside (near, far) are culled.
+        eps2d: added to the 2D covariance's diagonal (0.3 px^2, the low-pass filter of 3DGS).
+        radius_clip: cull Gaussians whose pixel radius is at most this.
+    """
+
+    viewmats: Tensor
+    Ks: Tensor
+    width: int
+    height: int
+    near_plane: float = 0.01
+    far_plane: float = 1e10
+    eps2d: float = 0.3
+    radius_clip: float = 0.0
+
+
+def project(
+    means: Tensor, quats: Tensor, scales: Tensor, opacities: Tensor, cams: Cameras
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """EWA projection of N Gaussians into C pinhole cameras (differentiable by autograd, cameras included).
+
+    Args: means [N,3], quats [N,4] wxyz, scales [N,3] (activated), opacities [N] (activated), ``cams``.
     Returns ``radii [C,N,2]`` int32 (0 = culled; no gradient), ``means2d [C,N,2]`` pixels,
     ``depths [C,N]`` camera z, ``conics [C,N,3]`` (upper triangle of the inverse 2D covariance).
     """
+    viewmats, Ks, width, height = cams.viewmats, cams.Ks, cams.width, cams.height
     R = quat_to_rotmat(quats)  # [N,3,3]
     M = R * scales[:, None, :]
     covars = M @ M.transpose(-1, -2)  # [N,3,3]
@@ -72,7 +87,7 @@ def project(
     means_c = torch.einsum("cij,nj->cni", Rv, means) + tv[:, None, :]  # [C,N,3]
     covars_c = torch.einsum("cij,njk,clk->cnil", Rv, covars, Rv)  # [C,N,3,3]
     depths = means_c[..., 2]
-    in_depth = (depths > near_plane) & (depths < far_plane)
+    in_depth = (depths > cams.near_plane) & (depths < cams.far_plane)
     # Culled Gaussians still go through the arithmetic below; a safe z keeps them finite so that no
     # NaN reaches the gradients of the visible ones.
     tz = torch.where(in_depth, depths, torch.ones_like(depths))
@@ -90,9 +105,9 @@ def project(
     J = torch.stack([fx / tz, zero, -fx * txc / tz**2, zero, fy / tz, -fy * tyc / tz**2], dim=-1)
     J = J.reshape(J.shape[:-1] + (2, 3))  # [C,N,2,3]
     cov2d = J @ covars_c @ J.transpose(-1, -2)  # [C,N,2,2]
-    a = cov2d[..., 0, 0] + eps2d
+    a = cov2d[..., 0, 0] + cams.eps2d
     b = 0.5 * (cov2d[..., 0, 1] + cov2d[..., 1, 0])
-    c = cov2d[..., 1, 1] + eps2d
+    c = cov2d[..., 1, 1] + cams.eps2d
     det = a * c - b * b
     det_safe = torch.where(det > 0, det, torch.ones_like(det))
     conics = torch.stack([c / det_safe, -b / det_safe, a / det_safe], dim=-1)
@@ -107,7 +122,7 @@ def project(
         ry = torch.ceil(extend * torch.sqrt(c.detach().clamp_min(0)))
         m2 = means2d.detach()
         valid = in_depth & (det.detach() > 0) & (op >= ALPHA_THRESHOLD)
-        valid &= (rx > radius_clip) | (ry > radius_clip)
+        valid &= (rx > cams.radius_clip) | (ry > cams.radius_clip)
         valid &= (m2[..., 0] + rx > 0) & (m2[..., 0] - rx < width)
         valid &= (m2[..., 1] + ry > 0) & (m2[..., 1] - ry < height)
         radii = torch.stack([rx, ry], dim=-1) * valid[..., None]
@@ -129,24 +144,29 @@ def tile_bounds(
     return lo, hi
 
 
+class Splats2D(NamedTuple):
+    """N Gaussians projected into C cameras: what a compositor draws (the C++ kernel's ``Splats``).
+
+    Attributes: means2d [C,N,2] pixels, conics [C,N,3], colors [C,N,D], opacities [C,N],
+    radii [C,N,2] int (0 = culled), depths [C,N] (the front-to-back sort key, no gradient).
+    """
+
+    means2d: Tensor
+    conics: Tensor
+    colors: Tensor
+    opacities: Tensor
+    radii: Tensor
+    depths: Tensor
+
+
 def composite_torch(
-    means2d: Tensor,
-    conics: Tensor,
-    colors: Tensor,
-    opacities: Tensor,
-    radii: Tensor,
-    depths: Tensor,
-    width: int,
-    height: int,
-    backgrounds: Tensor | None = None,
-    tile_size: int = TILE_SIZE,
+    splats: Splats2D, width: int, height: int, backgrounds: Tensor | None = None, tile_size: int = TILE_SIZE
 ) -> tuple[Tensor, Tensor]:
     """Front-to-back alpha compositing, tile by tile, in plain PyTorch (autograd gives the backward).
 
-    Args: means2d [C,N,2], conics [C,N,3], colors [C,N,D], opacities [C,N], radii [C,N,2] int,
-    depths [C,N] (sort key), backgrounds [C,D] or None.
-    Returns render_colors [C,H,W,D] and render_alphas [C,H,W,1].
+    ``backgrounds`` [C,D] or None. Returns render_colors [C,H,W,D] and render_alphas [C,H,W,1].
     """
+    means2d, conics, colors, opacities, radii, depths = splats
     C, N, D = colors.shape
     tw, th = math.ceil(width / tile_size), math.ceil(height / tile_size)
     out_rows, alpha_rows = [], []

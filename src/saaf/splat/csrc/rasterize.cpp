@@ -112,6 +112,43 @@ struct TilePixels {
 #define SAAF_CLONES
 #endif
 
+void check_inputs(const torch::Tensor& means2d, const torch::Tensor& conics, const torch::Tensor& colors,
+                  const torch::Tensor& opacities) {
+  TORCH_CHECK(means2d.dim() == 3 && means2d.size(2) == 2, "means2d must be [C,N,2]");
+  TORCH_CHECK(conics.dim() == 3 && conics.size(2) == 3, "conics must be [C,N,3]");
+  TORCH_CHECK(colors.dim() == 3, "colors must be [C,N,D]");
+  TORCH_CHECK(opacities.dim() == 2, "opacities must be [C,N]");
+  for (const auto* t : {&means2d, &conics, &colors, &opacities})
+    TORCH_CHECK(t->scalar_type() == torch::kFloat32 && t->is_contiguous() && t->device().is_cpu(),
+                "inputs must be contiguous float32 CPU tensors");
+}
+
+// The projected Gaussians of C cameras ([C,N,...] float32 tensors, checked) and their images' tile grid:
+// what the compositor's forward, backward and weights read. ``camera(ci)`` is one camera's slice.
+struct Splats {
+  const float *m2d, *con, *col, *opa;
+  const int32_t* radii;
+  int64_t C, N, D;
+  int W, H, tw, th, T;
+  torch::Tensor radii_i32;  // owns the int32 copy that ``radii`` points into
+  Splats(const torch::Tensor& means2d, const torch::Tensor& conics, const torch::Tensor& colors,
+         const torch::Tensor& opacities, const torch::Tensor& radii_in, int64_t width, int64_t height) {
+    check_inputs(means2d, conics, colors, opacities);
+    C = means2d.size(0), N = means2d.size(1), D = colors.size(2);
+    W = static_cast<int>(width), H = static_cast<int>(height);
+    tw = (W + TS - 1) / TS, th = (H + TS - 1) / TS, T = tw * th;
+    radii_i32 = radii_in.to(torch::kInt32).contiguous();
+    m2d = means2d.data_ptr<float>(), con = conics.data_ptr<float>(), col = colors.data_ptr<float>();
+    opa = opacities.data_ptr<float>(), radii = radii_i32.data_ptr<int32_t>();
+  }
+  Splats camera(int64_t ci) const {
+    Splats s = *this;
+    s.m2d += ci * N * 2, s.con += ci * N * 3, s.col += ci * N * D, s.opa += ci * N, s.radii += ci * N * 2;
+    s.C = 1;
+    return s;
+  }
+};
+
 // One compositing weight w = alpha * T of a (pixel, Gaussian) pair; pixels are indices into the H x W image.
 struct Weight {
   int32_t pixel;
@@ -121,13 +158,12 @@ struct Weight {
 
 // ``record`` (may be null) receives every non-zero weight: the render is sum_i w_i c_i + T bg with weights
 // that depend on the geometry only, so a frozen splat's render is linear in its colours.
-SAAF_CLONES void forward_tile(int tx, int ty, int W, int H, int D, const int32_t* ids, int64_t begin, int64_t end,
-                  const float* m2d, const float* con, const float* col, const float* opa, const int32_t* radii,
-                  const float* bg, float* out, float* out_a, int32_t* ncon,
-                  std::vector<Weight>* record = nullptr) {
-  const TilePixels tp(tx, ty, W, H);
+SAAF_CLONES void forward_tile(int tx, int ty, const Splats& sp, const int32_t* ids, int64_t begin, int64_t end,
+                              const float* bg, float* out, float* out_a, int32_t* ncon,
+                              std::vector<Weight>* record = nullptr) {
+  const TilePixels tp(tx, ty, sp.W, sp.H);
   alignas(64) float T[TP], w[TP], done[TP], nc[TP];
-  std::vector<float> acc(static_cast<size_t>(D) * TP, 0.0f);
+  std::vector<float> acc(static_cast<size_t>(sp.D) * TP, 0.0f);
   int32_t ndone = 0;
   for (int p = 0; p < TP; ++p) {
     T[p] = 1.0f, done[p] = 1.0f - tp.inside[p], nc[p] = 0.0f;
@@ -135,11 +171,11 @@ SAAF_CLONES void forward_tile(int tx, int ty, int W, int H, int D, const int32_t
   }
   for (int64_t k = begin; k < end; ++k) {
     const int32_t g = ids[k];
-    const float mx = m2d[2 * g], my = m2d[2 * g + 1];
-    const float a = con[3 * g], b = con[3 * g + 1], c = con[3 * g + 2], o = opa[g];
+    const float mx = sp.m2d[2 * g], my = sp.m2d[2 * g + 1];
+    const float a = sp.con[3 * g], b = sp.con[3 * g + 1], c = sp.con[3 * g + 2], o = sp.opa[g];
     const float kk = static_cast<float>(k - begin + 1);
     int r0, r1;
-    row_range(my, radii[2 * g + 1], ty, r0, r1);
+    row_range(my, sp.radii[2 * g + 1], ty, r0, r1);
     if (r0 >= r1) continue;
     const int p0 = r0 * TS, p1 = r1 * TS;
     int32_t nstop = 0;
@@ -165,9 +201,9 @@ SAAF_CLONES void forward_tile(int tx, int ty, int W, int H, int D, const int32_t
     if (record != nullptr)
       for (int p = p0; p < p1; ++p)
         if (w[p] != 0.0f)
-          record->push_back({(ty * TS + p / TS) * W + (tx * TS + p % TS), g, w[p]});
-    const float* cg = col + static_cast<int64_t>(g) * D;
-    for (int d = 0; d < D; ++d) {
+          record->push_back({(ty * TS + p / TS) * sp.W + (tx * TS + p % TS), g, w[p]});
+    const float* cg = sp.col + static_cast<int64_t>(g) * sp.D;
+    for (int d = 0; d < sp.D; ++d) {
       const float cd = cg[d];
       float* ad = acc.data() + static_cast<size_t>(d) * TP;
 #pragma GCC ivdep
@@ -177,42 +213,41 @@ SAAF_CLONES void forward_tile(int tx, int ty, int W, int H, int D, const int32_t
   }
   for (int p = 0; p < TP; ++p) {
     if (tp.inside[p] == 0.0f) continue;
-    const int64_t pix = static_cast<int64_t>(ty * TS + p / TS) * W + (tx * TS + p % TS);
-    for (int d = 0; d < D; ++d) out[pix * D + d] = acc[static_cast<size_t>(d) * TP + p] + T[p] * bg[d];
+    const int64_t pix = static_cast<int64_t>(ty * TS + p / TS) * sp.W + (tx * TS + p % TS);
+    for (int d = 0; d < sp.D; ++d) out[pix * sp.D + d] = acc[static_cast<size_t>(d) * TP + p] + T[p] * bg[d];
     out_a[pix] = 1.0f - T[p];
     ncon[pix] = static_cast<int32_t>(nc[p]);
   }
 }
 
-SAAF_CLONES void backward_tile(int tx, int ty, int W, int H, int D, const int32_t* ids, int64_t begin, const float* m2d,
-                   const float* con, const float* col, const float* opa, const int32_t* radii,
-                   const float* out, const float* out_a,
-                   const int32_t* ncon, const float* g_out, const float* g_alpha, float* v_m2d,
-                   float* v_m2d_abs, float* v_con, float* v_col, float* v_opa) {
-  const TilePixels tp(tx, ty, W, H);
+SAAF_CLONES void backward_tile(int tx, int ty, const Splats& sp, const int32_t* ids, int64_t begin,
+                               const float* out, const float* out_a, const int32_t* ncon, const float* g_out,
+                               const float* g_alpha, float* v_m2d, float* v_m2d_abs, float* v_con, float* v_col,
+                               float* v_opa) {
+  const TilePixels tp(tx, ty, sp.W, sp.H);
   alignas(64) float T[TP], Tfin[TP], gA[TP], w[TP], inv[TP], dal[TP], usef[TP], ex[TP], ncf[TP];
-  std::vector<float> G(static_cast<size_t>(D) * TP, 0.0f), rem(static_cast<size_t>(D) * TP, 0.0f);
+  std::vector<float> G(static_cast<size_t>(sp.D) * TP, 0.0f), rem(static_cast<size_t>(sp.D) * TP, 0.0f);
   int32_t maxn = 0;
   for (int p = 0; p < TP; ++p) {
     T[p] = 1.0f, Tfin[p] = 1.0f, gA[p] = 0.0f, ncf[p] = 0.0f;
     if (tp.inside[p] == 0.0f) continue;
-    const int64_t pix = static_cast<int64_t>(ty * TS + p / TS) * W + (tx * TS + p % TS);
+    const int64_t pix = static_cast<int64_t>(ty * TS + p / TS) * sp.W + (tx * TS + p % TS);
     ncf[p] = static_cast<float>(ncon[pix]);
     maxn = std::max(maxn, ncon[pix]);
     Tfin[p] = 1.0f - out_a[pix];
     gA[p] = g_alpha[pix];
-    for (int d = 0; d < D; ++d) {
-      G[static_cast<size_t>(d) * TP + p] = g_out[pix * D + d];
-      rem[static_cast<size_t>(d) * TP + p] = out[pix * D + d];
+    for (int d = 0; d < sp.D; ++d) {
+      G[static_cast<size_t>(d) * TP + p] = g_out[pix * sp.D + d];
+      rem[static_cast<size_t>(d) * TP + p] = out[pix * sp.D + d];
     }
   }
   for (int32_t k = 0; k < maxn; ++k) {
     const int32_t g = ids[begin + k];
-    const float mx = m2d[2 * g], my = m2d[2 * g + 1];
-    const float a = con[3 * g], b = con[3 * g + 1], c = con[3 * g + 2], o = opa[g];
+    const float mx = sp.m2d[2 * g], my = sp.m2d[2 * g + 1];
+    const float a = sp.con[3 * g], b = sp.con[3 * g + 1], c = sp.con[3 * g + 2], o = sp.opa[g];
     const float kf = static_cast<float>(k);
     int r0, r1;
-    row_range(my, radii[2 * g + 1], ty, r0, r1);
+    row_range(my, sp.radii[2 * g + 1], ty, r0, r1);
     if (r0 >= r1) continue;
     const int p0 = r0 * TS, p1 = r1 * TS;
 #pragma GCC ivdep
@@ -230,9 +265,9 @@ SAAF_CLONES void backward_tile(int tx, int ty, int W, int H, int D, const int32_
       // d(alpha_out)/d(alpha_j) = T_final / (1 - alpha_j)
       dal[p] = use * gA[p] * Tfin[p] * inv[p];
     }
-    const float* cg = col + static_cast<int64_t>(g) * D;
-    float* vc = v_col + static_cast<int64_t>(g) * D;
-    for (int d = 0; d < D; ++d) {
+    const float* cg = sp.col + static_cast<int64_t>(g) * sp.D;
+    float* vc = v_col + static_cast<int64_t>(g) * sp.D;
+    for (int d = 0; d < sp.D; ++d) {
       const float cd = cg[d];
       const float* Gd = G.data() + static_cast<size_t>(d) * TP;
       float* rd = rem.data() + static_cast<size_t>(d) * TP;
@@ -271,17 +306,6 @@ SAAF_CLONES void backward_tile(int tx, int ty, int W, int H, int D, const int32_
   }
 }
 
-void check_inputs(const torch::Tensor& means2d, const torch::Tensor& conics, const torch::Tensor& colors,
-                  const torch::Tensor& opacities) {
-  TORCH_CHECK(means2d.dim() == 3 && means2d.size(2) == 2, "means2d must be [C,N,2]");
-  TORCH_CHECK(conics.dim() == 3 && conics.size(2) == 3, "conics must be [C,N,3]");
-  TORCH_CHECK(colors.dim() == 3, "colors must be [C,N,D]");
-  TORCH_CHECK(opacities.dim() == 2, "opacities must be [C,N]");
-  for (const auto* t : {&means2d, &conics, &colors, &opacities})
-    TORCH_CHECK(t->scalar_type() == torch::kFloat32 && t->is_contiguous() && t->device().is_cpu(),
-                "inputs must be contiguous float32 CPU tensors");
-}
-
 }  // namespace
 
 // Returns render [C,H,W,D], alpha [C,H,W,1], n_contrib [C,H,W] int32, tile offsets [C,T+1] int64 into
@@ -289,18 +313,15 @@ void check_inputs(const torch::Tensor& means2d, const torch::Tensor& conics, con
 std::vector<torch::Tensor> forward(torch::Tensor means2d, torch::Tensor conics, torch::Tensor colors,
                                    torch::Tensor opacities, torch::Tensor backgrounds, torch::Tensor radii,
                                    torch::Tensor depths, int64_t width, int64_t height) {
-  check_inputs(means2d, conics, colors, opacities);
-  const int64_t C = means2d.size(0), N = means2d.size(1), D = colors.size(2);
-  const int W = static_cast<int>(width), H = static_cast<int>(height);
-  const int tw = (W + TS - 1) / TS, th = (H + TS - 1) / TS, T = tw * th;
-  radii = radii.to(torch::kInt32).contiguous();
+  const Splats sp(means2d, conics, colors, opacities, radii, width, height);
+  const int64_t C = sp.C, N = sp.N, D = sp.D, T = sp.T;
+  const int W = sp.W, H = sp.H;
   depths = depths.to(torch::kFloat32).contiguous();
   auto offsets = torch::empty({C, T + 1}, torch::kInt64);
   std::vector<int32_t> ids;
   for (int64_t ci = 0; ci < C; ++ci)
-    bin_camera(means2d.data_ptr<float>() + ci * N * 2, radii.data_ptr<int32_t>() + ci * N * 2,
-               depths.data_ptr<float>() + ci * N, N, tw, th, static_cast<int64_t>(ids.size()),
-               offsets.data_ptr<int64_t>() + ci * (T + 1), ids);
+    bin_camera(sp.m2d + ci * N * 2, sp.radii + ci * N * 2, depths.data_ptr<float>() + ci * N, N, sp.tw, sp.th,
+               static_cast<int64_t>(ids.size()), offsets.data_ptr<int64_t>() + ci * (T + 1), ids);
   auto flat = torch::from_blob(ids.data(), {static_cast<int64_t>(ids.size())}, torch::kInt32).clone();
   auto bg = backgrounds.numel() ? backgrounds.to(torch::kFloat32).contiguous() : torch::zeros({C, D});
   auto out = torch::empty({C, H, W, D}, torch::kFloat32);
@@ -311,11 +332,8 @@ std::vector<torch::Tensor> forward(torch::Tensor means2d, torch::Tensor conics, 
   at::parallel_for(0, C * T, 1, [&](int64_t lo, int64_t hi) {
     for (int64_t job = lo; job < hi; ++job) {
       const int64_t ci = job / T, t = job % T;
-      forward_tile(static_cast<int>(t % tw), static_cast<int>(t / tw), W, H, static_cast<int>(D), fid,
-                   off[ci * (T + 1) + t], off[ci * (T + 1) + t + 1], means2d.data_ptr<float>() + ci * N * 2,
-                   conics.data_ptr<float>() + ci * N * 3, colors.data_ptr<float>() + ci * N * D,
-                   opacities.data_ptr<float>() + ci * N, radii.data_ptr<int32_t>() + ci * N * 2,
-                   bg.data_ptr<float>() + ci * D,
+      forward_tile(static_cast<int>(t % sp.tw), static_cast<int>(t / sp.tw), sp.camera(ci), fid,
+                   off[ci * (T + 1) + t], off[ci * (T + 1) + t + 1], bg.data_ptr<float>() + ci * D,
                    out.data_ptr<float>() + ci * H * W * D, out_a.data_ptr<float>() + ci * H * W,
                    ncon.data_ptr<int32_t>() + ci * H * W);
     }
@@ -332,13 +350,11 @@ std::vector<torch::Tensor> weights(torch::Tensor means2d, torch::Tensor conics, 
                                    torch::Tensor radii, torch::Tensor depths, int64_t width, int64_t height,
                                    torch::Tensor pixels) {
   auto colors = torch::empty({means2d.size(0), means2d.size(1), 0}, torch::kFloat32);
-  check_inputs(means2d, conics, colors, opacities);
-  TORCH_CHECK(means2d.size(0) == 1, "weights() takes one camera");
-  const int64_t N = means2d.size(1);
-  const int W = static_cast<int>(width), H = static_cast<int>(height);
+  const Splats sp(means2d, conics, colors, opacities, radii, width, height);
+  TORCH_CHECK(sp.C == 1, "weights() takes one camera");
+  const int64_t N = sp.N;
+  const int W = sp.W, H = sp.H, T = sp.T;
   TORCH_CHECK(static_cast<int64_t>(W) * H < (int64_t{1} << 31), "image too large for int32 pixel ids");
-  const int tw = (W + TS - 1) / TS, th = (H + TS - 1) / TS, T = tw * th;
-  radii = radii.to(torch::kInt32).contiguous();
   depths = depths.to(torch::kFloat32).contiguous();
   pixels = pixels.to(torch::kInt64).contiguous();
   const int64_t P = pixels.numel();
@@ -350,18 +366,15 @@ std::vector<torch::Tensor> weights(torch::Tensor means2d, torch::Tensor conics, 
   }
   std::vector<int64_t> offsets(T + 1);
   std::vector<int32_t> ids;
-  bin_camera(means2d.data_ptr<float>(), radii.data_ptr<int32_t>(), depths.data_ptr<float>(), N, tw, th, 0,
-             offsets.data(), ids);
+  bin_camera(sp.m2d, sp.radii, depths.data_ptr<float>(), N, sp.tw, sp.th, 0, offsets.data(), ids);
   std::vector<std::vector<Weight>> per_tile(T);
   std::vector<float> out_a(static_cast<size_t>(W) * H);
   std::vector<int32_t> ncon(static_cast<size_t>(W) * H);
   const float bg = 0.0f;
   at::parallel_for(0, T, 1, [&](int64_t lo, int64_t hi) {
     for (int64_t t = lo; t < hi; ++t)
-      forward_tile(static_cast<int>(t % tw), static_cast<int>(t / tw), W, H, 0, ids.data(), offsets[t],
-                   offsets[t + 1], means2d.data_ptr<float>(), conics.data_ptr<float>(), nullptr,
-                   opacities.data_ptr<float>(), radii.data_ptr<int32_t>(), &bg, nullptr, out_a.data(),
-                   ncon.data(), &per_tile[t]);
+      forward_tile(static_cast<int>(t % sp.tw), static_cast<int>(t / sp.tw), sp, ids.data(), offsets[t],
+                   offsets[t + 1], &bg, nullptr, out_a.data(), ncon.data(), &per_tile[t]);
   });
   // Three counting-sort passes: entries by row (in tile order within a row), then by column visiting rows
   // in order (rows ascending within each column), then by row again visiting columns in order (columns
@@ -421,13 +434,11 @@ std::vector<torch::Tensor> backward(torch::Tensor means2d, torch::Tensor conics,
                                     torch::Tensor out_a,
                                     torch::Tensor ncon, torch::Tensor offsets, torch::Tensor flat,
                                     torch::Tensor g_out, torch::Tensor g_alpha, int64_t width, int64_t height) {
-  check_inputs(means2d, conics, colors, opacities);
-  const int64_t C = means2d.size(0), N = means2d.size(1), D = colors.size(2);
-  const int W = static_cast<int>(width), H = static_cast<int>(height);
-  const int tw = (W + TS - 1) / TS, th = (H + TS - 1) / TS, T = tw * th;
+  const Splats sp(means2d, conics, colors, opacities, radii, width, height);
+  const int64_t C = sp.C, N = sp.N, D = sp.D, T = sp.T;
+  const int W = sp.W, H = sp.H;
   g_out = g_out.to(torch::kFloat32).contiguous();
   g_alpha = g_alpha.to(torch::kFloat32).contiguous();
-  radii = radii.to(torch::kInt32).contiguous();
   const int64_t per = N * (2 + 2 + 3 + D + 1);
   const int nthreads = at::get_num_threads();
   auto buf = torch::zeros({nthreads, C, per}, torch::kFloat32);
@@ -438,11 +449,8 @@ std::vector<torch::Tensor> backward(torch::Tensor means2d, torch::Tensor conics,
     for (int64_t job = lo; job < hi; ++job) {
       const int64_t ci = job / T, t = job % T;
       float* base = mine + ci * per;
-      backward_tile(static_cast<int>(t % tw), static_cast<int>(t / tw), W, H, static_cast<int>(D), fid,
-                    off[ci * (T + 1) + t], means2d.data_ptr<float>() + ci * N * 2,
-                    conics.data_ptr<float>() + ci * N * 3, colors.data_ptr<float>() + ci * N * D,
-                    opacities.data_ptr<float>() + ci * N, radii.data_ptr<int32_t>() + ci * N * 2,
-                    out.data_ptr<float>() + ci * H * W * D,
+      backward_tile(static_cast<int>(t % sp.tw), static_cast<int>(t / sp.tw), sp.camera(ci), fid,
+                    off[ci * (T + 1) + t], out.data_ptr<float>() + ci * H * W * D,
                     out_a.data_ptr<float>() + ci * H * W, ncon.data_ptr<int32_t>() + ci * H * W,
                     g_out.data_ptr<float>() + ci * H * W * D, g_alpha.data_ptr<float>() + ci * H * W, base,
                     base + 2 * N, base + 4 * N, base + 7 * N, base + (7 + D) * N);
