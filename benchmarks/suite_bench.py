@@ -216,13 +216,31 @@ def code_commit() -> str:
 COMMIT = {"code": "unknown"}
 
 
-def query_set_metrics(metrics: dict[str, Any]) -> dict[str, Any]:
-    """The suite's figures from one eval's metrics.json."""
+def track_kinds(run: Run) -> dict[int, str]:
+    """Track id -> its kind in tracks.json ("object" or "background")."""
+    tracks = read_json(run.require("tracks") / "tracks.json")["tracks"]
+    return {int(t["id"]): str(t.get("kind", "object")) for t in tracks}
+
+
+def iou0_cause(answer: dict[str, Any], kinds: dict[int, str], to_gt: dict[str, int]) -> str:
+    """Why a specific query scored IoU 0: flagged (no mask), or the track its mask came from."""
+    if answer.get("flagged"):
+        return "flagged ambiguous"
+    track = answer.get("track")
+    if track is None:
+        return "no track"
+    kind = kinds.get(int(track), "unknown")
+    return f"wrong region: {kind} track {track} (ground-truth id {to_gt.get(str(track), 'none')})"
+
+
+def query_set_metrics(metrics: dict[str, Any], kinds: dict[int, str] | None = None) -> dict[str, Any]:
+    """The suite's figures from one eval's metrics.json (kinds: track id -> kind, from tracks.json)."""
     m = metrics["methods"]
     s = m["saaf"]
     per_query = s["per_query_iou"]
     at_zero = sorted(t for t, v in per_query.items() if v is not None and v <= 1e-6)
     answers = {a["text"]: a for a in s.get("answers", [])}
+    to_gt = {str(k): v for k, v in (metrics.get("track_to_gt") or {}).items()}
     queries = metrics["queries"]
     return {
         "queries": len(queries),
@@ -237,10 +255,14 @@ def query_set_metrics(metrics: dict[str, Any]) -> dict[str, Any]:
         "raw_auroc": (m.get("raw", {}).get("ambiguity") or {}).get("auroc"),
         "clarification_recall": s["clarification_recall"],
         "specific_at_iou0": len(at_zero),
-        # Why each such query got nothing: flagged as ambiguous (no mask) or a mask on the wrong region.
-        "iou0_queries": {
-            t: ("flagged ambiguous" if answers.get(t, {}).get("flagged") else "wrong region") for t in at_zero
-        },  # fmt: skip
+        # Why each such query got nothing: flagged as ambiguous (no mask) or a mask on the wrong region,
+        # and which track (object or background surface) that mask came from.
+        "iou0_queries": {t: iou0_cause(answers.get(t, {}), kinds or {}, to_gt) for t in at_zero},
+        "iou0_background_track": sum(
+            (kinds or {}).get(int(answers.get(t, {}).get("track") or 0)) == "background"
+            and not answers.get(t, {}).get("flagged")
+            for t in at_zero
+        ),
         # Why each answer's verdict is what it is (QueryResult.reason: scorer, one candidate, surfaces).
         "reasons": {
             r: sum(a.get("reason") == r for a in answers.values())
@@ -285,7 +307,7 @@ def bench_scene(family: str, seed: int, work: Path, fast: bool) -> dict[str, Any
         metrics = read_json(res.dir / "metrics.json")
         # RUN/eval holds the last evaluation only: keep each query set's metrics beside the run.
         shutil.copyfile(res.dir / "metrics.json", run_dir / f"metrics_{name}.json")
-        sets[name] = query_set_metrics(metrics)
+        sets[name] = query_set_metrics(metrics, track_kinds(run))
     sets["paraphrases"]["dropped"] = dropped
     return {
         "family": family,
@@ -306,6 +328,19 @@ def bench_scene(family: str, seed: int, work: Path, fast: bool) -> dict[str, Any
         "fit_seconds": round(fit_s, 1),
         "eval_seconds": {k: round(v, 1) for k, v in eval_s.items()},
     }
+
+
+def rescore(row: dict[str, Any], run_dir: Path) -> dict[str, Any]:
+    """A row's query-set figures again from the metrics its run kept (no fit, no eval): new bookkeeping."""
+    run = Run.open(run_dir)
+    kinds = track_kinds(run)
+    out = {**row, "split_objects": split_objects(run)}
+    for name in ("own", "paraphrases"):
+        sets = query_set_metrics(read_json(run_dir / f"metrics_{name}.json"), kinds)
+        if "dropped" in row[name]:
+            sets["dropped"] = row[name]["dropped"]
+        out[name] = sets
+    return out
 
 
 def suite_mean(scenes: dict[str, dict]) -> dict[str, dict[str, float]]:
@@ -400,6 +435,11 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, nargs="+", default=SEEDS, help="scene seeds per family")
     ap.add_argument("--force", action="store_true", help="rerun scenes already in the results file")
     ap.add_argument(
+        "--rescore",
+        action="store_true",
+        help="recompute the results file's rows from the metrics their runs kept in --work (no fit, no eval)",
+    )
+    ap.add_argument(
         "--work", type=Path, default=ROOT / "results" / "tmp" / "suite", help="scenes and runs go here"
     )
     ap.add_argument(
@@ -411,6 +451,15 @@ def main() -> None:
     scenes: dict[str, dict] = read_json(path)["scenes"] if path.is_file() else {}
     load_start = os.getloadavg()
     COMMIT["code"] = code_commit()
+    if args.rescore:
+        for key, row in list(scenes.items()):
+            if row["family"] in args.families and row["seed"] in args.seeds:
+                run_dir = args.work / "runs" / f"{key}_{'fast' if fast else 'full'}"
+                if (run_dir / "metrics_paraphrases.json").is_file():
+                    scenes[key] = rescore(row, run_dir)
+                else:
+                    print(f"{key}: no {run_dir}/metrics_paraphrases.json: row left as it was")
+        args.families = []  # nothing to fit
     for family in args.families:
         for seed in args.seeds:
             key = f"{family}_s{seed}"

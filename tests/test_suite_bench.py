@@ -85,3 +85,34 @@ def test_write_results_means_per_seed_and_fast_minus_full(sb, tmp_path: Path) ->
     # fast minus full on the two scenes both ran: (0.8 - 0.9 + 0.7 - 0.7) / 2
     assert out["fast_minus_full"]["scenes"] == ["a_s11", "a_s12"]
     assert out["fast_minus_full"]["paraphrases_saaf_miou"] == pytest.approx(-0.05)
+
+
+def test_iou0_queries_name_the_track_their_mask_came_from(sb) -> None:
+    answers = [
+        {"text": "the citrus", "flagged": False, "track": 7},
+        {"text": "the cup", "flagged": True, "track": None},
+        {"text": "the fruit", "flagged": False, "track": 2},
+        {"text": "the pear", "flagged": False, "track": 3},
+    ]
+    metrics = {
+        "queries": [{"text": a["text"], "ambiguous": False} for a in answers],
+        "specific": [a["text"] for a in answers],
+        "track_to_gt": {"2": 5, "3": 4, "7": 0},
+        "methods": {
+            "saaf": {
+                "miou": 0.25,
+                "per_query_iou": {"the citrus": 0.0, "the cup": 0.0, "the fruit": 0.0, "the pear": 1.0},
+                "ambiguity": {"auroc": None, "accuracy": 1.0},
+                "clarification_recall": None,
+                "answers": answers,
+            }
+        },
+    }
+    out = sb.query_set_metrics(metrics, {2: "object", 3: "object", 7: "background"})
+    assert out["specific_at_iou0"] == 3
+    assert out["iou0_background_track"] == 1
+    assert out["iou0_queries"] == {
+        "the citrus": "wrong region: background track 7 (ground-truth id 0)",
+        "the cup": "flagged ambiguous",
+        "the fruit": "wrong region: object track 2 (ground-truth id 5)",
+    }
