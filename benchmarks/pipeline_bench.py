@@ -1,6 +1,8 @@
 """Fit + eval on three synthetic seeds (offline preset, held-out views) -> results/pipeline_bench.json.
 
-Run: .venv/bin/python benchmarks/pipeline_bench.py [--fast] [--seeds 0 1 2] [--work DIR]
+Run: .venv/bin/python benchmarks/pipeline_bench.py [--fast] [--seeds 0 1 2] [--work DIR] [--out FILE]
+[--ae-epochs N] (an autoencoder epoch count other than the preset's, for A/B runs in the same work folder:
+only the autoencoder, the field and eval rerun).
 Prints a markdown table (per seed and mean) for the README, including the LangSplat-style / SaaF latency
 ratio. The offline preset SIMULATES the image encoder: these figures measure everything around the models.
 """
@@ -12,12 +14,14 @@ import json
 import os
 import platform
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from saaf.app.fit import fit
+from saaf.app.presets import preset_config
 from saaf.eval.evaluate import EvalConfig, run_eval
 from saaf.io import read_json, write_json
 from saaf.pipeline import Run
@@ -42,12 +46,15 @@ COLUMNS = [
 ]
 
 
-def bench_seed(seed: int, work: Path, fast: bool) -> dict:
+def bench_seed(seed: int, work: Path, fast: bool, ae_epochs: int | None = None) -> dict:
     scene = work / f"scene_{seed}"
     if not (scene / "transforms.json").is_file():
         synthesize(scene, seed=seed)
+    cfg = preset_config("offline", fast)
+    if ae_epochs is not None:
+        cfg = replace(cfg, autoencoder=replace(cfg.autoencoder, epochs=ae_epochs))
     t0 = time.perf_counter()
-    results = fit(scene, work / f"run_{seed}", preset="offline", fast=fast)
+    results = fit(scene, work / f"run_{seed}", config=cfg)
     fit_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     res = run_eval(Run.open(work / f"run_{seed}"), EvalConfig())
@@ -78,6 +85,7 @@ def bench_seed(seed: int, work: Path, fast: bool) -> dict:
         "latency_ratio_without_text": lat["ratio_without_text"],
         "latency_ms": lat,
         "stage_seconds": {r.name: round(r.seconds, 1) for r in results},
+        "stage_skipped": [r.name for r in results if r.skipped],
         "fit_seconds": fit_s,
         "eval_seconds": eval_s,
     }
@@ -102,21 +110,28 @@ def main() -> None:
     ap.add_argument(
         "--work", type=Path, default=ROOT / "results" / "tmp" / "pipeline", help="scenes and runs go here"
     )
+    ap.add_argument(
+        "--out", type=Path, default=ROOT / "results" / "pipeline_bench.json", help="results JSON to write"
+    )
+    ap.add_argument("--ae-epochs", type=int, default=None, help="autoencoder epochs (default: the preset's)")
     args = ap.parse_args()
     args.work.mkdir(parents=True, exist_ok=True)
     rows = []
     for s in args.seeds:
-        rows.append(bench_seed(s, args.work, args.fast))
-        write_results(rows, args.fast)  # after every seed, so that an interrupted run keeps what it measured
+        rows.append(bench_seed(s, args.work, args.fast, args.ae_epochs))
+        # after every seed, so that an interrupted run keeps what it measured
+        write_results(rows, args.fast, args.out, args.ae_epochs)
 
 
-def write_results(rows: list[dict], fast: bool) -> None:
+def write_results(rows: list[dict], fast: bool, path: Path, ae_epochs: int | None = None) -> None:
     mean = {"seed": "mean"}
     for _, k in COLUMNS:
         mean[k] = float(np.nanmean([r[k] for r in rows]))
     out = {
         "benchmark": "pipeline_bench",
         "preset": "offline (SIMULATED image encoder)" + (" fast" if fast else ""),
+        "autoencoder_epochs": ae_epochs if ae_epochs is not None else "preset",
+        "load_avg_at_end": [round(x, 2) for x in os.getloadavg()],
         "views": "held-out (every 8th)",
         "machine": {
             "platform": platform.platform(),
@@ -124,7 +139,7 @@ def write_results(rows: list[dict], fast: bool) -> None:
             "torch_threads": torch.get_num_threads(),
             "torch": torch.__version__,
         },
-        "date": time.strftime("%Y-%m-%d"),
+        "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
         "seeds": rows,
         "mean": mean,
         "checks": {
@@ -133,7 +148,7 @@ def write_results(rows: list[dict], fast: bool) -> None:
             "auroc_ge_0.9_every_seed": all(r["auroc"] >= 0.9 for r in rows),
         },
     }
-    write_json(ROOT / "results" / "pipeline_bench.json", out)
+    write_json(path, out)
     print(markdown(rows, mean))
     print(json.dumps(out["checks"]))
 
