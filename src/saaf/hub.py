@@ -12,7 +12,7 @@ from __future__ import annotations
 import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 from saaf.errors import SaafError
 from saaf.io import file_hash, read_json
@@ -23,6 +23,36 @@ WEIGHT_SUFFIXES = (".safetensors", ".bin")
 # versions; anything more means another architecture or a partial checkpoint.
 KEY_TOLERANCE = 4
 DTYPES = ("float32", "float16", "bfloat16")
+
+
+@dataclass
+class CheckpointConfig:
+    """Which transformers checkpoint a backend loads and where it runs: the settings every model-backed
+    backend shares (``ClipConfig`` and ``Sam2Config`` extend it, each with its own default ``model``).
+
+    Attributes:
+        model: hub id (downloaded unless HF_HUB_OFFLINE is set) or local folder of a transformers
+            checkpoint.
+        revision: hub revision (branch, tag or commit) of ``model``; ignored for a local folder.
+        device: torch device ("cpu", "cuda", "cuda:1", "mps").
+        dtype: weights and activations: "float32", "float16" or "bfloat16" (half precision pays on CUDA
+            only).
+    """
+
+    option: ClassVar[str] = "model"  # the option group errors name ("clip", "sam2")
+
+    model: str = ""
+    revision: str | None = None
+    device: str = "cpu"
+    dtype: str = "float32"
+
+    def __post_init__(self) -> None:
+        if self.dtype not in DTYPES:
+            raise SaafError(
+                f"--{self.option}.dtype", f"unknown dtype '{self.dtype}'; choose one of {', '.join(DTYPES)}"
+            )
+        if not str(self.model).strip():
+            raise SaafError(f"--{self.option}.model", "is empty: give a hub id or a local folder")
 
 
 @dataclass(frozen=True)

@@ -95,6 +95,31 @@ def option_name(field: str) -> str:
     return "--" + field.replace("_", "-")
 
 
+def check_fields(cfg: Any, option: Callable[[str], str] = option_name, lo: float | None = None) -> None:
+    """:func:`check_range` on every ``int`` and ``float`` field of a config dataclass, with the bounds its
+    field metadata declares (``field(default=..., metadata={"lo": 1})``: keys ``lo``, ``hi``, ``above``;
+    ``lo`` defaults to ``lo``), whole numbers for ``int`` fields; then each such field gets one spelling
+    (``16.0`` -> ``16``, ``0`` -> ``0.0``), so that equal values give one stage digest. ``option(name)``
+    spells a field in errors. The bounds sit beside the field they bound instead of in name lists."""
+    import dataclasses
+
+    for f in dataclasses.fields(cfg):
+        kind = f.type if isinstance(f.type, str) else getattr(f.type, "__name__", "")
+        value = getattr(cfg, f.name)
+        if kind not in ("int", "float") or value is None:
+            continue
+        bounds = {"lo": lo, **f.metadata}
+        check_range(
+            option(f.name),
+            value,
+            bounds["lo"],
+            bounds.get("hi"),
+            above=bounds.get("above"),
+            integer=kind == "int",
+        )
+        setattr(cfg, f.name, int(value) if kind == "int" else float(value))
+
+
 def artifact_hashes(folder: str | Path) -> dict[str, str]:
     """sha1 of every file under ``folder`` by relative path: what a stage wrote, to tell later whether
     its artifacts are still the ones it wrote (a truncated or edited file changes its hash)."""

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import torch
@@ -17,7 +17,7 @@ import torch
 from saaf.encode.base import Crop, Encoder, l2_normalise
 from saaf.encode.crops import square_crop
 from saaf.errors import SaafError
-from saaf.hub import DTYPES
+from saaf.hub import CheckpointConfig
 
 # ViT-B/16, 512-d, in transformers format. LangSplat's OpenCLIP ViT-B/16 LAION-2B weights
 # (laion/CLIP-ViT-B-16-laion2B-s34B-b88K) load only if their repo carries transformers files; saaf checks
@@ -27,29 +27,17 @@ CLIP_MODEL_TYPES = ("clip",)
 
 
 @dataclass
-class ClipConfig:
-    """The CLIP encoder's checkpoint and where it runs.
+class ClipConfig(CheckpointConfig):
+    """The CLIP encoder's checkpoint and where it runs (revision, device, dtype: ``CheckpointConfig``).
 
     Attributes:
         model: hub id (downloaded unless HF_HUB_OFFLINE is set) or local folder of a transformers CLIP
             checkpoint (config.json with model_type "clip", weights, tokenizer and preprocessor files).
-        revision: hub revision (branch, tag or commit) of ``model``; ignored for a local folder.
-        device: torch device ("cpu", "cuda", "cuda:1", "mps").
-        dtype: "float32", "float16" or "bfloat16" (half precision pays on CUDA only).
     """
 
-    model: str = DEFAULT_CLIP_MODEL
-    revision: str | None = None
-    device: str = "cpu"
-    dtype: str = "float32"
+    option: ClassVar[str] = "clip"
 
-    def __post_init__(self) -> None:
-        if self.dtype not in DTYPES:
-            raise SaafError(
-                "--clip.dtype", f"unknown dtype '{self.dtype}'; choose one of {', '.join(DTYPES)}"
-            )
-        if not str(self.model).strip():
-            raise SaafError("--clip.model", "is empty: give a hub id or a local folder")
+    model: str = DEFAULT_CLIP_MODEL
 
 
 def clip_checkpoint(cfg: ClipConfig):

@@ -76,17 +76,9 @@ class SimulatedSettings:
     background_text: str = "a plain background surface"
 
     def __post_init__(self) -> None:
-        from saaf.pipeline import check_range
+        from saaf.pipeline import check_fields
 
-        for f in fields(self):
-            value = getattr(self, f.name)
-            if f.type in ("int", "float"):
-                bounds = {"lo": 0.0, **f.metadata}
-                check_range(
-                    f"--simulated {f.name}", value, bounds["lo"], bounds.get("hi"), above=bounds.get("above")
-                )
-                # One spelling per value in features.json: noise 2 and 2.0 are the same setting.
-                setattr(self, f.name, int(value) if f.type == "int" else float(value))
+        check_fields(self, lambda name: f"--simulated {name}", lo=0.0)
         if self.text_cache is not None:
             self.text_cache = str(self.text_cache)
         self.background_text = str(self.background_text)

@@ -19,13 +19,14 @@ from __future__ import annotations
 
 import hashlib
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 
 from saaf.errors import SaafError
+from saaf.hub import CheckpointConfig
 from saaf.io import read_npz, write_npz
 from saaf.scene.camera import Camera
 from saaf.track.base import FrameData, Masks, Propagator, Segmenter
@@ -42,15 +43,13 @@ SAM2_MODEL_TYPES = ("sam2_video",)
 
 
 @dataclass
-class Sam2Config:
-    """SAM2 backend options (transformers ``Sam2Model`` / ``Sam2VideoModel``, one checkpoint for both).
+class Sam2Config(CheckpointConfig):
+    """SAM2 backend options (transformers ``Sam2Model`` / ``Sam2VideoModel``, one checkpoint for both;
+    revision, device and dtype: ``CheckpointConfig``). Each number's bounds sit in its field's metadata.
 
     Attributes:
         model: hub id (downloaded unless HF_HUB_OFFLINE is set) or local folder of a transformers SAM2
             video checkpoint (config.json with model_type "sam2_video"), e.g. facebook/sam2.1-hiera-tiny.
-        revision: hub revision (branch, tag or commit) of ``model``; ignored for a local folder.
-        device: torch device ("cpu", "cuda", "cuda:1").
-        dtype: weights and activations: "float32", "float16" or "bfloat16" (half precision on CUDA only).
         points_per_side: automatic masks are prompted from a points_per_side x points_per_side grid.
         points_per_batch: grid prompts decoded per forward pass (memory vs speed).
         pred_iou_thresh: keep automatic masks whose predicted IoU is at least this.
@@ -64,36 +63,25 @@ class Sam2Config:
         vision_cache: frames whose image encodings the video session keeps (each a few MB at 1024 px).
     """
 
+    option: ClassVar[str] = "sam2"
+
     model: str = "facebook/sam2.1-hiera-tiny"
-    revision: str | None = None
-    device: str = "cpu"
-    dtype: str = "float32"
-    points_per_side: int = 16
-    points_per_batch: int = 64
+    points_per_side: int = field(default=16, metadata={"lo": 1})
+    points_per_batch: int = field(default=64, metadata={"lo": 1})
+    # Thresholds may be any finite number (a NaN would silently keep no mask, or every duplicate).
     pred_iou_thresh: float = 0.7
     mask_threshold: float = 0.0
-    dedupe_iou: float = 0.7
-    min_mask_area: float = 0.001
-    max_proposals: int = 24
+    dedupe_iou: float = field(default=0.7, metadata={"lo": 0})
+    min_mask_area: float = field(default=0.001, metadata={"lo": 0, "hi": 1})
+    max_proposals: int = field(default=24, metadata={"lo": 1})
     skip_covered: bool = True
-    vision_cache: int = 6
+    vision_cache: int = field(default=6, metadata={"lo": 1})
 
     def __post_init__(self) -> None:
-        from saaf.hub import DTYPES
-        from saaf.pipeline import check_range, option_name
+        from saaf.pipeline import check_fields, option_name
 
-        for name in ("points_per_side", "points_per_batch", "max_proposals", "vision_cache"):
-            check_range(option_name(f"sam2.{name}"), getattr(self, name), 1, integer=True)
-        # Thresholds may be any finite number (a NaN would silently keep no mask, or every duplicate).
-        check_range(option_name("sam2.pred_iou_thresh"), self.pred_iou_thresh)
-        check_range(option_name("sam2.mask_threshold"), self.mask_threshold)
-        check_range(option_name("sam2.dedupe_iou"), self.dedupe_iou, 0)
-        check_range(option_name("sam2.min_mask_area"), self.min_mask_area, 0, 1)
-        if self.dtype not in DTYPES:
-            raise SaafError("sam2.dtype", f"unknown dtype '{self.dtype}'; choose one of {', '.join(DTYPES)}")
-        # One spelling per value in the stage digest: 0 and 0.0 must not rerun the stage.
-        for name in ("pred_iou_thresh", "mask_threshold", "dedupe_iou", "min_mask_area"):
-            setattr(self, name, float(getattr(self, name)))
+        super().__post_init__()
+        check_fields(self, lambda name: option_name(f"sam2.{name}"))
 
 
 def _input_size(model) -> int:
