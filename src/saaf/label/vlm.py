@@ -17,7 +17,7 @@ from saaf.errors import SaafError
 from saaf.label.base import LEVELS, Label, Labeller, TrackViews, dedupe
 from saaf.label.collage import make_collage, pick_frames, png_data_url
 from saaf.label.prompts import AMBIGUOUS_PROMPT, JSON_INSTRUCTION, LABEL_PROMPT, PROMPT_VERSION, USER_TEXT
-from saaf.pipeline import check_range, option_name
+from saaf.pipeline import check_fields, option_name
 
 log = logging.getLogger(__name__)
 
@@ -71,18 +71,14 @@ class HttpConfig:
             server's Retry-After; 429s do not use up ``retries``.
     """
 
-    timeout: float = 120.0
+    timeout: float = field(default=120.0, metadata={"above": 0.0})
     retries: int = 3
     backoff: float = 1.0
     rate_limit_wait: float = 600.0
 
     def __post_init__(self) -> None:
-        check_range(option_name("vlm.http.retries"), self.retries, 0, integer=True)
-        check_range(option_name("vlm.http.timeout"), self.timeout, above=0)
-        for name in ("timeout", "backoff", "rate_limit_wait"):
-            check_range(option_name(f"vlm.http.{name}"), getattr(self, name), 0)
-            # One spelling per value in the stage digest: timeout 10 and 10.0 must not rerun the stage.
-            setattr(self, name, float(getattr(self, name)))
+        # Every number >= 0 unless its field says otherwise; timeout 10 and 10.0 are one digest.
+        check_fields(self, lambda name: option_name(f"vlm.http.{name}"), lo=0.0)
 
 
 @dataclass
@@ -106,18 +102,15 @@ class VlmConfig:
     base_url: str | None = None
     model: str | None = None
     api_key_env: str = "OPENAI_API_KEY"
-    num_frames: int = 4
-    pool: int = 8
-    tile: int = 256
+    num_frames: int = field(default=4, metadata={"lo": 1})
+    pool: int = field(default=8, metadata={"lo": 1})
+    tile: int = field(default=256, metadata={"lo": 1})
     http: HttpConfig = field(default_factory=HttpConfig)
     temperature: float = 0.7
     json_mode: bool = True
 
     def __post_init__(self) -> None:
-        for name in ("num_frames", "pool", "tile"):
-            check_range(option_name(f"vlm.{name}"), getattr(self, name), 1, integer=True)
-        check_range(option_name("vlm.temperature"), self.temperature, 0)
-        self.temperature = float(self.temperature)  # one spelling per value in the stage digest
+        check_fields(self, lambda name: option_name(f"vlm.{name}"), lo=0.0)
         if self.base_url is not None and not str(self.base_url).startswith(("http://", "https://")):
             raise SaafError(option_name("vlm.base_url"), f"must be an http(s) URL, got {self.base_url!r}")
 
