@@ -15,6 +15,7 @@ Hardening (each limit is stated in the OpenAPI schema, so that clients and fuzze
   refuses to bind beyond loopback without one.
 """
 
+import dataclasses
 import gc
 import io
 import ipaddress
@@ -33,12 +34,13 @@ from dataclasses import dataclass
 from typing import Annotated, Any, Literal
 
 import numpy as np
-from fastapi import Depends, FastAPI, HTTPException, Path, Query, Request
+from fastapi import APIRouter, Depends, FastAPI, HTTPException, Path, Query, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, field_validator
 
+from saaf.app.serve_config import ServeConfig, check_config
 from saaf.errors import SaafError
 from saaf.pipeline import Run
 from saaf.query.dialogue import Dialogue, Turn
@@ -53,6 +55,10 @@ SESSION_ID_PATTERN = r"^[0-9a-f]{32}$"  # secrets.token_hex(16)
 # counts \x1c-\x1f and \x85) and the ECMA-262 regexes of JSON Schema clients (which count \ufeff): the
 # fuzzer sent "\x85" as valid and got a 422. Listed, it means the same in both engines.
 TEXT_PATTERN = r"[^\t-\r\x1c-\x20\x85\xa0\u1680\u2000-\u200a\u2028\u2029\u202f\u205f\u3000]"
+
+
+def _config(config: ServeConfig | None, settings: dict[str, Any]) -> ServeConfig:
+    return dataclasses.replace(config or ServeConfig(), **settings)
 
 
 # ---- schema of requests and responses --------------------------------------------------------------
@@ -388,41 +394,129 @@ def _turn_json(sid: str | None, turn: Turn, prefix: str) -> dict[str, Any]:
     return body
 
 
-def create_app(
-    field: LanguageField,
-    session_ttl: float = 600.0,
-    max_sessions: int = 1000,
-    max_body: int = 64 * 1024,
-    per_client: int = 32,
-    token: str | None = None,
-) -> FastAPI:
-    """The FastAPI app serving ``field``. Field computations are serialised by one lock (torch renders and
-    the feature-map cache are not shared safely between threads); sessions have their own lock."""
-    from saaf.pipeline import check_range
+@dataclass
+class _Loaded:
+    field: LanguageField
+    lock: threading.Lock  # computations on one field are serialised (see create_app)
+    num_views: int
+    track_ids: set[int]
 
-    check_range("--session-ttl", session_ttl, above=0)
-    check_range("max_sessions", max_sessions, 1, integer=True)
-    check_range("per_client", per_client, 1, integer=True)
-    check_range("max_body", max_body, 1, integer=True)
-    if token is not None and not token.strip():
-        raise SaafError("--token", "must not be empty")
+
+@dataclass
+class _At:
+    """The scene a request of the scene routes is about: ``load()`` its field (loading it on first use),
+    ``check()`` that it exists without loading it (404), its ``id`` (None in the one-run app) and the
+    ``prefix`` its routes are mounted under."""
+
+    id: str | None
+    prefix: str
+    load: Callable[[], _Loaded]
+    check: Callable[[], Any] = lambda: None
+
+
+def _new_app(description: str, config: ServeConfig) -> tuple[FastAPI, Sessions, list[Any], tuple[int, ...]]:
+    """A hardened app (see :func:`_harden`) and its sessions, after checking the settings; also the
+    dependencies of a guarded route and the extra status it may answer."""
+    check_config(config)
+    app = FastAPI(title="saaf", description=description, version="1")
+    guarded, auth = _harden(app, config.max_body, config.token)
+    return app, Sessions(config.session_ttl, config.max_sessions, config.per_client), guarded, auth
+
+
+def _no_view(scene_id: str | None, view: int, num_views: int) -> HTTPException:
+    """The 404 of a view index past this scene's views (the schema cannot bound it: scenes differ)."""
+    scene = "this scene" if scene_id is None else f"scene {scene_id!r}"
+    return HTTPException(404, f"{scene} has views 0..{num_views - 1}, not {view}")
+
+
+def _scene_routes(
+    at: Callable[..., _At],
+    sessions: Sessions,
+    num_views: int | None,
+    guarded: list[Any],
+    auth: tuple[int, ...],
+    scene_errors: dict[int | str, dict[str, Any]],
+) -> APIRouter:
+    """POST /query, POST /clarify and GET /views/{view}.png, declared once for both apps: the one-run app
+    mounts them at its root, the many-run app under /scenes/{scene_id}. ``at`` is the dependency that
+    names a request's scene; ``num_views`` bounds the view in the schema where every request has the
+    same scene (None: checked per scene); ``scene_errors`` are the responses the scene adds (404, 503)."""
+    QueryRequest, ClarifyRequest = _request_models(num_views)
+    views = "0..views-1 of the scene" if num_views is None else f"0..{num_views - 1}"
+    router = APIRouter(dependencies=guarded)
+
+    @router.post(
+        "/query",
+        response_model=TurnOut,
+        responses={**_errors(400, 413, 422, 429, 503, *auth), **scene_errors},
+    )
+    def query(req: QueryRequest, request: Request, scene: _At = Depends(at)) -> dict[str, Any]:  # type: ignore[valid-type]
+        """Answer a query. An ambiguous one returns a clarification question, the candidates and the
+        session id to reply to with /clarify; a specific one is answered at once, with no session."""
+        item = scene.load()
+        if req.view is not None and req.view >= item.num_views:
+            raise _no_view(scene.id, req.view, item.num_views)
+        dialogue = Dialogue(item.field, view=req.view)
+        with item.lock:
+            turn = dialogue.say(req.text)
+        sid = sessions.new(dialogue, _client_of(request), turn, scene.id) if turn.kind == "question" else None
+        return _turn_json(sid, turn, scene.prefix)
+
+    @router.post(
+        "/clarify", response_model=TurnOut, responses={**_errors(400, 404, 413, 422, *auth), **scene_errors}
+    )
+    def clarify(req: ClarifyRequest, scene: _At = Depends(at)) -> dict[str, Any]:  # type: ignore[valid-type]
+        """Reply to the pending question of a session (a number, a label, or a description). The session
+        closes when the reply is answered (``session_id`` null); a reply that leads to another question
+        keeps it open."""
+        scene.check()
+        sess = sessions.get(req.session_id, scene.id)
+        item = scene.load()  # the session's field is the scene's (reused, never loaded twice)
+        with item.lock:
+            turn = sess.dialogue.say(req.reply)
+        sess.last = turn
+        if turn.kind != "question":  # answered or cancelled: the session's slot is free again
+            sessions.close(req.session_id)
+            return _turn_json(None, turn, scene.prefix)
+        return _turn_json(req.session_id, turn, scene.prefix)
+
+    @router.get(
+        "/views/{view}.png",
+        response_class=Response,
+        responses={
+            200: {"content": {"image/png": {}}, "description": "The rendered view."},
+            **_errors(404, 422, *auth),
+            **scene_errors,
+        },
+    )
+    def view_png(
+        scene: _At = Depends(at),
+        view: int = Path(
+            ..., ge=0, le=None if num_views is None else num_views - 1, description=f"View index {views}."
+        ),
+        track_id: int | None = Query(None, ge=0, description="Overlay this track's mask."),
+    ) -> Response:
+        """The rendered view, with a track's mask overlaid when ``track_id`` is given."""
+        item = scene.load()
+        if view >= item.num_views:
+            raise _no_view(scene.id, view, item.num_views)
+        return _view_png(item.field, item.lock, item.track_ids, view, track_id)
+
+    return router
+
+
+def create_app(field: LanguageField, /, config: ServeConfig | None = None, **settings: Any) -> FastAPI:
+    """The FastAPI app serving ``field``. Field computations are serialised by one lock (torch renders and
+    the feature-map cache are not shared safely between threads); sessions have their own lock.
+    ``config`` (default ``ServeConfig()``) gives the limits and the token; ``settings`` replace single
+    fields of it (``create_app(field, token="t")``)."""
+    description = "Ambiguity-aware 3D object retrieval on a Gaussian-splatting language field."
+    app, sessions, guarded, auth = _new_app(description, _config(config, settings))
     num_views = len(field.scene.frames)
     if num_views < 1:
         raise SaafError("field", "the scene has no views")
-    QueryRequest, ClarifyRequest = _request_models(num_views)
-    track_ids = {int(t) for t in field.track_ids}
-
-    app = FastAPI(
-        title="saaf",
-        description="Ambiguity-aware 3D object retrieval on a Gaussian-splatting language field.",
-        version="1",
-    )
-    guarded, auth = _harden(app, max_body, token)
-    sessions = Sessions(session_ttl, max_sessions, per_client)
-    field_lock = threading.Lock()
-
-    def turn_json(sid: str | None, turn: Turn) -> dict[str, Any]:
-        return _turn_json(sid, turn, "")
+    item = _Loaded(field, threading.Lock(), num_views, {int(t) for t in field.track_ids})
+    scene = _At(None, "", lambda: item)
 
     @app.get("/health", response_model=HealthOut)
     def health() -> dict[str, Any]:
@@ -430,59 +524,13 @@ def create_app(
         return {
             "status": "ok",
             "views": num_views,
-            "tracks": len(track_ids),
+            "tracks": len(item.track_ids),
             "gaussians": int(len(field.features)),
             "sessions": len(sessions),
             "simulated_encoder": bool(getattr(field.encoder, "simulated", False)),
         }
 
-    @app.post(
-        "/query",
-        response_model=TurnOut,
-        dependencies=guarded,
-        responses=_errors(400, 413, 422, 429, 503, *auth),
-    )
-    def query(req: QueryRequest, request: Request) -> dict[str, Any]:  # type: ignore[valid-type]
-        """Answer a query. An ambiguous one returns a clarification question, the candidates and the
-        session id to reply to with /clarify; a specific one is answered at once, with no session."""
-        dialogue = Dialogue(field, view=req.view)
-        with field_lock:
-            turn = dialogue.say(req.text)
-        sid = sessions.new(dialogue, _client_of(request), turn) if turn.kind == "question" else None
-        return turn_json(sid, turn)
-
-    @app.post(
-        "/clarify", response_model=TurnOut, dependencies=guarded, responses=_errors(400, 404, 413, 422, *auth)
-    )
-    def clarify(req: ClarifyRequest) -> dict[str, Any]:  # type: ignore[valid-type]
-        """Reply to the pending question of a session (a number, a label, or a description). The session
-        closes when the reply is answered (``session_id`` null); a reply that leads to another question
-        keeps it open."""
-        sess = sessions.get(req.session_id)
-        with field_lock:
-            turn = sess.dialogue.say(req.reply)
-        sess.last = turn
-        if turn.kind != "question":  # answered or cancelled: the session's slot is free again
-            sessions.close(req.session_id)
-            return turn_json(None, turn)
-        return turn_json(req.session_id, turn)
-
-    @app.get(
-        "/views/{view}.png",
-        response_class=Response,
-        dependencies=guarded,
-        responses={
-            200: {"content": {"image/png": {}}, "description": "The rendered view."},
-            **_errors(404, 422, *auth),
-        },
-    )
-    def view_png(
-        view: int = Path(..., ge=0, le=num_views - 1, description=f"View index 0..{num_views - 1}."),
-        track_id: int | None = Query(None, ge=0, description="Overlay this track's mask."),
-    ) -> Response:
-        """The rendered view, with a track's mask overlaid when ``track_id`` is given."""
-        return _view_png(field, field_lock, track_ids, view, track_id)
-
+    app.include_router(_scene_routes(lambda: scene, sessions, num_views, guarded, auth, {}))
     return app
 
 
@@ -532,14 +580,6 @@ def find_runs(root: str | pathlib.Path, field: str = "field") -> dict[str, pathl
             continue
         dirs[:] = sorted(x for x in dirs if not x.startswith("."))
     return found
-
-
-@dataclass
-class _Loaded:
-    field: LanguageField
-    lock: threading.Lock  # computations on one field are serialised (see create_app)
-    num_views: int
-    track_ids: set[int]
 
 
 class RunCache:
@@ -671,43 +711,23 @@ class RunCache:
             return item
 
 
-def _no_view(scene_id: str, view: int, num_views: int) -> HTTPException:
-    """The 404 of a view index past this scene's views (the schema cannot bound it: scenes differ)."""
-    return HTTPException(404, f"scene {scene_id!r} has views 0..{num_views - 1}, not {view}")
-
-
-def create_runs_app(
-    runs: RunCache,
-    session_ttl: float = 600.0,
-    max_sessions: int = 1000,
-    max_body: int = 64 * 1024,
-    per_client: int = 32,
-    token: str | None = None,
-) -> FastAPI:
+def create_runs_app(runs: RunCache, /, config: ServeConfig | None = None, **settings: Any) -> FastAPI:
     """The FastAPI app serving every run of ``runs``: GET /scenes, and per scene POST
-    /scenes/{id}/query, POST /scenes/{id}/clarify and GET /scenes/{id}/views/{i}.png with the bodies of
-    the one-run app. Sessions belong to their scene; the limits and the token are those of the one-run
-    app (:func:`create_app`)."""
-    from saaf.pipeline import check_range
+    /scenes/{id}/query, POST /scenes/{id}/clarify and GET /scenes/{id}/views/{i}.png, the one-run app's
+    routes (:func:`_scene_routes`). Sessions belong to their scene; the limits and the token are those of
+    the one-run app (:func:`create_app`)."""
+    description = "Ambiguity-aware 3D object retrieval on many Gaussian-splatting language fields."
+    app, sessions, guarded, auth = _new_app(description, _config(config, settings))
+    scene_errors = {
+        404: {"model": ErrorBody, "description": "Unknown scene, or view, session or track of it."},
+        503: {"model": ErrorBody, "description": "The scene's run cannot be loaded, or too many dialogue "
+              "sessions are open."},
+    }  # fmt: skip
 
-    check_range("--session-ttl", session_ttl, above=0)
-    check_range("max_sessions", max_sessions, 1, integer=True)
-    check_range("per_client", per_client, 1, integer=True)
-    check_range("max_body", max_body, 1, integer=True)
-    if token is not None and not token.strip():
-        raise SaafError("--token", "must not be empty")
-    QueryRequest, ClarifyRequest = _request_models(None)
-    app = FastAPI(
-        title="saaf",
-        description="Ambiguity-aware 3D object retrieval on many Gaussian-splatting language fields.",
-        version="1",
-    )
-    guarded, auth = _harden(app, max_body, token)
-    sessions = Sessions(session_ttl, max_sessions, per_client)
-    scene_path = Path(..., description="A scene id from GET /scenes.")
-    unknown = {404: {"model": ErrorBody, "description": "Unknown scene, or view, session or track of it."}}
-    unloadable = {503: {"model": ErrorBody, "description": "The scene's run cannot be loaded, or too "
-                        "many dialogue sessions are open."}}  # fmt: skip
+    def at(scene_id: str = Path(..., description="A scene id from GET /scenes.")) -> _At:
+        return _At(
+            scene_id, f"/scenes/{scene_id}", lambda: runs.get(scene_id), lambda: runs.path_of(scene_id)
+        )
 
     @app.get("/health", response_model=FleetHealthOut)
     def health() -> dict[str, Any]:
@@ -735,69 +755,8 @@ def create_runs_app(
                 log.warning("scene %s left out of /scenes: %s", sid, e)
         return {"scenes": out}
 
-    @app.post(
-        "/scenes/{scene_id:path}/query",
-        response_model=TurnOut,
-        dependencies=guarded,
-        responses={**_errors(400, 413, 422, 429, *auth), **unknown, **unloadable},
-    )
-    def query(
-        req: QueryRequest,  # type: ignore[valid-type]
-        request: Request,
-        scene_id: str = scene_path,
-    ) -> dict[str, Any]:
-        """Answer a query on one scene, as POST /query of a one-run server does."""
-        item = runs.get(scene_id)
-        if req.view is not None and req.view >= item.num_views:
-            raise _no_view(scene_id, req.view, item.num_views)
-        dialogue = Dialogue(item.field, view=req.view)
-        with item.lock:
-            turn = dialogue.say(req.text)
-        sid = sessions.new(dialogue, _client_of(request), turn, scene_id) if turn.kind == "question" else None
-        return _turn_json(sid, turn, f"/scenes/{scene_id}")
-
-    @app.post(
-        "/scenes/{scene_id:path}/clarify",
-        response_model=TurnOut,
-        dependencies=guarded,
-        responses={**_errors(400, 413, 422, *auth), **unknown, **unloadable},
-    )
-    def clarify(req: ClarifyRequest, scene_id: str = scene_path) -> dict[str, Any]:  # type: ignore[valid-type]
-        """Reply to the pending question of a session of this scene, as POST /clarify does."""
-        runs.path_of(scene_id)
-        sess = sessions.get(req.session_id, scene_id)
-        item = runs.get(scene_id)  # the session's field is the scene's (reused, never loaded twice)
-        with item.lock:
-            turn = sess.dialogue.say(req.reply)
-        sess.last = turn
-        prefix = f"/scenes/{scene_id}"
-        if turn.kind != "question":
-            sessions.close(req.session_id)
-            return _turn_json(None, turn, prefix)
-        return _turn_json(req.session_id, turn, prefix)
-
-    @app.get(
-        "/scenes/{scene_id:path}/views/{view}.png",
-        response_class=Response,
-        dependencies=guarded,
-        responses={
-            200: {"content": {"image/png": {}}, "description": "The rendered view."},
-            **_errors(422, *auth),
-            **unknown,
-            **unloadable,
-        },
-    )
-    def view_png(
-        scene_id: str = scene_path,
-        view: int = Path(..., ge=0, description="View index 0..views-1 of the scene."),
-        track_id: int | None = Query(None, ge=0, description="Overlay this track's mask."),
-    ) -> Response:
-        """A rendered view of the scene, with a track's mask overlaid when ``track_id`` is given."""
-        item = runs.get(scene_id)
-        if view >= item.num_views:
-            raise _no_view(scene_id, view, item.num_views)
-        return _view_png(item.field, item.lock, item.track_ids, view, track_id)
-
+    routes = _scene_routes(at, sessions, None, guarded, auth, scene_errors)
+    app.include_router(routes, prefix="/scenes/{scene_id:path}")
     return app
 
 
@@ -863,19 +822,19 @@ def resolve_token(host: str, token: str | None) -> str | None:
 
 def serve(
     field: LanguageField,
-    host: str = "127.0.0.1",
-    port: int = 8000,
-    session_ttl: float = 600.0,
-    token: str | None = None,
+    /,
+    config: ServeConfig | None = None,
     sock: socket.socket | None = None,
+    **settings: Any,
 ) -> None:
     """Run the API with uvicorn until interrupted. ``sock``: an already bound socket (from
     :func:`bind_socket`, so that the CLI reports a busy port before it prints anything else)."""
     import uvicorn
 
-    token = resolve_token(host, token)
-    app = create_app(field, session_ttl=session_ttl, token=token)
-    sock = sock or bind_socket(host, port)
+    config = _config(config, settings)
+    config = dataclasses.replace(config, token=resolve_token(config.host, config.token))
+    app = create_app(field, config)
+    sock = sock or bind_socket(config.host, config.port)
     # Lazy loads (the text encoder: 10 s; the rasterizer extension) happen here, not inside a request.
     warm = getattr(field.encoder, "encode_texts", None)
     if warm is not None:
@@ -886,20 +845,16 @@ def serve(
 
 
 def serve_runs(
-    runs: RunCache,
-    host: str = "127.0.0.1",
-    port: int = 8000,
-    session_ttl: float = 600.0,
-    token: str | None = None,
-    sock: socket.socket | None = None,
+    runs: RunCache, /, config: ServeConfig | None = None, sock: socket.socket | None = None, **settings: Any
 ) -> None:
     """Run the many-runs API (:func:`create_runs_app`) with uvicorn until interrupted; fields load on
     their first request."""
     import uvicorn
 
-    token = resolve_token(host, token)
-    app = create_runs_app(runs, session_ttl=session_ttl, token=token)
-    sock = sock or bind_socket(host, port)
+    config = _config(config, settings)
+    config = dataclasses.replace(config, token=resolve_token(config.host, config.token))
+    app = create_runs_app(runs, config)
+    sock = sock or bind_socket(config.host, config.port)
     # The C++ rasterizer is built (once per kernel version) here, not by the first requests: two requests
     # on two scenes at once each started the ~30 s build, and nothing was answered meanwhile.
     try:
