@@ -1,14 +1,15 @@
 """A/B of the query-side decision on fitted suite runs, without refitting (results/suite_bench_fast_ab.json).
 
-Run: .venv/bin/python benchmarks/suite_ab.py --work /tmp/x/suite [--scenes apples_mugs_s11 ...]
+Run: .venv/bin/python benchmarks/suite_ab.py --work /tmp/x/suite [--preset full] [--scenes KEY ...]
 
 ``benchmarks/suite_bench.py`` fits and evaluates; this script takes the run folders it left in ``--work``
 (``runs/<scene>_fast``, with ``queries/<scene>.json`` the paraphrases it resolved) and answers every query
-of both query sets under each ``LanguageField`` setting of ``VARIANTS`` on the same fit: ambiguity
-accuracy, clarification recall and the SaaF mIoU of specific queries on the held-out views, through the
-evaluation protocol (``saaf.eval.protocol``: views, per-view IoU, view mean). Only the query side differs
-between variants, so a difference is the decision's, never the fit's. The offline preset SIMULATES the
-image encoder.
+of both query sets under each ``LanguageField`` setting of ``VARIANTS`` on the same fit: ambiguity AUROC (of
+the score each answer carries) and accuracy, precision and recall of the ambiguous verdict, clarification
+recall and precision (the true objects among an ambiguous query's candidates), and the SaaF mIoU of specific
+queries on the held-out views, through the evaluation protocol (``saaf.eval.protocol``: views, per-view IoU,
+view mean). Only the query side differs between variants, so a difference is the decision's, never the
+fit's. The offline preset SIMULATES the image encoder.
 """
 
 from __future__ import annotations
@@ -35,16 +36,33 @@ from saaf.io import write_json
 from saaf.pipeline import Run
 from saaf.query import LanguageField
 from saaf.query.boxes import cosine_to
+from saaf.space.calibrate import auroc
 from saaf.track import TrackSet
 
 ROOT = Path(__file__).resolve().parent
-# name -> (retrieve_with, ask_one): "paper" is the paper's reading of a specific answer and its verdict.
-VARIANTS: dict[str, tuple[str, bool]] = {
-    "paper": ("query", True),
-    "one_candidate": ("query", False),
-    "target": ("target", True),
-    "saaf": ("target", False),
+# name -> LanguageField settings. "paper": the paper's reading of a specific answer (the query's own code)
+# and its verdict (the space's scorer alone, kept when the labels offer one object); "saaf_scorer": saaf's
+# retrieval and one-candidate rule with the scorer alone; "saaf": the defaults, the fused decision
+# (saaf.query.ambiguity).
+VARIANTS: dict[str, dict[str, Any]] = {
+    "paper": {"retrieve_with": "query", "ask_one": True, "decision": "scorer"},
+    "saaf_scorer": {"retrieve_with": "target", "ask_one": False, "decision": "scorer"},
+    "saaf": {"retrieve_with": "target", "ask_one": False, "decision": "fused"},
 }
+METRICS = (
+    "saaf_miou",
+    "auroc",
+    "ambiguity_accuracy",
+    "flag_precision",
+    "flag_recall",
+    "clarification_recall",
+    "clarification_precision",
+    "specific_at_iou0",
+)
+
+
+def _mean(values: list[float]) -> float:
+    return float(np.mean(values)) if values else float("nan")
 
 
 def score_set(lf: LanguageField, scene, queries, views: list[int], gt_of: dict[int, int]) -> dict[str, Any]:
@@ -54,8 +72,9 @@ def score_set(lf: LanguageField, scene, queries, views: list[int], gt_of: dict[i
     specific = specific_indices(queries)
     fmaps = {v: lf.render_view(v)[0] for v in views}
     out: dict[str, Any] = {}
-    for name, (retrieve_with, ask_one) in VARIANTS.items():
-        lf.retrieve_with, lf.ask_one = retrieve_with, ask_one
+    for name, setting in VARIANTS.items():
+        for k, v in setting.items():
+            setattr(lf, k, v)
         answers = [
             lf.query_code(c, None, text=q.text, feature=f)
             for c, q, f in zip(codes, queries, feats, strict=True)
@@ -70,18 +89,21 @@ def score_set(lf: LanguageField, scene, queries, views: list[int], gt_of: dict[i
             return cos > lf.tau, cos
 
         iou, _, _ = score_views(scene, views, queries, specific, predict, 20)
-        recall = [
-            len({gt_of.get(c.track_id, 0) for c in a.candidates} & set(q.ids)) / len(q.ids)
-            for a, q in zip(answers, queries, strict=True)
-            if q.ambiguous
+        pairs = list(zip(answers, queries, strict=True))
+        offered = [
+            ({gt_of.get(c.track_id, 0) for c in a.candidates}, set(q.ids)) for a, q in pairs if q.ambiguous
         ]
+        truth = np.asarray([q.ambiguous for q in queries])
+        flagged = np.asarray([a.ambiguous for a in answers])
         per_query = {t: float(np.mean(list(d.values()))) for t, d in iou.items()}
         out[name] = {
             "saaf_miou": view_mean(iou, views),
-            "ambiguity_accuracy": float(
-                np.mean([a.ambiguous == q.ambiguous for a, q in zip(answers, queries, strict=True)])
-            ),
-            "clarification_recall": float(np.mean(recall)) if recall else float("nan"),
+            "auroc": auroc(np.asarray([a.score for a in answers]), truth),
+            "ambiguity_accuracy": float(np.mean(flagged == truth)),
+            "flag_precision": float(truth[flagged].mean()) if flagged.any() else float("nan"),
+            "flag_recall": float(flagged[truth].mean()) if truth.any() else float("nan"),
+            "clarification_recall": _mean([len(c & t) / len(t) for c, t in offered]),
+            "clarification_precision": _mean([len(c & t) / max(len(c), 1) for c, t in offered]),
             "specific_at_iou0": sum(v <= 1e-6 for v in per_query.values()),
             "reasons": {
                 r: sum(a.reason == r for a in answers) for r in ("scorer", "one candidate", "surfaces")
@@ -115,16 +137,17 @@ def main() -> None:
         scenes[key] = {qs: score_set(lf, scene, q, views, gt_of) for qs, q in sets.items()}
         p = scenes[key]["paraphrases"]
         print(
-            f"{key}: {time.perf_counter() - t0:.0f} s, paraphrase mIoU / accuracy "
-            + " ".join(f"{n} {p[n]['saaf_miou']:.3f}/{p[n]['ambiguity_accuracy']:.2f}" for n in VARIANTS),
+            f"{key}: {time.perf_counter() - t0:.0f} s, paraphrase mIoU / AUROC / accuracy / recall "
+            + " ".join(
+                f"{n} {p[n]['saaf_miou']:.3f}/{p[n]['auroc']:.3f}/{p[n]['ambiguity_accuracy']:.2f}"
+                f"/{p[n]['clarification_recall']:.2f}"
+                for n in VARIANTS
+            ),
             flush=True,
         )
     mean = {
         qs: {
-            n: {
-                k: float(np.nanmean([s[qs][n][k] for s in scenes.values()]))
-                for k in ("saaf_miou", "ambiguity_accuracy", "clarification_recall", "specific_at_iou0")
-            }
+            n: {k: float(np.nanmean([s[qs][n][k] for s in scenes.values()])) for k in METRICS}
             for n in VARIANTS
         }
         for qs in ("own", "paraphrases")
@@ -135,7 +158,7 @@ def main() -> None:
             "benchmark": "suite_ab",
             "preset": f"offline (SIMULATED image encoder) {args.preset}, fits of benchmarks/suite_bench.py",
             "views": "held-out (every 8th)",
-            "variants": {n: {"retrieve_with": r, "ask_one": a} for n, (r, a) in VARIANTS.items()},
+            "variants": VARIANTS,
             "machine": {
                 "platform": platform.platform(),
                 "nproc": os.cpu_count(),

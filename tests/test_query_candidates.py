@@ -76,12 +76,17 @@ def test_one_candidate_is_answered_and_retrieved_with_the_target_prototype(tmp_p
     from test_query_fakes import fake_field
 
     res = fake_field(tmp_path).query("red duck", view=0)
-    assert res.score > res.threshold and res.scorer == "gap"  # the scorer's verdict, carried in the result
+    # The fused verdict (the gap scorer and the labels' witness), carried in the result.
+    assert res.score > res.threshold and res.scorer == "gap+labels"
     assert not res.ambiguous and res.reason == "one candidate" and res.track_id == 3
     assert np.allclose(res.retrieval_code, [0.0, 0.0, 1.0]) and not np.allclose(res.code, res.retrieval_code)
     assert res.mask.sum() > 20 and len(res.gaussians) == 300
     d = res.to_dict(mask="none")
-    assert (d["threshold"], d["scorer"], d["reason"]) == (-0.3, "gap", "one candidate")
+    assert (d["threshold"], d["scorer"], d["reason"]) == (0.0, "gap+labels", "one candidate")
+    alone = fake_field(tmp_path)
+    alone.decision = "scorer"  # the paper's decision: the space's scorer's own score and threshold
+    d = alone.query("red duck", view=0).to_dict(mask="none")
+    assert (d["threshold"], d["scorer"], d["reason"], d["track_id"]) == (-0.3, "gap", "one candidate", 3)
     paper = fake_field(tmp_path, retrieve_with="query").query("red duck", view=0)
     assert paper.track_id == 3 and paper.mask.sum() == 0 and np.allclose(paper.retrieval_code, paper.code)
     lf = fake_field(tmp_path)

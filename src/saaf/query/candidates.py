@@ -8,6 +8,11 @@ the instances with a label close to it in the text encoder's space (recall 1.0, 
 cut below the best instance is calibrated from the labels themselves (leave one label text out, recover its
 instances), never from evaluation queries.
 
+The bank is also a second witness of ambiguity (:meth:`LabelBank.witness`, fused with the space's scorer
+in saaf.query.ambiguity): how far the best instance's labels lead the runner-up's. Its cut is calibrated the
+same way, leave one label text out: a text of one instance is a specific query, a shared one an ambiguous
+query.
+
 Background tracks (table, floor, walls: labels.json ``kind`` "background") are candidates only of a query
 that a background track answers best: an object query never offers the table, and a background track's
 copy of an object's label (a labeller's error) is no row of the bank, so it cannot pull the table in.
@@ -15,9 +20,12 @@ copy of an object's label (a labeller's error) is no row of the bank, so it cann
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
+
+from saaf.space.calibrate import Threshold, calibrate_threshold
 
 MARGINS = np.round(np.arange(0.0, 0.41, 0.01), 2)
 
@@ -40,6 +48,8 @@ class LabelBank:
     track_ids: np.ndarray
     margin: float = 0.1
     background: np.ndarray | None = None
+    witness_threshold: Threshold | None = None  # the calibrated cut on :meth:`witness` (None: not calibrated)
+    witness_scale: float = 1.0  # the spread of the witness over the left-out label texts
 
     @classmethod
     def build(
@@ -68,6 +78,7 @@ class LabelBank:
             background=np.isin(np.asarray(track_ids, np.int64), sorted(background)),
         )
         bank.margin = bank.calibrate_margin()
+        bank.calibrate_witness()
         return bank
 
     def scores(self, feature: np.ndarray, exclude: str | None = None) -> np.ndarray:
@@ -80,15 +91,76 @@ class LabelBank:
         np.maximum.at(out, self.owner, sims.astype(np.float32))
         return np.where(np.isfinite(out), out, -1.0)
 
-    def select(self, scores: np.ndarray, margin: float | None = None) -> np.ndarray:
-        """Indices into ``track_ids`` of the instances within ``margin`` of the best, best first; when the
-        best is an object, objects only."""
+    @staticmethod
+    def _order(scores: np.ndarray, tiebreak: np.ndarray | None) -> np.ndarray:
+        """Instances by score, best first; equal scores (instances sharing their best label text, as
+        "a kind of container" on every object) by ``tiebreak`` [T] (higher first), else by index."""
+        if tiebreak is None:
+            return np.argsort(-scores, kind="stable")
+        return np.lexsort((-np.asarray(tiebreak, np.float64), -np.asarray(scores, np.float64)))
+
+    def select(
+        self, scores: np.ndarray, margin: float | None = None, tiebreak: np.ndarray | None = None
+    ) -> np.ndarray:
+        """Indices into ``track_ids`` of the instances within ``margin`` of the best, best first (ties by
+        ``tiebreak``); when the best is an object, objects only."""
         margin = self.margin if margin is None else margin
-        order = np.argsort(-scores, kind="stable")
+        order = self._order(scores, tiebreak)
         keep = order[scores[order] >= scores[order[0]] - margin]
         if self.background is not None and not self.background[order[0]]:
             keep = keep[~self.background[keep]]
         return keep
+
+    def _is_background(self) -> np.ndarray:
+        return np.zeros(len(self.track_ids), bool) if self.background is None else self.background
+
+    def witness(self, scores: np.ndarray) -> float:
+        """The labels' ambiguity score of a query with instance ``scores`` [T] (higher = more ambiguous):
+        minus the lead of the best instance over the runner-up.
+
+        As :meth:`select` offers them: an object query competes with objects only; a query a background
+        surface answers best competes with the best object, every surface counting as one (a surface split
+        into several tracks, one per wall, is answered with all of them, never asked about).
+        """
+        bg = self._is_background()
+        objects = np.sort(scores[~bg])[::-1]
+        if bg.any() and (len(objects) == 0 or scores[bg].max() > objects[0]):
+            return float(-(scores[bg].max() - objects[0])) if len(objects) else -2.0
+        return float(-(objects[0] - objects[1])) if len(objects) > 1 else -2.0  # nothing to confuse it with
+
+    def _left_out(self) -> Iterator[tuple[str, set[int], np.ndarray]]:
+        """Per label text: the text, the instances that own it, and the instances' scores of its feature
+        with the text left out of the bank (the calibration samples of the margin and the witness)."""
+        owners: dict[str, set[int]] = {}
+        first: dict[str, int] = {}
+        for i, (text, k) in enumerate(zip(self.texts, self.owner, strict=True)):
+            owners.setdefault(str(text), set()).add(int(k))
+            first.setdefault(str(text), i)
+        for text, true in owners.items():
+            yield text, true, self.scores(self.feats[first[text]], exclude=text)
+
+    def calibrate_witness(self) -> Threshold | None:
+        """Calibrate the cut on :meth:`witness` (balanced accuracy) and its spread on the left-out label
+        texts: shared by two or more instances (background surfaces counting as one) = ambiguous.
+
+        None, and the witness unused, when the bank has no text of one group (all shared or none shared)
+        or fewer than two instances.
+        """
+        self.witness_threshold, self.witness_scale = None, 1.0
+        if len(self.track_ids) < 2 or len(self.feats) == 0:
+            return None
+        bg = self._is_background()
+        scores, shared = [], []
+        for _, true, s in self._left_out():
+            scores.append(self.witness(s))
+            shared.append(len({-1 if bg[k] else k for k in true}) > 1)
+        y = np.asarray(shared, bool)
+        if y.all() or not y.any():
+            return None
+        x = np.asarray(scores, np.float64)
+        self.witness_threshold = calibrate_threshold(x, y)
+        self.witness_scale = float(max(x.std(), 1e-6))
+        return self.witness_threshold
 
     def calibrate_margin(self) -> float:
         """The margin that best recovers each label's own instances with that label text left out.
@@ -98,15 +170,9 @@ class LabelBank:
         """
         if len(self.track_ids) < 2 or len(self.feats) == 0:
             return 0.1
-        owners: dict[str, set[int]] = {}
-        first: dict[str, int] = {}
-        for i, (text, k) in enumerate(zip(self.texts, self.owner, strict=True)):
-            owners.setdefault(str(text), set()).add(int(k))
-            first.setdefault(str(text), i)
         f1 = {True: np.zeros(len(MARGINS)), False: np.zeros(len(MARGINS))}
         count = {True: 0, False: 0}
-        for text, true in owners.items():
-            s = self.scores(self.feats[first[text]], exclude=text)
+        for _, true, s in self._left_out():
             shared = len(true) > 1
             count[shared] += 1
             for j, m in enumerate(MARGINS):

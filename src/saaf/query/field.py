@@ -17,6 +17,7 @@ from saaf.errors import SaafError
 from saaf.io import read_torch
 from saaf.label import LEVELS, labels_by_track, read_labels
 from saaf.pipeline import Run
+from saaf.query.ambiguity import DECISIONS, CodeWitness, fused_score
 from saaf.query.boxes import cosine_to, default_voxel, locate_union
 from saaf.query.candidates import LabelBank
 
@@ -37,10 +38,13 @@ class Candidate:
 class QueryResult:
     """The answer to one query in one view.
 
-    ambiguous: the decision: the scorer's verdict (``score > threshold``), overruled as ``reason`` says.
-    score, threshold, scorer: the active scorer's ambiguity score of the code, its calibrated threshold and
-               its name (saaf.space.Space.decide), so that readers never score the query again.
-    reason:    why ``ambiguous`` is what it is: "scorer" (the scorer's verdict stands), "one candidate" (the
+    ambiguous: the decision: the verdict ``score > threshold``, overruled as ``reason`` says.
+    score, threshold, scorer: the ambiguity score of the query, its threshold and the scorer's name, so
+               that readers never score the query again. With ``LanguageField.decision="fused"`` (default)
+               and the query's text: the space's scorer fused with the label bank's witness
+               (saaf.query.ambiguity; threshold 0, scorer "<space scorer>+labels"); otherwise the space's
+               scorer alone (saaf.space.Space.decide: its score and calibrated threshold).
+    reason:    why ``ambiguous`` is what it is: "scorer" (the score's verdict stands), "one candidate" (the
                scorer said ambiguous but the labels offer a single object: nothing to ask about),
                "surfaces" (every candidate is a background surface: answered with them), "instance"
                (closed-set retrieval of one track, never ambiguous).
@@ -151,7 +155,9 @@ class LanguageField:
     bank names the right instance for 101 of 106 specific paraphrases vs 95 of 106 for the code's nearest
     prototype; benchmarks/suite_bench.py has the mIoU before and after. ``ask_one`` True keeps the
     scorer's verdict when the labels offer a single object (the paper's test alone); by default such a
-    query is answered with that object.
+    query is answered with that object. ``decision`` "fused" (default) decides ambiguity with the space's
+    scorer and the label bank's witness together (saaf.query.ambiguity says why); "scorer" with the space's
+    scorer alone, the paper's test.
     """
 
     def __init__(
@@ -172,11 +178,16 @@ class LanguageField:
         background_tracks: Iterable[int] = (),
         retrieve_with: str = "target",
         ask_one: bool = False,
+        decision: str = "fused",
     ) -> None:
         if candidate_source not in ("labels", "codes"):
             raise SaafError("candidate_source", f"{candidate_source!r}: choose 'labels' or 'codes'")
         if retrieve_with not in RETRIEVE_WITH:
             raise SaafError("retrieve_with", f"{retrieve_with!r}: choose one of {', '.join(RETRIEVE_WITH)}")
+        if decision not in DECISIONS:
+            raise SaafError("decision", f"{decision!r}: choose one of {', '.join(DECISIONS)}")
+        self.decision = decision
+        self._code_witness: CodeWitness | None = None
         self.scene = scene
         self.gaussians = gaussians
         self.features = features.detach().float()
@@ -234,6 +245,15 @@ class LanguageField:
                 self.track_ids, texts_of, self._text_bank, background=self.background_tracks
             )
         return self._label_bank
+
+    @property
+    def code_witness(self) -> CodeWitness:
+        """The space's scorer measured on the label bank's texts (its spread, for the fused decision)."""
+        if self._code_witness is None:
+            bank = self.label_bank
+            _, first = np.unique(bank.texts, return_index=True)
+            self._code_witness = CodeWitness.of(self.space, bank.feats[np.sort(first)])
+        return self._code_witness
 
     @classmethod
     def load(
@@ -351,12 +371,7 @@ class LanguageField:
         16 ambiguous wordings): recall of the true objects 0.94 vs 0.87 at precision 0.98 vs 1.0.
         """
         if feature is not None and self.candidate_source == "labels":
-            bank = self.label_bank
-            scores = bank.scores(feature)
-            return [
-                Candidate(int(bank.track_ids[k]), self.names[int(bank.track_ids[k])], float(scores[k]))
-                for k in bank.select(scores)[: self.max_candidates]
-            ]
+            return self._bank_candidates(self.label_bank.scores(feature), q)
         cos = cosine_to(self.prototypes, q)
         order = np.argsort(-cos)
         best = float(cos[order[0]])
@@ -364,6 +379,21 @@ class LanguageField:
         return [
             Candidate(int(self.track_ids[k]), self.names[int(self.track_ids[k])], float(cos[k]))
             for k in keep[: self.max_candidates]
+        ]
+
+    def _bank_candidates(self, scores: np.ndarray, q: np.ndarray) -> list[Candidate]:
+        """The label bank's candidates (LabelBank.select) for instance ``scores`` [T], at most
+        ``max_candidates`` unless the cut falls inside a tie. Instances tied on their label scores (one
+        label text on each of them, "a kind of container" on every object) are ranked by the code ``q``'s
+        cosine to their prototypes and never split by the cap: the labels cannot tell them apart."""
+        bank = self.label_bank
+        keep = bank.select(scores, tiebreak=cosine_to(self.prototypes, q))
+        n = min(self.max_candidates, len(keep))
+        while n < len(keep) and scores[keep[n]] == scores[keep[n - 1]]:
+            n += 1
+        return [
+            Candidate(int(bank.track_ids[k]), self.names[int(bank.track_ids[k])], float(scores[k]))
+            for k in keep[:n]
         ]
 
     def query(self, text: str, view: int | None = None) -> QueryResult:
@@ -401,10 +431,26 @@ class LanguageField:
             self._check_view(view)
         t0 = time.perf_counter()
         decision = self.space.decide(q[None])  # the one scoring of this code
-        score = float(decision.score[0])
-        ambiguous = False if force_specific else bool(decision.ambiguous[0])
-        cands = self.candidates_for(q, feature)
+        score, threshold, scorer = float(decision.score[0]), float(decision.threshold), decision.scorer
+        ambiguous = bool(decision.ambiguous[0])
         by_labels = feature is not None and self.candidate_source == "labels"
+        if by_labels:
+            bank = self.label_bank
+            label_scores = bank.scores(feature)
+            cands = self._bank_candidates(label_scores, q)
+            if self.decision == "fused" and bank.witness_threshold is not None:
+                score = fused_score(
+                    score,
+                    self.code_witness,
+                    bank.witness(label_scores),
+                    bank.witness_threshold.threshold,
+                    bank.witness_scale,
+                )
+                threshold, scorer = 0.0, f"{decision.scorer}+labels"
+                ambiguous = score > threshold
+        else:
+            cands = self.candidates_for(q, feature)
+        ambiguous = ambiguous and not force_specific
         objects = [c for c in cands if c.track_id not in self.background_tracks]
         reason = "scorer"
         if ambiguous and cands and not objects:
@@ -428,11 +474,15 @@ class LanguageField:
         ):
             r = self.prototypes[int(np.flatnonzero(self.track_ids == target.track_id)[0])]
         rs = r[None]
-        if reason == "surfaces":
+        surfaces_read = (
+            target is not None and by_labels and self.retrieve_with == "target" and not force_specific
+        )
+        if reason == "surfaces" or (surfaces_read and cands and not objects):
             # A surface named alike on several planes ("wall": one background track per wall) is the union
             # of their prototypes: the query's own code, shrunk as ambiguous between them, points at none
             # (cos 0.99 of wall pixels to their own wall's prototype; "wall" was at IoU 0 on 5 of the 6
-            # suite scenes with background written as instances).
+            # suite scenes with background written as instances). The same when the verdict is specific
+            # (the fused decision calls "the walls of the room" specific: one surface, several tracks).
             rs = np.stack(
                 [self.prototypes[int(np.flatnonzero(self.track_ids == c.track_id)[0])] for c in cands]
             )
@@ -471,8 +521,8 @@ class LanguageField:
             code=q,
             timings=timings,
             track_id=None if target is None else target.track_id,
-            threshold=float(decision.threshold),
-            scorer=decision.scorer,
+            threshold=threshold,
+            scorer=scorer,
             reason=reason,
             retrieval_code=r,
             retrieval_codes=rs,
