@@ -12,10 +12,21 @@ import typer
 from saaf.errors import SaafError
 
 
-def _load(run: Path, field: str, autoencoder: str):
+def _load(run: Path, field: str, autoencoder: str, decision: str = "fused"):
+    from saaf.query.ambiguity import DECISIONS
     from saaf.query.field import LanguageField
 
-    return LanguageField.load(run, field=field, autoencoder=autoencoder)
+    if decision not in DECISIONS:
+        raise SaafError("--decision", f"{decision!r}: choose one of {', '.join(DECISIONS)}")
+    lf = LanguageField.load(run, field=field, autoencoder=autoencoder)
+    lf.decision = decision
+    return lf
+
+
+DECISION_HELP = (
+    "Ambiguity decision: 'fused' (the space's scorer and the label bank's witness together) or "
+    "'scorer' (the space's scorer alone, the paper's test)."
+)
 
 
 def _simulated_note(lf) -> None:
@@ -52,6 +63,7 @@ def register(app: typer.Typer) -> None:
         out: Path = typer.Option(None, help="Write the mask overlaid on the rendered view to this PNG."),
         field: str = typer.Option("field", help="Run sub-folder of the language field."),
         autoencoder: str = typer.Option("autoencoder", help="Run sub-folder of the feature space."),
+        decision: str = typer.Option("fused", help=DECISION_HELP),
     ) -> None:
         """Answer one query: ambiguity, candidates, and for a specific query its mask and 3D box."""
         from saaf.encode.text_cache import check_texts
@@ -62,7 +74,7 @@ def register(app: typer.Typer) -> None:
             raise SaafError("--out", "needs --view to know which view to draw the mask in")
         if out is not None and out.is_dir():
             raise SaafError(out, "is a folder; --out names the PNG file to write")
-        lf = _load(run, field, autoencoder)
+        lf = _load(run, field, autoencoder, decision)
         res = lf.query(text, view=view)
         if out is not None:
             write_png(out, lf.overlay(view, res.mask))
@@ -84,6 +96,7 @@ def register(app: typer.Typer) -> None:
         history: Path = typer.Option(
             Path("~/.saaf_chat_history"), help="Readline history file (up-arrow recalls earlier queries)."
         ),
+        decision: str = typer.Option("fused", help=DECISION_HELP),
     ) -> None:
         """Interactive queries with clarification: ask for an object; an ambiguous one gets a question."""
         import readline
@@ -97,7 +110,7 @@ def register(app: typer.Typer) -> None:
             raise SaafError(history, "is not a file; --history names the readline history file")
         if out is not None and Path(out).exists() and not Path(out).is_dir():
             raise SaafError(out, "is a file; --out names the folder for mask PNGs")
-        lf = _load(run, field, autoencoder)
+        lf = _load(run, field, autoencoder, decision)
         if not 0 <= view < len(lf.scene.frames):  # else only the first answer would find out
             raise SaafError(
                 "--view", f"view {view} out of range; the scene has views 0..{len(lf.scene.frames) - 1}"
