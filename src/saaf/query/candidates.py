@@ -28,6 +28,8 @@ import numpy as np
 from saaf.space.calibrate import Threshold, calibrate_threshold
 
 MARGINS = np.round(np.arange(0.0, 0.41, 0.01), 2)
+# A calibration sample: a label text, the instances that own it, the instances' scores with it left out.
+LeftOut = tuple[str, set[int], np.ndarray]
 
 
 @dataclass
@@ -77,8 +79,9 @@ class LabelBank:
             np.asarray(track_ids, np.int64),
             background=np.isin(np.asarray(track_ids, np.int64), sorted(background)),
         )
-        bank.margin = bank.calibrate_margin()
-        bank.calibrate_witness()
+        samples = list(bank._left_out())  # one leave-one-out pass for both calibrations
+        bank.margin = bank.calibrate_margin(samples)
+        bank.calibrate_witness(samples)
         return bank
 
     def scores(self, feature: np.ndarray, exclude: str | None = None) -> np.ndarray:
@@ -128,7 +131,7 @@ class LabelBank:
             return float(-(scores[bg].max() - objects[0])) if len(objects) else -2.0
         return float(-(objects[0] - objects[1])) if len(objects) > 1 else -2.0  # nothing to confuse it with
 
-    def _left_out(self) -> Iterator[tuple[str, set[int], np.ndarray]]:
+    def _left_out(self) -> Iterator[LeftOut]:
         """Per label text: the text, the instances that own it, and the instances' scores of its feature
         with the text left out of the bank (the calibration samples of the margin and the witness)."""
         owners: dict[str, set[int]] = {}
@@ -139,7 +142,7 @@ class LabelBank:
         for text, true in owners.items():
             yield text, true, self.scores(self.feats[first[text]], exclude=text)
 
-    def calibrate_witness(self) -> Threshold | None:
+    def calibrate_witness(self, samples: list[LeftOut] | None = None) -> Threshold | None:
         """Calibrate the cut on :meth:`witness` (balanced accuracy) and its spread on the left-out label
         texts: shared by two or more instances (background surfaces counting as one) = ambiguous.
 
@@ -151,7 +154,7 @@ class LabelBank:
             return None
         bg = self._is_background()
         scores, shared = [], []
-        for _, true, s in self._left_out():
+        for _, true, s in self._left_out() if samples is None else samples:
             scores.append(self.witness(s))
             shared.append(len({-1 if bg[k] else k for k in true}) > 1)
         y = np.asarray(shared, bool)
@@ -162,7 +165,7 @@ class LabelBank:
         self.witness_scale = float(max(x.std(), 1e-6))
         return self.witness_threshold
 
-    def calibrate_margin(self) -> float:
+    def calibrate_margin(self, samples: list[LeftOut] | None = None) -> float:
         """The margin that best recovers each label's own instances with that label text left out.
 
         Mean F1 over label texts, shared (several instances) and single-instance texts weighted equally, so
@@ -172,7 +175,7 @@ class LabelBank:
             return 0.1
         f1 = {True: np.zeros(len(MARGINS)), False: np.zeros(len(MARGINS))}
         count = {True: 0, False: 0}
-        for _, true, s in self._left_out():
+        for _, true, s in self._left_out() if samples is None else samples:
             shared = len(true) > 1
             count[shared] += 1
             for j, m in enumerate(MARGINS):
