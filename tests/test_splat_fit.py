@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from pathlib import Path
 
 import numpy as np
@@ -175,6 +176,49 @@ def test_resume_after_a_crash_matches_an_uninterrupted_fit(tiny_scene, tmp_path,
     assert len(resumed) == len(straight)
     torch.testing.assert_close(resumed.means, straight.means, atol=1e-5, rtol=1e-5)
     torch.testing.assert_close(resumed.sh0, straight.sh0, atol=1e-5, rtol=1e-5)
+
+
+_FIT_IN_A_FRESH_PROCESS = """
+import pickle, sys, torch
+from saaf.scene.load import SceneSpec
+from saaf.splat.fit import fit_scene
+torch.set_num_threads(int(sys.argv[3]))
+with open(sys.argv[2], "rb") as f:
+    cfg = pickle.load(f)
+g, _ = fit_scene(SceneSpec(sys.argv[1], test_every=4, downscale=1).load(), cfg)
+torch.save({k: getattr(g, k) for k in ("means", "quats", "scales", "opacities", "sh0")}, sys.argv[4])
+"""
+
+
+def test_fits_are_bit_identical_run_to_run_and_at_any_thread_count(tiny_scene, tmp_path):
+    """Same seed, same Gaussians to the bit: twice in this process at one thread, once in a fresh process
+    (another heap layout and hash seed) at two threads. The compositor's backward sums each Gaussian's
+    tiles in one order whatever the thread count (per-thread sums made 1 and 2 threads differ)."""
+    import pickle
+    import subprocess
+    import sys
+
+    scene = spec(tiny_scene).load()
+    cfg = small_cfg(steps=60, refine_start=10, refine_every=20)  # densification (and its split noise) too
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        first, m = fit_scene(scene, cfg)
+        second, _ = fit_scene(scene, cfg)
+    finally:
+        torch.set_num_threads(threads)
+    assert m["n_gaussians"] > 600  # it grew: the split's random samples are part of what must repeat
+    (tmp_path / "cfg.pkl").write_bytes(pickle.dumps(cfg))
+    out = tmp_path / "fresh.pt"
+    args = [str(tiny_scene), str(tmp_path / "cfg.pkl"), "2", str(out)]
+    env = {**os.environ, "PYTHONHASHSEED": "123", "OMP_NUM_THREADS": "2"}
+    subprocess.run(
+        [sys.executable, "-c", _FIT_IN_A_FRESH_PROCESS, *args], check=True, env=env, capture_output=True
+    )
+    fresh = torch.load(out, weights_only=True)
+    for k in ("means", "quats", "scales", "opacities", "sh0"):
+        assert torch.equal(getattr(first, k), getattr(second, k)), k
+        assert torch.equal(getattr(first, k), fresh[k]), k
 
 
 def test_cli_splat_command(tiny_scene, tmp_path):

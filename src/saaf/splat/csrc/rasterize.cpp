@@ -222,8 +222,7 @@ SAAF_CLONES void forward_tile(int tx, int ty, const Splats& sp, const int32_t* i
 
 SAAF_CLONES void backward_tile(int tx, int ty, const Splats& sp, const int32_t* ids, int64_t begin,
                                const float* out, const float* out_a, const int32_t* ncon, const float* g_out,
-                               const float* g_alpha, float* v_m2d, float* v_m2d_abs, float* v_con, float* v_col,
-                               float* v_opa) {
+                               const float* g_alpha, float* rows) {
   const TilePixels tp(tx, ty, sp.W, sp.H);
   alignas(64) float T[TP], Tfin[TP], gA[TP], w[TP], inv[TP], dal[TP], usef[TP], ex[TP], ncf[TP];
   std::vector<float> G(static_cast<size_t>(sp.D) * TP, 0.0f), rem(static_cast<size_t>(sp.D) * TP, 0.0f);
@@ -266,7 +265,7 @@ SAAF_CLONES void backward_tile(int tx, int ty, const Splats& sp, const int32_t* 
       dal[p] = use * gA[p] * Tfin[p] * inv[p];
     }
     const float* cg = sp.col + static_cast<int64_t>(g) * sp.D;
-    float* vc = v_col + static_cast<int64_t>(g) * sp.D;
+    float* row = rows + k * (8 + sp.D);  // this (tile, Gaussian) pair's gradients, see backward()
     for (int d = 0; d < sp.D; ++d) {
       const float cd = cg[d];
       const float* Gd = G.data() + static_cast<size_t>(d) * TP;
@@ -280,7 +279,7 @@ SAAF_CLONES void backward_tile(int tx, int ty, const Splats& sp, const int32_t* 
         gc += Gd[p] * w[p];
         dal[p] += usef[p] * Gd[p] * (T[p] * cd - rd[p] * inv[p]);
       }
-      vc[d] += gc;
+      row[7 + d] = gc;
     }
     float gmx = 0, gmy = 0, gax = 0, gay = 0, ga = 0, gb = 0, gcc = 0, go = 0;
 #pragma omp simd reduction(+ : gmx, gmy, gax, gay, ga, gb, gcc, go)
@@ -299,10 +298,8 @@ SAAF_CLONES void backward_tile(int tx, int ty, const Splats& sp, const int32_t* 
       const float al = std::min(ALPHA_MAX, alr);
       T[p] = usef[p] != 0.0f ? T[p] * (1.0f - al) : T[p];
     }
-    v_m2d[2 * g] += gmx, v_m2d[2 * g + 1] += gmy;
-    v_m2d_abs[2 * g] += gax, v_m2d_abs[2 * g + 1] += gay;
-    v_con[3 * g] += ga, v_con[3 * g + 1] += gb, v_con[3 * g + 2] += gcc;
-    v_opa[g] += go;
+    row[0] = gmx, row[1] = gmy, row[2] = gax, row[3] = gay, row[4] = ga, row[5] = gb, row[6] = gcc;
+    row[7 + sp.D] = go;
   }
 }
 
@@ -428,7 +425,11 @@ std::vector<torch::Tensor> weights(torch::Tensor means2d, torch::Tensor conics, 
 }
 
 // Gradients w.r.t. means2d [C,N,2], |means2d| per pixel summed [C,N,2] (absgrad), conics [C,N,3],
-// colors [C,N,D] and opacities [C,N]. Each worker accumulates into its own buffers (no atomics).
+// colors [C,N,D] and opacities [C,N].
+//
+// Each (tile, Gaussian) pair of the flat ids writes its own row of gradients and the rows are summed per
+// Gaussian afterwards, in tile order: the one-thread order whatever the thread count, so a fit is bitwise
+// the same with any number of threads (per-thread buffers summed at the end made it depend on the count).
 std::vector<torch::Tensor> backward(torch::Tensor means2d, torch::Tensor conics, torch::Tensor colors,
                                     torch::Tensor opacities, torch::Tensor radii, torch::Tensor out,
                                     torch::Tensor out_a,
@@ -439,30 +440,30 @@ std::vector<torch::Tensor> backward(torch::Tensor means2d, torch::Tensor conics,
   const int W = sp.W, H = sp.H;
   g_out = g_out.to(torch::kFloat32).contiguous();
   g_alpha = g_alpha.to(torch::kFloat32).contiguous();
-  const int64_t per = N * (2 + 2 + 3 + D + 1);
-  const int nthreads = at::get_num_threads();
-  auto buf = torch::zeros({nthreads, C, per}, torch::kFloat32);
+  const int64_t E = 2 + 2 + 3 + D + 1;  // a row: means2d, |means2d| (absgrad), conics, colours, opacity
+  auto pairs = torch::zeros({flat.numel(), E}, torch::kFloat32);  // pairs a tile skips or stops before: 0
   const int64_t* off = offsets.data_ptr<int64_t>();
   const int32_t* fid = flat.data_ptr<int32_t>();
+  float* rows = pairs.data_ptr<float>();
   at::parallel_for(0, C * T, 1, [&](int64_t lo, int64_t hi) {
-    float* mine = buf.data_ptr<float>() + static_cast<int64_t>(at::get_thread_num()) * C * per;
     for (int64_t job = lo; job < hi; ++job) {
-      const int64_t ci = job / T, t = job % T;
-      float* base = mine + ci * per;
-      backward_tile(static_cast<int>(t % sp.tw), static_cast<int>(t / sp.tw), sp.camera(ci), fid,
-                    off[ci * (T + 1) + t], out.data_ptr<float>() + ci * H * W * D,
-                    out_a.data_ptr<float>() + ci * H * W, ncon.data_ptr<int32_t>() + ci * H * W,
-                    g_out.data_ptr<float>() + ci * H * W * D, g_alpha.data_ptr<float>() + ci * H * W, base,
-                    base + 2 * N, base + 4 * N, base + 7 * N, base + (7 + D) * N);
+      const int64_t ci = job / T, t = job % T, begin = off[ci * (T + 1) + t];
+      backward_tile(static_cast<int>(t % sp.tw), static_cast<int>(t / sp.tw), sp.camera(ci), fid, begin,
+                    out.data_ptr<float>() + ci * H * W * D, out_a.data_ptr<float>() + ci * H * W,
+                    ncon.data_ptr<int32_t>() + ci * H * W, g_out.data_ptr<float>() + ci * H * W * D,
+                    g_alpha.data_ptr<float>() + ci * H * W, rows + begin * E);
     }
   });
-  auto sum = buf.sum(0);  // [C, per]
-  auto v_m2d = sum.narrow(1, 0, 2 * N).reshape({C, N, 2});
-  auto v_abs = sum.narrow(1, 2 * N, 2 * N).reshape({C, N, 2});
-  auto v_con = sum.narrow(1, 4 * N, 3 * N).reshape({C, N, 3});
-  auto v_col = sum.narrow(1, 7 * N, D * N).reshape({C, N, D});
-  auto v_opa = sum.narrow(1, (7 + D) * N, N).reshape({C, N});
-  return {v_m2d, v_abs, v_con, v_col, v_opa};
+  auto grads = torch::zeros({C, N, E}, torch::kFloat32);
+  float* gp = grads.data_ptr<float>();
+  for (int64_t ci = 0; ci < C; ++ci)
+    for (int64_t j = off[ci * (T + 1)]; j < off[ci * (T + 1) + T]; ++j) {
+      float* dst = gp + (ci * N + fid[j]) * E;
+      const float* src = rows + j * E;
+      for (int64_t e = 0; e < E; ++e) dst[e] += src[e];
+    }
+  auto part = [&](int64_t at, int64_t n) { return grads.narrow(2, at, n).contiguous(); };
+  return {part(0, 2), part(2, 2), part(4, 3), part(7, D), part(7 + D, 1).reshape({C, N})};
 }
 
 // ---------------------------------------------------------------------------------------------------------
