@@ -12,7 +12,7 @@ from test_track_offline import FLOOR_ID, WALL_ID, make_toy_scene
 def toy(tmp_path_factory):
     from saaf.track.base import FrameData
 
-    scene = make_toy_scene(tmp_path_factory.mktemp("reclaim"), views=8)
+    scene = make_toy_scene(tmp_path_factory.mktemp("reclaim"), views=12)
     truth = {f: scene.load_instance(f).astype(np.int32) for f in range(len(scene.frames))}
     kinds = {FLOOR_ID: "background", WALL_ID: "background", **{i: "object" for i in (3, 4, 5, 6)}}
     return scene, FrameData(scene), truth, kinds

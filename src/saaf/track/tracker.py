@@ -786,11 +786,11 @@ def reclaim_hidden(
     Here, for every object track B, the frames it is missing from are visited nearest first (to the frames
     that show it); B is reprojected into each (``OfflinePropagator``: depth and the occlusion test) from
     the ``num_sources`` nearest frames that show it by then, reclaimed ones included, so that B's surface
-    reaches views far from where it was cut apart step by step, as in the loop. The pixels any source puts
-    on B go to B, from each other track A only when they are at most ``absorb_frac`` of A's pixels in that
-    frame (B was a part of A's mask; where B's surface is most of A, the two are one thing there, left to
-    the merge), and only when B gets at least ``min_area`` of the image. Geometry only, never ground
-    truth; needs depth. Returns new maps (ids unchanged) and counts.
+    reaches views far from where it was cut apart step by step, as in the loop. The pixels a majority of
+    those sources put on B go to B, from each other track A only when they are at most ``absorb_frac`` of
+    A's pixels in that frame (B was a part of A's mask; where B's surface is most of A, the two are one
+    thing there, left to the merge), and only when B gets at least ``min_area`` of the image. Geometry
+    only, never ground truth; needs depth. Returns new maps (ids unchanged) and counts.
     """
     from saaf.track.offline import OfflinePropagator
 
@@ -811,8 +811,14 @@ def reclaim_hidden(
 
         for f in sorted((f for f in out if f not in shown), key=lambda f: (gap(f), f)):
             near = sorted(shown, key=lambda s: (_view_distance(frames, s, f, scale), s))[: cfg.num_sources]
-            got = propagator.propagate({s: {t: out[s] == t} for s in near}, f).get(t)
-            if got is None:
+            # Each source apart, then a majority of them: the union of all sources bled onto the loaf at
+            # the contact (clutter15 seed 11: 0.865 of the pixels it gave the ball were the ball's, a
+            # majority 1.0, coverage 0.96 / 0.90).
+            votes = np.zeros((h, w), np.int32)
+            for s in near:
+                votes += propagator.propagate({s: {t: out[s] == t}}, f).get(t, False)
+            got = votes > len(near) / 2
+            if not got.any():
                 continue
             m = out[f]
             owners, counts = np.unique(m[got], return_counts=True)
