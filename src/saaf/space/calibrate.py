@@ -12,7 +12,6 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from scipy.stats import rankdata
 
 CRITERIA = ("balanced_accuracy", "accuracy")
 
@@ -25,6 +24,8 @@ def auroc(scores: np.ndarray, positive: np.ndarray) -> float:
     pos, neg = scores[positive], scores[~positive]
     if len(pos) == 0 or len(neg) == 0:
         return float("nan")
+    from scipy.stats import rankdata  # here, not at import: scipy.stats costs ~0.7 s of every CLI start
+
     r = rankdata(np.concatenate([pos, neg]))  # average ranks: ties count half
     u = r[: len(pos)].sum() - len(pos) * (len(pos) + 1) / 2.0
     return float(u / (len(pos) * len(neg)))
