@@ -49,3 +49,23 @@ def test_training_on_the_cpu_device_returns_a_cpu_model_and_is_deterministic():
     assert [e["loss"] for e in h1["epochs"]] == [e["loss"] for e in h2["epochs"]]
     for a, b in zip(m1.state_dict().values(), m2.state_dict().values(), strict=True):
         torch.testing.assert_close(a, b, rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_dense_metric_loss_equals_the_library_in_value_and_gradient(seed):
+    from saaf.space.losses import metric_loss
+
+    lmc = metric_loss(neg_margin=0.5)
+    g = torch.Generator().manual_seed(seed)
+    z = (2 * torch.randn(120, 8, generator=g)).requires_grad_()
+    classes = torch.randint(0, 6, (120,), generator=g)
+    dense = lmc(z, classes)
+    (grad_dense,) = torch.autograd.grad(dense, z)
+    lib = lmc.library(z, classes)
+    (grad_lib,) = torch.autograd.grad(lib, z)
+    assert float(lib.detach()) > 0.1  # both terms have pairs: the comparison is not 0 == 0
+    torch.testing.assert_close(dense, lib, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(grad_dense, grad_lib, rtol=1e-4, atol=1e-8)
+    # No pair violates a margin: both are exactly zero.
+    one = torch.tensor([[1.0, 0.0], [0.0, 1.0]])
+    assert float(lmc(one, torch.tensor([0, 1]))) == 0.0 == float(lmc.library(one, torch.tensor([0, 1])))
