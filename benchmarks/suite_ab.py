@@ -41,11 +41,18 @@ from saaf.track import TrackSet
 
 ROOT = Path(__file__).resolve().parent
 # name -> LanguageField settings. "paper": the paper's reading of a specific answer (the query's own code)
-# and its verdict (the space's scorer alone, kept when the labels offer one object); "saaf_scorer": saaf's
-# retrieval and one-candidate rule with the scorer alone; "saaf": the defaults, the fused decision
+# and its verdict (the space's scorer alone, kept when the labels offer one object), candidates from the
+# label bank; "paper_codes": also the paper's candidates (prototypes along the query's code); "saaf_scorer":
+# saaf's retrieval and one-candidate rule with the scorer alone; "saaf": the defaults, the fused decision
 # (saaf.query.ambiguity).
 VARIANTS: dict[str, dict[str, Any]] = {
     "paper": {"retrieve_with": "query", "ask_one": True, "decision": "scorer"},
+    "paper_codes": {
+        "retrieve_with": "query",
+        "ask_one": True,
+        "decision": "scorer",
+        "candidate_source": "codes",
+    },
     "saaf_scorer": {"retrieve_with": "target", "ask_one": False, "decision": "scorer"},
     "saaf": {"retrieve_with": "target", "ask_one": False, "decision": "fused"},
 }
@@ -72,8 +79,9 @@ def score_set(lf: LanguageField, scene, queries, views: list[int], gt_of: dict[i
     specific = specific_indices(queries)
     fmaps = {v: lf.render_view(v)[0] for v in views}
     out: dict[str, Any] = {}
+    defaults = {k: getattr(lf, k) for setting in VARIANTS.values() for k in setting}
     for name, setting in VARIANTS.items():
-        for k, v in setting.items():
+        for k, v in {**defaults, **setting}.items():  # each variant from the field's defaults
             setattr(lf, k, v)
         answers = [
             lf.query_code(c, None, text=q.text, feature=f)
