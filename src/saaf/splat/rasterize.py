@@ -99,9 +99,11 @@ def rasterize(
         from saaf.splat.cpu import project_cpu as proj  # the same arithmetic, fused (no camera gradients)
     radii, means2d, depths, conics = proj(means, quats, scales, opacities, cams)
     if sh_degree is not None:
-        cam_centres = torch.linalg.inv(viewmats)[:, :3, 3]  # [C, 3]
-        dirs = means[None] - cam_centres[:, None]  # [C, N, 3]
         sh = colors if colors.dim() == 4 else colors[None].expand(C, *colors.shape)
+        dirs = means.new_empty(0)  # degree 0 is view-independent: no directions
+        if sh_degree > 0:
+            cam_centres = torch.linalg.inv(viewmats)[:, :3, 3]  # [C, 3]
+            dirs = means[None] - cam_centres[:, None]  # [C, N, 3]
         colors = eval_sh(sh_degree, sh, dirs)  # [C, N, 3]
     elif colors.dim() == 2:
         colors = colors[None].expand(C, *colors.shape)
@@ -182,5 +184,7 @@ def _check_inputs(
         ("means", means), ("quats", quats), ("scales", scales), ("opacities", opacities),
         ("colors", colors), ("viewmats", viewmats), ("Ks", Ks),
     ):  # fmt: skip
-        if not bool(torch.isfinite(t).all()):
+        # min and max are finite exactly when every value is (NaN propagates through both): one pass and
+        # no [N, ...] bool tensor, half the cost of isfinite().all() on a training step's inputs.
+        if t.numel() and not bool(torch.isfinite(torch.stack(torch.aminmax(t))).all()):
             raise SaafError(name, "contains NaN or infinite values (diverged training or a corrupt file?)")
