@@ -12,6 +12,12 @@ Parts (``--parts``, each in fresh processes, one thread; peak memory is each pro
 - ``objects``: the same fit of scenes with 10/25 objects (``synth --count N --extended``; 25 is that
   layout's catalogue limit) and of the room layout (``--layout room --count 30 --views 96``, if asked
   for), then the query latency on each (median over its label texts, view 0, the view re-rendered).
+- ``tiled``: query latency vs objects beyond the catalogue (``--tiled-objects``, default 10/30/100): the
+  built-in 7-object fit tiled into one bigger field. ``ceil(N / 7)`` copies of the whole fit (Gaussians
+  with their features, every copy 10 m further along x, so view 0 still sees only the original), each
+  copy's object tracks under new ids with the original's prototype codes and labels; object tracks past
+  ``N`` keep their Gaussians but lose their track. Copies look and are labelled alike, so every object
+  query names several identical objects (the clarification path), as a room of repeated objects would.
 - ``gaussians``: query latency vs Gaussians on the 24-view fit: its Gaussians tiled (copies jittered by
   1 mm, features copied) to 10k/50k/200k, the real query path on the bigger field.
 - ``text``: text encoding (MiniLM, ``saaf.encode.text_cache``) cold in a fresh process (model load + one
@@ -39,7 +45,7 @@ ROOT = Path(__file__).resolve().parent
 RESULTS = ROOT / "results"
 DOCS = ROOT.parent / "docs"
 SIZES = [(160, 120), (320, 240)]
-PARTS = ("steps", "views", "objects", "gaussians", "text")
+PARTS = ("steps", "views", "objects", "tiled", "gaussians", "text")
 
 
 def child_steps(n: int, width: int, height: int, reps: int) -> dict:
@@ -193,6 +199,72 @@ def child_query(run_dir: str, gaussians: int) -> dict:
     }
 
 
+def child_tiled(run_dir: str, objects: int) -> dict:
+    """Query latency on the field of ``run_dir`` tiled to ``objects`` object tracks (see ``tiled`` above)."""
+    from saaf import threads
+
+    threads.apply(1)
+    import numpy as np
+    import torch
+
+    from saaf.pipeline import Run
+    from saaf.query import LanguageField
+    from saaf.space.space import Prototypes
+
+    run = Run.open(run_dir)
+    base = LanguageField.load(run)
+    ids = np.asarray(base.track_ids, np.int64)
+    obj = [int(t) for t in ids if int(t) not in base.background_tracks]
+    copies = -(-objects // len(obj))
+    step = 10_000  # new id = copy * step + old id
+    keep_ids, codes, means, labels = list(ids), [], [], dict(base.labels)
+    p = base.space.prototypes
+    row_of = {int(t): i for i, t in enumerate(p.track_ids)}
+    for t in ids:
+        codes.append(p.codes[row_of[int(t)]])
+        means.append(p.mean_codes[row_of[int(t)]])
+    n_obj = len(obj)
+    for c in range(1, copies):
+        for t in obj:
+            if n_obj >= objects:
+                break
+            new = c * step + t
+            keep_ids.append(new)
+            codes.append(p.codes[row_of[t]])
+            means.append(p.mean_codes[row_of[t]])
+            labels[new] = base.labels.get(t, [])
+            n_obj += 1
+    space = base.space
+    space.prototypes = Prototypes(np.asarray(keep_ids, np.int32), np.stack(codes), np.stack(means))
+    space._scorers = {}  # rebuilt on first use from the new reference codes
+    gs = {k: v.repeat(copies, *([1] * (v.dim() - 1))) for k, v in base.gaussians.items()}
+    shift = torch.zeros(copies * len(base.features), 3)
+    shift[:, 0] = 10.0 * torch.arange(copies).repeat_interleave(len(base.features))
+    gs["means"] = gs["means"] + shift
+    field = LanguageField(
+        scene=base.scene,
+        gaussians=gs,
+        features=base.features.repeat(copies, 1),
+        space=space,
+        encoder=base.encoder,
+        labels=labels,
+        run_path=base.run_path,
+        text_bank=base._text_bank,
+        background_tracks=base.background_tracks,
+    )
+    texts = _texts(run)
+    return {
+        "objects": int(sum(1 for t in field.track_ids if int(t) not in field.background_tracks)),
+        "tracks": len(field.track_ids),
+        "copies": copies,
+        "gaussians": len(field.features),
+        "fitted_gaussians": len(base.features),
+        "queries": len(texts),
+        "latency_ms": _latency(field, texts),
+        "peak_rss_mib": _peak_mib(),
+    }
+
+
 def child_text(cache: str, texts: list[str]) -> dict:
     """Embed ``texts`` with the MiniLM cache ``cache``: the first call (cold: model load if any text is
     missing from the cache) and a second call on the same texts (from memory)."""
@@ -273,6 +345,19 @@ def part_objects(args: argparse.Namespace) -> dict:
         rows.append(row)
         print(json.dumps(row), flush=True)
     return {"rows": rows, "preset": "offline, fast"}
+
+
+def part_tiled(args: argparse.Namespace) -> dict:
+    run = args.work / "run_views_24"
+    if not (run / "field").is_dir():
+        _spawn("fit", str(_synth(args.work / "views_24", seed=0, views=24)), str(run))
+    rows = []
+    for n in args.tiled_objects:
+        load = os.getloadavg()[0]
+        row = {**_spawn("tiled", str(run), str(n)), "load_1min_before": round(load, 2)}
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+    return {"rows": rows, "run": "built-in scene (7 objects), 24 views, fast preset; tiled (see 'what')"}
 
 
 def part_gaussians(args: argparse.Namespace) -> dict:
@@ -357,15 +442,22 @@ def plot(result: dict) -> list[Path]:
         fig.tight_layout()
         written.append(DOCS / "scaling_views.png")
         fig.savefig(written[-1], dpi=110)
-    if "gaussians" in result or "objects" in result:
+    if "gaussians" in result or "objects" in result or "tiled" in result:
         fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
         for key, ax, x in (("gaussians", axes[0], "gaussians"), ("objects", axes[1], "objects")):
-            if key not in result:
+            if key not in result and not (key == "objects" and "tiled" in result):
                 continue
-            rows = sorted(result[key]["rows"], key=lambda r: r[x])
+            rows = sorted(result.get(key, {"rows": []})["rows"], key=lambda r: r[x])
             for mode, style in (("render", "o-"), ("cached", "s--")):
                 ax.plot([r[x] for r in rows], [r["latency_ms"][mode]["cpu_total"] for r in rows], style,
                         label=f"query, view {'re-rendered' if mode == 'render' else 'cached'}")  # fmt: skip
+            if key == "objects" and "tiled" in result:  # the same axes: objects past the catalogue
+                rows = sorted(result["tiled"]["rows"], key=lambda r: r["objects"])
+                n = [r["objects"] for r in rows]
+                for mode, style in (("render", "^:"), ("cached", "v:")):
+                    name = "re-rendered" if mode == "render" else "cached"
+                    y = [r["latency_ms"][mode]["cpu_total"] for r in rows]
+                    ax.plot(n, y, style, label=f"tiled, {name}")
             _axes(ax, f"query CPU time vs {x}", x if x == "gaussians" else "objects in the scene", "CPU ms")
         fig.tight_layout()
         written.append(DOCS / "scaling_query.png")
@@ -380,6 +472,7 @@ def main() -> None:
     ap.add_argument("--counts", type=int, nargs="+", default=[10_000, 50_000, 200_000], help="Gaussians")
     ap.add_argument("--views", type=int, nargs="+", default=[12, 24, 48, 96])
     ap.add_argument("--objects", type=int, nargs="+", default=[10, 25])
+    ap.add_argument("--tiled-objects", type=int, nargs="+", default=[10, 30, 100], help="tiled fields")
     ap.add_argument("--room-objects", type=int, nargs="*", default=[], help="room layouts (96 views each)")
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--work", type=Path, default=Path("/tmp/saaf_scaling"), help="scenes and runs")
@@ -394,6 +487,8 @@ def main() -> None:
             row = child_fit(rest[0], rest[1])
         elif kind == "query":
             row = child_query(rest[0], int(rest[1]))
+        elif kind == "tiled":
+            row = child_tiled(rest[0], int(rest[1]))
         else:
             row = child_text(rest[0], rest[1:])
         print(json.dumps(row), flush=True)
