@@ -220,7 +220,8 @@ SAAF_CLONES void forward_tile(int tx, int ty, const Splats& sp, const int32_t* i
   }
 }
 
-SAAF_CLONES void backward_tile(int tx, int ty, const Splats& sp, const int32_t* ids, int64_t begin,
+// ``rows`` holds one row of 8 + D gradients for each of the tile's Gaussians [begin, end), all written here.
+SAAF_CLONES void backward_tile(int tx, int ty, const Splats& sp, const int32_t* ids, int64_t begin, int64_t end,
                                const float* out, const float* out_a, const int32_t* ncon, const float* g_out,
                                const float* g_alpha, float* rows) {
   const TilePixels tp(tx, ty, sp.W, sp.H);
@@ -240,6 +241,9 @@ SAAF_CLONES void backward_tile(int tx, int ty, const Splats& sp, const int32_t* 
       rem[static_cast<size_t>(d) * TP + p] = out[pix * sp.D + d];
     }
   }
+  const int64_t E = 8 + sp.D;
+  // Rows of Gaussians no pixel reaches (behind every pixel's last contributor, or outside the rows) stay 0.
+  std::fill(rows, rows + (end - begin) * E, 0.0f);
   for (int32_t k = 0; k < maxn; ++k) {
     const int32_t g = ids[begin + k];
     const float mx = sp.m2d[2 * g], my = sp.m2d[2 * g + 1];
@@ -265,7 +269,7 @@ SAAF_CLONES void backward_tile(int tx, int ty, const Splats& sp, const int32_t* 
       dal[p] = use * gA[p] * Tfin[p] * inv[p];
     }
     const float* cg = sp.col + static_cast<int64_t>(g) * sp.D;
-    float* row = rows + k * (8 + sp.D);  // this (tile, Gaussian) pair's gradients, see backward()
+    float* row = rows + k * E;  // this (tile, Gaussian) pair's gradients, see backward()
     for (int d = 0; d < sp.D; ++d) {
       const float cd = cg[d];
       const float* Gd = G.data() + static_cast<size_t>(d) * TP;
@@ -441,7 +445,7 @@ std::vector<torch::Tensor> backward(torch::Tensor means2d, torch::Tensor conics,
   g_out = g_out.to(torch::kFloat32).contiguous();
   g_alpha = g_alpha.to(torch::kFloat32).contiguous();
   const int64_t E = 2 + 2 + 3 + D + 1;  // a row: means2d, |means2d| (absgrad), conics, colours, opacity
-  auto pairs = torch::zeros({flat.numel(), E}, torch::kFloat32);  // pairs a tile skips or stops before: 0
+  auto pairs = torch::empty({flat.numel(), E}, torch::kFloat32);  // every row written by its tile
   const int64_t* off = offsets.data_ptr<int64_t>();
   const int32_t* fid = flat.data_ptr<int32_t>();
   float* rows = pairs.data_ptr<float>();
@@ -449,7 +453,8 @@ std::vector<torch::Tensor> backward(torch::Tensor means2d, torch::Tensor conics,
     for (int64_t job = lo; job < hi; ++job) {
       const int64_t ci = job / T, t = job % T, begin = off[ci * (T + 1) + t];
       backward_tile(static_cast<int>(t % sp.tw), static_cast<int>(t / sp.tw), sp.camera(ci), fid, begin,
-                    out.data_ptr<float>() + ci * H * W * D, out_a.data_ptr<float>() + ci * H * W,
+                    off[ci * (T + 1) + t + 1], out.data_ptr<float>() + ci * H * W * D,
+                    out_a.data_ptr<float>() + ci * H * W,
                     ncon.data_ptr<int32_t>() + ci * H * W, g_out.data_ptr<float>() + ci * H * W * D,
                     g_alpha.data_ptr<float>() + ci * H * W, rows + begin * E);
     }
