@@ -3,7 +3,9 @@ built-in scene.
 
 Run: ``.venv/bin/python benchmarks/splat_bench.py [--only raster|step|fit] [--fit-threads 1]
 [--gaussians RUN/splat]``, or ``--stage fast|full SEED TAG`` for one splat stage with a preset's settings
-(appended to the ``stage`` rows). Writes ``benchmarks/results/splat_bench.json``.
+(appended to the ``stage`` rows), or ``--determinism fast|full SEED [--scene PATH]`` for the same stage in
+three fresh processes (1, 1 and 2 threads) with a digest of the fitted Gaussians (``determinism`` runs).
+Writes ``benchmarks/results/splat_bench.json``.
 
 ``step`` times each part of one training step of the built-in scene at 1 thread (activations, projection,
 SH, binning + compositing forward, loss, each backward, Adam, densification statistics and one refinement
@@ -279,6 +281,52 @@ def bench_stage(mode: str, seed: int) -> dict:
     }
 
 
+def fit_digest(mode: str, seed: int, threads: int, scene: str | None = None) -> dict:
+    """One splat stage (a preset's settings) at ``threads``: held-out PSNR, CPU seconds and a SHA-1 of the
+    fitted Gaussians' bytes, which two runs share exactly when they are bitwise equal."""
+    import dataclasses
+    import hashlib
+
+    from saaf.app.presets import preset_config
+    from saaf.scene.load import SceneSpec
+    from saaf.scene.synth import builtin_scene
+    from saaf.splat.cpu import load_extension
+    from saaf.splat.fit import PARAM_KEYS, fit_scene
+
+    torch.set_num_threads(threads)
+    load_extension()
+    cfg = dataclasses.replace(preset_config("offline", mode == "fast").splat, seed=seed, checkpoint_every=0)
+    path = scene or str(builtin_scene())
+    cpu0 = time.process_time()
+    g, m = fit_scene(SceneSpec(path).load(), cfg)
+    digest = hashlib.sha1(b"".join(getattr(g, k).numpy().tobytes() for k in PARAM_KEYS)).hexdigest()
+    return {"mode": mode, "seed": seed, "threads": threads, "scene": path, "test_psnr": m["test_psnr"],
+            "n": m["n_gaussians"], "cpu_s": round(time.process_time() - cpu0, 1), "sha1": digest[:16],
+            "load": [round(x, 2) for x in os.getloadavg()]}  # fmt: skip
+
+
+def bench_determinism(mode: str, seed: int, scene: str | None) -> dict:
+    """The same fit in three fresh processes (1, 1 and 2 threads; another hash seed each): equal digests
+    mean bitwise-equal Gaussians run to run and across thread counts."""
+    import subprocess
+    import sys
+
+    code = (
+        "import json, sys; sys.path.insert(0, sys.argv[1]); from splat_bench import fit_digest; "
+        "print(json.dumps(fit_digest(sys.argv[2], int(sys.argv[3]), int(sys.argv[4]), sys.argv[5] or None)))"
+    )
+    rows = []
+    for i, threads in enumerate([1, 1, 2]):
+        env = {**os.environ, "PYTHONHASHSEED": str(i), "OMP_NUM_THREADS": str(threads), "TQDM_DISABLE": "1"}
+        args = [str(Path(__file__).parent), mode, str(seed), str(threads), scene or ""]
+        out = subprocess.run(
+            [sys.executable, "-c", code, *args], env=env, check=True, capture_output=True, text=True
+        )
+        rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
+        print(json.dumps(rows[-1]), flush=True)
+    return {"rows": rows, "bitwise_equal": len({r["sha1"] for r in rows}) == 1}
+
+
 def bench_fit(threads: int) -> dict:
     from saaf.scene.load import SceneSpec
     from saaf.scene.synth import builtin_scene
@@ -327,10 +375,27 @@ def main() -> None:
     ap.add_argument(
         "--fit-threads", type=int, default=1, help="torch threads for the fit (1: the CPU is shared)"
     )
+    ap.add_argument(
+        "--determinism",
+        nargs=2,
+        metavar=("MODE", "SEED"),
+        help="fit MODE (fast|full) three times in fresh processes (1, 1, 2 threads) and compare the bytes",
+    )
+    ap.add_argument("--scene", help="--determinism: a scene folder (default: the built-in scene)")
     args = ap.parse_args()
     result = json.loads(OUT.read_text()) if OUT.is_file() else {}
     result["machine"] = {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
                          "torch": torch.__version__, "date": time.strftime("%Y-%m-%d")}  # fmt: skip
+    if args.determinism:
+        mode, seed = args.determinism
+        run = {
+            "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+            **bench_determinism(mode, int(seed), args.scene),
+        }
+        result.setdefault("determinism", {"what": bench_determinism.__doc__.split(":")[0], "runs": []})
+        result["determinism"]["runs"].append(run)
+        OUT.write_text(json.dumps(result, indent=2) + "\n")
+        return
     if args.stage:
         mode, seed, tag = args.stage
         row = {"tag": tag, **bench_stage(mode, int(seed))}
