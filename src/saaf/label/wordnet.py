@@ -8,13 +8,14 @@ lack ``lexnames`` (which nltk needs) and ``index.sense``: so the plain files are
 from __future__ import annotations
 
 import os
+import pickle
 import shutil
 import tempfile
 from functools import lru_cache
 from pathlib import Path
 
 from saaf.errors import SaafError
-from saaf.io import cache_root
+from saaf.io import cache_root, write_bytes
 
 DEBIAN_WORDNET = Path("/usr/share/wordnet")
 
@@ -86,11 +87,52 @@ def prepare_wordnet(source: str | Path = DEBIAN_WORDNET, target: str | Path | No
 
 @lru_cache(maxsize=1)
 def wordnet():
-    """nltk's WordNetCorpusReader over the prepared Debian files (built once per process)."""
+    """nltk's WordNetCorpusReader over the prepared Debian files (built once per process).
+
+    nltk parses the four index files (~150k lemmas) into its lemma map on every construction: 2-3 s of
+    CPU in each ``saaf fit`` process, more than the labels stage's own work on a small scene. The parsed
+    map is kept beside the corpus as a pickle (``lemma_map.pkl``, keyed by the index files' sizes and
+    times and the nltk version) and read back in ~0.3 s; nltk offers no such cache, hence this subclass.
+    """
     import nltk
     from nltk.corpus.reader.wordnet import WordNetCorpusReader
 
     root = prepare_wordnet()
     if str(root) not in nltk.data.path:
         nltk.data.path.insert(0, str(root))
-    return WordNetCorpusReader(nltk.data.find("corpora/wordnet"), None)
+    corpus = Path(str(nltk.data.find("corpora/wordnet")))
+
+    class CachedWordNet(WordNetCorpusReader):
+        def _load_lemma_pos_offset_map(self) -> None:
+            cached = _read_lemma_map(corpus, nltk.__version__)
+            if cached is not None:
+                self._lemma_pos_offset_map.update(cached)
+                return
+            super()._load_lemma_pos_offset_map()
+            _write_lemma_map(corpus, nltk.__version__, dict(self._lemma_pos_offset_map))
+
+    return CachedWordNet(nltk.data.find("corpora/wordnet"), None)
+
+
+def _index_key(corpus: Path, version: str) -> list:
+    files = sorted(corpus.glob("index.*"))
+    return [version] + [[p.name, p.stat().st_size, p.stat().st_mtime_ns] for p in files]
+
+
+def _read_lemma_map(corpus: Path, version: str) -> dict | None:
+    """The cached lemma map, or None when it is missing, stale or unreadable (then it is rebuilt)."""
+    path = corpus / "lemma_map.pkl"
+    try:
+        with open(path, "rb") as f:
+            key, lemma_map = pickle.load(f)
+    except (OSError, pickle.UnpicklingError, EOFError, ValueError, TypeError):
+        return None
+    return lemma_map if key == _index_key(corpus, version) else None
+
+
+def _write_lemma_map(corpus: Path, version: str, lemma_map: dict) -> None:
+    """Write the cache atomically; a read-only corpus folder just goes without one."""
+    try:
+        write_bytes(corpus / "lemma_map.pkl", pickle.dumps((_index_key(corpus, version), lemma_map)))
+    except OSError:
+        pass
