@@ -7,6 +7,7 @@ a CUDA extension) costs nothing to a run that does not use it.
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -42,6 +43,8 @@ class Backend:
                         backend cannot run here (weights missing or of another architecture, an API key
                         not set, an endpoint that does not answer); ``saaf fit`` calls it before the first
                         stage runs (``check_backend``). Imported only then; None: nothing to check.
+    settings:           the stage config's fields that only this backend reads (its nested config, e.g.
+                        ``clip``): left out of the stage's digest when another backend is chosen.
     """
 
     target: str
@@ -50,6 +53,7 @@ class Backend:
     needs_ground_truth: bool = False
     digest: Callable[[Any], dict[str, Any]] | None = None
     check: str | None = None
+    settings: tuple[str, ...] = ()
 
     def build(self, **options: Any) -> Any:
         return load_object(self.target)(**options)
@@ -86,6 +90,21 @@ class Registry(dict[str, E]):
     def selected(self, cfg: Any) -> E:
         """The entry a stage's config names in its ``field`` (``cfg.backend``, ``cfg.encoder``)."""
         return self[getattr(cfg, self.field)]
+
+    def digest_config(self, cfg: Any) -> dict[str, Any]:
+        """What the digest of a stage run with ``cfg`` covers: every field of the config except the
+        ``settings`` of the backends not chosen (an offline fit does not rerun when a SAM2 option
+        changes), plus what the chosen backend's ``digest`` adds (e.g. the weights' hash)."""
+        chosen = self.selected(cfg)
+        config = dataclasses.asdict(cfg)
+        mine = set(getattr(chosen, "settings", ()))
+        for entry in self.values():
+            if entry is not chosen:
+                for field in set(getattr(entry, "settings", ())) - mine:
+                    config.pop(field, None)
+        if chosen.digest is not None:
+            config.update(chosen.digest(cfg))
+        return config
 
 
 def check_backend(entry: Any, cfg: Any) -> None:

@@ -72,6 +72,7 @@ ENCODERS.register(
         lambda cfg: {**dataclasses.asdict(cfg.clip), "batch_size": cfg.batch_size},
         digest=_clip_checkpoint,
         check="saaf.encode.stage:check_encoder",
+        settings=("clip",),
     ),
 )
 ENCODERS.register(
@@ -81,6 +82,7 @@ ENCODERS.register(
         lambda cfg: {"seed": cfg.seed, **cfg.simulated},
         needs_scene=True,
         needs_ground_truth=True,
+        settings=("simulated",),
     ),
 )
 
@@ -186,7 +188,6 @@ def compute_features(
 
 def run_features(run: Run, cfg: FeaturesConfig, force: bool = False) -> StageResult:
     """Stage ``features``: writes RUN/features/{image.npz, text.npz, features.json}."""
-    entry = ENCODERS[cfg.encoder]
 
     def build(out: Path, work: Path) -> dict:
         scene = run.scene()
@@ -211,9 +212,8 @@ def run_features(run: Run, cfg: FeaturesConfig, force: bool = False) -> StageRes
         write_json(out / "features.json", meta)
         return {k: meta[k] for k in ("encoder", "simulated", "dim", "num_image", "num_text")}
 
-    config = dataclasses.asdict(cfg)
-    if entry.digest is not None:  # e.g. other weights under the same name must rerun the stage
-        config.update(entry.digest(cfg))
+    # the chosen encoder's settings and what its digest adds (other weights under one name rerun the stage)
+    config = ENCODERS.digest_config(cfg)
     return run.run_stage("features", config, ["scene", "tracks", "labels"], build, force=force)
 
 

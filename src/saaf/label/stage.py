@@ -77,6 +77,7 @@ LABELLERS.register(
         # the environment picks endpoint and model when the config does not
         digest=lambda cfg: {"vlm_resolved": cfg.vlm.provenance()},
         check="saaf.label.vlm:check_vlm",
+        settings=("vlm",),
     ),
 )
 
@@ -188,8 +189,4 @@ def run_label(run: Run, cfg: LabelConfig, force: bool = False) -> StageResult:
             "shared": len(data["shared"]),
         }
 
-    config = dataclasses.asdict(cfg)
-    digest = LABELLERS[cfg.backend].digest
-    if digest is not None:
-        config.update(digest(cfg))
-    return run.run_stage("labels", config, ["scene", "tracks"], build, force=force)
+    return run.run_stage("labels", LABELLERS.digest_config(cfg), ["scene", "tracks"], build, force=force)

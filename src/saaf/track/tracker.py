@@ -968,12 +968,14 @@ class TrackerBackend:
     digest:      the stage's config -> what else the stage's digest covers (the weights' hash), or None.
     check:       ``"module:function"`` of the stage's config raising a SaafError when the backend cannot
                  run here (``saaf.registry.Backend.check``: ``saaf fit`` runs it first), or None.
+    settings:    the TrackConfig fields only this backend reads (``saaf.registry.Backend.settings``).
     """
 
     target: str
     needs_depth: bool = False
     digest: Callable[[TrackConfig], dict[str, Any]] | None = None
     check: str | None = None
+    settings: tuple[str, ...] = ()
 
 
 def _offline_backends(
@@ -1001,11 +1003,19 @@ def _sam2_digest(cfg: TrackConfig) -> dict[str, Any]:
 
 # A new tracker is its module plus one line here (docs/DESIGN.md §8).
 TRACKERS: Registry[TrackerBackend] = Registry("tracking backend", "--backend")
-TRACKERS.register("offline", TrackerBackend("saaf.track.tracker:_offline_backends", needs_depth=True))
+TRACKERS.register(
+    "offline",
+    TrackerBackend(
+        "saaf.track.tracker:_offline_backends", needs_depth=True, settings=("offline", "offline_propagation")
+    ),
+)
 TRACKERS.register(
     "sam2",
     TrackerBackend(
-        "saaf.track.tracker:_sam2_backends", digest=_sam2_digest, check="saaf.track.sam2:check_sam2"
+        "saaf.track.tracker:_sam2_backends",
+        digest=_sam2_digest,
+        check="saaf.track.sam2:check_sam2",
+        settings=("sam2",),
     ),
 )
 
@@ -1098,7 +1108,4 @@ def run_track(
             summary["metrics"] = ts.metrics["summary"]
         return summary
 
-    config = asdict(cfg)
-    if backend.digest is not None:
-        config.update(backend.digest(cfg))
-    return run.run_stage("tracks", config, upstream, build, force=force)
+    return run.run_stage("tracks", TRACKERS.digest_config(cfg), upstream, build, force=force)
