@@ -45,8 +45,9 @@ def module_name(path: Path) -> str:
 
 
 def layer(module: str) -> int:
-    """The layer index of a saaf module (a stage's cli module counts as the app layer)."""
-    if module.split(".")[-1] == "cli" and module.count(".") == 2:
+    """The layer index of a saaf module (a stage's cli module, saaf.<stage>.cli or a subpackage's such as
+    saaf.scene.synth.cli, counts as the app layer)."""
+    if module.split(".")[-1] == "cli" and module.count(".") >= 2:
         return APP
     best = -1
     for k, prefixes in enumerate(LAYERS):

@@ -490,7 +490,13 @@ def test_fit_with_only_a_new_threshold_reruns_only_the_calibration(small_run, tm
     before = {
         s: (run_dir / s / f).read_bytes() for s, f in (("autoencoder", "model.pt"), ("field", "language.pt"))
     }
-    old = LanguageField.load(run_dir).query("apple")
+
+    def answer(decision: str):
+        lf = LanguageField.load(run_dir)
+        lf.decision = decision  # "scorer": the space's own verdict, the threshold this test moves
+        return lf.query("apple")
+
+    old, old_fused = answer("scorer"), answer("fused")
     cfg = preset_config("offline", fast_mode=True)
     cfg = replace(cfg, autoencoder=replace(cfg.autoencoder, threshold=old.score + 1.0))
     results = {r.name: r for r in fit(scene, run_dir, config=cfg)}
@@ -499,5 +505,7 @@ def test_fit_with_only_a_new_threshold_reruns_only_the_calibration(small_run, tm
     assert {
         s: (run_dir / s / f).read_bytes() for s, f in (("autoencoder", "model.pt"), ("field", "language.pt"))
     } == before
-    new = LanguageField.load(run_dir).query("apple")
+    new, new_fused = answer("scorer"), answer("fused")
     assert new.threshold == old.score + 1.0 and new.score == old.score and not new.ambiguous
+    # the fused decision measures the scorer from its (now higher) cut: the query reads as less ambiguous
+    assert new_fused.score < old_fused.score
