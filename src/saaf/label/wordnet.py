@@ -89,10 +89,10 @@ def prepare_wordnet(source: str | Path = DEBIAN_WORDNET, target: str | Path | No
 def wordnet():
     """nltk's WordNetCorpusReader over the prepared Debian files (built once per process).
 
-    nltk parses the four index files (~150k lemmas) into its lemma map on every construction: 2-3 s of
-    CPU in each ``saaf fit`` process, more than the labels stage's own work on a small scene. The parsed
-    map is kept beside the corpus as a pickle (``lemma_map.pkl``, keyed by the index files' sizes and
-    times and the nltk version) and read back in ~0.3 s; nltk offers no such cache, hence this subclass.
+    nltk parses the index files (~147k lemmas) into its lemma map on every construction: 1.4 CPU s in
+    each ``saaf fit`` process, about half the labels stage on a small scene. The parsed map is kept beside
+    the corpus as a pickle (``lemma_map.pkl``, keyed by the index files' sizes and times and the nltk
+    version) and read back with the reader built in 0.7 s; nltk offers no such cache, hence this subclass.
     """
     import nltk
     from nltk.corpus.reader.wordnet import WordNetCorpusReader
