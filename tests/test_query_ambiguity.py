@@ -14,7 +14,7 @@ import torch
 from saaf.errors import SaafError
 from saaf.query.field import LanguageField
 from saaf.space.space import Decision
-from test_query_fakes import fake_scene
+from test_query_fakes import fake_scene, splats_at
 
 
 def _unit(*v: float) -> np.ndarray:
@@ -82,13 +82,7 @@ def _field(tmp_path, labels=LABELS, background=(9,), **kw) -> LanguageField:
     centres = np.array([[0.1, 0, 0.04], [-0.1, 0, 0.04], [0, 0.15, 0.05], [0, 0, -0.02]])
     means = np.concatenate([c + 0.02 * rng.normal(size=(50, 3)) for c in centres])
     feats = np.repeat(np.eye(4, dtype=np.float32), 50, axis=0)
-    n = len(means)
-    gaussians = {
-        "means": torch.tensor(means, dtype=torch.float32),
-        "quats": torch.tensor([[1.0, 0, 0, 0]]).repeat(n, 1),
-        "scales": torch.full((n, 3), 0.01),
-        "opacities": torch.full((n,), 0.9),
-    }
+    gaussians = splats_at(means)
     return LanguageField(
         scene=fake_scene(tmp_path),
         gaussians=gaussians,

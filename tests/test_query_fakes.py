@@ -100,13 +100,20 @@ def fake_gaussians(seed: int = 0, per_object: int = 300, strays: int = 20) -> di
         feats.append(np.tile(np.eye(3)[tid - 1], (per_object, 1)) + rng.normal(0, 0.05, (per_object, 3)))
     means.append(np.array([0.6, 0.6, 0.0]) + rng.uniform(-0.1, 0.1, (strays, 3)))
     feats.append(np.tile(np.eye(3)[0], (strays, 1)))
-    n = per_object * 3 + strays
     return {
-        "means": torch.tensor(np.concatenate(means), dtype=torch.float32),
+        **splats_at(np.concatenate(means)),
+        "features": torch.tensor(np.concatenate(feats), dtype=torch.float32),
+    }
+
+
+def splats_at(means: np.ndarray) -> dict[str, torch.Tensor]:
+    """Small (1 cm), unrotated, nearly opaque Gaussians at ``means`` [N, 3]: a fake field's splat."""
+    n = len(means)
+    return {
+        "means": torch.tensor(means, dtype=torch.float32),
         "quats": torch.tensor([[1.0, 0, 0, 0]]).repeat(n, 1),
         "scales": torch.full((n, 3), 0.01),
         "opacities": torch.full((n,), 0.9),
-        "features": torch.tensor(np.concatenate(feats), dtype=torch.float32),
     }
 
 

@@ -21,7 +21,7 @@ from saaf.query.boxes import support_of, to_camera
 from saaf.query.field import LanguageField
 from saaf.scene import Camera, Frame, Scene
 from saaf.scene.camera import look_at_gl
-from test_query_fakes import FakeSpace
+from test_query_fakes import FakeSpace, splats_at
 
 # Tracks: 1 red mug (table, left), 2 small blue mug (table, right), 3 big blue mug (shelf), 4 green mug
 # (shelf), 5 lemon (table, beside the red mug), 6 table, 7 shelf.
@@ -122,15 +122,7 @@ def _gaussians(rng: np.random.Generator) -> tuple[dict[str, torch.Tensor], np.nd
     )
     means += [board, posts]
     feats += [np.tile(E[6], (len(board), 1)), np.tile(E[6], (len(posts), 1))]
-    m = np.concatenate(means)
-    n = len(m)
-    gs = {
-        "means": torch.tensor(m, dtype=torch.float32),
-        "quats": torch.tensor([[1.0, 0, 0, 0]]).repeat(n, 1),
-        "scales": torch.full((n, 3), 0.01),
-        "opacities": torch.full((n,), 0.9),
-    }
-    return gs, np.concatenate(feats)
+    return splats_at(np.concatenate(means)), np.concatenate(feats)
 
 
 def _scene(root) -> Scene:
