@@ -237,7 +237,8 @@ class Viewer:
         missing part becomes a message in the page, not a refusal to start."""
         from PIL import Image
 
-        from saaf.query.field import load_labels, most_specific_label
+        from saaf.label import labels_by_track, read_labels
+        from saaf.query.field import most_specific_label
         from saaf.splat import Gaussians
         from saaf.track import TrackSet
 
@@ -260,7 +261,7 @@ class Viewer:
         labels_dir = self.run.stage_dir("labels")
         if (labels_dir / "labels.json").is_file():
             try:
-                labels = load_labels(labels_dir / "labels.json")
+                labels = labels_by_track(read_labels(labels_dir))
             except SaafError as e:
                 self.track_error = str(e)
         for t in self.tracks.tracks:

@@ -21,8 +21,6 @@ from saaf.query.ambiguity import DECISIONS, CodeWitness, fused_score
 from saaf.query.boxes import cosine_to, default_voxel, locate_union
 from saaf.query.candidates import LabelBank
 
-# Label levels from most to least specific: a candidate is named by its most specific label.
-
 
 @dataclass
 class Candidate:
@@ -404,12 +402,15 @@ class LanguageField:
         feat, q, timings = self.encode(text.strip())
         return self.query_code(q, view, text=text.strip(), timings=timings, feature=feat)
 
+    def prototype(self, track_id: int) -> np.ndarray:
+        """The prototype code [d] of the instance (track) ``track_id``."""
+        return self.prototypes[int(np.flatnonzero(self.track_ids == int(track_id))[0])]
+
     def query_instance(self, track_id: int, view: int | None = None) -> QueryResult:
         """Closed-set retrieval of one track: its prototype code is the query."""
-        hits = np.flatnonzero(self.track_ids == int(track_id))
-        if len(hits) == 0:
+        if int(track_id) not in self.track_ids:
             raise SaafError("track", f"no track {track_id}; tracks are {', '.join(map(str, self.track_ids))}")
-        q = self.prototypes[hits[0]]
+        q = self.prototype(track_id)
         res = self.query_code(q, view, text=self.names[int(track_id)], force_specific=True)
         res.track_id = int(track_id)
         res.reason = "instance"
@@ -465,27 +466,17 @@ class LanguageField:
             ambiguous, reason = False, "one candidate"
         target = cands[0] if cands and not ambiguous else None
         r = q
-        if (
-            target is not None
-            and by_labels
-            and self.retrieve_with == "target"
-            and not force_specific
-            and target.track_id not in self.background_tracks
-        ):
-            r = self.prototypes[int(np.flatnonzero(self.track_ids == target.track_id)[0])]
+        by_target = target is not None and by_labels and self.retrieve_with == "target" and not force_specific
+        if by_target and target.track_id not in self.background_tracks:
+            r = self.prototype(target.track_id)
         rs = r[None]
-        surfaces_read = (
-            target is not None and by_labels and self.retrieve_with == "target" and not force_specific
-        )
-        if reason == "surfaces" or (surfaces_read and cands and not objects):
+        if reason == "surfaces" or (by_target and cands and not objects):
             # A surface named alike on several planes ("wall": one background track per wall) is the union
             # of their prototypes: the query's own code, shrunk as ambiguous between them, points at none
             # (cos 0.99 of wall pixels to their own wall's prototype; "wall" was at IoU 0 on 5 of the 6
             # suite scenes with background written as instances). The same when the verdict is specific
             # (the fused decision calls "the walls of the room" specific: one surface, several tracks).
-            rs = np.stack(
-                [self.prototypes[int(np.flatnonzero(self.track_ids == c.track_id)[0])] for c in cands]
-            )
+            rs = np.stack([self.prototype(c.track_id) for c in cands])
             r = rs[0]
         t1 = time.perf_counter()
         mask = None
@@ -544,11 +535,6 @@ class _SplatRGB:
         with torch.no_grad():
             rgb = self._gaussians.render(camera)["rgb"]
         return rgb.detach().cpu().numpy() if hasattr(rgb, "detach") else np.asarray(rgb)
-
-
-def load_labels(path: Path) -> dict[int, list[dict[str, str]]]:
-    """Track id -> its labels (``[{"text", "level"}]``) from ``labels.json`` (saaf.label's one reader)."""
-    return labels_by_track(read_labels(path))
 
 
 def most_specific_label(labels: list[dict[str, str]], track_id: int) -> str:
