@@ -14,7 +14,7 @@ def _digest(registry, cfg) -> str:
     return stage_digest(registry.digest_config(cfg), {"scene": "x"})
 
 
-def test_another_backends_settings_do_not_rerun_a_stage_its_own_do():
+def test_another_backends_settings_do_not_rerun_a_stage_its_own_do(monkeypatch):
     track = TrackConfig(backend="offline")
     config = TRACKERS.digest_config(track)
     assert "sam2" not in config and "offline" in config and "offline_propagation" in config
@@ -24,6 +24,11 @@ def test_another_backends_settings_do_not_rerun_a_stage_its_own_do():
         track, offline=dataclasses.replace(track.offline, max_planes=track.offline.max_planes + 1)
     )
     assert _digest(TRACKERS, finer) != _digest(TRACKERS, track)
+    # offline_propagation is read after any backend (reclaim_hidden): a SAM2 run's digest keeps it
+    # (its weights hash left out: no weights here).
+    monkeypatch.setitem(TRACKERS, "sam2", dataclasses.replace(TRACKERS["sam2"], digest=None))
+    sam2 = TRACKERS.digest_config(dataclasses.replace(track, backend="sam2"))
+    assert "offline" not in sam2 and "offline_propagation" in sam2 and "sam2" in sam2
 
     label = LabelConfig(backend="offline")
     assert "vlm" not in LABELLERS.digest_config(label) and "max_labels" in LABELLERS.digest_config(label)

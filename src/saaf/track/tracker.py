@@ -1003,11 +1003,9 @@ def _sam2_digest(cfg: TrackConfig) -> dict[str, Any]:
 
 # A new tracker is its module plus one line here (docs/DESIGN.md §8).
 TRACKERS: Registry[TrackerBackend] = Registry("tracking backend", "--backend")
+# offline_propagation is no backend's alone: reclaim_hidden reprojects with it after any backend.
 TRACKERS.register(
-    "offline",
-    TrackerBackend(
-        "saaf.track.tracker:_offline_backends", needs_depth=True, settings=("offline", "offline_propagation")
-    ),
+    "offline", TrackerBackend("saaf.track.tracker:_offline_backends", needs_depth=True, settings=("offline",))
 )
 TRACKERS.register(
     "sam2",
