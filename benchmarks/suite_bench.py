@@ -190,14 +190,25 @@ def training_labels(run: Run) -> set[str]:
     return {lab["text"].casefold() for inst in labels["instances"] for lab in inst["labels"]}
 
 
-def split_objects(run: Run) -> dict[str, list[int]]:
-    """Object tracks sharing their first label (an object split in two, or two named alike): label -> ids."""
+def split_objects(run: Run, merged: bool = False) -> dict[str, list[int]]:
+    """Object tracks sharing their first label (an object split in two, or two named alike): label -> ids.
+    ``merged``: instances instead of tracks, a fragment (labels.json ``part_of``) counted as its root."""
     labels = read_json(run.require("labels") / "labels.json")
     by_label: dict[str, list[int]] = {}
     for inst in labels["instances"]:
+        if merged and inst.get("part_of") is not None:
+            continue
         if inst.get("kind", "object") == "object" and inst["labels"]:
             by_label.setdefault(inst["labels"][0]["text"].casefold(), []).append(inst["track_id"])
     return {t: ids for t, ids in sorted(by_label.items()) if len(ids) > 1}
+
+
+def merged_parts(run: Run) -> dict[str, int]:
+    """Fragment track -> its root track, as the labels stage wrote them (labels.json ``part_of``)."""
+    labels = read_json(run.require("labels") / "labels.json")
+    return {
+        str(i["track_id"]): int(i["part_of"]) for i in labels["instances"] if i.get("part_of") is not None
+    }
 
 
 def code_commit() -> str:
@@ -316,6 +327,8 @@ def bench_scene(family: str, seed: int, work: Path, fast: bool) -> dict[str, Any
         "commit": COMMIT["code"],
         "load_1min": {"fit_start": load_before[0], "fit_end": load_after[0]},
         "split_objects": split_objects(run),
+        "merged_parts": merged_parts(run),
+        "split_instances": split_objects(run, merged=True),
         "synth": {k: v for k, v in scene_json["synth"].items() if k not in ("light",)},
         "background": spec["synth"]["background"],
         "scene_stats": {k: v for k, v in stats.items() if k != "per_object"},
@@ -334,7 +347,12 @@ def rescore(row: dict[str, Any], run_dir: Path) -> dict[str, Any]:
     """A row's query-set figures again from the metrics its run kept (no fit, no eval): new bookkeeping."""
     run = Run.open(run_dir)
     kinds = track_kinds(run)
-    out = {**row, "split_objects": split_objects(run)}
+    out = {
+        **row,
+        "split_objects": split_objects(run),
+        "merged_parts": merged_parts(run),
+        "split_instances": split_objects(run, merged=True),
+    }
     for name in ("own", "paraphrases"):
         sets = query_set_metrics(read_json(run_dir / f"metrics_{name}.json"), kinds)
         if "dropped" in row[name]:

@@ -16,7 +16,7 @@ from saaf.encode.clip import ClipConfig
 from saaf.encode.simulated import SimulatedSettings
 from saaf.errors import SaafError
 from saaf.io import read_json, read_npz, write_json, write_npz
-from saaf.label.base import label_texts, read_labels
+from saaf.label.base import label_texts, part_roots, read_labels
 from saaf.pipeline import Run, StageResult, check_range
 from saaf.registry import Backend, Registry
 from saaf.scene.scene import Scene
@@ -136,10 +136,18 @@ def _provenance(encoder: Encoder) -> dict | None:
 
 
 def compute_features(
-    scene, tracks, texts: list[str], encoder: Encoder, cfg: FeaturesConfig
+    scene,
+    tracks,
+    texts: list[str],
+    encoder: Encoder,
+    cfg: FeaturesConfig,
+    parts: dict[int, int] | None = None,
 ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
     """Image rows for every (track, train frame) mask of at least ``cfg.min_area`` pixels (and for each
     track's best frame), and text rows.
+
+    ``parts`` (fragment track -> root track, labels.json ``part_of``): a fragment's pixels are its
+    root's, so the root's row of a frame is the crop of the whole object and a fragment has no rows.
 
     Returns (image arrays: feats [K,D], track_ids [K], frame_idx [K], areas [K]; text arrays: texts [L],
     feats [L,D]).
@@ -148,7 +156,13 @@ def compute_features(
     frames = [f for f in tracks.frames if f in train]
     tag = " (simulated)" if encoder.simulated else ""
     # The field stage needs every track's best-frame feature, however small that mask is.
-    best = {int(t.id): int(t.best_frame) for t in tracks.tracks}
+    parts = {int(k): int(v) for k, v in (parts or {}).items() if int(k) != int(v)}
+    best = {int(t.id): int(t.best_frame) for t in tracks.tracks if int(t.id) not in parts}
+    lut = None
+    if parts:
+        top = max([int(t.id) for t in tracks.tracks] + list(parts) + list(parts.values()))
+        lut = np.arange(top + 1, dtype=np.int64)
+        lut[list(parts)] = list(parts.values())
     feats, tids, fidx, areas = [], [], [], []
     pending: list[Crop] = []
 
@@ -159,6 +173,7 @@ def compute_features(
 
     for f in tqdm(frames, desc=f"image features [{encoder.name}]{tag}", unit="frame"):
         id_map = tracks.id_map(f)
+        id_map = lut[id_map] if lut is not None else id_map
         ids, counts = np.unique(id_map[id_map > 0], return_counts=True)
         image = None
         for tid, area in zip(ids.tolist(), counts.tolist(), strict=True):
@@ -196,7 +211,8 @@ def run_features(run: Run, cfg: FeaturesConfig, force: bool = False) -> StageRes
         tracks = TrackSet.load(run.require("tracks"))
         if encoder.simulated:
             log.warning("features: the simulated encoder simulates image features from ground truth")
-        img, txt = compute_features(scene, tracks, label_texts(labels), encoder, cfg)
+        parts = {t: r for t, r in part_roots(labels).items() if t != r}
+        img, txt = compute_features(scene, tracks, label_texts(labels), encoder, cfg, parts)
         write_npz(out / "image.npz", **img)
         write_npz(out / "text.npz", **txt)
         meta = {

@@ -16,6 +16,7 @@ from saaf.encode.stage import read_image_features
 from saaf.errors import SaafError
 from saaf.hub import check_device
 from saaf.io import read_torch, write_json, write_torch
+from saaf.label.base import part_roots, read_labels
 from saaf.pipeline import Run, StageResult, check_out_name, check_range
 
 TARGETS = ("best-frame", "per-frame")
@@ -180,13 +181,23 @@ def resample_ids(ids: np.ndarray, width: int, height: int) -> np.ndarray:
 
 
 def track_codes(
-    image_feats: dict[str, np.ndarray], tracks: list[Any], space: Any, targets: str, normalize: bool = False
+    image_feats: dict[str, np.ndarray],
+    tracks: list[Any],
+    space: Any,
+    targets: str,
+    normalize: bool = False,
+    roots: dict[int, int] | None = None,
 ) -> dict[tuple[int, int], np.ndarray]:
     """Target code per (track id, frame index): the best-frame code for every frame, or each frame's own.
 
     image_feats is ``features/image.npz`` (feats [K, D], track_ids [K], frame_idx [K]). A frame without its
     own feature row falls back to the track's best-frame code. ``normalize`` scales every code to unit length.
+    ``roots`` (track -> root, ``saaf.label.base.part_roots``): the pixels of a fragment and of its root get
+    the root's code, so one object split in two tracks renders as one; a root with fragments takes as its
+    best frame its largest image row (the whole object's crop, the row its prototype is the code of).
     """
+    roots = {int(k): int(v) for k, v in (roots or {}).items()}
+    whole = {r for t, r in roots.items() if t != r}
     codes = np.asarray(space.encode(image_feats["feats"].astype(np.float32)), np.float32)
     if normalize:
         codes = l2_normalise(codes, dtype=codes.dtype)
@@ -194,15 +205,23 @@ def track_codes(
         (int(t), int(f)): k
         for k, (t, f) in enumerate(zip(image_feats["track_ids"], image_feats["frame_idx"], strict=True))
     }
+    best_frame = {int(tr.id): int(tr.best_frame) for tr in tracks}
+    ids = np.asarray(image_feats["track_ids"], np.int64)
+    areas = image_feats.get("areas")
+    for r in whole:
+        if areas is not None and (ids == r).any():
+            k = int(np.flatnonzero(ids == r)[np.argmax(np.asarray(areas)[ids == r])])
+            best_frame[r] = int(image_feats["frame_idx"][k])
     out: dict[tuple[int, int], np.ndarray] = {}
     for tr in tracks:
-        best = row.get((tr.id, int(tr.best_frame)))
+        tid = roots.get(int(tr.id), int(tr.id))
+        best = row.get((tid, best_frame.get(tid, int(tr.best_frame))))
         if best is None:
             raise SaafError(
-                "features/image.npz", f"no feature for track {tr.id} in its best frame {tr.best_frame}"
+                "features/image.npz", f"no feature for track {tid} in its best frame {best_frame.get(tid)}"
             )
         for f in (int(k) for k in tr.areas):
-            k = row.get((tr.id, f), best) if targets == "per-frame" else best
+            k = row.get((tid, f), best) if targets == "per-frame" else best
             out[(tr.id, f)] = codes[k]
     return out
 
@@ -228,6 +247,7 @@ def run_field(run: Run, cfg: FieldConfig | None = None, force: bool = False) -> 
     run.require("tracks")
     run.require("features")
     run.require(cfg.autoencoder)
+    run.require("labels")
 
     def build(out_dir: Path, work_dir: Path) -> dict[str, Any]:
         from tqdm import tqdm
@@ -237,7 +257,8 @@ def run_field(run: Run, cfg: FieldConfig | None = None, force: bool = False) -> 
         trackset = TrackSet.load(run.stage_dir("tracks"))
         space = Space.load(run.stage_dir(cfg.autoencoder))
         image_feats = read_image_features(run.stage_dir("features"))
-        codes = track_codes(image_feats, trackset.tracks, space, cfg.targets, cfg.normalize_targets)
+        roots = part_roots(read_labels(run.stage_dir("labels")))
+        codes = track_codes(image_feats, trackset.tracks, space, cfg.targets, cfg.normalize_targets, roots)
         d = int(space.code_dim)
         scale = cfg.scale if cfg.scale is not None else 1.0 / scene.downscale
         dev = torch.device(cfg.device)
@@ -339,7 +360,11 @@ def run_field(run: Run, cfg: FieldConfig | None = None, force: bool = False) -> 
         return summary
 
     return run.run_stage(
-        cfg.out_name, dataclasses.asdict(cfg), ["splat", "tracks", "features", cfg.autoencoder], build, force
+        cfg.out_name,
+        dataclasses.asdict(cfg),
+        ["splat", "tracks", "labels", "features", cfg.autoencoder],
+        build,
+        force,
     )
 
 

@@ -86,18 +86,44 @@ def dedupe(labels: list[Label]) -> list[Label]:
     return out
 
 
+def part_roots(labels: dict) -> dict[int, int]:
+    """Track id -> the id of the instance it belongs to, for labels.json content: an instance with
+    ``"part_of": R`` is a fragment of the one object whose root track is R (docs/ARTIFACTS.md, labels.json);
+    every other track is its own root. The one resolver of ``part_of``: every consumer (the space's samples,
+    the features' crops, the field's targets, ``label_owners``) maps track ids through it, so that an object
+    the tracker split in two is one instance downstream. A ``part_of`` naming no instance, a chain or a
+    cycle raises a SaafError."""
+    ids = {int(inst["track_id"]) for inst in labels["instances"]}
+    out: dict[int, int] = {}
+    for inst in labels["instances"]:
+        tid, root = int(inst["track_id"]), inst.get("part_of")
+        if root is None:
+            out.setdefault(tid, tid)
+            continue
+        root = int(root)
+        if root not in ids or root == tid:
+            raise SaafError("labels.json", f"track {tid} is part_of {root}, which is no other instance")
+        out[tid] = root
+    for tid, root in out.items():
+        if out[root] != root:
+            raise SaafError("labels.json", f"track {tid} is part_of {root}, itself part_of {out[root]}")
+    return out
+
+
 def label_owners(labels: dict) -> dict[str, list[int]]:
     """Text -> the tracks whose label it is, for labels.json content ``labels``, in the order met.
 
     Only object tracks count where any object track holds the text: a background track (instance
     ``kind`` "background"; absent = object) holding an object's label is a labeller's error or a leaky
     mask, not a second instance the text could mean, so it must not make an object query ambiguous. A text
-    held by background tracks only ("surface") is owned by all of them.
+    held by background tracks only ("surface") is owned by all of them. A fragment's labels count as its
+    root's (``part_roots``): one object split into two tracks owns its name once.
     """
+    roots = part_roots(labels)
     objects: dict[str, list[int]] = {}
     background: dict[str, list[int]] = {}
     for inst in labels["instances"]:
-        tid = int(inst["track_id"])
+        tid = roots[int(inst["track_id"])]
         into = background if inst.get("kind", "object") == "background" else objects
         for lab in inst["labels"]:
             ids = into.setdefault(lab["text"], [])
@@ -122,12 +148,24 @@ def read_labels(path: Path) -> dict[str, Any]:
         data.setdefault("shared", {})
     except (KeyError, TypeError, ValueError) as e:
         raise SaafError(path, f"not a labels.json of the documented layout ({e})") from None
+    try:
+        part_roots(data)
+    except (SaafError, TypeError, ValueError) as e:
+        raise SaafError(path, f"bad part_of: {getattr(e, 'problem', e)}") from None
     return data
 
 
 def labels_by_track(data: dict[str, Any]) -> dict[int, list[dict[str, str]]]:
-    """Track id -> its labels (``[{"text", "level"}]``) of labels.json content from ``read_labels``."""
-    return {int(inst["track_id"]): list(inst["labels"]) for inst in data["instances"]}
+    """Track id -> its labels (``[{"text", "level"}]``) of labels.json content from ``read_labels``; a
+    root track (``part_roots``) also gets its fragments' labels that it lacks, after its own."""
+    roots = part_roots(data)
+    out = {int(inst["track_id"]): list(inst["labels"]) for inst in data["instances"]}
+    for inst in data["instances"]:
+        root = roots[int(inst["track_id"])]
+        if root != int(inst["track_id"]):
+            have = {lab["text"] for lab in out[root]}
+            out[root] += [lab for lab in inst["labels"] if lab["text"] not in have]
+    return out
 
 
 def label_texts(data: dict[str, Any]) -> list[str]:

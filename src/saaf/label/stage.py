@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from scipy import ndimage
 from tqdm import tqdm
 
 from saaf.io import read_json, write_json
@@ -34,6 +35,15 @@ class LabelConfig:
         mislabel: offline backend: share of tracks that also get another object's specific labels (a
             labeller that errs on purpose, to measure robustness; 0 = never).
         mislabel_target: "background" (only background tracks are mislabelled) or "any".
+        contents: offline backend: a container named after what it holds ("wine bottle") is also labelled
+            with its contents ("a bottle of wine") and their WordNet classes ("alcoholic beverage"); off =
+            the labels before this rule.
+        merge_parts: object tracks the labeller names alike (the same first specific label) whose masks
+            touch in most train frames where both are seen are one object the tracker cut in two: the
+            smaller ones are written ``part_of`` the largest (``merge_parts``); False keeps every track
+            its own instance (the behaviour before; ``--no-merge-parts``).
+        part_touch: share of the frames showing both tracks in which their masks must touch for
+            ``merge_parts`` (0.5: most frames).
         vlm: the VLM backend: endpoint, model, API key variable, collage and retry settings.
     """
 
@@ -43,6 +53,9 @@ class LabelConfig:
     min_area: int = 20
     mislabel: float = 0.0
     mislabel_target: str = "background"
+    contents: bool = True
+    merge_parts: bool = True
+    part_touch: float = 0.5
     vlm: VlmConfig = dataclasses.field(default_factory=VlmConfig)
 
     def __post_init__(self) -> None:
@@ -52,6 +65,7 @@ class LabelConfig:
         ):  # fmt: skip
             check_range(option_name(name), getattr(self, name), lo, hi, integer=True)
         check_range("--mislabel", self.mislabel, 0, 1)
+        check_range("--part-touch", self.part_touch, 0, 1)
 
 
 # The labellers ``--backend`` chooses from: a new one is its own module plus one line here.
@@ -65,6 +79,7 @@ LABELLERS.register(
             "mislabel": cfg.mislabel,
             "mislabel_target": cfg.mislabel_target,
             "mislabel_seed": cfg.seed,
+            "contents": cfg.contents,
         },
         needs_ground_truth=True,
     ),
@@ -133,6 +148,12 @@ def labeller_provenance(labeller: Labeller) -> dict:
     return own() if callable(own) else {"backend": labeller.name, "simulated": labeller.simulated}
 
 
+def shared_texts(instances: list[dict]) -> dict[str, list[int]]:
+    """labels.json's ``shared``: texts owned by several instances (``saaf.label.base.label_owners``)."""
+    owners = label_owners({"instances": instances})
+    return {text: ids for text, ids in owners.items() if len(ids) > 1}
+
+
 def label_tracks(views: list[TrackViews], labeller: Labeller, work: Path | None = None) -> dict:
     """labels.json content for ``views`` (see docs/ARTIFACTS.md). ``shared``: texts given to several
     tracks, counted among object tracks only (saaf.label.base.label_owners says why).
@@ -158,8 +179,7 @@ def label_tracks(views: list[TrackViews], labeller: Labeller, work: Path | None 
         instances.append(inst)
     if resumed:
         log.info("labels: %d of %d tracks resumed from answers saved by an earlier run", resumed, len(views))
-    owners = label_owners({"instances": instances})
-    shared = {text: ids for text, ids in owners.items() if len(ids) > 1}
+    shared = shared_texts(instances)
     return {
         "backend": labeller.name,
         "simulated": labeller.simulated,
@@ -167,6 +187,86 @@ def label_tracks(views: list[TrackViews], labeller: Labeller, work: Path | None 
         "instances": instances,
         "shared": shared,
     }
+
+
+def instance_name(inst: dict) -> str | None:
+    """The name a labeller gave an instance of labels.json: its first specific label (the offline
+    labeller's object name, the VLM's answer to "what is it"), lower-cased, spaces collapsed and a
+    leading article dropped; None without one."""
+    for lab in inst["labels"]:
+        if lab.get("level") == "specific":
+            words = lab["text"].casefold().split()
+            if words and words[0] in ("a", "an", "the"):
+                words = words[1:]
+            return " ".join(words) or None
+    return None
+
+
+def touch_radius(width: int, height: int) -> int:
+    """Pixels two masks may lie apart and still touch: 0.5 % of the image diagonal (2 px at 320x240),
+    so a one-pixel seam left between two tracks of one surface does not part them."""
+    return max(1, round(0.005 * float(np.hypot(width, height))))
+
+
+def merge_parts(instances: list[dict], tracks: TrackSet, frames: list[int], touch: float = 0.5) -> int:
+    """Mark object instances that are fragments of one object: ``inst["part_of"] = root track id``.
+
+    Two object tracks are one object when the labeller gives them the same name (``instance_name``) and
+    their masks touch (within ``touch_radius``) in at least ``touch`` of the ``frames`` showing both; a
+    group joined so is one object, rooted at the track with the largest mask in any frame (ties: the
+    lower id), whose best-frame feature is then the instance's prototype. Two look-alikes named alike
+    but apart never touch and stay two. Measured on the issue-11 suite fits (both seeds, full preset):
+    the three split objects touch in 0.94-1.0 of their shared frames, while 41 of the 352 touching pairs
+    of distinct objects also touch in >= 0.5 of theirs, and neither the depth step across the seam nor
+    the 3-D gap parts fragments from distinct objects; so the name decides, and touching only keeps
+    look-alikes that stand apart from being joined. Returns how many instances were marked.
+    """
+    groups: dict[str, list[int]] = {}
+    for inst in instances:
+        name = instance_name(inst)
+        if inst.get("kind", "object") == "object" and name is not None:
+            groups.setdefault(name, []).append(int(inst["track_id"]))
+    pairs = [(a, b) for ids in groups.values() for i, a in enumerate(ids) for b in ids[i + 1 :]]
+    if not pairs:
+        return 0
+    both = {p: 0 for p in pairs}
+    touching = {p: 0 for p in pairs}
+    peak: dict[int, int] = {}
+    for f in frames:
+        ids = tracks.id_map(f)
+        r = touch_radius(ids.shape[1], ids.shape[0])
+        grown: dict[int, np.ndarray] = {}
+        for a, b in pairs:
+            mask_a, mask_b = ids == a, ids == b
+            if not (mask_a.any() and mask_b.any()):
+                continue
+            both[(a, b)] += 1
+            if a not in grown:
+                grown[a] = ndimage.binary_dilation(mask_a, iterations=r)
+            touching[(a, b)] += bool((grown[a] & mask_b).any())
+    for t in tracks.tracks:
+        areas = [int(v) for k, v in t.areas.items() if int(k) in set(frames)]
+        peak[int(t.id)] = max(areas, default=0)
+    parent = {t: t for ids in groups.values() for t in ids}
+
+    def find(t: int) -> int:
+        while parent[t] != t:
+            t = parent[t]
+        return t
+
+    for (a, b), n in both.items():
+        if n and touching[(a, b)] >= touch * n:
+            ra, rb = find(a), find(b)
+            if ra != rb:
+                keep, drop = sorted((ra, rb), key=lambda t: (-peak.get(t, 0), t))
+                parent[drop] = keep
+    marked = 0
+    for inst in instances:
+        tid = int(inst["track_id"])
+        if tid in parent and find(tid) != tid:
+            inst["part_of"] = find(tid)
+            marked += 1
+    return marked
 
 
 def run_label(run: Run, cfg: LabelConfig, force: bool = False) -> StageResult:
@@ -178,7 +278,15 @@ def run_label(run: Run, cfg: LabelConfig, force: bool = False) -> StageResult:
         tracks = TrackSet.load(run.require("tracks"))
         if labeller.simulated:
             log.warning("labels: the offline labeller is simulated (it reads ground-truth names)")
-        data = label_tracks(track_views(scene, tracks, set(scene.split()[0]), cfg.min_area), labeller, work)
+        train = scene.split()[0]
+        data = label_tracks(track_views(scene, tracks, set(train), cfg.min_area), labeller, work)
+        merged = 0
+        if cfg.merge_parts:
+            frames = [f for f in tracks.frames if f in set(train)]
+            merged = merge_parts(data["instances"], tracks, frames, cfg.part_touch)
+            if merged:
+                data["shared"] = shared_texts(data["instances"])
+                log.info("labels: %d tracks are parts of an object another track also covers", merged)
         write_json(out / "labels.json", data)
         n = [len(i["labels"]) for i in data["instances"]]
         return {
@@ -187,6 +295,7 @@ def run_label(run: Run, cfg: LabelConfig, force: bool = False) -> StageResult:
             "instances": len(n),
             "labels_per_instance": float(np.mean(n)) if n else 0.0,
             "shared": len(data["shared"]),
+            "merged_parts": merged,
         }
 
     return run.run_stage("labels", LABELLERS.digest_config(cfg), ["scene", "tracks"], build, force=force)

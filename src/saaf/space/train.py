@@ -3,7 +3,8 @@
 Samples are the image features of every (track, frame) and the text feature of every (label, track) pair,
 with the track id as class: a label shared by k object tracks is a sample of each of them (its conflicting
 classes are what the paper relies on to pull ambiguous text towards the origin); background tracks' copies
-of object labels are left out (``label_pairs``).
+of object labels are left out (``label_pairs``). A fragment track (labels.json ``part_of``) is its root's
+class: its image rows and labels are the root's samples (``saaf.label.base.part_roots``).
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ from saaf.encode.stage import read_image_features, read_text_features, text_tabl
 from saaf.errors import SaafError
 from saaf.hub import check_device
 from saaf.io import read_json, read_torch, write_json, write_torch
-from saaf.label.base import label_owners, read_labels
+from saaf.label.base import label_owners, part_roots, read_labels
 from saaf.pipeline import Run, StageResult, check_out_name, check_range, option_name
 from saaf.space.calibrate import CALIBRATION_FIELDS, calibrate_threshold, calibration_stage
 from saaf.space.losses import metric_loss, norm_loss, reconstruction_loss
@@ -198,17 +199,20 @@ def label_pairs(
     ``label_set`` "specific" keeps only level-"specific" labels, "none" keeps none. Sharing is counted
     among the text's owners (``saaf.label.base.label_owners``): a background track's copy of an object
     track's label is no sample at all, since training it would pull the object's text towards the table
-    and calling it shared would make the object's query ambiguous.
+    and calling it shared would make the object's query ambiguous. Track ids are roots
+    (``saaf.label.base.part_roots``): a fragment's labels are its root's, shared with nobody for that.
     """
     if label_set == "none":
         return []
+    roots = part_roots(labels)
     owners = {t: set(ids) for t, ids in label_owners(labels).items()}
     background = {int(i["track_id"]) for i in labels["instances"] if i.get("kind") == "background"}
-    shared_map = {t: set(ids) - background for t, ids in labels.get("shared", {}).items()}
+    old_shared = labels.get("shared", {}).items()
+    shared_map = {t: {roots.get(int(i), int(i)) for i in ids} - background for t, ids in old_shared}
     skip = set(exclude)
     out, seen = [], set()
     for inst in labels["instances"]:
-        tid = int(inst["track_id"])
+        tid = roots[int(inst["track_id"])]
         for lab in inst["labels"]:
             t = lab["text"]
             if t in skip or (label_set == "specific" and lab.get("level") != "specific"):
@@ -221,14 +225,22 @@ def label_pairs(
     return out
 
 
+def root_classes(track_ids: np.ndarray, labels: dict[str, Any]) -> np.ndarray:
+    """``track_ids`` mapped to their roots (``saaf.label.base.part_roots``; ids labels.json lacks stay)."""
+    roots = part_roots(labels)
+    ids = np.asarray(track_ids, np.int64)
+    return np.array([roots.get(int(t), int(t)) for t in ids], np.int64).reshape(ids.shape)
+
+
 def build_samples(inputs: Inputs, cfg: SpaceConfig) -> Samples:
-    """Image rows of train views plus the (label, track) text samples of ``cfg.labels``."""
+    """Image rows of train views plus the (label, track) text samples of ``cfg.labels``; a fragment's
+    rows are its root's class."""
     img = inputs.image
     frame = np.asarray(img["frame_idx"], np.int64)
     # image.npz holds train views only: the features stage encodes the run's split (Scene.split).
     keep = np.ones(len(frame), bool)
     feats = [np.asarray(img["feats"], np.float32)[keep]]
-    classes = [np.asarray(img["track_ids"], np.int64)[keep]]
+    classes = [root_classes(img["track_ids"], inputs.labels)[keep]]
     n_img = int(keep.sum())
     if n_img == 0:
         raise SaafError("features/image.npz", "no image features of train views to train on")
@@ -410,7 +422,7 @@ def calibrate_space(model: Autoencoder, prototypes: Prototypes, inputs: Inputs, 
         z = z.numpy()
         img = inputs.image
         zi = model.encode(torch.from_numpy(np.asarray(img["feats"], np.float32))).numpy()
-        ci = np.asarray(img["track_ids"])
+        ci = root_classes(img["track_ids"], inputs.labels)
     ref = prototypes.mean_codes if cfg.prototype == "mean" else prototypes.codes
 
     spec = [i for i, t in enumerate(texts) if not amb[t]]
