@@ -43,8 +43,9 @@ ROOT = Path(__file__).resolve().parent
 # name -> LanguageField settings. "paper": the paper's reading of a specific answer (the query's own code)
 # and its verdict (the space's scorer alone, kept when the labels offer one object), candidates from the
 # label bank; "paper_codes": also the paper's candidates (prototypes along the query's code); "saaf_scorer":
-# saaf's retrieval and one-candidate rule with the scorer alone; "saaf": the defaults, the fused decision
-# (saaf.query.ambiguity).
+# saaf's retrieval and one-candidate rule with the scorer alone; "saaf_candidates": a surface answered with
+# every candidate when all are surfaces (the rule before LabelBank.tied_surfaces); "saaf": the defaults,
+# the fused decision (saaf.query.ambiguity).
 VARIANTS: dict[str, dict[str, Any]] = {
     "paper": {"retrieve_with": "query", "ask_one": True, "decision": "scorer"},
     "paper_codes": {
@@ -54,7 +55,13 @@ VARIANTS: dict[str, dict[str, Any]] = {
         "candidate_source": "codes",
     },
     "saaf_scorer": {"retrieve_with": "target", "ask_one": False, "decision": "scorer"},
-    "saaf": {"retrieve_with": "target", "ask_one": False, "decision": "fused"},
+    "saaf_candidates": {
+        "retrieve_with": "target",
+        "ask_one": False,
+        "decision": "fused",
+        "surfaces": "candidates",
+    },
+    "saaf": {"retrieve_with": "target", "ask_one": False, "decision": "fused", "surfaces": "tied"},
 }
 METRICS = (
     "saaf_miou",
@@ -113,6 +120,8 @@ def score_set(lf: LanguageField, scene, queries, views: list[int], gt_of: dict[i
             "clarification_recall": _mean([len(c & t) / len(t) for c, t in offered]),
             "clarification_precision": _mean([len(c & t) / max(len(c), 1) for c, t in offered]),
             "specific_at_iou0": sum(v <= 1e-6 for v in per_query.values()),
+            "per_query_iou": {t: round(v, 4) for t, v in per_query.items()},
+            "flagged": [q.text for a, q in pairs if a.ambiguous],
             "reasons": {
                 r: sum(a.reason == r for a in answers) for r in ("scorer", "one candidate", "surfaces")
             },

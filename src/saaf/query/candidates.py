@@ -114,6 +114,19 @@ class LabelBank:
             keep = keep[~self.background[keep]]
         return keep
 
+    def tied_surfaces(self, scores: np.ndarray, k: int) -> np.ndarray:
+        """Indices into ``track_ids`` of the background instances tied with background instance ``k`` on
+        their best label score for a query with instance ``scores`` [T], ``k`` first: one surface split
+        into several tracks, the same surface label written on each (one "sage green wall" per wall
+        plane). Exact ties, as :meth:`select`'s ties: a label text scores the same on every track that
+        carries it, and the labels cannot tell those tracks apart; a surface merely within the margin (the
+        table and the floor, 0.06 below the walls for "the walls of the room") is another surface."""
+        bg = self._is_background()
+        if not bg[k]:
+            return np.asarray([k], np.int64)
+        tied = np.flatnonzero(bg & (scores == scores[k]))
+        return np.concatenate([[k], tied[tied != k]]).astype(np.int64)
+
     def _is_background(self) -> np.ndarray:
         return np.zeros(len(self.track_ids), bool) if self.background is None else self.background
 

@@ -136,6 +136,10 @@ def rle_to_mask(rle: dict[str, Any]) -> np.ndarray:
 
 
 RETRIEVE_WITH = ("target", "query")
+# A specific answer about a background surface is the union over: "tied", the background tracks tied with
+# the target on its best label (LabelBank.tied_surfaces); "candidates", every candidate when all are
+# surfaces (the rule before, which also took the table and floor within the margin of "the walls").
+SURFACES = ("tied", "candidates")
 
 
 class LanguageField:
@@ -155,7 +159,9 @@ class LanguageField:
     scorer's verdict when the labels offer a single object (the paper's test alone); by default such a
     query is answered with that object. ``decision`` "fused" (default) decides ambiguity with the space's
     scorer and the label bank's witness together (saaf.query.ambiguity says why); "scorer" with the space's
-    scorer alone, the paper's test.
+    scorer alone, the paper's test. ``surfaces`` "tied" (default) answers a specific query about a
+    background surface with every background track tied with the target on its best label (one wall per
+    track, each labelled alike), "candidates" with every candidate when all are surfaces (the rule before).
     """
 
     def __init__(
@@ -177,6 +183,7 @@ class LanguageField:
         retrieve_with: str = "target",
         ask_one: bool = False,
         decision: str = "fused",
+        surfaces: str = "tied",
     ) -> None:
         if candidate_source not in ("labels", "codes"):
             raise SaafError("candidate_source", f"{candidate_source!r}: choose 'labels' or 'codes'")
@@ -184,7 +191,10 @@ class LanguageField:
             raise SaafError("retrieve_with", f"{retrieve_with!r}: choose one of {', '.join(RETRIEVE_WITH)}")
         if decision not in DECISIONS:
             raise SaafError("decision", f"{decision!r}: choose one of {', '.join(DECISIONS)}")
+        if surfaces not in SURFACES:
+            raise SaafError("surfaces", f"{surfaces!r}: choose one of {', '.join(SURFACES)}")
         self.decision = decision
+        self.surfaces = surfaces
         self._code_witness: CodeWitness | None = None
         self.scene = scene
         self.gaussians = gaussians
@@ -470,12 +480,21 @@ class LanguageField:
         if by_target and target.track_id not in self.background_tracks:
             r = self.prototype(target.track_id)
         rs = r[None]
-        if reason == "surfaces" or (by_target and cands and not objects):
-            # A surface named alike on several planes ("wall": one background track per wall) is the union
-            # of their prototypes: the query's own code, shrunk as ambiguous between them, points at none
-            # (cos 0.99 of wall pixels to their own wall's prototype; "wall" was at IoU 0 on 5 of the 6
-            # suite scenes with background written as instances). The same when the verdict is specific
-            # (the fused decision calls "the walls of the room" specific: one surface, several tracks).
+        # A surface named alike on several planes ("wall": one background track per wall) is the union
+        # of their prototypes: the query's own code, shrunk as ambiguous between them, points at none
+        # (cos 0.99 of wall pixels to their own wall's prototype; "wall" was at IoU 0 on 5 of the 6 suite
+        # scenes with background written as instances). The same when the verdict is specific (the fused
+        # decision calls "the walls of the room" specific: one surface, several tracks).
+        on_surface = target is not None and target.track_id in self.background_tracks
+        if self.surfaces == "tied" and on_surface and by_labels and (by_target or reason == "surfaces"):
+            # The tracks tied with the target on its best label, as LabelBank.witness counts every surface
+            # as one: "the walls of the room" is the four walls, not the table and floor 0.06 below them.
+            k = int(np.flatnonzero(bank.track_ids == target.track_id)[0])
+            rs = np.stack([self.prototypes[j] for j in bank.tied_surfaces(label_scores, k)])
+            r = rs[0]
+        elif self.surfaces == "candidates" and (
+            reason == "surfaces" or (by_target and cands and not objects)
+        ):
             rs = np.stack([self.prototype(c.track_id) for c in cands])
             r = rs[0]
         t1 = time.perf_counter()
