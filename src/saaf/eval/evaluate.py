@@ -39,6 +39,7 @@ from saaf.eval.protocol import (
 )
 from saaf.io import config_hash, read_json, write_json, write_text
 from saaf.pipeline import Run, StageResult
+from saaf.scene.truth import object_ids
 from saaf.space.calibrate import auroc
 
 METHODS = ("saaf", "langsplat", "raw")
@@ -138,7 +139,7 @@ def evaluate(run: Run, cfg: EvalConfig, progress: bool = True) -> tuple[dict[str
         }
     metrics["methods"]["saaf"].update(_saaf_answers(queries, answers, space, gt_of, scene))
     metrics["methods"]["saaf"]["specific_at_iou0"] = _failures(
-        metrics["methods"]["saaf"], lf.background_tracks, gt_of
+        metrics["methods"]["saaf"], lf.background_tracks, gt_of, queries, scene
     )
     if raw is not None:
         metrics["methods"]["raw"].update(_raw_ambiguity(run, raw, queries, text_feats))
@@ -207,18 +208,28 @@ def _saaf_answers(queries, answers, space, gt_of: dict[int, int], scene) -> dict
     }
 
 
-def _failures(saaf: dict[str, Any], background_tracks, gt_of: dict[int, int]) -> list[dict[str, Any]]:
+def _failures(
+    saaf: dict[str, Any], background_tracks, gt_of: dict[int, int], queries, scene
+) -> list[dict[str, Any]]:
     """The specific queries SaaF scores at IoU < 0.05, each with why: flagged ambiguous (no mask), or the
     track it retrieved, and whether that track is a background one (labels.json kind, or mapped to no
-    object by the ground-truth vote) — the failure a background track causes."""
+    object by the ground-truth vote) that the query does not name — the failure a background track
+    causes ("the tabletop" answered with the table's track is not one, whatever its IoU)."""
     rows = {r["text"]: r for r in saaf["answers"]}
+    ids = {q.text: set(q.ids) for q in queries}
+    objects = object_ids(scene)
     out = []
     for text, iou in saaf["per_query_iou"].items():
         if not iou < 0.05:
             continue
         r = rows.get(text, {})
         tid = r.get("track")
-        bg = tid is not None and (tid in background_tracks or gt_of.get(tid, 0) == 0)
+        gt = gt_of.get(tid, 0) if tid is not None else None
+        bg = (
+            tid is not None
+            and (tid in background_tracks or gt not in objects)
+            and gt not in ids.get(text, set())
+        )
         out.append(
             {"text": text, "iou": iou, "flagged": r.get("flagged"), "track": tid, "background_track": bg}
         )

@@ -5,7 +5,9 @@ of the predicted mask with the union of the query's ground-truth instance masks,
 union covers at least ``min_visible`` pixels; mean over queries per view, then over views. Closed-set:
 among the specific queries of the scene each pixel that some query selects takes the query that scores it
 highest. Track ids map to ground-truth ids by majority overlap of the track masks with the instance maps,
-background counted (``saaf.scene.truth.dominant_id``; evaluation only, no stage sees ground truth).
+background counted (``saaf.scene.truth.dominant_id``; evaluation only, no stage sees ground truth); a
+background track maps to the background instance it lies on where the scene writes background as
+instances (:func:`track_to_gt`).
 
 ``saaf eval`` (``saaf.eval.evaluate``), the ablation grid (``saaf.eval.ablation``) and the query checks
 (``saaf.eval.checks``) all score through these functions.
@@ -102,13 +104,25 @@ def select_views(scene, views: str) -> list[int]:
 
 
 def track_to_gt(scene, tracks) -> dict[int, int]:
-    """Track id -> ground-truth object id (0 = background) by majority pixel overlap over the tracks'
-    frames, background counted as the offline labeller counts it."""
+    """Track id -> ground-truth id by majority pixel overlap over the tracks' frames, background counted
+    as the offline labeller counts it: an object's id, else 0 (background).
+
+    When the scene writes its background as instances (``kind: "background"``: table, floor, walls), a
+    track that lies mostly on background maps to the background instance holding most of its background
+    pixels (a table track to the table's id, so that "the tabletop" answered with it is scored as a hit
+    and its candidates name the table), or 0 where unlisted background (``background_id``) holds more.
+    """
     if not scene.has_instances:
         raise SaafError(scene.root, "evaluation needs ground-truth instance maps (instance/)")
-    return majority_map(
-        ((tracks.id_map(f), scene.load_instance(f)) for f in tracks.frames), object_ids(scene)
-    )
+    objects = object_ids(scene)
+    surfaces = {int(i.id) for i in scene.instances if i.kind == "background"} - {int(scene.background_id)}
+    if not surfaces:
+        return majority_map(((tracks.id_map(f), scene.load_instance(f)) for f in tracks.frames), objects)
+    pairs = [(tracks.id_map(f), scene.load_instance(f)) for f in tracks.frames]
+    out = majority_map(pairs, objects)
+    # The same vote among the background ids alone, object pixels left out of the tracks.
+    on_background = majority_map(((np.where(np.isin(g, list(objects)), 0, t), g) for t, g in pairs), surfaces)
+    return {t: on_background.get(t, 0) if gt == 0 else gt for t, gt in out.items()}
 
 
 def instance_kind(scene, instance_id: int) -> str | None:
