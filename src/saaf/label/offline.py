@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import hashlib
 import logging
+import re
 import warnings
 
 import numpy as np
@@ -41,6 +42,15 @@ BACKGROUND_LABELS = (
     "plain surface", "backdrop",
 )  # fmt: skip
 MISLABEL_TARGETS = ("background", "any")
+# Words that end the noun phrase after "<container> of" in a description ("a box of cereal with a ...").
+_PHRASE_ENDS = {"with", "and", "on", "in", "for", "from", "by", "at", "near", "under", "beside", "or"}
+# WordNet's lexicographer file of foods and drinks: what a container named after its contents holds is a
+# sense in it, and the contents' classes are its hypernyms inside it ("wine" -> "alcohol" -> "beverage"),
+# up to where WordNet leaves it for noun.Tops ("food, nutrient") or noun.substance ("liquid"), which
+# name no drink in particular.
+_FOOD = "noun.food"
+_CONTAINER = "container.n.01"
+_COLOUR = "color.n.01"
 
 
 def _plural(word: str) -> str:
@@ -123,6 +133,53 @@ class WordNetLexicon:
             level = sorted(set(nxt) - seen, key=lambda x: x.name())
         return out
 
+    def is_container(self, names: list[str], anchors: list[str] = ()) -> bool:
+        """Whether ``noun_synset(names, anchors)`` is a container in WordNet (bottle, can, carton, mug)."""
+        s = self.noun_synset(names, anchors)
+        if s is None:
+            return False
+        return s.name() == _CONTAINER or any(
+            h.name() == _CONTAINER for h in s.closure(lambda x: x.hypernyms())
+        )
+
+    def food_sense(self, phrase: str):
+        """The sense of ``phrase`` that WordNet files under foods and drinks, or None.
+
+        None too where a colour sense comes first ("green" is a colour before it is greens, "white"
+        before egg white; "wine" is a drink before it is a colour). Of several food senses the one the
+        phrase heads is taken ("cereal": cereal.n.03, breakfast food, over grain.n.02 that lists
+        "cereal" third), else the first.
+        """
+        colour = self.wn.synset(_COLOUR)
+        key = phrase.strip().replace(" ", "_").lower()
+        food = []
+        for s in self._senses(phrase):
+            if s.lexname() == _FOOD:
+                food.append(s)
+            elif not food and colour in s.closure(lambda x: x.hypernyms()):
+                return None
+        own = [s for s in food if s.lemma_names()[0].lower() == key]
+        return (own or food or [None])[0]
+
+    def food_classes(self, sense, synonyms: bool = True) -> list[str]:
+        """The classes of a food or drink: its hypernyms inside WordNet's food file, nearest first, each
+        with its synonyms ("alcohol", "alcoholic drink", "alcoholic beverage"; "beverage", "drink"), at
+        most 3 a class. A synonym WordNet also knows as an adjective is dropped ("drinkable", "potable",
+        "intoxicant": a VLM says "a drink", not "a potable"). ``synonyms=False``: head lemmas only."""
+        out, seen = [], set()
+        level = [h for h in sense.hypernyms() if h.lexname() == _FOOD]
+        for _ in range(_MAX_HYPERNYM_DEPTH):
+            nxt = []
+            for h in sorted(level, key=lambda x: x.name()):
+                if h in seen:
+                    continue
+                seen.add(h)
+                names = [n for n in h.lemma_names() if not self.wn.synsets(n, pos="a")] or h.lemma_names()[:1]
+                out += [_phrase(n) for n in names[: 3 if synonyms else 1]]
+                nxt += [x for x in h.hypernyms() if x.lexname() == _FOOD]
+            level = nxt
+        return list(dict.fromkeys(out))
+
     def colour_words(self, colour: str) -> list[str]:
         """The colour and its near-synonyms from its first adjective sense (red -> crimson, scarlet, ...)."""
         if not colour:
@@ -188,6 +245,9 @@ class OfflineLabeller(Labeller):
     mislabel:        share of the eligible tracks that also get another object's specific labels (the
                      object's name, "a <name>", "the <name>"), drawn per track from ``mislabel_seed``.
     mislabel_target: "background" (only background tracks are mislabelled) or "any" (every track).
+    contents:        a container named after what it holds also gets its contents ("a bottle of wine")
+                     and their WordNet classes ("alcoholic beverage", "drink"): ``contents_of``. False
+                     gives the labels from before this rule.
     """
 
     name = "offline"
@@ -199,6 +259,7 @@ class OfflineLabeller(Labeller):
         mislabel: float = 0.0,
         mislabel_target: str = "background",
         mislabel_seed: int = 0,
+        contents: bool = True,
     ) -> None:
         if not 0.0 <= float(mislabel) <= 1.0:
             raise SaafError("mislabel", f"must be a share in [0, 1], got {mislabel}")
@@ -210,6 +271,7 @@ class OfflineLabeller(Labeller):
         self.mislabel = float(mislabel)
         self.mislabel_target = mislabel_target
         self.mislabel_seed = int(mislabel_seed)
+        self.contents = bool(contents)
         self.mislabelled: dict[int, list[str]] = {}  # track id -> the wrong texts it was given
         self.lex = WordNetLexicon()
         self._counts: dict[int, tuple[object, dict[int, int]]] = {}  # track id -> (scene, counts)
@@ -287,6 +349,59 @@ class OfflineLabeller(Labeller):
         )
         return wrong
 
+    def contents_of(self, inst, heads: list[str]) -> tuple[str, object] | None:
+        """What a container named after its contents holds: (the contents as the scene names them, their
+        WordNet food sense), or None.
+
+        ``heads``: the category and its synonyms. The category must be a WordNet container (bottle, can,
+        carton, box, mug). The name is then read as a compound whose head is one of ``heads`` and whose
+        modifier, the object's colour words left out, ends in a food or drink
+        (``WordNetLexicon.food_sense``; the longest such ending: "orange juice" before "juice"): "wine
+        bottle", "blue soda can". Else the description's "<head> of <contents>" ("a white carton of
+        milk"). A name only a colour or a material qualifies ("red mug", "glass jar") names no contents.
+        """
+        if not self.lex.is_container([inst.category or inst.label], list(inst.supercategories)):
+            return None
+        heads = sorted({h.lower() for h in heads if h}, key=lambda h: (-len(h.split()), h))
+        colour = set(re.split(r"[\s-]+", (inst.color or "").lower()))
+        name = (inst.label or "").lower().split()
+        words = re.findall(r"[a-z]+(?:-[a-z]+)*", (inst.description or "").lower())
+        phrases = []
+        for head in heads:
+            h = head.split()
+            if len(name) > len(h) and name[-len(h) :] == h:
+                phrases.append([w for w in name[: -len(h)] if w not in colour])
+        for head in heads:
+            h = head.split()
+            for k in range(len(words) - len(h)):
+                if words[k : k + len(h)] == h and words[k + len(h)] == "of":
+                    rest = words[k + len(h) + 1 :]
+                    stop = next((j for j, w in enumerate(rest) if w in _PHRASE_ENDS), len(rest))
+                    phrases.append(rest[:stop])
+        for mod in phrases:
+            for k in range(len(mod)):
+                sense = self.lex.food_sense(" ".join(mod[k:]))
+                if sense is not None:
+                    return " ".join(mod[k:]), sense
+        return None
+
+    def contents_labels(self, inst, heads: list[str]) -> list[Label]:
+        """The labels ``contents_of`` adds: the contents ("wine", "a bottle of wine", "the bottle of
+        wine"), specific, and their classes ("alcoholic beverage", "a bottle of alcoholic beverage",
+        "drink"), supercategory: look-alike containers of different drinks share "drink" and stay apart
+        on "wine"."""
+        found = self.contents_of(inst, heads) if self.contents else None
+        if found is None:
+            return []
+        contents, sense = found
+        specific = [contents]
+        for h in heads[:2]:
+            specific += [f"a {h} of {contents}", f"the {h} of {contents}"]
+        classes = self.lex.food_classes(sense)
+        # "a bottle of alcohol" for each class's head lemma; its synonyms bare ("alcoholic drink").
+        shared = classes + [f"a {heads[0]} of {c}" for c in self.lex.food_classes(sense, synonyms=False)]
+        return [Label(t, "specific") for t in specific] + [Label(t, "supercategory") for t in shared]
+
     def labels_for(self, inst, shapes: list[str]) -> list[Label]:
         """Every label of one ground-truth instance, most specific first."""
         name = inst.label or inst.category
@@ -304,6 +419,8 @@ class OfflineLabeller(Labeller):
             specific += [inst.description] + ([bare, f"the {bare}"] if bare else [])
         specific += [f"{c} {s}" for c in colours for s in cat_syns[:2]]
         specific += [f"{shape} {name}" for shape in shapes[:2]]
+        contents = self.contents_labels(inst, cat_syns)
+        specific += [lab.text for lab in contents if lab.level == "specific"]
         specific.append(f"a photo of {_article(name)}")
         if inst.kind == "object":
             specific.append(f"{name} on the table")
@@ -338,6 +455,7 @@ class OfflineLabeller(Labeller):
             supercategory += [s, f"some kind of {s}", f"a type of {s}", f"a kind of {s}", f"{s} item"]
             if inst.kind == "object":
                 supercategory.append(f"{s} on the table")
+        supercategory += [lab.text for lab in contents if lab.level == "supercategory"]
         if inst.kind == "object":
             supercategory += ["object", "thing", "something on the table"]
         else:
