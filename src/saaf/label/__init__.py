@@ -1,6 +1,15 @@
 """Text labels per instance at several ambiguity levels: a VLM over the OpenAI API, or offline."""
 
-from saaf.label.base import LEVELS, Label, Labeller, TrackViews, label_texts, labels_by_track, read_labels
+from saaf.label.base import (
+    LEVELS,
+    Label,
+    Labeller,
+    TrackViews,
+    label_texts,
+    labels_by_track,
+    part_roots,
+    read_labels,
+)
 from saaf.label.stage import LabelConfig, get_labeller, run_label
 
 __all__ = [
@@ -12,6 +21,7 @@ __all__ = [
     "get_labeller",
     "label_texts",
     "labels_by_track",
+    "part_roots",
     "read_labels",
     "run_label",
 ]
