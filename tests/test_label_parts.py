@@ -136,7 +136,7 @@ def test_no_merge_parts_keeps_every_track(tmp_path):
 
 
 def test_touch_share_and_names_decide(tmp_path):
-    from saaf.label.stage import instance_name, merge_parts
+    from saaf.label.stage import merge_parts, specific_names
     from saaf.track import TrackSet
 
     a = np.zeros((20, 40), np.uint16)
@@ -148,8 +148,16 @@ def test_touch_share_and_names_decide(tmp_path):
         return {"track_id": tid, "kind": "object", "labels": [{"text": name, "level": "specific"}]}
 
     insts = [inst(1, "The Toy Duck"), inst(2, "a toy  duck"), inst(3, "toy duck")]
-    assert instance_name(insts[0]) == instance_name(insts[1]) == "toy duck"
+    assert specific_names(insts[0]) == specific_names(insts[1]) == {"toy duck"}
     assert merge_parts(insts, ts, [0, 1]) == 1 and insts[1]["part_of"] == 1 and "part_of" not in insts[2]
+    vlm = [inst(1, "duck head"), inst(2, "duck body")]  # a VLM's crops: names differ, one is common
+    vlm[0]["labels"].append({"text": "yellow rubber duck", "level": "specific"})
+    vlm[1]["labels"].append({"text": "Yellow rubber duck", "level": "specific"})
+    assert merge_parts(vlm, ts, [0, 1]) == 1 and vlm[1]["part_of"] == 1
+    category = [inst(1, "toy duck"), inst(2, "toy boat")]
+    category[0]["labels"].append({"text": "toy", "level": "category"})
+    category[1]["labels"].append({"text": "toy", "level": "category"})
+    assert merge_parts(category, ts, [0, 1]) == 0  # only specific names count
     other = [inst(1, "toy duck"), inst(2, "toy boat")]
     assert merge_parts(other, ts, [0, 1]) == 0  # touching, named otherwise: two objects
     b = a.copy()

@@ -38,7 +38,7 @@ class LabelConfig:
         contents: offline backend: a container named after what it holds ("wine bottle") is also labelled
             with its contents ("a bottle of wine") and their WordNet classes ("alcoholic beverage"); off =
             the labels before this rule.
-        merge_parts: object tracks the labeller names alike (the same first specific label) whose masks
+        merge_parts: object tracks the labeller names alike (a specific label in common) whose masks
             touch in most train frames where both are seen are one object the tracker cut in two: the
             smaller ones are written ``part_of`` the largest (``merge_parts``); False keeps every track
             its own instance (the behaviour before; ``--no-merge-parts``).
@@ -189,17 +189,18 @@ def label_tracks(views: list[TrackViews], labeller: Labeller, work: Path | None 
     }
 
 
-def instance_name(inst: dict) -> str | None:
-    """The name a labeller gave an instance of labels.json: its first specific label (the offline
-    labeller's object name, the VLM's answer to "what is it"), lower-cased, spaces collapsed and a
-    leading article dropped; None without one."""
+def specific_names(inst: dict) -> set[str]:
+    """The specific-level label texts of a labels.json instance, lower-cased, spaces collapsed and a
+    leading article dropped ("The blue mug" and "blue  mug" are one name)."""
+    out = set()
     for lab in inst["labels"]:
         if lab.get("level") == "specific":
             words = lab["text"].casefold().split()
             if words and words[0] in ("a", "an", "the"):
                 words = words[1:]
-            return " ".join(words) or None
-    return None
+            if words:
+                out.add(" ".join(words))
+    return out
 
 
 def touch_radius(width: int, height: int) -> int:
@@ -211,22 +212,22 @@ def touch_radius(width: int, height: int) -> int:
 def merge_parts(instances: list[dict], tracks: TrackSet, frames: list[int], touch: float = 0.5) -> int:
     """Mark object instances that are fragments of one object: ``inst["part_of"] = root track id``.
 
-    Two object tracks are one object when the labeller gives them the same name (``instance_name``) and
-    their masks touch (within ``touch_radius``) in at least ``touch`` of the ``frames`` showing both; a
-    group joined so is one object, rooted at the track with the largest mask in any frame (ties: the
-    lower id), whose best-frame feature is then the instance's prototype. Two look-alikes named alike
-    but apart never touch and stay two. Measured on the issue-11 suite fits (both seeds, full preset):
-    the three split objects touch in 0.94-1.0 of their shared frames, while 41 of the 352 touching pairs
-    of distinct objects also touch in >= 0.5 of theirs, and neither the depth step across the seam nor
-    the 3-D gap parts fragments from distinct objects; so the name decides, and touching only keeps
-    look-alikes that stand apart from being joined. Returns how many instances were marked.
+    Two object tracks are one object when the labeller gives both a specific-level label (a name of
+    "this very object", ``specific_names``; the offline labeller's object name, any of a VLM's precise
+    names) and their masks touch (within ``touch_radius``) in at least ``touch`` of the ``frames``
+    showing both. A specific label held by two tracks is what would make the space call it shared and a
+    query for that one object ambiguous. A group joined so is one object, rooted at the track with the
+    largest mask in any frame (ties: the lower id), whose best-frame feature is then the instance's
+    prototype. Look-alikes named alike but apart never touch and stay two. Measured on the issue-11 suite
+    fits (full preset, both seeds): the three split objects touch in 0.94-1.0 of their shared frames,
+    while 41 of the 352 touching pairs of distinct objects also touch in >= 0.5 of theirs, and neither
+    the depth step across the seam nor the 3-D gap parts fragments from distinct objects; but only the
+    fragments share a specific label. So the name decides, and touching keeps look-alikes that stand
+    apart from being joined. Returns how many instances were marked.
     """
-    groups: dict[str, list[int]] = {}
-    for inst in instances:
-        name = instance_name(inst)
-        if inst.get("kind", "object") == "object" and name is not None:
-            groups.setdefault(name, []).append(int(inst["track_id"]))
-    pairs = [(a, b) for ids in groups.values() for i, a in enumerate(ids) for b in ids[i + 1 :]]
+    names = {int(i["track_id"]): specific_names(i) for i in instances if i.get("kind", "object") == "object"}
+    ids = sorted(names)
+    pairs = [(a, b) for k, a in enumerate(ids) for b in ids[k + 1 :] if names[a] & names[b]]
     if not pairs:
         return 0
     both = {p: 0 for p in pairs}
@@ -244,10 +245,10 @@ def merge_parts(instances: list[dict], tracks: TrackSet, frames: list[int], touc
             if a not in grown:
                 grown[a] = ndimage.binary_dilation(mask_a, iterations=r)
             touching[(a, b)] += bool((grown[a] & mask_b).any())
+    shown = set(frames)
     for t in tracks.tracks:
-        areas = [int(v) for k, v in t.areas.items() if int(k) in set(frames)]
-        peak[int(t.id)] = max(areas, default=0)
-    parent = {t: t for ids in groups.values() for t in ids}
+        peak[int(t.id)] = max((int(v) for k, v in t.areas.items() if int(k) in shown), default=0)
+    parent = {t: t for pair in pairs for t in pair}
 
     def find(t: int) -> int:
         while parent[t] != t:
