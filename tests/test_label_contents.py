@@ -35,7 +35,7 @@ def _levels(labeller: OfflineLabeller, inst: Instance) -> dict[str, str]:
 def test_wine_bottle_gets_its_contents_and_their_drink_classes(labeller):
     wine = _levels(labeller, _inst("wine_bottle"))
     for text in ("wine", "a bottle of wine", "the bottle of wine"):
-        assert wine[text] == "specific", text
+        assert wine[text] == "category", text  # a kind look-alikes may share, not "this very object"
     for text in ("alcohol", "alcoholic beverage", "beverage", "drink", "a bottle of alcohol"):
         assert wine[text] == "supercategory", text
     # The name stays the first specific label; WordNet's adjective-like synonyms are left out.
@@ -53,6 +53,12 @@ def test_two_bottles_of_different_drinks_share_the_class_not_the_contents(labell
     # The soda cans hold one drink: they share it, as look-alikes do.
     red, blue = set(_levels(labeller, _inst("red_can"))), set(_levels(labeller, _inst("blue_can")))
     assert {"soda", "a can of soda", "soft drink"} <= red & blue
+    # ... but no specific-level label: tracks that share one are fragments of one object to the label stage.
+    specific = [
+        {lab.text for lab in labeller.labels_for(_inst(n), []) if lab.level == "specific"}
+        for n in ("red_can", "blue_can")
+    ]
+    assert not specific[0] & specific[1]
 
 
 @pytest.mark.parametrize("name", ["red_apple", "soccer_ball", "lemon", "red_mug", "white_bowl", "red_book"])

@@ -387,20 +387,25 @@ class OfflineLabeller(Labeller):
 
     def contents_labels(self, inst, heads: list[str]) -> list[Label]:
         """The labels ``contents_of`` adds: the contents ("wine", "a bottle of wine", "the bottle of
-        wine"), specific, and their classes ("alcoholic beverage", "a bottle of alcoholic beverage",
-        "drink"), supercategory: look-alike containers of different drinks share "drink" and stay apart
-        on "wine"."""
+        wine") and their classes ("alcoholic beverage", "drink", "a bottle of alcohol"): look-alike
+        containers of different drinks share "drink" and stay apart on "wine".
+
+        The contents are a category-level label, not a specific one: like "apple" for the red apple,
+        they name a kind that look-alikes may share (two soda cans both hold soda), never "this very
+        object" (the name stays the specific label, and tracks sharing one are fragments of one object
+        to the label stage). The classes are supercategory-level.
+        """
         found = self.contents_of(inst, heads) if self.contents else None
         if found is None:
             return []
         contents, sense = found
-        specific = [contents]
+        kind = [contents]
         for h in heads[:2]:
-            specific += [f"a {h} of {contents}", f"the {h} of {contents}"]
+            kind += [f"a {h} of {contents}", f"the {h} of {contents}"]
         classes = self.lex.food_classes(sense)
         # "a bottle of alcohol" for each class's head lemma; its synonyms bare ("alcoholic drink").
         shared = classes + [f"a {heads[0]} of {c}" for c in self.lex.food_classes(sense, synonyms=False)]
-        return [Label(t, "specific") for t in specific] + [Label(t, "supercategory") for t in shared]
+        return [Label(t, "category") for t in kind] + [Label(t, "supercategory") for t in shared]
 
     def labels_for(self, inst, shapes: list[str]) -> list[Label]:
         """Every label of one ground-truth instance, most specific first."""
@@ -419,8 +424,6 @@ class OfflineLabeller(Labeller):
             specific += [inst.description] + ([bare, f"the {bare}"] if bare else [])
         specific += [f"{c} {s}" for c in colours for s in cat_syns[:2]]
         specific += [f"{shape} {name}" for shape in shapes[:2]]
-        contents = self.contents_labels(inst, cat_syns)
-        specific += [lab.text for lab in contents if lab.level == "specific"]
         specific.append(f"a photo of {_article(name)}")
         if inst.kind == "object":
             specific.append(f"{name} on the table")
@@ -432,6 +435,7 @@ class OfflineLabeller(Labeller):
             attribute += [shape, f"{shape} object", f"something {shape}"]
         if inst.color and shapes:
             attribute.append(f"{shapes[0]} {inst.color} object")
+        contents = self.contents_labels(inst, cat_syns)
         # Colour or shape with a broad class ("red fruit", "round fruit"): ambiguous among look-alikes.
         for s in supers[:3]:
             attribute += [f"{inst.color} {s}"] if inst.color else []
@@ -449,6 +453,7 @@ class OfflineLabeller(Labeller):
             ]
             if inst.kind == "object":
                 category.append(f"{_article(s)} on the table")
+        category += [lab.text for lab in contents if lab.level == "category"]
 
         supercategory = []
         for s in supers:
