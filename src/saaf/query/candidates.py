@@ -79,7 +79,7 @@ class LabelBank:
             np.asarray(track_ids, np.int64),
             background=np.isin(np.asarray(track_ids, np.int64), sorted(background)),
         )
-        samples = list(bank._left_out())  # one leave-one-out pass for both calibrations
+        samples = list(bank.left_out())  # one leave-one-out pass for both calibrations
         bank.margin = bank.calibrate_margin(samples)
         bank.calibrate_witness(samples)
         return bank
@@ -144,7 +144,7 @@ class LabelBank:
             return float(-(scores[bg].max() - objects[0])) if len(objects) else -2.0
         return float(-(objects[0] - objects[1])) if len(objects) > 1 else -2.0  # nothing to confuse it with
 
-    def _left_out(self) -> Iterator[LeftOut]:
+    def left_out(self) -> Iterator[LeftOut]:
         """Per label text: the text, the instances that own it, and the instances' scores of its feature
         with the text left out of the bank (the calibration samples of the margin and the witness)."""
         owners: dict[str, set[int]] = {}
@@ -167,7 +167,7 @@ class LabelBank:
             return None
         bg = self._is_background()
         scores, shared = [], []
-        for _, true, s in self._left_out() if samples is None else samples:
+        for _, true, s in self.left_out() if samples is None else samples:
             scores.append(self.witness(s))
             shared.append(len({-1 if bg[k] else k for k in true}) > 1)
         y = np.asarray(shared, bool)
@@ -188,7 +188,7 @@ class LabelBank:
             return 0.1
         f1 = {True: np.zeros(len(MARGINS)), False: np.zeros(len(MARGINS))}
         count = {True: 0, False: 0}
-        for _, true, s in self._left_out() if samples is None else samples:
+        for _, true, s in self.left_out() if samples is None else samples:
             shared = len(true) > 1
             count[shared] += 1
             for j, m in enumerate(MARGINS):
