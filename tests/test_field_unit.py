@@ -10,7 +10,7 @@ import torch
 
 from saaf.errors import SaafError
 from saaf.field import FieldConfig
-from saaf.field.train import resample_ids, track_codes
+from saaf.field.train import pixel_grids, resample_ids, track_codes
 
 
 class _Identity:
@@ -70,8 +70,29 @@ def test_resample_ids_nearest_at_pixel_centres():
     assert up.shape == (8, 8) and up[0, 0] == 0 and up[7, 7] == 15 and up[2, 5] == ids[1, 2]
 
 
+def test_pixel_grids_cover_every_pixel_once_in_interleaved_grids():
+    width = 6
+    pixels = np.array([0, 1, 2, 7, 8, 13, 14, 20, 35])  # flat y * width + x
+    grids = pixel_grids(pixels, width, 2)
+    assert sorted(np.concatenate(grids).tolist()) == list(range(len(pixels)))
+    for g in grids:  # one (y % 2, x % 2) per grid
+        xy = {((p // width) % 2, (p % width) % 2) for p in pixels[g]}
+        assert len(xy) == 1
+    assert len(pixel_grids(pixels, width, 1)) == 1
+    assert len(pixel_grids(np.array([0, 2, 12]), width, 2)) == 1  # only grid (0, 0) holds pixels
+
+
 @pytest.mark.parametrize(
-    "kw", [{"targets": "mean"}, {"loss": "l2"}, {"steps": 0}, {"lr": 0}, {"scale": 2.0}, {"out_name": "../x"}]
+    "kw",
+    [
+        {"targets": "mean"},
+        {"loss": "l2"},
+        {"steps": 0},
+        {"lr": 0},
+        {"scale": 2.0},
+        {"interleave": 0},
+        {"out_name": "../x"},
+    ],
 )
 def test_config_validation(kw):
     with pytest.raises(SaafError):

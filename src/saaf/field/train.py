@@ -44,6 +44,10 @@ class FieldConfig:
             Adam's fixed step size; measured on the small run, un-normalised targets left the lemon's
             rendered code at cosine 0.83 to its own prototype after 150 steps.
         scale: render resolution relative to the scene's images; None = 1 / SceneSpec.downscale.
+        interleave: each step supervises one of ``interleave**2`` interleaved pixel grids of its view
+            (pixel (x, y) is in grid ``(y % k) * k + x % k``), visited in turn, so that a step at full
+            resolution costs about what a ``1/k`` render does while every pixel is supervised over the steps.
+            1: every supervised pixel at every step.
         autoencoder: run sub-folder of the space whose codes are the targets.
         out_name: run sub-folder (and stage name) written, so that baselines can sit beside "field".
         checkpoint_every: steps between resumable checkpoints in the stage's work folder.
@@ -58,6 +62,7 @@ class FieldConfig:
     loss: str = "l1"
     normalize_targets: bool = True
     scale: float | None = None
+    interleave: int = 1
     autoencoder: str = "autoencoder"
     out_name: str = "field"
     checkpoint_every: int = 100
@@ -76,6 +81,7 @@ class FieldConfig:
         check_range("--steps", self.steps, 1, integer=True)
         check_range("--lr", self.lr, above=0)
         check_range("--scale", self.scale, None, 1, above=0)
+        check_range("--interleave", self.interleave, 1, 8, integer=True)
         check_range("--checkpoint-every", self.checkpoint_every, 1, integer=True)
         check_range("--seed", self.seed, 0, integer=True)
         check_out_name(self.out_name, "field")
@@ -180,6 +186,13 @@ def resample_ids(ids: np.ndarray, width: int, height: int) -> np.ndarray:
     return ids[ys[:, None], xs[None, :]]
 
 
+def pixel_grids(pixels: np.ndarray, width: int, k: int) -> list[np.ndarray]:
+    """Indices into ``pixels`` (flat ``y * width + x``) of each of the ``k * k`` interleaved grids, pixel
+    (x, y) in grid ``(y % k) * k + x % k``; empty grids left out. Every pixel is in exactly one."""
+    grid = ((pixels // width) % k) * k + (pixels % width) % k
+    return [g for g in (np.flatnonzero(grid == i) for i in range(k * k)) if len(g)]
+
+
 def track_codes(
     image_feats: dict[str, np.ndarray],
     tracks: list[Any],
@@ -267,10 +280,12 @@ def run_field(run: Run, cfg: FieldConfig | None = None, force: bool = False) -> 
         views = [i for i in train if i in set(trackset.frames)]
         if not views:
             raise SaafError(run.stage_dir("tracks"), "no tracked frame among the training views")
-        # Per view: the supervised pixels' rendering matrix at training resolution and their target codes.
-        # The Gaussians are frozen, so a render is linear in the features: one sparse product per step
-        # replaces a projection, a rasterization and its backward (same values, to float rounding).
-        data = []
+        # Per view and pixel grid (cfg.interleave): the supervised pixels' rendering matrix at training
+        # resolution and their target codes. The Gaussians are frozen, so a render is linear in the
+        # features: one sparse product per step replaces a projection, a rasterization and its backward
+        # (same values, to float rounding).
+        data: list[list[tuple[Any, torch.Tensor]]] = []
+        k = cfg.interleave
         budget = MATRIX_BUDGET_BYTES
         for i in views:
             cam = scene.frames[i].camera.scaled(scale) if scale != 1.0 else scene.frames[i].camera
@@ -285,13 +300,17 @@ def run_field(run: Run, cfg: FieldConfig | None = None, force: bool = False) -> 
             present = np.array(sorted(table))
             stacked = np.stack([table[t] for t in present.tolist()])
             target = stacked[np.searchsorted(present, ids[sel])]
-            view: ViewMatrix | tuple[Any, torch.Tensor] | None = None
-            if budget > 0:
-                view = view_matrix(gs, cam, sel).to(dev)  # the C++ kernel builds it on the CPU
-                budget -= view.nbytes
-            if view is None or budget < 0:  # over the budget: this view and the rest render every step
-                view, budget = (cam, torch.from_numpy(sel).to(dev)), 0
-            data.append((view, torch.from_numpy(target).to(dev)))
+            grids = []
+            for part in pixel_grids(sel, cam.width, k):
+                px, tg = sel[part], target[part]
+                view: ViewMatrix | tuple[Any, torch.Tensor] | None = None
+                if budget > 0:
+                    view = view_matrix(gs, cam, px).to(dev)  # the C++ kernel builds it on the CPU
+                    budget -= view.nbytes
+                if view is None or budget < 0:  # over the budget: this view and the rest render every step
+                    view, budget = (cam, torch.from_numpy(px).to(dev)), 0
+                grids.append((view, torch.from_numpy(tg).to(dev)))
+            data.append(grids)
         if not data:
             raise SaafError(run.stage_dir("tracks"), "the training views have no tracked pixels to supervise")
 
@@ -301,6 +320,11 @@ def run_field(run: Run, cfg: FieldConfig | None = None, force: bool = False) -> 
         opt = torch.optim.Adam([features], lr=cfg.lr)
         # The view order is fixed by the seed up front, so a resumed run visits the same views.
         order = np.random.default_rng(cfg.seed).integers(len(data), size=cfg.steps)
+        # Each visit of a view takes its next pixel grid: the n-th visit of view v supervises grid n % k^2.
+        visit = np.zeros(cfg.steps, np.int64)
+        seen = np.zeros(len(data), np.int64)
+        for s, v in enumerate(order):
+            visit[s], seen[v] = seen[v], seen[v] + 1
         history: list[float] = []
         start = 0
         ckpt = work_dir / "checkpoint.pt"
@@ -314,7 +338,8 @@ def run_field(run: Run, cfg: FieldConfig | None = None, force: bool = False) -> 
 
         bar = tqdm(range(start, cfg.steps), desc=f"field ({cfg.targets})", initial=start, total=cfg.steps)
         for step in bar:
-            view, target = data[order[step]]
+            grids = data[order[step]]
+            view, target = grids[visit[step] % len(grids)]
             loss = _loss(_predict(gs, view, features), target, cfg.loss)
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -335,7 +360,7 @@ def run_field(run: Run, cfg: FieldConfig | None = None, force: bool = False) -> 
         bar.close()
 
         with torch.no_grad():
-            agreement = _agreement(gs, features, data)
+            agreement = _agreement(gs, features, [g for grids in data for g in grids[:1]])
         feats = features.detach().cpu().clone()
         write_torch(
             out_dir / "language.pt",
@@ -353,6 +378,7 @@ def run_field(run: Run, cfg: FieldConfig | None = None, force: bool = False) -> 
             "gaussians": len(feats),
             "views": len(data),
             "scale": scale,
+            "interleave": k,
             "final_loss": float(np.mean(history[-20:])),
             "train_cosine": agreement,
         }
