@@ -13,6 +13,15 @@ spread on its calibration texts; ``score > 0`` is ambiguous. Equal weights: neit
 data can rank the other (the scorer's are in-sample), so none is learned. When the bank's witness cannot be
 calibrated (every text shared, or none) the scorer decides alone. The paper's decision, the scorer alone,
 is ``LanguageField(decision="scorer")``.
+
+Measured against other rules calibrated on the same left-out label texts (benchmarks/decision_ab.py, 18
+suite scenes, full preset, paraphrases, seeds 11 / 12): fused AUROC 0.965 / 0.944, accuracy 0.912 / 0.885,
+SaaF mIoU 0.850 / 0.828; the scorer alone 0.933 / 0.900, 0.914 / 0.869; the labels alone 0.950 / 0.938,
+0.893 / 0.874; the bank's count of offered objects as the witness 0.950 / 0.938, 0.881 / 0.864, mIoU
+0.814 / 0.813; weights fitted by logistic regression on the left-out texts 0.959 / 0.936, 0.894 / 0.887,
+mIoU 0.835 / 0.841. The fit is spoilt by the scorer's in-sample bias: on the bank's texts it separates
+better (AUROC 0.973) than the left-out labels (0.943), so the fit weights it 1.7x the labels (median over
+the scenes), yet on unseen wordings it is the weaker witness (0.917 vs 0.944).
 """
 
 from __future__ import annotations
