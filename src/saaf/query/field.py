@@ -54,7 +54,8 @@ class QueryResult:
                with: the target's prototype code for a specific answer about an object whose candidates
                came from the labels (``LanguageField.retrieve_with="target"``), else the query's code;
                ``retrieval_codes`` [k, d] every code the mask and Gaussians are the union over (k > 1 only
-               for "surfaces": the prototypes of every surface the query names, e.g. each wall).
+               for a surface: the prototypes of the background tracks tied with the target on its best
+               label, e.g. each wall; LabelBank.tied_surfaces).
     timings:   milliseconds per part: encode (text), compress (encoder of the space), score (ambiguity,
                candidates, per-pixel and per-Gaussian cosines), render (feature map; 0 when cached), locate.
     """
