@@ -144,7 +144,9 @@ def fast(cfg: PipelineConfig) -> PipelineConfig:
             init_points=10_000,
             strategy=replace(cfg.splat.strategy, refine_start_iter=100, max_gaussians=20_000),
         ),
-        field=replace(cfg.field, steps=150),
+        # The splat's resolution, every pixel each step: building full-resolution rendering matrices
+        # (~0.9 CPU s a view at 320x240) would cost more than 150 steps do.
+        field=replace(cfg.field, steps=150, scale=None, interleave=1),
     )
 
 

@@ -43,11 +43,16 @@ class FieldConfig:
             codes' norms (2-8 for the 8-d space) would otherwise take most of the steps to reach at
             Adam's fixed step size; measured on the small run, un-normalised targets left the lemon's
             rendered code at cosine 0.83 to its own prototype after 150 steps.
-        scale: render resolution relative to the scene's images; None = 1 / SceneSpec.downscale.
+        scale: render resolution relative to the scene's images; None = 1 / SceneSpec.downscale (the splat's
+            resolution; the fast preset's). 1.0 by measurement: queries render masks at the images' full
+            resolution, and a field trained at half of it blurs small objects' edges (scene suite, full
+            preset, paraphrases: small_s11 mIoU 0.872 -> 0.907, clutter15_s11 0.776 -> 0.793,
+            kitchen_clutter_styled_s12 0.837 -> 0.840).
         interleave: each step supervises one of ``interleave**2`` interleaved pixel grids of its view
             (pixel (x, y) is in grid ``(y % k) * k + x % k``), visited in turn, so that a step at full
-            resolution costs about what a ``1/k`` render does while every pixel is supervised over the steps.
-            1: every supervised pixel at every step.
+            resolution costs about what a ``1/k`` render does while every pixel is supervised over the steps
+            (2: 5.7 vs 21 ms a step at 320x240, same mIoU to 0.001 on the three scenes above). 1: every
+            supervised pixel at every step.
         autoencoder: run sub-folder of the space whose codes are the targets.
         out_name: run sub-folder (and stage name) written, so that baselines can sit beside "field".
         checkpoint_every: steps between resumable checkpoints in the stage's work folder.
@@ -61,8 +66,8 @@ class FieldConfig:
     lr: float = 0.02
     loss: str = "l1"
     normalize_targets: bool = True
-    scale: float | None = None
-    interleave: int = 1
+    scale: float | None = 1.0
+    interleave: int = 2
     autoencoder: str = "autoencoder"
     out_name: str = "field"
     checkpoint_every: int = 100
