@@ -158,3 +158,21 @@ def test_background_tracks_map_to_the_background_instance_they_lie_on():
     # Without background instances (background written as 0) every background track is 0, as before.
     flat = np.where(np.isin(gt, [9, 11]), 0, gt)
     assert track_to_gt(_Scene(flat, kinds[:1]), _Tracks(tracks)) == {2: 0, 3: 0, 4: 0, 5: 1}
+
+
+def test_an_iou0_surface_query_answered_with_its_own_surface_is_no_background_failure():
+    from saaf.eval.evaluate import _failures
+    from saaf.scene.scene import Query
+
+    kinds = [Instance(1, "apple"), Instance(9, "table", kind="background")]
+    scene = _Scene(np.zeros((2, 2), int), kinds)
+    saaf = {
+        "per_query_iou": {"the tabletop": 0.0, "the apple": 0.0},
+        "answers": [
+            {"text": "the tabletop", "flagged": False, "track": 2},  # the table's own track
+            {"text": "the apple", "flagged": False, "track": 2},  # an object query on the table's track
+        ],
+    }
+    queries = [Query("the tabletop", [9], False), Query("the apple", [1], False)]
+    rows = {r["text"]: r["background_track"] for r in _failures(saaf, frozenset({2}), {2: 9}, queries, scene)}
+    assert rows == {"the tabletop": False, "the apple": True}

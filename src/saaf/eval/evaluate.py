@@ -209,15 +209,16 @@ def _saaf_answers(queries, answers, space, gt_of: dict[int, int], scene) -> dict
 
 
 def _failures(
-    saaf: dict[str, Any], background_tracks, gt_of: dict[int, int], queries, scene
+    saaf: dict[str, Any], background_tracks, gt_of: dict[int, int], queries=(), scene=None
 ) -> list[dict[str, Any]]:
     """The specific queries SaaF scores at IoU < 0.05, each with why: flagged ambiguous (no mask), or the
     track it retrieved, and whether that track is a background one (labels.json kind, or mapped to no
     object by the ground-truth vote) that the query does not name — the failure a background track
-    causes ("the tabletop" answered with the table's track is not one, whatever its IoU)."""
+    causes ("the tabletop" answered with the table's track is not one, whatever its IoU). Without the
+    ``scene``, a track the vote maps to 0 is the background one."""
     rows = {r["text"]: r for r in saaf["answers"]}
     ids = {q.text: set(q.ids) for q in queries}
-    objects = object_ids(scene)
+    objects = object_ids(scene) if scene is not None else {g for g in gt_of.values() if g}
     out = []
     for text, iou in saaf["per_query_iou"].items():
         if not iou < 0.05:
