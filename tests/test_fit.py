@@ -24,8 +24,8 @@ def test_presets_pick_backends_and_fast_budget():
     assert fast.splat.strategy.max_gaussians <= off.splat.strategy.max_gaussians
     assert fast.field.steps < off.field.steps
     # The full preset's field trains at the images' size on interleaved grids, --fast at the splat's size.
-    assert (off.field.scale, off.field.interleave) == (1.0, 2)
-    assert (fast.field.scale, fast.field.interleave) == (None, 1)
+    assert (off.field.scale, off.field.interleave) == (1.0, None)  # None: 2 grids a side at downscale 2
+    assert fast.field.scale is None
     assert fast.features == off.features and list(fast.by_stage()) == STAGES
     with pytest.raises(SaafError, match="unknown preset"):
         preset_config("online")

@@ -146,7 +146,7 @@ def fast(cfg: PipelineConfig) -> PipelineConfig:
         ),
         # The splat's resolution, every pixel each step: building full-resolution rendering matrices
         # (~0.9 CPU s a view at 320x240) would cost more than 150 steps do.
-        field=replace(cfg.field, steps=150, scale=None, interleave=1),
+        field=replace(cfg.field, steps=150, scale=None),
     )
 
 

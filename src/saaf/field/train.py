@@ -52,7 +52,8 @@ class FieldConfig:
             (pixel (x, y) is in grid ``(y % k) * k + x % k``), visited in turn, so that a step at full
             resolution costs about what a ``1/k`` render does while every pixel is supervised over the steps
             (2: 5.7 vs 21 ms a step at 320x240, same mIoU to 0.001 on the three scenes above). 1: every
-            supervised pixel at every step.
+            supervised pixel at every step; None: the field's size over the splat's (``scale *
+            downscale``, rounded; 2 at the defaults), so a step costs what a splat-size render does.
         autoencoder: run sub-folder of the space whose codes are the targets.
         out_name: run sub-folder (and stage name) written, so that baselines can sit beside "field".
         checkpoint_every: steps between resumable checkpoints in the stage's work folder.
@@ -67,7 +68,7 @@ class FieldConfig:
     loss: str = "l1"
     normalize_targets: bool = True
     scale: float | None = 1.0
-    interleave: int = 2
+    interleave: int | None = None
     autoencoder: str = "autoencoder"
     out_name: str = "field"
     checkpoint_every: int = 100
@@ -290,7 +291,7 @@ def run_field(run: Run, cfg: FieldConfig | None = None, force: bool = False) -> 
         # features: one sparse product per step replaces a projection, a rasterization and its backward
         # (same values, to float rounding).
         data: list[list[tuple[Any, torch.Tensor]]] = []
-        k = cfg.interleave
+        k = cfg.interleave or max(1, round(scale * scene.downscale))
         budget = MATRIX_BUDGET_BYTES
         for i in views:
             cam = scene.frames[i].camera.scaled(scale) if scale != 1.0 else scene.frames[i].camera
