@@ -222,6 +222,9 @@ def test_label_stage_with_vlm_backend(server, tmp_path, monkeypatch):
         LabelConfig(
             backend="vlm",
             vlm=VlmConfig(base_url=url, model="stand-in", http=HttpConfig(timeout=5, retries=0)),
+            # The stand-in names every track "red apple": touching ones would be merged as one object's
+            # parts (tests/test_label_parts.py); here every track stays its own instance.
+            merge_parts=False,
         ),
     )
     data = json.loads((run.path / "labels" / "labels.json").read_text())
