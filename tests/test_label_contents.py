@@ -36,7 +36,7 @@ def test_wine_bottle_gets_its_contents_and_their_drink_classes(labeller):
     wine = _levels(labeller, _inst("wine_bottle"))
     for text in ("wine", "a bottle of wine", "the bottle of wine"):
         assert wine[text] == "category", text  # a kind look-alikes may share, not "this very object"
-    for text in ("alcohol", "alcoholic beverage", "beverage", "drink", "a bottle of alcohol"):
+    for text in ("alcohol", "alcoholic beverage", "beverage", "drink"):
         assert wine[text] == "supercategory", text
     # The name stays the first specific label; WordNet's adjective-like synonyms are left out.
     assert labeller.labels_for(_inst("wine_bottle"), [])[0].text == "wine bottle"

@@ -161,11 +161,11 @@ class WordNetLexicon:
         own = [s for s in food if s.lemma_names()[0].lower() == key]
         return (own or food or [None])[0]
 
-    def food_classes(self, sense, synonyms: bool = True) -> list[str]:
+    def food_classes(self, sense) -> list[str]:
         """The classes of a food or drink: its hypernyms inside WordNet's food file, nearest first, each
         with its synonyms ("alcohol", "alcoholic drink", "alcoholic beverage"; "beverage", "drink"), at
         most 3 a class. A synonym WordNet also knows as an adjective is dropped ("drinkable", "potable",
-        "intoxicant": a VLM says "a drink", not "a potable"). ``synonyms=False``: head lemmas only."""
+        "intoxicant": a VLM says "a drink", not "a potable")."""
         out, seen = [], set()
         level = [h for h in sense.hypernyms() if h.lexname() == _FOOD]
         for _ in range(_MAX_HYPERNYM_DEPTH):
@@ -175,7 +175,7 @@ class WordNetLexicon:
                     continue
                 seen.add(h)
                 names = [n for n in h.lemma_names() if not self.wn.synsets(n, pos="a")] or h.lemma_names()[:1]
-                out += [_phrase(n) for n in names[: 3 if synonyms else 1]]
+                out += [_phrase(n) for n in names[:3]]
                 nxt += [x for x in h.hypernyms() if x.lexname() == _FOOD]
             level = nxt
         return list(dict.fromkeys(out))
@@ -387,7 +387,7 @@ class OfflineLabeller(Labeller):
 
     def contents_labels(self, inst, heads: list[str]) -> list[Label]:
         """The labels ``contents_of`` adds: the contents ("wine", "a bottle of wine", "the bottle of
-        wine") and their classes ("alcoholic beverage", "drink", "a bottle of alcohol"): look-alike
+        wine") and their classes ("alcoholic beverage", "drink"): look-alike
         containers of different drinks share "drink" and stay apart on "wine".
 
         The contents are a category-level label, not a specific one: like "apple" for the red apple,
@@ -402,9 +402,11 @@ class OfflineLabeller(Labeller):
         kind = [contents]
         for h in heads[:2]:
             kind += [f"a {h} of {contents}", f"the {h} of {contents}"]
-        classes = self.lex.food_classes(sense)
-        # "a bottle of alcohol" for each class's head lemma; its synonyms bare ("alcoholic drink").
-        shared = classes + [f"a {heads[0]} of {c}" for c in self.lex.food_classes(sense, synonyms=False)]
+        # The classes stand bare: "a bottle of alcohol" would be shared and worded like "a bottle of
+        # wine", so that a query for one container by its contents reads as close to a shared text as to
+        # its own (bottles_styled, fast preset, both seeds: paraphrase SaaF 0.768 -> 0.797, AUROC 0.773
+        # -> 0.791 without those phrases).
+        shared = self.lex.food_classes(sense)
         return [Label(t, "category") for t in kind] + [Label(t, "supercategory") for t in shared]
 
     def labels_for(self, inst, shapes: list[str]) -> list[Label]:
