@@ -21,7 +21,9 @@ def tiny_config():
         ),
         track=dataclasses.replace(cfg.track, min_frames=2),
         autoencoder=dataclasses.replace(cfg.autoencoder, epochs=10),
-        field=dataclasses.replace(cfg.field, steps=20),
+        # 40, not 20: calibration's tau comes from text and image codes (0.97 on tiny_scene seed 1 once its
+        # duck's two tracks are one instance), and a 20-step field's renders stay below it (max cos 0.93).
+        field=dataclasses.replace(cfg.field, steps=40),
     )
 
 
