@@ -20,7 +20,7 @@ pytestmark = pytest.mark.timeout(300)
 # The tiny fit of every scene, as options of saaf fit-many (the Python config below is the same tree).
 TINY = ["--fast", "--test-every", "4", "--downscale", "1", "--splat.steps", "40",
         "--splat.init-points", "600", "--splat.strategy.max-gaussians", "1200", "--track.min-frames", "2",
-        "--autoencoder.epochs", "10", "--field.steps", "20"]  # fmt: skip
+        "--autoencoder.epochs", "10", "--field.steps", "40"]  # fmt: skip
 
 
 @pytest.fixture(scope="module")
