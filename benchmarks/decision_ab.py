@@ -38,11 +38,17 @@ from typing import Any
 import numpy as np
 from scipy.optimize import minimize
 
-from saaf.eval.protocol import load_queries, score_views, select_views, specific_indices, view_mean
+from saaf.eval.protocol import (
+    load_queries,
+    saaf_view,
+    score_views,
+    select_views,
+    specific_indices,
+    view_mean,
+)
 from saaf.io import write_json
 from saaf.pipeline import Run
 from saaf.query import LanguageField
-from saaf.query.boxes import cosine_to
 from saaf.space.calibrate import auroc
 from saaf.space.space import Decision
 
@@ -151,15 +157,10 @@ def score_set(lf: LanguageField, queries, views: list[int], rules) -> dict[str, 
     finally:
         lf.space, lf.decision = space, decision
     specific = specific_indices(queries)
-    fmaps = {v: lf.render_view(v)[0] for v in views}
 
     def ious(code_sets: list[np.ndarray]) -> dict[str, dict[int, float]]:
         def predict(v: int) -> tuple[np.ndarray, np.ndarray]:
-            h, w, d = fmaps[v].shape
-            flat = fmaps[v].reshape(-1, d)
-            cos = np.stack([np.max([cosine_to(flat, c) for c in cs], axis=0) for cs in code_sets])
-            cos = cos.reshape(len(code_sets), h, w)
-            return cos > lf.tau, cos
+            return saaf_view(lf, code_sets, v)
 
         return score_views(lf.scene, views, queries, specific, predict, 20)[0]
 

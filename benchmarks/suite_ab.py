@@ -26,6 +26,7 @@ import numpy as np
 from saaf.eval.protocol import (
     load_queries,
     retrieval_codes,
+    saaf_view,
     score_views,
     select_views,
     specific_indices,
@@ -35,7 +36,6 @@ from saaf.eval.protocol import (
 from saaf.io import write_json
 from saaf.pipeline import Run
 from saaf.query import LanguageField
-from saaf.query.boxes import cosine_to
 from saaf.space.calibrate import auroc
 from saaf.track import TrackSet
 
@@ -84,7 +84,6 @@ def score_set(lf: LanguageField, scene, queries, views: list[int], gt_of: dict[i
     feats = np.asarray(lf.encoder.encode_texts([q.text for q in queries]), np.float32)
     codes = np.asarray(lf.space.encode(feats), np.float32)
     specific = specific_indices(queries)
-    fmaps = {v: lf.render_view(v)[0] for v in views}
     out: dict[str, Any] = {}
     defaults = {k: getattr(lf, k) for setting in VARIANTS.values() for k in setting}
     for name, setting in VARIANTS.items():
@@ -97,11 +96,7 @@ def score_set(lf: LanguageField, scene, queries, views: list[int], gt_of: dict[i
         rcodes = retrieval_codes(answers, codes, specific)  # per query [k, d]: the mask's union
 
         def predict(v: int, rcodes=rcodes) -> tuple[np.ndarray, np.ndarray]:
-            h, w, d = fmaps[v].shape
-            flat = fmaps[v].reshape(-1, d)
-            cos = np.stack([np.max([cosine_to(flat, c) for c in cs], axis=0) for cs in rcodes])
-            cos = cos.reshape(len(rcodes), h, w)
-            return cos > lf.tau, cos
+            return saaf_view(lf, rcodes, v)
 
         iou, _, _ = score_views(scene, views, queries, specific, predict, 20)
         pairs = list(zip(answers, queries, strict=True))
