@@ -38,6 +38,8 @@ from typing import Any
 import numpy as np
 from scipy.optimize import minimize
 
+from saaf.autoencoder.calibrate import auroc
+from saaf.autoencoder.space import Decision
 from saaf.eval.protocol import (
     load_queries,
     saaf_view,
@@ -49,8 +51,6 @@ from saaf.eval.protocol import (
 from saaf.io import write_json
 from saaf.pipeline import Run
 from saaf.query import LanguageField
-from saaf.space.calibrate import auroc
-from saaf.space.space import Decision
 
 ROOT = Path(__file__).resolve().parent
 RULES = ("fused", "scorer", "labels", "count", "fitted", "margin_lead", "margin_cut")

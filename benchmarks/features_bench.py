@@ -17,9 +17,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from saaf.encode import Crop, get_encoder
-from saaf.encode.clip import save_random_clip
-from saaf.encode.text_cache import TextEmbedder
+from saaf.features import Crop, get_encoder
+from saaf.features.clip import save_random_clip
+from saaf.features.text_cache import TextEmbedder
 from saaf.label.base import LEVELS, TrackViews
 from saaf.label.offline import OfflineLabeller
 from saaf.scene.load import load_scene

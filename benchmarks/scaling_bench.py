@@ -20,7 +20,7 @@ Parts (``--parts``, each in fresh processes, one thread; peak memory is each pro
   query names several identical objects (the clarification path), as a room of repeated objects would.
 - ``gaussians``: query latency vs Gaussians on the 24-view fit: its Gaussians tiled (copies jittered by
   1 mm, features copied) to 10k/50k/200k, the real query path on the bigger field.
-- ``text``: text encoding (MiniLM, ``saaf.encode.text_cache``) cold in a fresh process (model load + one
+- ``text``: text encoding (MiniLM, ``saaf.features.text_cache``) cold in a fresh process (model load + one
   text), warm but uncached, and cached (from the disk cache in a fresh process; from memory).
 
 Run: ``.venv/bin/python benchmarks/scaling_bench.py [--parts steps views objects gaussians text]``.
@@ -207,9 +207,9 @@ def child_tiled(run_dir: str, objects: int) -> dict:
     import numpy as np
     import torch
 
+    from saaf.autoencoder.space import Prototypes
     from saaf.pipeline import Run
     from saaf.query import LanguageField
-    from saaf.space.space import Prototypes
 
     run = Run.open(run_dir)
     base = LanguageField.load(run)
@@ -271,7 +271,7 @@ def child_text(cache: str, texts: list[str]) -> dict:
     from saaf import threads
 
     threads.apply(1)
-    from saaf.encode.text_cache import TextEmbedder
+    from saaf.features.text_cache import TextEmbedder
 
     emb = TextEmbedder(cache)
     t = time.perf_counter()

@@ -29,11 +29,11 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
+from saaf.autoencoder.calibrate import auroc  # noqa: E402
+from saaf.autoencoder.scorers import SCORERS  # noqa: E402
+from saaf.autoencoder.train import Inputs, SpaceConfig, fit_space, label_pairs, load_inputs  # noqa: E402
 from saaf.io import config_hash, write_json  # noqa: E402
 from saaf.pipeline import Run  # noqa: E402
-from saaf.space.calibrate import auroc  # noqa: E402
-from saaf.space.scorers import SCORERS  # noqa: E402
-from saaf.space.train import Inputs, SpaceConfig, fit_space, label_pairs, load_inputs  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 PARAPHRASES = HERE / "paraphrases.json"
@@ -135,7 +135,7 @@ def write_gt_tracks(run: Run, scene) -> None:
 
 def prepare(name: str, scene_root: Path, cache: Path, gt_tracks: bool, paraphrases: dict) -> Prepared:
     from saaf.app.presets import preset_config, run_stage
-    from saaf.encode import load_encoder_for
+    from saaf.features import load_encoder_for
 
     def stages(names: list[str]) -> None:
         # The offline preset's configs of just these stages (fit() would also run the splat).

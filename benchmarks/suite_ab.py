@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from saaf.autoencoder.calibrate import auroc
 from saaf.eval.protocol import (
     load_queries,
     retrieval_codes,
@@ -36,7 +37,6 @@ from saaf.eval.protocol import (
 from saaf.io import write_json
 from saaf.pipeline import Run
 from saaf.query import LanguageField
-from saaf.space.calibrate import auroc
 from saaf.track import TrackSet
 
 ROOT = Path(__file__).resolve().parent

@@ -36,9 +36,9 @@ def child(threads: int, steps: int, epochs: int) -> dict:
     import numpy as np
     import torch
 
+    from saaf.autoencoder.train import Samples, SpaceConfig, train_model
     from saaf.scene.load import load_scene
     from saaf.scene.synth import builtin_scene
-    from saaf.space.train import Samples, SpaceConfig, train_model
     from saaf.splat.cpu import load_extension
     from saaf.splat.fit import SplatConfig, fit_scene
     from saaf.splat.strategy import DefaultStrategy

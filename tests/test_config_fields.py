@@ -49,7 +49,7 @@ def test_bounds_come_from_each_fields_metadata_and_values_get_one_spelling():
 
 
 def test_backend_configs_declare_their_bounds():
-    from saaf.encode.simulated import SimulatedSettings
+    from saaf.features.simulated import SimulatedSettings
     from saaf.label.vlm import HttpConfig, VlmConfig
     from saaf.track.sam2 import Sam2Config
 

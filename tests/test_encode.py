@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from saaf.encode import Crop, FeaturesConfig, get_encoder, load_encoder_for, run_features
-from saaf.encode.crops import square_crop
+from saaf.features import Crop, FeaturesConfig, get_encoder, load_encoder_for, run_features
+from saaf.features.crops import square_crop
 from saaf.io import write_json, write_png
 from saaf.pipeline import Run
 from saaf.scene.load import SceneSpec
@@ -280,8 +280,8 @@ class ConstantEncoder:
 def test_a_registered_encoder_runs_the_stage_and_answers_query_texts(tmp_path, monkeypatch):
     """A new encoder is its module plus one registration line: the stage builds it by name, records its
     options, and load_encoder_for rebuilds it; an unknown name lists the registered ones."""
-    from saaf.encode.stage import ENCODERS
     from saaf.errors import SaafError
+    from saaf.features.stage import ENCODERS
     from saaf.label import LabelConfig, run_label
     from saaf.registry import Backend
 
@@ -303,8 +303,8 @@ def test_a_registered_encoder_runs_the_stage_and_answers_query_texts(tmp_path, m
 def test_simulated_settings_are_declared_once_with_their_ranges():
     """The simulator's settings, defaults and ranges live in SimulatedSettings: FeaturesConfig checks
     ``--simulated`` through it and features.json records it as the encoder's options (same keys as ever)."""
-    from saaf.encode.simulated import SimulatedSettings
     from saaf.errors import SaafError
+    from saaf.features.simulated import SimulatedSettings
 
     assert list(dataclasses.asdict(SimulatedSettings())) == [
         "seed", "text_weight", "gap_weight", "gap_text_share", "visual_weight", "noise", "full_visibility",

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 import torch
 
-from saaf.encode import Crop, get_encoder
-from saaf.encode.clip import save_random_clip
-from saaf.encode.crops import square_crop
 from saaf.errors import SaafError
+from saaf.features import Crop, get_encoder
+from saaf.features.clip import save_random_clip
+from saaf.features.crops import square_crop
 
 
 @pytest.fixture(scope="module")

@@ -97,7 +97,7 @@ def builtin_run(small_scene, tmp_path_factory):
 
 
 def test_builtin_scene_offline_preset(builtin_run):
-    from saaf.encode import FeaturesConfig, load_encoder_for, run_features
+    from saaf.features import FeaturesConfig, load_encoder_for, run_features
 
     scene = builtin_run.load_scene()
     data = json.loads((builtin_run.path / "labels" / "labels.json").read_text())

@@ -78,8 +78,8 @@ def test_split_object_is_one_instance_and_lookalikes_apart_stay_two(merged):
 
 
 def test_space_features_and_field_see_the_root_only(merged):
-    from saaf.encode import FeaturesConfig, run_features
-    from saaf.space.train import SpaceConfig, build_samples, label_pairs, load_inputs
+    from saaf.autoencoder.train import SpaceConfig, build_samples, label_pairs, load_inputs
+    from saaf.features import FeaturesConfig, run_features
 
     data = read_labels(merged.stage_dir("labels"))
     pairs = label_pairs(data)

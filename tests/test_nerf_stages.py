@@ -13,7 +13,7 @@ import pytest
 
 from saaf.app.fit import fit
 from saaf.app.presets import preset_config
-from saaf.encode.stage import read_image_features
+from saaf.features.stage import read_image_features
 from saaf.pipeline import STAGES, Run
 from saaf.scene.synth import synthesize
 

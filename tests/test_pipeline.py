@@ -115,7 +115,7 @@ def test_splat_cli_records_the_scene_options(tmp_path, monkeypatch):
 
 
 def test_changing_only_calibration_settings_recalibrates_without_retraining(tmp_path):
-    from saaf.space import Space, SpaceConfig, run_autoencoder
+    from saaf.autoencoder import Space, SpaceConfig, run_autoencoder
     from test_space import Synth, make_run
 
     run = make_run(tmp_path, Synth(seed=2, views=6, n_spec=3, n_shared=2))

@@ -20,7 +20,7 @@ def passing_check(cfg) -> None:
 
 def test_a_registered_backend_brings_its_own_check(monkeypatch):
     from saaf.app.prerequisites import check_prerequisites
-    from saaf.encode.stage import ENCODERS, FeaturesConfig
+    from saaf.features.stage import ENCODERS, FeaturesConfig
     from saaf.registry import Backend
 
     CALLS.clear()
@@ -61,7 +61,7 @@ def test_the_offline_preset_has_nothing_to_check_and_the_real_one_names_its_chec
     assert checks == {
         "tracks": "saaf.track.sam2:check_sam2",
         "labels": "saaf.label.vlm:check_vlm",
-        "features": "saaf.encode.stage:check_encoder",
+        "features": "saaf.features.stage:check_encoder",
     }
     for target in checks.values():
         assert callable(load_object(target))

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 import torch
 
+from saaf.autoencoder.space import Decision
 from saaf.errors import SaafError
 from saaf.query.field import LanguageField
-from saaf.space.space import Decision
 from test_query_fakes import fake_scene, splats_at
 
 

@@ -9,10 +9,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from saaf.autoencoder.space import Decision
 from saaf.io import write_png
 from saaf.query.field import LanguageField
 from saaf.scene import Camera, Frame, Scene
-from saaf.space.space import Decision
 
 # Word vectors of the fake text encoder; the space's encoder is the identity, so codes are these sums.
 # Axis 0 = the red apple, 1 = the green apple, 2 = the duck.

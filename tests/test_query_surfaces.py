@@ -11,11 +11,11 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from saaf.autoencoder.space import Decision
 from saaf.eval.protocol import track_to_gt
 from saaf.query.candidates import LabelBank
 from saaf.query.field import LanguageField
 from saaf.scene.scene import Instance
-from saaf.space.space import Decision
 from test_query_fakes import fake_scene, splats_at
 
 

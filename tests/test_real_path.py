@@ -79,7 +79,7 @@ def vlm():
 
 @pytest.fixture(scope="module")
 def models(tmp_path_factory):
-    from saaf.encode.clip import save_random_clip
+    from saaf.features.clip import save_random_clip
     from saaf.track.sam2 import save_random_sam2
 
     root = tmp_path_factory.mktemp("models")
@@ -440,7 +440,7 @@ def test_the_text_model_leaves_hub_downloads_allowed(tmp_path):
         "    tried.append(1)\n"
         "    raise OSError('no network here')\n"
         "socket.socket.connect = refuse\n"
-        "from saaf.encode.text_cache import TextEmbedder\n"
+        "from saaf.features.text_cache import TextEmbedder\n"
         "v = TextEmbedder(cache_file=sys.argv[1]).embed(['a red apple'])\n"
         "import huggingface_hub.constants as c\n"
         "print(json.dumps([list(v.shape), os.environ.get('HF_HUB_OFFLINE'), c.HF_HUB_OFFLINE, len(tried)]))\n"

@@ -9,13 +9,13 @@ import numpy as np
 import pytest
 import torch
 
+from saaf.autoencoder import Space, SpaceConfig, auroc, calibrate_threshold, make_scorer, run_autoencoder
+from saaf.autoencoder.losses import metric_loss, norm_loss, reconstruction_loss
+from saaf.autoencoder.model import Autoencoder, ModelConfig
+from saaf.autoencoder.scorers import CombinedScorer, CountScorer, GapScorer, NormScorer
+from saaf.autoencoder.train import Inputs, build_samples, fit_space, label_pairs
 from saaf.io import write_json, write_npz
 from saaf.pipeline import Run
-from saaf.space import Space, SpaceConfig, auroc, calibrate_threshold, make_scorer, run_autoencoder
-from saaf.space.losses import metric_loss, norm_loss, reconstruction_loss
-from saaf.space.model import Autoencoder, ModelConfig
-from saaf.space.scorers import CombinedScorer, CountScorer, GapScorer, NormScorer
-from saaf.space.train import Inputs, build_samples, fit_space, label_pairs
 
 D = 48
 
@@ -421,8 +421,8 @@ def test_a_wrong_label_on_a_background_track_does_not_make_a_specific_query_ambi
 
 
 def test_scorer_registry_one_class_one_line():
+    from saaf.autoencoder.scorers import SCORERS, AmbiguityScorer, get_scorer, register_scorer
     from saaf.errors import SaafError
-    from saaf.space.scorers import SCORERS, AmbiguityScorer, get_scorer, register_scorer
 
     assert list(SCORERS) == ["norm", "gap", "count", "combined"]
     assert get_scorer("gap") is GapScorer and SCORERS["norm"].uses_norm and SCORERS["count"].needs_tau

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 import torch
 
-from saaf.space.model import Autoencoder, ModelConfig
-from saaf.space.scorers import SCORERS, AmbiguityScorer, make_scorer, register_scorer
-from saaf.space.space import Prototypes, Space, TrainedModel
+from saaf.autoencoder.model import Autoencoder, ModelConfig
+from saaf.autoencoder.scorers import SCORERS, AmbiguityScorer, make_scorer, register_scorer
+from saaf.autoencoder.space import Prototypes, Space, TrainedModel
 
 
 def _trained() -> TrainedModel:

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 
+from saaf.autoencoder.train import Samples, SpaceConfig, train_model
 from saaf.errors import SaafError
-from saaf.space.train import Samples, SpaceConfig, train_model
 
 
 def _samples(n_per: int = 12, classes: int = 4, dim: int = 16, seed: int = 0) -> Samples:
@@ -53,7 +53,7 @@ def test_training_on_the_cpu_device_returns_a_cpu_model_and_is_deterministic():
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_dense_metric_loss_equals_the_library_in_value_and_gradient(seed):
-    from saaf.space.losses import metric_loss
+    from saaf.autoencoder.losses import metric_loss
 
     lmc = metric_loss(neg_margin=0.5)
     g = torch.Generator().manual_seed(seed)

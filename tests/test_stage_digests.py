@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 
-from saaf.encode.stage import ENCODERS, FeaturesConfig
+from saaf.features.stage import ENCODERS, FeaturesConfig
 from saaf.label.stage import LABELLERS, LabelConfig
 from saaf.pipeline import stage_digest
 from saaf.track.tracker import TRACKERS, TrackConfig

@@ -199,7 +199,7 @@ def test_checkpoint_checks_name_the_problem(ckpt, tmp_path):
     Sam2Model(image_cfg).save_pretrained(tmp_path / "image_only")
     with pytest.raises(SaafError, match="image-only SAM2 checkpoint"):
         load_sam2(Sam2Config(model=str(tmp_path / "image_only")))
-    from saaf.encode.clip import save_random_clip
+    from saaf.features.clip import save_random_clip
 
     with pytest.raises(SaafError, match="CLIP checkpoint: give it as features.clip.model"):
         load_sam2(Sam2Config(model=str(save_random_clip(tmp_path / "clip"))))

@@ -142,6 +142,34 @@ class StageResult:
     summary: dict[str, Any]
 
 
+@dataclass(frozen=True)
+class Stage:
+    """One pipeline stage, described once: each stage package defines ``STAGE = Stage(...)`` in its own
+    ``stage.py``, and the stage tables, ``saaf fit``'s order, presets, digests and the stage commands are
+    built from these objects.
+
+    ``name`` is the stage's one name: its package (``saaf.<name>``), its folder in the run (``RUN/<name>/``),
+    its command (``saaf <name>``) and its field in the pipeline config. ``runner(run, cfg, force=False)``
+    runs it; ``upstream`` names the stages it reads; ``summary`` is the line ``--help`` and the docs show.
+    ``legacy`` lists the folder names older runs used for it (read once, renamed on open).
+    """
+
+    name: str
+    config: type
+    runner: Callable[..., StageResult]
+    upstream: tuple[str, ...]
+    summary: str
+    legacy: tuple[str, ...] = ()
+
+    @property
+    def folder(self) -> str:
+        return self.name
+
+    @property
+    def command(self) -> str:
+        return f"saaf {self.name}"
+
+
 _HASHES: dict[tuple[str, int, int], str] = {}  # (path, size, mtime_ns) -> sha1, for this process
 
 

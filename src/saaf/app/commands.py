@@ -35,7 +35,7 @@ def fit(
         config: Every stage's settings.
     """
     from saaf.app.fit import fit_and_print
-    from saaf.encode.stage import ENCODERS
+    from saaf.features.stage import ENCODERS
 
     if ENCODERS[config.features.encoder].needs_ground_truth:  # a simulator of the offline preset
         typer.echo("the image encoder is SIMULATED from ground truth (offline preset; not recognition)")

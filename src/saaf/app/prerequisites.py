@@ -20,7 +20,7 @@ from saaf.registry import Registry, check_backend, load_object
 STAGE_REGISTRIES = {
     "tracks": "saaf.track.tracker:TRACKERS",
     "labels": "saaf.label.stage:LABELLERS",
-    "features": "saaf.encode.stage:ENCODERS",
+    "features": "saaf.features.stage:ENCODERS",
 }
 
 

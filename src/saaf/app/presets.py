@@ -13,12 +13,12 @@ from collections.abc import Callable
 from dataclasses import dataclass, field, fields, is_dataclass, replace
 from typing import Any, Literal, get_args
 
-from saaf.encode.stage import FeaturesConfig, run_features
+from saaf.autoencoder.train import SpaceConfig, run_autoencoder
 from saaf.errors import SaafError
+from saaf.features.stage import FeaturesConfig, run_features
 from saaf.field.train import FieldConfig, run_field
 from saaf.label.stage import LabelConfig, run_label
 from saaf.pipeline import STAGES, Run, StageResult
-from saaf.space.train import SpaceConfig, run_autoencoder
 from saaf.splat.fit import SplatConfig, run_splat
 from saaf.track.tracker import TrackConfig, run_track
 

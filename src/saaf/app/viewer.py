@@ -173,7 +173,7 @@ def prototype_projection(codes: np.ndarray) -> np.ndarray:
 
 def thumbnail(image: np.ndarray, mask: np.ndarray, size: int) -> np.ndarray:
     """[size, size, 3] uint8 crop of ``mask`` in ``image`` (LangSplat-style square crop, black around)."""
-    from saaf.encode.crops import square_crop
+    from saaf.features.crops import square_crop
 
     img = image if image.dtype == np.uint8 else (np.clip(image, 0, 1) * 255 + 0.5).astype(np.uint8)
     return square_crop(img, mask, size)

@@ -47,8 +47,8 @@ def run_ablation(
 ) -> list[dict[str, Any]]:
     """Train every cell (best_frame, labels) of the grid, or of ``cells``, when needed, and score its
     retrieval on the evaluation views; one row per cell."""
+    from saaf.autoencoder.calibrate import auroc
     from saaf.query import LanguageField
-    from saaf.space.calibrate import auroc
 
     scene = run.scene()
     queries = eval_queries(scene, cfg)

@@ -21,10 +21,10 @@ import torch
 from scipy import ndimage
 
 from saaf.arrays import l2_normalise
-from saaf.encode.stage import read_image_features
+from saaf.autoencoder.calibrate import calibration_stage
+from saaf.features.stage import read_image_features
 from saaf.io import read_torch
 from saaf.pipeline import Run, StageResult
-from saaf.space.calibrate import calibration_stage
 
 CANONICAL_PHRASES = ("object", "things", "stuff", "texture")
 # LangSplat's relevancy temperature and its mask threshold on the min-max normalised relevancy map.
@@ -76,8 +76,8 @@ def train_space_and_field(
     space_keep: tuple[str, ...] | None = None,
 ) -> list[StageResult]:
     """Train (or skip when unchanged) an extra autoencoder ``space_name`` and field ``field_name``."""
+    from saaf.autoencoder import SpaceConfig, run_autoencoder
     from saaf.field import FieldConfig, run_field
-    from saaf.space import SpaceConfig, run_autoencoder
 
     results = []
     if space_name != "autoencoder":
@@ -154,7 +154,7 @@ class LangSplatMethod:
     """Query-time side of the LangSplat-style baseline: decode rendered codes, score relevancy."""
 
     def __init__(self, run: Run, canon_feats: np.ndarray) -> None:
-        from saaf.space import Space
+        from saaf.autoencoder import Space
 
         self.space = Space.load(run.require("autoencoder_langsplat"))
         self.renderer = FieldRenderer(run, "field_langsplat")

@@ -21,6 +21,7 @@ import numpy as np
 from tqdm import tqdm
 
 from saaf.arrays import box_iou, l2_normalise
+from saaf.autoencoder.calibrate import auroc
 from saaf.eval import baselines as bl
 from saaf.eval.metrics import accuracy, box_center, mean
 from saaf.eval.protocol import (
@@ -40,7 +41,6 @@ from saaf.eval.protocol import (
 from saaf.io import config_hash, read_json, write_json, write_text
 from saaf.pipeline import Run, StageResult
 from saaf.scene.truth import object_ids
-from saaf.space.calibrate import auroc
 
 METHODS = ("saaf", "langsplat", "raw")
 
@@ -240,10 +240,10 @@ def _failures(
 def _raw_ambiguity(run: Run, raw: bl.RawFeatureMethod, queries, text_feats: np.ndarray) -> dict[str, Any]:
     """The gap scorer on raw D-dim cosines to the tracks' features, its threshold calibrated on the
     training labels like SaaF's (the same ambiguity truth: shared labels)."""
-    from saaf.encode.stage import read_text_features
+    from saaf.autoencoder.scorers import GapScorer
+    from saaf.autoencoder.train import label_pairs
+    from saaf.features.stage import read_text_features
     from saaf.label.base import read_labels
-    from saaf.space.scorers import GapScorer
-    from saaf.space.train import label_pairs
 
     labels = read_labels(run.require("labels"))
     text = read_text_features(run.require("features"))

@@ -1,5 +1,5 @@
 """Metric functions on plain arrays: mask IoU, accuracy, box centres, means. Elsewhere: box IoU in
-saaf.arrays, AUROC in saaf.space.calibrate, the track-to-ground-truth vote in saaf.scene.truth."""
+saaf.arrays, AUROC in saaf.autoencoder.calibrate, the track-to-ground-truth vote in saaf.scene.truth."""
 
 from __future__ import annotations
 

@@ -12,8 +12,8 @@ import numpy as np
 import torch
 
 from saaf.arrays import l2_normalise
-from saaf.encode.stage import read_image_features
 from saaf.errors import SaafError
+from saaf.features.stage import read_image_features
 from saaf.hub import check_device
 from saaf.io import read_torch, write_json, write_torch
 from saaf.label.base import part_roots, read_labels
@@ -257,7 +257,7 @@ def _loss(pred: torch.Tensor, target: torch.Tensor, kind: str) -> torch.Tensor:
 
 def run_field(run: Run, cfg: FieldConfig | None = None, force: bool = False) -> StageResult:
     """Train the language field of ``run`` (stage ``cfg.out_name``, default ``RUN/field/language.pt``)."""
-    from saaf.space import Space
+    from saaf.autoencoder import Space
     from saaf.track import TrackSet
 
     cfg = cfg or FieldConfig()

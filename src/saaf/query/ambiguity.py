@@ -1,6 +1,6 @@
 """The ambiguity decision of a text query: the space's scorer fused with the label bank's witness.
 
-The space's scorer (saaf.space.Space.decide; the paper's test ``|z| < mu`` by default) reads the query's
+The space's scorer (saaf.autoencoder.Space.decide; the paper's test ``|z| < mu`` by default) reads the query's
 code. It is calibrated on the training labels the autoencoder was fitted on, where it separates shared from
 single-instance texts almost perfectly (AUROC ~1.0), but a wording no stage has seen can land anywhere:
 on the scene suite's held-out paraphrases (seed 11, full preset) it calls "a carton or a box" and "a fizzy

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from saaf.space.calibrate import Threshold, calibrate_threshold
+from saaf.autoencoder.calibrate import Threshold, calibrate_threshold
 
 MARGINS = np.round(np.arange(0.0, 0.41, 0.01), 2)
 # A calibration sample: a label text, the instances that own it, the instances' scores with it left out.

@@ -66,7 +66,7 @@ def register(app: typer.Typer) -> None:
         decision: str = typer.Option("fused", help=DECISION_HELP),
     ) -> None:
         """Answer one query: ambiguity, candidates, and for a specific query its mask and 3D box."""
-        from saaf.encode.text_cache import check_texts
+        from saaf.features.text_cache import check_texts
         from saaf.io import write_png
 
         check_texts([text])  # before anything is loaded or printed
@@ -101,7 +101,7 @@ def register(app: typer.Typer) -> None:
         """Interactive queries with clarification: ask for an object; an ambiguous one gets a question."""
         import readline
 
-        from saaf.encode.text_cache import check_texts
+        from saaf.features.text_cache import check_texts
         from saaf.io import write_png
         from saaf.query.dialogue import Dialogue
 

@@ -12,8 +12,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from saaf.encode import read_text_features
 from saaf.errors import SaafError
+from saaf.features import read_text_features
 from saaf.io import read_torch
 from saaf.label import LEVELS, labels_by_track, read_labels
 from saaf.pipeline import Run
@@ -41,7 +41,7 @@ class QueryResult:
                that readers never score the query again. With ``LanguageField.decision="fused"`` (default)
                and the query's text: the space's scorer fused with the label bank's witness
                (saaf.query.ambiguity; threshold 0, scorer "<space scorer>+labels"); otherwise the space's
-               scorer alone (saaf.space.Space.decide: its score and calibrated threshold).
+               scorer alone (saaf.autoencoder.Space.decide: its score and calibrated threshold).
     reason:    why ``ambiguous`` is what it is: "scorer" (the score's verdict stands), "one candidate" (the
                scorer said ambiguous but the labels offer a single object: nothing to ask about),
                "surfaces" (every candidate is a background surface: answered with them), "instance"
@@ -270,9 +270,9 @@ class LanguageField:
     ) -> LanguageField:
         """Load ``RUN/<field>/language.pt`` with the splat, the space ``RUN/<autoencoder>``, the labels and
         the run's text encoder."""
-        from saaf.encode import load_encoder_for
+        from saaf.autoencoder import Space
+        from saaf.features import load_encoder_for
         from saaf.field.train import load_splat
-        from saaf.space import Space
 
         run = run if isinstance(run, Run) else Run.open(run)
         state = read_torch(run.require(field) / "language.pt")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import typer
 
 from saaf.app.config_cli import Flat, RunArg, add_command, report_stage
-from saaf.encode.stage import FeaturesConfig
+from saaf.features.stage import FeaturesConfig
 
 
 def features(run: RunArg, /, force: bool = False, config: Flat[FeaturesConfig] = FeaturesConfig()) -> None:
@@ -15,9 +15,9 @@ def features(run: RunArg, /, force: bool = False, config: Flat[FeaturesConfig] =
         run: Run folder with tracks and labels (from 'saaf track', 'saaf label').
         force: Recompute even when inputs and config are unchanged.
         config: The features stage's settings (--simulated KEY VALUE ...: settings of the simulated
-            encoder, saaf.encode.simulated.SimulatedSettings, e.g. --simulated noise 2.0).
+            encoder, saaf.features.simulated.SimulatedSettings, e.g. --simulated noise 2.0).
     """
-    from saaf.encode.stage import run_features
+    from saaf.features.stage import run_features
     from saaf.pipeline import Run
 
     res = run_features(Run.open(run), config, force=force)

@@ -1,7 +1,7 @@
 """Image and text features in one space: CLIP (transformers) and the offline preset's simulated encoder."""
 
-from saaf.encode.base import Crop, Encoder
-from saaf.encode.stage import (
+from saaf.features.base import Crop, Encoder
+from saaf.features.stage import (
     FeaturesConfig,
     get_encoder,
     load_encoder_for,

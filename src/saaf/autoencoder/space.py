@@ -15,11 +15,11 @@ from typing import Any
 import numpy as np
 import torch
 
+from saaf.autoencoder.calibrate import calibration_stage
+from saaf.autoencoder.model import Autoencoder, ModelConfig
+from saaf.autoencoder.scorers import AmbiguityScorer, make_scorer, prototype_cosines
 from saaf.errors import SaafError
 from saaf.io import read_json, read_npz, read_torch, write_json, write_npz, write_torch
-from saaf.space.calibrate import calibration_stage
-from saaf.space.model import Autoencoder, ModelConfig
-from saaf.space.scorers import AmbiguityScorer, make_scorer, prototype_cosines
 
 
 @dataclass
@@ -36,7 +36,7 @@ class Prototypes:
 class Decision:
     """The calibrated decision on query codes ``[N, d]``, made once by :meth:`Space.decide`.
 
-    scorer:    name of the active ambiguity scorer (saaf.space.scorers.SCORERS).
+    scorer:    name of the active ambiguity scorer (saaf.autoencoder.scorers.SCORERS).
     threshold: its threshold; a code is ambiguous when ``score > threshold``.
     tau:       the retrieval threshold on ``cos(code, feature)`` for pixels and Gaussians.
     score:     ``[N]`` float64 ambiguity scores (higher = more ambiguous).

@@ -6,8 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
+from saaf.autoencoder.space import Space
 from saaf.io import write_bytes
-from saaf.space.space import Space
 
 
 def _figure():

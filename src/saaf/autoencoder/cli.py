@@ -8,8 +8,8 @@ import numpy as np
 import typer
 
 from saaf.app.config_cli import Flat, RunArg, add_command
+from saaf.autoencoder.train import SpaceConfig
 from saaf.errors import SaafError
-from saaf.space.train import SpaceConfig
 
 
 def autoencoder(run: RunArg, /, force: bool = False, config: Flat[SpaceConfig] = SpaceConfig()) -> None:
@@ -20,8 +20,8 @@ def autoencoder(run: RunArg, /, force: bool = False, config: Flat[SpaceConfig] =
         force: Retrain even if inputs and config are unchanged.
         config: The autoencoder stage's settings; None takes the variant's default.
     """
+    from saaf.autoencoder.train import run_autoencoder
     from saaf.pipeline import Run
-    from saaf.space.train import run_autoencoder
 
     res = run_autoencoder(Run.open(run), config, force=force)
     s = res.summary
@@ -48,10 +48,10 @@ def register(app: typer.Typer) -> None:
         out: Path = typer.Option(None, help="Output folder for the PNGs (default RUN/<name>/plots)."),
     ) -> None:
         """Plot the feature space: ambiguity score per query with the threshold, and a 3-D code scatter."""
+        from saaf.autoencoder.plots import plot_ambiguity, plot_codes
+        from saaf.autoencoder.space import Space
+        from saaf.autoencoder.train import label_pairs, load_inputs
         from saaf.pipeline import Run
-        from saaf.space.plots import plot_ambiguity, plot_codes
-        from saaf.space.space import Space
-        from saaf.space.train import label_pairs, load_inputs
 
         r = Run.open(run)
         sp = Space.load(r.require(name))
@@ -88,7 +88,7 @@ def _query_texts(run, inputs) -> tuple[list[str], list[bool] | None]:
         queries = []
     if queries:
         return [q.text for q in queries], [bool(q.ambiguous) for q in queries]
-    from saaf.space.train import label_pairs
+    from saaf.autoencoder.train import label_pairs
 
     amb: dict[str, bool] = {}
     for t, _, shared in label_pairs(inputs.labels):
@@ -101,7 +101,7 @@ def _text_feats(run, table: dict[str, np.ndarray], texts: list[str]) -> np.ndarr
     """Text features ``[N, D]``: from features/text.npz, the rest encoded by the run's encoder."""
     missing = [t for t in texts if t not in table]
     if missing:
-        from saaf.encode import load_encoder_for
+        from saaf.features import load_encoder_for
 
         enc = load_encoder_for(run)
         table = {**table, **dict(zip(missing, enc.encode_texts(missing), strict=True))}

@@ -14,9 +14,9 @@ from typing import Any, ClassVar
 import numpy as np
 import torch
 
-from saaf.encode.base import Crop, Encoder, l2_normalise
-from saaf.encode.crops import square_crop
 from saaf.errors import SaafError
+from saaf.features.base import Crop, Encoder, l2_normalise
+from saaf.features.crops import square_crop
 from saaf.hub import CheckpointConfig
 
 # ViT-B/16, 512-d, in transformers format. LangSplat's OpenCLIP ViT-B/16 LAION-2B weights

@@ -19,17 +19,17 @@ import torch
 from tqdm import tqdm
 
 from saaf.arrays import l2_normalise
-from saaf.encode.stage import read_image_features, read_text_features, text_table
+from saaf.autoencoder.calibrate import CALIBRATION_FIELDS, calibrate_threshold, calibration_stage
+from saaf.autoencoder.losses import metric_loss, norm_loss, reconstruction_loss
+from saaf.autoencoder.model import Autoencoder, ModelConfig
+from saaf.autoencoder.scorers import SCORERS, make_scorer
+from saaf.autoencoder.space import Prototypes, Space, TrainedModel
 from saaf.errors import SaafError
+from saaf.features.stage import read_image_features, read_text_features, text_table
 from saaf.hub import check_device
 from saaf.io import read_json, read_torch, write_json, write_torch
 from saaf.label.base import label_owners, part_roots, read_labels
 from saaf.pipeline import Run, StageResult, check_out_name, check_range, option_name
-from saaf.space.calibrate import CALIBRATION_FIELDS, calibrate_threshold, calibration_stage
-from saaf.space.losses import metric_loss, norm_loss, reconstruction_loss
-from saaf.space.model import Autoencoder, ModelConfig
-from saaf.space.scorers import SCORERS, make_scorer
-from saaf.space.space import Prototypes, Space, TrainedModel
 
 VARIANTS = ("saaf", "paper", "langsplat")
 LABEL_SETS = ("none", "specific", "multiple")

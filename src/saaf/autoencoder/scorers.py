@@ -7,7 +7,7 @@
 - ``count``: how many prototypes the code points at with cosine above the retrieval threshold tau.
 - ``combined``: the sum of the norm and gap scores, each standardised on the calibration samples.
 
-Every scorer carries a calibrated :class:`~saaf.space.calibrate.Threshold`; ``is_ambiguous`` is
+Every scorer carries a calibrated :class:`~saaf.autoencoder.calibrate.Threshold`; ``is_ambiguous`` is
 ``score > threshold``. ``set_threshold`` overrides it by hand.
 
 Scorers live in one registry: a new scorer is one :class:`AmbiguityScorer` subclass with a ``name`` and the
@@ -22,8 +22,8 @@ from typing import Any, ClassVar, TypeVar
 import numpy as np
 
 from saaf.arrays import l2_normalise
+from saaf.autoencoder.calibrate import Threshold, calibrate_threshold
 from saaf.errors import SaafError
-from saaf.space.calibrate import Threshold, calibrate_threshold
 
 # name -> scorer class, in registration order (the order calibration.json lists them in).
 SCORERS: dict[str, type[AmbiguityScorer]] = {}

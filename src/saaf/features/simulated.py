@@ -30,9 +30,9 @@ from typing import Any
 
 import numpy as np
 
-from saaf.encode.base import Crop, Encoder, l2_normalise
-from saaf.encode.text_cache import MINILM_DIM, TextEmbedder
 from saaf.errors import SaafError
+from saaf.features.base import Crop, Encoder, l2_normalise
+from saaf.features.text_cache import MINILM_DIM, TextEmbedder
 
 log = logging.getLogger(__name__)
 

@@ -11,10 +11,10 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from saaf.encode.base import Crop, Encoder
-from saaf.encode.clip import ClipConfig
-from saaf.encode.simulated import SimulatedSettings
 from saaf.errors import SaafError
+from saaf.features.base import Crop, Encoder
+from saaf.features.clip import ClipConfig
+from saaf.features.simulated import SimulatedSettings
 from saaf.io import read_json, read_npz, write_json, write_npz
 from saaf.label.base import label_texts, part_roots, read_labels
 from saaf.pipeline import Run, StageResult, check_range
@@ -58,7 +58,7 @@ class FeaturesConfig:
 
 
 def _clip_checkpoint(cfg: FeaturesConfig) -> dict[str, Any]:
-    from saaf.encode.clip import clip_checkpoint
+    from saaf.features.clip import clip_checkpoint
 
     return {"clip_checkpoint": clip_checkpoint(cfg.clip).provenance()}
 
@@ -68,17 +68,17 @@ ENCODERS: Registry[Backend] = Registry("encoder", "--encoder")
 ENCODERS.register(
     "clip",
     Backend(
-        "saaf.encode.clip:ClipEncoder",
+        "saaf.features.clip:ClipEncoder",
         lambda cfg: {**dataclasses.asdict(cfg.clip), "batch_size": cfg.batch_size},
         digest=_clip_checkpoint,
-        check="saaf.encode.stage:check_encoder",
+        check="saaf.features.stage:check_encoder",
         settings=("clip",),
     ),
 )
 ENCODERS.register(
     "simulated",
     Backend(
-        "saaf.encode.simulated:SimulatedEncoder",
+        "saaf.features.simulated:SimulatedEncoder",
         lambda cfg: {"seed": cfg.seed, **cfg.simulated},
         needs_scene=True,
         needs_ground_truth=True,

@@ -9,8 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
-from saaf.encode.base import l2_normalise
 from saaf.errors import SaafError
+from saaf.features.base import l2_normalise
 from saaf.io import cache_root, read_npz, write_npz
 
 MINILM_DIM = 384
