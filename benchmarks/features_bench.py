@@ -20,8 +20,8 @@ import torch
 from saaf.features import Crop, get_encoder
 from saaf.features.clip import save_random_clip
 from saaf.features.text_cache import TextEmbedder
-from saaf.label.base import LEVELS, TrackViews
-from saaf.label.offline import OfflineLabeller
+from saaf.labels.base import LEVELS, TrackViews
+from saaf.labels.offline import OfflineLabeller
 from saaf.scene.load import load_scene
 from saaf.scene.synth import builtin_scene
 

@@ -28,7 +28,7 @@ from saaf.io import write_json
 from saaf.pipeline import Run
 from saaf.query import LanguageField
 from saaf.scene.synth import builtin_scene
-from saaf.track import TrackSet
+from saaf.tracks import TrackSet
 
 OUT = Path(__file__).parent / "results" / "field_bench.json"
 

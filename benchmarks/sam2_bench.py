@@ -28,9 +28,9 @@ def measure(scene_dir: Path, n_frames: int, loose: bool) -> dict:
 
     from saaf.errors import SaafError
     from saaf.scene.load import SceneSpec
-    from saaf.track.base import FrameData
-    from saaf.track.sam2 import Sam2Backend, Sam2Config, save_random_sam2
-    from saaf.track.tracker import TrackConfig, camera_order, merge_and_filter, track_frames
+    from saaf.tracks.base import FrameData
+    from saaf.tracks.sam2 import Sam2Backend, Sam2Config, save_random_sam2
+    from saaf.tracks.tracker import TrackConfig, camera_order, merge_and_filter, track_frames
 
     torch.set_num_threads(1)
     scene = SceneSpec(scene_dir).load()

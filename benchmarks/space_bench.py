@@ -80,7 +80,7 @@ def scene_queries(scene, paraphrases: dict) -> list[Query]:
 
 def track_majority(run: Run, scene) -> dict[int, int]:
     """Each track's dominant ground-truth object id (majority of its pixels over its frames)."""
-    from saaf.track import TrackSet
+    from saaf.tracks import TrackSet
 
     ts = TrackSet.load(run.stage_dir("tracks"))
     votes: dict[int, dict[int, int]] = {}

@@ -37,7 +37,7 @@ from saaf.eval.protocol import (
 from saaf.io import write_json
 from saaf.pipeline import Run
 from saaf.query import LanguageField
-from saaf.track import TrackSet
+from saaf.tracks import TrackSet
 
 ROOT = Path(__file__).resolve().parent
 # name -> LanguageField settings. "paper": the paper's reading of a specific answer (the query's own code)

@@ -6,10 +6,10 @@ Writes benchmarks/results/track_bench.json. Run: ``.venv/bin/python benchmarks/t
 runs the named cases). ``--suite DIR`` instead tracks every scene folder in DIR (the scenes
 ``benchmarks/suite_bench.py`` made under ``WORK/scenes``) and writes
 benchmarks/results/track_bench_suite.json, with background surfaces -> tracks per scene
-(``saaf.track.metrics.surface_metrics``: the ground truth's background split into planes). The
+(``saaf.tracks.metrics.surface_metrics``: the ground truth's background split into planes). The
 tracker reads RGB, depth and cameras only; the ground-truth instance maps are read afterwards by
-``saaf.track.metrics`` for the scores. Eligible objects cover >= 150 px at 320x240 in >= 3 tracked views
-(``saaf.track.metrics.MIN_OBJECT_FRAC``); with background as id 0 a track on the background is spurious
+``saaf.tracks.metrics`` for the scores. Eligible objects cover >= 150 px at 320x240 in >= 3 tracked views
+(``saaf.tracks.metrics.MIN_OBJECT_FRAC``); with background as id 0 a track on the background is spurious
 unless the tracker marked it background.
 """
 
@@ -30,8 +30,8 @@ import torch
 from saaf.io import write_json
 from saaf.scene.load import load_scene
 from saaf.scene.synth import builtin_scene, synthesize
-from saaf.track.metrics import format_table, surface_metrics, track_metrics
-from saaf.track.tracker import TrackConfig, TrackSet, track_scene
+from saaf.tracks.metrics import format_table, surface_metrics, track_metrics
+from saaf.tracks.tracker import TrackConfig, TrackSet, track_scene
 
 APPLES = ["red_apple", "green_apple", "red_mug", "blue_mug", "lemon", "bread", "duck"]
 SIXTEEN = [

@@ -50,8 +50,8 @@ def test_bounds_come_from_each_fields_metadata_and_values_get_one_spelling():
 
 def test_backend_configs_declare_their_bounds():
     from saaf.features.simulated import SimulatedSettings
-    from saaf.label.vlm import HttpConfig, VlmConfig
-    from saaf.track.sam2 import Sam2Config
+    from saaf.labels.vlm import HttpConfig, VlmConfig
+    from saaf.tracks.sam2 import Sam2Config
 
     with pytest.raises(SaafError, match="--sam2.points-per-side: must be >= 1"):
         Sam2Config(points_per_side=0)

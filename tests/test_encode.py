@@ -79,7 +79,7 @@ def make_run(
     ``track_of_gt`` renames GT ids to track ids; ``leak`` merges the mug's pixels into the green apple's
     track in every frame (a leaky mask whose dominant object is still the apple).
     """
-    from saaf.track import TrackSet
+    from saaf.tracks import TrackSet
 
     scene_root = make_scene(tmp / "scene")
     run = Run.create(tmp / "run", SceneSpec(scene_root, test_every=test_every))
@@ -205,7 +205,7 @@ def test_paraphrase_closer_than_unrelated(sim):
 
 
 def test_features_stage_writes_artifacts_and_reloads(tmp_path):
-    from saaf.label import LabelConfig, run_label
+    from saaf.labels import LabelConfig, run_label
 
     run = make_run(tmp_path, test_every=4)
     run_label(run, LabelConfig(backend="offline"))
@@ -242,7 +242,7 @@ def test_features_cli_with_simulated_options(tmp_path):
 
     from saaf.app.cli import app
     from saaf.errors import SaafError
-    from saaf.label import LabelConfig, run_label
+    from saaf.labels import LabelConfig, run_label
 
     run = make_run(tmp_path)
     run_label(run, LabelConfig(backend="offline"))
@@ -282,7 +282,7 @@ def test_a_registered_encoder_runs_the_stage_and_answers_query_texts(tmp_path, m
     options, and load_encoder_for rebuilds it; an unknown name lists the registered ones."""
     from saaf.errors import SaafError
     from saaf.features.stage import ENCODERS
-    from saaf.label import LabelConfig, run_label
+    from saaf.labels import LabelConfig, run_label
     from saaf.registry import Backend
 
     monkeypatch.setitem(

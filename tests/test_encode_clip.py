@@ -88,7 +88,7 @@ def test_wrong_or_partial_checkpoints_are_refused(clip, tmp_path):
 
     from safetensors.torch import load_file, save_file
 
-    from saaf.track.sam2 import save_random_sam2
+    from saaf.tracks.sam2 import save_random_sam2
 
     with pytest.raises(SaafError, match="model_type 'sam2_video'.*give it as track.sam2.model"):
         get_encoder("clip", model=str(save_random_sam2(tmp_path / "sam2")))

@@ -11,7 +11,7 @@ import pytest
 from typer.testing import CliRunner
 
 from saaf.errors import SaafError
-from saaf.label import LEVELS, LabelConfig, run_label
+from saaf.labels import LEVELS, LabelConfig, run_label
 from saaf.pipeline import Run
 from test_encode import make_run
 
@@ -78,7 +78,7 @@ def test_label_cli_and_errors(tmp_path):
 @pytest.fixture(scope="module")
 def builtin_run(small_scene, tmp_path_factory):
     """A run of the built-in scene whose tracks are its ground-truth maps with ids shifted by 100."""
-    from saaf.track import TrackSet
+    from saaf.tracks import TrackSet
 
     run = Run.create(tmp_path_factory.mktemp("builtin") / "run", small_scene)
     scene = run.load_scene()
@@ -123,7 +123,7 @@ def test_builtin_scene_offline_preset(builtin_run):
 
 
 def test_prepare_wordnet_writes_lexnames_and_names_missing_files(tmp_path):
-    from saaf.label.wordnet import DEBIAN_WORDNET, prepare_wordnet
+    from saaf.labels.wordnet import DEBIAN_WORDNET, prepare_wordnet
 
     root = prepare_wordnet(DEBIAN_WORDNET, tmp_path / "nltk")
     wn_dir = root / "corpora" / "wordnet"
@@ -141,7 +141,7 @@ def make_bg0_run(tmp: Path, mislabel: float = 0.0) -> tuple[Run, dict]:
     small object merged into its support); track 11 is the wall above; 3 and 5 are the green apple and mug.
     """
     from saaf.io import write_json, write_png
-    from saaf.track import TrackSet
+    from saaf.tracks import TrackSet
     from test_encode import FRAMES, OBJECTS, gt_map, make_scene
 
     root = make_scene(tmp / "scene")
@@ -164,7 +164,7 @@ def make_bg0_run(tmp: Path, mislabel: float = 0.0) -> tuple[Run, dict]:
 
 
 def test_background_as_id_0_gets_no_object_label(tmp_path):
-    from saaf.label.offline import BACKGROUND_LABELS
+    from saaf.labels.offline import BACKGROUND_LABELS
 
     run, data = make_bg0_run(tmp_path)
     kinds = {i["track_id"]: i["kind"] for i in data["instances"]}
@@ -182,7 +182,7 @@ def test_background_as_id_0_gets_no_object_label(tmp_path):
 
 
 def test_mislabel_copies_object_names_onto_background_tracks_only(tmp_path):
-    from saaf.label.offline import BACKGROUND_LABELS
+    from saaf.labels.offline import BACKGROUND_LABELS
 
     _, clean = make_bg0_run(tmp_path / "clean")
     _, data = make_bg0_run(tmp_path / "wrong", mislabel=1.0)
@@ -201,9 +201,9 @@ def test_mislabel_copies_object_names_onto_background_tracks_only(tmp_path):
 
 
 def test_a_track_the_tracker_marks_background_gets_no_object_labels(tmp_path):
-    from saaf.label.offline import BACKGROUND_LABELS, OfflineLabeller
-    from saaf.label.stage import label_tracks, track_views
-    from saaf.track import TrackSet
+    from saaf.labels.offline import BACKGROUND_LABELS, OfflineLabeller
+    from saaf.labels.stage import label_tracks, track_views
+    from saaf.tracks import TrackSet
 
     run, _ = make_bg0_run(tmp_path)
     tracks = TrackSet.load(run.path / "tracks")
@@ -225,7 +225,7 @@ class FixedLabeller:
         self.prefix = prefix
 
     def label(self, views):
-        from saaf.label import Label
+        from saaf.labels import Label
 
         return [Label(f"{self.prefix} {views.track_id}", "specific"), Label("thing", "category")]
 
@@ -236,8 +236,8 @@ class FixedLabeller:
 def test_a_registered_labeller_runs_the_stage(tmp_path, monkeypatch):
     """A new labeller is its module plus one registration line; labels.json reads back through the one
     reader (read_labels), and every track shares the category label."""
-    from saaf.label import labels_by_track, read_labels
-    from saaf.label.stage import LABELLERS
+    from saaf.labels import labels_by_track, read_labels
+    from saaf.labels.stage import LABELLERS
     from saaf.registry import Backend
 
     monkeypatch.setitem(
@@ -253,7 +253,7 @@ def test_a_registered_labeller_runs_the_stage(tmp_path, monkeypatch):
 
 
 def test_read_labels_names_the_file_of_a_bad_layout(tmp_path):
-    from saaf.label import read_labels
+    from saaf.labels import read_labels
 
     bad = tmp_path / "labels.json"
     bad.write_text(json.dumps({"instances": [{"track_id": "x", "labels": []}]}))

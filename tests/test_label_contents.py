@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import pytest
 
-from saaf.label.offline import OfflineLabeller
+from saaf.labels.offline import OfflineLabeller
 from saaf.scene.scene import Instance
 from saaf.scene.synth import CATALOGUE
 
@@ -93,8 +93,8 @@ def test_contents_from_a_description_and_colour_words_are_no_contents(labeller):
 
 
 def test_the_rule_is_in_the_label_stage_digest():
-    from saaf.label import LabelConfig
-    from saaf.label.stage import LABELLERS
+    from saaf.labels import LabelConfig
+    from saaf.labels.stage import LABELLERS
 
     on = LABELLERS.digest_config(LabelConfig(backend="offline"))
     off = LABELLERS.digest_config(LabelConfig(backend="offline", contents=False))

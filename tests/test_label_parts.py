@@ -13,9 +13,9 @@ import pytest
 from saaf.errors import SaafError
 from saaf.field.train import track_codes
 from saaf.io import write_json
-from saaf.label import LabelConfig, labels_by_track, read_labels, run_label
-from saaf.label.base import label_owners, part_roots
-from saaf.label.stage import LABELLERS
+from saaf.labels import LabelConfig, labels_by_track, read_labels, run_label
+from saaf.labels.base import label_owners, part_roots
+from saaf.labels.stage import LABELLERS
 from saaf.pipeline import Run
 from saaf.scene.load import SceneSpec
 from test_encode import FRAMES, OBJECTS, W, gt_map, make_scene
@@ -26,7 +26,7 @@ SPLIT_AT = 54
 
 
 def _run(tmp: Path) -> Run:
-    from saaf.track import TrackSet
+    from saaf.tracks import TrackSet
 
     root = make_scene(tmp / "scene")
     # Two look-alikes: the green apple renamed to a second red apple (same name, same labels), apart.
@@ -105,7 +105,7 @@ def test_space_features_and_field_see_the_root_only(merged):
         def encode(self, x):
             return x
 
-    from saaf.track import TrackSet
+    from saaf.tracks import TrackSet
 
     ts = TrackSet.load(merged.stage_dir("tracks"))
     codes = track_codes(inputs.image, ts.tracks, _Identity(), "best-frame", roots=part_roots(data))
@@ -116,7 +116,7 @@ def test_space_features_and_field_see_the_root_only(merged):
 
 
 def _track_areas(run: Run) -> dict[int, dict[int, int]]:
-    from saaf.track import TrackSet
+    from saaf.tracks import TrackSet
 
     ts = TrackSet.load(run.stage_dir("tracks"))
     return {t.id: {int(f): int(a) for f, a in t.areas.items()} for t in ts.tracks}
@@ -136,8 +136,8 @@ def test_no_merge_parts_keeps_every_track(tmp_path):
 
 
 def test_touch_share_and_names_decide(tmp_path):
-    from saaf.label.stage import merge_parts, specific_names
-    from saaf.track import TrackSet
+    from saaf.labels.stage import merge_parts, specific_names
+    from saaf.tracks import TrackSet
 
     a = np.zeros((20, 40), np.uint16)
     a[5:15, 5:10], a[5:15, 10:15] = 1, 2  # touching halves

@@ -14,10 +14,10 @@ import pytest
 from PIL import Image
 
 from saaf.errors import SaafError
-from saaf.label.base import TrackViews
-from saaf.label.collage import make_collage, pick_frames
-from saaf.label.prompts import AMBIGUOUS_PROMPT, LABEL_PROMPT
-from saaf.label.vlm import HttpConfig, VlmConfig, VlmLabeller, parse_labels
+from saaf.labels.base import TrackViews
+from saaf.labels.collage import make_collage, pick_frames
+from saaf.labels.prompts import AMBIGUOUS_PROMPT, LABEL_PROMPT
+from saaf.labels.vlm import HttpConfig, VlmConfig, VlmLabeller, parse_labels
 
 GOOD = {"labels": [{"text": "red apple", "level": "specific"}, {"text": "fruit", "level": "supercategory"}]}
 
@@ -211,7 +211,7 @@ def test_missing_api_key_without_base_url(monkeypatch):
 
 
 def test_label_stage_with_vlm_backend(server, tmp_path, monkeypatch):
-    from saaf.label import LabelConfig, run_label
+    from saaf.labels import LabelConfig, run_label
     from test_encode import make_run
 
     monkeypatch.setenv("OPENAI_API_KEY", "secret-key")
@@ -287,7 +287,7 @@ def test_config_checks_and_provenance(monkeypatch):
 
 
 def test_label_stage_saves_each_answer_and_resumes(server, tmp_path, monkeypatch):
-    from saaf.label import LabelConfig, run_label
+    from saaf.labels import LabelConfig, run_label
     from test_encode import make_run
 
     monkeypatch.delenv("OPENAI_API_KEY", raising=False)

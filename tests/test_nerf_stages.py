@@ -96,7 +96,7 @@ def test_queries_are_answered_on_held_out_views(fitted):
     two test views, "apple", "fruit" and "food" flagged with both apples among the candidates."""
     from saaf.eval.checks import query_checks
     from saaf.query import LanguageField
-    from saaf.track import TrackSet
+    from saaf.tracks import TrackSet
 
     run, _ = fitted
     lf = LanguageField.load(run)

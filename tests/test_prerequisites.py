@@ -36,7 +36,7 @@ def test_a_registered_backend_brings_its_own_check(monkeypatch):
 
 def test_a_tracker_backend_check_gets_the_stage_config(monkeypatch):
     from saaf.app.prerequisites import check_prerequisites
-    from saaf.track.tracker import TRACKERS, TrackConfig, TrackerBackend
+    from saaf.tracks.tracker import TRACKERS, TrackConfig, TrackerBackend
 
     CALLS.clear()
     monkeypatch.setitem(
@@ -59,8 +59,8 @@ def test_the_offline_preset_has_nothing_to_check_and_the_real_one_names_its_chec
         if s == stage
     }
     assert checks == {
-        "tracks": "saaf.track.sam2:check_sam2",
-        "labels": "saaf.label.vlm:check_vlm",
+        "tracks": "saaf.tracks.sam2:check_sam2",
+        "labels": "saaf.labels.vlm:check_vlm",
         "features": "saaf.features.stage:check_encoder",
     }
     for target in checks.values():
@@ -69,7 +69,7 @@ def test_the_offline_preset_has_nothing_to_check_and_the_real_one_names_its_chec
 
 def test_an_unknown_check_target_is_one_saaf_error(monkeypatch):
     from saaf.app.prerequisites import check_prerequisites
-    from saaf.label.stage import LABELLERS, LabelConfig
+    from saaf.labels.stage import LABELLERS, LabelConfig
     from saaf.registry import Backend
 
     monkeypatch.setitem(LABELLERS, "fake", Backend("nowhere:Nothing", check="saaf.nowhere:check"))

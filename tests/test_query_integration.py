@@ -10,7 +10,7 @@ import pytest
 from saaf.eval.checks import query_checks, scripted_dialogue
 from saaf.pipeline import Run
 from saaf.query import LanguageField
-from saaf.track import TrackSet
+from saaf.tracks import TrackSet
 
 
 @pytest.fixture(scope="module")

@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 
 from saaf.errors import SaafError
-from saaf.label.vlm import HttpConfig
+from saaf.labels.vlm import HttpConfig
 
 VIEWS, SIZE = 6, (64, 48)
 SAAF = str(Path(sys.executable).with_name("saaf"))
@@ -80,7 +80,7 @@ def vlm():
 @pytest.fixture(scope="module")
 def models(tmp_path_factory):
     from saaf.features.clip import save_random_clip
-    from saaf.track.sam2 import save_random_sam2
+    from saaf.tracks.sam2 import save_random_sam2
 
     root = tmp_path_factory.mktemp("models")
     return save_random_clip(root / "clip", seed=0), save_random_sam2(root / "sam2", seed=0)
@@ -222,7 +222,7 @@ def test_killed_tracking_resumes_from_saved_frames(real_run, scene, models, vlm,
     that the model calls can be counted) replays every saved frame, runs SAM2 only on the frames not done
     and ends with the same tracks as an uninterrupted run."""
     from saaf.app.cli import app
-    from saaf.track import sam2 as sam2_mod
+    from saaf.tracks import sam2 as sam2_mod
 
     out = tmp_path / "run"
     args = _cli_args(scene, out, *models, vlm[0])
@@ -269,8 +269,8 @@ def test_killed_tracking_replays_instead_of_recomputing(scene, models, tmp_path,
     """Through the API: an interrupt at the third frame's proposals, then a rerun that segments only the
     frames not done."""
     from saaf.pipeline import Run
-    from saaf.track import sam2 as sam2_mod
-    from saaf.track.tracker import run_track
+    from saaf.tracks import sam2 as sam2_mod
+    from saaf.tracks.tracker import run_track
 
     cfg = _config(*models, "http://127.0.0.1:9/v1").track
     run = Run.create(tmp_path / "run", scene)

@@ -5,9 +5,9 @@ from __future__ import annotations
 import dataclasses
 
 from saaf.features.stage import ENCODERS, FeaturesConfig
-from saaf.label.stage import LABELLERS, LabelConfig
+from saaf.labels.stage import LABELLERS, LabelConfig
 from saaf.pipeline import stage_digest
-from saaf.track.tracker import TRACKERS, TrackConfig
+from saaf.tracks.tracker import TRACKERS, TrackConfig
 
 
 def _digest(registry, cfg) -> str:

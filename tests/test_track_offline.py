@@ -165,7 +165,7 @@ def _iou(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def test_proposals_cover_each_instance_and_do_not_overlap(toy_scene):
-    from saaf.track.offline import OfflineSegmenter
+    from saaf.tracks.offline import OfflineSegmenter
 
     gt = toy_scene.load_instance(3)
     props = OfflineSegmenter().propose(
@@ -178,8 +178,8 @@ def test_proposals_cover_each_instance_and_do_not_overlap(toy_scene):
 
 
 def test_reprojection_follows_geometry_and_respects_occlusion(toy_scene):
-    from saaf.track.base import FrameData
-    from saaf.track.offline import OfflinePropagator
+    from saaf.tracks.base import FrameData
+    from saaf.tracks.offline import OfflinePropagator
 
     src, dst = toy_scene.load_instance(2), toy_scene.load_instance(3)
     out = OfflinePropagator(FrameData(toy_scene)).propagate(
@@ -195,8 +195,8 @@ def test_reprojection_follows_geometry_and_respects_occlusion(toy_scene):
 
 
 def test_camera_order_is_a_chain_along_the_orbit(toy_scene):
-    from saaf.track.base import FrameData
-    from saaf.track.tracker import camera_order
+    from saaf.tracks.base import FrameData
+    from saaf.tracks.tracker import camera_order
 
     order = camera_order(FrameData(toy_scene), [5, 0, 1, 2, 3, 4, 6, 7])
     assert order[0] == 5 and sorted(order) == [0, 1, 2, 3, 4, 5, 6, 7]
@@ -205,7 +205,7 @@ def test_camera_order_is_a_chain_along_the_orbit(toy_scene):
 
 
 def test_tracking_gives_one_track_per_instance(toy_scene):
-    from saaf.track.tracker import TrackConfig, track_scene
+    from saaf.tracks.tracker import TrackConfig, track_scene
 
     ts, summary = track_scene(replace(toy_scene, test_every=0), TrackConfig(), progress=False)
     s = ts.metrics["summary"]
@@ -222,7 +222,7 @@ def test_tracking_gives_one_track_per_instance(toy_scene):
 def test_run_track_writes_artifacts_and_skips_when_unchanged(toy_scene, tmp_path):
     from saaf.io import read_json
     from saaf.pipeline import Run
-    from saaf.track import TrackConfig, TrackSet, run_track
+    from saaf.tracks import TrackConfig, TrackSet, run_track
 
     run = Run.create(tmp_path / "run", toy_scene.root)
     scene = replace(toy_scene, test_every=4)
@@ -240,7 +240,7 @@ def test_run_track_writes_artifacts_and_skips_when_unchanged(toy_scene, tmp_path
 
 def test_scene_without_depth_asks_for_the_splat(tmp_path):
     from saaf.pipeline import Run
-    from saaf.track import TrackConfig, run_track
+    from saaf.tracks import TrackConfig, run_track
 
     scene = make_toy_scene(tmp_path / "nodepth", views=4, size=(32, 24), depth=False)
     run = Run.create(tmp_path / "run", scene.root)
@@ -249,9 +249,9 @@ def test_scene_without_depth_asks_for_the_splat(tmp_path):
 
 
 def test_empty_frames_are_reported(toy_scene, capsys):
-    from saaf.track.base import FrameData
-    from saaf.track.offline import OfflinePropagator, OfflineSegmenter
-    from saaf.track.tracker import TrackConfig, track_frames
+    from saaf.tracks.base import FrameData
+    from saaf.tracks.offline import OfflinePropagator, OfflineSegmenter
+    from saaf.tracks.tracker import TrackConfig, track_frames
 
     seg = OfflineSegmenter()
     assert (
@@ -276,8 +276,8 @@ def test_empty_frames_are_reported(toy_scene, capsys):
 def test_builtin_scene_check(small_scene):
     """The issue's check on the built-in synthetic scene; background surfaces marked, none on an object."""
     from saaf.scene.load import load_scene
-    from saaf.track.metrics import surface_metrics
-    from saaf.track.tracker import TrackConfig, track_scene
+    from saaf.tracks.metrics import surface_metrics
+    from saaf.tracks.tracker import TrackConfig, track_scene
 
     scene = load_scene(small_scene)
     ts, _ = track_scene(scene, TrackConfig(), progress=False)
@@ -297,8 +297,8 @@ def test_builtin_scene_check(small_scene):
 
 
 def test_metrics_count_duplicates_spurious_tracks_and_switches(toy_scene):
-    from saaf.track.metrics import track_metrics
-    from saaf.track.tracker import TrackSet
+    from saaf.tracks.metrics import track_metrics
+    from saaf.tracks.tracker import TrackSet
 
     maps = {}
     for f in range(6):
@@ -322,7 +322,7 @@ def test_metrics_count_duplicates_spurious_tracks_and_switches(toy_scene):
 
 
 def test_contained_fragments_merge_only_on_repeated_evidence():
-    from saaf.track.tracker import FrameEvents, _merge_contained
+    from saaf.tracks.tracker import FrameEvents, _merge_contained
 
     maps = {f: np.array([[1, 1, 2], [3, 3, 0]], np.int32) for f in range(5)}
     events = [FrameEvents(contained=[(2, 1)], refined={1}) for _ in range(4)] + [FrameEvents(refined={1, 3})]
@@ -365,7 +365,7 @@ def test_scene_without_depth_uses_the_splat_depth(tmp_path):
     """Depth rendered from a fitted splat stands in for missing depth maps (here a splat built from the
     toy scene's surfaces), and the stage then depends on the splat stage."""
     from saaf.pipeline import Run
-    from saaf.track import TrackConfig, TrackSet, run_track
+    from saaf.tracks import TrackConfig, TrackSet, run_track
 
     scene = make_toy_scene(tmp_path / "nodepth", views=6, size=(64, 48), depth=False)
     g = _toy_splat(scene)
@@ -424,7 +424,7 @@ def bg0_scene(tmp_path_factory) -> Scene:
 
 def test_background_as_zero_gives_surfaces_no_object_track_and_a_small_object_its_own(bg0_scene, tmp_path):
     from saaf.io import read_json, write_json
-    from saaf.track.tracker import TrackConfig, TrackSet, track_scene
+    from saaf.tracks.tracker import TrackConfig, TrackSet, track_scene
 
     gt0 = bg0_scene.load_instance(6)
     frac = [(bg0_scene.load_instance(f) == SMALL_ID).mean() for f in range(12)]
@@ -459,7 +459,7 @@ def test_a_surface_never_takes_a_small_object_over_its_rim(bg0_scene):
     """Where the small sphere is too small to be proposed (min_area raised above it), its pixels stay
     unclaimed: the floor's plane must not grow over its rim (the old gap filling handed ~60 % of it to
     the floor, and the floor's track then absorbed it view after view)."""
-    from saaf.track.offline import OfflineSegmenter, OfflineSegmenterConfig
+    from saaf.tracks.offline import OfflineSegmenter, OfflineSegmenterConfig
 
     f = int(np.argmax([(bg0_scene.load_instance(i) == SMALL_ID).sum() for i in range(12)]))
     small = bg0_scene.load_instance(f) == SMALL_ID
@@ -473,7 +473,7 @@ def test_a_surface_never_takes_a_small_object_over_its_rim(bg0_scene):
 def test_a_flat_region_does_not_swallow_what_lies_in_its_holes():
     """_merge_enclosed joins a region lying in a hole of another (the inside of a mug) unless the
     enclosing region is flat: a surface RANSAC missed, with a small object standing in it."""
-    from saaf.track.offline import _merge_enclosed
+    from saaf.tracks.offline import _merge_enclosed
 
     h = w = 40
     v, u = np.mgrid[0:h, 0:w].astype(np.float64)
@@ -489,7 +489,7 @@ def test_a_flat_region_does_not_swallow_what_lies_in_its_holes():
 
 
 def test_background_off_marks_nothing(bg0_scene):
-    from saaf.track.tracker import TrackConfig, track_scene
+    from saaf.tracks.tracker import TrackConfig, track_scene
 
     ts, _ = track_scene(bg0_scene, TrackConfig(background=False), progress=False)
     assert ts.background_ids == [] and ts.metrics["summary"]["spurious_tracks"] == 2
@@ -498,8 +498,8 @@ def test_background_off_marks_nothing(bg0_scene):
 def test_merge_3d_tolerates_tracks_without_a_sampled_pixel(toy_scene):
     """Issue 17: a track with no pixel on the every-other-pixel depth grid (a one-pixel SAM2 mask) and a
     merge in the same scene once raised KeyError in _merge_3d's root()."""
-    from saaf.track.base import FrameData
-    from saaf.track.tracker import TrackConfig, _merge_3d, merge_and_filter
+    from saaf.tracks.base import FrameData
+    from saaf.tracks.tracker import TrackConfig, _merge_3d, merge_and_filter
 
     maps = {}
     for f in range(4):
@@ -522,7 +522,7 @@ def test_merge_3d_tolerates_tracks_without_a_sampled_pixel(toy_scene):
 def test_what_holds_a_surface_up_is_background_what_stands_beside_or_on_it_is_not():
     """_under_a_surface: points on the far side of a table top from the cameras and within its extent
     (a leg) are background; an object on the floor beside the table, or on the table, is not."""
-    from saaf.track.tracker import _under_a_surface
+    from saaf.tracks.tracker import _under_a_surface
 
     rng = np.random.default_rng(0)
     top = np.c_[rng.uniform(-0.5, 0.5, (2000, 2)), np.full(2000, 0.75)]
@@ -546,8 +546,8 @@ def test_what_holds_a_surface_up_is_background_what_stands_beside_or_on_it_is_no
 def test_background_pixels_regroup_into_one_track_per_plane(toy_scene):
     """Two background tracks that each went round the room's corner (left and right halves of floor and
     wall, as proposals at a corner do) become one floor track and one wall track; objects untouched."""
-    from saaf.track.base import FrameData
-    from saaf.track.tracker import TrackConfig, mark_background
+    from saaf.tracks.base import FrameData
+    from saaf.tracks.tracker import TrackConfig, mark_background
 
     frames = list(range(len(toy_scene.frames)))
     gts = {f: toy_scene.load_instance(f) for f in frames}
@@ -589,7 +589,7 @@ def test_background_pixels_regroup_into_one_track_per_plane(toy_scene):
 def test_a_pair_inside_one_proposal_merges_whichever_was_smaller():
     """A duck tracked as head and body: one proposal held both in most frames, sometimes with the head
     the smaller, sometimes the body; counted together that is enough, split apart it was not."""
-    from saaf.track.tracker import FrameEvents, _merge_contained
+    from saaf.tracks.tracker import FrameEvents, _merge_contained
 
     maps = {f: np.array([[1, 1, 2, 2], [3, 3, 0, 0]], np.int32) for f in range(10)}
     events = [FrameEvents(contained=[(2, 1)], refined={1}) for _ in range(4)]
@@ -609,7 +609,7 @@ def test_a_large_second_proposal_inside_a_refined_track_starts_its_own():
     """A loaf and the apple against it were one proposal in the first view: in the next, the loaf's
     proposal refines the track and the apple's (a third of it) starts a track; a handle-sized fragment
     still joins, and split_frac 0 keeps the old behaviour."""
-    from saaf.track.tracker import TrackConfig, associate
+    from saaf.tracks.tracker import TrackConfig, associate
 
     shape = (40, 40)
     loaf = np.zeros(shape, bool)
@@ -635,7 +635,7 @@ def test_a_tracker_is_one_registration(monkeypatch):
     """A new tracking backend is its builder plus one TRACKERS line: the config accepts its name, the stage
     builds it, and its digest hook adds to the stage digest; an unknown name lists the registered ones."""
     from saaf.errors import SaafError
-    from saaf.track.tracker import TRACKERS, TrackConfig, TrackerBackend, build_backends
+    from saaf.tracks.tracker import TRACKERS, TrackConfig, TrackerBackend, build_backends
 
     with pytest.raises(SaafError, match="choose one of offline, sam2"):
         TrackConfig(backend="fake")

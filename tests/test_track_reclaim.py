@@ -10,7 +10,7 @@ from test_track_offline import FLOOR_ID, WALL_ID, make_toy_scene
 
 @pytest.fixture(scope="module")
 def toy(tmp_path_factory):
-    from saaf.track.base import FrameData
+    from saaf.tracks.base import FrameData
 
     scene = make_toy_scene(tmp_path_factory.mktemp("reclaim"), views=12)
     truth = {f: scene.load_instance(f).astype(np.int32) for f in range(len(scene.frames))}
@@ -22,7 +22,7 @@ def test_an_object_covered_by_its_neighbours_track_in_early_frames_gets_them_bac
     """Sphere 4 went into sphere 6's track in frames 0-2 (as a ball into the loaf it touched, before a
     proposal cut it apart) and into the floor's in frame 3 (a small object taken by the table): each of
     those frames gives it back, nothing else moves."""
-    from saaf.track.tracker import TrackConfig, reclaim_hidden
+    from saaf.tracks.tracker import TrackConfig, reclaim_hidden
 
     scene, frames, truth, kinds = toy
     maps = {f: m.copy() for f, m in truth.items()}
@@ -42,7 +42,7 @@ def test_an_object_covered_by_its_neighbours_track_in_early_frames_gets_them_bac
 def test_a_track_that_is_the_whole_of_another_there_is_left_to_the_merge(toy):
     """Sphere 4 tracked as track 7 in frames 0-3 (an id switch, not a part of a bigger mask): track 4's
     surface is all of track 7 there, so nothing moves; nor does a background track claim anything."""
-    from saaf.track.tracker import TrackConfig, reclaim_hidden
+    from saaf.tracks.tracker import TrackConfig, reclaim_hidden
 
     scene, frames, truth, kinds = toy
     maps = {f: m.copy() for f, m in truth.items()}
@@ -59,7 +59,7 @@ def test_tracks_json_entries_round_trip_unchanged():
     before kinds existed reads as an object."""
     import json
 
-    from saaf.track.tracker import Track
+    from saaf.tracks.tracker import Track
 
     entry = {"id": 3, "areas": {"2": 40, "10": 7}, "best_frame": 2, "top_frames": [2, 10], "num_frames": 2}
     track = Track.from_json(entry)

@@ -11,8 +11,8 @@ import torch
 from saaf.errors import SaafError
 from saaf.scene.camera import Camera
 from saaf.scene.scene import Frame, Scene
-from saaf.track.base import FrameData
-from saaf.track.sam2 import (
+from saaf.tracks.base import FrameData
+from saaf.tracks.sam2 import (
     FrameCache,
     Sam2Backend,
     Sam2Config,
@@ -159,7 +159,7 @@ def test_saved_frames_are_replayed_without_the_model(models, tmp_path):
 
 
 def test_sam2_tracking_through_merge_and_filter_gives_consistent_tracks(ckpt, tmp_path):
-    from saaf.track.tracker import TrackConfig, TrackSet, camera_order, merge_and_filter, track_frames
+    from saaf.tracks.tracker import TrackConfig, TrackSet, camera_order, merge_and_filter, track_frames
     from test_track_offline import make_toy_scene
 
     scene = make_toy_scene(tmp_path / "toy", views=5, size=(64, 48))

@@ -241,7 +241,7 @@ def expected(small_run):
     from saaf.eval.protocol import track_to_gt
     from saaf.pipeline import Run
     from saaf.query import Dialogue, LanguageField
-    from saaf.track import TrackSet
+    from saaf.tracks import TrackSet
 
     run = Run.open(small_run)
     lf = LanguageField.load(run)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pickle
 from pathlib import Path
 
-from saaf.label import wordnet as W
+from saaf.labels import wordnet as W
 
 
 def test_cached_lemma_map_equals_nltks_parse_and_a_stale_cache_is_rebuilt():

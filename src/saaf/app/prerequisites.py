@@ -18,8 +18,8 @@ from saaf.registry import Registry, check_backend, load_object
 # Stage name -> the registry whose entry that stage's config selects (by the registry's option field:
 # ``backend`` or ``encoder``). A stage without a choice of backend has no entry here.
 STAGE_REGISTRIES = {
-    "tracks": "saaf.track.tracker:TRACKERS",
-    "labels": "saaf.label.stage:LABELLERS",
+    "tracks": "saaf.tracks.tracker:TRACKERS",
+    "labels": "saaf.labels.stage:LABELLERS",
     "features": "saaf.features.stage:ENCODERS",
 }
 

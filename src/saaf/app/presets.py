@@ -17,10 +17,10 @@ from saaf.autoencoder.train import SpaceConfig, run_autoencoder
 from saaf.errors import SaafError
 from saaf.features.stage import FeaturesConfig, run_features
 from saaf.field.train import FieldConfig, run_field
-from saaf.label.stage import LabelConfig, run_label
+from saaf.labels.stage import LabelConfig, run_label
 from saaf.pipeline import STAGES, Run, StageResult
 from saaf.splat.fit import SplatConfig, run_splat
-from saaf.track.tracker import TrackConfig, run_track
+from saaf.tracks.tracker import TrackConfig, run_track
 
 
 @dataclass

@@ -659,7 +659,7 @@ class RunCache:
         cached = self._info.get(scene_id)
         if cached is not None and cached[0] == stamp:
             return cached[1]
-        from saaf.label import read_labels
+        from saaf.labels import read_labels
 
         run = Run(path)
         instances = read_labels(run.stage_dir("labels"))["instances"]

@@ -237,10 +237,10 @@ class Viewer:
         missing part becomes a message in the page, not a refusal to start."""
         from PIL import Image
 
-        from saaf.label import labels_by_track, read_labels
+        from saaf.labels import labels_by_track, read_labels
         from saaf.query.field import most_specific_label
         from saaf.splat import Gaussians
-        from saaf.track import TrackSet
+        from saaf.tracks import TrackSet
 
         try:
             self.splat = splat_arrays(Gaussians.load(self.run.require("splat")))

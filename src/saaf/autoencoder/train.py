@@ -4,7 +4,7 @@ Samples are the image features of every (track, frame) and the text feature of e
 with the track id as class: a label shared by k object tracks is a sample of each of them (its conflicting
 classes are what the paper relies on to pull ambiguous text towards the origin); background tracks' copies
 of object labels are left out (``label_pairs``). A fragment track (labels.json ``part_of``) is its root's
-class: its image rows and labels are the root's samples (``saaf.label.base.part_roots``).
+class: its image rows and labels are the root's samples (``saaf.labels.base.part_roots``).
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ from saaf.errors import SaafError
 from saaf.features.stage import read_image_features, read_text_features, text_table
 from saaf.hub import check_device
 from saaf.io import read_json, read_torch, write_json, write_torch
-from saaf.label.base import label_owners, part_roots, read_labels
+from saaf.labels.base import label_owners, part_roots, read_labels
 from saaf.pipeline import Run, StageResult, check_out_name, check_range, option_name
 
 VARIANTS = ("saaf", "paper", "langsplat")
@@ -197,10 +197,10 @@ def label_pairs(
     """(text, track id, shared) for every label of every instance in ``labels.json``, deduplicated.
 
     ``label_set`` "specific" keeps only level-"specific" labels, "none" keeps none. Sharing is counted
-    among the text's owners (``saaf.label.base.label_owners``): a background track's copy of an object
+    among the text's owners (``saaf.labels.base.label_owners``): a background track's copy of an object
     track's label is no sample at all, since training it would pull the object's text towards the table
     and calling it shared would make the object's query ambiguous. Track ids are roots
-    (``saaf.label.base.part_roots``): a fragment's labels are its root's, shared with nobody for that.
+    (``saaf.labels.base.part_roots``): a fragment's labels are its root's, shared with nobody for that.
     """
     if label_set == "none":
         return []
@@ -226,7 +226,7 @@ def label_pairs(
 
 
 def root_classes(track_ids: np.ndarray, labels: dict[str, Any]) -> np.ndarray:
-    """``track_ids`` mapped to their roots (``saaf.label.base.part_roots``; ids labels.json lacks stay)."""
+    """``track_ids`` mapped to their roots (``saaf.labels.base.part_roots``; ids labels.json lacks stay)."""
     roots = part_roots(labels)
     ids = np.asarray(track_ids, np.int64)
     return np.array([roots.get(int(t), int(t)) for t in ids], np.int64).reshape(ids.shape)

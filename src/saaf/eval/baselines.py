@@ -178,7 +178,7 @@ class RawFeatureMethod:
     """Cosine in D between the query's text feature and each track's best-frame image feature."""
 
     def __init__(self, run: Run) -> None:
-        from saaf.track import TrackSet
+        from saaf.tracks import TrackSet
 
         image = read_image_features(run.require("features"))
         tracks = TrackSet.load(run.require("tracks"))

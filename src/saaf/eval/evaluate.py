@@ -69,7 +69,7 @@ def _timed(fn, repeats: int) -> tuple[Any, float]:
 def evaluate(run: Run, cfg: EvalConfig, progress: bool = True) -> tuple[dict[str, Any], list[ViewData]]:
     """Score SaaF (and the baselines) on ``run``. Returns (metrics, per-view data for the report)."""
     from saaf.query import LanguageField
-    from saaf.track import TrackSet
+    from saaf.tracks import TrackSet
 
     cfg.validate()
     scene = run.scene()
@@ -243,7 +243,7 @@ def _raw_ambiguity(run: Run, raw: bl.RawFeatureMethod, queries, text_feats: np.n
     from saaf.autoencoder.scorers import GapScorer
     from saaf.autoencoder.train import label_pairs
     from saaf.features.stage import read_text_features
-    from saaf.label.base import read_labels
+    from saaf.labels.base import read_labels
 
     labels = read_labels(run.require("labels"))
     text = read_text_features(run.require("features"))

@@ -159,7 +159,7 @@ def models_used(run) -> dict[str, str]:
     """What made the run's tracks, labels and features, as the stages recorded it (issue 17): SAM2 and CLIP
     checkpoints with their hub commit or content hash, the VLM's model, endpoint and prompt version."""
     from saaf.io import read_json
-    from saaf.label.base import read_labels
+    from saaf.labels.base import read_labels
 
     def ident(p: dict) -> str:
         ref = p.get("commit") or p.get("sha1") or ""

@@ -16,11 +16,11 @@ from saaf.features.base import Crop, Encoder
 from saaf.features.clip import ClipConfig
 from saaf.features.simulated import SimulatedSettings
 from saaf.io import read_json, read_npz, write_json, write_npz
-from saaf.label.base import label_texts, part_roots, read_labels
+from saaf.labels.base import label_texts, part_roots, read_labels
 from saaf.pipeline import Run, StageResult, check_range
 from saaf.registry import Backend, Registry
 from saaf.scene.scene import Scene
-from saaf.track import TrackSet
+from saaf.tracks import TrackSet
 
 log = logging.getLogger(__name__)
 

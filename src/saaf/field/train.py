@@ -16,7 +16,7 @@ from saaf.errors import SaafError
 from saaf.features.stage import read_image_features
 from saaf.hub import check_device
 from saaf.io import read_torch, write_json, write_torch
-from saaf.label.base import part_roots, read_labels
+from saaf.labels.base import part_roots, read_labels
 from saaf.pipeline import Run, StageResult, check_out_name, check_range
 
 TARGETS = ("best-frame", "per-frame")
@@ -211,7 +211,7 @@ def track_codes(
 
     image_feats is ``features/image.npz`` (feats [K, D], track_ids [K], frame_idx [K]). A frame without its
     own feature row falls back to the track's best-frame code. ``normalize`` scales every code to unit length.
-    ``roots`` (track -> root, ``saaf.label.base.part_roots``): the pixels of a fragment and of its root get
+    ``roots`` (track -> root, ``saaf.labels.base.part_roots``): the pixels of a fragment and of its root get
     the root's code, so one object split in two tracks renders as one; a root with fragments takes as its
     best frame its largest image row (the whole object's crop, the row its prototype is the code of).
     """
@@ -258,7 +258,7 @@ def _loss(pred: torch.Tensor, target: torch.Tensor, kind: str) -> torch.Tensor:
 def run_field(run: Run, cfg: FieldConfig | None = None, force: bool = False) -> StageResult:
     """Train the language field of ``run`` (stage ``cfg.out_name``, default ``RUN/field/language.pt``)."""
     from saaf.autoencoder import Space
-    from saaf.track import TrackSet
+    from saaf.tracks import TrackSet
 
     cfg = cfg or FieldConfig()
     cfg.validate()

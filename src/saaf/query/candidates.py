@@ -62,7 +62,7 @@ class LabelBank:
         background: set[int] | frozenset[int] = frozenset(),
     ) -> LabelBank:
         """The bank of ``texts_of`` {track id: label texts}; ``background``: the background tracks, whose
-        copies of an object track's label are left out (saaf.label.base.label_owners)."""
+        copies of an object track's label are left out (saaf.labels.base.label_owners)."""
         object_texts = {t for tid, ts in texts_of.items() if tid not in background for t in ts}
         rows, texts, owner = [], [], []
         for k, t in enumerate(track_ids):

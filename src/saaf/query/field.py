@@ -15,7 +15,7 @@ import torch
 from saaf.errors import SaafError
 from saaf.features import read_text_features
 from saaf.io import read_torch
-from saaf.label import LEVELS, labels_by_track, read_labels
+from saaf.labels import LEVELS, labels_by_track, read_labels
 from saaf.pipeline import Run
 from saaf.query.ambiguity import DECISIONS, CodeWitness, fused_score
 from saaf.query.boxes import cosine_to, default_voxel, locate_union

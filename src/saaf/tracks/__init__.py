@@ -1,5 +1,5 @@
 """Instance tracking with stable ids across views (SaaF §III-A), with camera-aware propagation."""
 
-from saaf.track.tracker import Track, TrackConfig, TrackSet, run_track, track_scene
+from saaf.tracks.tracker import Track, TrackConfig, TrackSet, run_track, track_scene
 
 __all__ = ["Track", "TrackConfig", "TrackSet", "run_track", "track_scene"]

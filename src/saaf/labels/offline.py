@@ -22,7 +22,7 @@ import warnings
 import numpy as np
 
 from saaf.errors import SaafError
-from saaf.label.base import Label, Labeller, TrackViews, dedupe
+from saaf.labels.base import Label, Labeller, TrackViews, dedupe
 from saaf.scene.truth import dominant_id, object_ids
 
 log = logging.getLogger(__name__)
@@ -77,7 +77,7 @@ class WordNetLexicon:
     """Synonyms, colour words and hypernyms from WordNet (Debian wordnet-base via nltk)."""
 
     def __init__(self) -> None:
-        from saaf.label.wordnet import wordnet
+        from saaf.labels.wordnet import wordnet
 
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import typer
 
 from saaf.app.config_cli import Flat, RunArg, add_command, stage_summary
-from saaf.track.tracker import TrackConfig
+from saaf.tracks.tracker import TrackConfig
 
 
 def track(run: RunArg, /, force: bool = False, config: Flat[TrackConfig] = TrackConfig()) -> None:
@@ -17,8 +17,8 @@ def track(run: RunArg, /, force: bool = False, config: Flat[TrackConfig] = Track
         config: The track stage's settings; each backend's own settings sit under its name.
     """
     from saaf.pipeline import Run
-    from saaf.track.metrics import format_table
-    from saaf.track.tracker import TrackSet, run_track
+    from saaf.tracks.metrics import format_table
+    from saaf.tracks.tracker import TrackSet, run_track
 
     res = run_track(Run.open(run), config, force=force)
     ts = TrackSet.load(res.dir)

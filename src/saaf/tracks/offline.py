@@ -20,7 +20,7 @@ from scipy.sparse.csgraph import connected_components
 
 from saaf.errors import SaafError
 from saaf.scene.camera import Camera
-from saaf.track.base import FrameData, Masks, Propagator, Segmenter
+from saaf.tracks.base import FrameData, Masks, Propagator, Segmenter
 
 
 @dataclass

@@ -9,8 +9,8 @@ import math
 import numpy as np
 from PIL import Image
 
-from saaf.label.base import TrackViews
-from saaf.label.crops import square_crop
+from saaf.labels.base import TrackViews
+from saaf.labels.crops import square_crop
 
 
 def pick_frames(views: TrackViews, num: int = 4, pool: int = 8, seed: int = 0) -> list[int]:

@@ -29,7 +29,7 @@ from saaf.errors import SaafError
 from saaf.hub import CheckpointConfig
 from saaf.io import read_npz, write_npz
 from saaf.scene.camera import Camera
-from saaf.track.base import FrameData, Masks, Propagator, Segmenter
+from saaf.tracks.base import FrameData, Masks, Propagator, Segmenter
 
 if TYPE_CHECKING:
     import torch

@@ -187,7 +187,7 @@ def surface_metrics(
     background-as-0 scenes, where the table top holds ~70 % of the background. A surface's tracks are
     the tracks whose own majority (objects and surfaces counted) is that surface. Needs depth; {} without.
     """
-    from saaf.track.offline import fit_plane
+    from saaf.tracks.offline import fit_plane
 
     frames = tracks.frames
     bg_ids = sorted({i.id for i in scene.instances if i.kind == "background"} | {scene.background_id})

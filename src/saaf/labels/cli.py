@@ -5,7 +5,7 @@ from __future__ import annotations
 import typer
 
 from saaf.app.config_cli import Flat, RunArg, add_command, report_stage
-from saaf.label.stage import LabelConfig
+from saaf.labels.stage import LabelConfig
 
 
 def label(run: RunArg, /, force: bool = False, config: Flat[LabelConfig] = LabelConfig()) -> None:
@@ -18,7 +18,7 @@ def label(run: RunArg, /, force: bool = False, config: Flat[LabelConfig] = Label
         force: Relabel even when inputs and config are unchanged.
         config: The label stage's settings.
     """
-    from saaf.label.stage import run_label
+    from saaf.labels.stage import run_label
     from saaf.pipeline import Run
 
     res = run_label(Run.open(run), config, force=force)

@@ -13,12 +13,12 @@ from scipy import ndimage
 from tqdm import tqdm
 
 from saaf.io import read_json, write_json
-from saaf.label.base import Label, Labeller, TrackViews, label_owners
-from saaf.label.vlm import VlmConfig
+from saaf.labels.base import Label, Labeller, TrackViews, label_owners
+from saaf.labels.vlm import VlmConfig
 from saaf.pipeline import Run, StageResult, check_range, option_name
 from saaf.registry import Backend, Registry
 from saaf.scene.scene import Scene
-from saaf.track import TrackSet
+from saaf.tracks import TrackSet
 
 log = logging.getLogger(__name__)
 
@@ -73,7 +73,7 @@ LABELLERS: Registry[Backend] = Registry("labeller", "--backend")
 LABELLERS.register(
     "offline",
     Backend(
-        "saaf.label.offline:OfflineLabeller",
+        "saaf.labels.offline:OfflineLabeller",
         lambda cfg: {
             "max_labels": cfg.max_labels,
             "mislabel": cfg.mislabel,
@@ -87,11 +87,11 @@ LABELLERS.register(
 LABELLERS.register(
     "vlm",
     Backend(
-        "saaf.label.vlm:VlmLabeller",
+        "saaf.labels.vlm:VlmLabeller",
         lambda cfg: {"cfg": cfg.vlm, "seed": cfg.seed},
         # the environment picks endpoint and model when the config does not
         digest=lambda cfg: {"vlm_resolved": cfg.vlm.provenance()},
-        check="saaf.label.vlm:check_vlm",
+        check="saaf.labels.vlm:check_vlm",
         settings=("vlm",),
     ),
 )
@@ -149,14 +149,14 @@ def labeller_provenance(labeller: Labeller) -> dict:
 
 
 def shared_texts(instances: list[dict]) -> dict[str, list[int]]:
-    """labels.json's ``shared``: texts owned by several instances (``saaf.label.base.label_owners``)."""
+    """labels.json's ``shared``: texts owned by several instances (``saaf.labels.base.label_owners``)."""
     owners = label_owners({"instances": instances})
     return {text: ids for text, ids in owners.items() if len(ids) > 1}
 
 
 def label_tracks(views: list[TrackViews], labeller: Labeller, work: Path | None = None) -> dict:
     """labels.json content for ``views`` (see docs/ARTIFACTS.md). ``shared``: texts given to several
-    tracks, counted among object tracks only (saaf.label.base.label_owners says why).
+    tracks, counted among object tracks only (saaf.labels.base.label_owners says why).
 
     With ``work``, each track's answer is saved there as it arrives and tracks already saved are not
     asked again: a VLM error or a kill at track 40 keeps the 39 answers paid for.

@@ -14,9 +14,9 @@ from dataclasses import dataclass, field
 from typing import Any, TypeVar
 
 from saaf.errors import SaafError
-from saaf.label.base import LEVELS, Label, Labeller, TrackViews, dedupe
-from saaf.label.collage import make_collage, pick_frames, png_data_url
-from saaf.label.prompts import AMBIGUOUS_PROMPT, JSON_INSTRUCTION, LABEL_PROMPT, PROMPT_VERSION, USER_TEXT
+from saaf.labels.base import LEVELS, Label, Labeller, TrackViews, dedupe
+from saaf.labels.collage import make_collage, pick_frames, png_data_url
+from saaf.labels.prompts import AMBIGUOUS_PROMPT, JSON_INSTRUCTION, LABEL_PROMPT, PROMPT_VERSION, USER_TEXT
 from saaf.pipeline import check_fields, option_name
 
 log = logging.getLogger(__name__)

@@ -1,6 +1,6 @@
 """Text labels per instance at several ambiguity levels: a VLM over the OpenAI API, or offline."""
 
-from saaf.label.base import (
+from saaf.labels.base import (
     LEVELS,
     Label,
     Labeller,
@@ -10,7 +10,7 @@ from saaf.label.base import (
     part_roots,
     read_labels,
 )
-from saaf.label.stage import LabelConfig, get_labeller, run_label
+from saaf.labels.stage import LabelConfig, get_labeller, run_label
 
 __all__ = [
     "LEVELS",

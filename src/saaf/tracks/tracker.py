@@ -26,9 +26,9 @@ from saaf.io import read_json, read_npz, write_json, write_npz
 from saaf.pipeline import Run, StageResult, check_range, option_name
 from saaf.registry import Registry, load_object
 from saaf.scene.scene import Scene
-from saaf.track.base import FrameData, Masks, Propagator, Segmenter
-from saaf.track.offline import OfflinePropagatorConfig, OfflineSegmenterConfig, fit_plane
-from saaf.track.sam2 import Sam2Config
+from saaf.tracks.base import FrameData, Masks, Propagator, Segmenter
+from saaf.tracks.offline import OfflinePropagatorConfig, OfflineSegmenterConfig, fit_plane
+from saaf.tracks.sam2 import Sam2Config
 
 
 @dataclass
@@ -115,7 +115,7 @@ class TrackConfig:
                     check_range(f"--{group.replace('_', '-')}.{f.name.replace('_', '-')}", value, 0)
 
 
-# What a track is (tracks.json "kind"; the labeller reads the same two words, saaf.label.base.KINDS).
+# What a track is (tracks.json "kind"; the labeller reads the same two words, saaf.labels.base.KINDS).
 TRACK_KINDS = ("object", "background")
 
 
@@ -792,7 +792,7 @@ def reclaim_hidden(
     thing there, left to the merge), and only when B gets at least ``min_area`` of the image. Geometry
     only, never ground truth; needs depth. Returns new maps (ids unchanged) and counts.
     """
-    from saaf.track.offline import OfflinePropagator
+    from saaf.tracks.offline import OfflinePropagator
 
     stats = {"reclaimed": 0, "reclaimed_px": 0}
     if not maps:
@@ -981,7 +981,7 @@ class TrackerBackend:
 def _offline_backends(
     cfg: TrackConfig, frames: FrameData, work_dir: Path | None
 ) -> tuple[Segmenter, Propagator]:
-    from saaf.track.offline import OfflinePropagator, OfflineSegmenter
+    from saaf.tracks.offline import OfflinePropagator, OfflineSegmenter
 
     return OfflineSegmenter(cfg.offline), OfflinePropagator(frames, cfg.offline_propagation)
 
@@ -989,14 +989,14 @@ def _offline_backends(
 def _sam2_backends(
     cfg: TrackConfig, frames: FrameData, work_dir: Path | None
 ) -> tuple[Segmenter, Propagator]:
-    from saaf.track.sam2 import Sam2Backend
+    from saaf.tracks.sam2 import Sam2Backend
 
     backend = Sam2Backend.from_config(cfg.sam2, frames, work_dir)
     return backend.segmenter, backend.propagator
 
 
 def _sam2_digest(cfg: TrackConfig) -> dict[str, Any]:
-    from saaf.track.sam2 import sam2_provenance
+    from saaf.tracks.sam2 import sam2_provenance
 
     return {"sam2_checkpoint": sam2_provenance(cfg.sam2)}  # other weights under the same name rerun
 
@@ -1005,14 +1005,15 @@ def _sam2_digest(cfg: TrackConfig) -> dict[str, Any]:
 TRACKERS: Registry[TrackerBackend] = Registry("tracking backend", "--backend")
 # offline_propagation is no backend's alone: reclaim_hidden reprojects with it after any backend.
 TRACKERS.register(
-    "offline", TrackerBackend("saaf.track.tracker:_offline_backends", needs_depth=True, settings=("offline",))
+    "offline",
+    TrackerBackend("saaf.tracks.tracker:_offline_backends", needs_depth=True, settings=("offline",)),
 )
 TRACKERS.register(
     "sam2",
     TrackerBackend(
-        "saaf.track.tracker:_sam2_backends",
+        "saaf.tracks.tracker:_sam2_backends",
         digest=_sam2_digest,
-        check="saaf.track.sam2:check_sam2",
+        check="saaf.tracks.sam2:check_sam2",
         settings=("sam2",),
     ),
 )
@@ -1078,7 +1079,7 @@ def track_scene(
     summary["seconds"] = round(time.perf_counter() - t0, 3)
     ts = TrackSet.from_maps(maps, cfg.backend, cfg.top_k, kinds)
     if scene.has_instances:
-        from saaf.track.metrics import track_metrics
+        from saaf.tracks.metrics import track_metrics
 
         ts.metrics = track_metrics(ts, scene)
     return ts, summary
