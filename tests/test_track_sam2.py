@@ -34,7 +34,15 @@ def ckpt(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def models(ckpt):
+    """The image model as saved; the video model with its object-score head lifted by +4.
+
+    At a target frame the random head scores every object ~7e-4: a coin toss on "present", on which an
+    empty propagation would pass as well as a working one. The lift makes every conditioned object
+    present, so the tests below can demand a mask for each track they propagate.
+    """
     image, video, _ = load_sam2(Sam2Config(model=str(ckpt)))
+    with torch.no_grad():
+        video.mask_decoder.pred_obj_score_head.proj_out.bias += 4.0
     return image, video
 
 
@@ -109,16 +117,16 @@ def test_each_object_runs_once_per_frame_and_calls_are_independent(models, tmp_p
     monkeypatch.setattr(type(models[1]), "_run_single_frame_inference", counting)
     a, b, c = _boxes()
     out = prop.propagate({0: {3: a, 8: b}}, 1)
-    assert set(out) <= {3, 8}
+    assert set(out) == {3, 8}, "every conditioned object is present at the target"
     for m in out.values():
-        assert m.shape == (48, 64) and m.dtype == bool
-    if len(out) == 2:
-        assert not np.any(out[3] & out[8])
+        assert m.shape == (48, 64) and m.dtype == bool and m.any()
+    assert not np.any(out[3] & out[8])
     assert len(calls) == 4  # two objects: once at the source (conditioning), once at the target
     # Track 5 only in the second source; 3 in both: conditioned on the first (most trusted) only.
     calls.clear()
     again = prop.propagate({1: {3: a}, 0: {3: b, 5: c}}, 2)
-    assert set(again) <= {3, 5} and len(calls) == 4
+    assert set(again) == {3, 5} and len(calls) == 4
+    assert not np.any(again[3] & again[5])
     assert sorted(prop.session.obj_ids) in ([3], [5])  # only the last group's objects are in the session
     # The same inputs give the same masks whatever ran before (the resume relies on it).
     first = prop.propagate({0: {3: a, 8: b}}, 1)
@@ -137,6 +145,7 @@ def test_saved_frames_are_replayed_without_the_model(models, tmp_path):
     prop.start([0, 1])
     a, b, _ = _boxes()
     out = prop.propagate({0: {3: a, 8: b}}, 1)
+    assert set(out) == {3, 8} and all(m.any() for m in out.values())
     assert len(list((work / "sam2").glob("*.npz"))) == 2
 
     class Broken(torch.nn.Module):
