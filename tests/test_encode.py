@@ -321,3 +321,119 @@ def test_simulated_settings_are_declared_once_with_their_ranges():
     ):
         with pytest.raises(SaafError, match=where):
             FeaturesConfig(encoder="simulated", simulated=bad)
+
+
+# ---- the shared text cache (saaf.features.text_cache) ----------------------------------------------------
+
+
+class _FakeMiniLM:
+    """Deterministic stand-in for MiniLM (a unit vector seeded by the text), counting its calls."""
+
+    calls = 0
+
+    def encode(self, texts, **_):
+        _FakeMiniLM.calls += len(texts)
+        seed = int.from_bytes(texts[0].encode("utf-8")[:8].ljust(8, b"\0"), "little")
+        return np.random.default_rng(seed).normal(size=(1, 384)).astype(np.float32)
+
+
+@pytest.fixture
+def fake_minilm(monkeypatch):
+    from saaf.features import text_cache
+
+    monkeypatch.setattr(text_cache, "_model", lambda: _FakeMiniLM())
+    _FakeMiniLM.calls = 0
+    return _FakeMiniLM
+
+
+def _put_many(path: str, prefix: str, n: int, barrier) -> None:
+    from saaf.features.text_cache import TextStore
+
+    store = TextStore(path)
+    barrier.wait()
+    for i in range(n):  # one transaction per text: the two processes interleave row by row
+        store.put({f"{prefix}{i}": np.full(384, i, np.float32)})
+
+
+def test_text_cache_is_one_row_per_text_and_persists_across_processes(tmp_path, fake_minilm):
+    import sqlite3
+
+    from saaf.features.text_cache import TextEmbedder
+
+    db = tmp_path / "texts.sqlite"
+    a = TextEmbedder(db).embed(["a red apple", "a blue mug", "a red apple"])
+    assert a.shape == (3, 384) and np.allclose(a[0], a[2]) and fake_minilm.calls == 2
+    assert np.allclose(np.linalg.norm(a, axis=1), 1.0, atol=1e-6)
+    b = TextEmbedder(db).embed(["a blue mug"])  # a new process's embedder: read from disk, no model
+    assert fake_minilm.calls == 2 and np.array_equal(b[0], a[1])
+    con = sqlite3.connect(db)
+    assert con.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+    assert con.execute("SELECT count(*) FROM text_embedding").fetchone()[0] == 2
+    con.close()
+
+
+def test_text_cache_two_processes_writing_at_once_lose_nothing(tmp_path):
+    import multiprocessing
+
+    from saaf.features.text_cache import TextStore
+
+    db = str(tmp_path / "texts.sqlite")
+    ctx = multiprocessing.get_context("fork")
+    barrier = ctx.Barrier(2)
+    procs = [ctx.Process(target=_put_many, args=(db, p, 150, barrier)) for p in ("x", "y")]
+    for p in procs:
+        p.start()
+    for p in procs:
+        p.join(120)
+    assert [p.exitcode for p in procs] == [0, 0]
+    store = TextStore(db)
+    assert len(store) == 300
+    got = store.get([f"x{i}" for i in range(150)] + [f"y{i}" for i in range(150)])
+    assert len(got) == 300 and float(got["y149"][0]) == 149.0
+
+
+def test_a_corrupt_text_cache_is_rebuilt_and_queries_still_work(tmp_path, fake_minilm):
+    from saaf.features.text_cache import TextEmbedder
+
+    db = tmp_path / "texts.sqlite"
+    db.write_bytes(b"this is no database " * 500)
+    v = TextEmbedder(db).embed(["a green apple"])
+    assert v.shape == (1, 384) and fake_minilm.calls == 1
+    assert (tmp_path / "texts.sqlite.corrupt").read_bytes().startswith(b"this is no database")
+    again = TextEmbedder(db).embed(["a green apple"])  # the rebuilt store holds it
+    assert fake_minilm.calls == 1 and np.array_equal(again, v)
+    # corruption inside the pages of a real database (header intact) is found at read time, too
+    TextEmbedder(db).embed([f"text {i}" for i in range(200)])
+    raw = bytearray(db.read_bytes())
+    raw[4096:] = b"\xff" * (len(raw) - 4096)
+    db.write_bytes(bytes(raw))
+    Path(f"{db}-wal").unlink(missing_ok=True)
+    out = TextEmbedder(db)
+    assert out.embed(["text 7", "text 8"]).shape == (2, 384)
+    assert len(out.store) == 2  # rebuilt: the 200 rows are gone, the two asked for are back
+
+
+def test_text_cache_is_bounded_least_recently_used_first(tmp_path, fake_minilm):
+    from saaf.features.text_cache import TextEmbedder, _key
+
+    db = tmp_path / "texts.sqlite"
+    emb = TextEmbedder(db, max_entries=5)
+    for i in range(5):
+        emb.embed([f"t{i}"])
+    TextEmbedder(db, max_entries=5).embed(["t0"])  # t0 read again: now the most recently used
+    emb.embed(["t5", "t6"])
+    assert len(emb.store) == 5
+    kept = {t for t in (f"t{i}" for i in range(7)) if emb.store.get([_key(t)])}
+    assert kept == {"t0", "t3", "t4", "t5", "t6"}
+
+
+def test_the_former_npz_text_cache_is_migrated_once(tmp_path, fake_minilm):
+    from saaf.features.text_cache import TextEmbedder, _key
+    from saaf.io import write_npz
+
+    vec = np.eye(384, dtype=np.float32)[3]
+    write_npz(tmp_path / "minilm_text.npz", **{_key("an old text"): vec})
+    emb = TextEmbedder(tmp_path / "minilm_text.npz")  # the old option value names the new store
+    assert emb.cache_file == tmp_path / "minilm_text.sqlite"
+    assert np.array_equal(emb.embed(["an old text"])[0], vec) and fake_minilm.calls == 0
+    assert not (tmp_path / "minilm_text.npz").exists()

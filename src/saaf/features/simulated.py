@@ -61,7 +61,7 @@ class SimulatedSettings:
         noise: ``e``, weight of the per-view noise.
         full_visibility: visible area (fraction of the object's best frame) from which an object is
             described fully; below it the description drifts linearly towards the category.
-        text_cache: npz file memoising text embeddings (default ``~/.cache/saaf/minilm_text.npz``).
+        text_cache: SQLite file memoising text embeddings (default ``~/.cache/saaf/minilm_text.sqlite``).
         background_text: what unnamed background pixels look like to the text side (no scene.json entry).
     """
 
