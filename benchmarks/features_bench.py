@@ -7,6 +7,7 @@ Run: .venv/bin/python benchmarks/features_bench.py  ->  benchmarks/results/featu
 
 from __future__ import annotations
 
+import argparse
 import json
 import platform
 import tempfile
@@ -134,6 +135,9 @@ def label_counts(scene, frames: list[int]) -> dict:
 
 
 def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", type=Path, default=OUT, help=f"results JSON (default {OUT})")
+    out = ap.parse_args().out
     scene = load_scene(builtin_scene())
     train = scene.split(8)[0]
     crops = gt_crops(scene, train)
@@ -165,8 +169,8 @@ def main() -> None:
         "offline_labels": label_counts(scene, train),
         "clip_random_vit_b16": [clip_throughput([c for _, c in crops], t) for t in (1, 2)],
     }
-    OUT.parent.mkdir(parents=True, exist_ok=True)
-    OUT.write_text(json.dumps(result, indent=2) + "\n")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=2) + "\n")
     print(json.dumps(result, indent=2))
 
 

@@ -78,6 +78,7 @@ def main() -> None:
     ap.add_argument("--run", type=Path, default=None, help="run folder (default: a temporary one)")
     ap.add_argument("--steps", type=int, default=FieldConfig.steps, help="field steps per variant")
     ap.add_argument("--fast", action="store_true", help="fast preset for the upstream stages")
+    ap.add_argument("--out", type=Path, default=OUT, help=f"results JSON (default {OUT})")
     args = ap.parse_args()
     torch.set_num_threads(1)
 
@@ -117,7 +118,7 @@ def main() -> None:
             print(json.dumps({k: v for k, v in variants[name].items() if k not in ("per_query", "dialogue")}))
 
     write_json(
-        OUT,
+        args.out,
         {
             "machine": f"{platform.machine()} {platform.system()}, torch {torch.__version__}, 1 thread",
             "date": time.strftime("%Y-%m-%d"),
@@ -129,7 +130,7 @@ def main() -> None:
             "variants": variants,
         },
     )
-    print(f"wrote {OUT}")
+    print(f"wrote {args.out}")
     if tmp is not None:
         tmp.cleanup()
 

@@ -168,7 +168,11 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--no-fit", action="store_true", help="skip the CUDA fit of the built-in scene")
     ap.add_argument("--cpu-fit", action="store_true", help="also fit the built-in scene on the CPU")
+    ap.add_argument(
+        "--out", type=Path, default=OUT.parent, help=f"folder for the results JSON (default {OUT.parent})"
+    )
     args = ap.parse_args()
+    out, out_cpu = args.out / OUT.name, args.out / OUT_CPU.name
     from saaf import threads
 
     threads.apply(int(os.environ.get("SAAF_THREADS", "1")))
@@ -179,12 +183,12 @@ def main() -> None:
     if args.cpu_fit:
         cpu["cpu_fit"] = fit_builtin("cpu")
         print(json.dumps(cpu["cpu_fit"]), flush=True)
-    OUT_CPU.parent.mkdir(parents=True, exist_ok=True)
-    OUT_CPU.write_text(json.dumps(cpu, indent=2) + "\n")
+    out_cpu.parent.mkdir(parents=True, exist_ok=True)
+    out_cpu.write_text(json.dumps(cpu, indent=2) + "\n")
     missing = cuda_missing()
     if missing:
         raise SystemExit(
-            f"gsplat_parity: CPU half written to {OUT_CPU}; the CUDA half needs CUDA and gsplat: {missing}"
+            f"gsplat_parity: CPU half written to {out_cpu}; the CUDA half needs CUDA and gsplat: {missing}"
         )
     result = {
         "device": torch.cuda.get_device_name(0),
@@ -196,8 +200,8 @@ def main() -> None:
     if not args.no_fit:
         result["cuda_fit"] = fit_builtin("cuda")
         print(json.dumps(result["cuda_fit"]), flush=True)
-    OUT.parent.mkdir(parents=True, exist_ok=True)
-    OUT.write_text(json.dumps(result, indent=2) + "\n")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=2) + "\n")
 
 
 if __name__ == "__main__":

@@ -166,6 +166,7 @@ def main() -> None:
     ap.add_argument("--sizes", nargs="+", type=int, default=[200])
     ap.add_argument("--steps", nargs="+", type=int, default=[1000])
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", type=Path, default=OUT, help=f"results JSON, rows merged (default {OUT})")
     ap.add_argument("--child", nargs=4, metavar=("SCENE", "SIZE", "STEPS", "SEED"), help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
@@ -181,7 +182,8 @@ def main() -> None:
         scenes.append(str(make_synthetic(SYNTH_DIR)))
     if not scenes:
         raise SystemExit("nothing to run: give --scene PATH (a NeRF-synthetic folder) and/or --synthetic")
-    result = json.loads(OUT.read_text()) if OUT.is_file() else {"rows": []}
+    out = args.out
+    result = json.loads(out.read_text()) if out.is_file() else {"rows": []}
     for scene in scenes:
         for size in args.sizes:
             for steps in args.steps:
@@ -208,8 +210,8 @@ def main() -> None:
                     "saaf splat fit of NeRF-synthetic-format scenes: SH 0, <= 20k Gaussians, random init in "
                     "the scene box, white background, 1 thread; PSNR over the held-out (test split) views"
                 )
-                OUT.parent.mkdir(parents=True, exist_ok=True)
-                OUT.write_text(json.dumps(result, indent=2) + "\n")
+                out.parent.mkdir(parents=True, exist_ok=True)
+                out.write_text(json.dumps(result, indent=2) + "\n")
 
 
 if __name__ == "__main__":

@@ -87,6 +87,7 @@ def measure(scene_dir: Path, n_frames: int, loose: bool) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--frames", type=int, default=4)
+    ap.add_argument("--out", type=Path, default=OUT, help=f"results JSON, rows appended (default {OUT})")
     ap.add_argument("--loose", action="store_true")
     ap.add_argument("--scene", type=Path, default=None, help="scene folder (default: the built-in scene)")
     args = ap.parse_args()
@@ -99,11 +100,11 @@ def main() -> None:
     res["load_before_after"] = [round(before, 1), round(os.getloadavg()[0], 1)]
     res["date"] = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
     print(json.dumps(res))
-    old = json.loads(OUT.read_text()) if OUT.is_file() else []
+    old = json.loads(args.out.read_text()) if args.out.is_file() else []
     key = (res["setting"], res["frames"])
     rows = [r for r in old if (r["setting"], r["frames"]) != key] + [res]
-    OUT.parent.mkdir(parents=True, exist_ok=True)
-    OUT.write_text(json.dumps(rows, indent=1) + "\n")
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(rows, indent=1) + "\n")
 
 
 if __name__ == "__main__":
