@@ -262,6 +262,22 @@ def _distorted(c: Ctx) -> list[str]:
     return ["splat", str(s), "--out", str(c.tmp.parent / "newrun")]
 
 
+def _symlink_loop(c: Ctx) -> list[str]:
+    s = c.scene_copy()
+    img = first_image(s)
+    img.unlink()
+    img.symlink_to(img.name)  # frame_000.png -> frame_000.png
+    return ["scene", "check", str(s)]
+
+
+def _truncated_depth_splat(c: Ctx) -> list[str]:
+    s = c.scene_copy()
+    truncate(s / "depth" / "frame_000.png")
+    # Refused when the splat reads the scene, before any Gaussian is fitted; the new run folder is the
+    # command's own output (as for _distorted).
+    return ["splat", str(s), "--out", str(c.tmp.parent / "newrun"), "--steps", "5"]
+
+
 def _foreign_folder(c: Ctx) -> list[str]:
     out = c.tmp / "mine"
     out.mkdir()
@@ -376,6 +392,12 @@ CASES: list[tuple[str, Callable[[Ctx], list[str]], str]] = [
     ("field-on-truncated-splat", _run_file("splat/checkpoint.pt", truncate, cmd="field"), "checkpoint.pt"),
     # --- scene files ----------------------------------------------------------------------------------
     ("scene-missing", _plain("scene", "check", "{tmp}/nothing"), "nothing"),
+    ("scene-symlink-loop", _symlink_loop, "symlink loop"),
+    ("scene-info-test-every-neg", _plain("scene", "info", "{scene}", "--test-every", "-3"), "test-every"),
+    ("scene-check-neighbours-neg", _plain("scene", "check", "{scene}", "--neighbours", "-1"), "neighbours"),
+    ("scene-check-tolerance-neg", _plain("scene", "check", "{scene}", "--tolerance", "-1"), "--tolerance"),
+    ("depth-truncated", _scene_file("depth/frame_000.png", truncate), "depth/frame_000.png"),
+    ("depth-truncated-before-splat", _truncated_depth_splat, "depth/frame_000.png"),
     ("scene-empty-folder", _plain("scene", "check", "{tmp}"), "case"),
     ("scene-is-an-image-file", _plain("scene", "check", "{scene}/images/frame_000.png"), "frame_000"),
     ("png-truncated", _scene_file("<first image>", truncate), "frame_000"),

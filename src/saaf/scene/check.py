@@ -127,6 +127,32 @@ def distorted_views(scene: Scene) -> list[int]:
     return [f.index for f in scene.frames if np.any(np.asarray(f.camera.dist) != 0)]
 
 
+def require_sound(scene: Scene) -> None:
+    """The first structural problem of ``scene`` (``check_structure``: a missing, truncated or wrongly
+    sized image, depth or instance file, a bad pose) as a SaafError. Called before a splat, so a broken
+    depth map stops the fit at once rather than at the stage that reads it, after the splat's minutes."""
+    error = CheckReport(len(scene.frames), check_structure(scene)).error()
+    if error is not None:
+        raise error
+
+
+def _check_options(neighbours: int, abs_tol: float, rel_tol: float, max_pixels: int | None) -> None:
+    """A SaafError naming the ``saaf scene check`` option: a negative neighbour count skipped the
+    reprojection test and reported a valid scene."""
+    for option, v, lo, integer in (
+        ("--neighbours", neighbours, 1, True),
+        ("--tolerance", abs_tol, 0, False),
+        ("--rel-tolerance", rel_tol, 0, False),
+        ("max_pixels", max_pixels, 1, True),
+    ):
+        if v is None and option == "max_pixels":
+            continue
+        bad = isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or v < lo
+        if bad or (integer and v != int(v)):
+            kind = "a whole number" if integer else "a finite number"
+            raise SaafError(option, f"must be {kind} >= {lo}, got {v!r}")
+
+
 def require_pinhole(scene: Scene, purpose: str) -> None:
     """A SaafError when a frame has lens distortion: saaf renders and reprojects pinhole cameras, and
     fitting distorted images to them would silently misplace every Gaussian near the image border."""
@@ -256,6 +282,7 @@ def check_scene(
     id when the scene has no scene.json). Views with lens distortion are left out of the consistency
     check (pinhole projection would misplace their pixels) and named in ``warnings``.
     """
+    _check_options(neighbours, abs_tol, rel_tol, max_pixels)
     report = CheckReport(frames=len(scene.frames), problems=check_structure(scene))
     if not report.ok:
         return report

@@ -35,7 +35,11 @@ def info(
     test_every: int = typer.Option(8, "--test-every", help="Hold out every N-th view for the split counts."),
 ) -> None:
     """Print a summary: format, frames, image size, intrinsics, depth/instances, split, objects, queries."""
+    from saaf.errors import SaafError
     from saaf.scene.load import load_scene
+
+    if test_every < 0:  # as SceneSpec: 0 holds out nothing, a negative count is a mistake
+        raise SaafError("--test-every", f"must be a whole number >= 0, got {test_every}")
 
     scene = load_scene(scene_path)
     cams = [f.camera for f in scene.frames]

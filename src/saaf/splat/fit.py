@@ -373,9 +373,10 @@ def fit_scene(
     t0 = time.perf_counter()
     if len(scene.frames) == 0:
         raise SaafError(scene.root, "scene has no frames")
-    from saaf.scene.check import require_pinhole
+    from saaf.scene.check import require_pinhole, require_sound
 
     require_pinhole(scene, "fitting Gaussians")  # the rasterizer would ignore the distortion
+    require_sound(scene)  # a truncated depth map stops the fit here, not after the splat
     train_idx, test_idx = scene.split()
     if not train_idx:
         raise SaafError("--test-every", "no train views are left after holding out the test views")

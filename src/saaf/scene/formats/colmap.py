@@ -19,6 +19,7 @@ from scipy.spatial.transform import Rotation
 from saaf.errors import SaafError
 from saaf.io import atomic_path, write_text
 from saaf.scene.camera import Camera, is_rotation
+from saaf.scene.formats.transforms import resolve_path
 from saaf.scene.scene import Frame, Scene
 
 # model name -> (COLMAP model id, number of parameters); only the models saaf can use.
@@ -442,11 +443,11 @@ def read_colmap_scene(root: Path, sparse_dir: Path, background: tuple[float, flo
         raise SaafError(images_file, "the model has no images")
     frames = []
     for k, (name, cam) in enumerate(model_cameras(model)):
-        image = (root / "images" / name).resolve()
+        image = resolve_path(root / "images" / name)
         if not image.is_file():
             raise SaafError(image, f"image file not found (listed in {images_file})")
         maps = [root / sub / f"{image.stem}.png" for sub in ("depth", "instance")]
-        depth, inst = (p.resolve() if p.is_file() else None for p in maps)
+        depth, inst = (resolve_path(p) if p.is_file() else None for p in maps)
         frames.append(Frame(k, image.stem, image, cam, depth_path=depth, instance_path=inst))
     return Scene(
         root=root.resolve(),

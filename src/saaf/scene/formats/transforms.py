@@ -28,9 +28,18 @@ SPLIT_FILES = ("train", "val", "test")
 SUPPORTED_MODELS = ("PINHOLE", "OPENCV", "SIMPLE_PINHOLE")
 
 
+def resolve_path(path: Path) -> Path:
+    """``path`` made absolute through its symlinks, or a SaafError naming it when they loop (pathlib
+    raises a RuntimeError for that, which would reach the user as a traceback)."""
+    try:
+        return path.resolve()
+    except (RuntimeError, OSError) as e:
+        raise SaafError(path, f"cannot be resolved: a symlink loop or an unreadable link ({e})") from None
+
+
 def resolve_image(base: Path, file_path: str) -> Path | None:
     """The image a ``file_path`` names: as written, or with an image extension added when it has none."""
-    p = (base / file_path).resolve()
+    p = resolve_path(base / file_path)
     if p.is_file():
         return p
     if not p.suffix:
@@ -128,12 +137,12 @@ def _optional_map(
 ) -> Path | None:
     """A depth or instance map: the frame's own path, else ``root/<folder>/<image stem>.png`` if present."""
     if fr.get(key):
-        p = (base / fr[key]).resolve()
+        p = resolve_path(base / fr[key])
         if not p.is_file():
             raise SaafError(p, f"{key.replace('_', ' ')} file not found ({what} of {json_path.name})")
         return p
     p = root / folder / f"{image.stem}.png"
-    return p.resolve() if p.is_file() else None
+    return resolve_path(p) if p.is_file() else None
 
 
 def parse_frames(
@@ -157,7 +166,7 @@ def parse_frames(
         image = resolve_image(base, fr["file_path"])
         if image is None:
             raise SaafError(
-                (base / fr["file_path"]).resolve(), f"image file not found (frame {k} of {json_path.name})"
+                resolve_path(base / fr["file_path"]), f"image file not found (frame {k} of {json_path.name})"
             )
         cam = _frame_camera(meta, fr, image, json_path, what)
         frames.append(
