@@ -1,0 +1,114 @@
+"""The query model on test_spatial's hand-made room (four mugs, a lemon, a table and a shelf, two cameras
+facing each other): relations resolved in 3D, plurals, counts, negation and absence, each answer following
+from the construction; an answer computed from text alone (or with the anchor) picks another instance."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from saaf.query.compose import QueryModel
+from test_spatial import _field
+
+
+@pytest.fixture(scope="module")
+def model(tmp_path_factory) -> QueryModel:
+    return QueryModel(_field(tmp_path_factory.mktemp("compose")))
+
+
+@pytest.mark.parametrize(
+    ("text", "view", "expected"),
+    [
+        ("the mug next to the lemon", 0, 1),
+        ("the mug closest to the lemon", 0, 1),
+        ("the mug farthest from the lemon", 0, 4),
+        ("the biggest mug", 0, 3),
+        ("the smallest mug", 0, 2),
+        ("the leftmost mug", 0, 1),  # view 0 looks along +y: left is -x
+        ("the leftmost mug", 1, 4),  # view 1 looks along -y: left is +x
+        ("the mug on the left", 1, 4),
+        ("the mug on the table that isn't blue", 0, 1),
+        ("the blue mug on the shelf", 0, 3),
+        ("the mug on the shelf left of the green mug", 0, 3),
+        ("the mug nearest to me", 0, 2),
+    ],
+)
+def test_relations_pick_in_3d(model, text, view, expected):
+    ans = model.answer(text, view=view)
+    assert ans.kind == "answer", (text, ans.say)
+    assert ans.track_ids == [expected], (text, ans.say)
+    assert ans.instances[0].result.mask is not None
+
+
+def test_relational_query_is_never_answered_with_its_anchor(model):
+    ans = model.answer("the thing closest to the lemon", view=0)
+    assert ans.kind == "answer" and ans.track_ids == [1]
+    ans = model.answer("the lemon", view=0)
+    assert ans.kind == "answer" and ans.track_ids == [5]
+    assert "closest to the lemon" in model.answer("the mug closest to the lemon").say
+
+
+def test_plurals_and_counts_answer_every_instance_without_a_question(model):
+    ans = model.answer("all the mugs", view=0)
+    assert ans.kind == "set" and sorted(ans.track_ids) == [1, 2, 3, 4]
+    assert ans.mask is not None and ans.mask.shape == (48, 64)
+    assert np.array_equal(ans.mask, np.any([i.result.mask for i in ans.instances], axis=0))
+    assert sorted(model.answer("both blue mugs").track_ids) == [2, 3]
+    count = model.answer("how many mugs are there?")
+    assert count.kind == "count" and count.count == 4
+    assert model.answer("How many mugs are on the shelf").count == 2
+    assert model.answer("how many mugs are not on the shelf").count == 2
+    d = model.answer("every mug on the table", view=0).to_dict()
+    assert d["kind"] == "set" and sorted(i["track_id"] for i in d["instances"]) == [1, 2]
+    assert d["relation"] == "on" and d["anchor"] == "table" and d["head"] == "mug"
+
+
+def test_unsatisfied_relation_is_said_not_guessed(model):
+    ans = model.answer("the green mug on the table")
+    assert ans.kind == "none" and ans.track_ids == []
+    assert ans.say == "No green mug is on the table."
+
+
+def test_several_satisfying_a_filter_are_asked_about(model):
+    ans = model.answer("the mug on the shelf")
+    assert ans.kind == "question" and ans.about == "head"
+    assert sorted(c.track_id for c in ans.candidates) == [3, 4]
+
+
+def test_negation_drops_what_the_attribute_names(model):
+    ans = model.answer("the mug that is not blue")
+    assert ans.kind == "question" and sorted(c.track_id for c in ans.candidates) == [1, 4]
+    assert model.answer("the other mug", context=[1, 2, 3]).track_ids == [4]
+
+
+def test_ambiguous_anchor_is_asked_about_when_it_changes_the_answer(model):
+    ans = model.answer("the mug next to the blue mug", view=0)
+    assert ans.kind == "question" and ans.about == "blue mug"
+    assert sorted(c.track_id for c in ans.candidates) == [2, 3]
+    # Fixing the anchor answers: next to the small blue mug on the table is the red mug.
+    assert model.answer("the mug next to the blue mug", anchors={"blue mug": [2]}).track_ids == [1]
+    assert model.answer("the mug next to the blue mug", anchors={"blue mug": [3]}).track_ids == [4]
+    # An anchor whose every reading gives the same answer needs no question.
+    ans = model.answer("the lemon next to a mug")
+    assert ans.kind == "answer" and ans.track_ids == [5]
+
+
+def test_absent_things_are_said_absent(model):
+    ans = model.answer("a banana", view=0)
+    assert ans.kind == "absent" and ans.say.startswith("I don't see a banana here.")
+    d = ans.to_dict()
+    assert d["absent"] is True and d["track_id"] is None and d["candidates"] == [] and not d["ambiguous"]
+    assert "mask" not in d and len(d["nearest"]) == model.nearest
+    assert model.answer("how many bananas are there").count == 0
+    assert model.answer("the lemon").kind == "answer"
+
+
+def test_plain_query_is_the_fields_answer(model):
+    lf = model.field
+    for text in ("red mug", "mug", "the shelf", "lemon"):
+        ans = model.answer(text, view=0)
+        res = lf.query(text, view=0)
+        assert ans.result.track_id == res.track_id and ans.result.ambiguous == res.ambiguous
+        assert ans.kind == ("question" if res.ambiguous else "answer")
+        if res.mask is not None and ans.kind == "answer":
+            assert np.array_equal(ans.instances[0].result.mask, res.mask)
