@@ -31,7 +31,8 @@ import torch  # noqa: E402
 
 from saaf.autoencoder.calibrate import auroc  # noqa: E402
 from saaf.autoencoder.scorers import SCORERS  # noqa: E402
-from saaf.autoencoder.train import Inputs, SpaceConfig, fit_space, label_pairs, load_inputs  # noqa: E402
+from saaf.autoencoder.train import AutoencoderConfig, Inputs, label_pairs, load_inputs  # noqa: E402
+from saaf.calibration import fit_space  # noqa: E402
 from saaf.io import config_hash, write_json  # noqa: E402
 from saaf.pipeline import Run  # noqa: E402
 
@@ -235,7 +236,7 @@ def run_task(task: tuple) -> dict:
     if logo:
         ids, removed, mask = logo_group(prep)
         extra = {"exclude_labels": removed}
-    cfg = SpaceConfig(**st, epochs=epochs, seed=seed, **extra).resolved()
+    cfg = AutoencoderConfig(**st, epochs=epochs, seed=seed, **extra).resolved()
     space, hist = fit_space(prep.inputs, cfg, progress=False)
     r = evaluate(space, prep, mask)
     r.update(
@@ -256,7 +257,7 @@ def run_task(task: tuple) -> dict:
 
 def task_row(task: tuple) -> dict:
     st, pi, seed, epochs, logo = task
-    cfg = SpaceConfig(**st, epochs=epochs).resolved()
+    cfg = AutoencoderConfig(**st, epochs=epochs).resolved()
     return {"key": key(st), "scene": PREPS[pi].name, "seed": seed, "epochs": cfg.epochs, "logo": logo}
 
 

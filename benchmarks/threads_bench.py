@@ -36,7 +36,7 @@ def child(threads: int, steps: int, epochs: int) -> dict:
     import numpy as np
     import torch
 
-    from saaf.autoencoder.train import Samples, SpaceConfig, train_model
+    from saaf.autoencoder.train import Samples, AutoencoderConfig, train_model
     from saaf.scene.load import load_scene
     from saaf.scene.synth import builtin_scene
     from saaf.splat.cpu import load_extension
@@ -68,7 +68,7 @@ def child(threads: int, steps: int, epochs: int) -> dict:
         frame_idx=np.zeros(n, np.int64),
     )
     t, c = time.perf_counter(), time.process_time()
-    train_model(samples, SpaceConfig(epochs=epochs), progress=False)
+    train_model(samples, AutoencoderConfig(epochs=epochs), progress=False)
     ae_s, ae_cpu = time.perf_counter() - t, time.process_time() - c
     return {
         "threads": policy.threads,

@@ -37,13 +37,13 @@ def test_fit_cli_overrides_any_stage_setting_on_top_of_the_preset(monkeypatch):
     got = {}
     monkeypatch.setattr(fit_module, "fit_and_print", lambda scene, out, config: got.update(cfg=config))
     args = ["fit", "S", "--out", "R", "--preset", "real", "--fast", "--splat.steps", "77"]
-    args += ["--track.min-frames", "4", "--track.sam2.points-per-side", "8", "--autoencoder.scorer", "gap"]
+    args += ["--track.min-frames", "4", "--track.sam2.points-per-side", "8", "--calibration.scorer", "gap"]
     args += ["--splat.strategy.refine-every", "50"]
     res = CliRunner().invoke(app, args)
     assert res.exit_code == 0, res.output
     cfg = got["cfg"]
     assert (cfg.splat.steps, cfg.track.min_frames, cfg.track.sam2.points_per_side) == (77, 4, 8)
-    assert cfg.autoencoder.scorer == "gap" and cfg.track.backend == "sam2"  # the real preset's backend
+    assert cfg.calibration.scorer == "gap" and cfg.track.backend == "sam2"  # the real preset's backend
     assert cfg.field.steps == preset_config("real", fast_mode=True).field.steps  # --fast kept
     fast_real = preset_config("real", fast_mode=True).splat.strategy
     assert cfg.splat.strategy == replace(fast_real, refine_every=50)  # the nested strategy, --fast's start

@@ -78,7 +78,7 @@ def test_split_object_is_one_instance_and_lookalikes_apart_stay_two(merged):
 
 
 def test_space_features_and_field_see_the_root_only(merged):
-    from saaf.autoencoder.train import SpaceConfig, build_samples, label_pairs, load_inputs
+    from saaf.autoencoder.train import AutoencoderConfig, build_samples, label_pairs, load_inputs
     from saaf.features import FeaturesConfig, run_features
 
     data = read_labels(merged.stage_dir("labels"))
@@ -95,7 +95,7 @@ def test_space_features_and_field_see_the_root_only(merged):
     tracks = {int(k): v for k, v in _track_areas(merged).items()}
     f = int(inputs.image["frame_idx"][ids == 5][0])
     assert int(inputs.image["areas"][ids == 5][0]) == tracks[5][f] + tracks[6][f]
-    samples = build_samples(inputs, SpaceConfig())
+    samples = build_samples(inputs, AutoencoderConfig())
     assert 6 not in set(samples.classes.tolist())
     mug = [t == "blue mug" for t in samples.texts]
     assert samples.shared[np.flatnonzero(mug)].tolist() == [False]

@@ -115,17 +115,21 @@ def test_splat_cli_records_the_scene_options(tmp_path, monkeypatch):
 
 
 def test_changing_only_calibration_settings_recalibrates_without_retraining(tmp_path):
-    from saaf.autoencoder import Space, SpaceConfig, run_autoencoder
+    from saaf.autoencoder import AutoencoderConfig, Space, run_autoencoder
+    from saaf.calibration import CalibrationConfig, run_calibration
     from test_space import Synth, make_run
 
     run = make_run(tmp_path, Synth(seed=2, views=6, n_spec=3, n_shared=2))
-    first = run_autoencoder(run, SpaceConfig(epochs=20, seed=0))
-    assert first.summary["trained"] and first.summary["scorer"] == "norm"
-    trained = run.digest_of(["autoencoder"])  # what the field's digest reads
+    trained = run_autoencoder(run, AutoencoderConfig(epochs=20, seed=0))
+    first = run_calibration(run)
+    assert not trained.skipped and first.summary["scorer"] == "norm"
+    digest = run.digest_of(["autoencoder"])  # what the field's digest reads
     weights = (run.stage_dir("autoencoder") / "model.pt").read_bytes()
-    again = run_autoencoder(run, SpaceConfig(epochs=20, seed=0, scorer="gap", threshold=0.25, tau=0.4))
-    assert not again.skipped and not again.summary["trained"]
-    assert run.digest_of(["autoencoder"]) == trained
+    manual = CalibrationConfig(scorer="gap", threshold=0.25, tau=0.4)
+    assert run_autoencoder(run, AutoencoderConfig(epochs=20, seed=0)).skipped
+    again = run_calibration(run, manual)
+    assert not again.skipped
+    assert run.digest_of(["autoencoder"]) == digest
     assert (run.stage_dir("autoencoder") / "model.pt").read_bytes() == weights
     cal = json.loads((run.stage_dir("calibration") / "calibration.json").read_text())
     assert (cal["scorer"], cal["scorers"]["gap"]["threshold"]["threshold"], cal["tau"]["threshold"]) == (
@@ -137,5 +141,23 @@ def test_changing_only_calibration_settings_recalibrates_without_retraining(tmp_
     assert not (run.stage_dir("autoencoder") / "calibration.json").exists()  # written once, by calibration
     space = Space.load(run.stage_dir("autoencoder"))
     assert (space.scorer.name, space.threshold, space.tau) == ("gap", 0.25, 0.4)
-    assert run_autoencoder(run, SpaceConfig(epochs=20, seed=0, scorer="gap", threshold=0.25, tau=0.4)).skipped
-    assert run_autoencoder(run, SpaceConfig(epochs=21, seed=0)).summary["trained"]
+    assert run_calibration(run, manual).skipped
+    assert not run_autoencoder(run, AutoencoderConfig(epochs=21, seed=0)).skipped
+    assert not run_calibration(run, manual).skipped  # a retrained space is recalibrated
+
+
+def test_a_norm_scorer_is_refused_for_unit_length_codes(monkeypatch):
+    """Validation asks the scorer class whether it reads norms, not its name: a new norm scorer with the
+    langsplat variant is refused before any stage runs."""
+    from saaf.autoencoder import scorers
+    from saaf.calibration import CalibrationConfig
+    from saaf.errors import SaafError
+
+    class Radius(scorers.NormScorer):
+        name = "radius"
+
+    monkeypatch.setitem(scorers.SCORERS, "radius", Radius)
+    assert CalibrationConfig(scorer="radius").resolved("saaf").scorer == "radius"
+    with pytest.raises(SaafError, match="--scorer.*unit length"):
+        CalibrationConfig(scorer="radius").resolved("langsplat")
+    assert CalibrationConfig().resolved("langsplat").scorer == "gap"

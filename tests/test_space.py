@@ -9,11 +9,19 @@ import numpy as np
 import pytest
 import torch
 
-from saaf.autoencoder import Space, SpaceConfig, auroc, calibrate_threshold, make_scorer, run_autoencoder
+from saaf.autoencoder import (
+    AutoencoderConfig,
+    Space,
+    auroc,
+    calibrate_threshold,
+    make_scorer,
+    run_autoencoder,
+)
 from saaf.autoencoder.losses import metric_loss, norm_loss, reconstruction_loss
 from saaf.autoencoder.model import Autoencoder, ModelConfig
 from saaf.autoencoder.scorers import CombinedScorer, CountScorer, GapScorer, NormScorer
-from saaf.autoencoder.train import Inputs, build_samples, fit_space, label_pairs
+from saaf.autoencoder.train import Inputs, build_samples, label_pairs
+from saaf.calibration import CalibrationConfig, fit_space, run_calibration
 from saaf.io import write_json, write_npz
 from saaf.pipeline import Run
 
@@ -233,23 +241,23 @@ def test_shared_label_is_a_sample_of_each_instance_and_label_sets():
     pairs = label_pairs(syn.labels)
     g0 = [p for p in pairs if p[0] == "group 0 wording 0"]
     assert sorted(tid for _, tid, _ in g0) == [1, 2] and all(sh for *_, sh in g0)
-    s = build_samples(syn.inputs(), SpaceConfig(labels="multiple").resolved())
+    s = build_samples(syn.inputs(), AutoencoderConfig(labels="multiple").resolved())
     assert int((~s.is_text).sum()) == 18 and int(s.is_text.sum()) == 6 * 2 + 3 * 2
     assert int(s.shared.sum()) == 6
-    spec = build_samples(syn.inputs(), SpaceConfig(labels="specific").resolved())
+    spec = build_samples(syn.inputs(), AutoencoderConfig(labels="specific").resolved())
     assert int(spec.is_text.sum()) == 12 and not spec.shared.any()
-    none = build_samples(syn.inputs(), SpaceConfig(labels="none").resolved())
+    none = build_samples(syn.inputs(), AutoencoderConfig(labels="none").resolved())
     assert int(none.is_text.sum()) == 0
-    ex = build_samples(syn.inputs(), SpaceConfig(exclude_labels=("group 0 wording 0",)).resolved())
+    ex = build_samples(syn.inputs(), AutoencoderConfig(exclude_labels=("group 0 wording 0",)).resolved())
     assert "group 0 wording 0" not in ex.texts
 
 
 def test_training_is_deterministic_for_a_seed():
     syn = Synth(views=4, n_spec=2, n_shared=1)
-    cfg = SpaceConfig(epochs=15, seed=3)
+    cfg = AutoencoderConfig(epochs=15, seed=3)
     a, _ = fit_space(syn.inputs(), cfg, progress=False)
     b, _ = fit_space(syn.inputs(), cfg, progress=False)
-    c, _ = fit_space(syn.inputs(), SpaceConfig(epochs=15, seed=4), progress=False)
+    c, _ = fit_space(syn.inputs(), AutoencoderConfig(epochs=15, seed=4), progress=False)
     x = syn.image["feats"]
     assert np.array_equal(a.encode(x), b.encode(x))
     assert not np.allclose(a.encode(x), c.encode(x))
@@ -258,7 +266,9 @@ def test_training_is_deterministic_for_a_seed():
 @pytest.fixture(scope="module")
 def trained():
     syn = Synth(seed=0)
-    space, history = fit_space(syn.inputs(), SpaceConfig(epochs=150, code_dim=8, seed=0), progress=False)
+    space, history = fit_space(
+        syn.inputs(), AutoencoderConfig(epochs=150, code_dim=8, seed=0), progress=False
+    )
     return syn, space, history
 
 
@@ -295,7 +305,9 @@ def test_norm_term_shrinks_shared_label_codes():
     inp = syn.inputs()
     norms = {}
     for w in (0.0, 2.0):
-        space, _ = fit_space(inp, SpaceConfig(epochs=80, code_dim=3, norm_weight=w, seed=0), progress=False)
+        space, _ = fit_space(
+            inp, AutoencoderConfig(epochs=80, code_dim=3, norm_weight=w, seed=0), progress=False
+        )
         cal = space.calibration["labels"]
         n, a = np.array(cal["norms"]), np.array(cal["ambiguous"])
         norms[w] = (np.median(n[a]), np.median(n[~a]))
@@ -309,9 +321,9 @@ def test_norm_term_shrinks_shared_label_codes():
 def test_run_autoencoder_writes_artifacts_skips_and_reloads(tmp_path):
     syn = Synth(seed=2, views=6, n_spec=3, n_shared=2)
     run = make_run(tmp_path, syn)
-    cfg = SpaceConfig(epochs=20, seed=0)
+    cfg = AutoencoderConfig(epochs=20, seed=0)
     res = run_autoencoder(run, cfg)
-    assert not res.skipped
+    assert not res.skipped and not run_calibration(run).skipped
     d = tmp_path / "run" / "autoencoder"
     for f in ("model.pt", "history.json", "prototypes.npz"):
         assert (d / f).is_file(), f
@@ -319,7 +331,7 @@ def test_run_autoencoder_writes_artifacts_skips_and_reloads(tmp_path):
     assert cal["scorer"] == "norm" and set(cal["scorers"]) == {"norm", "gap", "count", "combined"}
     assert len(cal["tau"]["curve"]["thresholds"]) > 2 and cal["scorers"]["norm"]["threshold"]["threshold"] < 0
     assert not {"threshold", "mu", "train_label_fit"} & set(cal)  # each value once: in scorers[name]
-    assert run_autoencoder(run, cfg).skipped
+    assert run_autoencoder(run, cfg).skipped and run_calibration(run).skipped
     sp = Space.load(d)
     assert sp.code_dim == 8 and sp.variant == "saaf" and sp.prototypes.codes.shape == (6, 8)
     x = syn.image["feats"][:5]
@@ -327,10 +339,15 @@ def test_run_autoencoder_writes_artifacts_skips_and_reloads(tmp_path):
     assert isinstance(zt, torch.Tensor) and np.allclose(zt.numpy(), sp.encode(x), atol=1e-6)
     assert sp.decode(sp.encode(x)).shape == (5, D)
     assert sp.ambiguity(sp.encode(x)).shape == (5,)
-    manual = run_autoencoder(run, SpaceConfig(epochs=20, seed=0, threshold=123.0))
+    manual = run_calibration(run, CalibrationConfig(threshold=123.0))
     assert not manual.skipped and not Space.load(d).is_ambiguous(sp.encode(x)).any()
 
-    base = run_autoencoder(run, SpaceConfig(variant="langsplat", epochs=20, out_name="autoencoder_langsplat"))
+    base = run_autoencoder(
+        run, AutoencoderConfig(variant="langsplat", epochs=20, out_name="autoencoder_langsplat")
+    )
+    assert run_calibration(run, CalibrationConfig(autoencoder="autoencoder_langsplat")).dir.name == (
+        "calibration_langsplat"
+    )
     ls = Space.load(base.dir)
     z = ls.encode(x)
     assert ls.variant == "langsplat" and z.shape == (5, 3)
@@ -348,7 +365,9 @@ def test_cli_autoencoder_and_space_plots(tmp_path):
     runner = CliRunner()
     r = runner.invoke(app, ["autoencoder", str(tmp_path / "run"), "--variant", "paper", "--epochs", "10"])
     assert r.exit_code == 0, r.output
-    assert "paper d=3 scorer=norm" in r.output
+    assert "paper d=3" in r.output
+    r = runner.invoke(app, ["calibration", str(tmp_path / "run")])
+    assert r.exit_code == 0 and "scorer norm" in r.output, r.output
     assert Space.load(tmp_path / "run" / "autoencoder").code_dim == 3
     r = runner.invoke(app, ["space", str(tmp_path / "run")])
     assert r.exit_code == 0, r.output
@@ -361,16 +380,16 @@ def test_cli_autoencoder_and_space_plots(tmp_path):
 
 def test_shared_labels_can_be_kept_out_of_the_metric_loss():
     syn = Synth(seed=4, views=4, n_spec=2, n_shared=2)
-    cfg = SpaceConfig(epochs=8, seed=0, code_dim=8, shared_in_metric=True)
+    cfg = AutoencoderConfig(epochs=8, seed=0, code_dim=8, shared_in_metric=True)
     a, _ = fit_space(syn.inputs(), cfg, progress=False)
     b, _ = fit_space(
-        syn.inputs(), SpaceConfig(epochs=8, seed=0, code_dim=8, shared_in_metric=False), progress=False
+        syn.inputs(), AutoencoderConfig(epochs=8, seed=0, code_dim=8, shared_in_metric=False), progress=False
     )
     x = syn.image["feats"]
     assert not np.allclose(a.encode(x), b.encode(x))
     assert b.config["shared_in_metric"] is False and a.config["shared_in_metric"] is True
-    assert SpaceConfig().resolved().shared_in_metric is False
-    assert SpaceConfig(variant="paper").resolved().shared_in_metric is True
+    assert AutoencoderConfig().resolved().shared_in_metric is False
+    assert AutoencoderConfig(variant="paper").resolved().shared_in_metric is True
 
 
 def _with_mislabelled_surface(syn: Synth, kind: str | None) -> Inputs:
@@ -400,7 +419,7 @@ def test_a_wrong_label_on_a_background_track_does_not_make_a_specific_query_ambi
     wrong = [f"thing 1 wording {k}" for k in range(4)]
     feats, amb, ids = syn.held_out()
     held = feats[ids == 1]  # new wordings of instance 1, the mislabelled one
-    cfg = SpaceConfig(epochs=100, code_dim=8, seed=0)
+    cfg = AutoencoderConfig(epochs=100, code_dim=8, seed=0)
     flagged = {}
     for kind in ("background", None):
         inp = _with_mislabelled_surface(syn, kind)
@@ -498,10 +517,10 @@ def test_fit_with_only_a_new_threshold_reruns_only_the_calibration(small_run, tm
 
     old, old_fused = answer("scorer"), answer("fused")
     cfg = preset_config("offline", fast_mode=True)
-    cfg = replace(cfg, autoencoder=replace(cfg.autoencoder, threshold=old.score + 1.0))
+    cfg = replace(cfg, calibration=replace(cfg.calibration, threshold=old.score + 1.0))
     results = {r.name: r for r in fit(scene, run_dir, config=cfg)}
-    assert all(results[s].skipped for s in ("splat", "tracks", "labels", "features", "field"))
-    assert not results["autoencoder"].skipped and not results["autoencoder"].summary["trained"]
+    assert all(results[s].skipped for s in ("splat", "tracks", "labels", "features", "autoencoder", "field"))
+    assert not results["calibration"].skipped
     assert {
         s: (run_dir / s / f).read_bytes() for s, f in (("autoencoder", "model.pt"), ("field", "language.pt"))
     } == before

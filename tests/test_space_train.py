@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from saaf.autoencoder.train import Samples, SpaceConfig, train_model
+from saaf.autoencoder.train import Samples, AutoencoderConfig, train_model
 from saaf.errors import SaafError
 
 
@@ -34,15 +34,15 @@ def _samples(n_per: int = 12, classes: int = 4, dim: int = 16, seed: int = 0) ->
 @pytest.mark.skipif(torch.cuda.is_available(), reason="checks the error on a machine without CUDA")
 def test_cuda_device_without_cuda_names_the_option():
     with pytest.raises(SaafError, match="--device") as e:
-        SpaceConfig(device="cuda")
+        AutoencoderConfig(device="cuda")
     assert "CUDA is not available" in str(e.value)
     with pytest.raises(SaafError, match="--device"):
-        SpaceConfig(device="tpu")
+        AutoencoderConfig(device="tpu")
 
 
 def test_training_on_the_cpu_device_returns_a_cpu_model_and_is_deterministic():
     s = _samples()
-    cfg = SpaceConfig(code_dim=3, epochs=6, batch_size=16, device="cpu")
+    cfg = AutoencoderConfig(code_dim=3, epochs=6, batch_size=16, device="cpu")
     m1, h1 = train_model(s, cfg, progress=False)
     m2, h2 = train_model(s, cfg, progress=False)
     assert all(p.device.type == "cpu" for p in m1.parameters())

@@ -25,13 +25,14 @@ from saaf.scene.load import SceneSpec
 from saaf.scene.scene import Scene
 
 # Stage order of the pipeline, and which command makes each stage.
-STAGES = ["splat", "tracks", "labels", "features", "autoencoder", "field"]
+STAGES = ["splat", "tracks", "labels", "features", "autoencoder", "calibration", "field"]
 COMMAND_OF = {
     "splat": "saaf splat",
     "tracks": "saaf track",
     "labels": "saaf label",
     "features": "saaf features",
     "autoencoder": "saaf autoencoder",
+    "calibration": "saaf calibration",
     "field": "saaf field",
 }
 

@@ -35,6 +35,7 @@ COMMAND_MODULES = [
     "saaf.labels.cli",
     "saaf.features.cli",
     "saaf.autoencoder.cli",
+    "saaf.calibration.cli",
     "saaf.field.cli",
     "saaf.query.cli",
     "saaf.app.serve_cli",

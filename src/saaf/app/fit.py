@@ -68,6 +68,7 @@ class _Plan(Run):
         super().__init__(run.path)
         self.run = run
         self.digests: dict[str, str] = {}  # stage folder -> the digest it will have
+        self.configs: dict[str, dict] = {}  # stage folder -> the config it will run with
 
     def scene(self) -> Scene:
         """The planned run's own cached scene: planning parses no scene the run has not parsed."""
@@ -77,7 +78,7 @@ class _Plan(Run):
 
     def manifest(self, name: str) -> dict[str, Any] | None:
         if name in self.digests:
-            return {"digest": self.digests[name]}
+            return {"digest": self.digests[name], "config": self.configs[name]}
         return super().manifest(name)
 
     def require(self, name: str) -> Path:
@@ -92,6 +93,7 @@ class _Plan(Run):
         # Judged on the run folder as it is (this plan's own manifest() answers for planned stages).
         skipped = not force and Run(self.path).is_current(name, digest)
         self.digests[name] = digest
+        self.configs[name] = config
         return StageResult(name, self.stage_dir(name), skipped, 0.0, {})
 
 

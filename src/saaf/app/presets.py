@@ -13,7 +13,9 @@ from collections.abc import Callable
 from dataclasses import dataclass, field, fields, is_dataclass, replace
 from typing import Any, Literal, get_args
 
-from saaf.autoencoder.train import SpaceConfig, run_autoencoder
+from saaf.autoencoder.stage import run_autoencoder
+from saaf.autoencoder.train import AutoencoderConfig
+from saaf.calibration.stage import CalibrationConfig, run_calibration
 from saaf.errors import SaafError
 from saaf.features.stage import FeaturesConfig, run_features
 from saaf.field.train import FieldConfig, run_field
@@ -32,7 +34,8 @@ class PipelineConfig:
         track: ``saaf track``: instance tracks with stable ids.
         label: ``saaf label``: labels per track, specific to supercategory.
         features: ``saaf features``: image features per (track, frame), text features per label.
-        autoencoder: ``saaf autoencoder``: the metric-learning space and its calibration.
+        autoencoder: ``saaf autoencoder``: the metric-learning space.
+        calibration: ``saaf calibration``: the space's ambiguity thresholds and tau.
         field: ``saaf field``: a language feature per Gaussian.
         device: torch device of every stage that runs on one (the splat, SAM2, CLIP, the autoencoder and
             the field), e.g. cuda or cuda:1; it replaces each stage's own device option. Unset: each
@@ -43,7 +46,8 @@ class PipelineConfig:
     track: TrackConfig = field(default_factory=TrackConfig)
     label: LabelConfig = field(default_factory=LabelConfig)
     features: FeaturesConfig = field(default_factory=FeaturesConfig)
-    autoencoder: SpaceConfig = field(default_factory=SpaceConfig)
+    autoencoder: AutoencoderConfig = field(default_factory=AutoencoderConfig)
+    calibration: CalibrationConfig = field(default_factory=CalibrationConfig)
     field: FieldConfig = field(default_factory=FieldConfig)
     device: str | None = None
 
@@ -96,6 +100,7 @@ FIELD_OF = {
     "labels": "label",
     "features": "features",
     "autoencoder": "autoencoder",
+    "calibration": "calibration",
     "field": "field",
 }
 assert list(FIELD_OF) == STAGES and [f.name for f in fields(PipelineConfig)][:-1] == list(FIELD_OF.values())
@@ -107,6 +112,7 @@ RUNNERS: dict[str, Callable[..., StageResult]] = {
     "labels": run_label,
     "features": run_features,
     "autoencoder": run_autoencoder,
+    "calibration": run_calibration,
     "field": run_field,
 }
 

@@ -4,7 +4,8 @@ from saaf.autoencoder.calibrate import Threshold, auroc, calibrate_threshold
 from saaf.autoencoder.model import Autoencoder, ModelConfig
 from saaf.autoencoder.scorers import AmbiguityScorer, make_scorer
 from saaf.autoencoder.space import Prototypes, Space
-from saaf.autoencoder.train import SpaceConfig, fit_space, run_autoencoder
+from saaf.autoencoder.stage import run_autoencoder
+from saaf.autoencoder.train import AutoencoderConfig
 
 __all__ = [
     "AmbiguityScorer",
@@ -12,11 +13,10 @@ __all__ = [
     "ModelConfig",
     "Prototypes",
     "Space",
-    "SpaceConfig",
+    "AutoencoderConfig",
     "Threshold",
     "auroc",
     "calibrate_threshold",
-    "fit_space",
     "make_scorer",
     "run_autoencoder",
 ]

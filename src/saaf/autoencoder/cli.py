@@ -7,34 +7,29 @@ from pathlib import Path
 import numpy as np
 import typer
 
-from saaf.app.config_cli import Flat, RunArg, add_command
-from saaf.autoencoder.train import SpaceConfig
+from saaf.app.config_cli import Flat, RunArg, add_command, stage_summary
+from saaf.autoencoder.train import AutoencoderConfig
 from saaf.errors import SaafError
 
 
-def autoencoder(run: RunArg, /, force: bool = False, config: Flat[SpaceConfig] = SpaceConfig()) -> None:
-    """Train the metric-learning autoencoder and calibrate its ambiguity and retrieval thresholds.
+def autoencoder(
+    run: RunArg, /, force: bool = False, config: Flat[AutoencoderConfig] = AutoencoderConfig()
+) -> None:
+    """Train the metric-learning autoencoder (RUN/autoencoder/); 'saaf calibration' then sets its thresholds.
 
     Args:
         run: Run folder with features/ and labels/.
         force: Retrain even if inputs and config are unchanged.
         config: The autoencoder stage's settings; None takes the variant's default.
     """
-    from saaf.autoencoder.train import run_autoencoder
+    from saaf.autoencoder.stage import run_autoencoder
     from saaf.pipeline import Run
 
     res = run_autoencoder(Run.open(run), config, force=force)
     s = res.summary
-    if res.skipped:
-        state = "unchanged, skipped"
-    elif s["trained"]:
-        state = f"trained and calibrated in {res.seconds:.1f} s"
-    else:
-        state = f"recalibrated in {res.seconds:.1f} s (training unchanged)"
-    sim = " [simulated features]" if s.get("simulated") else ""
     typer.echo(
-        f"{res.dir}: {state}; {s['variant']} d={s['code_dim']} scorer={s['scorer']} "
-        f"threshold={s['threshold']:.4f} tau={s['tau']:.4f} best epoch {s['best_epoch']}{sim}"
+        f"autoencoder: {s['variant']} d={s['code_dim']} {s['epochs']} epochs -> {res.dir} "
+        f"({stage_summary(res)})"
     )
 
 

@@ -228,7 +228,7 @@ class Space:
         own = path / "calibration.json"
         cal_path = own if own.is_file() else path.parent / calibration_stage(path.name) / "calibration.json"
         if not cal_path.is_file():
-            raise SaafError(cal_path, "the space is not calibrated; run 'saaf autoencoder RUN' first")
+            raise SaafError(cal_path, "the space is not calibrated; run 'saaf calibration RUN' first")
         space = cls(trained, read_json(cal_path))
         space.calibration_path = cal_path
         return space

@@ -1,4 +1,4 @@
-"""Training the feature space: samples from the features and labels stages, the training loop, calibration.
+"""Training the feature space: samples from the features and labels stages, the training loop, prototypes.
 
 Samples are the image features of every (track, frame) and the text feature of every (label, track) pair,
 with the track id as class: a label shared by k object tracks is a sample of each of them (its conflicting
@@ -18,25 +18,23 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from saaf.arrays import l2_normalise
-from saaf.autoencoder.calibrate import CALIBRATION_FIELDS, calibrate_threshold, calibration_stage
 from saaf.autoencoder.losses import metric_loss, norm_loss, reconstruction_loss
 from saaf.autoencoder.model import Autoencoder, ModelConfig
-from saaf.autoencoder.scorers import SCORERS, make_scorer
-from saaf.autoencoder.space import Prototypes, Space, TrainedModel
+from saaf.autoencoder.space import Prototypes
 from saaf.errors import SaafError
 from saaf.features.stage import read_image_features, read_text_features, text_table
 from saaf.hub import check_device
-from saaf.io import read_json, read_torch, write_json, write_torch
+from saaf.io import read_json, read_torch, write_torch
 from saaf.labels.base import label_owners, part_roots, read_labels
-from saaf.pipeline import Run, StageResult, check_out_name, check_range, option_name
+from saaf.pipeline import Run, check_out_name, check_range, option_name
 
 VARIANTS = ("saaf", "paper", "langsplat")
 LABEL_SETS = ("none", "specific", "multiple")
 
-# Per-variant defaults for the options left as None in SpaceConfig. "saaf" is the setting chosen by
-# benchmarks/space_bench.py on held-out paraphrases; "paper" is the paper's exact method (d = 3, norm test);
-# "langsplat" is the reconstruction-only baseline with unit-length codes.
+# Per-variant defaults for the options left as None in AutoencoderConfig (and, for "scorer", in the
+# calibration stage's CalibrationConfig). "saaf" is the setting chosen by benchmarks/space_bench.py on
+# held-out paraphrases; "paper" is the paper's exact method (d = 3, norm test); "langsplat" is the
+# reconstruction-only baseline with unit-length codes.
 VARIANT_DEFAULTS: dict[str, dict[str, Any]] = {
     "saaf": {
         "code_dim": 8,
@@ -71,7 +69,7 @@ VARIANT_DEFAULTS: dict[str, dict[str, Any]] = {
 
 
 @dataclass
-class SpaceConfig:
+class AutoencoderConfig:
     """Configuration of the autoencoder stage. ``None`` fields take the variant's default."""
 
     variant: str = "saaf"  # saaf (measured best) | paper (d=3, norm test) | langsplat (reconstruction only)
@@ -87,11 +85,6 @@ class SpaceConfig:
     shared_in_metric: bool | None = None  # shared-label samples in L_lmc: paper True; saaf False (measured)
     norm_shared_max: float = 0.5  # the norm term pulls shared-label codes below this norm
     norm_single_min: float = 2.0  # ... and holds single-instance codes above this one
-    scorer: str | None = None  # active ambiguity scorer: norm | gap | count | combined
-    criterion: str = "balanced_accuracy"  # threshold calibration criterion (or "accuracy")
-    threshold: float | None = None  # hand-set ambiguity threshold on the active scorer's scale
-    tau: float | None = None  # hand-set retrieval threshold (cosine)
-    prototype: str = "best_frame"  # per-instance reference code: best_frame | mean
     exclude_labels: tuple[str, ...] = ()  # label texts kept out of training and calibration
     seed: int = 0  # seeds the initialisation and the batch order
     out_name: str = "autoencoder"  # run sub-folder, e.g. autoencoder_langsplat for a baseline
@@ -107,14 +100,13 @@ class SpaceConfig:
             ("batch_size", 2, None, None, True), ("neg_margin", -1, None, 1, False),
             ("recon_weight", 0, None, None, False), ("metric_weight", 0, None, None, False),
             ("norm_weight", 0, None, None, False), ("norm_shared_max", 0, None, None, False),
-            ("norm_single_min", 0, None, None, False), ("threshold", None, None, None, False),
-            ("tau", -1, None, 1, False),
+            ("norm_single_min", 0, None, None, False),
             ("seed", 0, None, None, True), ("checkpoint_every", 1, None, None, True),
         ):  # fmt: skip
             check_range(option_name(name), getattr(self, name), lo, hi, above=above, integer=integer)
         check_device(self.device, "--device")
 
-    def resolved(self) -> SpaceConfig:
+    def resolved(self) -> AutoencoderConfig:
         """A copy with every variant default filled in, validated."""
         if self.variant not in VARIANTS:
             raise SaafError(
@@ -128,7 +120,6 @@ class SpaceConfig:
         out = replace(
             self,
             code_dim=d["code_dim"] if self.code_dim is None else self.code_dim,
-            scorer=d["scorer"] if self.scorer is None else self.scorer,
             norm_weight=d["norm_weight"] if self.norm_weight is None else self.norm_weight,
             metric_weight=d["metric_weight"] if self.metric_weight is None else self.metric_weight,
             epochs=d["epochs"] if self.epochs is None else self.epochs,
@@ -138,16 +129,10 @@ class SpaceConfig:
             else self.shared_in_metric,
             exclude_labels=tuple(self.exclude_labels),
         )
-        if out.scorer not in SCORERS:
-            raise SaafError("--scorer", f"unknown scorer {out.scorer!r}; choose one of {', '.join(SCORERS)}")
-        if out.variant == "langsplat" and out.scorer in ("norm", "combined"):
-            raise SaafError("--scorer", "langsplat codes have unit length: the norm carries no information")
         if out.epochs < 1 or out.batch_size < 2:
             raise SaafError("--epochs/--batch-size", "need at least one epoch and batches of two or more")
         if out.code_dim < 1:
             raise SaafError("--code-dim", f"must be >= 1, got {out.code_dim}")
-        if out.prototype not in ("best_frame", "mean"):
-            raise SaafError("prototype", f"must be best_frame or mean, got {out.prototype!r}")
         return out
 
     def to_dict(self) -> dict[str, Any]:
@@ -232,7 +217,7 @@ def root_classes(track_ids: np.ndarray, labels: dict[str, Any]) -> np.ndarray:
     return np.array([roots.get(int(t), int(t)) for t in ids], np.int64).reshape(ids.shape)
 
 
-def build_samples(inputs: Inputs, cfg: SpaceConfig) -> Samples:
+def build_samples(inputs: Inputs, cfg: AutoencoderConfig) -> Samples:
     """Image rows of train views plus the (label, track) text samples of ``cfg.labels``; a fragment's
     rows are its root's class."""
     img = inputs.image
@@ -273,7 +258,7 @@ def build_samples(inputs: Inputs, cfg: SpaceConfig) -> Samples:
 
 
 def train_model(
-    samples: Samples, cfg: SpaceConfig, work_dir: Path | None = None, progress: bool | None = None
+    samples: Samples, cfg: AutoencoderConfig, work_dir: Path | None = None, progress: bool | None = None
 ) -> tuple[Autoencoder, dict[str, Any]]:
     """Train the autoencoder on ``samples``; returns the lowest-loss epoch's model and the history.
 
@@ -397,132 +382,3 @@ def compute_prototypes(model: Autoencoder, samples: Samples) -> Prototypes:
     best = np.stack([z[cls == t][np.argmax(areas[cls == t])] for t in ids])
     mean = np.stack([z[cls == t].mean(0) for t in ids])
     return Prototypes(ids.astype(np.int32), best.astype(np.float32), mean.astype(np.float32))
-
-
-def calibrate_space(model: Autoencoder, prototypes: Prototypes, inputs: Inputs, cfg: SpaceConfig) -> dict:
-    """Calibrate tau and every scorer's threshold on the training labels; returns calibration.json's dict.
-
-    Ambiguity: every label text of labels.json (whatever label set trained the model, minus
-    ``exclude_labels``), ambiguous when several tracks share it. Tau: cosine of each specific label's code
-    to its own track's image codes (matches) vs other tracks' image codes.
-    """
-    cfg = cfg.resolved()
-    pairs = label_pairs(inputs.labels, "multiple", cfg.exclude_labels)
-    texts = sorted({t for t, _, _ in pairs})
-    if not texts:
-        raise SaafError("labels/labels.json", "no labels to calibrate the ambiguity thresholds on")
-    amb = {t: False for t in texts}
-    owner: dict[str, int] = {}
-    for t, tid, sh in pairs:
-        amb[t] |= sh
-        owner[t] = tid
-    amb_arr = np.array([amb[t] for t in texts])
-    with torch.no_grad():
-        z = model.encode(torch.from_numpy(np.stack([inputs.text_index[t] for t in texts]).astype(np.float32)))
-        z = z.numpy()
-        img = inputs.image
-        zi = model.encode(torch.from_numpy(np.asarray(img["feats"], np.float32))).numpy()
-        ci = root_classes(img["track_ids"], inputs.labels)
-    ref = prototypes.mean_codes if cfg.prototype == "mean" else prototypes.codes
-
-    spec = [i for i, t in enumerate(texts) if not amb[t]]
-    if spec:
-        zs, zin = l2_normalise(z[spec], dtype=z.dtype), l2_normalise(zi, dtype=zi.dtype)
-        cos = zs @ zin.T  # [S, K]
-        own = np.array([owner[texts[i]] for i in spec])[:, None] == ci[None, :]
-        tau_thr = calibrate_threshold(cos.ravel(), own.ravel(), cfg.criterion)
-    else:
-        tau_thr = None
-    tau = {
-        "threshold": cfg.tau if cfg.tau is not None else (tau_thr.threshold if tau_thr else 0.5),
-        "criterion": "manual" if cfg.tau is not None else cfg.criterion,
-        "auroc": tau_thr.auroc if tau_thr else float("nan"),
-        "curve": tau_thr.curve if tau_thr else {},
-    }
-
-    # Each value once (issue 13): the active scorer's threshold lives in scorers[scorer].threshold (the
-    # hand-set one when --threshold is given), read through Space.decide; no top-level copy, no mu.
-    states = {}
-    for name, cls in SCORERS.items():
-        if cfg.variant == "langsplat" and cls.uses_norm:
-            continue
-        s = make_scorer(name, ref, tau["threshold"])
-        s.calibrate(z, amb_arr, cfg.criterion)
-        if name == cfg.scorer and cfg.threshold is not None:
-            s.set_threshold(cfg.threshold)
-        states[name] = s.state()
-    return {
-        "scorer": cfg.scorer,
-        "scorers": states,
-        "tau": tau,
-        "prototype": cfg.prototype,
-        "criterion": cfg.criterion,
-        "labels": {
-            "texts": texts,
-            "ambiguous": amb_arr.tolist(),
-            "norms": np.linalg.norm(z, axis=1).tolist(),
-        },
-        "simulated": inputs.simulated,
-    }
-
-
-def fit_space(
-    inputs: Inputs, cfg: SpaceConfig, work_dir: Path | None = None, progress: bool | None = None
-) -> tuple[Space, dict[str, Any]]:
-    """Samples -> trained model -> prototypes -> calibration, as a :class:`Space` plus its history."""
-    cfg = cfg.resolved()
-    samples = build_samples(inputs, cfg)
-    model, history = train_model(samples, cfg, work_dir, progress)
-    protos = compute_prototypes(model, samples)
-    cal = calibrate_space(model, protos, inputs, cfg)
-    return Space(TrainedModel(model, cfg.variant, protos, cfg.to_dict()), cal), history
-
-
-def run_autoencoder(run: Run, cfg: SpaceConfig, force: bool = False) -> StageResult:
-    """The autoencoder stage and its calibration, as two stages of the run.
-
-    Training writes ``RUN/<cfg.out_name>/`` (model.pt, prototypes.npz, history.json) and is skipped when
-    the features, labels and training settings are unchanged; calibration writes
-    ``RUN/<calibration_stage(out_name)>/calibration.json`` (the scorer, every scorer's threshold and tau,
-    decided once) and is the only step that reruns when only ``CALIBRATION_FIELDS`` change. The result
-    names the training folder and sums both steps.
-    """
-    cfg = cfg.resolved()
-    full = cfg.to_dict()
-    training = {k: v for k, v in full.items() if k not in CALIBRATION_FIELDS}
-
-    def train(out: Path, work: Path) -> dict[str, Any]:
-        inputs = load_inputs(run)
-        samples = build_samples(inputs, cfg)
-        model, history = train_model(samples, cfg, work)
-        TrainedModel(model, cfg.variant, compute_prototypes(model, samples), training).save(out, history)
-        return {
-            "variant": cfg.variant,
-            "code_dim": int(model.config.code_dim),
-            "best_epoch": history["best_epoch"],
-            "train_seconds": round(history["seconds"], 2),
-        }
-
-    trained = run.run_stage(cfg.out_name, training, ["features", "labels"], train, force=force)
-
-    def calibrate(out: Path, work: Path) -> dict[str, Any]:
-        saved = TrainedModel.load(trained.dir)
-        cal = calibrate_space(saved.model, saved.prototypes, load_inputs(run), cfg)
-        write_json(out / "calibration.json", cal)
-        return {
-            "scorer": cal["scorer"],
-            "threshold": cal["scorers"][cal["scorer"]]["threshold"]["threshold"],
-            "tau": cal["tau"]["threshold"],
-            "simulated": cal["simulated"],
-        }
-
-    calibration = {k: full[k] for k in CALIBRATION_FIELDS}
-    upstream = [cfg.out_name, "features", "labels"]
-    cal = run.run_stage(calibration_stage(cfg.out_name), calibration, upstream, calibrate, force=force)
-    return StageResult(
-        cfg.out_name,
-        trained.dir,
-        trained.skipped and cal.skipped,
-        trained.seconds + cal.seconds,
-        {**trained.summary, **cal.summary, "trained": not trained.skipped},
-    )

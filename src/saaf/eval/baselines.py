@@ -76,15 +76,18 @@ def train_space_and_field(
     space_keep: tuple[str, ...] | None = None,
 ) -> list[StageResult]:
     """Train (or skip when unchanged) an extra autoencoder ``space_name`` and field ``field_name``."""
-    from saaf.autoencoder import SpaceConfig, run_autoencoder
+    from saaf.autoencoder import AutoencoderConfig, run_autoencoder
+    from saaf.calibration import CalibrationConfig, run_calibration
     from saaf.field import FieldConfig, run_field
 
     results = []
     if space_name != "autoencoder":
         cfg = derived_config(
-            run, "autoencoder", SpaceConfig, space_keep, out_name=space_name, **space_changes
+            run, "autoencoder", AutoencoderConfig, space_keep, out_name=space_name, **space_changes
         )
         results.append(run_autoencoder(run, cfg))
+        cal = derived_config(run, "autoencoder", CalibrationConfig, space_keep, autoencoder=space_name)
+        results.append(run_calibration(run, cal))
     fcfg = derived_config(
         run, "field", FieldConfig, out_name=field_name, autoencoder=space_name, **field_changes
     )
