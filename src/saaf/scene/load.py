@@ -38,8 +38,9 @@ class SceneSpec:
         background: RGB in [0, 1] that RGBA images are composited on.
         test_every: every test_every-th view (0, N, 2N, ...) is held out of every stage and scored by
             eval; 0 holds out none. Scenes with split files (transforms_train.json, ...) keep their split.
-        downscale: the splat and the field train at 1/downscale of the image size (2: 160x120 for the
-            built-in 320x240 scene); tracking, labelling and encoding see the full images.
+        downscale: the splat trains at 1/downscale of the image size (2: 160x120 for the built-in
+            320x240 scene), the field too with --fast (else at full size, field.scale); tracking,
+            labelling and encoding see the full images.
     """
 
     path: Path
