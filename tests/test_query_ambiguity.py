@@ -1,4 +1,4 @@
-"""The fused ambiguity decision (saaf.query.ambiguity): the space's scorer and the label bank's witness.
+"""The fused ambiguity decision (saaf.calibration.decision): the space's scorer and the label bank's witness.
 
 A 4-instance fake (red apple, green apple, duck, table) whose "autoencoder" leans towards the red apple, as
 a trained space can on a wording it never saw: its scorer calls a shared wording specific, and only the
@@ -11,10 +11,9 @@ import numpy as np
 import pytest
 import torch
 
-from saaf.autoencoder.space import Decision
 from saaf.errors import SaafError
-from saaf.query.field import LanguageField
-from test_query_fakes import fake_scene, splats_at
+from saaf.query import LanguageField, QueryConfig
+from test_query_fakes import ScorerSpace, fake_scene, gap_scorer, splats_at
 
 
 def _unit(*v: float) -> np.ndarray:
@@ -54,36 +53,31 @@ class TableEncoder:
         return np.stack([TEXTS[t] for t in texts]).astype(np.float32)
 
 
-class LeaningSpace:
+class LeaningSpace(ScorerSpace):
     """A linear "autoencoder" that shrinks the green apple's axis, so codes lean towards the red apple; the
     gap scorer (minus the best-minus-second prototype cosine, ambiguous above -0.3) reads its codes and
     calls "some apple or other" specific (-0.32)."""
 
-    code_dim, variant, tau, threshold = 4, "saaf", 0.8, -0.3
+    code_dim, variant = 4, "saaf"
     lean = np.diag(np.array([1, 0.62, 1, 1], np.float32))
 
     def __init__(self) -> None:
         self.prototypes = type("P", (), {"track_ids": np.array([1, 2, 3, 9]), "codes": np.eye(4)})()
         self.reference_codes = np.eye(4, dtype=np.float32)
+        self.scorer = gap_scorer(self.reference_codes, -0.3)
 
     def encode(self, feats) -> np.ndarray:
         return np.asarray(feats, np.float32) @ self.lean
 
-    def decide(self, codes) -> Decision:
-        z = np.asarray(codes, np.float64).reshape(-1, 4)
-        z = z / np.maximum(np.linalg.norm(z, axis=1, keepdims=True), 1e-12)
-        cos = np.sort(z @ self.reference_codes.T, axis=1)
-        score = -(cos[:, -1] - cos[:, -2])
-        return Decision("gap", self.threshold, self.tau, score, score > self.threshold)
-
 
 def _field(tmp_path, labels=LABELS, background=(9,), **kw) -> LanguageField:
+    """The fake's query model; ``kw``: QueryConfig settings."""
     rng = np.random.default_rng(0)
     centres = np.array([[0.1, 0, 0.04], [-0.1, 0, 0.04], [0, 0.15, 0.05], [0, 0, -0.02]])
     means = np.concatenate([c + 0.02 * rng.normal(size=(50, 3)) for c in centres])
     feats = np.repeat(np.eye(4, dtype=np.float32), 50, axis=0)
     gaussians = splats_at(means)
-    return LanguageField(
+    return LanguageField.assemble(
         scene=fake_scene(tmp_path),
         gaussians=gaussians,
         features=torch.tensor(feats),
@@ -91,14 +85,13 @@ def _field(tmp_path, labels=LABELS, background=(9,), **kw) -> LanguageField:
         encoder=TableEncoder(),
         labels={t: [{"text": x, "level": "specific"} for x in ts] for t, ts in labels.items()},
         background_tracks=background,
-        **kw,
+        config=QueryConfig(**kw),
     )
 
 
 def test_the_labels_catch_a_shared_wording_the_scorer_calls_specific(tmp_path):
     lf = _field(tmp_path)
-    bank = lf.label_bank
-    assert bank.witness_threshold is not None and bank.witness_scale > 0
+    assert lf.decision.label_witness is not None and lf.decision.label_witness.scale > 0
     res = lf.query("some apple or other")
     # The leaning space alone: specific, answered with the red apple (the paper's decision).
     alone = _field(tmp_path, decision="scorer").query("some apple or other")
@@ -121,7 +114,8 @@ def test_a_wrong_label_on_a_background_track_does_not_flip_a_specific_query(tmp_
     def witness(lf: LanguageField) -> tuple[bool, list[int]]:
         bank = lf.label_bank
         s = bank.scores(TEXTS["the crimson apple"])
-        return bank.witness(s) > bank.witness_threshold.threshold, sorted(bank.track_ids[bank.select(s)])
+        cut = lf.decision.label_witness.threshold
+        return bank.witness(s) > cut, sorted(bank.track_ids[bank.select(s)])
 
     lf = _field(tmp_path, labels=wrong)
     res = lf.query("the crimson apple")
@@ -133,7 +127,7 @@ def test_a_wrong_label_on_a_background_track_does_not_flip_a_specific_query(tmp_
 def test_the_scorer_decides_alone_when_the_labels_cannot_be_calibrated(tmp_path):
     # No label shared by two instances: the witness has no ambiguous example, so it is not used.
     lf = _field(tmp_path, labels={1: ["red apple"], 2: ["green apple"], 3: ["yellow duck"], 9: ["table"]})
-    assert lf.label_bank.witness_threshold is None
+    assert lf.decision.label_witness is None and not lf.decision.fuses
     res = lf.query("some apple or other")
     assert res.scorer == "gap" and res.threshold == -0.3
     with pytest.raises(SaafError, match="decision"):

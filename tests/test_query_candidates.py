@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from saaf.query.candidates import LabelBank
+from saaf.calibration.labels import LabelBank
+from saaf.query import QueryConfig
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -23,7 +24,9 @@ def _bank(seed: int = 0) -> tuple[LabelBank, dict[str, np.ndarray]]:
             # Specific labels lean on their group's direction, as "red apple" leans on "apple".
             feats[text] = _unit(base[group] + 0.9 * _unit(rng.normal(size=32)))
             texts[t].append(text)
-    return LabelBank.build(np.array([1, 2, 3, 4]), texts, feats), feats
+    bank = LabelBank.build(np.array([1, 2, 3, 4]), texts, feats)
+    bank.margin = bank.calibrate_margin()
+    return bank, feats
 
 
 def test_scores_take_the_best_label_of_each_instance():
@@ -83,13 +86,10 @@ def test_one_candidate_is_answered_and_retrieved_with_the_target_prototype(tmp_p
     assert res.mask.sum() > 20 and len(res.gaussians) == 300
     d = res.to_dict(mask="none")
     assert (d["threshold"], d["scorer"], d["reason"]) == (0.0, "gap+labels", "one candidate")
-    alone = fake_field(tmp_path)
-    alone.decision = "scorer"  # the paper's decision: the space's scorer's own score and threshold
+    alone = fake_field(tmp_path, config=QueryConfig(decision="scorer"))  # the paper's decision
     d = alone.query("red duck", view=0).to_dict(mask="none")
     assert (d["threshold"], d["scorer"], d["reason"], d["track_id"]) == (-0.3, "gap", "one candidate", 3)
-    paper = fake_field(tmp_path, retrieve_with="query").query("red duck", view=0)
+    paper = fake_field(tmp_path, config=QueryConfig(retrieve_with="query")).query("red duck", view=0)
     assert paper.track_id == 3 and paper.mask.sum() == 0 and np.allclose(paper.retrieval_code, paper.code)
-    lf = fake_field(tmp_path)
-    lf.ask_one = True
-    kept = lf.query("red duck", view=0)
+    kept = fake_field(tmp_path, config=QueryConfig(ask_one=True)).query("red duck", view=0)
     assert kept.ambiguous and kept.reason == "scorer" and kept.track_id is None and len(kept.gaussians) == 0

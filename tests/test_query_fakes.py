@@ -9,9 +9,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from saaf.autoencoder.space import Decision
+from saaf.autoencoder.scorers import AmbiguityScorer, GapScorer
 from saaf.io import write_png
-from saaf.query.field import LanguageField
+from saaf.query import LanguageField, QueryConfig
 from saaf.scene import Camera, Frame, Scene
 
 # Word vectors of the fake text encoder; the space's encoder is the identity, so codes are these sums.
@@ -59,34 +59,47 @@ class FakePrototypes:
     codes: np.ndarray
 
 
-class FakeSpace:
-    """Identity encoder; ambiguity = minus the gap between the best and second-best prototype cosine."""
+class ScorerSpace:
+    """What a query model reads of a space besides its encoder: one scorer (``self.scorer``, a real
+    AmbiguityScorer with its threshold set) and tau; no calibration.json."""
+
+    tau = 0.8
+    calibration: dict = {}
+    scorer: AmbiguityScorer
+
+    @property
+    def threshold(self) -> float:
+        return self.scorer.threshold.threshold
+
+    def scorer_named(self, name: str) -> AmbiguityScorer:
+        assert name == self.scorer.name
+        return self.scorer
+
+    def ambiguity(self, codes) -> np.ndarray:
+        return np.asarray(self.scorer.score(codes), np.float64)
+
+
+def gap_scorer(prototypes: np.ndarray, threshold: float) -> GapScorer:
+    """The real gap scorer (minus the gap between the best and second-best prototype cosine), its
+    threshold set by hand."""
+    s = GapScorer(prototypes)
+    s.set_threshold(threshold)
+    return s
+
+
+class FakeSpace(ScorerSpace):
+    """Identity encoder; ambiguity by the gap scorer, ambiguous above -0.3."""
 
     code_dim = 3
     variant = "saaf"
-    tau = 0.8
 
     def __init__(self) -> None:
         self.prototypes = FakePrototypes(np.array([1, 2, 3]), np.eye(3, dtype=np.float32))
         self.reference_codes = self.prototypes.codes
+        self.scorer = gap_scorer(self.reference_codes, -0.3)
 
     def encode(self, feats):
         return np.asarray(feats, np.float32)
-
-    def ambiguity(self, codes) -> np.ndarray:
-        z = np.asarray(codes, np.float64)
-        z = z / np.maximum(np.linalg.norm(z, axis=1, keepdims=True), 1e-12)
-        cos = np.sort(z @ self.reference_codes.T, axis=1)
-        return -(cos[:, -1] - cos[:, -2])
-
-    threshold = -0.3
-
-    def is_ambiguous(self, codes) -> np.ndarray:
-        return self.ambiguity(codes) > self.threshold
-
-    def decide(self, codes) -> Decision:
-        score = self.ambiguity(codes)
-        return Decision("gap", self.threshold, self.tau, score, score > self.threshold)
 
 
 def fake_gaussians(seed: int = 0, per_object: int = 300, strays: int = 20) -> dict[str, torch.Tensor]:
@@ -140,22 +153,18 @@ def fake_scene(root: Path, views: int = 2, size: tuple[int, int] = (32, 24)) -> 
 
 
 def fake_field(
-    root: Path,
-    candidate_source: str = "labels",
-    background_tracks: tuple[int, ...] = (),
-    retrieve_with: str = "target",
-    **kw,
+    root: Path, background_tracks: tuple[int, ...] = (), config: QueryConfig | None = None, **kw
 ) -> LanguageField:
+    """The fake scene's query model, its decision calibrated in memory (LanguageField.assemble)."""
     gs = fake_gaussians(**kw)
     feats = gs.pop("features")
-    return LanguageField(
+    return LanguageField.assemble(
         scene=fake_scene(root),
         gaussians=gs,
         features=feats,
         space=FakeSpace(),
         encoder=FakeEncoder(),
         labels=LABELS,
-        candidate_source=candidate_source,
+        config=config,
         background_tracks=background_tracks,
-        retrieve_with=retrieve_with,
     )

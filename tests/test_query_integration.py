@@ -76,7 +76,7 @@ def test_mask_at_full_resolution_and_timings(field_and_checks, monkeypatch):
         return render(*args, **kwargs)
 
     monkeypatch.setattr(saaf.field.train, "render_features", counted)
-    lf._cache.clear()
+    lf.render._cache.clear()
     cam = lf.scene.frames[views[0]].camera
     res = lf.query("green apple", view=views[0])
     assert res.mask.shape == (cam.height, cam.width) and res.mask.dtype == bool

@@ -11,12 +11,12 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from saaf.autoencoder.space import Decision
+from saaf.autoencoder.scorers import AmbiguityScorer
+from saaf.calibration.labels import LabelBank
 from saaf.eval.protocol import track_to_gt
-from saaf.query.candidates import LabelBank
-from saaf.query.field import LanguageField
+from saaf.query import LanguageField, QueryConfig
 from saaf.scene.scene import Instance
-from test_query_fakes import fake_scene, splats_at
+from test_query_fakes import ScorerSpace, fake_scene, splats_at
 
 
 def _unit(*v: float) -> np.ndarray:
@@ -51,11 +51,20 @@ class Encoder:
         return np.stack([TEXTS[t] for t in texts]).astype(np.float32)
 
 
-class SpecificSpace:
+class Specific(AmbiguityScorer):
+    """Scores every code -1: specific at any threshold above it."""
+
+    name = "stub"
+
+    def _raw(self, z: np.ndarray) -> np.ndarray:
+        return np.full(len(z), -1.0)
+
+
+class SpecificSpace(ScorerSpace):
     """Text feature -> code: the apple's axis, the wall's spread over the three walls, the floor's axis;
     its scorer calls every code specific, so only the surface rule shapes the answer."""
 
-    code_dim, variant, tau, threshold = 5, "saaf", 0.8, 0.0
+    code_dim, variant = 5, "saaf"
     lift = np.array(
         [[1, 0, 0, 0, 0], [0, 1, 1, 1, 0], [0, 0, 0, 0, 1]], np.float32
     )  # [3, 5] text axis -> code axes
@@ -63,20 +72,18 @@ class SpecificSpace:
     def __init__(self) -> None:
         self.prototypes = type("P", (), {"track_ids": TRACKS, "codes": np.eye(5)})()
         self.reference_codes = np.eye(5, dtype=np.float32)
+        self.scorer = Specific()
+        self.scorer.set_threshold(0.0)
 
     def encode(self, feats) -> np.ndarray:
         return np.asarray(feats, np.float32) @ self.lift
-
-    def decide(self, codes) -> Decision:
-        n = len(np.atleast_2d(codes))
-        return Decision("stub", 0.0, self.tau, np.full(n, -1.0), np.zeros(n, bool))
 
 
 def _field(tmp_path, surfaces: str = "tied") -> LanguageField:
     rng = np.random.default_rng(0)
     means = np.concatenate([c + 0.02 * rng.normal(size=(40, 3)) for c in CENTRES])
     feats = np.repeat(np.eye(5, dtype=np.float32), 40, axis=0)
-    return LanguageField(
+    return LanguageField.assemble(
         scene=fake_scene(tmp_path),
         gaussians=splats_at(means),
         features=torch.tensor(feats),
@@ -84,8 +91,7 @@ def _field(tmp_path, surfaces: str = "tied") -> LanguageField:
         encoder=Encoder(),
         labels={t: [{"text": x, "level": "specific"} for x in ts] for t, ts in LABELS.items()},
         background_tracks=(5, 6, 7, 8),
-        decision="scorer",
-        surfaces=surfaces,
+        config=QueryConfig(decision="scorer", surfaces=surfaces),
     )
 
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from saaf.errors import SaafError
-from saaf.query import Dialogue, clarification_question, mask_to_rle, rle_to_mask
+from saaf.query import Dialogue, QueryConfig, clarification_question, mask_to_rle, rle_to_mask
 from saaf.query.boxes import dominant_cluster, locate, robust_box
 from saaf.query.field import Candidate
 from test_query_fakes import CENTRES, fake_field, fake_gaussians
@@ -69,7 +69,7 @@ def test_query_specific_and_ambiguous(tmp_path):
     assert {c.track_id for c in amb.candidates} == {1, 2}
     assert amb.scores[1] == pytest.approx(1.0, abs=1e-5) and amb.scores[2] == pytest.approx(1.0, abs=1e-5)
     # The paper's reading (codes pointing along q) finds the same two, at cos 1/sqrt(2) each.
-    by_code = fake_field(tmp_path, candidate_source="codes").query("apple")
+    by_code = fake_field(tmp_path, config=QueryConfig(candidate_source="codes")).query("apple")
     assert {c.track_id for c in by_code.candidates} == {1, 2}
     assert by_code.scores[1] == pytest.approx(by_code.scores[2]) and by_code.scores[1] == pytest.approx(
         0.5**0.5, abs=1e-5

@@ -12,14 +12,39 @@ from typer.testing import CliRunner
 from saaf.app.cli import app as saaf_app
 from saaf.app.server import ServeConfig, _At, _scene_routes, create_app
 from saaf.errors import SaafError
+from saaf.query import QueryConfig
 from test_query_fakes import fake_field
+
+
+def _options(config) -> list[str]:
+    """The option of every field of a config dataclass, a flattened nested config's fields included."""
+    out = []
+    for f in dataclasses.fields(config):
+        if dataclasses.is_dataclass(
+            f.default_factory if f.default_factory is not dataclasses.MISSING else None
+        ):
+            out += _options(f.default_factory)
+        else:
+            out.append(f"--{f.name.replace('_', '-')}")
+    return out
 
 
 def test_help_lists_every_setting():
     res = CliRunner().invoke(saaf_app, ["serve", "--help"])
     assert res.exit_code == 0, res.output
-    for f in dataclasses.fields(ServeConfig):
-        assert f"--{f.name.replace('_', '-')}" in res.output, f.name
+    for option in _options(ServeConfig):
+        assert option in res.output, option
+
+
+@pytest.mark.parametrize("command", ["query", "chat", "serve", "view", "eval"])
+def test_every_query_command_takes_every_query_setting(command):
+    """QueryConfig is the one source of the query options: each command that queries a run lists every
+    one of its fields, under the field's own name, with the default written once (in QueryConfig)."""
+    res = CliRunner().invoke(saaf_app, [command, "--help"], env={"COLUMNS": "200"})
+    assert res.exit_code == 0, res.output
+    for option in _options(QueryConfig):
+        assert option in res.output, (command, option)
+    assert "(default: fused)" in res.output
 
 
 @pytest.mark.parametrize("option", ["--max-sessions", "--per-client", "--max-body", "--max-loaded"])

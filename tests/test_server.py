@@ -42,7 +42,7 @@ def base_url(tmp_path_factory):
     field.overlay(
         0, None
     )  # build/load the rasterizer before the clients' timeouts run (first use compiles it)
-    server, thread, port = serve(create_app(field, session_ttl=5.0))
+    server, thread, port = serve(create_app(field))
     yield f"http://127.0.0.1:{port}"
     server.should_exit = True
     thread.join(timeout=10)
@@ -244,7 +244,27 @@ def test_bad_settings_and_binding(tmp_path, monkeypatch):
         bind_socket("127.0.0.1", 70000)
 
 
-def test_sessions_expire(base_url):
-    sid = httpx.post(f"{base_url}/query", json={"text": "apple"}).json()["session_id"]
-    time.sleep(5.5)
-    assert httpx.post(f"{base_url}/clarify", json={"session_id": sid, "reply": "2"}).status_code == 404
+class _Clock:
+    """The server module's ``time`` with ``monotonic`` read from ``now`` (the rest is the real module)."""
+
+    def __init__(self) -> None:
+        self.now = 1000.0
+
+    def monotonic(self) -> float:
+        return self.now
+
+    def __getattr__(self, name: str):
+        return getattr(time, name)
+
+
+def test_sessions_expire(tmp_path, monkeypatch):
+    import saaf.app.server
+
+    clock = _Clock()
+    monkeypatch.setattr(saaf.app.server, "time", clock)
+    c = _app(tmp_path, session_ttl=5.0)
+    kept, dropped = (c.post("/query", json={"text": "apple"}).json()["session_id"] for _ in range(2))
+    clock.now += 4.9  # within the TTL: the session answers (and its use restarts its TTL)
+    assert c.post("/clarify", json={"session_id": kept, "reply": "2"}).status_code == 200
+    clock.now += 0.2  # 5.1 s after its last use: gone
+    assert c.post("/clarify", json={"session_id": dropped, "reply": "2"}).status_code == 404

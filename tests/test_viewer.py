@@ -8,7 +8,6 @@ from __future__ import annotations
 import os
 import re
 import shutil
-import signal
 import socket
 import subprocess
 import sys
@@ -211,9 +210,24 @@ def _click(d, text: str, contains: bool = False, role: str = "button") -> None:
     WebDriverWait(d, WAIT_S, poll_frequency=0.5).until(ec.element_to_be_clickable(where)).click()
 
 
-def _send(d, text: str) -> None:
+def _until(what, timeout: float = WAIT_S) -> None:
+    """Wait until ``what()`` holds (server-side state the browser's actions reach over the websocket)."""
+    done = threading.Event()
+    deadline = time.monotonic() + timeout
+    while not what():
+        assert time.monotonic() < deadline, "condition not reached"
+        done.wait(0.1)
+
+
+def _typed(viewer, handle: str, text: str) -> bool:
+    """Whether the text box ``handle`` of some session holds ``text`` on the server."""
+    return any(getattr(s, handle, None) is not None and getattr(s, handle).value == text
+               for s in list(viewer.sessions.values()))  # fmt: skip
+
+
+def _send(d, viewer, text: str) -> None:
     _type(d, "query or reply", text)
-    time.sleep(0.5)  # the input's value reaches the server before the click does
+    _until(lambda: _typed(viewer, "text", text))  # the click must not overtake the input's value
     _click(d, "Send")
 
 
@@ -245,7 +259,7 @@ def expected(small_run):
 
     run = Run.open(small_run)
     lf = LanguageField.load(run)
-    view = lf.scene.split(8)[1][0]
+    view = lf.scene.split()[1][0]  # the run's split, as the viewer's start view
     mapping = track_to_gt(lf.scene, TrackSet.load(run.stage_dir("tracks")))
     gt = {i.label: i for i in lf.scene.instances}
     d = Dialogue(lf, view=view)
@@ -263,52 +277,41 @@ def expected(small_run):
 
 
 @pytest.fixture(scope="module")
-def served(small_run):
-    """``saaf view RUN --port 0`` as a user starts it; yields its URL."""
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1"}
-    env.pop("SAAF_TOKEN", None)
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "saaf.app.cli", "view", str(small_run), "--port", "0"],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
-    )  # fmt: skip
-    lines: list[str] = []
-
-    def read() -> None:
-        for line in proc.stdout:
-            lines.append(line)
-
-    threading.Thread(target=read, daemon=True).start()
-    t0 = time.monotonic()
-    url = None
-    while url is None and time.monotonic() - t0 < 180 and proc.poll() is None:
-        url = next((m.group(1) for ln in lines if (m := re.search(r"saaf view: (http\S+)", ln))), None)
-        time.sleep(0.2)
+def served(small_run, monkeypatch_module):
+    """The viewer ``saaf view RUN --port 0`` starts, in this process so that the tests can wait on its
+    state; yields it."""
+    monkeypatch_module.delenv("SAAF_TOKEN", raising=False)
+    viewer = Viewer(small_run, ViewerConfig(port=0))
+    viewer.start()
     try:
-        assert url, "saaf view printed no address:\n" + "".join(lines)
-        yield url
+        yield viewer
     finally:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+        viewer.stop()
+
+
+@pytest.fixture(scope="module")
+def monkeypatch_module():
+    with pytest.MonkeyPatch.context() as mp:
+        yield mp
 
 
 def test_view_asks_and_narrows_in_the_browser(browser, served, expected, tmp_path):
     d = browser
-    d.get(served)
-    _wait(d, lambda b: "ready ·" in b)
-    assert f"view {expected['view']}" in _body(d)
+    d.get(served.url())
+    page = _wait(d, lambda b: "ready ·" in b)
+    assert f"view {expected['view']}" in page
+    # "ready" comes after the text encoder's first call, and names the decision actually applied.
+    assert served.field is not None and "decision fused" in page and "threshold 0.000" in page
 
-    _send(d, "apple")
+    _send(d, served, "apple")
     page = _wait(d, lambda b: "which one" in b)
+    assert "> threshold 0.000, " in page  # the fused score against the fused decision's own cut
     shown = {int(t) for t in re.findall(r"\d+\. [^\n]+ \(track (\d+)\)", page)}
     assert shown == expected["candidates"]
     assert shown & expected["green_tracks"] and shown & expected["red_tracks"]  # both apples offered
     assert "green apple" in page and "red apple" in page
 
-    _send(d, "the green one")
+    _send(d, served, "the green one")
     page = _wait(d, lambda b: "box min" in b)
     track = int(re.search(r"track (\d+) · [^\n]* · ambiguity", page).group(1))
     assert track == expected["track"] and track in expected["green_tracks"]
@@ -320,7 +323,8 @@ def test_view_asks_and_narrows_in_the_browser(browser, served, expected, tmp_pat
     assert "you: apple" in page and "you: the green one" in page
     assert "Here is a green apple." in page
 
-    time.sleep(3)  # let the highlight and the box reach the 3-D view
+    # The highlight and the box are in the 3-D scene of the session (server side) before the screenshot.
+    _until(lambda: any(len(s.selection) >= 3 for s in list(served.sessions.values())))
     shot = tmp_path / "viewer.png"
     d.save_screenshot(str(shot))
     print(f"viewer screenshot: {shot}")
@@ -346,11 +350,11 @@ def test_view_token_gate_and_missing_field_error(browser, small_run, tmp_path):
         page = _wait(d, lambda b: "needs the token" in b)
         assert "saaf view ·" not in page and "Instances" not in page  # nothing of the run before the token
         _type(d, "token", "wrong")
-        time.sleep(0.5)
+        _until(lambda: _typed(viewer, "gate_text", "wrong"))
         _click(d, "Unlock")
         _wait(d, lambda b: "wrong token" in b)
         _type(d, "token", "s3cret-token")
-        time.sleep(0.5)
+        _until(lambda: _typed(viewer, "gate_text", "s3cret-token"))
         _click(d, "Unlock")
         page = _wait(d, lambda b: "queries unavailable" in b)
         assert "error:" in page and "field" in page

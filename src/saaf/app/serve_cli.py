@@ -32,13 +32,13 @@ def serve(
 
     from saaf.app.server import RunCache, bind_socket, resolve_token, serve_runs
     from saaf.app.server import serve as serve_one
-    from saaf.query.cli import _load, _simulated_note
+    from saaf.query.cli import simulated_note
 
     # Every option is checked, and the port bound, before anything is loaded or printed.
     check_config(config)
     config = dataclasses.replace(config, token=resolve_token(config.host, config.token))
     if run.is_dir() and not (run / "run.json").exists():  # a folder of runs
-        runs = RunCache(run, max_loaded=config.max_loaded, field=config.field, autoencoder=config.autoencoder)
+        runs = RunCache(run, max_loaded=config.max_loaded, query=config.query)
         sock = bind_socket(config.host, config.port)
         typer.echo(
             f"serving {len(runs.runs())} runs under {run} (at most {config.max_loaded} loaded)", err=True
@@ -46,8 +46,8 @@ def serve(
         serve_runs(runs, config, sock=sock)
         return
     sock = bind_socket(config.host, config.port)
-    lf = _load(run, config.field, config.autoencoder)
-    _simulated_note(lf)
+    lf = config.query.setup(run)
+    simulated_note(lf)
     serve_one(lf, config, sock=sock)
 
 

@@ -5,9 +5,11 @@ Kept apart from the server so that reading the command line does not import Fast
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
+from saaf.app.config_cli import Flat
 from saaf.errors import SaafError
+from saaf.query.config import QueryConfig
 
 
 @dataclass(frozen=True)
@@ -19,10 +21,8 @@ class ServeConfig:
     """TCP port to listen on."""
     host: str = "127.0.0.1"
     """Interface to bind (0.0.0.0 for all; beyond loopback a token is required)."""
-    field: str = "field"
-    """Run sub-folder of the language field."""
-    autoencoder: str = "autoencoder"
-    """Run sub-folder of the feature space."""
+    query: Flat[QueryConfig] = field(default_factory=QueryConfig)
+    """How the runs are queried (field, autoencoder, decision, retrieval)."""
     session_ttl: float = 600.0
     """Seconds an unused dialogue session is kept."""
     token: str | None = None

@@ -43,6 +43,7 @@ from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, field_valida
 from saaf.app.serve_config import ServeConfig, check_config
 from saaf.errors import SaafError
 from saaf.pipeline import Run
+from saaf.query.config import QueryConfig
 from saaf.query.dialogue import Dialogue, Turn
 from saaf.query.field import LanguageField
 
@@ -598,8 +599,7 @@ class RunCache:
         self,
         root: str | pathlib.Path,
         max_loaded: int = 2,
-        field: str = "field",
-        autoencoder: str = "autoencoder",
+        query: QueryConfig | None = None,
         loader: Callable[[pathlib.Path], LanguageField] | None = None,
         rescan_seconds: float = 2.0,
     ) -> None:
@@ -610,8 +610,9 @@ class RunCache:
         if not self.root.is_dir():
             raise SaafError(self.root, "folder not found")
         self.max_loaded = max_loaded
-        self.field_name = field
-        self._loader = loader or (lambda p: LanguageField.load(p, field=field, autoencoder=autoencoder))
+        query = query or QueryConfig()
+        self.field_name = field = query.field
+        self._loader = loader or query.setup
         self._items: OrderedDict[str, _Loaded] = OrderedDict()
         self._pinned: weakref.WeakValueDictionary[str, LanguageField] = weakref.WeakValueDictionary()
         # One lock per field object, kept as long as the field lives (a reused field keeps its lock).

@@ -20,7 +20,7 @@ import secrets
 import socket
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -29,6 +29,7 @@ import typer
 
 from saaf.app.config_cli import Flat, RunArg, add_command
 from saaf.errors import SaafError
+from saaf.query.config import QueryConfig
 
 log = logging.getLogger("saaf.viewer")
 
@@ -47,8 +48,7 @@ class ViewerConfig:
         token: The secret a browser must type before it sees anything (default: $SAAF_TOKEN); required
             beyond loopback.
         view: The camera the page opens in (default: the first held-out view).
-        field: Run sub-folder of the language field.
-        autoencoder: Run sub-folder of the feature space.
+        query: How the run is queried (field, autoencoder, decision, retrieval).
         thumb: Side of the thumbnail crops in pixels.
     """
 
@@ -56,8 +56,7 @@ class ViewerConfig:
     host: str = "127.0.0.1"
     token: str | None = None
     view: int | None = None
-    field: str = "field"
-    autoencoder: str = "autoencoder"
+    query: Flat[QueryConfig] = field(default_factory=QueryConfig)
     thumb: int = 96
 
     def __post_init__(self) -> None:
@@ -204,11 +203,11 @@ class Viewer:
         self.cfg = cfg or ViewerConfig()
         self.token = required_token(self.cfg.host, self.cfg.token)
         self.run = Run.open(run)
-        self.scene = self.run.load_scene()
+        self.scene = self.run.scene()
         n = len(self.scene.frames)
         if self.cfg.view is not None and self.cfg.view >= n:
             raise SaafError("--view", f"view {self.cfg.view} out of range; the scene has views 0..{n - 1}")
-        held_out = self.scene.split(8)[1]
+        held_out = self.scene.split()[1]  # the run's own split (its test_every, or its split files)
         self.start_view = self.cfg.view if self.cfg.view is not None else (held_out[0] if held_out else 0)
         self.cameras = [f.camera for f in self.scene.frames]
         self.up = up_direction(self.cameras)
@@ -237,8 +236,8 @@ class Viewer:
         missing part becomes a message in the page, not a refusal to start."""
         from PIL import Image
 
+        from saaf.calibration.labels import most_specific_label
         from saaf.labels import labels_by_track, read_labels
-        from saaf.query.field import most_specific_label
         from saaf.splat import Gaussians
         from saaf.tracks import TrackSet
 
@@ -272,12 +271,12 @@ class Viewer:
                 self.thumbs[t.id] = thumbnail(img, mask, self.cfg.thumb)
 
     def _load_field(self) -> None:
-        from saaf.query.field import LanguageField
-
         t0 = time.perf_counter()
         try:
-            lf = LanguageField.load(self.run, field=self.cfg.field, autoencoder=self.cfg.autoencoder)
-            lf.label_bank  # noqa: B018 - built now, not on the first query a user waits for
+            lf = self.cfg.query.setup(self.run)
+            # The text encoder's first call loads its weights (~24 s for CLIP on 2 CPUs): made now, so that
+            # "ready" means a query is answered at once.
+            lf.encode(lf.names[int(lf.track_ids[0])] if len(lf.track_ids) else "object")
             self.field = lf
             self.labels.update({int(t): lf.names[int(t)] for t in lf.track_ids})
             log.info("language field loaded in %.1f s", time.perf_counter() - t0)
@@ -488,7 +487,7 @@ class Session:
         )
         self.status_md.content = (
             f"ready · {len(lf.features)} Gaussians · {len(lf.track_ids)} instances · "
-            f"scorer {lf.space.scorer.name}, threshold {lf.space.threshold:.3f}{note}"
+            f"decision {lf.decision.rule} ({lf.decision.name}, threshold {lf.decision.cut:.3f}){note}"
         )
         self.send.disabled = False
         self.space_plot.figure = self._space_figure()
@@ -598,7 +597,8 @@ class Session:
                 self._draw_box(f"/selection/candidate_{k}", r.box, (255, 170, 0), f"{k}. {cand.label}")
         self.result = None
         self.result_md.content = (
-            f"ambiguous (score {turn.result.score:.3f} > threshold {self.v.field.space.threshold:.3f}): "
+            f"ambiguous (score {turn.result.score:.3f} > threshold {turn.result.threshold:.3f}, "
+            f"{turn.result.scorer}): "
             "pick a candidate or type a reply"
         )
         self.view_img.image = self._view_image(None)
@@ -653,7 +653,7 @@ class Session:
         self.result_md.content = "\n".join(
             [
                 f"**track {res.track_id}** · {v.labels.get(res.track_id, res.text)} · "
-                f"ambiguity {res.score:.3f} (threshold {v.field.space.threshold:.3f})",
+                f"ambiguity {res.score:.3f} (threshold {res.threshold:.3f}, {res.scorer})",
                 "",
                 f"- box min {_fmt_vec(lo)} m",
                 f"- box max {_fmt_vec(hi)} m",
@@ -684,7 +684,10 @@ class Session:
                 marker_color=["#e07b00" if a else "#2a7ab9" for _, _, a in shown],
             )
         if lf is not None:
-            fig.add_hline(y=lf.space.threshold, line_dash="dash", annotation_text="calibrated threshold")
+            # The cut of the decision the scores were made by (0 for the fused score, not the scorer's).
+            fig.add_hline(
+                y=lf.decision.cut, line_dash="dash", annotation_text=f"threshold ({lf.decision.name})"
+            )
         fig.update_layout(
             title="ambiguity score (orange: ambiguous)", margin=dict(l=30, r=10, t=40, b=60),
             showlegend=False, height=300,
@@ -728,7 +731,13 @@ def serve_viewer(run: str | Path, cfg: ViewerConfig) -> None:
     typer.echo(f"saaf view: {viewer.url()}  (Ctrl-C stops)", err=False)
     if viewer.token is not None:
         typer.echo("note: browsers must type the token before they see the run", err=True)
+    for problem in (viewer.splat_error, viewer.track_error):  # the page says it too; so does the terminal
+        if problem:
+            typer.echo(f"warning: {problem}", err=True)
     try:
+        viewer.ready.wait()
+        if viewer.field_error:
+            typer.echo(f"warning: queries are off: {viewer.field_error}", err=True)
         while True:
             time.sleep(3600)
     finally:

@@ -2,8 +2,9 @@
 
 ``Space.load(RUN/autoencoder)`` restores what ``run_autoencoder`` wrote (docs/DESIGN.md §5):
 ``model.pt``, ``prototypes.npz``, ``history.json`` and the calibration stage's ``calibration.json``.
-:meth:`Space.decide` is the one place a query code is scored: it returns a :class:`Decision` (the active
-scorer, its threshold, tau, and per code the score and the verdict) that query results carry.
+:meth:`Space.ambiguity` scores query codes under the active scorer; the decision on them (the scorer's
+threshold, or the scorer fused with the label bank's witness) is saaf.calibration.decision.Decision, the
+one place that decides.
 """
 
 from __future__ import annotations
@@ -30,37 +31,6 @@ class Prototypes:
     track_ids: np.ndarray
     codes: np.ndarray
     mean_codes: np.ndarray
-
-
-@dataclass(frozen=True)
-class Decision:
-    """The calibrated decision on query codes ``[N, d]``, made once by :meth:`Space.decide`.
-
-    scorer:    name of the active ambiguity scorer (saaf.autoencoder.scorers.SCORERS).
-    threshold: its threshold; a code is ambiguous when ``score > threshold``.
-    tau:       the retrieval threshold on ``cos(code, feature)`` for pixels and Gaussians.
-    score:     ``[N]`` float64 ambiguity scores (higher = more ambiguous).
-    ambiguous: ``[N]`` bool verdicts, ``score > threshold``.
-    """
-
-    scorer: str
-    threshold: float
-    tau: float
-    score: np.ndarray = field(repr=False)
-    ambiguous: np.ndarray = field(repr=False)
-
-    def __len__(self) -> int:
-        return len(self.score)
-
-    def at(self, i: int) -> dict[str, Any]:
-        """The decision on code ``i`` as JSON-ready scalars: scorer, threshold, tau, score, ambiguous."""
-        return {
-            "scorer": self.scorer,
-            "threshold": float(self.threshold),
-            "tau": float(self.tau),
-            "score": float(self.score[i]),
-            "ambiguous": bool(self.ambiguous[i]),
-        }
 
 
 @dataclass
@@ -194,19 +164,10 @@ class Space:
         """Cosine of codes ``[N, d]`` to every instance prototype -> ``[N, T]`` (columns: track_ids)."""
         return prototype_cosines(codes, self.reference_codes)
 
-    def decide(self, codes: Any) -> Decision:
-        """Score codes ``[N, d]`` (or one code ``[d]``) once under the active scorer and its threshold."""
-        score = np.asarray(self.scorer.score(codes), np.float64)
-        threshold = self.threshold
-        return Decision(self.scorer.name, threshold, self.tau, score, score > threshold)
-
     def ambiguity(self, codes: Any) -> np.ndarray:
-        """Ambiguity score ``[N]`` of codes ``[N, d]`` under the active scorer (higher = more ambiguous)."""
-        return self.decide(codes).score
-
-    def is_ambiguous(self, codes: Any) -> np.ndarray:
-        """``[N] bool`` at the calibrated (or hand-set) threshold of the active scorer."""
-        return self.decide(codes).ambiguous
+        """Ambiguity score ``[N]`` float64 of codes ``[N, d]`` (or one code ``[d]``) under the active
+        scorer (higher = more ambiguous); saaf.calibration.decision.Decision decides on it."""
+        return np.asarray(self.scorer.score(codes), np.float64)
 
     def save(self, out_dir: str | Path, history: dict[str, Any] | None = None) -> None:
         """The model (model.pt, prototypes.npz, history.json) and its calibration.json, in one folder."""
@@ -219,14 +180,19 @@ class Space:
         write_json(Path(out_dir) / "calibration.json", cal)
 
     @classmethod
-    def load(cls, path: str | Path) -> Space:
+    def load(cls, path: str | Path, calibration: str | Path | None = None) -> Space:
         """Load ``RUN/autoencoder`` or another run_autoencoder folder (``autoencoder_langsplat``), with the
-        calibration of its calibration stage (``RUN/calibration``, ``RUN/calibration_langsplat``) or, in
-        a folder written by ``save``, its own."""
+        calibration of the folder ``calibration`` when given, else of its calibration stage
+        (``RUN/calibration``, ``RUN/calibration_langsplat``) or, in a folder written by ``save``, its own."""
         path = Path(path)
         trained = TrainedModel.load(path)
         own = path / "calibration.json"
-        cal_path = own if own.is_file() else path.parent / calibration_stage(path.name) / "calibration.json"
+        if calibration is not None:
+            cal_path = Path(calibration) / "calibration.json"
+        elif own.is_file():
+            cal_path = own
+        else:
+            cal_path = path.parent / calibration_stage(path.name) / "calibration.json"
         if not cal_path.is_file():
             raise SaafError(cal_path, "the space is not calibrated; run 'saaf calibration RUN' first")
         space = cls(trained, read_json(cal_path))

@@ -47,8 +47,9 @@ def run_ablation(
 ) -> list[dict[str, Any]]:
     """Train every cell (best_frame, labels) of the grid, or of ``cells``, when needed, and score its
     retrieval on the evaluation views; one row per cell."""
+    from dataclasses import replace
+
     from saaf.autoencoder.calibrate import auroc
-    from saaf.query import LanguageField
 
     scene = run.scene()
     queries = eval_queries(scene, cfg)
@@ -60,7 +61,7 @@ def run_ablation(
         field_changes = {"targets": "best-frame" if best_frame else "per-frame"}
         if field_name != "field":  # the SaaF cell is the run's own field: scored, never retrained here
             bl.train_space_and_field(run, space_name, field_name, {"labels": labels}, field_changes)
-        lf = LanguageField.load(run, field=field_name, autoencoder=space_name)
+        lf = replace(cfg.query, field=field_name, autoencoder=space_name, calibration=None).setup(run)
         try:
             answers, _, q_codes = answer_queries(lf, queries)
             amb = auroc(np.asarray([a.score for a in answers]), np.asarray([q.ambiguous for q in queries]))

@@ -21,7 +21,7 @@ import numpy as np
 from tqdm import tqdm
 
 from saaf.arrays import box_iou, l2_normalise
-from saaf.autoencoder.calibrate import auroc
+from saaf.autoencoder.calibrate import auroc, calibration_stage
 from saaf.eval import baselines as bl
 from saaf.eval.metrics import accuracy, box_center, mean
 from saaf.eval.protocol import (
@@ -68,7 +68,6 @@ def _timed(fn, repeats: int) -> tuple[Any, float]:
 
 def evaluate(run: Run, cfg: EvalConfig, progress: bool = True) -> tuple[dict[str, Any], list[ViewData]]:
     """Score SaaF (and the baselines) on ``run``. Returns (metrics, per-view data for the report)."""
-    from saaf.query import LanguageField
     from saaf.tracks import TrackSet
 
     cfg.validate()
@@ -78,7 +77,7 @@ def evaluate(run: Run, cfg: EvalConfig, progress: bool = True) -> tuple[dict[str
     views = select_views(scene, cfg.views)
     specific = specific_indices(queries)
 
-    lf = LanguageField.load(run)
+    lf = cfg.query.setup(run)
     space = lf.space
     # The answers as the query API gives them: one decision per query (score, threshold, reason) and the
     # code each retrieves with; every SaaF figure below reads them.
@@ -272,14 +271,14 @@ def _latency(run: Run, scene, view, queries, specific, lf, ls, cfg) -> dict[str,
     text = queries[specific[0] if specific else 0].text
     r = cfg.latency_repeats
     space = lf.space
-    saaf_render = bl.FieldRenderer(run, "field")
+    saaf_render = bl.FieldRenderer(run, cfg.query.field)
     feat, t_text = _timed(lambda: np.asarray(lf.encoder.encode_texts([text]), np.float32), r)
     (codes, _), t_render = _timed(lambda: saaf_render.render(cam), r)
     q, t_comp = _timed(lambda: np.asarray(space.encode(feat))[0], r)
     e = codes.reshape(-1, codes.shape[-1])
 
     def saaf_score() -> np.ndarray:
-        space.decide(q[None])  # the ambiguity decision is part of every SaaF answer
+        lf.decision.decide(space.ambiguity(q[None]))  # the ambiguity decision is part of every SaaF answer
         return (l2_normalise(e) @ l2_normalise(q)) > space.tau
 
     _, t_score = _timed(saaf_score, r)
@@ -316,7 +315,9 @@ def run_eval(run: Run, cfg: EvalConfig) -> StageResult:
     from saaf.eval.report import write_report
 
     cfg.validate()
-    upstream = ["scene", "splat", "tracks", "labels", "features", "autoencoder", "calibration", "field"]
+    q = cfg.query
+    calibration = q.calibration or calibration_stage(q.autoencoder)
+    upstream = ["scene", "splat", "tracks", "labels", "features", q.autoencoder, calibration, q.field]
     config = dataclasses.asdict(cfg)
     if cfg.queries:
         qpath = Path(cfg.queries).resolve()

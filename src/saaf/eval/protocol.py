@@ -16,15 +16,17 @@ instances (:func:`track_to_gt`).
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
+import tyro
 
 from saaf.errors import SaafError
 from saaf.eval.metrics import mask_iou, mean
 from saaf.io import read_json
+from saaf.query.config import QueryConfig
 from saaf.scene.scene import Query
 from saaf.scene.truth import majority_map, object_ids
 
@@ -46,6 +48,7 @@ class EvalConfig:
         examples: views per query shown with masks in the report.
         latency_repeats: timed repetitions per latency figure (the median is reported).
         min_visible: ground-truth pixels a query's objects need in a view for that view to be scored.
+        query: How SaaF is queried (field, autoencoder, decision, retrieval): the query API's settings.
     """
 
     views: str = "test"
@@ -55,6 +58,7 @@ class EvalConfig:
     examples: int = 2
     latency_repeats: int = 5
     min_visible: int = 20
+    query: Annotated[QueryConfig, tyro.conf.arg(name="")] = field(default_factory=QueryConfig)
 
     def validate(self) -> None:
         if self.views not in VIEWS:

@@ -190,7 +190,7 @@ class Dialogue:
         ids = [c.track_id for c in candidates]
         # Text space: the reply against each candidate's own labels (e.g. "green" vs "green apple").
         total = np.array([float(np.max(f.label_features(t) @ feat)) for t in ids], np.float32)
-        if f.candidate_source == "codes":
+        if f.config.candidate_source == "codes":
             # The paper's reading adds the code space: the reply combined with the pending query (each unit
             # length, so neither dominates) against the candidates' prototypes.
             r = np.asarray(f.space.encode(feat[None]), np.float32)[0] if code is None else code

@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import time
-from collections import OrderedDict
-from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -12,24 +10,17 @@ from typing import Any
 import numpy as np
 import torch
 
+from saaf.calibration.decision import Decision, bank_inputs, calibrate_decision
+from saaf.calibration.labels import LabelBank
 from saaf.errors import SaafError
 from saaf.features import read_text_features
 from saaf.io import read_torch
-from saaf.labels import LEVELS, labels_by_track, read_labels
+from saaf.labels import labels_by_track, read_labels
 from saaf.pipeline import Run
-from saaf.query.ambiguity import DECISIONS, CodeWitness, fused_score
-from saaf.query.boxes import cosine_to, default_voxel, locate_union
-from saaf.query.candidates import LabelBank
-
-
-@dataclass
-class Candidate:
-    """An instance a query may mean: its track id, its most specific label, and its score (the best cosine
-    of the query to one of its labels, or cos(q, its prototype) when scored by codes)."""
-
-    track_id: int
-    label: str
-    score: float
+from saaf.query.config import QueryConfig
+from saaf.query.decide import Candidate, Decider
+from saaf.query.locate import Locator
+from saaf.query.render import FieldRender, SplatRGB
 
 
 @dataclass
@@ -38,10 +29,10 @@ class QueryResult:
 
     ambiguous: the decision: the verdict ``score > threshold``, overruled as ``reason`` says.
     score, threshold, scorer: the ambiguity score of the query, its threshold and the scorer's name, so
-               that readers never score the query again. With ``LanguageField.decision="fused"`` (default)
-               and the query's text: the space's scorer fused with the label bank's witness
-               (saaf.query.ambiguity; threshold 0, scorer "<space scorer>+labels"); otherwise the space's
-               scorer alone (saaf.autoencoder.Space.decide: its score and calibrated threshold).
+               that readers never score the query again: the calibrated Decision's verdict
+               (saaf.calibration.decision). With QueryConfig.decision "fused" (default) and the query's
+               text: the space's scorer fused with the label bank's witness (threshold 0, scorer
+               "<space scorer>+labels"); otherwise the space's scorer alone (its calibrated threshold).
     reason:    why ``ambiguous`` is what it is: "scorer" (the score's verdict stands), "one candidate" (the
                scorer said ambiguous but the labels offer a single object: nothing to ask about),
                "surfaces" (every candidate is a background surface: answered with them), "instance"
@@ -52,7 +43,7 @@ class QueryResult:
     box:       [2, 3] world min / max corner, centroid [3] world; None when ambiguous or nothing matched.
     code:      [d] the query's code; ``retrieval_code`` [d] the code the mask and Gaussians were selected
                with: the target's prototype code for a specific answer about an object whose candidates
-               came from the labels (``LanguageField.retrieve_with="target"``), else the query's code;
+               came from the labels (QueryConfig.retrieve_with "target"), else the query's code;
                ``retrieval_codes`` [k, d] every code the mask and Gaussians are the union over (k > 1 only
                for a surface: the prototypes of the background tracks tied with the target on its best
                label, e.g. each wall; LabelBank.tied_surfaces).
@@ -136,286 +127,203 @@ def rle_to_mask(rle: dict[str, Any]) -> np.ndarray:
     return np.repeat(values, rle["counts"]).reshape(h, w)
 
 
-RETRIEVE_WITH = ("target", "query")
-# A specific answer about a background surface is the union over: "tied", the background tracks tied with
-# the target on its best label (LabelBank.tied_surfaces); "candidates", every candidate when all are
-# surfaces (the rule before, which also took the table and floor within the margin of "the walls").
-SURFACES = ("tied", "candidates")
-
-
 class LanguageField:
-    """A trained language field with everything a query needs: the frozen Gaussians and their features, the
-    feature space (encoder, prototypes, ambiguity scorer, tau), the text encoder and the track labels.
+    """The query model of a trained run: a phrase in, its decision, candidates, mask, Gaussians and box out.
 
-    Build it with :meth:`load`; the constructor takes the parts so that tests can hand in their own.
-    Thresholds are the space's, decided once at calibration (``space.decide``, ``space.tau``).
-
-    ``retrieve_with`` "target" (default) selects a specific answer's pixels and Gaussians with the code of
-    the instance the query's labels point at (its prototype) when that is an object; "query" with the
-    query's own code, as the paper does. Measured on the scene suite's held-out paraphrases (fast preset,
-    12 background-as-0 scenes): a paraphrase's code often sits between two instances or below tau (the
-    text encoder places "the cup in fire-engine red" 0.54 from the red mug's prototype), while the label
-    bank names the right instance for 101 of 106 specific paraphrases vs 95 of 106 for the code's nearest
-    prototype; benchmarks/suite_bench.py has the mIoU before and after. ``ask_one`` True keeps the
-    scorer's verdict when the labels offer a single object (the paper's test alone); by default such a
-    query is answered with that object. ``decision`` "fused" (default) decides ambiguity with the space's
-    scorer and the label bank's witness together (saaf.query.ambiguity says why); "scorer" with the space's
-    scorer alone, the paper's test. ``surfaces`` "tied" (default) answers a specific query about a
-    background surface with every background track tied with the target on its best label (one wall per
-    track, each labelled alike), "candidates" with every candidate when all are surfaces (the rule before).
+    It holds three parts: ``render`` (saaf.query.render.FieldRender: the field's feature maps), ``decide``
+    (saaf.query.decide.Decider: the text's code, its candidates and the calibrated decision) and ``locate``
+    (saaf.query.locate.Locator: masks, Gaussians, 3D box and centroid). Build it with
+    :meth:`load` (or ``QueryConfig.setup(run)``): every threshold is read from the run's calibration, none
+    computed; :meth:`assemble` builds one from parts in memory (tests, benchmarks).
     """
 
     def __init__(
-        self,
+        self, render: FieldRender, decide: Decider, locate: Locator, run_path: Path | None = None
+    ) -> None:
+        self.render = render
+        self.decide = decide
+        self.locate = locate
+        self.run_path = run_path
+
+    # ---- the parts' state, as readers (server, viewer, eval, dialogue) name it ---------------------------
+    @property
+    def config(self) -> QueryConfig:
+        return self.decide.config
+
+    @property
+    def decision(self) -> Decision:
+        """The calibrated ambiguity decision every query is decided by."""
+        return self.decide.decision
+
+    @property
+    def scene(self) -> Any:
+        return self.render.scene
+
+    @property
+    def gaussians(self) -> dict[str, torch.Tensor]:
+        return self.render.gaussians
+
+    @property
+    def features(self) -> torch.Tensor:
+        return self.render.features
+
+    @property
+    def space(self) -> Any:
+        return self.decide.space
+
+    @property
+    def encoder(self) -> Any:
+        return self.decide.encoder
+
+    @property
+    def labels(self) -> dict[int, list[dict[str, str]]]:
+        return self.decide.labels
+
+    @property
+    def names(self) -> dict[int, str]:
+        return self.decide.names
+
+    @property
+    def track_ids(self) -> np.ndarray:
+        return self.decide.track_ids
+
+    @property
+    def prototypes(self) -> np.ndarray:
+        return self.decide.prototypes
+
+    @property
+    def label_bank(self) -> LabelBank:
+        return self.decide.bank
+
+    @property
+    def background_tracks(self) -> frozenset[int]:
+        return self.decide.background
+
+    @property
+    def tau(self) -> float:
+        """The retrieval threshold: the calibrated one (calibration.json), never a copy."""
+        return self.locate.tau
+
+    # ---- building -----------------------------------------------------------------------------------
+    @classmethod
+    def assemble(
+        cls,
         scene: Any,
         gaussians: dict[str, torch.Tensor],
         features: torch.Tensor,
         space: Any,
         encoder: Any,
         labels: dict[int, list[dict[str, str]]],
-        run_path: Path | None = None,
-        rgb_renderer: Any = None,
-        cache_size: int = 32,
-        max_candidates: int = 5,
-        candidate_ratio: float = 0.5,
+        config: QueryConfig | None = None,
+        decision: Decision | None = None,
         text_bank: dict[str, np.ndarray] | None = None,
-        candidate_source: str = "labels",
-        background_tracks: Iterable[int] = (),
-        retrieve_with: str = "target",
-        ask_one: bool = False,
-        decision: str = "fused",
-        surfaces: str = "tied",
-    ) -> None:
-        if candidate_source not in ("labels", "codes"):
-            raise SaafError("candidate_source", f"{candidate_source!r}: choose 'labels' or 'codes'")
-        if retrieve_with not in RETRIEVE_WITH:
-            raise SaafError("retrieve_with", f"{retrieve_with!r}: choose one of {', '.join(RETRIEVE_WITH)}")
-        if decision not in DECISIONS:
-            raise SaafError("decision", f"{decision!r}: choose one of {', '.join(DECISIONS)}")
-        if surfaces not in SURFACES:
-            raise SaafError("surfaces", f"{surfaces!r}: choose one of {', '.join(SURFACES)}")
-        self.decision = decision
-        self.surfaces = surfaces
-        self._code_witness: CodeWitness | None = None
-        self.scene = scene
-        self.gaussians = gaussians
-        self.features = features.detach().float()
-        self.space = space
-        self.encoder = encoder
-        self.labels = labels
-        self.retrieve_with = retrieve_with
-        self.ask_one = ask_one
-        self.run_path = run_path
-        self._rgb_renderer = rgb_renderer
-        self.track_ids = np.asarray(space.prototypes.track_ids, np.int64)
-        # The codes the space's own scorers compare against (best-frame or mean prototypes).
-        self.prototypes = np.asarray(space.reference_codes, np.float32)
-        self.names = {int(t): most_specific_label(labels.get(int(t), []), int(t)) for t in self.track_ids}
-        self._np_feats = self.features.numpy()
-        self._np_means = gaussians["means"].numpy()
-        self._np_opac = gaussians["opacities"].numpy()
-        self.voxel = default_voxel(self._np_means)
-        self._cache: OrderedDict[int, tuple[np.ndarray, np.ndarray]] = OrderedDict()
-        self._cache_size = cache_size
-        self.max_candidates = max_candidates
-        self.candidate_ratio = candidate_ratio
-        self._text_bank = dict(text_bank or {})
-        self.candidate_source = candidate_source
-        self._label_bank: LabelBank | None = None
-        # labels.json "kind" per instance (absent = object): no background track is an object's candidate.
-        self.background_tracks = frozenset(int(t) for t in background_tracks)
-
-    @property
-    def tau(self) -> float:
-        """The retrieval threshold: the space's calibrated one (calibration.json), never a copy."""
-        return float(self.space.tau)
-
-    def label_texts(self, track_id: int) -> list[str]:
-        """The label texts of ``track_id`` (its name when it has none), each encoded into the text bank
-        (features/text.npz, else encoded once)."""
-        texts = [lab["text"] for lab in self.labels.get(int(track_id), []) if lab.get("text")]
-        texts = texts or [self.names[int(track_id)]]
-        missing = [t for t in texts if t not in self._text_bank]
-        if missing:
-            feats = np.asarray(self.encoder.encode_texts(missing), np.float32)
-            self._text_bank.update(zip(missing, feats, strict=True))
-        return texts
-
-    def label_features(self, track_id: int) -> np.ndarray:
-        """[L, D] encoder features of the labels of ``track_id``."""
-        return np.stack([self._text_bank[t] for t in self.label_texts(track_id)])
-
-    @property
-    def label_bank(self) -> LabelBank:
-        """Every track's label features with the calibrated candidate margin (built on first use)."""
-        if self._label_bank is None:
-            texts_of = {int(t): self.label_texts(int(t)) for t in self.track_ids}
-            self._label_bank = LabelBank.build(
-                self.track_ids, texts_of, self._text_bank, background=self.background_tracks
-            )
-        return self._label_bank
-
-    @property
-    def code_witness(self) -> CodeWitness:
-        """The space's scorer measured on the label bank's texts (its spread, for the fused decision)."""
-        if self._code_witness is None:
-            bank = self.label_bank
-            _, first = np.unique(bank.texts, return_index=True)
-            self._code_witness = CodeWitness.of(self.space, bank.feats[np.sort(first)])
-        return self._code_witness
+        background_tracks: Any = (),
+        rgb_renderer: Any = None,
+        run_path: Path | None = None,
+    ) -> LanguageField:
+        """A query model from parts in memory. Without ``decision`` the label bank and the decision are
+        calibrated here, as the calibration stage does (saaf.calibration.decision.calibrate_decision);
+        :meth:`load` always reads the stored one."""
+        config = config or QueryConfig()
+        background = frozenset(int(t) for t in background_tracks)
+        track_ids, texts_of, feats = bank_inputs(space, labels, dict(text_bank or {}), encoder.encode_texts)
+        bank = LabelBank.build(track_ids, texts_of, feats, background=background)
+        if decision is None:
+            decision = Decision.of(space, config.decision, calibrate_decision(space, bank))
+        bank.margin = decision.margin
+        label_features = {t: np.stack([feats[x] for x in ts]) for t, ts in texts_of.items()}
+        return cls(
+            FieldRender(scene, gaussians, features, rgb_renderer, config.cache_size),
+            Decider(space, encoder, labels, bank, decision, config, background, label_features),
+            Locator(gaussians, features, decision.tau),
+            run_path,
+        )
 
     @classmethod
-    def load(
-        cls, run: str | Path | Run, field: str = "field", autoencoder: str = "autoencoder"
-    ) -> LanguageField:
-        """Load ``RUN/<field>/language.pt`` with the splat, the space ``RUN/<autoencoder>``, the labels and
-        the run's text encoder."""
+    def load(cls, run: str | Path | Run, config: QueryConfig | None = None) -> LanguageField:
+        """Load ``RUN/<field>/language.pt`` with the splat, the space ``RUN/<autoencoder>`` and its
+        calibration (every threshold of the decision), the labels and the run's text encoder."""
         from saaf.autoencoder import Space
         from saaf.features import load_encoder_for
         from saaf.field.train import load_splat
 
+        config = config or QueryConfig()
         run = run if isinstance(run, Run) else Run.open(run)
-        state = read_torch(run.require(field) / "language.pt")
+        state = read_torch(run.require(config.field) / "language.pt")
         gs = load_splat(run.require("splat"))
         feats = state["features"]
         if feats.shape[0] != gs["means"].shape[0]:
             raise SaafError(
-                run.stage_dir(field) / "language.pt",
+                run.stage_dir(config.field) / "language.pt",
                 f"has {feats.shape[0]} features for {gs['means'].shape[0]} Gaussians; re-run 'saaf field'",
             )
-        space = Space.load(run.require(autoencoder))
-        space.tau  # noqa: B018 - a calibration without tau is named now, not at the first query
+        cal = None if config.calibration is None else run.require(config.calibration)
+        space = Space.load(run.require(config.autoencoder), calibration=cal)
+        decision = Decision.of(space, config.decision)  # a calibration without the values is named now
         if feats.shape[1] != space.code_dim:
             raise SaafError(
-                run.stage_dir(field) / "language.pt",
-                f"features are {feats.shape[1]}-d but the space '{autoencoder}' has {space.code_dim}-d codes",
+                run.stage_dir(config.field) / "language.pt",
+                f"features are {feats.shape[1]}-d but the space '{config.autoencoder}' has "
+                f"{space.code_dim}-d codes",
             )
-        label_data = read_labels(run.require("labels"))
-        labels, kinds = labels_by_track(label_data), label_data["instances"]
         text = read_text_features(run.require("features"))
         bank = {str(t): f.astype(np.float32) for t, f in zip(text["texts"], text["feats"], strict=True)}
-        return cls(
-            scene=run.load_scene(),
+        label_data = read_labels(run.require("labels"))
+        background = [int(i["track_id"]) for i in label_data["instances"] if i.get("kind") == "background"]
+        return cls.assemble(
+            scene=run.scene(),
             gaussians=gs,
             features=feats,
             space=space,
             encoder=load_encoder_for(run),
-            labels=labels,
-            run_path=run.path,
-            rgb_renderer=_SplatRGB(run.stage_dir("splat")),
+            labels=labels_by_track(label_data),
+            config=config,
+            decision=decision,
             text_bank=bank,
-            background_tracks=[int(i["track_id"]) for i in kinds if i.get("kind") == "background"],
+            background_tracks=background,
+            rgb_renderer=SplatRGB(run.stage_dir("splat")),
+            run_path=run.path,
         )
 
-    # ---- rendering -------------------------------------------------------------------------------------
-    def _check_view(self, view: int) -> None:
-        if not isinstance(view, int | np.integer) or not 0 <= int(view) < len(self.scene.frames):
-            raise SaafError(
-                "--view", f"view {view} out of range; the scene has views 0..{len(self.scene.frames) - 1}"
-            )
-
+    # ---- rendering ------------------------------------------------------------------------------------
     def render_view(self, view: int) -> tuple[np.ndarray, np.ndarray]:
         """Feature map of ``view`` at the scene's full resolution: ([H, W, d], alpha [H, W]), cached."""
-        from saaf.field.train import render_features
-
-        self._check_view(view)
-        view = int(view)
-        if view in self._cache:
-            self._cache.move_to_end(view)
-            return self._cache[view]
-        with torch.no_grad():
-            img, alpha = render_features(self.gaussians, self.features, self.scene.frames[view].camera)
-        out = (img.numpy().astype(np.float32), alpha.numpy().astype(np.float32))
-        self._cache[view] = out
-        if len(self._cache) > self._cache_size:
-            self._cache.popitem(last=False)
-        return out
+        return self.render.render_view(view)
 
     def render_rgb(self, view: int) -> np.ndarray:
-        """[H, W, 3] uint8 rendered colours of ``view`` (the scene's photo when no splat renderer is set)."""
-        self._check_view(view)
-        if self._rgb_renderer is not None:
-            rgb = self._rgb_renderer(self.scene.frames[int(view)].camera)
-        else:
-            rgb = self.scene.load_image(int(view))
-        return (np.clip(rgb, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+        """[H, W, 3] uint8 rendered colours of ``view``."""
+        return self.render.render_rgb(view)
 
     def overlay(
         self, view: int, mask: np.ndarray | None, color: tuple[int, int, int] = (255, 0, 255)
     ) -> np.ndarray:
-        """[H, W, 3] uint8 rendered view with ``mask`` [H, W] tinted in ``color`` and the rest dimmed (a tint
-        alone can look like the object's own colour)."""
-        rgb = self.render_rgb(view).astype(np.float32)
-        if mask is not None:
-            rgb[~mask] *= 0.35
-            rgb[mask] = 0.6 * rgb[mask] + 0.4 * np.asarray(color, np.float32)
-        return rgb.astype(np.uint8)
+        """[H, W, 3] uint8 rendered view with ``mask`` tinted in ``color`` and the rest dimmed."""
+        return self.render.overlay(view, mask, color)
 
     # ---- queries ---------------------------------------------------------------------------------------
-    def encode_text(self, text: str) -> tuple[np.ndarray, dict[str, float]]:
-        """Code [d] of ``text`` and the ms spent encoding and compressing it."""
-        _, q, timings = self.encode(text)
-        return q, timings
-
     def encode(self, text: str) -> tuple[np.ndarray, np.ndarray, dict[str, float]]:
         """Text feature [D] and code [d] of ``text``, and the ms spent encoding and compressing it."""
-        t0 = time.perf_counter()
-        feat = np.asarray(self.encoder.encode_texts([text]), np.float32)
-        t1 = time.perf_counter()
-        q = np.asarray(self.space.encode(feat), np.float32)[0]
-        t2 = time.perf_counter()
-        return feat[0], q, {"encode": (t1 - t0) * 1e3, "compress": (t2 - t1) * 1e3}
+        return self.decide.encode(text)
+
+    def prototype(self, track_id: int) -> np.ndarray:
+        """The prototype code [d] of the instance (track) ``track_id``."""
+        return self.decide.prototype(track_id)
+
+    def label_features(self, track_id: int) -> np.ndarray:
+        """[L, D] text features of the labels of ``track_id`` (its name when it has none)."""
+        return self.decide.label_features[int(track_id)]
 
     def candidates_for(self, q: np.ndarray, feature: np.ndarray | None = None) -> list[Candidate]:
-        """Instances the query may mean, best first, at most ``max_candidates``.
-
-        With the query's text ``feature`` [D] and ``candidate_source="labels"`` (the default): the instances
-        whose own labels come within the calibrated margin of the best one (saaf.query.candidates says why).
-        Otherwise, the paper's reading: instances whose prototypes point along the code ``q`` [d].
-
-        Kept: prototypes with ``cos >= candidate_ratio * best cos`` (and cos > 0), at least the best one and
-        at most ``max_candidates``. An ambiguous code sits between its candidates, often below tau for each,
-        so tau itself would miss them. The relative cut was chosen over a natural-break cut (largest drop
-        between sorted cosines) on held-out paraphrases of the built-in scene (benchmarks/paraphrases.json,
-        16 ambiguous wordings): recall of the true objects 0.94 vs 0.87 at precision 0.98 vs 1.0.
-        """
-        if feature is not None and self.candidate_source == "labels":
-            return self._bank_candidates(self.label_bank.scores(feature), q)
-        cos = cosine_to(self.prototypes, q)
-        order = np.argsort(-cos)
-        best = float(cos[order[0]])
-        keep = [k for k in order if cos[k] > 0 and cos[k] >= self.candidate_ratio * best] or [int(order[0])]
-        return [
-            Candidate(int(self.track_ids[k]), self.names[int(self.track_ids[k])], float(cos[k]))
-            for k in keep[: self.max_candidates]
-        ]
-
-    def _bank_candidates(self, scores: np.ndarray, q: np.ndarray) -> list[Candidate]:
-        """The label bank's candidates (LabelBank.select) for instance ``scores`` [T], at most
-        ``max_candidates`` unless the cut falls inside a tie. Instances tied on their label scores (one
-        label text on each of them, "a kind of container" on every object) are ranked by the code ``q``'s
-        cosine to their prototypes and never split by the cap: the labels cannot tell them apart."""
-        bank = self.label_bank
-        keep = bank.select(scores, tiebreak=cosine_to(self.prototypes, q))
-        n = min(self.max_candidates, len(keep))
-        while n < len(keep) and scores[keep[n]] == scores[keep[n - 1]]:
-            n += 1
-        return [
-            Candidate(int(bank.track_ids[k]), self.names[int(bank.track_ids[k])], float(scores[k]))
-            for k in keep[:n]
-        ]
+        """Instances the query may mean, best first, at most ``max_candidates`` (Decider.candidates_for)."""
+        return self.decide.candidates_for(q, feature)
 
     def query(self, text: str, view: int | None = None) -> QueryResult:
-        """Answer ``text``: ambiguity (the space's calibrated scorer), candidates, and for ``view`` the mask;
-        for a specific query also the Gaussians, box and centroid of the target."""
+        """Answer ``text``: the calibrated decision, candidates, and for ``view`` the mask; for a specific
+        query also the Gaussians, box and centroid of the target."""
         if not isinstance(text, str) or not text.strip():
             raise SaafError("query", "empty query text")
         feat, q, timings = self.encode(text.strip())
         return self.query_code(q, view, text=text.strip(), timings=timings, feature=feat)
-
-    def prototype(self, track_id: int) -> np.ndarray:
-        """The prototype code [d] of the instance (track) ``track_id``."""
-        return self.prototypes[int(np.flatnonzero(self.track_ids == int(track_id))[0])]
 
     def query_instance(self, track_id: int, view: int | None = None) -> QueryResult:
         """Closed-set retrieval of one track: its prototype code is the query."""
@@ -440,127 +348,42 @@ class LanguageField:
         ``force_specific`` skips the ambiguity test."""
         timings = dict(timings or {})
         if view is not None:
-            self._check_view(view)
+            self.render.check_view(view)
         t0 = time.perf_counter()
-        decision = self.space.decide(q[None])  # the one scoring of this code
-        score, threshold, scorer = float(decision.score[0]), float(decision.threshold), decision.scorer
-        ambiguous = bool(decision.ambiguous[0])
-        by_labels = feature is not None and self.candidate_source == "labels"
-        if by_labels:
-            bank = self.label_bank
-            label_scores = bank.scores(feature)
-            cands = self._bank_candidates(label_scores, q)
-            if self.decision == "fused" and bank.witness_threshold is not None:
-                score = fused_score(
-                    score,
-                    self.code_witness,
-                    bank.witness(label_scores),
-                    bank.witness_threshold.threshold,
-                    bank.witness_scale,
-                )
-                threshold, scorer = 0.0, f"{decision.scorer}+labels"
-                ambiguous = score > threshold
-        else:
-            cands = self.candidates_for(q, feature)
-        ambiguous = ambiguous and not force_specific
-        objects = [c for c in cands if c.track_id not in self.background_tracks]
-        reason = "scorer"
-        if ambiguous and cands and not objects:
-            # A surface split into several background tracks (one per wall plane, a table's top and edge)
-            # looks ambiguous between near-identical prototypes; clarification is for objects, so a query
-            # whose every candidate is a background surface is answered with them instead of asked about.
-            ambiguous, reason = False, "surfaces"
-        elif ambiguous and by_labels and len(objects) == 1 and not self.ask_one:
-            # The labels name one object within the calibrated margin: a question would offer one choice.
-            # On the suite's held-out paraphrases (12 background-as-0 scenes) 6 of the 17 specific ones
-            # the norm scorer flagged had a single candidate, none of the 52 ambiguous ones did.
-            ambiguous, reason = False, "one candidate"
-        target = cands[0] if cands and not ambiguous else None
-        r = q
-        by_target = target is not None and by_labels and self.retrieve_with == "target" and not force_specific
-        if by_target and target.track_id not in self.background_tracks:
-            r = self.prototype(target.track_id)
-        rs = r[None]
-        # A surface named alike on several planes ("wall": one background track per wall) is the union
-        # of their prototypes: the query's own code, shrunk as ambiguous between them, points at none
-        # (cos 0.99 of wall pixels to their own wall's prototype; "wall" was at IoU 0 on 5 of the 6 suite
-        # scenes with background written as instances). The same when the verdict is specific (the fused
-        # decision calls "the walls of the room" specific: one surface, several tracks).
-        on_surface = target is not None and target.track_id in self.background_tracks
-        if self.surfaces == "tied" and on_surface and by_labels and (by_target or reason == "surfaces"):
-            # The tracks tied with the target on its best label, as LabelBank.witness counts every surface
-            # as one: "the walls of the room" is the four walls, not the table and floor 0.06 below them.
-            k = int(np.flatnonzero(bank.track_ids == target.track_id)[0])
-            rs = np.stack([self.prototypes[j] for j in bank.tied_surfaces(label_scores, k)])
-            r = rs[0]
-        elif self.surfaces == "candidates" and (
-            reason == "surfaces" or (by_target and cands and not objects)
-        ):
-            rs = np.stack([self.prototype(c.track_id) for c in cands])
-            r = rs[0]
+        j = self.decide.judge(q, feature, force_specific)
         t1 = time.perf_counter()
         mask = None
-        render_ms = 0.0
-        pixel_ms = 0.0
+        render_ms = pixel_ms = 0.0
         if view is not None:
-            r0 = time.perf_counter()
             fmap, _ = self.render_view(int(view))
             r1 = time.perf_counter()
-            h, w, d = fmap.shape
-            flat = fmap.reshape(-1, d)
-            mask = np.any([cosine_to(flat, c) > self.tau for c in rs], axis=0).reshape(h, w)
-            render_ms, pixel_ms = (r1 - r0) * 1e3, (time.perf_counter() - r1) * 1e3
+            mask = self.locate.mask(fmap, j.retrieval_codes)
+            render_ms, pixel_ms = (r1 - t1) * 1e3, (time.perf_counter() - r1) * 1e3
         t2 = time.perf_counter()
-        if ambiguous:
+        if j.ambiguous:
             sel_idx, box, centroid = np.zeros(0, np.int64), None, None
         else:
-            sel = locate_union(self._np_means, self._np_feats, self._np_opac, rs, self.tau, self.voxel)
+            sel = self.locate.select(j.retrieval_codes)
             sel_idx, box, centroid = sel.indices, sel.box, sel.centroid
         t3 = time.perf_counter()
         timings.update(score=(t1 - t0) * 1e3 + pixel_ms, render=render_ms, locate=(t3 - t2) * 1e3)
         return QueryResult(
             text=text,
             view=None if view is None else int(view),
-            ambiguous=ambiguous,
+            ambiguous=j.ambiguous,
             norm=float(np.linalg.norm(q)),
-            score=score,
-            candidates=cands,
+            score=j.score,
+            candidates=j.candidates,
             mask=mask,
             gaussians=sel_idx,
             box=box,
             centroid=centroid,
             code=q,
             timings=timings,
-            track_id=None if target is None else target.track_id,
-            threshold=threshold,
-            scorer=scorer,
-            reason=reason,
-            retrieval_code=r,
-            retrieval_codes=rs,
+            track_id=None if j.target is None else j.target.track_id,
+            threshold=j.threshold,
+            scorer=j.scorer,
+            reason=j.reason,
+            retrieval_code=j.retrieval_codes[0],
+            retrieval_codes=j.retrieval_codes,
         )
-
-
-class _SplatRGB:
-    """Renders the splat's colours for overlays (the splat package's own renderer, loaded on first use)."""
-
-    def __init__(self, splat_dir: Path) -> None:
-        self.splat_dir = splat_dir
-        self._gaussians = None
-
-    def __call__(self, camera: Any) -> np.ndarray:
-        from saaf.splat import Gaussians
-
-        if self._gaussians is None:
-            self._gaussians = Gaussians.load(self.splat_dir)
-        with torch.no_grad():
-            rgb = self._gaussians.render(camera)["rgb"]
-        return rgb.detach().cpu().numpy() if hasattr(rgb, "detach") else np.asarray(rgb)
-
-
-def most_specific_label(labels: list[dict[str, str]], track_id: int) -> str:
-    """The first label of the most specific level present, or "object <id>" for an unlabelled track."""
-    for level in LEVELS:
-        for lab in labels:
-            if lab.get("level") == level and lab.get("text"):
-                return str(lab["text"])
-    return labels[0]["text"] if labels else f"object {track_id}"

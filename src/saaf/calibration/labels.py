@@ -1,4 +1,5 @@
-"""Which instances an ambiguous query may mean: scored against each instance's own labels.
+"""The label bank: which instances a query may mean, scored against each instance's own labels, and the
+bank's own calibration (candidate margin, witness cut and spread), done once by the calibration stage.
 
 The paper offers the instances whose codes point along the query code. Measured on the built-in scene's
 held-out paraphrases, that recovers only ~25 % of the true objects of an ambiguous query with saaf's default
@@ -8,10 +9,10 @@ the instances with a label close to it in the text encoder's space (recall 1.0, 
 cut below the best instance is calibrated from the labels themselves (leave one label text out, recover its
 instances), never from evaluation queries.
 
-The bank is also a second witness of ambiguity (:meth:`LabelBank.witness`, fused with the space's scorer
-in saaf.query.ambiguity): how far the best instance's labels lead the runner-up's. Its cut is calibrated the
-same way, leave one label text out: a text of one instance is a specific query, a shared one an ambiguous
-query.
+The bank is also a second witness of ambiguity (:meth:`LabelBank.witness`, fused with the space's
+scorer in saaf.calibration.decision): how far the best instance's labels lead the runner-up's. Its cut is
+calibrated the same way, leave one label text out: a text of one instance is a specific query, a shared
+one an ambiguous query.
 
 Background tracks (table, floor, walls: labels.json ``kind`` "background") are candidates only of a query
 that a background track answers best: an object query never offers the table, and a background track's
@@ -20,12 +21,15 @@ copy of an object's label (a labeller's error) is no row of the bank, so it cann
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from saaf.autoencoder.calibrate import Threshold, calibrate_threshold
+from saaf.errors import SaafError
+from saaf.labels import LEVELS
 
 MARGINS = np.round(np.arange(0.0, 0.41, 0.01), 2)
 # A calibration sample: a label text, the instances that own it, the instances' scores with it left out.
@@ -40,7 +44,8 @@ class LabelBank:
     texts:  [B] label texts.
     owner:  [B] index into ``track_ids`` of the instance each row belongs to.
     track_ids: [T] instance (track) ids.
-    margin: a candidate's score may be at most this far below the best instance's.
+    margin: a candidate's score may be at most this far below the best instance's (the calibrated one,
+            calibration.json ``decision.candidate_margin``; :meth:`calibrate_margin` chooses it).
     background: [T] bool, the instances that are background surfaces (None: none are).
     """
 
@@ -50,8 +55,6 @@ class LabelBank:
     track_ids: np.ndarray
     margin: float = 0.1
     background: np.ndarray | None = None
-    witness_threshold: Threshold | None = None  # the calibrated cut on :meth:`witness` (None: not calibrated)
-    witness_scale: float = 1.0  # the spread of the witness over the left-out label texts
 
     @classmethod
     def build(
@@ -60,9 +63,12 @@ class LabelBank:
         texts_of: dict[int, list[str]],
         feature_of: dict[str, np.ndarray],
         background: set[int] | frozenset[int] = frozenset(),
+        margin: float = 0.1,
     ) -> LabelBank:
         """The bank of ``texts_of`` {track id: label texts}; ``background``: the background tracks, whose
-        copies of an object track's label are left out (saaf.labels.base.label_owners)."""
+        copies of an object track's label are left out (saaf.labels.base.label_owners). Nothing is
+        calibrated here: ``margin`` is the stored one (:func:`saaf.calibration.decision.calibrate_decision`
+        chooses it)."""
         object_texts = {t for tid, ts in texts_of.items() if tid not in background for t in ts}
         rows, texts, owner = [], [], []
         for k, t in enumerate(track_ids):
@@ -72,17 +78,14 @@ class LabelBank:
                 rows.append(feature_of[text])
                 texts.append(text)
                 owner.append(k)
-        bank = cls(
+        return cls(
             np.asarray(rows, np.float32).reshape(len(rows), -1),
             np.asarray(texts),
             np.asarray(owner, np.int64),
             np.asarray(track_ids, np.int64),
+            margin=float(margin),
             background=np.isin(np.asarray(track_ids, np.int64), sorted(background)),
         )
-        samples = list(bank.left_out())  # one leave-one-out pass for both calibrations
-        bank.margin = bank.calibrate_margin(samples)
-        bank.calibrate_witness(samples)
-        return bank
 
     def scores(self, feature: np.ndarray, exclude: str | None = None) -> np.ndarray:
         """[T] per instance, the best cosine of ``feature`` [D] to one of its labels (``exclude``: a label
@@ -155,14 +158,13 @@ class LabelBank:
         for text, true in owners.items():
             yield text, true, self.scores(self.feats[first[text]], exclude=text)
 
-    def calibrate_witness(self, samples: list[LeftOut] | None = None) -> Threshold | None:
-        """Calibrate the cut on :meth:`witness` (balanced accuracy) and its spread on the left-out label
-        texts: shared by two or more instances (background surfaces counting as one) = ambiguous.
+    def calibrate_witness(self, samples: list[LeftOut] | None = None) -> tuple[Threshold, float] | None:
+        """The cut on :meth:`witness` (balanced accuracy) and its spread on the left-out label texts:
+        shared by two or more instances (background surfaces counting as one) = ambiguous.
 
         None, and the witness unused, when the bank has no text of one group (all shared or none shared)
         or fewer than two instances.
         """
-        self.witness_threshold, self.witness_scale = None, 1.0
         if len(self.track_ids) < 2 or len(self.feats) == 0:
             return None
         bg = self._is_background()
@@ -174,9 +176,7 @@ class LabelBank:
         if y.all() or not y.any():
             return None
         x = np.asarray(scores, np.float64)
-        self.witness_threshold = calibrate_threshold(x, y)
-        self.witness_scale = float(max(x.std(), 1e-6))
-        return self.witness_threshold
+        return calibrate_threshold(x, y), float(max(x.std(), 1e-6))
 
     def calibrate_margin(self, samples: list[LeftOut] | None = None) -> float:
         """The margin that best recovers each label's own instances with that label text left out.
@@ -197,3 +197,40 @@ class LabelBank:
                 f1[shared][j] += 2 * hit / (len(keep) + len(true))
         parts = [f1[k] / count[k] for k in (True, False) if count[k]]
         return float(MARGINS[int(np.argmax(np.mean(parts, axis=0)))])
+
+
+def most_specific_label(labels: list[dict[str, str]], track_id: int) -> str:
+    """The first label of the most specific level present, or "object <id>" for an unlabelled track."""
+    for level in LEVELS:
+        for lab in labels:
+            if lab.get("level") == level and lab.get("text"):
+                return str(lab["text"])
+    return labels[0]["text"] if labels else f"object {track_id}"
+
+
+def bank_texts(track_ids: Iterable[int], labels: dict[int, list[dict[str, str]]]) -> dict[int, list[str]]:
+    """{track id: its label texts}, its name (:func:`most_specific_label`) for a track without any: the
+    rows of the bank, the same at calibration and at every field load."""
+    out = {}
+    for t in track_ids:
+        texts = [lab["text"] for lab in labels.get(int(t), []) if lab.get("text")]
+        out[int(t)] = texts or [most_specific_label(labels.get(int(t), []), int(t))]
+    return out
+
+
+def complete_features(
+    texts: Iterable[str],
+    features: dict[str, np.ndarray],
+    encode: Callable[[list[str]], Any] | None,
+) -> dict[str, np.ndarray]:
+    """``features`` {text: [D]} with every text of ``texts`` in it: the features stage's text table, and
+    a text it lacks (an unlabelled track's name) encoded once with ``encode``."""
+    out = dict(features)
+    missing = list(dict.fromkeys(t for t in texts if t not in out))
+    if missing:
+        if encode is None:
+            raise SaafError(
+                "features/text.npz", f"has no feature for {missing[0]!r} and no text encoder is given"
+            )
+        out.update(zip(missing, np.asarray(encode(missing), np.float32), strict=True))
+    return out
