@@ -45,7 +45,8 @@ def test_relational_query_is_never_answered_with_its_anchor(model):
     assert ans.kind == "answer" and ans.track_ids == [1]
     ans = model.answer("the lemon", view=0)
     assert ans.kind == "answer" and ans.track_ids == [5]
-    assert "closest to the lemon" in model.answer("the mug closest to the lemon").say
+    assert "— the one closest to the lemon." in model.answer("the mug closest to the lemon").say
+    assert model.answer("the biggest mug").say == "Here is a blue mug — the biggest one."
 
 
 def test_plurals_and_counts_answer_every_instance_without_a_question(model):

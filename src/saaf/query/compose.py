@@ -369,7 +369,9 @@ class QueryModel:
         inst = self._instance(kept[0], view)
         say = f"Here is {_article(inst.label)}"
         if picked_by is not None:
-            say += f" — the one {picked_by.describe()}"
+            say += f" — {picked_by.the_one()}"
+        elif p.negations:
+            say += " — the one that is not " + " or ".join(p.negations)
         return Answer("answer", say + ".", p, [inst], relation=picked_by, anchors=resolved, result=head_res)
 
     def _apply(

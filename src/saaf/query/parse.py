@@ -120,6 +120,13 @@ class Relation:
         words = PHRASES[self.name] + (f" the {self.anchor}" if self.anchor else "")
         return ("not " if self.negated else "") + words
 
+    def the_one(self) -> str:
+        """How an answer names it: "the one closest to the lemon", "the leftmost one", "the one not on the
+        shelf"."""
+        if self.name in BINARY or self.negated or " " in PHRASES[self.name]:
+            return f"the one {self.describe()}"
+        return f"the {self.describe()} one"
+
     def to_dict(self) -> dict[str, Any]:
         return {"kind": self.kind, "name": self.name, "anchor": self.anchor, "negated": self.negated}
 
