@@ -3,7 +3,7 @@
 
 Run: .venv/bin/python benchmarks/decision_ab.py --work /tmp/x/suite [--preset full] [--scenes KEY ...]
 
-Per answer, the two witnesses of saaf.query.ambiguity in their standardised units: the space's scorer
+Per answer, the two witnesses of saaf.calibration.decision in their standardised units: the space's scorer
 ``code`` ((score - cut) / spread on the bank's texts) and the label bank's witness ``label`` ((witness -
 cut) / spread on the left-out texts), with the best instance's lead, the bank's margin and the number of
 objects the bank offers (surfaces as one). Each rule below turns them into a verdict; the override of
@@ -32,6 +32,7 @@ import os
 import platform
 import time
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -39,7 +40,6 @@ import numpy as np
 from scipy.optimize import minimize
 
 from saaf.autoencoder.calibrate import auroc
-from saaf.autoencoder.space import Decision
 from saaf.eval.protocol import (
     load_queries,
     saaf_view,
@@ -54,20 +54,6 @@ from saaf.query import LanguageField
 
 ROOT = Path(__file__).resolve().parent
 RULES = ("fused", "scorer", "labels", "count", "fitted", "margin_lead", "margin_cut")
-
-
-class _Specific:
-    """The space with every verdict specific: each query answered as a specific one (its target's mask)."""
-
-    def __init__(self, space: Any) -> None:
-        self._space = space
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self._space, name)
-
-    def decide(self, codes: Any) -> Decision:
-        d = self._space.decide(codes)
-        return Decision(d.scorer, float("inf"), d.tau, d.score, np.zeros_like(d.ambiguous))
 
 
 def _logistic(x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -91,14 +77,14 @@ def _objects(bank, scores: np.ndarray) -> int:
 
 def scene_rules(lf: LanguageField) -> tuple[dict[str, Callable[[dict], float]], dict[str, Any]]:
     """The rules of one run, from its label bank and its space only (no query is seen)."""
-    bank, cw = lf.label_bank, lf.code_witness
-    wt, ws, m = bank.witness_threshold.threshold, bank.witness_scale, bank.margin
+    bank, cw = lf.label_bank, lf.decision.code_witness
+    wt, ws, m = lf.decision.label_witness.threshold, lf.decision.label_witness.scale, lf.decision.margin
     bg = bank.background if bank.background is not None else np.zeros(len(bank.track_ids), bool)
     w, code, y = [], [], []
     for text, true, s in bank.left_out():
         i = int(np.flatnonzero(bank.texts == text)[0])
         z = np.asarray(lf.space.encode(bank.feats[i][None]), np.float32)
-        code.append((float(lf.space.decide(z).score[0]) - cw.threshold) / cw.scale)
+        code.append(float(cw.standardised(lf.space.ambiguity(z)[0])))
         w.append((bank.witness(s) - wt) / ws)
         y.append(len({-1 if bg[k] else k for k in true}) > 1)
     x, yy = np.c_[code, w], np.asarray(y, bool)
@@ -129,7 +115,7 @@ def score_set(lf: LanguageField, queries, views: list[int], rules) -> dict[str, 
     """Every rule's figures on one query set, with each answer's witness terms."""
     feats = np.asarray(lf.encoder.encode_texts([q.text for q in queries]), np.float32)
     codes = np.asarray(lf.space.encode(feats), np.float32)
-    bank, cw = lf.label_bank, lf.code_witness
+    bank, cw, lw = lf.label_bank, lf.decision.code_witness, lf.decision.label_witness
     answers = []
     for q, f, c in zip(queries, feats, codes, strict=True):
         s = bank.scores(f)
@@ -139,23 +125,21 @@ def score_set(lf: LanguageField, queries, views: list[int], rules) -> dict[str, 
             {
                 "text": q.text,
                 "ambiguous": q.ambiguous,
-                "code": (float(lf.space.decide(c[None]).score[0]) - cw.threshold) / cw.scale,
-                "label": (bank.witness(s) - bank.witness_threshold.threshold) / bank.witness_scale,
+                "code": float(cw.standardised(lf.space.ambiguity(c[None])[0])),
+                "label": float(lw.standardised(bank.witness(s))),
                 "lead": -bank.witness(s),
                 "objects": _objects(bank, s),
                 "object_candidates": sum(x.track_id not in lf.background_tracks for x in res.candidates),
                 "best": round(float(top[0]), 4),
             }
         )
-    space, decision = lf.space, lf.decision
-    lf.space, lf.decision = _Specific(space), "scorer"
-    try:
-        forced = [
-            lf.query_code(c, None, text=q.text, feature=f)
-            for q, f, c in zip(queries, feats, codes, strict=True)
-        ]
-    finally:
-        lf.space, lf.decision = space, decision
+    # Every verdict specific: each query answered as a specific one (its target's mask).
+    never = replace(lf.decision, rule="scorer", threshold=float("inf"))
+    specific_lf = lf.with_config(replace(lf.config, decision="scorer"), decision=never)
+    forced = [
+        specific_lf.query_code(c, None, text=q.text, feature=f)
+        for q, f, c in zip(queries, feats, codes, strict=True)
+    ]
     specific = specific_indices(queries)
 
     def ious(code_sets: list[np.ndarray]) -> dict[str, dict[int, float]]:
@@ -201,7 +185,7 @@ def main() -> None:
     for key in keys:
         t0 = time.perf_counter()
         lf = LanguageField.load(Run.open(args.work / "runs" / f"{key}{suffix}"))
-        if lf.label_bank.witness_threshold is None:
+        if lf.decision.label_witness is None:
             print(f"{key}: the label bank's witness is not calibrated; skipped", flush=True)
             continue
         rules, calib = scene_rules(lf)

@@ -26,7 +26,7 @@ from saaf.field import FieldConfig, run_field
 from saaf.field.train import LOSSES, TARGETS
 from saaf.io import write_json
 from saaf.pipeline import Run
-from saaf.query import LanguageField
+from saaf.query import LanguageField, QueryConfig
 from saaf.scene.synth import builtin_scene
 from saaf.tracks import TrackSet
 
@@ -62,7 +62,7 @@ def view_latency(lf: LanguageField, texts: list[str], view: int) -> dict:
     cleared before each query) and once from the cache. Text features come from the encoder's cache."""
     fresh, cached = {}, {}
     for t in texts:
-        lf._cache.clear()
+        lf.render._cache.clear()
         for k, v in lf.query(t, view=view).timings.items():
             fresh.setdefault(k, []).append(v)
         for k, v in lf.query(t, view=view).timings.items():
@@ -101,7 +101,7 @@ def main() -> None:
         for targets in TARGETS:
             name = f"field_{loss.replace('+', '_')}_{targets.replace('-', '_')}"
             run_field(run, FieldConfig(loss=loss, targets=targets, steps=args.steps, out_name=name))
-            lf = LanguageField.load(run, field=name)
+            lf = QueryConfig(field=name).setup(run)
             checks = query_checks(lf, trackset, test_views)
             dialogue = scripted_dialogue(lf, trackset, test_views[0])
             latency = view_latency(lf, [q.text for q in scene.queries], test_views[0])

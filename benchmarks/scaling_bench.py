@@ -148,7 +148,7 @@ def _latency(field: Any, texts: list[str]) -> dict:
         parts: dict[str, list[float]] = {}
         for t in texts:
             if mode == "render":
-                field._cache.clear()
+                field.render._cache.clear()
             c = time.process_time()
             r = field.query(t, view=0)
             # CPU ms of the whole call beside its wall parts: on a shared machine the wall time mostly
@@ -176,17 +176,21 @@ def child_query(run_dir: str, gaussians: int) -> dict:
     n0 = len(field.features)
     if gaussians > 0:
         # A denser splat of the same surfaces: jittered copies of the fitted Gaussians, features copied.
-        # The field's derived arrays are rebuilt the way its constructor builds them.
+        # The render and locate parts are rebuilt on them, the decide part kept.
+        from saaf.query.locate import Locator
+        from saaf.query.render import FieldRender
+
         reps = -(-gaussians // n0)
         g = torch.Generator().manual_seed(0)
         gs = {k: v.repeat(reps, *([1] * (v.dim() - 1)))[:gaussians] for k, v in field.gaussians.items()}
         gs["means"] = gs["means"] + 1e-3 * torch.randn(gs["means"].shape, generator=g)
-        field.gaussians = gs
-        field.features = field.features.repeat(reps, 1)[:gaussians]
-        field._np_feats = field.features.numpy()
-        field._np_means = gs["means"].numpy()
-        field._np_opac = gs["opacities"].numpy()
-        field._cache.clear()
+        feats = field.features.repeat(reps, 1)[:gaussians]
+        field = LanguageField(
+            FieldRender(field.scene, gs, feats, field.render._rgb_renderer, field.config.cache_size),
+            field.decide,
+            Locator(gs, feats, field.tau),
+            field.run_path,
+        )
     texts = _texts(run)
     return {
         "gaussians": len(field.features),

@@ -18,6 +18,7 @@ import argparse
 import os
 import platform
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -45,7 +46,7 @@ ROOT = Path(__file__).resolve().parent
 # label bank; "paper_codes": also the paper's candidates (prototypes along the query's code); "saaf_scorer":
 # saaf's retrieval and one-candidate rule with the scorer alone; "saaf_candidates": a surface answered with
 # every candidate when all are surfaces (the rule before LabelBank.tied_surfaces); "saaf": the defaults,
-# the fused decision (saaf.query.ambiguity).
+# the fused decision (saaf.calibration.decision).
 VARIANTS: dict[str, dict[str, Any]] = {
     "paper": {"retrieve_with": "query", "ask_one": True, "decision": "scorer"},
     "paper_codes": {
@@ -85,17 +86,16 @@ def score_set(lf: LanguageField, scene, queries, views: list[int], gt_of: dict[i
     codes = np.asarray(lf.space.encode(feats), np.float32)
     specific = specific_indices(queries)
     out: dict[str, Any] = {}
-    defaults = {k: getattr(lf, k) for setting in VARIANTS.values() for k in setting}
+    base = lf
     for name, setting in VARIANTS.items():
-        for k, v in {**defaults, **setting}.items():  # each variant from the field's defaults
-            setattr(lf, k, v)
+        lf = base.with_config(replace(base.config, **setting))  # each variant from the field's defaults
         answers = [
             lf.query_code(c, None, text=q.text, feature=f)
             for c, q, f in zip(codes, queries, feats, strict=True)
         ]
         rcodes = retrieval_codes(answers, codes, specific)  # per query [k, d]: the mask's union
 
-        def predict(v: int, rcodes=rcodes) -> tuple[np.ndarray, np.ndarray]:
+        def predict(v: int, rcodes=rcodes, lf=lf) -> tuple[np.ndarray, np.ndarray]:
             return saaf_view(lf, rcodes, v)
 
         iou, _, _ = score_views(scene, views, queries, specific, predict, 20)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -284,6 +285,21 @@ class LanguageField:
             rgb_renderer=SplatRGB(run.stage_dir("splat")),
             run_path=run.path,
         )
+
+    def with_config(self, config: QueryConfig, decision: Decision | None = None) -> LanguageField:
+        """This query model under other query-time settings (decision rule, candidates, retrieval),
+        sharing its render and locate parts and its calibrated values (benchmarks compare variants on one
+        load); ``decision`` replaces the calibrated one (default: it, under ``config.decision``). The
+        folders are the loaded ones: a config naming others is refused."""
+        folders = ("field", "autoencoder", "calibration")
+        if any(getattr(config, k) != getattr(self.config, k) for k in folders):
+            raise SaafError("QueryConfig", "with_config keeps the loaded folders; load the other run parts")
+        d = self.decide
+        decision = decision or dataclasses.replace(d.decision, rule=config.decision)
+        decide = Decider(
+            d.space, d.encoder, d.labels, d.bank, decision, config, d.background, d.label_features
+        )
+        return LanguageField(self.render, decide, self.locate, self.run_path)
 
     # ---- rendering ------------------------------------------------------------------------------------
     def render_view(self, view: int) -> tuple[np.ndarray, np.ndarray]:
