@@ -116,18 +116,25 @@ def _unit(v):
     return v / np.linalg.norm(v, axis=-1, keepdims=True)
 
 
-def test_absence_cut_separates_other_kinds_from_new_wordings():
-    # Two apples (look-alikes sharing "apple"), a lemon, a mug; directions: apple-ish, lemon, mug.
-    feats = _unit([[1, 0.2, 0, 0], [1, 0.25, 0, 0], [1, -0.2, 0, 0], [1, -0.25, 0, 0],
-                   [0, 0, 1, 0.1], [0, 0, 1, 0.15], [0.1, 0, 0, 1], [0.1, 0.05, 0, 1]])  # fmt: skip
-    texts = np.array(["red apple", "apple", "green apple", "apple", "lemon", "a lemon", "mug", "cup"])
-    owner = np.array([0, 0, 1, 1, 2, 2, 3, 3])
+def test_absence_samples_leave_out_near_copies_and_look_alikes():
+    # Two apples (look-alikes sharing the category "apple"), a lemon, a mug. Directions: 0 apple-ness
+    # (1 red / green), 2 citrus, 3 drinkware; every text's wording is its own but "apple".
+    feats = _unit([[1, 0.3, 0, 0], [1, 0.35, 0.05, 0], [1, 0, 0, 0], [1, -0.3, 0, 0],
+                   [1, -0.35, 0.05, 0], [1, 0, 0, 0], [0.2, 0, 1, 0], [0.25, 0, 1, 0.05],
+                   [0, 0, 0.1, 1], [0, 0, 0.15, 1]])  # fmt: skip
+    texts = np.array(["red apple", "crimson pome", "apple", "green apple", "verdant pome", "apple",
+                      "lemon", "citrus", "mug", "cup"])  # fmt: skip
+    owner = np.array([0, 0, 0, 1, 1, 1, 2, 2, 3, 3])
     levels = {"apple": "category", "red apple": "specific", "green apple": "specific"}
     scores, present = absence_samples(feats, texts, owner, levels)
-    # Per distinct text one present sample and one absent one (its instance and look-alikes left out).
-    assert present.sum() == 7 and (~present).sum() == 7
+    assert present.sum() == (~present).sum() == 9  # one pair per distinct text
+    by = dict(zip(["red apple", "crimson pome", "apple"], scores[0::2][:3], strict=True))
+    # "red apple" may not meet "apple" (a shared word) but meets "crimson pome", its own other wording.
+    assert by["red apple"] == pytest.approx(float(feats[0] @ feats[1]), abs=1e-6)
+    # With both apples gone, "red apple" meets only the lemon, the mug and their wordings.
+    assert scores[1] == pytest.approx(float(np.max(feats[6:] @ feats[0])), abs=1e-6)
     cal = calibrate_absence(feats, texts, owner, levels)
     assert cal["balanced_accuracy"] == 1.0
     assert scores[~present].max() < cal["threshold"] < scores[present].min()
     # A single kind of thing gives no absent sample: no cut.
-    assert calibrate_absence(feats[:2], texts[:2], np.array([0, 0])) is None
+    assert calibrate_absence(feats[:3], texts[:3], np.array([0, 0, 0])) is None

@@ -2,26 +2,38 @@
 a query is answered "I don't see one here", calibrated from the pipeline's own labels, never from queries.
 
 The samples are the bank's label texts, each scored against the bank as the query side scores a text
-(the best cosine of its feature to any instance's labels):
+(the best cosine of its feature to any instance's labels), with every label that shares a content word with
+it left out, so that a sample is a wording no label repeats (as a held-out paraphrase is; with its
+near-copies in the bank, "red apple" against "a red apple", every present sample scores ~0.9 and the cut
+lands above most paraphrases: on a suite scene 8 of 12 held-out paraphrases fell below it):
 
-- *present*: the text with only itself left out, so the instance it names keeps its other labels (the
-  text stands for a new wording of something that is there, as the ambiguity witness's samples do);
-- *absent*: the text with its instance and that instance's look-alikes left out (every instance that
-  carries the text, or a category-level text of the instance: both apples for "apple" and for "red
-  apple"), so only other kinds of thing remain, as for a query about a banana in a scene without one.
+- *present*: the instance the text names keeps its other labels;
+- *absent*: the text's instance and its look-alikes are left out too (every instance that carries the
+  text, or a category-level text of the instance: both apples for "apple" and for "red apple"), so only
+  other kinds of thing remain, as for a query about a banana in a scene without one.
 
 The cut maximises balanced accuracy between the two (saaf.autoencoder.calibrate.calibrate_threshold); a
-query whose best bank score is at most the cut is absent. A text's supercategory-level labels ("fruit",
-"kitchenware") are no samples of either: they name a class that other kinds of thing in the scene share.
+query whose best bank score is at most the cut is absent. Supercategory-level texts ("fruit",
+"kitchenware") are no samples: they name a class that other kinds of thing in the scene share.
 """
 
 from __future__ import annotations
 
+import re
 from typing import Any
 
 import numpy as np
 
 from saaf.autoencoder.calibrate import calibrate_threshold
+
+# Words that say nothing of what a thing is: a label sharing only these with a text is no near-copy of it.
+_FILLER = frozenset(
+    "a an the of on in at to for with and or some kind type sort photo item thing object something".split()
+)
+
+
+def content_words(text: str) -> frozenset[str]:
+    return frozenset(re.findall(r"[a-z0-9]+", str(text).lower())) - _FILLER
 
 
 def absence_samples(
@@ -38,7 +50,7 @@ def absence_samples(
     texts = np.asarray(texts).astype(str)
     owner = np.asarray(owner, np.int64)
     levels = levels or {}
-    sims = feats @ feats.T  # [B, B]
+    words = [content_words(t) for t in texts]
     owners: dict[str, set[int]] = {}
     first: dict[str, int] = {}
     for i, (t, k) in enumerate(zip(texts, owner, strict=True)):
@@ -53,20 +65,18 @@ def absence_samples(
     for t, ks in owners.items():
         if levels.get(t) == "supercategory":
             continue
-        row = sims[first[t]]
-        other_text = texts != t
-        if not other_text.any():
-            continue
-        scores.append(float(row[other_text].max()))
-        present.append(True)
+        i = first[t]
+        row = feats @ feats[i]
+        # No label sharing a content word with the text (a text of fillers alone keeps every other text).
+        unseen = np.array([not (w & words[i]) for w in words]) & (texts != t)
         alike = set(ks)
         for k in ks:
             for c in category_of.get(k, ()):
                 alike |= owners[c]
-        rest = other_text & ~np.isin(owner, sorted(alike))
-        if rest.any():
-            scores.append(float(row[rest].max()))
-            present.append(False)
+        rest = unseen & ~np.isin(owner, sorted(alike))
+        if unseen.any() and rest.any():
+            scores += [float(row[unseen].max()), float(row[rest].max())]
+            present += [True, False]
     return np.asarray(scores, np.float64), np.asarray(present, bool)
 
 
