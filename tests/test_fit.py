@@ -161,6 +161,17 @@ def test_fit_cli_prints_summary_and_errors_in_one_line(small_run, tmp_path):
     assert isinstance(res.exception, SaafError) and "scene folder not found" in str(res.exception)
 
 
+def test_demo_writes_into_saafs_cache_not_the_current_folder(tmp_path, monkeypatch):
+    from saaf.app.fit import demo_folder
+
+    monkeypatch.setenv("SAAF_CACHE", str(tmp_path / "cache"))
+    monkeypatch.chdir(tmp_path)
+    assert demo_folder() == tmp_path / "cache" / "demo"
+    assert demo_folder(fast=False) == tmp_path / "cache" / "demo-full"  # the two never share stages
+    res = CliRunner().invoke(app, ["demo", "--help"])
+    assert res.exit_code == 0 and "SAAF_CACHE" in res.output and "CPU s" in res.output
+
+
 def test_demo_dialogue_asks_then_answers_the_green_apple(small_run, tmp_path):
     from saaf.app.fit import run_dialogue, scripted_dialogue
 

@@ -77,13 +77,19 @@ def register(app: typer.Typer) -> None:
 
     @app.command()
     def demo(
-        out: Path = typer.Option(
-            Path("saaf-demo"), "--out", help="Folder for the scene, the run and the report."
+        out: Path | None = typer.Option(
+            None,
+            "--out",
+            help="Folder for the scene, the run and the report (default: $SAAF_CACHE/demo, "
+            "demo-full with --full; $SAAF_CACHE is ~/.cache/saaf when unset).",
+            show_default=False,
         ),
         full: bool = typer.Option(
             False,
             "--full",
-            help="Full-quality stage settings instead of the fast ones (far beyond 15 min on 2 CPUs).",
+            help="Full-quality stage settings instead of the fast ones: ~4 min of one CPU thread "
+            "(237 CPU s; 13.5 min wall on a 2-core machine at load 3-10, 2026-12-22) against ~1.7 min "
+            "(101 CPU s) for the fast demo.",
         ),
     ) -> None:
         """Synthesise the built-in scene, fit it with the offline preset (fast settings), run a scripted

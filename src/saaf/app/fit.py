@@ -181,11 +181,20 @@ def run_dialogue(run: Run, view: int, out_dir: Path) -> list[str]:
     return lines
 
 
-def demo(out: str | Path, fast: bool = True) -> dict[str, Any]:
+def demo_folder(fast: bool = True) -> Path:
+    """Where ``saaf demo`` writes unless told: saaf's cache (``$SAAF_CACHE/demo``, ``demo-full`` for the
+    full settings), never the current folder, which is often a checkout that the demo's 15 MB would
+    litter; a rerun into the same folder skips the stages already fitted."""
+    from saaf.io import cache_root
+
+    return cache_root() / ("demo" if fast else "demo-full")
+
+
+def demo(out: str | Path | None = None, fast: bool = True) -> dict[str, Any]:
     """Synthesise the built-in scene, fit it (offline preset), run the scripted dialogue and the evaluation.
 
-    Returns the paths written and the transcript. ``fast`` (the default) keeps the whole demo within
-    minutes on 2 CPU cores; ``fast=False`` uses the full-quality stage settings.
+    Returns the paths written and the transcript. ``out`` defaults to ``demo_folder(fast)``. ``fast`` (the
+    default) takes about two minutes on one thread; ``fast=False`` uses the full-quality stage settings.
     """
     from rich.console import Console
 
@@ -195,8 +204,9 @@ def demo(out: str | Path, fast: bool = True) -> dict[str, Any]:
     from saaf.scene.synth import builtin_scene
 
     con = Console()
-    out = Path(out)
+    out = Path(out) if out is not None else demo_folder(fast)
     out.mkdir(parents=True, exist_ok=True)
+    con.print(f"writing into {out}")
     con.print(f"[yellow]{SIMULATED_NOTE}[/]")
     t0 = time.perf_counter()
     scene_root = builtin_scene(cache_dir=out / "scene_cache")
