@@ -52,16 +52,19 @@ def test_track_ids_map_onto_ground_truth_objects(evaluated, small_run):
     assert mapped and set(mapped) <= gt_objects
 
 
-def test_latency_split_and_ratio(evaluated):
+def test_latency_is_timed_on_a_held_out_view_and_langsplat_decoding_costs_more(evaluated):
+    """What the real run measures; how the parts add up to the total is
+    test_eval_metrics.py::test_latency_parts_are_timed_apart_and_total_is_their_sum (fake clock)."""
     _, m = evaluated
     lat = m["latency_ms"]
+    assert lat["view"] in m["view_indices"]
     for method in ("saaf", "langsplat"):
         parts = lat[method]
-        assert parts["total"] == pytest.approx(
-            parts["text_encoding"] + parts["compression"] + parts["scoring"]
-        )
-        assert all(v >= 0 for v in parts.values())
-    assert lat["ratio_langsplat_over_saaf"] > 0 and math.isfinite(lat["ratio_langsplat_over_saaf"])
+        assert set(parts) == {"text_encoding", "compression", "scoring", "total", "render"}
+        assert all(v > 0 and math.isfinite(v) for v in parts.values()), (method, parts)  # each part timed
+    # LangSplat-style decodes every pixel's d-dim code back to the encoder's D; SaaF compresses one text.
+    assert lat["langsplat"]["compression"] > lat["saaf"]["compression"]
+    assert lat["ratio_langsplat_over_saaf"] > 1
 
 
 def test_eval_is_skipped_when_nothing_changed(evaluated, small_run):
