@@ -9,8 +9,6 @@ tops) picks another mug.
 
 from __future__ import annotations
 
-import inspect
-
 import numpy as np
 import pytest
 import torch
@@ -18,10 +16,11 @@ import torch
 from saaf.io import write_png
 from saaf.query import Dialogue
 from saaf.query.boxes import support_of, to_camera
+from saaf.query.config import QueryConfig
 from saaf.query.field import LanguageField
 from saaf.scene import Camera, Frame, Scene
 from saaf.scene.camera import look_at_gl
-from test_query_fakes import FakeSpace, splats_at
+from test_query_fakes import FakeSpace, gap_scorer, splats_at
 
 # Tracks: 1 red mug (table, left), 2 small blue mug (table, right), 3 big blue mug (shelf), 4 green mug
 # (shelf), 5 lemon (table, beside the red mug), 6 table, 7 shelf.
@@ -93,6 +92,7 @@ class OneHotSpace(FakeSpace):
     def __init__(self) -> None:
         self.prototypes = Prototypes()
         self.reference_codes = Prototypes.codes
+        self.scorer = gap_scorer(self.reference_codes, -0.3)
         self.encodes = 0
 
     def encode(self, feats):
@@ -139,7 +139,7 @@ def _scene(root) -> Scene:
 
 def _field(root, candidate_source: str = "labels") -> LanguageField:
     gs, feats = _gaussians(np.random.default_rng(0))
-    return LanguageField(
+    return LanguageField.assemble(
         scene=_scene(root),
         gaussians=gs,
         features=torch.tensor(feats, dtype=torch.float32),
@@ -149,9 +149,8 @@ def _field(root, candidate_source: str = "labels") -> LanguageField:
             t: [{"text": x, "level": "specific" if k == 0 else "category"} for k, x in enumerate(ls)]
             for t, ls in LABELS.items()
         },
-        candidate_source=candidate_source,
+        config=QueryConfig(candidate_source=candidate_source),
         background_tracks=(6, 7),
-        **({"tau": OneHotSpace.tau} if "tau" in inspect.signature(LanguageField).parameters else {}),
     )
 
 
@@ -250,5 +249,5 @@ def test_reply_is_encoded_once_and_labels_mode_never_narrows_by_codes(tmp_path):
     lf = _field(tmp_path / "scrambled")
     d = Dialogue(lf, view=0)
     d.say("mug")
-    lf.prototypes = lf.prototypes[::-1].copy()  # codes now point at the wrong tracks
+    lf.decide.prototypes = lf.prototypes[::-1].copy()  # codes now point at the wrong tracks
     assert d.say("the green one").result.track_id == 4
