@@ -117,3 +117,21 @@ def bank_absence(bank: Any, labels: dict[int, list[dict[str, str]]] | None = Non
             if text not in levels or LEVELS.index(level) < LEVELS.index(levels[text]):
                 levels[str(text)] = str(level)
     return calibrate_absence(bank.feats, bank.texts, bank.owner, levels)
+
+
+def calibrate_run_absence(
+    space: Any,
+    labels: dict[str, Any],
+    text_features: dict[str, np.ndarray],
+    encode: Any = None,
+) -> dict[str, Any] | None:
+    """calibration.json's ``absence`` from labels.json content ``labels`` and the features stage's text
+    table, over the label bank a field load builds (saaf.calibration.decision.bank_inputs)."""
+    from saaf.calibration.decision import bank_inputs
+    from saaf.calibration.labels import LabelBank
+    from saaf.labels import labels_by_track
+
+    by_track = labels_by_track(labels)
+    background = {int(i["track_id"]) for i in labels["instances"] if i.get("kind") == "background"}
+    track_ids, texts_of, feats = bank_inputs(space, by_track, text_features, encode)
+    return bank_absence(LabelBank.build(track_ids, texts_of, feats, background=background), by_track)

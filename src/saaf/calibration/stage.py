@@ -19,7 +19,6 @@ from saaf.arrays import l2_normalise
 from saaf.autoencoder.calibrate import CRITERIA, calibrate_threshold, calibration_stage
 from saaf.autoencoder.scorers import SCORERS, make_scorer
 from saaf.autoencoder.space import Space, TrainedModel
-from saaf.calibration.decision import calibrate_labels
 from saaf.autoencoder.train import (
     VARIANT_DEFAULTS,
     AutoencoderConfig,
@@ -31,6 +30,9 @@ from saaf.autoencoder.train import (
     root_classes,
     train_model,
 )
+from saaf.calibration.absence import calibrate_run_absence
+from saaf.calibration.decision import calibrate_labels
+from saaf.cli_kit import stage_line
 from saaf.errors import SaafError
 from saaf.io import write_json
 from saaf.pipeline import Run, Stage, StageResult, check_out_name, check_range
@@ -164,6 +166,8 @@ def calibrate_space(
     }
     # The query decision's own values (saaf.calibration.decision): stored, so that no field load calibrates.
     cal["decision"] = calibrate_labels(Space(trained, cal), inputs.labels, inputs.text_index, encode)
+    # The absence cut of the query model (saaf.calibration.absence; None when nothing can be absent).
+    cal["absence"] = calibrate_run_absence(Space(trained, cal), inputs.labels, inputs.text_index, encode)
     return cal
 
 
@@ -200,7 +204,9 @@ def run_calibration(run: Run, cfg: CalibrationConfig | None = None, force: bool 
     def calibrate(out: Path, work: Path) -> dict[str, Any]:
         trained = TrainedModel.load(space_dir)
         exclude = tuple(trained_config.get("exclude_labels", ()))
-        cal = calibrate_space(trained, load_inputs(run), resolved, exclude, lambda t: encoder().encode_texts(t))
+        cal = calibrate_space(
+            trained, load_inputs(run), resolved, exclude, lambda t: encoder().encode_texts(t)
+        )
         write_json(out / "calibration.json", cal)
         return {
             "scorer": cal["scorer"],
@@ -213,10 +219,17 @@ def run_calibration(run: Run, cfg: CalibrationConfig | None = None, force: bool 
     return run.run_stage(cfg.out_name, resolved.digest_config(), upstream, calibrate, force=force)
 
 
+def report(res: StageResult) -> str:
+    s = res.summary
+    figures = f"scorer {s['scorer']} threshold {s['threshold']:.4f} tau {s['tau']:.4f}"
+    return stage_line(res, "calibration", figures, "features")
+
+
 STAGE = Stage(
     name="calibration",
     config=CalibrationConfig,
     runner=run_calibration,
     upstream=("autoencoder", "features", "labels"),
+    report=report,
     summary="Calibrate the space's ambiguity thresholds and its retrieval threshold tau on the labels.",
 )

@@ -195,9 +195,9 @@ class QueryModel:
     def absence(self) -> float:
         """The absence cut (see the class docstring); -inf when it cannot be calibrated (nothing absent)."""
         if self._absence is None:
-            stored = getattr(self.field, "absence_cut", None)
+            stored = (getattr(self.field.space, "calibration", None) or {}).get("absence")
             if stored is not None:
-                self._absence = float(stored)
+                self._absence = float(stored["threshold"])
             else:
                 from saaf.calibration.absence import bank_absence
 
