@@ -169,7 +169,7 @@ def test_demo_writes_into_saafs_cache_not_the_current_folder(tmp_path, monkeypat
     assert demo_folder() == tmp_path / "cache" / "demo"
     assert demo_folder(fast=False) == tmp_path / "cache" / "demo-full"  # the two never share stages
     res = CliRunner().invoke(app, ["demo", "--help"])
-    assert res.exit_code == 0 and "SAAF_CACHE" in res.output and "CPU s" in res.output
+    assert res.exit_code == 0 and "SAAF_CACHE" in res.output and "CPU" in res.output  # --full's cost
 
 
 def test_demo_dialogue_asks_then_answers_the_green_apple(small_run, tmp_path):
