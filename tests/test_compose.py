@@ -113,3 +113,27 @@ def test_plain_query_is_the_fields_answer(model):
         assert ans.kind == ("question" if res.ambiguous else "answer")
         if res.mask is not None and ans.kind == "answer":
             assert np.array_equal(ans.instances[0].result.mask, res.mask)
+
+
+def test_dialogue_answers_through_the_model(model):
+    from saaf.query import Dialogue
+
+    d = Dialogue(model.field, view=0, model=model)
+    turn = d.say("all the mugs")
+    assert turn.kind == "answer" and turn.answer.kind == "set"
+    assert sorted(c.track_id for c in turn.candidates) == [1, 2, 3, 4]
+    assert turn.result.track_id is None and turn.result.mask.any() and turn.result.box is not None
+    turn = d.say("a banana")
+    assert turn.kind == "none" and turn.answer.kind == "absent" and turn.result is None
+    # A question about the anchor, answered by the reply, then the query is answered with that anchor.
+    turn = d.say("the mug next to the blue mug")
+    assert turn.kind == "question" and turn.answer.about == "blue mug"
+    turn = d.say("the second one")
+    assert turn.kind == "answer" and turn.result.track_id == 4
+    assert d.say("the other one").kind == "question"  # three mugs besides the green one
+    # "not the red one" narrows a pending question about the mugs.
+    assert d.say("the mug on the table").kind == "question"
+    turn = d.say("not the red one")
+    assert turn.kind == "answer" and turn.result.track_id == 2
+    turn = d.say("the other mug on the table")
+    assert turn.kind == "answer" and turn.result.track_id == 1

@@ -148,10 +148,27 @@ class _Phrase:
     absent: bool
 
 
-def _article(label: str) -> str:
+def with_article(label: str) -> str:
+    """ "a red apple", "an apple"; a label with its own article or a number stays as it is."""
     if label.lower().startswith(("the ", "a ", "an ")) or label[:1].isdigit():
         return label
     return ("an " if label[:1].lower() in "aeiou" else "a ") + label
+
+
+def clarification_question(candidates: list[Candidate], details: list[str] | None = None) -> str:
+    """ "I see a red apple and a green apple — which one?" for the candidates, numbered when there are more
+    than two; ``details`` (one phrase per candidate, "" for none) follow the names: "a blue mug on the
+    shelf", "a red mug next to the lemon"."""
+    details = details or [""] * len(candidates)
+    names = [
+        " ".join(filter(None, [with_article(c.label), d])) for c, d in zip(candidates, details, strict=True)
+    ]
+    if len(names) == 1:
+        return f"Do you mean {names[0]}?"
+    if len(names) == 2:
+        return f"I see {names[0]} and {names[1]} — which one?"
+    listed = ", ".join(f"({k}) {n}" for k, n in enumerate(names, 1))
+    return f"I see {len(names)} candidates: {listed} — which one?"
 
 
 def _plural(noun: str) -> str:
@@ -163,7 +180,7 @@ def _plural(noun: str) -> str:
 
 
 def _listing(names: list[str]) -> str:
-    names = [_article(n) for n in names]
+    names = [with_article(n) for n in names]
     if len(names) <= 1:
         return "".join(names)
     return ", ".join(names[:-1]) + " and " + names[-1]
@@ -320,7 +337,7 @@ class QueryModel:
         if p.other and context:
             ids = [t for t in ids if t not in set(context)]
         for neg in p.negations:
-            ids = self._without(ids, f"{neg} {p.head}" if p.head else neg)
+            ids = self.without(ids, f"{neg} {p.head}" if p.head else neg)
         for rel in p.relations:
             a_ids = resolved.get(rel.anchor or "", [])
             objects = [t for t in a_ids if t not in bg]
@@ -353,7 +370,7 @@ class QueryModel:
             elif p.negations:
                 say = f"Every {name} I see is {' or '.join(p.negations)}."
             else:
-                say = f"I see no other {name}." if p.other else f"I could not find {_article(name)} here."
+                say = f"I see no other {name}." if p.other else f"I could not find {with_article(name)} here."
             return Answer("none", say, p, relation=rel, anchors=resolved, result=head_res)
         if p.quantifier == "all":
             insts = [self._instance(t, view) for t in kept]
@@ -367,7 +384,7 @@ class QueryModel:
                 anchors=resolved, result=head_res,
             )  # fmt: skip
         inst = self._instance(kept[0], view)
-        say = f"Here is {_article(inst.label)}"
+        say = f"Here is {with_article(inst.label)}"
         if picked_by is not None:
             say += f" — {picked_by.the_one()}"
         elif p.negations:
@@ -410,7 +427,7 @@ class QueryModel:
                 return [], rel
         return ids, decided
 
-    def _without(self, ids: list[int], phrase: str) -> list[int]:
+    def without(self, ids: list[int], phrase: str) -> list[int]:
         """``ids`` without the instance ``phrase`` names best among them (and any tied with it)."""
         if len(ids) < 1:
             return ids
@@ -432,18 +449,41 @@ class QueryModel:
         if not res.candidates or res.track_id is None:
             return Answer("none", f"I could not find {p.text!r} here.", p, result=res)
         inst = Instance(int(res.track_id), lf.names[int(res.track_id)], res)
-        return Answer("answer", f"Here is {_article(inst.label)}.", p, [inst], result=res)
+        return Answer("answer", f"Here is {with_article(inst.label)}.", p, [inst], result=res)
 
     def _absent(self, p: Parse, ph: _Phrase, what: str) -> Answer:
         seen = self._nearest_seen(ph)
-        say = f"I don't see {_article(what)} here."
+        say = f"I don't see {with_article(what)} here."
         if seen:
             say += " The closest things I see are " + _listing([c.label for c in seen]) + "."
         count = 0 if p.quantifier == "count" else None
         return Answer("absent", say, p, candidates=seen, result=ph.result, count=count)
 
 
-def _question(cands: list[Candidate]) -> str:
-    from saaf.query.dialogue import clarification_question
+def union_result(ans: Answer) -> QueryResult:
+    """One QueryResult for every instance of a plural or count answer (an entry point that shows one
+    result: the viewer, the JSON API's top-level fields): the union of their masks and Gaussians, the box
+    around their boxes; its ``candidates`` are the instances."""
+    from dataclasses import replace
 
+    results = [i.result for i in ans.instances]
+    masks = [r.mask for r in results if r.mask is not None]
+    boxes = [r.box for r in results if r.box is not None]
+    box = union_box(boxes) if boxes else None
+    return replace(
+        results[0],
+        text=ans.parse.text,
+        ambiguous=False,
+        candidates=[Candidate(i.track_id, i.label, 1.0) for i in ans.instances],
+        mask=np.any(masks, axis=0) if masks else None,
+        gaussians=np.unique(np.concatenate([r.gaussians for r in results])),
+        box=box,
+        centroid=None if box is None else box.mean(axis=0),
+        track_id=None,
+        reason="set",
+        retrieval_codes=ans.retrieval_codes(),
+    )
+
+
+def _question(cands: list[Candidate]) -> str:
     return clarification_question(cands)

@@ -5,12 +5,16 @@ from __future__ import annotations
 
 import re
 from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 
 from saaf.errors import SaafError
 from saaf.query.boxes import cosine_to
+from saaf.query.compose import Answer, QueryModel, clarification_question, union_result
+from saaf.query.compose import with_article as _with_article
 from saaf.query.field import Candidate, LanguageField, QueryResult
+from saaf.query.parse import parse
 from saaf.query.spatial import Places, distinguish, parse_reply, places_for, resolve
 
 _ORDINALS = {"first": 1, "second": 2, "third": 3, "fourth": 4, "fifth": 5, "sixth": 6, "last": -1}
@@ -26,38 +30,20 @@ _CANCEL = {"cancel", "never mind", "nevermind", "forget it", "stop"}
 class Turn:
     """One answer of the system.
 
-    kind:   "answer" (a specific result), "question" (clarification pending), "none" (nothing matched or
-            the pending question was cancelled).
+    kind:   "answer" (a specific result; for a plural or a count, every instance as one result),
+            "question" (clarification pending), "none" (nothing matched, nothing is there, a relation no
+            candidate satisfies, or the pending question was cancelled).
     text:   what the system says.
     result: the query result (the target's for an answer, the ambiguous query's for a question).
+    answer: the query model's answer (saaf.query.compose.Answer: its own kind, parse and instances), None
+            for a reply's turn.
     """
 
     kind: str
     text: str
     result: QueryResult | None
     candidates: list[Candidate]
-
-
-def _with_article(label: str) -> str:
-    if label.lower().startswith(("the ", "a ", "an ")) or label[:1].isdigit():
-        return label
-    return ("an " if label[:1].lower() in "aeiou" else "a ") + label
-
-
-def clarification_question(candidates: list[Candidate], details: list[str] | None = None) -> str:
-    """ "I see a red apple and a green apple — which one?" for the candidates, numbered when there are more
-    than two; ``details`` (one phrase per candidate, "" for none) follow the names: "a blue mug on the
-    shelf", "a red mug next to the lemon"."""
-    details = details or [""] * len(candidates)
-    names = [
-        " ".join(filter(None, [_with_article(c.label), d])) for c, d in zip(candidates, details, strict=True)
-    ]
-    if len(names) == 1:
-        return f"Do you mean {names[0]}?"
-    if len(names) == 2:
-        return f"I see {names[0]} and {names[1]} — which one?"
-    listed = ", ".join(f"({k}) {n}" for k, n in enumerate(names, 1))
-    return f"I see {len(names)} candidates: {listed} — which one?"
+    answer: Any = None
 
 
 def _words(text: str) -> list[str]:
@@ -78,14 +64,25 @@ class Dialogue:
     an object outside the candidates starts a new query instead. A spatial reply that leaves several
     candidates asks again about those. Left and right are those of the dialogue's ``view`` (view 0 when
     none is set).
+
+    Every query goes through the query model (saaf.query.compose.QueryModel, ``model``): relations,
+    plurals, counts, negation and absence; a plain noun phrase is asked about as before. A question about
+    an ambiguous anchor ("which apple do you mean?") is pending too: the reply picks the anchor and the
+    query is answered again. "The other one" is not what was answered last; "not the red one" narrows a
+    pending question.
     """
 
-    def __init__(self, field: LanguageField, view: int | None = None) -> None:
+    def __init__(
+        self, field: LanguageField, view: int | None = None, model: QueryModel | None = None
+    ) -> None:
         self.field = field
         self.view = view
+        self.model = model or QueryModel(field)
         self.pending: QueryResult | None = None
         self._details: list[str] | None = None
         self._places: Places | None = None
+        self._anchor: tuple[Answer, str] | None = None  # a pending question about an anchor phrase
+        self._last: list[int] = []  # the instances answered last ("the other one")
 
     @property
     def places(self) -> Places:
@@ -102,18 +99,58 @@ class Dialogue:
         if not isinstance(text, str) or not text.strip():
             raise SaafError("reply", "empty text")
         text = text.strip()
-        if self.pending is not None:
+        if self.pending is not None or self._anchor is not None:
             if text.lower().strip(" .!") in _CANCEL:
-                self.pending = None
+                self.pending, self._anchor = None, None
                 return Turn("none", "OK, never mind.", None, [])
-            turn = self._narrow(text)
+            turn = self._narrow_anchor(text) if self._anchor is not None else self._narrow(text)
             if turn is not None:
                 return turn
         return self._ask(text)
 
     def _ask(self, text: str) -> Turn:
-        res = self.field.query(text, view=self.view)
-        return self._answer_or_ask(res)
+        self._anchor = None
+        ans = self.model.answer(text, view=self.view, context=self._last)
+        return self._turn(ans)
+
+    def _turn(self, ans: Answer) -> Turn:
+        """The turn of a query model's answer (a plain noun phrase's as the field's own answer)."""
+        if ans.parse.plain and ans.kind in ("answer", "question", "none") and ans.result is not None:
+            turn = self._answer_or_ask(ans.result)
+            turn.answer = ans
+            return turn
+        self.pending = None
+        if ans.kind == "question" and ans.about not in (None, "head"):
+            self._anchor = (ans, str(ans.about))
+            return Turn("question", ans.say, None, ans.candidates, ans)
+        if ans.kind == "question":
+            base = (
+                ans.result
+                if ans.result is not None
+                else self.field.query_instance(ans.candidates[0].track_id)
+            )
+            turn = self._question(replace(base, ambiguous=True), ans.candidates)
+            turn.answer = ans
+            return turn
+        if ans.kind in ("answer", "set", "count") and ans.instances:
+            self._last = ans.track_ids
+            res = ans.instances[0].result if len(ans.instances) == 1 else union_result(ans)
+            cands = [Candidate(i.track_id, i.label, 1.0) for i in ans.instances]
+            return Turn("answer", ans.say, res, cands, ans)
+        return Turn("none", ans.say, None, ans.candidates if ans.kind == "absent" else [], ans)
+
+    def _narrow_anchor(self, reply: str) -> Turn | None:
+        """A reply to a question about an anchor: the anchor it picks, and the query answered with it."""
+        assert self._anchor is not None
+        ans, phrase = self._anchor
+        cands = ans.candidates
+        k = self.choose(reply, cands, np.zeros(self.field.prototypes.shape[1], np.float32))
+        if k is None:
+            return Turn("question", "Sorry, which one? " + ans.say, None, cands, ans)
+        self._anchor = None
+        anchors = {**ans.anchors, phrase: [cands[k].track_id]}
+        again = self.model.answer_parse(ans.parse, self.view, context=self._last, anchors=anchors)
+        return self._turn(again)
 
     def _question(self, res: QueryResult, candidates: list[Candidate], prefix: str = "") -> Turn:
         self.pending = res
@@ -135,10 +172,12 @@ class Dialogue:
         if res.ambiguous:  # a single candidate: answer with it
             return self._pick(res.candidates[0])
         target = res.candidates[0]
+        self._last = [target.track_id]
         return Turn("answer", f"Here is {_with_article(target.label)}.", res, res.candidates)
 
     def _pick(self, cand: Candidate, detail: str = "") -> Turn:
         self.pending = None
+        self._last = [cand.track_id]
         res = self.field.query_instance(cand.track_id, view=self.view)
         name = " ".join(filter(None, [_with_article(cand.label), detail]))
         return Turn("answer", f"Here is {name}.", res, [cand])
@@ -221,6 +260,18 @@ class Dialogue:
         assert pending is not None
         cands = pending.candidates
         words = _words(reply)
+        said = parse(reply)
+        if said.negations and said.head is None and not said.relations:
+            # "not the red one": the candidates without the one the attribute names.
+            ids = [c.track_id for c in cands]
+            for neg in said.negations:
+                ids = self.model.without(ids, neg)
+            keep = [k for k, c in enumerate(cands) if c.track_id in ids]
+            if len(keep) == 1:
+                return self._pick(cands[keep[0]], self._detail(keep[0]))
+            if keep and len(keep) < len(cands):
+                return self._question(pending, [cands[k] for k in keep], "Which of these? ")
+            return self._again(pending)
         if any(w.isdigit() or w in _ORDINALS for w in words):
             k = self.choose(reply, cands, pending.code)
             return self._again(pending) if k is None else self._pick(cands[k], self._detail(k))
