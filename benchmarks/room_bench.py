@@ -120,7 +120,7 @@ def spatial_check(run: Path, view: int = 0) -> dict:
 
     from saaf.eval.protocol import track_to_gt
     from saaf.query import Dialogue, LanguageField
-    from saaf.tracks.tracker import TrackSet
+    from saaf.tracks.trackset import TrackSet
 
     lf = LanguageField.load(run)
     mapping = track_to_gt(lf.scene, TrackSet.load(run / "tracks"))

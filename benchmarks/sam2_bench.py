@@ -30,7 +30,9 @@ def measure(scene_dir: Path, n_frames: int, loose: bool) -> dict:
     from saaf.scene.load import SceneSpec
     from saaf.tracks.base import FrameData
     from saaf.tracks.sam2 import Sam2Backend, Sam2Config, save_random_sam2
-    from saaf.tracks.tracker import TrackConfig, camera_order, merge_and_filter, track_frames
+    from saaf.tracks.config import TracksConfig
+    from saaf.tracks.geometry import camera_order
+    from saaf.tracks.loop import merge_and_filter, track_frames
 
     torch.set_num_threads(1)
     scene = SceneSpec(scene_dir).load()
@@ -40,7 +42,7 @@ def measure(scene_dir: Path, n_frames: int, loose: bool) -> dict:
         s2 = Sam2Config(model=str(save_random_sam2(Path(tmp) / "sam2", seed=0)))
         if loose:
             s2 = replace(s2, pred_iou_thresh=-1e9)
-        cfg = TrackConfig(backend="sam2", sam2=s2)
+        cfg = TracksConfig(backend="sam2", sam2=s2)
         backend = Sam2Backend.from_config(cfg.sam2, frames, None)
     seg, prop = backend.segmenter, backend.propagator
     seconds: dict[str, list[float]] = {"proposals": [], "propagation": []}

@@ -108,13 +108,14 @@ def child_fit(scene: str, out: str) -> dict:
     threads.apply(1)
     from saaf.app.fit import fit
     from saaf.io import read_json, read_torch
-    from saaf.pipeline import STAGES, Run
+    from saaf.app.stages import NAMES
+from saaf.pipeline import Run
 
     # Stage by stage, for each one's CPU time beside its wall time: on a shared machine the wall time
     # mostly measures the other jobs, the CPU time what an idle machine would take (one thread).
     results, cpu = [], {}
     t = time.perf_counter()
-    for stage in STAGES:
+    for stage in NAMES:
         c = time.process_time()
         results += fit(scene, out, preset="offline", fast=True, only=[stage])
         cpu[stage] = round(time.process_time() - c, 1)

@@ -31,7 +31,9 @@ from saaf.io import write_json
 from saaf.scene.load import load_scene
 from saaf.scene.synth import builtin_scene, synthesize
 from saaf.tracks.metrics import format_table, surface_metrics, track_metrics
-from saaf.tracks.tracker import TrackConfig, TrackSet, track_scene
+from saaf.tracks.config import TracksConfig
+from saaf.tracks.trackset import TrackSet
+from saaf.tracks.stage import track_scene
 
 APPLES = ["red_apple", "green_apple", "red_mug", "blue_mug", "lemon", "bread", "duck"]
 SIXTEEN = [
@@ -105,7 +107,7 @@ def _case(name: str, root: Path) -> dict:
     scene = load_scene(root)
     load_before = _load()
     t0 = time.perf_counter()
-    ts, summary = track_scene(scene, TrackConfig(), progress=False)
+    ts, summary = track_scene(scene, TracksConfig(), progress=False)
     seconds = time.perf_counter() - t0
     m = ts.metrics
     s = m["summary"]
@@ -163,7 +165,7 @@ def _suite_case(root: Path, run: Path | None = None) -> dict:
     load_before = _load()
     t0 = time.perf_counter()
     if run is None:
-        ts, summary = track_scene(scene, TrackConfig(), progress=False)
+        ts, summary = track_scene(scene, TracksConfig(), progress=False)
     else:
         ts = TrackSet.load(run / "tracks")
         ts.metrics = track_metrics(ts, scene)
@@ -223,7 +225,7 @@ def suite(directory: Path, out_path: Path, runs: Path | None = None) -> None:
         "benchmark": "track on the scene suite (offline backend, no weights, no ground truth)",
         "machine": f"{platform.machine()}, {os.cpu_count()} CPUs (shared), one torch thread",
         "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
-        "config": "TrackConfig() defaults",
+        "config": "TracksConfig() defaults",
         "scenes_from": str(directory),
         "tracks": "tracked now" if runs is None else f"read from the runs in {runs}",
         "totals": {
@@ -272,7 +274,7 @@ def main() -> None:
         "benchmark": "track (offline backend, no weights, no ground truth)",
         "machine": f"{platform.machine()}, {os.cpu_count()} CPUs (shared), one torch thread",
         "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
-        "config": "TrackConfig() defaults",
+        "config": "TracksConfig() defaults",
         "totals": {
             "objects_with_exactly_one_track": f"{sum(o['exactly_one_track'] for o in objs)}"
             f"/{sum(o['eligible'] for o in objs)}",

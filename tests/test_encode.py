@@ -205,10 +205,10 @@ def test_paraphrase_closer_than_unrelated(sim):
 
 
 def test_features_stage_writes_artifacts_and_reloads(tmp_path):
-    from saaf.labels import LabelConfig, run_label
+    from saaf.labels import LabelsConfig, run_labels
 
     run = make_run(tmp_path, test_every=4)
-    run_label(run, LabelConfig(backend="offline"))
+    run_labels(run, LabelsConfig(backend="offline"))
     res = run_features(run, FeaturesConfig(encoder="simulated", batch_size=5))
     assert not res.skipped and res.summary["simulated"] is True
     img = np.load(run.path / "features" / "image.npz")
@@ -242,10 +242,10 @@ def test_features_cli_with_simulated_options(tmp_path):
 
     from saaf.app.cli import app
     from saaf.errors import SaafError
-    from saaf.labels import LabelConfig, run_label
+    from saaf.labels import LabelsConfig, run_labels
 
     run = make_run(tmp_path)
-    run_label(run, LabelConfig(backend="offline"))
+    run_labels(run, LabelsConfig(backend="offline"))
     r = CliRunner().invoke(
         app, ["features", str(run.path), "--encoder", "simulated", "--simulated", "noise", "1.5"]
     )
@@ -282,14 +282,14 @@ def test_a_registered_encoder_runs_the_stage_and_answers_query_texts(tmp_path, m
     options, and load_encoder_for rebuilds it; an unknown name lists the registered ones."""
     from saaf.errors import SaafError
     from saaf.features.stage import ENCODERS
-    from saaf.labels import LabelConfig, run_label
+    from saaf.labels import LabelsConfig, run_labels
     from saaf.registry import Backend
 
     monkeypatch.setitem(
         ENCODERS, "constant", Backend(f"{__name__}:ConstantEncoder", lambda cfg: {"value": 2.0})
     )
     run = make_run(tmp_path)
-    run_label(run, LabelConfig(backend="offline"))
+    run_labels(run, LabelsConfig(backend="offline"))
     res = run_features(run, FeaturesConfig(encoder="constant"))
     meta = json.loads((res.dir / "features.json").read_text())
     assert meta["encoder"] == "constant" and meta["options"] == {"value": 2.0}

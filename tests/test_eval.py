@@ -23,7 +23,7 @@ def evaluated(small_run):
 
 def test_eval_scores_all_methods_on_held_out_views(evaluated, small_run):
     res, m = evaluated
-    scene = Run.open(small_run).load_scene()
+    scene = Run.open(small_run).scene()
     assert m["view_indices"] == scene.split(8)[1]
     assert set(m["methods"]) == {"saaf", "langsplat", "raw"}
     for d in m["methods"].values():
@@ -46,7 +46,7 @@ def test_eval_scores_all_methods_on_held_out_views(evaluated, small_run):
 
 def test_track_ids_map_onto_ground_truth_objects(evaluated, small_run):
     _, m = evaluated
-    scene = Run.open(small_run).load_scene()
+    scene = Run.open(small_run).scene()
     gt_objects = {i.id for i in scene.instances}
     mapped = [v for v in m["track_to_gt"].values() if v]
     assert mapped and set(mapped) <= gt_objects
@@ -73,7 +73,7 @@ def test_eval_is_skipped_when_nothing_changed(evaluated, small_run):
 
 
 def test_queries_file_outside_the_scene_folder(evaluated, small_run, tmp_path):
-    scene = Run.open(small_run).load_scene()
+    scene = Run.open(small_run).scene()
     specific = [q for q in scene.queries if not q.ambiguous and len(q.ids) == 1][:2]
     ambiguous = [q for q in scene.queries if q.ambiguous][:1]
     chosen = specific + ambiguous
@@ -93,6 +93,6 @@ def test_views_train_scores_training_views(small_run):
     from saaf.eval.evaluate import evaluate
 
     m, views = evaluate(Run.open(small_run), EvalConfig(views="train", baselines=False), progress=False)
-    assert m["view_indices"] == Run.open(small_run).load_scene().split(8)[0]
+    assert m["view_indices"] == Run.open(small_run).scene().split(8)[0]
     assert len(views) == len(m["view_indices"])
     assert np.isfinite(m["methods"]["saaf"]["miou"])

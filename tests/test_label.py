@@ -11,7 +11,7 @@ import pytest
 from typer.testing import CliRunner
 
 from saaf.errors import SaafError
-from saaf.labels import LEVELS, LabelConfig, run_label
+from saaf.labels import LEVELS, LabelsConfig, run_labels
 from saaf.pipeline import Run
 from test_encode import make_run
 
@@ -26,7 +26,7 @@ def _texts(data: dict, track_id: int) -> list[str]:
 
 def test_offline_labels_levels_shared_and_counts(tmp_path):
     run = make_run(tmp_path, test_every=4)
-    res = run_label(run, LabelConfig(backend="offline"))
+    res = run_labels(run, LabelsConfig(backend="offline"))
     data = json.loads((run.path / "labels" / "labels.json").read_text())
     assert data["backend"] == "offline" and data["simulated"] is True and res.summary["simulated"]
     assert sorted(i["track_id"] for i in data["instances"]) == [3, 5, 7, 9]
@@ -48,14 +48,14 @@ def test_offline_labels_levels_shared_and_counts(tmp_path):
     assert level["edible fruit"] == "supercategory"  # a WordNet hypernym the scene does not name
     assert "crimson apple" in level or "reddish apple" in level  # WordNet colour synonyms
     # unchanged inputs and config: skipped
-    assert run_label(run, LabelConfig(backend="offline")).skipped
+    assert run_labels(run, LabelsConfig(backend="offline")).skipped
 
 
 def test_leaky_track_gets_its_dominant_objects_labels(tmp_path):
     clean = make_run(tmp_path / "a")
     leaky = make_run(tmp_path / "b", leak=True)
-    run_label(clean, LabelConfig(backend="offline"))
-    run_label(leaky, LabelConfig(backend="offline"))
+    run_labels(clean, LabelsConfig(backend="offline"))
+    run_labels(leaky, LabelsConfig(backend="offline"))
     a = json.loads((clean.path / "labels" / "labels.json").read_text())
     b = json.loads((leaky.path / "labels" / "labels.json").read_text())
     assert _texts(b, 3) == _texts(a, 3) and "green apple" in _texts(b, 3)
@@ -65,14 +65,14 @@ def test_label_cli_and_errors(tmp_path):
     from saaf.app.cli import app
 
     run = make_run(tmp_path)
-    r = CliRunner().invoke(app, ["label", str(run.path), "--backend", "offline"])
+    r = CliRunner().invoke(app, ["labels", str(run.path), "--backend", "offline"])
     assert r.exit_code == 0, r.output
     assert "SIMULATED" in r.output and (run.path / "labels" / "labels.json").is_file()
-    r = CliRunner().invoke(app, ["label", str(run.path), "--backend", "gpt"])
+    r = CliRunner().invoke(app, ["labels", str(run.path), "--backend", "gpt"])
     assert isinstance(r.exception, SaafError) and "unknown labeller" in str(r.exception)
     empty = Run.create(tmp_path / "r2", run.scene_root)
     with pytest.raises(SaafError, match="saaf track"):
-        run_label(empty, LabelConfig(backend="offline"))
+        run_labels(empty, LabelsConfig(backend="offline"))
 
 
 @pytest.fixture(scope="module")
@@ -81,7 +81,7 @@ def builtin_run(small_scene, tmp_path_factory):
     from saaf.tracks import TrackSet
 
     run = Run.create(tmp_path_factory.mktemp("builtin") / "run", small_scene)
-    scene = run.load_scene()
+    scene = run.scene()
 
     def build(out: Path, work: Path) -> dict:
         maps = {}
@@ -92,14 +92,14 @@ def builtin_run(small_scene, tmp_path_factory):
         return {}
 
     run.run_stage("tracks", {"gt": True}, ["scene"], build)
-    run_label(run, LabelConfig(backend="offline"))
+    run_labels(run, LabelsConfig(backend="offline"))
     return run
 
 
 def test_builtin_scene_offline_preset(builtin_run):
     from saaf.features import FeaturesConfig, load_encoder_for, run_features
 
-    scene = builtin_run.load_scene()
+    scene = builtin_run.scene()
     data = json.loads((builtin_run.path / "labels" / "labels.json").read_text())
     assert len(data["instances"]) == len(scene.instances)
     for inst in data["instances"]:
@@ -159,7 +159,7 @@ def make_bg0_run(tmp: Path, mislabel: float = 0.0) -> tuple[Run, dict]:
     run.run_stage(
         "tracks", {"bg0": True}, ["scene"], lambda out, work: TrackSet.from_maps(maps, "gt").save(out)
     )
-    run_label(run, LabelConfig(backend="offline", mislabel=mislabel))
+    run_labels(run, LabelsConfig(backend="offline", mislabel=mislabel))
     return run, json.loads((run.path / "labels" / "labels.json").read_text())
 
 
@@ -195,8 +195,8 @@ def test_mislabel_copies_object_names_onto_background_tracks_only(tmp_path):
     assert "green apple" in _texts(data, 11) and "green apple" not in data["shared"]
     assert data["shared"] == clean["shared"]
     with pytest.raises(SaafError, match="mislabel"):
-        run_label(
-            Run.open(tmp_path / "wrong" / "run"), LabelConfig(backend="offline", mislabel=1.5), force=True
+        run_labels(
+            Run.open(tmp_path / "wrong" / "run"), LabelsConfig(backend="offline", mislabel=1.5), force=True
         )
 
 
@@ -210,7 +210,7 @@ def test_a_track_the_tracker_marks_background_gets_no_object_labels(tmp_path):
     for t in tracks.tracks:
         if t.id == 5:  # the mug's own track, marked background by the tracker (tracks.json "kind")
             t.kind = "background"
-    data = label_tracks(track_views(run.load_scene(), tracks, set(range(10))), OfflineLabeller())
+    data = label_tracks(track_views(run.scene(), tracks, set(range(10))), OfflineLabeller())
     mug = next(i for i in data["instances"] if i["track_id"] == 5)
     assert mug["kind"] == "background" and {lab["text"] for lab in mug["labels"]} == set(BACKGROUND_LABELS)
     assert "blue mug" not in data["shared"] and sorted(data["shared"]["surface"]) == [5, 9, 11]
@@ -244,7 +244,7 @@ def test_a_registered_labeller_runs_the_stage(tmp_path, monkeypatch):
         LABELLERS, "fixed", Backend(f"{__name__}:FixedLabeller", lambda cfg: {"prefix": "item"})
     )
     run = make_run(tmp_path)
-    run_label(run, LabelConfig(backend="fixed"))
+    run_labels(run, LabelsConfig(backend="fixed"))
     data = read_labels(run.require("labels"))
     by_track = labels_by_track(data)
     assert sorted(by_track) == [3, 5, 7, 9]

@@ -93,9 +93,9 @@ def test_contents_from_a_description_and_colour_words_are_no_contents(labeller):
 
 
 def test_the_rule_is_in_the_label_stage_digest():
-    from saaf.labels import LabelConfig
+    from saaf.labels import LabelsConfig
     from saaf.labels.stage import LABELLERS
 
-    on = LABELLERS.digest_config(LabelConfig(backend="offline"))
-    off = LABELLERS.digest_config(LabelConfig(backend="offline", contents=False))
+    on = LABELLERS.digest_config(LabelsConfig(backend="offline"))
+    off = LABELLERS.digest_config(LabelsConfig(backend="offline", contents=False))
     assert on != off

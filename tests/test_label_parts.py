@@ -13,7 +13,7 @@ import pytest
 from saaf.errors import SaafError
 from saaf.field.train import track_codes
 from saaf.io import write_json
-from saaf.labels import LabelConfig, labels_by_track, read_labels, run_label
+from saaf.labels import LabelsConfig, labels_by_track, read_labels, run_labels
 from saaf.labels.base import label_owners, part_roots
 from saaf.labels.stage import LABELLERS
 from saaf.pipeline import Run
@@ -60,7 +60,7 @@ def _labels(run: Run) -> dict:
 @pytest.fixture(scope="module")
 def merged(tmp_path_factory) -> Run:
     run = _run(tmp_path_factory.mktemp("parts"))
-    res = run_label(run, LabelConfig(backend="offline"))
+    res = run_labels(run, LabelsConfig(backend="offline"))
     assert res.summary["merged_parts"] == 1
     return run
 
@@ -124,14 +124,14 @@ def _track_areas(run: Run) -> dict[int, dict[int, int]]:
 
 def test_no_merge_parts_keeps_every_track(tmp_path):
     run = _run(tmp_path)
-    on, off = LabelConfig(backend="offline"), LabelConfig(backend="offline", merge_parts=False)
+    on, off = LabelsConfig(backend="offline"), LabelsConfig(backend="offline", merge_parts=False)
     assert LABELLERS.digest_config(on) != LABELLERS.digest_config(off)
-    res = run_label(run, off)
+    res = run_labels(run, off)
     data = _labels(run)
     assert res.summary["merged_parts"] == 0 and not any("part_of" in i for i in data["instances"])
     assert sorted(data["shared"]["blue mug"]) == [5, 6]
     # switching it on reruns the stage (the flag is in the digest) and merges
-    res = run_label(run, on)
+    res = run_labels(run, on)
     assert not res.skipped and res.summary["merged_parts"] == 1
 
 

@@ -211,15 +211,15 @@ def test_missing_api_key_without_base_url(monkeypatch):
 
 
 def test_label_stage_with_vlm_backend(server, tmp_path, monkeypatch):
-    from saaf.labels import LabelConfig, run_label
+    from saaf.labels import LabelsConfig, run_labels
     from test_encode import make_run
 
     monkeypatch.setenv("OPENAI_API_KEY", "secret-key")
     run = make_run(tmp_path)
     url = f"http://127.0.0.1:{server.server_address[1]}/v1"
-    res = run_label(
+    res = run_labels(
         run,
-        LabelConfig(
+        LabelsConfig(
             backend="vlm",
             vlm=VlmConfig(base_url=url, model="stand-in", http=HttpConfig(timeout=5, retries=0)),
             # The stand-in names every track "red apple": touching ones would be merged as one object's
@@ -287,21 +287,21 @@ def test_config_checks_and_provenance(monkeypatch):
 
 
 def test_label_stage_saves_each_answer_and_resumes(server, tmp_path, monkeypatch):
-    from saaf.labels import LabelConfig, run_label
+    from saaf.labels import LabelsConfig, run_labels
     from test_encode import make_run
 
     monkeypatch.delenv("OPENAI_API_KEY", raising=False)
     run = make_run(tmp_path)
-    cfg = LabelConfig(
+    cfg = LabelsConfig(
         backend="vlm",
         vlm=VlmConfig(base_url=_url(server), model="stand-in", http=HttpConfig(timeout=5, retries=0)),
     )
     server.script = ["ok", "ok", "401"]  # the third track fails: the first two answers must survive
     with pytest.raises(SaafError, match="track 7: HTTP 401"):
-        run_label(run, cfg)
+        run_labels(run, cfg)
     assert len(server.requests) == 3
     server.script, server.requests[:] = ["ok"], []
-    res = run_label(run, cfg)
+    res = run_labels(run, cfg)
     assert len(server.requests) == 2  # only the tracks without an answer are asked again
     data = json.loads((run.path / "labels" / "labels.json").read_text())
     assert [i["track_id"] for i in data["instances"]] == [3, 5, 7, 9]
@@ -312,12 +312,12 @@ def test_label_stage_saves_each_answer_and_resumes(server, tmp_path, monkeypatch
         "model": "stand-in",
         "prompts": prompts,
     }
-    assert not res.skipped and run_label(run, cfg).skipped
+    assert not res.skipped and run_labels(run, cfg).skipped
     # The model picked by the environment is part of the digest: another model reruns the stage.
     monkeypatch.setenv("SAAF_VLM_MODEL", "another")
-    env_cfg = LabelConfig(
+    env_cfg = LabelsConfig(
         backend="vlm", vlm=VlmConfig(base_url=_url(server), http=HttpConfig(timeout=5, retries=0))
     )
     server.requests[:] = []
-    assert not run_label(run, env_cfg).skipped and len(server.requests) == 4
+    assert not run_labels(run, env_cfg).skipped and len(server.requests) == 4
     assert {r["body"]["model"] for r in server.requests} == {"another"}

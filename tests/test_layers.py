@@ -1,8 +1,9 @@
 """The import graph of src/saaf (read with ast, nothing imported): no import runs up the layers of
 docs/DESIGN.md §1 and no two modules import each other, directly or around a circle, lazy imports included.
 
-A stage's ``cli.py`` is the command line of that stage: it belongs to the app layer (it mounts the
-stage's config with app.config_cli) and nothing below the app layer may import it.
+Every module is what its package is: a stage's ``cli.py`` (``saaf.autoencoder.cli``, ``saaf.scene.cli``)
+is in its stage's layer and builds its commands with the command kit at the ground floor
+(``saaf.cli_kit``), never with the app layer.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ SRC = Path(__file__).resolve().parents[1] / "src" / "saaf"
 
 # Lowest first; a module may import its own layer and the layers before it.
 LAYERS = (
-    ("saaf", "saaf.errors", "saaf.io", "saaf.arrays", "saaf.registry", "saaf.threads", "saaf.hub"),
+    ("saaf", "saaf.errors", "saaf.io", "saaf.arrays", "saaf.registry", "saaf.threads", "saaf.hub", "saaf.cli_kit"),
     ("saaf.scene",),
     ("saaf.pipeline",),
     ("saaf.splat",),
@@ -25,12 +26,12 @@ LAYERS = (
     ("saaf.labels",),
     ("saaf.features",),
     ("saaf.autoencoder",),
+    ("saaf.calibration",),
     ("saaf.field",),
     ("saaf.query",),
     ("saaf.eval",),
     ("saaf.app",),
 )
-APP = len(LAYERS) - 1
 
 # Edges that close a circle or run up the layers in code another change owns, left to it: each is
 # reported by test_known_edges_are_gone (xfail) until it is removed, and skipped by the tests above.
@@ -45,10 +46,7 @@ def module_name(path: Path) -> str:
 
 
 def layer(module: str) -> int:
-    """The layer index of a saaf module (a stage's cli module, saaf.<stage>.cli or a subpackage's such as
-    saaf.scene.synth.cli, counts as the app layer)."""
-    if module.split(".")[-1] == "cli" and module.count(".") >= 2:
-        return APP
+    """The layer index of a saaf module: that of the longest prefix in LAYERS."""
     best = -1
     for k, prefixes in enumerate(LAYERS):
         for p in prefixes:

@@ -14,7 +14,8 @@ import pytest
 from saaf.app.fit import fit
 from saaf.app.presets import preset_config
 from saaf.features.stage import read_image_features
-from saaf.pipeline import STAGES, Run
+from saaf.app.stages import NAMES
+from saaf.pipeline import Run
 from saaf.scene.synth import synthesize
 
 SPLITS = {"train": [0, 1, 3, 4, 6, 8, 9, 11], "val": [2, 7], "test": [5, 10]}
@@ -77,7 +78,7 @@ def fitted(tmp_path_factory):
 
 def test_every_stage_ran_on_the_split_files_split(fitted):
     run, results = fitted
-    assert [r.name for r in results] == STAGES and not any(r.skipped for r in results)
+    assert [r.name for r in results] == list(NAMES) and not any(r.skipped for r in results)
     scene = run.scene()
     assert scene.source_format == "nerf-synthetic"
     train, test = scene.split()

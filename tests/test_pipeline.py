@@ -41,7 +41,7 @@ def test_run_records_the_spec_and_hands_every_stage_one_cached_scene(tmp_path):
         "downscale": 1,
     }
     scene = run.scene()
-    assert run.scene() is scene and run.load_scene() is scene
+    assert run.scene() is scene
     assert scene.split() == ([1, 2, 4, 5], [0, 3]) and scene.downscale == 1
     assert scene.background_color == (0.0, 0.0, 0.0)
     reopened = Run.open(run.path)
@@ -106,7 +106,7 @@ def test_splat_cli_records_the_scene_options(tmp_path, monkeypatch):
         got.update(run=run, cfg=cfg)
         return StageResult("splat", run.stage_dir("splat"), True, 0.0, {})
 
-    monkeypatch.setattr("saaf.splat.fit.run_splat", fake_splat)
+    monkeypatch.setattr("saaf.splat.stage.run_splat", fake_splat)
     root = make_scene(tmp_path / "s", n=4)
     args = ["splat", str(root), "-o", str(tmp_path / "run"), "--test-every", "2", "--downscale", "1"]
     res = CliRunner().invoke(app, [*args, "--steps", "3"])

@@ -36,13 +36,13 @@ def test_a_registered_backend_brings_its_own_check(monkeypatch):
 
 def test_a_tracker_backend_check_gets_the_stage_config(monkeypatch):
     from saaf.app.prerequisites import check_prerequisites
-    from saaf.tracks.tracker import TRACKERS, TrackConfig, TrackerBackend
+    from saaf.tracks.config import TRACKERS, TrackerBackend, TracksConfig
 
     CALLS.clear()
     monkeypatch.setitem(
         TRACKERS, "fake", TrackerBackend("nowhere:nothing", check=f"{__name__}:passing_check")
     )
-    check_prerequisites({"tracks": TrackConfig(backend="fake")})
+    check_prerequisites({"tracks": TracksConfig(backend="fake")})
     assert CALLS == ["fake"]
 
 
@@ -69,9 +69,9 @@ def test_the_offline_preset_has_nothing_to_check_and_the_real_one_names_its_chec
 
 def test_an_unknown_check_target_is_one_saaf_error(monkeypatch):
     from saaf.app.prerequisites import check_prerequisites
-    from saaf.labels.stage import LABELLERS, LabelConfig
+    from saaf.labels.stage import LABELLERS, LabelsConfig
     from saaf.registry import Backend
 
     monkeypatch.setitem(LABELLERS, "fake", Backend("nowhere:Nothing", check="saaf.nowhere:check"))
     with pytest.raises(SaafError, match="saaf.nowhere:check: cannot import"):
-        check_prerequisites({"labels": LabelConfig(backend="fake")})
+        check_prerequisites({"labels": LabelsConfig(backend="fake")})

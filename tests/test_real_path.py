@@ -115,11 +115,11 @@ def _config(clip: Path, sam2: Path, url: str):
     return replace(
         cfg,
         splat=replace(cfg.splat, steps=30),
-        track=replace(
-            cfg.track,
+        tracks=replace(
+            cfg.tracks,
             min_frames=1,
             sam2=replace(
-                cfg.track.sam2,
+                cfg.tracks.sam2,
                 model=str(sam2),
                 points_per_side=4,
                 pred_iou_thresh=-1e9,
@@ -127,10 +127,10 @@ def _config(clip: Path, sam2: Path, url: str):
                 max_proposals=3,
             ),  # fmt: skip
         ),
-        label=replace(
-            cfg.label,
+        labels=replace(
+            cfg.labels,
             vlm=replace(
-                cfg.label.vlm, base_url=url, model="stand-in", http=HttpConfig(timeout=10, retries=0)
+                cfg.labels.vlm, base_url=url, model="stand-in", http=HttpConfig(timeout=10, retries=0)
             ),
         ),
         features=replace(cfg.features, clip=replace(cfg.features.clip, model=str(clip))),
@@ -141,7 +141,7 @@ def _config(clip: Path, sam2: Path, url: str):
 
 def _cli_args(scene: Path, out: Path, clip: Path, sam2: Path, url: str) -> list[str]:
     args = [SAAF, "fit", str(scene), "--out", str(out), "--preset", "real", "--fast"]
-    args += ["--track.sam2.model", str(sam2), "--features.clip.model", str(clip), "--label.vlm.base-url", url]
+    args += ["--tracks.sam2.model", str(sam2), "--features.clip.model", str(clip), "--labels.vlm.base-url", url]
     for k, v in OPTIONS.items():
         args += [f"--{k}", str(v)]
     return args
@@ -270,7 +270,7 @@ def test_killed_tracking_replays_instead_of_recomputing(scene, models, tmp_path,
     frames not done."""
     from saaf.pipeline import Run
     from saaf.tracks import sam2 as sam2_mod
-    from saaf.tracks.tracker import run_track
+    from saaf.tracks.stage import run_tracks
 
     cfg = _config(*models, "http://127.0.0.1:9/v1").track
     run = Run.create(tmp_path / "run", scene)
@@ -285,12 +285,12 @@ def test_killed_tracking_replays_instead_of_recomputing(scene, models, tmp_path,
 
     monkeypatch.setattr(sam2_mod.Sam2Segmenter, "_propose", interrupted)
     with pytest.raises(KeyboardInterrupt):
-        run_track(run, cfg, progress=False)
+        run_tracks(run, cfg, progress=False)
     calls.clear()
     monkeypatch.setattr(
         sam2_mod.Sam2Segmenter, "_propose", lambda self, image: calls.append(1) or real(self, image)
     )
-    res = run_track(run, cfg, progress=False)
+    res = run_tracks(run, cfg, progress=False)
     train = len(run.scene().split()[0])
     assert len(calls) == train - 2 and res.summary["tracks"] >= 1
 
@@ -322,20 +322,20 @@ def test_prerequisites_name_each_problem(models, vlm, monkeypatch):
     check_prerequisites(configs)  # all present: no error
     assert any(r["body"].get("max_tokens") == 1 for r in vlm[1].requests)  # the endpoint was probed
     bad = replace(
-        cfg.label, vlm=replace(cfg.label.vlm, base_url="http://127.0.0.1:9/v1", http=HttpConfig(timeout=2))
+        cfg.labels, vlm=replace(cfg.labels.vlm, base_url="http://127.0.0.1:9/v1", http=HttpConfig(timeout=2))
     )
     with pytest.raises(SaafError, match="unreachable"):
         check_prerequisites({"labels": bad})
     monkeypatch.delenv("OPENAI_BASE_URL", raising=False)
     monkeypatch.delenv("OPENAI_API_KEY", raising=False)
     with pytest.raises(SaafError, match="OPENAI_API_KEY: not set"):
-        check_prerequisites({"labels": replace(cfg.label, vlm=replace(cfg.label.vlm, base_url=None))})
+        check_prerequisites({"labels": replace(cfg.labels, vlm=replace(cfg.labels.vlm, base_url=None))})
     with pytest.raises(SaafError, match="local folder not found"):
         check_prerequisites(
-            {"tracks": replace(cfg.track, sam2=replace(cfg.track.sam2, model=str(clip) + "x"))}
+            {"tracks": replace(cfg.tracks, sam2=replace(cfg.tracks.sam2, model=str(clip) + "x"))}
         )
     with pytest.raises(SaafError, match="CLIP checkpoint: give it as features.clip.model"):
-        check_prerequisites({"tracks": replace(cfg.track, sam2=replace(cfg.track.sam2, model=str(clip)))})
+        check_prerequisites({"tracks": replace(cfg.tracks, sam2=replace(cfg.tracks.sam2, model=str(clip)))})
     if not torch.cuda.is_available():
         with pytest.raises(SaafError, match="(?i)cuda"):  # the config or the check refuses it
             check_prerequisites({"splat": replace(cfg.splat, device="cuda")})
@@ -392,7 +392,7 @@ def test_device_moves_every_stage_that_has_one(monkeypatch, tmp_path):
 
     from saaf.app.commands import _preset_defaults
     from saaf.app.commands import fit as fit_command
-    from saaf.app.config_cli import parse
+    from saaf.cli_kit import parse
     from saaf.app.presets import device_fields
 
     if not torch.cuda.is_available():

@@ -5,9 +5,9 @@ from __future__ import annotations
 import dataclasses
 
 from saaf.features.stage import ENCODERS, FeaturesConfig
-from saaf.labels.stage import LABELLERS, LabelConfig
+from saaf.labels.stage import LABELLERS, LabelsConfig
 from saaf.pipeline import stage_digest
-from saaf.tracks.tracker import TRACKERS, TrackConfig
+from saaf.tracks.config import TRACKERS, TracksConfig
 
 
 def _digest(registry, cfg) -> str:
@@ -15,7 +15,7 @@ def _digest(registry, cfg) -> str:
 
 
 def test_another_backends_settings_do_not_rerun_a_stage_its_own_do(monkeypatch):
-    track = TrackConfig(backend="offline")
+    track = TracksConfig(backend="offline")
     config = TRACKERS.digest_config(track)
     assert "sam2" not in config and "offline" in config and "offline_propagation" in config
     other_sam2 = dataclasses.replace(track, sam2=dataclasses.replace(track.sam2, model="elsewhere/sam2"))
@@ -30,7 +30,7 @@ def test_another_backends_settings_do_not_rerun_a_stage_its_own_do(monkeypatch):
     sam2 = TRACKERS.digest_config(dataclasses.replace(track, backend="sam2"))
     assert "offline" not in sam2 and "offline_propagation" in sam2 and "sam2" in sam2
 
-    label = LabelConfig(backend="offline")
+    label = LabelsConfig(backend="offline")
     assert "vlm" not in LABELLERS.digest_config(label) and "max_labels" in LABELLERS.digest_config(label)
     other_vlm = dataclasses.replace(label, vlm=dataclasses.replace(label.vlm, model="another-model"))
     assert _digest(LABELLERS, other_vlm) == _digest(LABELLERS, label)

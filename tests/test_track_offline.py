@@ -196,7 +196,7 @@ def test_reprojection_follows_geometry_and_respects_occlusion(toy_scene):
 
 def test_camera_order_is_a_chain_along_the_orbit(toy_scene):
     from saaf.tracks.base import FrameData
-    from saaf.tracks.tracker import camera_order
+    from saaf.tracks.geometry import camera_order
 
     order = camera_order(FrameData(toy_scene), [5, 0, 1, 2, 3, 4, 6, 7])
     assert order[0] == 5 and sorted(order) == [0, 1, 2, 3, 4, 5, 6, 7]
@@ -205,9 +205,10 @@ def test_camera_order_is_a_chain_along_the_orbit(toy_scene):
 
 
 def test_tracking_gives_one_track_per_instance(toy_scene):
-    from saaf.tracks.tracker import TrackConfig, track_scene
+    from saaf.tracks.config import TracksConfig
+    from saaf.tracks.stage import track_scene
 
-    ts, summary = track_scene(replace(toy_scene, test_every=0), TrackConfig(), progress=False)
+    ts, summary = track_scene(replace(toy_scene, test_every=0), TracksConfig(), progress=False)
     s = ts.metrics["summary"]
     assert s["object"]["exactly_one_track"] == s["object"]["eligible"] == 4
     assert s["object"]["mean_iou"] >= 0.85 and s["spurious_tracks"] <= 1
@@ -222,11 +223,11 @@ def test_tracking_gives_one_track_per_instance(toy_scene):
 def test_run_track_writes_artifacts_and_skips_when_unchanged(toy_scene, tmp_path):
     from saaf.io import read_json
     from saaf.pipeline import Run
-    from saaf.tracks import TrackConfig, TrackSet, run_track
+    from saaf.tracks import TracksConfig, TrackSet, run_tracks
 
     run = Run.create(tmp_path / "run", toy_scene.root)
     scene = replace(toy_scene, test_every=4)
-    res = run_track(run, TrackConfig(), scene=scene, progress=False)
+    res = run_tracks(run, TracksConfig(), scene=scene, progress=False)
     meta = read_json(res.dir / "tracks.json")
     assert set(meta) == {"backend", "frames", "tracks", "metrics"}
     assert meta["frames"] == toy_scene.split(4)[0]
@@ -234,24 +235,25 @@ def test_run_track_writes_artifacts_and_skips_when_unchanged(toy_scene, tmp_path
     assert ts.frames == meta["frames"] and ts.id_map(1).dtype == np.int32
     with pytest.raises(SaafError, match="not tracked"):
         ts.id_map(0)  # a held-out view
-    again = run_track(run, TrackConfig(), scene=scene, progress=False)
+    again = run_tracks(run, TracksConfig(), scene=scene, progress=False)
     assert again.skipped
 
 
 def test_scene_without_depth_asks_for_the_splat(tmp_path):
     from saaf.pipeline import Run
-    from saaf.tracks import TrackConfig, run_track
+    from saaf.tracks import TracksConfig, run_tracks
 
     scene = make_toy_scene(tmp_path / "nodepth", views=4, size=(32, 24), depth=False)
     run = Run.create(tmp_path / "run", scene.root)
     with pytest.raises(SaafError, match="scene has no depth maps: run saaf splat first"):
-        run_track(run, TrackConfig(), scene=scene)
+        run_tracks(run, TracksConfig(), scene=scene)
 
 
 def test_empty_frames_are_reported(toy_scene, capsys):
     from saaf.tracks.base import FrameData
     from saaf.tracks.offline import OfflinePropagator, OfflineSegmenter
-    from saaf.tracks.tracker import TrackConfig, track_frames
+    from saaf.tracks.config import TracksConfig
+    from saaf.tracks.loop import track_frames
 
     seg = OfflineSegmenter()
     assert (
@@ -262,12 +264,12 @@ def test_empty_frames_are_reported(toy_scene, capsys):
     )
     empty = FrameData(toy_scene, depth_fn=lambda i: None if i == 99 else np.zeros((72, 96), np.float32))
     with pytest.raises(SaafError, match="found no object in any"):
-        track_frames([0, 1], empty, seg, OfflinePropagator(empty), TrackConfig(), progress=False)
+        track_frames([0, 1], empty, seg, OfflinePropagator(empty), TracksConfig(), progress=False)
     one_empty = FrameData(
         toy_scene, depth_fn=lambda i: np.zeros((72, 96), np.float32) if i == 1 else toy_scene.load_depth(i)
     )
     maps, summary = track_frames(
-        [0, 1, 2], one_empty, seg, OfflinePropagator(one_empty), TrackConfig(), progress=False
+        [0, 1, 2], one_empty, seg, OfflinePropagator(one_empty), TracksConfig(), progress=False
     )
     assert summary["no_proposals"] == [1] and maps[1].max() == 0
     assert "frame 1" in capsys.readouterr().out
@@ -277,10 +279,11 @@ def test_builtin_scene_check(small_scene):
     """The issue's check on the built-in synthetic scene; background surfaces marked, none on an object."""
     from saaf.scene.load import load_scene
     from saaf.tracks.metrics import surface_metrics
-    from saaf.tracks.tracker import TrackConfig, track_scene
+    from saaf.tracks.config import TracksConfig
+    from saaf.tracks.stage import track_scene
 
     scene = load_scene(small_scene)
-    ts, _ = track_scene(scene, TrackConfig(), progress=False)
+    ts, _ = track_scene(scene, TracksConfig(), progress=False)
     summary = ts.metrics["summary"]
     obj = summary["object"]
     assert obj["eligible"] >= 5
@@ -298,7 +301,7 @@ def test_builtin_scene_check(small_scene):
 
 def test_metrics_count_duplicates_spurious_tracks_and_switches(toy_scene):
     from saaf.tracks.metrics import track_metrics
-    from saaf.tracks.tracker import TrackSet
+    from saaf.tracks.trackset import TrackSet
 
     maps = {}
     for f in range(6):
@@ -322,7 +325,7 @@ def test_metrics_count_duplicates_spurious_tracks_and_switches(toy_scene):
 
 
 def test_contained_fragments_merge_only_on_repeated_evidence():
-    from saaf.tracks.tracker import FrameEvents, _merge_contained
+    from saaf.tracks.loop import FrameEvents, _merge_contained
 
     maps = {f: np.array([[1, 1, 2], [3, 3, 0]], np.int32) for f in range(5)}
     events = [FrameEvents(contained=[(2, 1)], refined={1}) for _ in range(4)] + [FrameEvents(refined={1, 3})]
@@ -365,13 +368,13 @@ def test_scene_without_depth_uses_the_splat_depth(tmp_path):
     """Depth rendered from a fitted splat stands in for missing depth maps (here a splat built from the
     toy scene's surfaces), and the stage then depends on the splat stage."""
     from saaf.pipeline import Run
-    from saaf.tracks import TrackConfig, TrackSet, run_track
+    from saaf.tracks import TracksConfig, TrackSet, run_tracks
 
     scene = make_toy_scene(tmp_path / "nodepth", views=6, size=(64, 48), depth=False)
     g = _toy_splat(scene)
     run = Run.create(tmp_path / "run", scene.root)
     run.run_stage("splat", {"test": True}, ["scene"], lambda out, work: g.save(out) or {})
-    res = run_track(run, TrackConfig(min_frames=2), scene=replace(scene, test_every=0), progress=False)
+    res = run_tracks(run, TracksConfig(min_frames=2), scene=replace(scene, test_every=0), progress=False)
     metrics = TrackSet.load(res.dir).metrics
     # Rendered depth is biased on slanted surfaces (opaque splats sorted by centre depth), so this checks
     # that reprojection with it holds objects together, not the exact-depth quality of the other tests.
@@ -389,17 +392,23 @@ def test_cli_track_prints_the_table_and_errors_in_one_line(toy_scene, tmp_path, 
     from saaf.pipeline import Run
 
     run = Run.create(tmp_path / "run", SceneSpec(toy_scene.root, test_every=4))
-    res = CliRunner().invoke(app, ["track", str(run.path), "--min-frames", "2"])
+    res = CliRunner().invoke(app, ["tracks", str(run.path), "--min-frames", "2"])
     assert res.exit_code == 0, res.output
     assert "tracks over 9 frames" in res.output and "exactly one track" in res.output
     assert "2 of them background surfaces" in res.output  # floor and wall
     assert (run.path / "tracks" / "masks.npz").is_file()
-    monkeypatch.setattr("sys.argv", ["saaf", "track", str(tmp_path / "missing")])
+    monkeypatch.setattr("sys.argv", ["saaf", "tracks", str(tmp_path / "missing")])
     with pytest.raises(SystemExit) as e:
         main()
     assert e.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "run folder not found" in err[0]
+    # The old name runs the same command for one release, after one note on stderr.
+    monkeypatch.setattr("sys.argv", ["saaf", "track", str(tmp_path / "missing")])
+    with pytest.raises(SystemExit) as e:
+        main()
+    err = capsys.readouterr().err.strip().splitlines()
+    assert e.value.code == 2 and "renamed 'saaf tracks'" in err[0] and "run folder not found" in err[1]
 
 
 # A sphere of ~150-215 px at 320x240 (0.0019-0.0028 of the image), on the floor beside the box: the size
@@ -424,13 +433,15 @@ def bg0_scene(tmp_path_factory) -> Scene:
 
 def test_background_as_zero_gives_surfaces_no_object_track_and_a_small_object_its_own(bg0_scene, tmp_path):
     from saaf.io import read_json, write_json
-    from saaf.tracks.tracker import TrackConfig, TrackSet, track_scene
+    from saaf.tracks.config import TracksConfig
+    from saaf.tracks.trackset import TrackSet
+    from saaf.tracks.stage import track_scene
 
     gt0 = bg0_scene.load_instance(6)
     frac = [(bg0_scene.load_instance(f) == SMALL_ID).mean() for f in range(12)]
     assert 0.0015 < max(frac) < 0.003 and (gt0 == 0).mean() > 0.5  # the scene is what the test claims
 
-    ts, summary = track_scene(bg0_scene, TrackConfig(), progress=False)
+    ts, summary = track_scene(bg0_scene, TracksConfig(), progress=False)
     s = ts.metrics["summary"]
     rows = {r["gt_id"]: r for r in ts.metrics["instances"]}
     assert s["object"]["exactly_one_track"] == s["object"]["eligible"] == 5
@@ -489,9 +500,10 @@ def test_a_flat_region_does_not_swallow_what_lies_in_its_holes():
 
 
 def test_background_off_marks_nothing(bg0_scene):
-    from saaf.tracks.tracker import TrackConfig, track_scene
+    from saaf.tracks.config import TracksConfig
+    from saaf.tracks.stage import track_scene
 
-    ts, _ = track_scene(bg0_scene, TrackConfig(background=False), progress=False)
+    ts, _ = track_scene(bg0_scene, TracksConfig(background=False), progress=False)
     assert ts.background_ids == [] and ts.metrics["summary"]["spurious_tracks"] == 2
 
 
@@ -499,7 +511,8 @@ def test_merge_3d_tolerates_tracks_without_a_sampled_pixel(toy_scene):
     """Issue 17: a track with no pixel on the every-other-pixel depth grid (a one-pixel SAM2 mask) and a
     merge in the same scene once raised KeyError in _merge_3d's root()."""
     from saaf.tracks.base import FrameData
-    from saaf.tracks.tracker import TrackConfig, _merge_3d, merge_and_filter
+    from saaf.tracks.config import TracksConfig
+    from saaf.tracks.loop import _merge_3d, merge_and_filter
 
     maps = {}
     for f in range(4):
@@ -510,10 +523,10 @@ def test_merge_3d_tolerates_tracks_without_a_sampled_pixel(toy_scene):
         maps[f] = m
     frames = FrameData(toy_scene)
     merged_maps = {f: m.copy() for f, m in maps.items()}
-    assert _merge_3d(merged_maps, frames, TrackConfig()) >= 1
+    assert _merge_3d(merged_maps, frames, TracksConfig()) >= 1
     assert all(not np.any(m == 11) or not np.any(m == FLOOR_ID) for m in merged_maps.values())
     assert all(m[1, 1] == 12 for m in merged_maps.values())
-    out, stats = merge_and_filter(maps, frames, [0, 1, 2, 3], TrackConfig(min_area=0.0))
+    out, stats = merge_and_filter(maps, frames, [0, 1, 2, 3], TracksConfig(min_area=0.0))
     # floor (its halves one track), wall, four objects and the one-pixel track, renumbered 1..7
     assert stats["merged"] >= 1 and stats["tracks"] == 7
     assert sorted(np.unique(out[0]).tolist()) == list(range(1, 8))
@@ -522,7 +535,7 @@ def test_merge_3d_tolerates_tracks_without_a_sampled_pixel(toy_scene):
 def test_what_holds_a_surface_up_is_background_what_stands_beside_or_on_it_is_not():
     """_under_a_surface: points on the far side of a table top from the cameras and within its extent
     (a leg) are background; an object on the floor beside the table, or on the table, is not."""
-    from saaf.tracks.tracker import _under_a_surface
+    from saaf.tracks.surfaces import _under_a_surface
 
     rng = np.random.default_rng(0)
     top = np.c_[rng.uniform(-0.5, 0.5, (2000, 2)), np.full(2000, 0.75)]
@@ -547,7 +560,8 @@ def test_background_pixels_regroup_into_one_track_per_plane(toy_scene):
     """Two background tracks that each went round the room's corner (left and right halves of floor and
     wall, as proposals at a corner do) become one floor track and one wall track; objects untouched."""
     from saaf.tracks.base import FrameData
-    from saaf.tracks.tracker import TrackConfig, mark_background
+    from saaf.tracks.config import TracksConfig
+    from saaf.tracks.surfaces import mark_background
 
     frames = list(range(len(toy_scene.frames)))
     gts = {f: toy_scene.load_instance(f) for f in frames}
@@ -560,7 +574,7 @@ def test_background_pixels_regroup_into_one_track_per_plane(toy_scene):
         m[(gt >= FLOOR_ID) & (gt <= WALL_ID) & ~left] = 11
         maps[f] = m
 
-    def check(cfg: TrackConfig) -> tuple[dict, dict]:
+    def check(cfg: TracksConfig) -> tuple[dict, dict]:
         out, kinds, stats = mark_background(
             {f: m.copy() for f, m in maps.items()}, FrameData(toy_scene), frames, cfg
         )
@@ -571,7 +585,7 @@ def test_background_pixels_regroup_into_one_track_per_plane(toy_scene):
             share[t] = {g: float((gt == g).mean()) for g in (FLOOR_ID, WALL_ID)}
         return share, {"out": out, "kinds": kinds, "stats": stats}
 
-    share, info = check(TrackConfig())
+    share, info = check(TracksConfig())
     assert info["stats"]["surface_planes"] == 2 and len(share) == 2
     assert sorted(max(s, key=s.get) for s in share.values()) == [FLOOR_ID, WALL_ID]
     assert all(max(s.values()) > 0.98 for s in share.values())
@@ -582,14 +596,14 @@ def test_background_pixels_regroup_into_one_track_per_plane(toy_scene):
         t = next(int(x) for f in frames for x in np.unique(out[f][gts[f] == g]))
         assert all((gts[f][out[f] == t] == g).all() for f in frames)
     # per_surface=False: the two corner tracks stay as tracked, each half floor, half wall.
-    share, _ = check(TrackConfig(per_surface=False))
+    share, _ = check(TracksConfig(per_surface=False))
     assert len(share) == 2 and all(max(s.values()) < 0.9 for s in share.values())
 
 
 def test_a_pair_inside_one_proposal_merges_whichever_was_smaller():
     """A duck tracked as head and body: one proposal held both in most frames, sometimes with the head
     the smaller, sometimes the body; counted together that is enough, split apart it was not."""
-    from saaf.tracks.tracker import FrameEvents, _merge_contained
+    from saaf.tracks.loop import FrameEvents, _merge_contained
 
     maps = {f: np.array([[1, 1, 2, 2], [3, 3, 0, 0]], np.int32) for f in range(10)}
     events = [FrameEvents(contained=[(2, 1)], refined={1}) for _ in range(4)]
@@ -609,7 +623,8 @@ def test_a_large_second_proposal_inside_a_refined_track_starts_its_own():
     """A loaf and the apple against it were one proposal in the first view: in the next, the loaf's
     proposal refines the track and the apple's (a third of it) starts a track; a handle-sized fragment
     still joins, and split_frac 0 keeps the old behaviour."""
-    from saaf.tracks.tracker import TrackConfig, associate
+    from saaf.tracks.config import TracksConfig
+    from saaf.tracks.loop import associate
 
     shape = (40, 40)
     loaf = np.zeros(shape, bool)
@@ -619,11 +634,11 @@ def test_a_large_second_proposal_inside_a_refined_track_starts_its_own():
     handle = np.zeros(shape, bool)
     handle[27:31, 10:14] = True  # 16 px, below the loaf
     track = loaf | apple | handle
-    cfg = TrackConfig(min_area=0.005)
+    cfg = TracksConfig(min_area=0.005)
     id_map, next_id, stats, _ = associate({1: track}, [loaf, apple, handle], 2, cfg)
     assert stats["split"] == 1 and next_id == 3
     assert (id_map[apple] == 2).all() and (id_map[loaf] == 1).all() and (id_map[handle] == 1).all()
-    id_map, next_id, stats, _ = associate({1: track}, [loaf, apple, handle], 2, TrackConfig(split_frac=0.0))
+    id_map, next_id, stats, _ = associate({1: track}, [loaf, apple, handle], 2, TracksConfig(split_frac=0.0))
     assert stats["split"] == 0 and next_id == 2 and (id_map[track] == 1).all()
 
 
@@ -635,14 +650,14 @@ def test_a_tracker_is_one_registration(monkeypatch):
     """A new tracking backend is its builder plus one TRACKERS line: the config accepts its name, the stage
     builds it, and its digest hook adds to the stage digest; an unknown name lists the registered ones."""
     from saaf.errors import SaafError
-    from saaf.tracks.tracker import TRACKERS, TrackConfig, TrackerBackend, build_backends
+    from saaf.tracks.config import TRACKERS, TrackerBackend, TracksConfig, build_backends
 
     with pytest.raises(SaafError, match="choose one of offline, sam2"):
-        TrackConfig(backend="fake")
+        TracksConfig(backend="fake")
     monkeypatch.setitem(
         TRACKERS, "fake", TrackerBackend(f"{__name__}:_fake_backends", digest=lambda cfg: {"weights": "abc"})
     )
-    cfg = TrackConfig(backend="fake")
+    cfg = TracksConfig(backend="fake")
     seg, prop = build_backends(cfg, frames="FRAMES")
     assert seg == ("segmenter", "fake") and prop == ("propagator", "FRAMES")
     assert not TRACKERS["fake"].needs_depth and TRACKERS["offline"].needs_depth

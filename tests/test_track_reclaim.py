@@ -22,14 +22,15 @@ def test_an_object_covered_by_its_neighbours_track_in_early_frames_gets_them_bac
     """Sphere 4 went into sphere 6's track in frames 0-2 (as a ball into the loaf it touched, before a
     proposal cut it apart) and into the floor's in frame 3 (a small object taken by the table): each of
     those frames gives it back, nothing else moves."""
-    from saaf.tracks.tracker import TrackConfig, reclaim_hidden
+    from saaf.tracks.config import TracksConfig
+    from saaf.tracks.surfaces import reclaim_hidden
 
     scene, frames, truth, kinds = toy
     maps = {f: m.copy() for f, m in truth.items()}
     for f in (0, 1, 2):
         maps[f][truth[f] == 4] = 6
     maps[3][truth[3] == 4] = FLOOR_ID
-    out, stats = reclaim_hidden(maps, frames, kinds, TrackConfig(min_area=0.01))
+    out, stats = reclaim_hidden(maps, frames, kinds, TracksConfig(min_area=0.01))
     assert stats["reclaimed"] == 4
     for f in (0, 1, 2, 3):
         sphere = truth[f] == 4
@@ -42,14 +43,15 @@ def test_an_object_covered_by_its_neighbours_track_in_early_frames_gets_them_bac
 def test_a_track_that_is_the_whole_of_another_there_is_left_to_the_merge(toy):
     """Sphere 4 tracked as track 7 in frames 0-3 (an id switch, not a part of a bigger mask): track 4's
     surface is all of track 7 there, so nothing moves; nor does a background track claim anything."""
-    from saaf.tracks.tracker import TrackConfig, reclaim_hidden
+    from saaf.tracks.config import TracksConfig
+    from saaf.tracks.surfaces import reclaim_hidden
 
     scene, frames, truth, kinds = toy
     maps = {f: m.copy() for f, m in truth.items()}
     for f in (0, 1, 2, 3):
         maps[f][truth[f] == 4] = 7
         maps[f][truth[f] == WALL_ID] = FLOOR_ID  # the wall, a background track, missing in 0-3
-    out, stats = reclaim_hidden(maps, frames, {**kinds, 7: "object"}, TrackConfig(min_area=0.01))
+    out, stats = reclaim_hidden(maps, frames, {**kinds, 7: "object"}, TracksConfig(min_area=0.01))
     assert stats["reclaimed"] == 0
     assert all((out[f] == maps[f]).all() for f in maps)
 
@@ -59,7 +61,7 @@ def test_tracks_json_entries_round_trip_unchanged():
     before kinds existed reads as an object."""
     import json
 
-    from saaf.tracks.tracker import Track
+    from saaf.tracks.trackset import Track
 
     entry = {"id": 3, "areas": {"2": 40, "10": 7}, "best_frame": 2, "top_frames": [2, 10], "num_frames": 2}
     track = Track.from_json(entry)

@@ -13,8 +13,8 @@ import os
 import re
 import shutil
 import time
-from collections.abc import Callable
-from dataclasses import dataclass
+from collections.abc import Callable, Collection
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -23,19 +23,6 @@ from saaf.errors import SaafError
 from saaf.io import config_hash, file_hash, read_json, write_json
 from saaf.scene.load import SceneSpec
 from saaf.scene.scene import Scene
-
-# Stage order of the pipeline, and which command makes each stage.
-STAGES = ["splat", "tracks", "labels", "features", "autoencoder", "calibration", "field"]
-COMMAND_OF = {
-    "splat": "saaf splat",
-    "tracks": "saaf track",
-    "labels": "saaf label",
-    "features": "saaf features",
-    "autoencoder": "saaf autoencoder",
-    "calibration": "saaf calibration",
-    "field": "saaf field",
-}
-
 
 _PLAIN_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,99}")
 
@@ -146,13 +133,16 @@ class StageResult:
 @dataclass(frozen=True)
 class Stage:
     """One pipeline stage, described once: each stage package defines ``STAGE = Stage(...)`` in its own
-    ``stage.py``, and the stage tables, ``saaf fit``'s order, presets, digests and the stage commands are
-    built from these objects.
+    ``stage.py``, and the stage tables (``saaf.app.stages.STAGES``), ``saaf fit``'s order, the presets'
+    config tree, the prerequisites and the stage commands (``saaf.cli_kit.stage_command``) are built from
+    these objects.
 
     ``name`` is the stage's one name: its package (``saaf.<name>``), its folder in the run (``RUN/<name>/``),
     its command (``saaf <name>``) and its field in the pipeline config. ``runner(run, cfg, force=False)``
-    runs it; ``upstream`` names the stages it reads; ``summary`` is the line ``--help`` and the docs show.
-    ``legacy`` lists the folder names older runs used for it (read once, renamed on open).
+    runs it; ``upstream`` names the stages (or ``scene``) its digest may read; ``summary`` is the line
+    ``--help`` and the docs show; ``report(result)`` is what its command prints. ``main``, when set, is the
+    command's function for a stage that reads more than a run folder (the splat reads a scene).
+    ``registry`` (``"module:NAME"``) is the backend registry its config selects from, if it has one.
     """
 
     name: str
@@ -160,7 +150,9 @@ class Stage:
     runner: Callable[..., StageResult]
     upstream: tuple[str, ...]
     summary: str
-    legacy: tuple[str, ...] = ()
+    report: Callable[[StageResult], str] = field(default=lambda res: f"{res.name}: {res.dir}")
+    main: Callable[..., None] | None = None
+    registry: str | None = None
 
     @property
     def folder(self) -> str:
@@ -169,6 +161,13 @@ class Stage:
     @property
     def command(self) -> str:
         return f"saaf {self.name}"
+
+    def run(self, path: str | Path, cfg: Any, force: bool = False, keep: Collection[str] = ()) -> StageResult:
+        """Run this stage in the existing run folder ``path`` as its command does: unless ``force``, a
+        finished stage that one of the finished stages ``keep`` read is not replaced (``Run.keep_fitted``)."""
+        run = Run.open(path)
+        run.keep_fitted = frozenset() if force else frozenset(keep)
+        return self.runner(run, cfg, force=force)
 
 
 _HASHES: dict[tuple[str, int, int], str] = {}  # (path, size, mtime_ns) -> sha1, for this process
@@ -215,6 +214,9 @@ class Run:
         self.path = Path(path)
         self._meta_path = self.path / "run.json"
         self._scene: tuple[SceneSpec, Scene] | None = None
+        # Set by a stage command (Stage.run) unless --force: a finished stage that one of these finished
+        # stages read is never replaced by one of other settings (``saaf splat --steps 0`` on a fitted run).
+        self.keep_fitted: frozenset[str] = frozenset()
 
     @classmethod
     def create(cls, path: str | Path, scene: SceneSpec | str | Path) -> Run:
@@ -278,8 +280,20 @@ class Run:
             self._scene = (spec, spec.load())
         return self._scene[1]
 
-    # The name the stages used before the scene was cached; the same scene.
-    load_scene = scene
+    @property
+    def preset(self) -> dict[str, Any] | None:
+        """The preset ``saaf fit`` made this run with (run.json ``preset``: ``{"name": ..., "fast": ...}``),
+        which the stage commands start from; None for a run no fit made."""
+        return self.meta.get("preset")
+
+    def record_preset(self, name: str, fast: bool) -> None:
+        meta = self.meta
+        meta["preset"] = {"name": name, "fast": bool(fast)}
+        write_json(self._meta_path, meta)
+
+    def readers(self, name: str) -> list[str]:
+        """The finished stages whose digest read stage ``name``."""
+        return [s for s, m in self.meta["stages"].items() if name in m.get("inputs", {}) and self.manifest(s)]
 
     def stage_dir(self, name: str) -> Path:
         return self.path / name
@@ -313,7 +327,7 @@ class Run:
     def require(self, name: str) -> Path:
         """The folder of a finished stage whose artifacts are intact, else an error saying which
         command makes it."""
-        cmd = COMMAND_OF.get(name) or COMMAND_OF.get(name.split("_")[0], name)
+        cmd = f"saaf {name.split('_')[0]}"  # a stage's command is its name (autoencoder_langsplat too)
         if self.manifest(name) is None:
             raise SaafError(
                 self.stage_dir(name), f"stage '{name}' has not run yet; run '{cmd} {self.path}' first"
@@ -364,6 +378,14 @@ class Run:
         digest = stage_digest(config, inputs)
         if not force and self.is_current(name, digest):
             return StageResult(name, self.stage_dir(name), True, 0.0, self.manifest(name).get("summary", {}))
+        old = self.manifest(name)
+        kept = [s for s in self.readers(name) if s.split("_")[0] in self.keep_fitted] if old else []
+        if kept and not force and old.get("digest") != digest:
+            raise SaafError(
+                self.stage_dir(name),
+                f"was made with other settings and {', '.join(kept)} read it; pass --force to replace it "
+                f"(or change the setting under 'saaf fit', which redoes every stage after it)",
+            )
 
         tmp = self.path / f".{name}.tmp"
         if tmp.exists():

@@ -1,4 +1,5 @@
-"""The ``saaf`` command line. Each stage package contributes its commands through ``register(app)``."""
+"""The ``saaf`` command line: one command per pipeline stage, generated from its ``Stage``
+(``saaf.cli_kit.stage_command``), and the commands of the modules that define ``register(app)``."""
 
 from __future__ import annotations
 
@@ -19,24 +20,18 @@ from saaf.errors import SaafError
 app = typer.Typer(
     name="saaf",
     help="Ambiguity-aware 3D object retrieval on Gaussian Splatting (SaaF).\n\n"
-    "Pipeline: synth/scene -> splat -> track -> label -> features -> autoencoder -> field "
+    "Pipeline: synth/scene -> splat -> tracks -> labels -> features -> autoencoder -> calibration -> field "
     "-> query/chat/serve/eval. 'saaf demo' runs it all on a built-in synthetic scene.",
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
 )
 
-# Modules that define ``register(app)``; listed in pipeline order so that --help reads like the pipeline.
+# Modules that define ``register(app)``, before and after the stage commands, so that --help reads like the
+# pipeline.
+BEFORE_STAGES = ["saaf.scene.cli", "saaf.scene.synth.cli"]
 COMMAND_MODULES = [
-    "saaf.scene.cli",
-    "saaf.scene.synth.cli",
-    "saaf.splat.cli",
-    "saaf.tracks.cli",
-    "saaf.labels.cli",
-    "saaf.features.cli",
     "saaf.autoencoder.cli",
-    "saaf.calibration.cli",
-    "saaf.field.cli",
     "saaf.query.cli",
     "saaf.app.serve_cli",
     "saaf.eval.cli",
@@ -65,6 +60,24 @@ def _exists(module: str) -> bool:
     return importlib.util.find_spec(parent) is not None and importlib.util.find_spec(module) is not None
 
 
+def _register_stages() -> None:
+    from saaf.app.presets import stage_defaults
+    from saaf.app.stages import NAMES, RENAMED, STAGES
+    from saaf.cli_kit import add_command, stage_command
+
+    for stage in STAGES:
+        # Unless --force, a stage command replaces no stage that a later stage of the run read.
+        command = stage_command(stage, keep=NAMES)
+        defaults = stage_defaults(stage.name, "--out" if stage.main is not None else None)
+        add_command(app, stage.name, command, defaults=defaults)
+        for old, new in RENAMED.items():
+            if new == stage.name:
+                add_command(app, old, command, defaults=defaults, renamed=new)
+
+
+for _name in BEFORE_STAGES:
+    importlib.import_module(_name).register(app)
+_register_stages()
 for _name in COMMAND_MODULES:
     if _exists(_name):  # a stage not built yet has no commands to list
         importlib.import_module(_name).register(app)

@@ -9,9 +9,10 @@ from typing import Annotated, Any
 import typer
 import tyro
 
-from saaf.app.config_cli import Flat, SceneArgs, add_command
 from saaf.app.presets import PipelineConfig, PresetName, offline, preset_config
+from saaf.cli_kit import Flat, add_command
 from saaf.errors import SaafError
+from saaf.scene.cli import SceneArgs
 
 
 def fit(
@@ -21,10 +22,12 @@ def fit(
     fast: bool = False,
     config: Flat[PipelineConfig] = offline(),
 ) -> None:
-    """Run every stage (splat, tracks, labels, features, autoencoder, field), skipping unchanged ones.
+    """Run every stage (splat, tracks, labels, features, autoencoder, calibration, field), skipping
+    unchanged ones.
 
-    Every stage setting is an option under the stage's name (--splat.steps 500 --track.min-frames 4);
-    the defaults shown are those of the preset and --fast given on the same command line.
+    Every stage setting is an option under the stage's name (--splat.steps 500 --tracks.min-frames 4);
+    the defaults shown are those of the preset and --fast given on the same command line. run.json
+    records the preset and --fast, and a stage command on the run (saaf field RUN) starts from them.
 
     Args:
         scene: The scene (docs/SCENE_FORMAT.md) and how the run reads it; recorded in RUN/run.json.
@@ -39,7 +42,7 @@ def fit(
 
     if ENCODERS[config.features.encoder].needs_ground_truth:  # a simulator of the offline preset
         typer.echo("the image encoder is SIMULATED from ground truth (offline preset; not recognition)")
-    fit_and_print(scene.spec(), out, config)
+    fit_and_print(scene.spec(), out, config, preset, fast)
 
 
 def _preset_defaults(args: Sequence[str]) -> dict[str, Any]:

@@ -4,14 +4,17 @@ from __future__ import annotations
 
 import time
 from collections.abc import Sequence
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from saaf.app.presets import PipelineConfig, preset_config, run_stage
+from saaf.app.stages import NAMES
+from saaf.cli_kit import config_options, prefixed
 from saaf.errors import SaafError
-from saaf.pipeline import STAGES, Run, StageResult, stage_digest
+from saaf.pipeline import Run, StageResult, stage_digest
 from saaf.scene.load import SceneSpec
 from saaf.scene.scene import Scene
 
@@ -27,21 +30,21 @@ def fit(
     """Run the pipeline's stages on ``scene`` (a folder, or a SceneSpec: how the run reads it) into the
     run folder ``out``.
 
-    ``config`` is the whole config tree (default: the preset ``preset``, shrunk by ``fast``);
-    ``only`` restricts the stages run (their upstream stages must already be in ``out``). Returns one
-    StageResult per stage run, in order.
+    ``config`` is the whole config tree (default: the preset ``preset``, shrunk by ``fast``; given, it is
+    the tree ``preset`` and ``fast`` made, with changes): run.json records ``preset`` and ``fast``, which
+    the stage commands start from. ``only`` restricts the stages run (their upstream stages must already
+    be in ``out``). Returns one StageResult per stage run, in order. An error naming a stage's option
+    names it as ``saaf fit`` spells it (``--labels.vlm.base-url``).
     """
     if only is not None:
-        unknown = [s for s in only if s not in STAGES]
+        unknown = [s for s in only if s not in NAMES]
         if unknown:
-            raise SaafError(
-                "--only", f"unknown stage(s) {', '.join(unknown)}; stages are {', '.join(STAGES)}"
-            )
+            raise SaafError("--only", f"unknown stage(s) {', '.join(unknown)}; stages are {', '.join(NAMES)}")
     root = scene.path if isinstance(scene, SceneSpec) else Path(scene)
     if not root.is_dir():
         raise SaafError(root, "scene folder not found")
     cfg = config if config is not None else preset_config(preset, fast)
-    wanted = [s for s in STAGES if only is None or s in only]
+    wanted = [s for s in NAMES if only is None or s in only]
     configs = {s: c for s, c in cfg.by_stage().items() if s in wanted}
     will_run = list(configs)
     run = None
@@ -54,9 +57,29 @@ def fit(
     # A new run folder is created only after they pass.
     from saaf.app.prerequisites import check_prerequisites
 
-    check_prerequisites({s: configs[s] for s in will_run})
-    run = run or Run.create(out, scene)
-    return [run_stage(stage, run, configs[stage]) for stage in wanted]
+    with _fit_spelling(configs):
+        check_prerequisites({s: configs[s] for s in will_run})
+        run = run or Run.create(out, scene)
+        run.record_preset(preset, fast)
+        results = []
+        for name in wanted:
+            with _fit_spelling({name: configs[name]}):
+                results.append(run_stage(name, run, configs[name]))
+    return results
+
+
+@contextmanager
+def _fit_spelling(configs: dict[str, Any]):
+    """Errors naming an option of a stage's config (``--vlm.base-url``) name it as ``saaf fit`` does
+    (``--labels.vlm.base-url``); with several stages, only options that one stage alone has."""
+    try:
+        yield
+    except SaafError as e:
+        options = {name: config_options(cfg) for name, cfg in configs.items()}
+        for name, own in options.items():
+            others = set().union(*(o for n, o in options.items() if n != name))
+            e = prefixed(e, name, own - others)
+        raise e from None
 
 
 class _Plan(Run):
@@ -73,8 +96,6 @@ class _Plan(Run):
     def scene(self) -> Scene:
         """The planned run's own cached scene: planning parses no scene the run has not parsed."""
         return self.run.scene()
-
-    load_scene = scene
 
     def manifest(self, name: str) -> dict[str, Any] | None:
         if name in self.digests:
@@ -128,12 +149,14 @@ def _short(v: Any) -> str:
     return s if len(s) <= 24 else s[:21] + "..."
 
 
-def fit_and_print(scene: SceneSpec, out: str | Path, config: PipelineConfig) -> list[StageResult]:
+def fit_and_print(
+    scene: SceneSpec, out: str | Path, config: PipelineConfig, preset: str = "offline", fast: bool = False
+) -> list[StageResult]:
     """``fit`` with the summary table printed at the end (what ``saaf fit`` shows)."""
     from rich.console import Console
 
     t0 = time.perf_counter()
-    results = fit(scene, out, config=config)
+    results = fit(scene, out, preset, fast, config=config)
     Console().print(summary_table(results, time.perf_counter() - t0))
     return results
 

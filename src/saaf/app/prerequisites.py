@@ -13,21 +13,18 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 
+from saaf.app.stages import STAGES
 from saaf.registry import Registry, check_backend, load_object
 
 # Stage name -> the registry whose entry that stage's config selects (by the registry's option field:
-# ``backend`` or ``encoder``). A stage without a choice of backend has no entry here.
-STAGE_REGISTRIES = {
-    "tracks": "saaf.tracks.tracker:TRACKERS",
-    "labels": "saaf.labels.stage:LABELLERS",
-    "features": "saaf.features.stage:ENCODERS",
-}
+# ``backend`` or ``encoder``): each stage's ``Stage.registry``. A stage without a choice of backend has none.
+STAGE_REGISTRIES = {s.name: s.registry for s in STAGES if s.registry is not None}
 
 
 def check_prerequisites(configs: Mapping[str, object]) -> None:
     """Raise a SaafError for the first unmet prerequisite of the stages in ``configs``.
 
-    ``configs``: stage name (``saaf.pipeline.STAGES``: splat, tracks, labels, features, ...) -> that
+    ``configs``: stage name (``saaf.app.stages.NAMES``: splat, tracks, labels, features, ...) -> that
     stage's config (only the stages that will run: ``saaf.app.fit.stages_to_run``). Checked: every torch
     device named by a stage or a config nested in it exists; then, stage by stage, the check of the
     backend the config selects (e.g. SAM2's and CLIP's checkpoints resolve, have the right model_type and
@@ -39,15 +36,8 @@ def check_prerequisites(configs: Mapping[str, object]) -> None:
 
     for stage, cfg in configs.items():
         for option, device in device_fields(cfg).items():
-            check_device(device, f"{_field(stage)}.{option}")
+            check_device(device, f"--{stage}.{option.replace('_', '-')}")
     for stage, cfg in configs.items():
         if stage in STAGE_REGISTRIES:
             registry: Registry = load_object(STAGE_REGISTRIES[stage])
             check_backend(registry.selected(cfg), cfg)
-
-
-def _field(stage: str) -> str:
-    """The fit option prefix of a stage (``tracks`` -> ``track``), for error messages."""
-    from saaf.app.presets import FIELD_OF
-
-    return FIELD_OF.get(stage, stage)

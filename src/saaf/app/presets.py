@@ -4,70 +4,61 @@
 truth); ``real`` picks SAM2, the VLM labeller and CLIP. Every other setting is the stage owner's default.
 ``fast`` shrinks the optimisation stages so that a whole fit of the small built-in scene runs in about a
 minute on one CPU thread; the tests and the demo's quick mode use it. ``saaf fit`` parses this tree, so any
-preset value can be overridden on the command line (``--splat.steps 500 --track.min-frames 4``).
+preset value can be overridden on the command line (``--splat.steps 500 --tracks.min-frames 4``); ``saaf
+fit`` records the preset in run.json, and the stage commands start from the recorded one.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from dataclasses import dataclass, field, fields, is_dataclass, replace
+import dataclasses
+from collections.abc import Callable, Sequence
+from dataclasses import field, fields, is_dataclass, replace
+from pathlib import Path
 from typing import Any, Literal, get_args
 
-from saaf.autoencoder.stage import run_autoencoder
-from saaf.autoencoder.train import AutoencoderConfig
-from saaf.calibration.stage import CalibrationConfig, run_calibration
+from saaf.app.stages import NAMES, STAGES, stage
 from saaf.errors import SaafError
-from saaf.features.stage import FeaturesConfig, run_features
-from saaf.field.train import FieldConfig, run_field
-from saaf.labels.stage import LabelConfig, run_label
-from saaf.pipeline import STAGES, Run, StageResult
-from saaf.splat.fit import SplatConfig, run_splat
-from saaf.tracks.tracker import TrackConfig, run_track
+from saaf.features.stage import FeaturesConfig
+from saaf.labels.stage import LabelsConfig
+from saaf.pipeline import Run, StageResult
+from saaf.tracks.config import TracksConfig
 
 
-@dataclass
-class PipelineConfig:
-    """Every stage's config, in pipeline order; a field is named as the command that runs the stage.
+def _post_init(self: Any) -> None:
+    if self.device is None:
+        return
+    from saaf.hub import check_device
 
-    Attributes:
-        splat: ``saaf splat``: Gaussians fitted to the train views.
-        track: ``saaf track``: instance tracks with stable ids.
-        label: ``saaf label``: labels per track, specific to supercategory.
-        features: ``saaf features``: image features per (track, frame), text features per label.
-        autoencoder: ``saaf autoencoder``: the metric-learning space.
-        calibration: ``saaf calibration``: the space's ambiguity thresholds and tau.
-        field: ``saaf field``: a language feature per Gaussian.
-        device: torch device of every stage that runs on one (the splat, SAM2, CLIP, the autoencoder and
-            the field), e.g. cuda or cuda:1; it replaces each stage's own device option. Unset: each
-            stage's own (cpu by default).
-    """
+    check_device(self.device, "--device")  # before the stages' own checks, which name their option
+    for name in NAMES:
+        setattr(self, name, with_device(getattr(self, name), self.device))
 
-    splat: SplatConfig = field(default_factory=SplatConfig)
-    track: TrackConfig = field(default_factory=TrackConfig)
-    label: LabelConfig = field(default_factory=LabelConfig)
-    features: FeaturesConfig = field(default_factory=FeaturesConfig)
-    autoencoder: AutoencoderConfig = field(default_factory=AutoencoderConfig)
-    calibration: CalibrationConfig = field(default_factory=CalibrationConfig)
-    field: FieldConfig = field(default_factory=FieldConfig)
-    device: str | None = None
 
-    def __post_init__(self) -> None:
-        if self.device is None:
-            return
-        from saaf.hub import check_device
+def _by_stage(self: Any) -> dict[str, Any]:
+    """Stage name (``saaf.app.stages.NAMES``: splat, tracks, labels, ...) -> its config."""
+    return {name: getattr(self, name) for name in NAMES}
 
-        check_device(self.device, "--device")  # before the stages' own checks, which name their option
-        for name in FIELD_OF.values():
-            setattr(self, name, with_device(getattr(self, name), self.device))
 
-    def by_stage(self) -> dict[str, Any]:
-        """Stage name (``STAGES``: splat, tracks, labels, ...) -> its config."""
-        return {stage: getattr(self, name) for stage, name in FIELD_OF.items()}
+_DOC = (
+    "Every stage's config, in pipeline order; a field is named as the stage (its package, folder and "
+    "command).\n\nAttributes:\n"
+    + "".join(f"    {s.name}: ``{s.command}``: {s.summary}\n" for s in STAGES)
+    + "    device: torch device of every stage that runs on one (the splat, SAM2, CLIP, the autoencoder and\n"
+    "        the field), e.g. cuda or cuda:1; it replaces each stage's own device option. Unset: each\n"
+    "        stage's own (cpu by default).\n"
+)
+
+# One field per stage (saaf.app.stages.STAGES), then the device every stage may share.
+PipelineConfig = dataclasses.make_dataclass(
+    "PipelineConfig",
+    [(s.name, s.config, field(default_factory=s.config)) for s in STAGES] + [("device", str | None, None)],
+    namespace={"__post_init__": _post_init, "by_stage": _by_stage, "__doc__": _DOC, "__module__": __name__},
+)
 
 
 def device_fields(cfg: Any, prefix: str = "") -> dict[str, str]:
     """Every ``device`` setting in a config and the configs nested in it, by option path
-    (``{"sam2.device": "cpu"}`` for a TrackConfig)."""
+    (``{"sam2.device": "cpu"}`` for a TracksConfig)."""
     out: dict[str, str] = {}
     if not is_dataclass(cfg):
         return out
@@ -93,35 +84,11 @@ def with_device(cfg: Any, device: str) -> Any:
     return replace(cfg, **changes) if changes else cfg
 
 
-# Stage name in the run folder -> the PipelineConfig field (and command) that makes it.
-FIELD_OF = {
-    "splat": "splat",
-    "tracks": "track",
-    "labels": "label",
-    "features": "features",
-    "autoencoder": "autoencoder",
-    "calibration": "calibration",
-    "field": "field",
-}
-assert list(FIELD_OF) == STAGES and [f.name for f in fields(PipelineConfig)][:-1] == list(FIELD_OF.values())
-
-# Stage name -> ``run_<stage>(run, cfg, force=False) -> StageResult``.
-RUNNERS: dict[str, Callable[..., StageResult]] = {
-    "splat": run_splat,
-    "tracks": run_track,
-    "labels": run_label,
-    "features": run_features,
-    "autoencoder": run_autoencoder,
-    "calibration": run_calibration,
-    "field": run_field,
-}
-
-
 def offline() -> PipelineConfig:
     """No model weights: geometric tracker, WordNet labeller, SIMULATED image encoder (needs ground truth)."""
     return PipelineConfig(
-        track=TrackConfig(backend="offline"),
-        label=LabelConfig(backend="offline"),
+        tracks=TracksConfig(backend="offline"),
+        labels=LabelsConfig(backend="offline"),
         features=FeaturesConfig(encoder="simulated"),
     )
 
@@ -129,8 +96,8 @@ def offline() -> PipelineConfig:
 def real() -> PipelineConfig:
     """The models: SAM2 tracker, VLM labeller (OpenAI-compatible endpoint), CLIP encoder."""
     return PipelineConfig(
-        track=TrackConfig(backend="sam2"),
-        label=LabelConfig(backend="vlm"),
+        tracks=TracksConfig(backend="sam2"),
+        labels=LabelsConfig(backend="vlm"),
         features=FeaturesConfig(encoder="clip"),
     )
 
@@ -164,8 +131,47 @@ def preset_config(name: str = "offline", fast_mode: bool = False) -> PipelineCon
     return fast(cfg) if fast_mode else cfg
 
 
-def run_stage(stage: str, run: Run, cfg: Any, force: bool = False) -> StageResult:
-    """Run pipeline stage ``stage`` (a name in ``STAGES``) of ``run`` with its config."""
-    if stage not in RUNNERS:
-        raise SaafError(stage, f"unknown stage; stages are {', '.join(STAGES)}")
-    return RUNNERS[stage](run, cfg, force=force)
+def run_stage(name: str, run: Run, cfg: Any, force: bool = False) -> StageResult:
+    """Run pipeline stage ``name`` (one of ``saaf.app.stages.NAMES``) of ``run`` with its config."""
+    return stage(name).runner(run, cfg, force=force)
+
+
+def recorded_config(run_path: str | Path, name: str) -> Any:
+    """The config stage ``name`` starts from in the run folder ``run_path``: that of the preset ``saaf
+    fit`` recorded in its run.json (``--fast`` included), else the stage's default. A stage command on a
+    fast run then trains the fast field, not the full one."""
+    run = Run(run_path)
+    recorded = run.preset if (run.path / "run.json").is_file() else None
+    if not recorded or recorded.get("name") not in PRESETS:
+        return stage(name).config()
+    return getattr(preset_config(recorded["name"], bool(recorded.get("fast"))), name)
+
+
+def stage_defaults(name: str, run_option: str | None = None) -> Callable[[Sequence[str]], dict[str, Any]]:
+    """The ``defaults`` of stage ``name``'s command (``saaf.cli_kit.add_command``): its config as the run
+    named on the command line recorded it. The run is the first positional argument, or the value of
+    ``run_option`` (``--out`` of ``saaf splat``)."""
+
+    def defaults(args: Sequence[str]) -> dict[str, Any]:
+        path = _run_argument(args, run_option)
+        try:
+            return {"config": recorded_config(path, name)} if path else {}
+        except (SaafError, OSError, ValueError):  # an unreadable run.json is reported by the command itself
+            return {}
+
+    return defaults
+
+
+def _run_argument(args: Sequence[str], option: str | None) -> str | None:
+    """The run folder in a stage command's ``args``: the value of ``option`` (and its ``=`` form), or the
+    first argument that is no option and names a run folder (an option's value is none)."""
+    args = list(args)
+    for k, a in enumerate(args):
+        if option is not None:
+            if a in (option, "-o") and k + 1 < len(args):
+                return args[k + 1]
+            if a.startswith(option + "="):
+                return a.split("=", 1)[1]
+        elif not a.startswith("-") and (Path(a) / "run.json").is_file():
+            return a
+    return None

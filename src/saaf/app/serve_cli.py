@@ -12,7 +12,7 @@ from typing import Annotated
 import typer
 import tyro
 
-from saaf.app.config_cli import Flat, add_command
+from saaf.cli_kit import Flat, add_command
 from saaf.app.serve_config import ServeConfig, check_config
 
 

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from saaf.app.config_cli import Flat
+from saaf.cli_kit import Flat
 from saaf.errors import SaafError
 from saaf.query.config import QueryConfig
 

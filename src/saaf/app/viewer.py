@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 import typer
 
-from saaf.app.config_cli import Flat, RunArg, add_command
+from saaf.cli_kit import Flat, RunArg, add_command
 from saaf.errors import SaafError
 from saaf.query.config import QueryConfig
 

@@ -115,11 +115,6 @@ def calibrate_threshold(
     )
 
 
-# SpaceConfig fields that only the calibration step reads: changing one recalibrates a trained space
-# (seconds) instead of retraining it and the field on top of it.
-CALIBRATION_FIELDS = ("scorer", "criterion", "threshold", "tau", "prototype")
-
-
 def calibration_stage(space: str) -> str:
     """The run stage (and folder) holding the calibration of the space in stage ``space``:
     ``autoencoder`` -> ``calibration``, ``autoencoder_<suffix>`` -> ``calibration_<suffix>``."""

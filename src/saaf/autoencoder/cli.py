@@ -1,4 +1,4 @@
-"""``saaf autoencoder`` (train the feature space) and ``saaf space`` (plots of it)."""
+"""``saaf space``: plots of a trained feature space (a command of the command kit)."""
 
 from __future__ import annotations
 
@@ -7,77 +7,55 @@ from pathlib import Path
 import numpy as np
 import typer
 
-from saaf.app.config_cli import Flat, RunArg, add_command, stage_summary
-from saaf.autoencoder.train import AutoencoderConfig
+from saaf.cli_kit import RunArg, add_command
 from saaf.errors import SaafError
 
 
-def autoencoder(
-    run: RunArg, /, force: bool = False, config: Flat[AutoencoderConfig] = AutoencoderConfig()
-) -> None:
-    """Train the metric-learning autoencoder (RUN/autoencoder/); 'saaf calibration' then sets its thresholds.
+def space(run: RunArg, /, name: str = "autoencoder", out: Path | None = None) -> None:
+    """Plot the feature space: ambiguity score per query with the threshold, and a 3-D code scatter.
 
     Args:
-        run: Run folder with features/ and labels/.
-        force: Retrain even if inputs and config are unchanged.
-        config: The autoencoder stage's settings; None takes the variant's default.
+        run: Run folder with a trained and calibrated autoencoder.
+        name: Autoencoder sub-folder to plot.
+        out: Output folder for the PNGs (default RUN/<name>/plots).
     """
-    from saaf.autoencoder.stage import run_autoencoder
+    from saaf.autoencoder.plots import plot_ambiguity, plot_codes
+    from saaf.autoencoder.space import Space
+    from saaf.autoencoder.train import label_pairs, load_inputs
     from saaf.pipeline import Run
 
-    res = run_autoencoder(Run.open(run), config, force=force)
-    s = res.summary
-    typer.echo(
-        f"autoencoder: {s['variant']} d={s['code_dim']} {s['epochs']} epochs -> {res.dir} "
-        f"({stage_summary(res)})"
+    r = Run.open(run)
+    sp = Space.load(r.require(name))
+    inputs = load_inputs(r)
+    out = Path(out) if out is not None else r.stage_dir(name) / "plots"
+    texts, amb = _query_texts(r, inputs)
+    feats = _text_feats(r, inputs.text_index, texts)
+    p1 = plot_ambiguity(sp, texts, sp.encode(feats), amb, out / "ambiguity.png")
+    img = inputs.image
+    pairs = label_pairs(inputs.labels)
+    owner: dict[str, int] = {}
+    for t, tid, shared in pairs:
+        owner[t] = -1 if shared else tid
+    ltexts = sorted(owner)
+    p2 = plot_codes(
+        sp.encode(np.asarray(img["feats"], np.float32)),
+        np.asarray(img["track_ids"]),
+        sp.encode(np.stack([inputs.text_index[t] for t in ltexts])) if ltexts else np.zeros((0, sp.code_dim)),
+        np.array([owner[t] for t in ltexts], np.int64),
+        out / "codes.png",
+        title=f"{sp.variant}, d={sp.code_dim}: image (dots) and label (crosses) codes",
     )
+    typer.echo(f"wrote {p1} and {p2}")
 
 
 def register(app: typer.Typer) -> None:
-    add_command(app, "autoencoder", autoencoder)
-
-    @app.command("space")
-    def space(
-        run: Path = typer.Argument(..., help="Run folder with a trained autoencoder."),
-        name: str = typer.Option("autoencoder", help="Autoencoder sub-folder to plot."),
-        out: Path = typer.Option(None, help="Output folder for the PNGs (default RUN/<name>/plots)."),
-    ) -> None:
-        """Plot the feature space: ambiguity score per query with the threshold, and a 3-D code scatter."""
-        from saaf.autoencoder.plots import plot_ambiguity, plot_codes
-        from saaf.autoencoder.space import Space
-        from saaf.autoencoder.train import label_pairs, load_inputs
-        from saaf.pipeline import Run
-
-        r = Run.open(run)
-        sp = Space.load(r.require(name))
-        inputs = load_inputs(r)
-        out = Path(out) if out is not None else r.stage_dir(name) / "plots"
-        texts, amb = _query_texts(r, inputs)
-        feats = _text_feats(r, inputs.text_index, texts)
-        p1 = plot_ambiguity(sp, texts, sp.encode(feats), amb, out / "ambiguity.png")
-        img = inputs.image
-        pairs = label_pairs(inputs.labels)
-        owner: dict[str, int] = {}
-        for t, tid, shared in pairs:
-            owner[t] = -1 if shared else tid
-        ltexts = sorted(owner)
-        p2 = plot_codes(
-            sp.encode(np.asarray(img["feats"], np.float32)),
-            np.asarray(img["track_ids"]),
-            sp.encode(np.stack([inputs.text_index[t] for t in ltexts]))
-            if ltexts
-            else np.zeros((0, sp.code_dim)),
-            np.array([owner[t] for t in ltexts], np.int64),
-            out / "codes.png",
-            title=f"{sp.variant}, d={sp.code_dim}: image (dots) and label (crosses) codes",
-        )
-        typer.echo(f"wrote {p1} and {p2}")
+    add_command(app, "space", space)
 
 
 def _query_texts(run, inputs) -> tuple[list[str], list[bool] | None]:
     """The scene's evaluation queries when it has queries.json, else the labels (shared = ambiguous)."""
     try:
-        scene = run.load_scene()
+        scene = run.scene()
         queries = scene.queries
     except SaafError:
         queries = []

@@ -14,6 +14,7 @@ from saaf.autoencoder.train import (
     load_inputs,
     train_model,
 )
+from saaf.cli_kit import stage_summary
 from saaf.pipeline import Run, Stage, StageResult
 
 
@@ -39,10 +40,19 @@ def run_autoencoder(run: Run, cfg: AutoencoderConfig | None = None, force: bool 
     return run.run_stage(cfg.out_name, config, list(STAGE.upstream), train, force=force)
 
 
+def report(res: StageResult) -> str:
+    s = res.summary
+    return (
+        f"autoencoder: {s['variant']} d={s['code_dim']} {s['epochs']} epochs -> {res.dir} "
+        f"({stage_summary(res)}); 'saaf calibration' sets its thresholds"
+    )
+
+
 STAGE = Stage(
     name="autoencoder",
     config=AutoencoderConfig,
     runner=run_autoencoder,
     upstream=("features", "labels"),
     summary="Train the metric-learning autoencoder: the space whose code norms tell ambiguous text.",
+    report=report,
 )

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import typer
 
-from saaf.app.config_cli import Flat, RunArg, add_command
+from saaf.cli_kit import Flat, RunArg, add_command
 from saaf.eval.evaluate import EvalConfig
 
 

@@ -11,13 +11,14 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from saaf.cli_kit import stage_line
 from saaf.errors import SaafError
 from saaf.features.base import Crop, Encoder
 from saaf.features.clip import ClipConfig
 from saaf.features.simulated import SimulatedSettings
 from saaf.io import read_json, read_npz, write_json, write_npz
 from saaf.labels.base import label_texts, part_roots, read_labels
-from saaf.pipeline import Run, StageResult, check_range
+from saaf.pipeline import Run, Stage, StageResult, check_range
 from saaf.registry import Backend, Registry
 from saaf.scene.scene import Scene
 from saaf.tracks import TrackSet
@@ -230,7 +231,25 @@ def run_features(run: Run, cfg: FeaturesConfig, force: bool = False) -> StageRes
 
     # the chosen encoder's settings and what its digest adds (other weights under one name rerun the stage)
     config = ENCODERS.digest_config(cfg)
-    return run.run_stage("features", config, ["scene", "tracks", "labels"], build, force=force)
+    return run.run_stage("features", config, list(STAGE.upstream), build, force=force)
+
+
+def report(res: StageResult) -> str:
+    s = res.summary
+    figures = f"{s.get('num_image')} image, {s.get('num_text')} text, dim {s.get('dim')}"
+    return stage_line(res, f"features [{s.get('encoder')}]", figures, "image features from ground truth")
+
+
+STAGE = Stage(
+    name="features",
+    config=FeaturesConfig,
+    runner=run_features,
+    upstream=("scene", "tracks", "labels"),
+    summary="Encode every tracked mask of the train views and every label text into one feature space "
+    "(--simulated KEY VALUE ...: settings of the simulated encoder, e.g. --simulated noise 2.0).",
+    report=report,
+    registry="saaf.features.stage:ENCODERS",
+)
 
 
 def read_text_features(path: Path) -> dict[str, np.ndarray]:

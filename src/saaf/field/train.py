@@ -17,7 +17,7 @@ from saaf.features.stage import read_image_features
 from saaf.hub import check_device
 from saaf.io import read_torch, write_json, write_torch
 from saaf.labels.base import part_roots, read_labels
-from saaf.pipeline import Run, StageResult, check_out_name, check_range
+from saaf.pipeline import Run, check_out_name, check_range
 
 TARGETS = ("best-frame", "per-frame")
 # Memory the views' rendering matrices may take (16 bytes per (pixel, Gaussian) pair with the transpose:
@@ -255,149 +255,133 @@ def _loss(pred: torch.Tensor, target: torch.Tensor, kind: str) -> torch.Tensor:
     return sum(parts)
 
 
-def run_field(run: Run, cfg: FieldConfig | None = None, force: bool = False) -> StageResult:
-    """Train the language field of ``run`` (stage ``cfg.out_name``, default ``RUN/field/language.pt``)."""
+def train_field(run: Run, cfg: FieldConfig, out_dir: Path, work_dir: Path) -> dict[str, Any]:
+    """Train the language field of ``run`` on its splat, tracks, features and space into ``out_dir``
+    (``language.pt``, ``history.json``), resuming from a checkpoint in ``work_dir``; returns the summary."""
+    from tqdm import tqdm
+
     from saaf.autoencoder import Space
     from saaf.tracks import TrackSet
 
-    cfg = cfg or FieldConfig()
-    cfg.validate()
-    run.require("splat")
-    run.require("tracks")
-    run.require("features")
-    run.require(cfg.autoencoder)
-    run.require("labels")
+    scene = run.scene()
+    gs = load_splat(run.stage_dir("splat"))
+    trackset = TrackSet.load(run.stage_dir("tracks"))
+    space = Space.load(run.stage_dir(cfg.autoencoder))
+    image_feats = read_image_features(run.stage_dir("features"))
+    roots = part_roots(read_labels(run.stage_dir("labels")))
+    codes = track_codes(image_feats, trackset.tracks, space, cfg.targets, cfg.normalize_targets, roots)
+    d = int(space.code_dim)
+    scale = cfg.scale if cfg.scale is not None else 1.0 / scene.downscale
+    dev = torch.device(cfg.device)
 
-    def build(out_dir: Path, work_dir: Path) -> dict[str, Any]:
-        from tqdm import tqdm
+    train, _ = scene.split()
+    views = [i for i in train if i in set(trackset.frames)]
+    if not views:
+        raise SaafError(run.stage_dir("tracks"), "no tracked frame among the training views")
+    # Per view and pixel grid (cfg.interleave): the supervised pixels' rendering matrix at training
+    # resolution and their target codes. The Gaussians are frozen, so a render is linear in the
+    # features: one sparse product per step replaces a projection, a rasterization and its backward
+    # (same values, to float rounding).
+    data: list[list[tuple[Any, torch.Tensor]]] = []
+    k = cfg.interleave or max(1, round(scale * scene.downscale))
+    budget = MATRIX_BUDGET_BYTES
+    for i in views:
+        cam = scene.frames[i].camera.scaled(scale) if scale != 1.0 else scene.frames[i].camera
+        ids = resample_ids(np.asarray(trackset.id_map(i)), cam.width, cam.height).reshape(-1)
+        sel = np.flatnonzero(ids > 0)
+        if len(sel) == 0:
+            continue
+        table = {t: codes[(t, i)] for t in np.unique(ids[sel]).tolist() if (t, i) in codes}
+        sel = sel[np.isin(ids[sel], list(table))]
+        if len(sel) == 0:
+            continue
+        present = np.array(sorted(table))
+        stacked = np.stack([table[t] for t in present.tolist()])
+        target = stacked[np.searchsorted(present, ids[sel])]
+        grids = []
+        for part in pixel_grids(sel, cam.width, k):
+            px, tg = sel[part], target[part]
+            view: ViewMatrix | tuple[Any, torch.Tensor] | None = None
+            if budget > 0:
+                view = view_matrix(gs, cam, px).to(dev)  # the C++ kernel builds it on the CPU
+                budget -= view.nbytes
+            if view is None or budget < 0:  # over the budget: this view and the rest render every step
+                view, budget = (cam, torch.from_numpy(px).to(dev)), 0
+            grids.append((view, torch.from_numpy(tg).to(dev)))
+        data.append(grids)
+    if not data:
+        raise SaafError(run.stage_dir("tracks"), "the training views have no tracked pixels to supervise")
 
-        scene = run.load_scene()
-        gs = load_splat(run.stage_dir("splat"))
-        trackset = TrackSet.load(run.stage_dir("tracks"))
-        space = Space.load(run.stage_dir(cfg.autoencoder))
-        image_feats = read_image_features(run.stage_dir("features"))
-        roots = part_roots(read_labels(run.stage_dir("labels")))
-        codes = track_codes(image_feats, trackset.tracks, space, cfg.targets, cfg.normalize_targets, roots)
-        d = int(space.code_dim)
-        scale = cfg.scale if cfg.scale is not None else 1.0 / scene.downscale
-        dev = torch.device(cfg.device)
-
-        train, _ = scene.split()
-        views = [i for i in train if i in set(trackset.frames)]
-        if not views:
-            raise SaafError(run.stage_dir("tracks"), "no tracked frame among the training views")
-        # Per view and pixel grid (cfg.interleave): the supervised pixels' rendering matrix at training
-        # resolution and their target codes. The Gaussians are frozen, so a render is linear in the
-        # features: one sparse product per step replaces a projection, a rasterization and its backward
-        # (same values, to float rounding).
-        data: list[list[tuple[Any, torch.Tensor]]] = []
-        k = cfg.interleave or max(1, round(scale * scene.downscale))
-        budget = MATRIX_BUDGET_BYTES
-        for i in views:
-            cam = scene.frames[i].camera.scaled(scale) if scale != 1.0 else scene.frames[i].camera
-            ids = resample_ids(np.asarray(trackset.id_map(i)), cam.width, cam.height).reshape(-1)
-            sel = np.flatnonzero(ids > 0)
-            if len(sel) == 0:
-                continue
-            table = {t: codes[(t, i)] for t in np.unique(ids[sel]).tolist() if (t, i) in codes}
-            sel = sel[np.isin(ids[sel], list(table))]
-            if len(sel) == 0:
-                continue
-            present = np.array(sorted(table))
-            stacked = np.stack([table[t] for t in present.tolist()])
-            target = stacked[np.searchsorted(present, ids[sel])]
-            grids = []
-            for part in pixel_grids(sel, cam.width, k):
-                px, tg = sel[part], target[part]
-                view: ViewMatrix | tuple[Any, torch.Tensor] | None = None
-                if budget > 0:
-                    view = view_matrix(gs, cam, px).to(dev)  # the C++ kernel builds it on the CPU
-                    budget -= view.nbytes
-                if view is None or budget < 0:  # over the budget: this view and the rest render every step
-                    view, budget = (cam, torch.from_numpy(px).to(dev)), 0
-                grids.append((view, torch.from_numpy(tg).to(dev)))
-            data.append(grids)
-        if not data:
-            raise SaafError(run.stage_dir("tracks"), "the training views have no tracked pixels to supervise")
-
-        gs = {k: v.to(dev) for k, v in gs.items()}  # for views past the budget, rasterized on dev
-        # Zero start: Gaussians that no supervised pixel sees keep a zero feature and never match a query.
-        features = torch.zeros(len(gs["means"]), d, device=dev, requires_grad=True)
-        opt = torch.optim.Adam([features], lr=cfg.lr)
-        # The view order is fixed by the seed up front, so a resumed run visits the same views.
-        order = np.random.default_rng(cfg.seed).integers(len(data), size=cfg.steps)
-        # Each visit of a view takes its next pixel grid: the n-th visit of view v supervises grid n % k^2.
-        visit = np.zeros(cfg.steps, np.int64)
-        seen = np.zeros(len(data), np.int64)
-        for s, v in enumerate(order):
-            visit[s], seen[v] = seen[v], seen[v] + 1
-        history: list[float] = []
-        start = 0
-        ckpt = work_dir / "checkpoint.pt"
-        if ckpt.exists():
-            state = read_torch(ckpt)
-            with torch.no_grad():
-                features.copy_(state["features"])
-            opt.load_state_dict(state["optimizer"])
-            start = int(state["step"])
-            history = [float(x) for x in state["history"].tolist()]
-
-        bar = tqdm(range(start, cfg.steps), desc=f"field ({cfg.targets})", initial=start, total=cfg.steps)
-        for step in bar:
-            grids = data[order[step]]
-            view, target = grids[visit[step] % len(grids)]
-            loss = _loss(_predict(gs, view, features), target, cfg.loss)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            history.append(loss.item())
-            if step % 10 == 0:
-                bar.set_postfix(loss=f"{np.mean(history[-10:]):.4f}")
-            if (step + 1) % cfg.checkpoint_every == 0 and step + 1 < cfg.steps:
-                write_torch(
-                    ckpt,
-                    {
-                        "features": features.detach().cpu().clone(),
-                        "optimizer": opt.state_dict(),
-                        "step": torch.tensor(step + 1),
-                        "history": torch.tensor(history),
-                    },
-                )
-        bar.close()
-
+    gs = {k: v.to(dev) for k, v in gs.items()}  # for views past the budget, rasterized on dev
+    # Zero start: Gaussians that no supervised pixel sees keep a zero feature and never match a query.
+    features = torch.zeros(len(gs["means"]), d, device=dev, requires_grad=True)
+    opt = torch.optim.Adam([features], lr=cfg.lr)
+    # The view order is fixed by the seed up front, so a resumed run visits the same views.
+    order = np.random.default_rng(cfg.seed).integers(len(data), size=cfg.steps)
+    # Each visit of a view takes its next pixel grid: the n-th visit of view v supervises grid n % k^2.
+    visit = np.zeros(cfg.steps, np.int64)
+    seen = np.zeros(len(data), np.int64)
+    for s, v in enumerate(order):
+        visit[s], seen[v] = seen[v], seen[v] + 1
+    history: list[float] = []
+    start = 0
+    ckpt = work_dir / "checkpoint.pt"
+    if ckpt.exists():
+        state = read_torch(ckpt)
         with torch.no_grad():
-            agreement = _agreement(gs, features, [g for grids in data for g in grids[:1]])
-        feats = features.detach().cpu().clone()
-        write_torch(
-            out_dir / "language.pt",
-            {
-                "features": feats,
-                "code_dim": d,
-                "autoencoder": cfg.autoencoder,
-                "targets": cfg.targets,
-                "config": dataclasses.asdict(cfg),
-            },
-        )
-        summary = {
-            "targets": cfg.targets,
-            "code_dim": d,
-            "gaussians": len(feats),
-            "views": len(data),
-            "scale": scale,
-            "interleave": k,
-            "final_loss": float(np.mean(history[-20:])),
-            "train_cosine": agreement,
-        }
-        write_json(out_dir / "history.json", {"loss": history, "summary": summary})
-        return summary
+            features.copy_(state["features"])
+        opt.load_state_dict(state["optimizer"])
+        start = int(state["step"])
+        history = [float(x) for x in state["history"].tolist()]
 
-    return run.run_stage(
-        cfg.out_name,
-        dataclasses.asdict(cfg),
-        ["splat", "tracks", "labels", "features", cfg.autoencoder],
-        build,
-        force,
+    bar = tqdm(range(start, cfg.steps), desc=f"field ({cfg.targets})", initial=start, total=cfg.steps)
+    for step in bar:
+        grids = data[order[step]]
+        view, target = grids[visit[step] % len(grids)]
+        loss = _loss(_predict(gs, view, features), target, cfg.loss)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        history.append(loss.item())
+        if step % 10 == 0:
+            bar.set_postfix(loss=f"{np.mean(history[-10:]):.4f}")
+        if (step + 1) % cfg.checkpoint_every == 0 and step + 1 < cfg.steps:
+            write_torch(
+                ckpt,
+                {
+                    "features": features.detach().cpu().clone(),
+                    "optimizer": opt.state_dict(),
+                    "step": torch.tensor(step + 1),
+                    "history": torch.tensor(history),
+                },
+            )
+    bar.close()
+
+    with torch.no_grad():
+        agreement = _agreement(gs, features, [g for grids in data for g in grids[:1]])
+    feats = features.detach().cpu().clone()
+    write_torch(
+        out_dir / "language.pt",
+        {
+            "features": feats,
+            "code_dim": d,
+            "autoencoder": cfg.autoencoder,
+            "targets": cfg.targets,
+            "config": dataclasses.asdict(cfg),
+        },
     )
+    summary = {
+        "targets": cfg.targets,
+        "code_dim": d,
+        "gaussians": len(feats),
+        "views": len(data),
+        "scale": scale,
+        "interleave": k,
+        "final_loss": float(np.mean(history[-20:])),
+        "train_cosine": agreement,
+    }
+    write_json(out_dir / "history.json", {"loss": history, "summary": summary})
+    return summary
 
 
 def _predict(gs: dict[str, torch.Tensor], view: Any, features: torch.Tensor) -> torch.Tensor:

@@ -10,12 +10,12 @@ from saaf.labels.base import (
     part_roots,
     read_labels,
 )
-from saaf.labels.stage import LabelConfig, get_labeller, run_label
+from saaf.labels.stage import LabelsConfig, get_labeller, run_labels
 
 __all__ = [
     "LEVELS",
     "Label",
-    "LabelConfig",
+    "LabelsConfig",
     "Labeller",
     "TrackViews",
     "get_labeller",
@@ -23,5 +23,5 @@ __all__ = [
     "labels_by_track",
     "part_roots",
     "read_labels",
-    "run_label",
+    "run_labels",
 ]

@@ -12,10 +12,11 @@ import numpy as np
 from scipy import ndimage
 from tqdm import tqdm
 
+from saaf.cli_kit import stage_line
 from saaf.io import read_json, write_json
 from saaf.labels.base import Label, Labeller, TrackViews, label_owners
 from saaf.labels.vlm import VlmConfig
-from saaf.pipeline import Run, StageResult, check_range, option_name
+from saaf.pipeline import Run, Stage, StageResult, check_range, option_name
 from saaf.registry import Backend, Registry
 from saaf.scene.scene import Scene
 from saaf.tracks import TrackSet
@@ -24,7 +25,7 @@ log = logging.getLogger(__name__)
 
 
 @dataclass
-class LabelConfig:
+class LabelsConfig:
     """Config of ``saaf label``.
 
     Attributes:
@@ -102,8 +103,8 @@ def get_labeller(name: str, **options: Any) -> Labeller:
     return LABELLERS[name].build(**options)
 
 
-def labeller_from_config(cfg: LabelConfig, scene: Scene | None = None) -> Labeller:
-    """The labeller a LabelConfig names; ``scene``, when given, is checked for the ground truth that a
+def labeller_from_config(cfg: LabelsConfig, scene: Scene | None = None) -> Labeller:
+    """The labeller a LabelsConfig names; ``scene``, when given, is checked for the ground truth that a
     simulated labeller reads."""
     entry = LABELLERS[cfg.backend]
     if scene is not None:
@@ -270,7 +271,7 @@ def merge_parts(instances: list[dict], tracks: TrackSet, frames: list[int], touc
     return marked
 
 
-def run_label(run: Run, cfg: LabelConfig, force: bool = False) -> StageResult:
+def run_labels(run: Run, cfg: LabelsConfig, force: bool = False) -> StageResult:
     """Stage ``labels``: writes RUN/labels/labels.json."""
 
     def build(out: Path, work: Path) -> dict:
@@ -299,4 +300,25 @@ def run_label(run: Run, cfg: LabelConfig, force: bool = False) -> StageResult:
             "merged_parts": merged,
         }
 
-    return run.run_stage("labels", LABELLERS.digest_config(cfg), ["scene", "tracks"], build, force=force)
+    return run.run_stage("labels", LABELLERS.digest_config(cfg), list(STAGE.upstream), build, force=force)
+
+
+def report(res: StageResult) -> str:
+    s = res.summary
+    figures = (
+        f"{s.get('instances')} instances, {s.get('labels_per_instance', 0):.0f} labels each on average, "
+        f"{s.get('shared')} shared"
+    )
+    return stage_line(res, f"labels [{s.get('backend')}]", figures, "from ground truth")
+
+
+STAGE = Stage(
+    name="labels",
+    config=LabelsConfig,
+    runner=run_labels,
+    upstream=("scene", "tracks"),
+    summary="Give every tracked instance labels from specific names to supercategories (labels.json); "
+    "the VLM's API key is read from the environment only, so it never enters run.json.",
+    report=report,
+    registry="saaf.labels.stage:LABELLERS",
+)

@@ -12,7 +12,7 @@ import numpy as np
 import typer
 import tyro
 
-from saaf.app.config_cli import Flat, RunArg, add_command
+from saaf.cli_kit import Flat, RunArg, add_command
 from saaf.errors import SaafError
 from saaf.query.config import QueryConfig
 

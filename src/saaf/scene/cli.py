@@ -1,14 +1,67 @@
-"""``saaf scene info`` and ``saaf scene check``."""
+"""``saaf scene info`` and ``saaf scene check`` (tyro commands of the command kit), and ``SceneArgs``:
+the scene options of the commands that read a scene folder (``saaf splat``, ``saaf fit``)."""
 
 from __future__ import annotations
 
+import dataclasses
 from collections import Counter
 from pathlib import Path
+from typing import Annotated
 
 import numpy as np
 import typer
+import tyro
 from rich.console import Console
 from rich.table import Table
+
+from saaf.cli_kit import Flat, add_command
+from saaf.errors import SaafError
+from saaf.scene.load import SceneSpec
+
+# The scene folder as the first positional argument.
+SceneArg = Annotated[Path, tyro.conf.arg(metavar="SCENE"), tyro.conf.Positional]
+
+
+@dataclasses.dataclass(frozen=True)
+class SceneArgs(SceneSpec):
+    """The scene options of ``saaf splat`` and ``saaf fit``: SceneSpec with the folder as the first
+    positional argument (SCENE) and the other fields as --format, --background, --test-every,
+    --downscale; their help is SceneSpec's."""
+
+    path: SceneArg
+
+    def spec(self) -> SceneSpec:
+        return SceneSpec(**{f.name: getattr(self, f.name) for f in dataclasses.fields(SceneSpec)})
+
+
+@dataclasses.dataclass(frozen=True)
+class CheckConfig:
+    """Settings of ``saaf scene check``.
+
+    Attributes:
+        min_consistency: Exit 1 when fewer object pixels than this reproject onto their id.
+        neighbours: Nearest views (by camera centre) each view is tested on.
+        tolerance: Depth-test tolerance in metres.
+        rel_tolerance: Depth-test tolerance relative to depth.
+        pairs: Print the consistency of every view pair.
+    """
+
+    min_consistency: float = 0.9
+    neighbours: int = 2
+    tolerance: float = 0.02
+    rel_tolerance: float = 0.01
+    pairs: bool = False
+
+    def __post_init__(self) -> None:
+        # A negative count once skipped the reprojection test and exited 0: every bad value is refused.
+        if not 0 <= self.min_consistency <= 1:
+            raise SaafError("--min-consistency", f"must be between 0 and 1, got {self.min_consistency}")
+        if self.neighbours < 1:
+            raise SaafError("--neighbours", f"must be a whole number >= 1, got {self.neighbours}")
+        for option, value in (("--tolerance", self.tolerance), ("--rel-tolerance", self.rel_tolerance)):
+            if not np.isfinite(value) or value < 0:
+                raise SaafError(option, f"must be a finite number >= 0, got {value}")
+
 
 scene_app = typer.Typer(
     help="Inspect and validate scene folders (transforms.json, NeRF-synthetic, COLMAP).", no_args_is_help=True
@@ -16,6 +69,8 @@ scene_app = typer.Typer(
 
 
 def register(app: typer.Typer) -> None:
+    add_command(scene_app, "info", info, prog="saaf scene info")
+    add_command(scene_app, "check", check, prog="saaf scene check")
     app.add_typer(scene_app, name="scene")
 
 
@@ -27,15 +82,13 @@ def _fmt_intrinsics(cams) -> str:
     return f"{len(keys)} distinct (per frame)"
 
 
-@scene_app.command("info")
-def info(
-    scene_path: Path = typer.Argument(
-        ..., metavar="SCENE", help="Scene folder (or a transforms .json file)."
-    ),
-    test_every: int = typer.Option(8, "--test-every", help="Hold out every N-th view for the split counts."),
-) -> None:
-    """Print a summary: format, frames, image size, intrinsics, depth/instances, split, objects, queries."""
-    from saaf.errors import SaafError
+def info(scene_path: SceneArg, /, test_every: int = 8) -> None:
+    """Print a summary: format, frames, image size, intrinsics, depth/instances, split, objects, queries.
+
+    Args:
+        scene_path: Scene folder (or a transforms .json file).
+        test_every: Hold out every N-th view for the split counts.
+    """
     from saaf.scene.load import load_scene
 
     if test_every < 0:  # as SceneSpec: 0 holds out nothing, a negative count is a mistake
@@ -81,36 +134,29 @@ def info(
         console.print(it)
 
 
-@scene_app.command("check")
-def check(
-    scene_path: Path = typer.Argument(
-        ..., metavar="SCENE", help="Scene folder (or a transforms .json file)."
-    ),
-    min_consistency: float = typer.Option(
-        0.9, "--min-consistency", help="Exit 1 when fewer object pixels than this reproject onto their id."
-    ),
-    neighbours: int = typer.Option(
-        2, "--neighbours", help="Nearest views (by camera centre) each view is tested on."
-    ),
-    tolerance: float = typer.Option(0.02, "--tolerance", help="Depth-test tolerance in metres."),
-    rel_tolerance: float = typer.Option(
-        0.01, "--rel-tolerance", help="Depth-test tolerance relative to depth."
-    ),
-    pairs: bool = typer.Option(False, "--pairs", help="Print the consistency of every view pair."),
-) -> None:
+def check(scene_path: SceneArg, /, config: Flat[CheckConfig] = CheckConfig()) -> None:
     """Validate a scene: files, sizes, poses, and reprojection consistency of depth and instance maps.
 
     Checks that every file exists, sizes match the intrinsics and poses are rotations; where depth and
     instance maps exist, object pixels reprojected into neighbouring views must land on the same id.
 
     Exit 0 when valid, 2 on a structural problem, 1 when the consistency is below --min-consistency.
+
+    Args:
+        scene_path: Scene folder (or a transforms .json file).
+        config: What is checked and how strictly.
     """
     from saaf.scene.check import check_scene
     from saaf.scene.load import load_scene
 
+    min_consistency, pairs = config.min_consistency, config.pairs
     scene = load_scene(scene_path)
     report = check_scene(
-        scene, neighbours=neighbours, abs_tol=tolerance, rel_tol=rel_tolerance, progress=True
+        scene,
+        neighbours=config.neighbours,
+        abs_tol=config.tolerance,
+        rel_tol=config.rel_tolerance,
+        progress=True,
     )
     err = report.error()
     if err is not None:

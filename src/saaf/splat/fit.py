@@ -16,8 +16,8 @@ from torch import Tensor
 from tqdm import tqdm
 
 from saaf.errors import SaafError
-from saaf.io import read_torch, write_json, write_torch
-from saaf.pipeline import Run, StageResult, check_range, option_name
+from saaf.io import read_torch, write_torch
+from saaf.pipeline import check_range, option_name
 from saaf.scene.camera import Camera
 from saaf.scene.scene import Scene
 from saaf.splat.gaussians import Gaussians
@@ -86,25 +86,10 @@ class SplatConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        _check_config(self)  # before the stage touches the run
+        check_config(self)  # before the stage touches the run
 
 
-def run_splat(run: Run, cfg: SplatConfig | None = None, force: bool = False) -> StageResult:
-    """Fit the run's scene and write ``RUN/splat/{gaussians.ply, checkpoint.pt, metrics.json}``."""
-    cfg = cfg or SplatConfig()
-    _check_config(cfg)
-
-    def build(out: Path, work: Path) -> dict[str, Any]:
-        scene = run.load_scene()
-        gaussians, metrics = fit_scene(scene, cfg, work_dir=work)
-        gaussians.save(out)
-        write_json(out / "metrics.json", metrics)
-        return {k: metrics[k] for k in ("test_psnr", "train_psnr", "n_gaussians", "steps", "seconds")}
-
-    return run.run_stage("splat", dataclasses.asdict(cfg), ["scene"], build, force=force)
-
-
-def _check_config(cfg: SplatConfig) -> None:
+def check_config(cfg: SplatConfig) -> None:
     if cfg.steps < 0:
         raise SaafError("--steps", f"must be >= 0, got {cfg.steps}")
     if cfg.init_points < 1:

@@ -1,7 +1,7 @@
 """The two backend interfaces of the tracker, and the per-frame data they read.
 
 A *segmenter* turns one frame into class-agnostic candidate masks; a *propagator* carries tracked masks
-from frames already tracked to another frame. The tracker (``saaf.tracks.tracker``) strings them into the
+from frames already tracked to another frame. The tracking loop (``saaf.tracks.loop``) strings them into the
 paper's loop and knows nothing about how either works.
 """
 

@@ -1,11 +1,14 @@
-"""Commands whose options tyro generates from a function's signature and the config dataclasses in it.
+"""The command kit: commands whose options tyro generates from a function's signature and the config
+dataclasses in it (the ground floor, beside errors and io: every layer may build its commands with it).
 
-A stage command is a plain function, e.g. ``def track(run, /, force=False, config: Flat[TrackConfig] =
-TrackConfig())``: every field of the config (and of the backend configs nested in it) becomes one option
+A command is a plain function, e.g. ``def tracks(run, /, force=False, config: Flat[TracksConfig] =
+TracksConfig())``: every field of the config (and of the backend configs nested in it) becomes one option
 with the field's name, its default and its docstring as help, so a setting is written once, in its config.
+A pipeline stage's command is generated from its ``saaf.pipeline.Stage`` by :func:`stage_command`.
 ``add_command`` mounts such a function on the typer app that holds the other commands; typer only routes
 ``saaf NAME`` to it, tyro parses the rest. tyro's own parse errors become one ``SaafError`` (one ``error:``
-line, exit 2) like every other user error.
+line, exit 2) like every other user error, and an error naming a config's option names it as the command
+line spelled it (``--tracks.min-frames`` under ``saaf fit``).
 """
 
 from __future__ import annotations
@@ -17,7 +20,7 @@ import inspect
 import io
 import os
 import re
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Collection, Mapping, Sequence
 from pathlib import Path
 from typing import Annotated, Any, TypeVar
 
@@ -25,7 +28,6 @@ import typer
 import tyro
 
 from saaf.errors import SaafError
-from saaf.scene.load import SceneSpec
 
 T = TypeVar("T")
 
@@ -36,18 +38,6 @@ Flat = Annotated[T, tyro.conf.arg(name="")]
 RunArg = Annotated[Path, tyro.conf.arg(metavar="RUN")]
 
 
-@dataclasses.dataclass(frozen=True)
-class SceneArgs(SceneSpec):
-    """The scene options of ``saaf splat`` and ``saaf fit``: SceneSpec with the folder as the first
-    positional argument (SCENE) and the other fields as --format, --background, --test-every,
-    --downscale; their help is SceneSpec's."""
-
-    path: Annotated[Path, tyro.conf.arg(metavar="SCENE"), tyro.conf.Positional]
-
-    def spec(self) -> SceneSpec:
-        return SceneSpec(**{f.name: getattr(self, f.name) for f in dataclasses.fields(SceneSpec)})
-
-
 _BOX = str.maketrans("", "", "│╭╮╰╯─━┃╴╶┄┈")
 
 
@@ -56,20 +46,54 @@ def add_command(
     name: str,
     fn: Callable[..., Any],
     defaults: Callable[[Sequence[str]], Mapping[str, Any]] | None = None,
+    renamed: str | None = None,
+    prog: str | None = None,
 ) -> None:
     """Mount ``fn`` as ``saaf NAME``; ``defaults(args)`` may replace parameter defaults before parsing
-    (``saaf fit`` takes its stage defaults from the preset named on the command line)."""
+    (``saaf fit`` takes its stage defaults from the preset named on the command line, a stage command
+    from the run's recorded preset). ``renamed``: NAME is the old, hidden name of command ``renamed``,
+    which it runs after one note on stderr. ``prog`` is the command line's name in help and errors
+    (default ``saaf NAME``; ``saaf scene check`` for a command of a sub-app)."""
     summary = inspect.getdoc(fn).split("\n\n")[0] if fn.__doc__ else ""
 
     @app.command(
         name,
         help=summary,
+        hidden=renamed is not None,
         add_help_option=False,
         context_settings={"allow_extra_args": True, "ignore_unknown_options": True, "help_option_names": []},
     )
     def _command(ctx: typer.Context) -> None:
         args = list(ctx.args)
-        call(fn, args, prog=f"saaf {name}", defaults=defaults(args) if defaults else None)
+        if renamed is not None:
+            typer.echo(
+                f"note: 'saaf {name}' is renamed 'saaf {renamed}'; the old name goes in the next release",
+                err=True,
+            )
+        call(fn, args, prog=prog or f"saaf {renamed or name}", defaults=defaults(args) if defaults else None)
+
+
+def stage_command(stage: Any, keep: Collection[str] = ()) -> Callable[..., None]:
+    """The command of pipeline stage ``stage`` (a ``saaf.pipeline.Stage``): ``saaf NAME RUN [--force]``
+    and one option per field of its config, running ``stage.run`` and printing ``stage.report``; unless
+    ``--force``, a finished stage that one of the stages ``keep`` read is not replaced. A stage whose
+    command reads more than a run folder brings its own (``stage.main``)."""
+    if stage.main is not None:
+        return stage.main
+    config = stage.config
+
+    def command(run: Path, /, force: bool = False, config: Any = config()) -> None:
+        typer.echo(stage.report(stage.run(run, config, force=force, keep=keep)))
+
+    reads = ", ".join(s for s in stage.upstream if s != "scene") or "the scene"
+    command.__name__ = command.__qualname__ = stage.name
+    command.__doc__ = (
+        f"{stage.summary}\n\nWrites RUN/{stage.folder}/.\n\nArgs:\n    run: Run folder with {reads}.\n"
+        f"    force: Run even when inputs and config are unchanged (and replace a stage others read).\n"
+        f"    config: The {stage.name} stage's settings.\n"
+    )
+    command.__annotations__ = {"run": RunArg, "force": bool, "config": Flat[config], "return": None}
+    return command
 
 
 def call(
@@ -80,7 +104,10 @@ def call(
 ) -> T:
     """Parse ``args`` against ``fn``'s signature and call it; ``--help`` prints the generated help."""
     a, kw = parse(fn, args, prog, defaults)
-    return fn(*a, **kw)
+    try:
+        return fn(*a, **kw)
+    except SaafError as e:
+        raise as_typed(e, args) from None
 
 
 def parse(
@@ -122,11 +149,61 @@ def parse(
             tyro.cli(capture, args=args, prog=prog)
         except SystemExit as e:
             failed = e.code
+        except SaafError as e:  # a config's own check (__post_init__) names its field, not the prefix
+            raise as_typed(e, args) from None
         else:
             failed = None
     if failed:
         raise parse_error(buf.getvalue(), prog) from None
     return got["call"]
+
+
+_OPTION = re.compile(r"(?<![\w.-])--([a-z0-9][\w.-]*)")
+
+
+def as_typed(error: SaafError, args: Sequence[str]) -> SaafError:
+    """``error`` with each option it names (``--vlm.base-url``) spelled as ``args`` gave it when they gave
+    it under a prefix (``--labels.vlm.base-url`` under ``saaf fit``): a config names its own fields, the
+    command line nests them."""
+    typed = [a.split("=", 1)[0][2:] for a in args if a.startswith("--")]
+
+    def spell(m: re.Match) -> str:
+        name = m.group(1)
+        if name in typed:
+            return m.group(0)
+        under = [t for t in typed if t.endswith("." + name)]
+        return f"--{under[0]}" if len(under) == 1 else m.group(0)
+
+    where, problem = _OPTION.sub(spell, error.where), _OPTION.sub(spell, error.problem)
+    if (where, problem) == (error.where, error.problem):
+        return error
+    return SaafError(where, problem)
+
+
+def prefixed(error: SaafError, prefix: str, options: Collection[str]) -> SaafError:
+    """``error`` with each of a config's ``options`` it names (``--vlm.base-url``) put under ``prefix``
+    (``--labels.vlm.base-url``): the spelling of a stage's option under ``saaf fit``."""
+
+    def spell(m: re.Match) -> str:
+        return f"--{prefix}.{m.group(1)}" if m.group(1) in options else m.group(0)
+
+    where, problem = _OPTION.sub(spell, error.where), _OPTION.sub(spell, error.problem)
+    if (where, problem) == (error.where, error.problem):
+        return error
+    return SaafError(where, problem)
+
+
+def config_options(cfg: Any, prefix: str = "") -> set[str]:
+    """The option spellings (without ``--``) of every field of a config dataclass and the configs nested
+    in it: ``{"min-frames", "sam2.device", ...}``."""
+    out: set[str] = set()
+    for f in dataclasses.fields(cfg):
+        name = prefix + f.name.replace("_", "-")
+        out.add(name)
+        value = getattr(cfg, f.name, None)
+        if dataclasses.is_dataclass(value):
+            out |= config_options(value, name + ".")
+    return out
 
 
 @contextlib.contextmanager
@@ -176,8 +253,8 @@ def stage_summary(res: Any) -> str:
     return "unchanged, skipped" if res.skipped else f"{res.seconds:.1f} s"
 
 
-def report_stage(res: Any, head: str, figures: str, simulated: str) -> None:
-    """Print a stage command's one line ``HEAD (SIMULATED ...): FIGURES -> FOLDER (TIME)``; the SIMULATED
-    note (``simulated`` says what was simulated) only when the stage's summary says it simulated."""
+def stage_line(res: Any, head: str, figures: str, simulated: str) -> str:
+    """A stage command's one line ``HEAD (SIMULATED ...): FIGURES -> FOLDER (TIME)``; the SIMULATED note
+    (``simulated`` says what was simulated) only when the stage's summary says it simulated."""
     tag = f" (SIMULATED {simulated})" if res.summary.get("simulated") else ""
-    typer.echo(f"{head}{tag}: {figures} -> {res.dir} ({stage_summary(res)})")
+    return f"{head}{tag}: {figures} -> {res.dir} ({stage_summary(res)})"

@@ -1,0 +1,78 @@
+"""The ``splat`` stage: ``RUN/splat/`` (gaussians.ply, checkpoint.pt, metrics.json), fitted by
+``saaf.splat.fit``; its command reads a scene folder, not a run (it creates the run)."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+import tyro
+
+from saaf.cli_kit import Flat, stage_summary
+from saaf.errors import SaafError
+from saaf.io import write_json
+from saaf.pipeline import Run, Stage, StageResult
+from saaf.scene.cli import SceneArgs
+from saaf.splat.fit import SplatConfig, check_config, fit_scene
+
+
+def run_splat(run: Run, cfg: SplatConfig | None = None, force: bool = False) -> StageResult:
+    """Fit the run's scene and write ``RUN/splat/{gaussians.ply, checkpoint.pt, metrics.json}``."""
+    cfg = cfg or SplatConfig()
+    check_config(cfg)
+
+    def build(out: Path, work: Path) -> dict[str, Any]:
+        scene = run.scene()
+        gaussians, metrics = fit_scene(scene, cfg, work_dir=work)
+        gaussians.save(out)
+        write_json(out / "metrics.json", metrics)
+        return {k: metrics[k] for k in ("test_psnr", "train_psnr", "n_gaussians", "steps", "seconds")}
+
+    return run.run_stage("splat", dataclasses.asdict(cfg), list(STAGE.upstream), build, force=force)
+
+
+def splat(
+    scene: Flat[SceneArgs],
+    out: Annotated[Path, tyro.conf.arg(aliases=("-o",))],
+    force: bool = False,
+    config: Flat[SplatConfig] = SplatConfig(),
+) -> None:
+    """Fit RGB Gaussians (L1 + D-SSIM, densification) and write RUN/splat/{gaussians.ply, checkpoint.pt,
+    metrics.json}; reports the held-out PSNR.
+
+    Args:
+        scene: The scene (docs/SCENE_FORMAT.md: transforms.json, NeRF-synthetic or COLMAP) and how the
+            run reads it; recorded in RUN/run.json for every later stage.
+        out: Run folder to create or resume.
+        force: Refit even when the config and scene are unchanged, and replace a splat that later stages
+            read (without it such a splat is kept).
+        config: The splat stage's settings.
+    """
+    if not scene.path.is_dir():
+        raise SaafError(scene.path, "scene folder not found")
+    run = Run.create(out, scene.spec())
+    if not force:  # every finished stage reads the splat, directly or not: none is left stale
+        run.keep_fitted = frozenset(s.split("_")[0] for s in run.meta["stages"])
+    typer.echo(report(run_splat(run, config, force=force)))
+
+
+def report(res: StageResult) -> str:
+    s = res.summary
+    test = "n/a" if s.get("test_psnr") is None else f"{s['test_psnr']:.2f} dB"
+    return (
+        f"splat: {s.get('n_gaussians')} Gaussians, train PSNR {s.get('train_psnr')} dB, "
+        f"held-out PSNR {test} ({stage_summary(res)}) -> {res.dir}"
+    )
+
+
+STAGE = Stage(
+    name="splat",
+    config=SplatConfig,
+    runner=run_splat,
+    upstream=("scene",),
+    summary="Fit RGB Gaussians to the scene's train views (L1 + D-SSIM, densification).",
+    report=report,
+    main=splat,
+)
