@@ -19,7 +19,7 @@ pytestmark = pytest.mark.timeout(300)
 
 # The tiny fit of every scene, as options of saaf fit-many (the Python config below is the same tree).
 TINY = ["--fast", "--test-every", "4", "--downscale", "1", "--splat.steps", "40",
-        "--splat.init-points", "600", "--splat.strategy.max-gaussians", "1200", "--track.min-frames", "2",
+        "--splat.init-points", "600", "--splat.strategy.max-gaussians", "1200", "--tracks.min-frames", "2",
         "--autoencoder.epochs", "10", "--field.steps", "40"]  # fmt: skip
 
 
@@ -52,7 +52,8 @@ def fitted(local_ray, scenes, tmp_path_factory):
 
 
 def test_two_scenes_in_parallel_and_a_broken_one_isolated(fitted):
-    from saaf.pipeline import STAGES, Run
+    from saaf.app.stages import NAMES
+    from saaf.pipeline import Run
 
     runs, outcomes, lines = fitted
     by = {o.scene_id: o for o in outcomes}
@@ -60,7 +61,7 @@ def test_two_scenes_in_parallel_and_a_broken_one_isolated(fitted):
     for name in ("kitchen", "office"):
         o = by[name]
         assert o.status == "done", o.error
-        assert [s for s, skipped, _ in o.stages] == STAGES and not any(sk for _, sk, _ in o.stages)
+        assert [s for s, skipped, _ in o.stages] == list(NAMES) and not any(sk for _, sk, _ in o.stages)
         assert Run.open(runs / name).manifest("field") is not None
         # one progress line per finished stage of the scene
         assert [ln for ln in lines if ln.startswith(f"[{name}] ") and "ran" in ln][-1].endswith("(6/6)")

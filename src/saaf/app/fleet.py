@@ -26,7 +26,7 @@ from typing import Annotated, Any
 import typer
 import tyro
 
-from saaf.app.config_cli import Flat, add_command
+from saaf.cli_kit import Flat, add_command
 from saaf.app.presets import PipelineConfig, PresetName, offline
 from saaf.errors import MissingDependency, SaafError
 from saaf.scene.load import SceneSpec
@@ -117,7 +117,7 @@ def fit_scene(
     """
     from saaf import threads as thread_policy
     from saaf.app.fit import fit
-    from saaf.pipeline import STAGES
+    from saaf.app.stages import NAMES as STAGES
 
     t0, started = time.perf_counter(), time.time()
     stages: list[tuple[str, bool, float]] = []
@@ -231,7 +231,8 @@ def fit_many(
     ``gpus_per_scene``: GPUs each task declares (default: 1 when a device in ``config`` names CUDA, else
     0). ``progress`` gets one line per finished stage and per finished scene.
     """
-    from saaf.pipeline import STAGES, check_range
+    from saaf.app.stages import NAMES as STAGES
+    from saaf.pipeline import check_range
 
     try:
         import ray
