@@ -137,3 +137,22 @@ def test_dialogue_answers_through_the_model(model):
     assert turn.kind == "answer" and turn.result.track_id == 2
     turn = d.say("the other mug on the table")
     assert turn.kind == "answer" and turn.result.track_id == 1
+
+
+def test_json_api_shows_the_parse_and_the_answer(model):
+    from fastapi.testclient import TestClient
+
+    from saaf.app.server import create_app
+
+    client = TestClient(create_app(model.field))
+    body = client.post("/query", json={"text": "every mug on the shelf", "view": 0}).json()
+    assert body["kind"] == "answer" and body["answer_kind"] == "set" and body["session_id"] is None
+    assert (body["head"], body["relation"], body["anchor"]) == ("mug", "on", "shelf")
+    assert sorted(i["track_id"] for i in body["instances"]) == [3, 4] and body["mask"] is not None
+    body = client.post("/query", json={"text": "a banana"}).json()
+    assert body["answer_kind"] == "absent" and body["absent"] is True
+    assert body["track_id"] is None and body["question"] is None and body["session_id"] is None
+    body = client.post("/query", json={"text": "the mug next to the blue mug", "view": 0}).json()
+    assert body["kind"] == "question" and body["about"] == "blue mug" and body["session_id"]
+    reply = client.post("/clarify", json={"session_id": body["session_id"], "reply": "1"}).json()
+    assert reply["kind"] == "answer" and reply["track_id"] == 1

@@ -94,8 +94,19 @@ class MaskRLE(BaseModel):
     counts: list[int] = Field(..., description="Alternating run lengths, starting with a run of False.")
 
 
+class InstanceOut(BaseModel):
+    track_id: int
+    label: str
+    num_gaussians: int
+    box: list[list[float]] | None = None
+    centroid: list[float] | None = None
+    mask: MaskRLE | None = None
+
+
 class TurnOut(BaseModel):
-    """The system's turn. Result fields are null when the turn carries no query result."""
+    """The system's turn. Result fields are null when the turn carries no query result. ``answer_kind``,
+    ``parse``, ``head``, ``relation``, ``anchor``, ``instances`` and ``count`` are the query model's
+    (saaf.query.compose; docs/QUERIES.md): null on a reply's turn."""
 
     session_id: str | None = Field(..., description="Set while a dialogue is open (ambiguous queries).")
     kind: Literal["answer", "question", "none"]
@@ -114,6 +125,15 @@ class TurnOut(BaseModel):
     timings_ms: dict[str, float] | None = None
     mask: MaskRLE | None = None
     mask_png: str | None = Field(None, description="Path of the view with this answer's mask.")
+    answer_kind: Literal["answer", "set", "count", "question", "none", "absent"] | None = None
+    absent: bool | None = Field(None, description="True: nothing the query names is in the scene.")
+    head: str | None = None
+    relation: str | None = None
+    anchor: str | None = None
+    parse: dict[str, Any] | None = Field(None, description="The parse (saaf.query.parse.PARSE_SCHEMA).")
+    about: str | None = Field(None, description="A question's subject: 'head' or the anchor phrase.")
+    count: int | None = None
+    instances: list[InstanceOut] | None = None
 
 
 class HealthOut(BaseModel):
@@ -392,6 +412,10 @@ def _turn_json(sid: str | None, turn: Turn, prefix: str) -> dict[str, Any]:
         body["mask"] = d.get("mask")
         if res.view is not None and turn.kind == "answer" and res.track_id is not None:
             body["mask_png"] = f"{prefix}/views/{res.view}.png?track_id={res.track_id}"
+    if turn.answer is not None:
+        a = turn.answer.to_dict(mask="rle")
+        keys = ("head", "relation", "anchor", "parse", "about", "count", "instances", "absent")
+        body.update({k: a[k] for k in keys}, answer_kind=a["kind"])
     return body
 
 
