@@ -177,8 +177,10 @@ def test_latency_parts_are_timed_apart_and_total_is_their_sum(monkeypatch):
     monkeypatch.setattr(
         ev.bl, "FieldRenderer", lambda run, name: NS(render=costs(50, (codes, codes[..., 0])))
     )
-    space = NS(encode=costs(2, np.ones((1, 3))), decide=costs(1, None), tau=0.5)
-    lf = NS(encoder=NS(encode_texts=costs(3, np.ones((1, 4)))), space=space)
+    space = NS(encode=costs(2, np.ones((1, 3))), ambiguity=costs(1, None), tau=0.5)
+    lf = NS(
+        encoder=NS(encode_texts=costs(3, np.ones((1, 4)))), space=space, decision=NS(decide=costs(0, None))
+    )
     ls = NS(
         renderer=NS(render=costs(40, (codes, codes[..., 0]))),
         space=NS(decode=costs(7, np.ones((4, 4)))),
@@ -186,7 +188,7 @@ def test_latency_parts_are_timed_apart_and_total_is_their_sum(monkeypatch):
     )
     scene = NS(frames=[NS(camera=NS(width=2, height=2))])
     queries = [NS(text="red apple")]
-    out = ev._latency(None, scene, 0, queries, [0], lf, ls, NS(latency_repeats=3))
+    out = ev._latency(None, scene, 0, queries, [0], lf, ls, NS(latency_repeats=3, query=NS(field="field")))
     assert out["saaf"] == pytest.approx(
         {"text_encoding": 3.0, "compression": 2.0, "scoring": 1.0, "total": 6.0, "render": 50.0}
     )

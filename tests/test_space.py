@@ -190,6 +190,7 @@ def test_model_shapes_and_langsplat_codes_are_unit_length():
 # ---- calibration and scorers ---------------------------------------------------------------------------
 
 
+@pytest.mark.numeric
 def test_calibrate_threshold_on_separable_and_overlapping_scores():
     rng = np.random.default_rng(0)
     neg, pos = rng.normal(0.0, 1.0, 300), rng.normal(3.0, 1.0, 100)
@@ -209,6 +210,7 @@ def test_calibrate_threshold_on_separable_and_overlapping_scores():
     assert auroc(-s, y) == pytest.approx(1 - brute)
 
 
+@pytest.mark.numeric
 def test_scorers_on_hand_made_codes():
     protos = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
     codes = np.array([[2.0, 0.0, 0.0], [0.2, 0.2, 0.0], [1.0, 0.9, 0.0], [0.0, 0.0, 3.0]])
@@ -252,6 +254,7 @@ def test_shared_label_is_a_sample_of_each_instance_and_label_sets():
     assert "group 0 wording 0" not in ex.texts
 
 
+@pytest.mark.numeric
 def test_training_is_deterministic_for_a_seed():
     syn = Synth(views=4, n_spec=2, n_shared=1)
     cfg = AutoencoderConfig(epochs=15, seed=3)
@@ -272,6 +275,21 @@ def trained():
     return syn, space, history
 
 
+SEEDS = (0, 1, 2)
+
+
+@pytest.fixture(scope="module")
+def trained_seeds(trained):
+    """The space of ``trained`` (seed 0) and of two more training seeds on the same samples."""
+    syn, space, _ = trained
+    more = [
+        fit_space(syn.inputs(), AutoencoderConfig(epochs=150, code_dim=8, seed=s), progress=False)[0]
+        for s in SEEDS[1:]
+    ]
+    return syn, [space, *more]
+
+
+@pytest.mark.numeric
 def test_image_codes_cluster_by_instance(trained):
     syn, space, history = trained
     z = space.encode(syn.image["feats"])
@@ -282,24 +300,37 @@ def test_image_codes_cluster_by_instance(trained):
     assert cos[same & off].mean() >= 0.9
     assert cos[~same].mean() <= 0.3
     losses = [e["loss"] for e in history["epochs"]]
-    assert history["best_loss"] == min(losses) and losses[history["best_epoch"]] == min(losses)
+    assert history["averaged_epochs"] == [112, 150]  # the last quarter's weights, averaged
     assert losses[-1] < 0.5 * losses[0]
 
 
-def test_held_out_wordings_ambiguity_and_retrieval(trained):
-    syn, space, _ = trained
+@pytest.mark.numeric
+def test_held_out_wordings_ambiguity_and_retrieval(trained_seeds):
+    """Per seed for the norm and combined scorers and retrieval; over seeds for the gap scorer, whose
+    held-out AUROC is a coin toss per seed on these samples (0.69-1.0 over 12 trainings, on either CPU
+    kernel) while its median is not."""
+    syn, spaces = trained_seeds
     feats, amb, ids = syn.held_out()
-    q = space.encode(feats)
-    for name in ("norm", "gap", "combined"):
-        s = space.scorer_named(name)
-        assert auroc(s.score(q), amb) >= 0.9, name
-        assert (s.is_ambiguous(q) == amb).mean() >= 0.85, name
-    sim = space.similarity(q[~amb])
-    top1 = space.prototypes.track_ids[np.argmax(sim, 1)]
-    assert (top1 == ids[~amb]).mean() >= 0.9
-    assert -1.0 < space.tau < 1.0
+    gap_auroc, gap_accuracy = [], []
+    for seed, space in zip(SEEDS, spaces, strict=True):
+        q = space.encode(feats)
+        for name in ("norm", "gap", "combined"):
+            s = space.scorer_named(name)
+            a, acc = auroc(s.score(q), amb), (s.is_ambiguous(q) == amb).mean()
+            if name == "gap":
+                gap_auroc.append(a)
+                gap_accuracy.append(acc)
+                assert a >= 0.65, (seed, a)  # never near chance
+            else:
+                assert a >= 0.9 and acc >= 0.85, (seed, name, a, acc)
+        sim = space.similarity(q[~amb])
+        top1 = space.prototypes.track_ids[np.argmax(sim, 1)]
+        assert (top1 == ids[~amb]).mean() >= 0.9, seed
+        assert -1.0 < space.tau < 1.0
+    assert np.median(gap_auroc) >= 0.9 and np.median(gap_accuracy) >= 0.85, (gap_auroc, gap_accuracy)
 
 
+@pytest.mark.numeric
 def test_norm_term_shrinks_shared_label_codes():
     syn = Synth(seed=1, views=6, n_spec=3, n_shared=2)
     inp = syn.inputs()
@@ -340,7 +371,7 @@ def test_run_autoencoder_writes_artifacts_skips_and_reloads(tmp_path):
     assert sp.decode(sp.encode(x)).shape == (5, D)
     assert sp.ambiguity(sp.encode(x)).shape == (5,)
     manual = run_calibration(run, CalibrationConfig(threshold=123.0))
-    assert not manual.skipped and not Space.load(d).is_ambiguous(sp.encode(x)).any()
+    assert not manual.skipped and not Space.load(d).scorer.is_ambiguous(sp.encode(x)).any()
 
     base = run_autoencoder(
         run, AutoencoderConfig(variant="langsplat", epochs=20, out_name="autoencoder_langsplat")
@@ -378,15 +409,40 @@ def test_cli_autoencoder_and_space_plots(tmp_path):
     assert r.exit_code != 0 and "unknown variant" in str(r.exception)
 
 
-def test_shared_labels_can_be_kept_out_of_the_metric_loss():
+def test_shared_labels_can_be_kept_out_of_the_metric_loss(monkeypatch):
+    """The metric loss sees every sample but the shared-label ones when they are kept out (it used to
+    check only that the two settings train different codes, which any change to training passes)."""
+    import saaf.autoencoder.train as train
+
+    seen: list[torch.Tensor] = []
+    real = train.metric_loss
+
+    def spy(*args, **kwargs):
+        lmc = real(*args, **kwargs)
+
+        def call(codes, classes):
+            seen.append(codes.detach().clone())
+            return lmc(codes, classes)
+
+        return call
+
+    monkeypatch.setattr(train, "metric_loss", spy)
     syn = Synth(seed=4, views=4, n_spec=2, n_shared=2)
+    samples = build_samples(syn.inputs(), AutoencoderConfig().resolved())
+    n, n_shared = len(samples.feats), int(samples.shared.sum())
+    rows = {}
+    for shared_in in (True, False):
+        seen.clear()
+        cfg = AutoencoderConfig(epochs=3, seed=0, code_dim=8, batch_size=16, shared_in_metric=shared_in)
+        train.train_model(samples, cfg, progress=False)
+        rows[shared_in] = sum(len(c) for c in seen)
+    assert n_shared == 12 and rows[True] == 3 * n and rows[False] == 3 * (n - n_shared)
+    monkeypatch.setattr(train, "metric_loss", real)
     cfg = AutoencoderConfig(epochs=8, seed=0, code_dim=8, shared_in_metric=True)
     a, _ = fit_space(syn.inputs(), cfg, progress=False)
     b, _ = fit_space(
         syn.inputs(), AutoencoderConfig(epochs=8, seed=0, code_dim=8, shared_in_metric=False), progress=False
     )
-    x = syn.image["feats"]
-    assert not np.allclose(a.encode(x), b.encode(x))
     assert b.config["shared_in_metric"] is False and a.config["shared_in_metric"] is True
     assert AutoencoderConfig().resolved().shared_in_metric is False
     assert AutoencoderConfig(variant="paper").resolved().shared_in_metric is True
@@ -414,6 +470,7 @@ def _with_mislabelled_surface(syn: Synth, kind: str | None) -> Inputs:
     return Inputs(image, table, labels, True)
 
 
+@pytest.mark.numeric
 def test_a_wrong_label_on_a_background_track_does_not_make_a_specific_query_ambiguous():
     syn = Synth(seed=5, views=8, n_spec=4, n_shared=2)
     wrong = [f"thing 1 wording {k}" for k in range(4)]
@@ -427,7 +484,8 @@ def test_a_wrong_label_on_a_background_track_does_not_make_a_specific_query_ambi
         owners = {tid for t, tid, _ in pairs if t in wrong}
         space, _ = fit_space(inp, cfg, progress=False)
         table = np.stack([inp.text_index[t] for t in wrong])
-        flagged[kind] = (space.is_ambiguous(space.encode(table)), space.is_ambiguous(space.encode(held)))
+        s = space.scorer
+        flagged[kind] = (s.is_ambiguous(space.encode(table)), s.is_ambiguous(space.encode(held)))
         if kind == "background":
             # The surface's copies are no samples and no evidence of sharing: instance 1's texts stay its.
             assert owners == {1} and not any(sh for t, _, sh in pairs if t in wrong)
@@ -468,29 +526,31 @@ def test_scorer_registry_one_class_one_line():
         SCORERS.pop("first", None)
 
 
+@pytest.mark.numeric
 def test_decide_scores_once_with_the_active_scorer_threshold_and_tau(trained):
     import copy
 
+    from saaf.calibration.decision import Decision
     from saaf.errors import SaafError
 
     syn, space, _ = trained
     feats, amb, _ = syn.held_out()
     q = space.encode(feats)
-    d = space.decide(q)
+    d = Decision.of(space, "scorer").decide(space.ambiguity(q))  # the paper's rule: the scorer alone
     assert (d.scorer, d.threshold, d.tau) == (space.scorer.name, space.threshold, space.tau)
     assert np.array_equal(d.score, space.scorer.score(q))
     assert np.array_equal(d.ambiguous, d.score > d.threshold)
     assert (d.ambiguous == amb).mean() >= 0.85 and len(d) == len(q)
-    one = space.decide(q[0])  # a single code [d]
+    one = Decision.of(space, "scorer").decide(space.ambiguity(q[0]))  # a single code [d]
     assert len(one) == 1 and one.at(0) == json.loads(json.dumps(d.at(0)))
     assert set(d.at(0)) == {"scorer", "threshold", "tau", "score", "ambiguous"}
     other = copy.copy(space)
     other._scorers = {}
     other.use_scorer("gap", threshold=-0.5)  # a hand-set threshold is the decision's threshold
-    g = other.decide(q)
+    g = Decision.of(other, "scorer").decide(other.ambiguity(q))
     assert (g.scorer, g.threshold) == ("gap", -0.5) and np.array_equal(g.ambiguous, g.score > -0.5)
     with pytest.raises(SaafError, match="no retrieval threshold tau"):  # named, not a KeyError
-        Space(space.trained, {**space.calibration, "tau": {}}).decide(q)
+        Decision.of(Space(space.trained, {**space.calibration, "tau": {}}), "scorer")
 
 
 def test_fit_with_only_a_new_threshold_reruns_only_the_calibration(small_run, tmp_path):
@@ -501,7 +561,7 @@ def test_fit_with_only_a_new_threshold_reruns_only_the_calibration(small_run, tm
 
     from saaf.app.fit import fit
     from saaf.app.presets import preset_config
-    from saaf.query import LanguageField
+    from saaf.query import QueryConfig
 
     run_dir = tmp_path / "run"
     shutil.copytree(small_run, run_dir)
@@ -511,8 +571,8 @@ def test_fit_with_only_a_new_threshold_reruns_only_the_calibration(small_run, tm
     }
 
     def answer(decision: str):
-        lf = LanguageField.load(run_dir)
-        lf.decision = decision  # "scorer": the space's own verdict, the threshold this test moves
+        # "scorer": the space's own verdict, the threshold this test moves
+        lf = QueryConfig(decision=decision).setup(run_dir)
         return lf.query("apple")
 
     old, old_fused = answer("scorer"), answer("fused")

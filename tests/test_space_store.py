@@ -54,7 +54,7 @@ def test_a_saved_space_is_its_trained_model_plus_its_calibration(tmp_path):
     for name in SCORERS:  # every calibrated scorer restores to the same scores and threshold
         space.use_scorer(name)
         back.use_scorer(name)
-        assert np.allclose(back.decide(z).score, space.decide(z).score)
+        assert np.allclose(back.ambiguity(z), space.ambiguity(z))
         assert back.threshold == space.threshold
     again = TrainedModel.load(tmp_path / "ae")
     assert again.variant == "saaf" and not again.model.training
