@@ -346,7 +346,11 @@ CASES: list[tuple[str, Callable[[Ctx], list[str]], str]] = [
     ("autoencoder-lr-nan", _plain("autoencoder", "{run}", "--lr", "nan"), "--lr"),
     ("autoencoder-lr-inf", _plain("autoencoder", "{run}", "--lr", "inf"), "--lr"),
     ("autoencoder-epochs-zero", _plain("autoencoder", "{run}", "--epochs", "0"), "--epochs"),
-    ("autoencoder-tau-huge", _plain("autoencoder", "{run}", "--tau", "1e300"), "--tau"),
+    ("calibration-tau-huge", _plain("calibration", "{run}", "--tau", "1e300"), "--tau"),
+    # A fitted splat that later stages read is kept unless --force (issue 25: --steps 0 replaced it).
+    ("splat-over-fitted-run", _plain("splat", "{scene}", "--out", "{run}", "--steps", "0"), "--force"),
+    ("splat-over-run-split", _plain("splat", "{scene}", "--out", "{run}", "--test-every", "3"), "--force"),
+    ("scene-check-neighbours", _plain("scene", "check", "{scene}", "--neighbours", "-1"), "--neighbours"),
     ("field-steps-negative", _plain("field", "{run}", "--steps", "-3"), "--steps"),
     ("field-lr-nan", _plain("field", "{run}", "--lr", "nan"), "--lr"),
     ("splat-steps-negative", _plain("splat", "{scene}", "--out", "{tmp}/r", "--steps", "-1"), "--steps"),

@@ -52,7 +52,17 @@ def splat(
     """
     if not scene.path.is_dir():
         raise SaafError(scene.path, "scene folder not found")
-    run = Run.create(out, scene.spec())
+    spec = scene.spec()
+    if not force and (Path(out) / "run.json").is_file():
+        # Other scene options (split, resolution) would refit the splat: refused before run.json changes.
+        old = Run.open(out)
+        if old.manifest("splat") and old.readers("splat") and old.spec != spec.resolved():
+            raise SaafError(
+                old.stage_dir("splat"),
+                f"was fitted with other scene options and {', '.join(old.readers('splat'))} read it; "
+                "pass --force to replace it",
+            )
+    run = Run.create(out, spec)
     if not force:  # every finished stage reads the splat, directly or not: none is left stale
         run.keep_fitted = frozenset(s.split("_")[0] for s in run.meta["stages"])
     typer.echo(report(run_splat(run, config, force=force)))
