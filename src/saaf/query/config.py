@@ -12,7 +12,7 @@ from saaf.errors import SaafError
 from saaf.pipeline import Run, check_out_name, check_range
 
 if TYPE_CHECKING:
-    from saaf.query.field import LanguageField
+    from saaf.query import LanguageField
 
 CANDIDATE_SOURCES = ("labels", "codes")
 RETRIEVE_WITH = ("target", "query")
@@ -80,6 +80,6 @@ class QueryConfig:
 
     def setup(self, run: str | Path | Run) -> LanguageField:
         """The query model of ``run`` under these settings (every threshold read from its calibration)."""
-        from saaf.query.field import LanguageField
+        from saaf.query import LanguageField  # the package's export: field.py imports this module
 
         return LanguageField.load(run, self)
