@@ -15,6 +15,8 @@ from saaf.errors import SaafError
 from saaf.query import LanguageField, QueryConfig
 from test_query_fakes import ScorerSpace, fake_scene, gap_scorer, splats_at
 
+pytestmark = pytest.mark.numeric  # run again under each CPU kernel (Makefile)
+
 
 def _unit(*v: float) -> np.ndarray:
     a = np.asarray(v, np.float32)

@@ -1,4 +1,4 @@
-"""The autoencoder's training loop on a tiny hand-made sample set: device option, early stopping, resume."""
+"""The autoencoder's training loop on a tiny hand-made sample set: device option, weight average, resume."""
 
 from __future__ import annotations
 
@@ -6,8 +6,10 @@ import numpy as np
 import pytest
 import torch
 
-from saaf.autoencoder.train import Samples, AutoencoderConfig, train_model
+from saaf.autoencoder.train import AutoencoderConfig, Samples, train_model
 from saaf.errors import SaafError
+
+pytestmark = pytest.mark.numeric  # run again under each CPU kernel (Makefile)
 
 
 def _samples(n_per: int = 12, classes: int = 4, dim: int = 16, seed: int = 0) -> Samples:
@@ -69,3 +71,46 @@ def test_dense_metric_loss_equals_the_library_in_value_and_gradient(seed):
     # No pair violates a margin: both are exactly zero.
     one = torch.tensor([[1.0, 0.0], [0.0, 1.0]])
     assert float(lmc(one, torch.tensor([0, 1]))) == 0.0 == float(lmc.library(one, torch.tensor([0, 1])))
+
+
+class _Stop(Exception):
+    pass
+
+
+def test_a_run_interrupted_while_averaging_resumes_to_the_same_model(tmp_path, monkeypatch):
+    """The checkpoint carries the running weight average: an interrupted run resumed gives the model an
+    uninterrupted one gives, bit for bit (8 epochs, the last 2 averaged, a checkpoint after epoch 7)."""
+    import saaf.autoencoder.train as train
+
+    s = _samples()
+    cfg = AutoencoderConfig(code_dim=3, epochs=8, batch_size=16, checkpoint_every=7)
+    whole, h_whole = train_model(s, cfg, progress=False)
+    assert h_whole["averaged_epochs"] == [6, 8]
+
+    real = train.write_torch
+
+    def write_then_stop(path, obj):
+        real(path, obj)
+        assert obj["epoch"] == 7 and obj["average"] is not None
+        raise _Stop
+
+    monkeypatch.setattr(train, "write_torch", write_then_stop)
+    with pytest.raises(_Stop):
+        train_model(s, cfg, work_dir=tmp_path, progress=False)
+    monkeypatch.setattr(train, "write_torch", real)
+    resumed, h = train_model(s, cfg, work_dir=tmp_path, progress=False)
+    assert [e["loss"] for e in h["epochs"]] == [e["loss"] for e in h_whole["epochs"]]
+    for a, b in zip(whole.state_dict().values(), resumed.state_dict().values(), strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+
+
+def test_the_averaged_model_carries_batchnorm_statistics_of_its_own_weights():
+    """The running statistics are re-estimated for the averaged weights (the last epoch's belong to other
+    weights): the first BatchNorm's running mean is the mean of what the averaged first layer outputs
+    over the samples (three equal batches in sample order)."""
+    s = _samples()  # 54 samples: three batches of 18
+    model, hist = train_model(s, AutoencoderConfig(code_dim=3, epochs=6, batch_size=18), progress=False)
+    assert hist["averaged_epochs"] == [4, 6]
+    with torch.no_grad():
+        pre = model.encoder[0](torch.from_numpy(s.feats))
+    torch.testing.assert_close(model.encoder[1].running_mean, pre.mean(0), rtol=1e-4, atol=1e-4)

@@ -257,14 +257,44 @@ def build_samples(inputs: Inputs, cfg: AutoencoderConfig) -> Samples:
     )
 
 
+# Share of the final epochs whose weights are averaged into the returned model (stochastic weight averaging).
+AVERAGE_FRACTION = 0.25
+
+
+def _bn_layers(model: torch.nn.Module) -> list[torch.nn.BatchNorm1d]:
+    return [m for m in model.modules() if isinstance(m, torch.nn.BatchNorm1d)]
+
+
+def _recompute_batchnorm(model: Autoencoder, x: torch.Tensor, batches: int) -> None:
+    """Running statistics of every BatchNorm layer re-estimated for the averaged weights: the stored ones
+    belong to the last epoch's weights. A plain average over the training batches (in sample order), the
+    statistics an eval-mode forward then reads."""
+    layers = _bn_layers(model)
+    momenta = [m.momentum for m in layers]
+    for m in layers:
+        m.reset_running_stats()
+        m.momentum = None  # cumulative average
+    model.train()
+    with torch.no_grad():
+        for idx in torch.arange(len(x), device=x.device).tensor_split(batches):
+            if len(idx) >= 2:
+                model(x[idx])
+    for m, mom in zip(layers, momenta, strict=True):
+        m.momentum = mom
+
+
 def train_model(
     samples: Samples, cfg: AutoencoderConfig, work_dir: Path | None = None, progress: bool | None = None
 ) -> tuple[Autoencoder, dict[str, Any]]:
-    """Train the autoencoder on ``samples``; returns the lowest-loss epoch's model and the history.
+    """Train the autoencoder on ``samples``; returns the weight average of the last epochs and the history.
 
-    Deterministic for a seed, a thread count and a device (``cfg.device``: every training tensor lives
-    there; the returned model is on the CPU). ``work_dir`` holds a checkpoint every
-    ``cfg.checkpoint_every`` epochs so an interrupted run resumes. ``progress=None`` shows the bar on a TTY.
+    The returned model averages the weights of the last ``AVERAGE_FRACTION`` of the epochs (its BatchNorm
+    statistics re-estimated on the samples) instead of taking the lowest-loss epoch, a knife edge among
+    late epochs of near-equal loss (the test space's seed 0 picked epoch 144 on AVX2 kernels and 145 on the
+    generic ones) whose codes carry their last batches' noise. Deterministic for a seed, a thread count
+    and a device (``cfg.device``: every training tensor lives there; the returned model is on the CPU).
+    ``work_dir`` holds a checkpoint every ``cfg.checkpoint_every`` epochs so an interrupted run resumes.
+    ``progress=None`` shows the bar on a TTY.
     """
     cfg = cfg.resolved()
     torch.manual_seed(cfg.seed)
@@ -282,8 +312,11 @@ def train_model(
     y = torch.from_numpy(samples.classes).to(dev)
     shared = torch.from_numpy(samples.shared).to(dev)
     lmc = metric_loss(cfg.neg_margin)
+    n = len(x)
+    n_batches = max(1, round(n / cfg.batch_size))
+    average_from = cfg.epochs - max(1, round(cfg.epochs * AVERAGE_FRACTION))
     history: list[dict[str, float]] = []
-    best = {"loss": float("inf"), "epoch": -1, "state": None}
+    average: list[torch.Tensor] | None = None  # running mean of the parameters since average_from
     start = 0
     ckpt_path = None if work_dir is None else Path(work_dir) / "train.pt"
     if ckpt_path is not None and ckpt_path.is_file():
@@ -292,8 +325,7 @@ def train_model(
         opt.load_state_dict(ck["opt"])
         gen.set_state(ck["gen"])
         history, start = ck["history"], ck["epoch"]
-        best = {"loss": ck["best_loss"], "epoch": ck["best_epoch"], "state": ck["best_state"]}
-    n = len(x)
+        average = None if ck.get("average") is None else [t.to(dev) for t in ck["average"]]
     t0 = time.perf_counter()
     bar = tqdm(
         range(start, cfg.epochs),
@@ -309,7 +341,7 @@ def train_model(
         batches = 0
         # n / batch_size batches (rounded) of near-equal size: a left-over of a few samples joins the
         # others instead of costing a step of its own (1031 samples: 4 steps of 257-258, not 4 + 1 of 7).
-        for idx in perm.tensor_split(max(1, round(n / cfg.batch_size))):
+        for idx in perm.tensor_split(n_batches):
             if len(idx) < 2:  # BatchNorm needs two samples
                 continue
             xb = x[idx]
@@ -336,9 +368,14 @@ def train_model(
             batches += 1
         row = {k: v / max(batches, 1) for k, v in sums.items()}
         history.append(row)
-        if row["loss"] < best["loss"]:
-            state = {k: v.detach().clone() for k, v in model.state_dict().items()}
-            best = {"loss": row["loss"], "epoch": epoch, "state": state}
+        if epoch >= average_from:
+            params = [p.detach() for p in model.parameters()]
+            if average is None:
+                average = [p.clone() for p in params]
+            else:
+                k = epoch - average_from + 1
+                for a, p in zip(average, params, strict=True):
+                    a.add_(p - a, alpha=1.0 / (k + 1))
         bar.set_postfix(
             loss=f"{row['loss']:.3f}",
             lmc=f"{row['lmc']:.3f}",
@@ -354,19 +391,19 @@ def train_model(
                     "gen": gen.get_state(),
                     "history": history,
                     "epoch": epoch + 1,
-                    "best_loss": best["loss"],
-                    "best_epoch": best["epoch"],
-                    "best_state": best["state"],
+                    "average": average,
                 },
             )
     bar.close()
-    if best["state"] is not None:
-        model.load_state_dict(best["state"])
+    if average is not None:
+        with torch.no_grad():
+            for p, a in zip(model.parameters(), average, strict=True):
+                p.copy_(a)
+        _recompute_batchnorm(model, x, n_batches)
     model = model.cpu().eval()  # saved, calibrated and queried on the CPU
     return model, {
         "epochs": history,
-        "best_epoch": best["epoch"],
-        "best_loss": best["loss"],
+        "averaged_epochs": [average_from, cfg.epochs],
         "seconds": time.perf_counter() - t0,
         "samples": {"total": n, "text": int(samples.is_text.sum()), "shared": int(samples.shared.sum())},
     }
