@@ -156,3 +156,30 @@ def test_json_api_shows_the_parse_and_the_answer(model):
     assert body["kind"] == "question" and body["about"] == "blue mug" and body["session_id"]
     reply = client.post("/clarify", json={"session_id": body["session_id"], "reply": "1"}).json()
     assert reply["kind"] == "answer" and reply["track_id"] == 1
+
+
+def test_queries_file_kinds_are_validated(tmp_path):
+    from saaf.errors import SaafError
+    from saaf.eval.kinds import has_kinds, load_kind_queries
+    from saaf.io import write_json
+
+    good = [
+        {"text": "green apple", "ids": [2], "ambiguous": False},
+        {"text": "all the apples", "ids": [1, 2], "ambiguous": False, "kind": "plural"},
+        {"text": "how many apples are there", "ids": [1, 2], "kind": "count", "count": 2},
+        {"text": "the apple closest to the lemon", "ids": [1], "kind": "relational", "anchor_ids": [5]},
+        {"text": "a banana", "ids": [], "kind": "absent"},
+    ]
+    write_json(tmp_path / "q.json", good)
+    qs = load_kind_queries(tmp_path / "q.json")
+    assert has_kinds(qs) and [q.kind for q in qs] == ["plain", "plural", "count", "relational", "absent"]
+    assert qs[1].ambiguous is False and qs[2].count == 2 and qs[3].anchor_ids == [5]
+    for bad, problem in [
+        ({"text": "x", "ids": [1], "kind": "sideways"}, "not one of"),
+        ({"text": "x", "ids": [1, 2], "kind": "count"}, "needs 'count'"),
+        ({"text": "x", "ids": [1], "kind": "absent"}, "no ids"),
+        ({"text": "x", "ids": [1, 2], "kind": "relational"}, "one instance"),
+    ]:
+        write_json(tmp_path / "bad.json", [bad])
+        with pytest.raises(SaafError, match=problem):
+            load_kind_queries(tmp_path / "bad.json")

@@ -23,6 +23,7 @@ from tqdm import tqdm
 from saaf.arrays import box_iou, l2_normalise
 from saaf.autoencoder.calibrate import auroc, calibration_stage
 from saaf.eval import baselines as bl
+from saaf.eval.kinds import has_kinds, load_kind_queries, score_kinds
 from saaf.eval.metrics import accuracy, box_center, mean
 from saaf.eval.protocol import (
     EvalConfig,
@@ -74,6 +75,14 @@ def evaluate(run: Run, cfg: EvalConfig, progress: bool = True) -> tuple[dict[str
     scene = run.scene()
     gt_of = track_to_gt(scene, TrackSet.load(run.require("tracks")))
     queries = eval_queries(scene, cfg)
+    # Entries of another kind than a plain noun phrase (saaf.eval.kinds) are scored through the query
+    # model below; the protocol scores the plain ones (the scene's own when the file has none).
+    kind_queries = load_kind_queries(cfg.queries) if cfg.queries else []
+    if has_kinds(kind_queries):
+        plain = {q.text for q in kind_queries if q.kind == "plain"}
+        queries = [q for q in queries if q.text in plain] or eval_queries(
+            scene, dataclasses.replace(cfg, queries=None)
+        )
     views = select_views(scene, cfg.views)
     specific = specific_indices(queries)
 
@@ -140,6 +149,13 @@ def evaluate(run: Run, cfg: EvalConfig, progress: bool = True) -> tuple[dict[str
     metrics["methods"]["saaf"]["specific_at_iou0"] = _failures(
         metrics["methods"]["saaf"], lf.background_tracks, gt_of, queries, scene
     )
+    if has_kinds(kind_queries):
+        from saaf.query.compose import QueryModel
+
+        model = QueryModel(lf)
+        metrics["methods"]["saaf"]["kinds"] = score_kinds(
+            model, scene, kind_queries, views, gt_of, cfg.min_visible
+        )
     if raw is not None:
         metrics["methods"]["raw"].update(_raw_ambiguity(run, raw, queries, text_feats))
         metrics["methods"]["langsplat"]["ambiguity"] = None  # LangSplat has no ambiguity test
@@ -346,4 +362,8 @@ def headline(metrics: dict[str, Any]) -> dict[str, Any]:
     out["clarification_recall"] = m["saaf"]["clarification_recall"]
     if "ratio_langsplat_over_saaf" in metrics["latency_ms"]:
         out["latency_ratio"] = metrics["latency_ms"]["ratio_langsplat_over_saaf"]
+    for kind, fig in m["saaf"].get("kinds", {}).get("per_kind", {}).items():
+        for key in ("right_set", "miou", "count_exact", "absent_answered"):
+            if key in fig:
+                out[f"{kind}_{key}"] = fig[key]
     return out
