@@ -44,6 +44,24 @@ def describe(res: Any) -> str:
     return "\n".join(lines)
 
 
+def describe_answer(ans: Any) -> str:
+    """The query model's answer (saaf.query.compose.Answer) as ``saaf query`` prints it: the parse (head,
+    quantifier, relations with their anchors, negations), the sentence, then each answered instance."""
+    p = ans.parse
+    rels = ", ".join(r.describe() for r in p.relations) or "none"
+    lines = [
+        f"parse: head={p.head!r} quantifier={p.quantifier} relations={rels}"
+        + (f" negations={list(p.negations)}" if p.negations else "")
+        + (f" anchors={ans.anchors}" if ans.anchors else ""),
+        f"answer ({ans.kind}): {ans.say}",
+    ]
+    if ans.kind in ("answer", "question") and ans.result is not None and p.plain:
+        return "\n".join([*lines, describe(ans.result)])
+    for inst in ans.instances:
+        lines.append(describe(inst.result).replace("query: ", f"track {inst.track_id} ({inst.label}): ", 1))
+    return "\n".join(lines)
+
+
 def query(
     run: RunArg,
     text: Annotated[str, tyro.conf.arg(metavar="TEXT")],
@@ -53,7 +71,8 @@ def query(
     out: Path | None = None,
     config: Flat[QueryConfig] = QueryConfig(),
 ) -> None:
-    """Answer one query: ambiguity, candidates, and for a specific query its mask and 3D box.
+    """Answer one query through the query model (relations, plurals, counts, negation and absence:
+    docs/QUERIES.md): the parse, the answer, and each answered instance's mask and 3D box.
 
     Args:
         run: Run folder with a trained field.
@@ -71,14 +90,21 @@ def query(
         raise SaafError("--out", "needs --view to know which view to draw the mask in")
     if out is not None and out.is_dir():
         raise SaafError(out, "is a folder; --out names the PNG file to write")
+    from saaf.query.compose import QueryModel
+
     lf = config.setup(run)
-    res = lf.query(text, view=view)
+    ans = QueryModel(lf).answer(text, view=view)
     if out is not None:
-        write_png(out, lf.overlay(view, res.mask))
+        mask = ans.mask if ans.instances else None
+        if mask is None and ans.kind == "question" and ans.result is not None:
+            mask = ans.result.mask  # the ambiguous query's own pixels, as before
+        if mask is None:
+            mask = np.zeros((lf.scene.frames[view].camera.height, lf.scene.frames[view].camera.width), bool)
+        write_png(out, lf.overlay(view, mask))
     if json:
-        typer.echo(json_lib.dumps(res.to_dict(mask="rle")))
+        typer.echo(json_lib.dumps(ans.to_dict(mask="rle")))
     else:
-        typer.echo(describe(res))
+        typer.echo(describe_answer(ans))
         if out is not None:
             typer.echo(f"  wrote {out}")
     simulated_note(lf)  # after the answer: a later error line must not follow a note
