@@ -19,7 +19,7 @@ def tiny_config():
             init_points=600,
             strategy=dataclasses.replace(cfg.splat.strategy, max_gaussians=1200),
         ),
-        track=dataclasses.replace(cfg.tracks, min_frames=2),
+        tracks=dataclasses.replace(cfg.tracks, min_frames=2),
         autoencoder=dataclasses.replace(cfg.autoencoder, epochs=10),
         # 40, not 20: calibration's tau comes from text and image codes (0.97 on tiny_scene seed 1 once its
         # duck's two tracks are one instance), and a 20-step field's renders stay below it (max cos 0.93).
