@@ -105,11 +105,12 @@ def generate(scene_json: dict[str, Any], w2c: np.ndarray, view: int) -> list[Kin
             if far is not None and len(ids) > 1:
                 text = f"the {cat} farthest from the {a['label']}"
                 out.append(KindQuery(text, [ids[far]], "relational", anchor_ids=[int(a["id"])]))
-            # Left of / right of the anchor in the view: exactly one member on that side, clear of it.
+            # Left of / right of the anchor in the view: exactly one member on that side and every other
+            # one on the other side, each clear of the anchor.
             x, _ = view_coords(w2c, np.stack([box[t] for t in ids]))
             ax, _ = view_coords(w2c, box[int(a["id"])][None])
-            for word, side in (("left of", x < ax[0] - SIDE), ("right of", x > ax[0] + SIDE)):
-                rest = (x >= ax[0] - SIDE) if word == "left of" else (x <= ax[0] + SIDE)
+            left, right = x < ax[0] - SIDE, x > ax[0] + SIDE
+            for word, side, rest in (("left of", left, right), ("right of", right, left)):
                 if side.sum() == 1 and rest.sum() == len(ids) - 1:
                     k = int(np.flatnonzero(side)[0])
                     text = f"the {cat} {word} the {a['label']}"
@@ -239,9 +240,9 @@ def _suite_module() -> Any:
     return mod
 
 
-def suite_run(key: str, work: Path) -> tuple[Path, list[dict[str, Any]]]:
-    """Synthesise and fit (fast preset) the suite scene ``family_sSEED`` under ``work`` unless there; its
-    resolved held-out paraphrases."""
+def suite_run(key: str, work: Path, refit: bool = True) -> tuple[Path, list[dict[str, Any]]]:
+    """Synthesise and fit (fast preset) the suite scene ``family_sSEED`` under ``work`` unless there (a
+    fitted run is kept as it is with ``refit`` False); its resolved held-out paraphrases."""
     from saaf.app.fit import fit
     from saaf.scene.synth import synthesize
 
@@ -254,7 +255,8 @@ def suite_run(key: str, work: Path) -> tuple[Path, list[dict[str, Any]]]:
     if not (scene / "scene.json").is_file():
         synthesize(scene, progress=False, seed=int(seed), **spec["synth"])
     run_dir = work / "runs" / f"{key}_fast"
-    fit(scene, run_dir, preset="offline", fast=True)
+    if refit or not (run_dir / "run.json").is_file():
+        fit(scene, run_dir, preset="offline", fast=True)
     run = Run.open(run_dir)
     queries, _ = suite.resolve_queries(
         suite.load_query_sets(spec["queries"]), read_json(scene / "scene.json"), suite.training_labels(run)
@@ -306,13 +308,15 @@ def main() -> None:
     ap.add_argument("--work", type=Path, default=ROOT / "results" / "tmp" / "relations")
     ap.add_argument("--out", type=Path, default=ROOT / "results" / "relations_bench.json")
     ap.add_argument("--queries-dir", type=Path, default=None, help="write each run's generated queries here")
+    ap.add_argument("--no-refit", action="store_true", help="score suite runs already fitted as they are")
     args = ap.parse_args()
     if not args.runs and not args.suite:
         ap.error("give run folders or --suite scenes")
     load = [round(x, 2) for x in os.getloadavg()]
     t0 = time.perf_counter()
     rows = []
-    targets = [(r, None) for r in args.runs] + [suite_run(k, args.work) for k in args.suite]
+    suite = [suite_run(k, args.work, not args.no_refit) for k in args.suite]
+    targets = [(r, None) for r in args.runs] + suite
     for run_dir, paraphrases in targets:
         rows.append(bench_run(run_dir, paraphrases, args.queries_dir))
         print(run_dir, {k: v for k, v in rows[-1]["kinds"]["per_kind"].items()}, flush=True)

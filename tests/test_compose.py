@@ -64,6 +64,12 @@ def test_plurals_and_counts_answer_every_instance_without_a_question(model):
     assert d["relation"] == "on" and d["anchor"] == "table" and d["head"] == "mug"
 
 
+def test_on_or_in_the_heads_own_instance_is_a_description(model):
+    # "in red" names the red mug itself: the text is a noun phrase, answered as the field answers it.
+    ans = model.answer("the mug in red", view=0)
+    assert ans.kind == "answer" and ans.track_ids == [1] and ans.relation is None
+
+
 def test_unsatisfied_relation_is_said_not_guessed(model):
     ans = model.answer("the green mug on the table")
     assert ans.kind == "none" and ans.track_ids == []

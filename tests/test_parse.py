@@ -66,6 +66,8 @@ def _rels(p: Parse) -> list[tuple[str, str | None, bool]]:
         ("a small box", "small box", "one", []),
         ("the green apple", "green apple", "one", []),
         ("is there a banana here?", "banana", "one", []),
+        ("a cup for hot drinks", "cup for hot drinks", "one", []),
+        ("the bottles of wine", "bottle of wine", "all", []),
         ("the apple next to the red mug and on the table", "apple", "one",
          [("near", "red mug", False), ("on", "table", False)]),
     ],
@@ -98,6 +100,8 @@ def test_other_plain_and_plural_flags():
     assert parse("the other mug").other and parse("the other one").head is None
     assert parse("the green apple").plain and not parse("the apples").plain
     assert parse("the apples").plain_plural and not parse("all the apples").plain_plural
+    one_of = parse("one of the apples")  # a single one of several: asked about, never the set
+    assert (one_of.head, one_of.quantifier, one_of.plain) == ("apple", "one", True)
     assert parse("the mug that is blue").head == "blue mug"
     assert singular("glass") == ("glass", False) and singular("boxes") == ("box", True)
     with pytest.raises(SaafError):

@@ -248,7 +248,10 @@ class QueryModel:
             ids = [int(bank.track_ids[j]) for j in bank.tied_surfaces(scores, k)]
         else:
             ids = [] if res.track_id is None else [int(res.track_id)]
-        return _Phrase(text, res, scores, best, ids, best <= self.absence)
+        # A phrase the bank answers best with a background surface is never absent: a scene has its
+        # surfaces, and their labels are few and plain ("the ground underfoot" vs "a grey tiled floor").
+        top = int(bank.track_ids[int(np.argmax(scores))]) if len(scores) else None
+        return _Phrase(text, res, scores, best, ids, best <= self.absence and top not in bg)
 
     def _nearest_seen(self, ph: _Phrase) -> list[Candidate]:
         lf = self.field
@@ -325,10 +328,12 @@ class QueryModel:
             if rel.anchor is None or rel.anchor in resolved:
                 continue
             ph = self._phrase(rel.anchor, None)
-            if ph.absent:
+            # "On" / "in" an anchor that names the head's own instances, or nothing, is a description,
+            # not a relation ("the cup in cobalt blue", "the pint of milk in a carton"): read as a whole.
+            described = rel.kind == "support" and head is not None and set(ph.ids) & set(head.ids)
+            if ph.absent or described:
                 whole = self._phrase(p.text, view)
                 if not whole.absent:
-                    # The "relation" was a description ("the cup in fire-engine red"): read as a whole.
                     return self._plain(Parse(text=p.text, head=p.text, parser=p.parser), whole, view)
                 return self._absent(p, ph, rel.anchor)
             resolved[rel.anchor] = ph.ids

@@ -280,6 +280,8 @@ _TRAILING = [
     "altogether", "for me", "at all",
 ]  # fmt: skip
 _COUNT = ["how many", "count the", "count", "number of", "the number of"]
+# "One of the apples": a single one of several, a question when they are alike, never the set.
+_ONE_OF = ["one of the", "one of", "any one of the", "either of the", "either", "any of the"]
 _ALL = ["all of the", "all the", "all", "every", "each of the", "each", "both of the", "both the", "both"]
 _ARTICLES = {
     "the", "a", "an", "any", "some", "this", "that", "these", "those", "my", "which", "what", "two",
@@ -341,6 +343,7 @@ def _phrases(items: list[str] | list[tuple[str, str]]) -> list[tuple[tuple[str, 
 _P_LEADING = _phrases(_LEADING)
 _P_TRAILING = _phrases(_TRAILING)
 _P_COUNT = _phrases(_COUNT)
+_P_ONE_OF = _phrases(_ONE_OF)
 _P_ALL = _phrases(_ALL)
 _P_CONNECT = _phrases(_CONNECT)
 _P_NEGATE = _phrases(_NEGATE)
@@ -395,11 +398,16 @@ def singular(word: str) -> tuple[str, bool]:
     return word, False
 
 
+# Words after a phrase's head noun ("bottles of wine", "a cup for hot drinks").
+_POST = {"of", "for", "with", "from", "to", "at", "made", "full", "that", "which", "you", "i"}
+
+
 def _singular_phrase(words: list[str]) -> tuple[list[str], bool]:
-    """The phrase with its head noun singular: the word before "of" ("bottles of wine"), else the last."""
+    """The phrase with its head noun singular: the word before the first of _POST ("bottles of wine",
+    "a cup for hot drinks"), else the last."""
     if not words:
         return words, False
-    k = words.index("of") - 1 if "of" in words[1:] else len(words) - 1
+    k = next((j - 1 for j, w in enumerate(words) if j > 0 and w in _POST), len(words) - 1)
     if k < 0:
         return words, False
     one, plural = singular(words[k])
@@ -409,11 +417,12 @@ def _singular_phrase(words: list[str]) -> tuple[list[str], bool]:
 def _strip_phrase(words: list[str]) -> list[str]:
     """Articles and generic nouns off a phrase ("the red one" -> "red")."""
     words = [w for w in words if w not in _ARTICLES]
-    while words and words[0] == "of":  # "the largest of the boxes"
-        words = words[1:]
     while words and words[-1] in _GENERIC:
         words = words[:-1]
-    return [w for w in words if w not in _GENERIC or len(words) == 1]
+    words = [w for w in words if w not in _GENERIC or len(words) == 1]
+    while len(words) > 1 and words[0] == "of":  # "the largest of the boxes"
+        words = words[1:]
+    return words
 
 
 def parse(text: str) -> Parse:
@@ -426,11 +435,11 @@ def parse(text: str) -> Parse:
     changed = True
     while changed and toks:
         changed = False
-        for table, q in ((_P_COUNT, "count"), (_P_ALL, "all"), (_P_LEADING, "")):
+        for table, q in ((_P_COUNT, "count"), (_P_ONE_OF, "one"), (_P_ALL, "all"), (_P_LEADING, "")):
             m = _match(toks, 0, table)
             if m and len(toks) > m[0]:
                 toks = toks[m[0] :]
-                if q == "count" or (q == "all" and quantifier == "one"):
+                if q == "count" or (q in ("all", "one") and quantifier == "one" and not quantified):
                     quantifier, quantified = q, True
                 changed = True
                 break
@@ -497,7 +506,7 @@ def parse(text: str) -> Parse:
         i += 1
     words, plural = _singular_phrase(_strip_phrase(head))
     words = [*_strip_phrase(after), *words]
-    if quantifier == "one" and plural:
+    if quantifier == "one" and plural and not quantified:
         quantifier = "all"
     return Parse(
         text=text.strip(),
