@@ -9,8 +9,10 @@ Hardening (each limit is stated in the OpenAPI schema, so that clients and fuzze
 - every validation error is a 422 with ``{"detail": [{"loc", "msg", "type"}]}`` that never echoes the
   input (undecodable text, lone surrogates and 1e400 used to break the error response itself: HTTP 500);
 - a session exists only while an ambiguous query awaits its reply (it closes with the answer), at most
-  ``per_client`` per client address (429 beyond) and ``max_sessions`` in all (503 beyond); none is
-  evicted before its TTL by anyone's traffic;
+  ``per_client`` per client address (429 beyond) and ``max_sessions`` in all; when all are open, a client
+  holding fewer than the busiest client takes the place of that client's least recently used session
+  (a fair share: 40 addresses can no longer lock every newcomer out for a TTL), and only when every
+  client holds as many as the asker is the asker refused (503);
 - with a ``token`` every request but /health needs ``Authorization: Bearer <token>`` (401); ``serve``
   refuses to bind beyond loopback without one.
 """
@@ -210,9 +212,11 @@ class _Session:
 class Sessions:
     """Dialogue sessions by id, safe for concurrent requests, dropped ``ttl`` seconds after last use.
 
-    A session is only ever removed by its TTL: when a client holds ``per_client`` live sessions, its
-    next one is refused (429), and when ``max_sessions`` are live in all, anyone's next one is (503),
-    so that heavy traffic of one client can never end another client's pending dialogue.
+    When a client holds ``per_client`` live sessions, its next one is refused (429). When
+    ``max_sessions`` are live in all, the global limit degrades by per-client share: the asker takes
+    the least recently used session of the client holding the most, if that client holds at least two
+    more than the asker (so every client keeps its share of ``max_sessions``, and a client's own
+    traffic never ends its own dialogues); otherwise the asker is refused (503).
     """
 
     def __init__(self, ttl: float, max_sessions: int, per_client: int) -> None:
@@ -238,14 +242,31 @@ class Sessions:
                     headers={"Retry-After": str(math.ceil(self.ttl))},
                 )
             if len(self._items) >= self.max_sessions:
-                raise HTTPException(
-                    503,
-                    f"{self.max_sessions} dialogue sessions are open; try again later",
-                    headers={"Retry-After": str(math.ceil(self.ttl))},
-                )
+                victim = self._over_share(client)
+                if victim is None:
+                    raise HTTPException(
+                        503,
+                        f"{self.max_sessions} dialogue sessions are open; try again later",
+                        headers={"Retry-After": str(math.ceil(self.ttl))},
+                    )
+                del self._items[victim]
             sid = secrets.token_hex(16)
             self._items[sid] = _Session(dialogue, turn, now, client, scene)
             return sid
+
+    def _over_share(self, client: str) -> str | None:
+        """The least recently used session of the client holding the most sessions (of those, the one
+        whose session is oldest), when it holds at least two more than ``client``; called locked."""
+        counts: dict[str, int] = {}
+        for v in self._items.values():
+            counts[v.client] = counts.get(v.client, 0) + 1
+        mine = counts.get(client, 0)
+        oldest = {c: min(v.used for v in self._items.values() if v.client == c) for c in counts}
+        busiest = max(counts, key=lambda c: (counts[c], -oldest[c]))
+        if counts[busiest] < mine + 2:
+            return None
+        own = [(v.used, sid) for sid, v in self._items.items() if v.client == busiest]
+        return min(own)[1]
 
     def get(self, sid: str, scene: str | None = None) -> _Session:
         with self._lock:
@@ -716,7 +737,8 @@ class RunCache:
                     field = self._loader(path)
                 except SaafError as e:
                     log.warning("scene %s cannot be loaded: %s", scene_id, e)
-                    raise HTTPException(503, f"scene {scene_id!r} cannot be loaded now: {e}") from None
+                    problem = public_error(e, path)
+                    raise HTTPException(503, f"scene {scene_id!r} cannot be loaded now: {problem}") from None
                 self.loads += 1
             n = len(field.scene.frames)
             evicted = []
@@ -734,6 +756,19 @@ class RunCache:
                 # an evicted one would stay in memory until the collector's next full pass.
                 gc.collect()
             return item
+
+
+def public_error(e: SaafError, run: pathlib.Path) -> str:
+    """``e``'s line as a client may see it: the file named relative to its run folder (or by its name
+    alone), never the server's absolute paths."""
+    where = pathlib.Path(e.where)
+    if where.is_absolute():
+        try:
+            where = where.relative_to(run)
+        except ValueError:
+            where = pathlib.Path(where.name)
+    problem = e.problem.replace(str(run), ".")
+    return f"{where.as_posix()}: {problem}"
 
 
 def create_runs_app(runs: RunCache, /, config: ServeConfig | None = None, **settings: Any) -> FastAPI:

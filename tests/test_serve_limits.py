@@ -1,0 +1,67 @@
+"""The fleet server's limits on their own (issue 25): the global session limit degrades by per-client
+share instead of locking every newcomer out for a TTL, and a run that cannot be loaded is a 503 that
+names no absolute server path."""
+
+from __future__ import annotations
+
+import pytest
+from fastapi import HTTPException
+
+from saaf.app.server import RunCache, Sessions
+from saaf.errors import SaafError
+from saaf.pipeline import Run
+
+
+def _open(sessions: Sessions, client: str, n: int = 1) -> list[str]:
+    return [sessions.new(None, client, None) for _ in range(n)]  # type: ignore[arg-type]
+
+
+def test_a_full_server_still_gives_a_newcomer_a_slot_from_the_busiest_client():
+    s = Sessions(ttl=600.0, max_sessions=6, per_client=6)
+    flood = _open(s, "10.0.0.1", 4) + _open(s, "10.0.0.2", 2)  # full
+    assert len(s) == 6
+    mine = _open(s, "192.168.1.7")  # the flooder's least recently used session makes room
+    assert len(s) == 6 and s.get(mine[0]) is not None
+    with pytest.raises(HTTPException) as gone:
+        s.get(flood[0])
+    assert gone.value.status_code == 404
+    s.get(flood[1])  # used again: now the flooder's newest, its oldest is flood[2]
+    _open(s, "192.168.1.7")  # 3 (flooder) vs 1: the flooder gives up flood[2]
+    with pytest.raises(HTTPException):
+        s.get(flood[2])
+    for sid in (flood[1], flood[3], *flood[4:]):
+        s.get(sid)
+    # every client now holds two: nobody holds two more than the asker, so the asker is refused
+    with pytest.raises(HTTPException) as full:
+        _open(s, "192.168.1.7")
+    assert full.value.status_code == 503 and "Retry-After" in full.value.headers
+    assert len(s) == 6
+
+
+def test_a_client_never_loses_its_own_sessions_to_its_own_traffic():
+    s = Sessions(ttl=600.0, max_sessions=3, per_client=10)
+    own = _open(s, "10.0.0.1", 3)
+    with pytest.raises(HTTPException) as full:
+        _open(s, "10.0.0.1")
+    assert full.value.status_code == 503
+    assert all(s.get(sid) for sid in own)
+
+
+def test_a_run_that_cannot_be_loaded_names_no_server_path(tmp_path):
+    scene = tmp_path / "scene"
+    scene.mkdir()
+    run = Run.create(tmp_path / "runs" / "kitchen", scene)
+    run.run_stage("field", {}, [], lambda out, work: (out / "language.pt").write_bytes(b"x"))
+
+    def broken(path):
+        raise SaafError(path / "field" / "language.pt", f"unreadable checkpoint under {path}")
+
+    cache = RunCache(tmp_path / "runs", max_loaded=1, loader=broken)
+    with pytest.raises(HTTPException) as e:
+        cache.get("kitchen")
+    assert e.value.status_code == 503
+    assert str(tmp_path) not in e.value.detail
+    assert (
+        e.value.detail
+        == "scene 'kitchen' cannot be loaded now: field/language.pt: unreadable checkpoint under ."
+    )
