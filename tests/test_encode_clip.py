@@ -90,7 +90,7 @@ def test_wrong_or_partial_checkpoints_are_refused(clip, tmp_path):
 
     from saaf.tracks.sam2 import save_random_sam2
 
-    with pytest.raises(SaafError, match="model_type 'sam2_video'.*give it as track.sam2.model"):
+    with pytest.raises(SaafError, match="model_type 'sam2_video'.*give it as tracks.sam2.model"):
         get_encoder("clip", model=str(save_random_sam2(tmp_path / "sam2")))
     # Vision weights only: the text tower would be random.
     part = tmp_path / "partial"

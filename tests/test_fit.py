@@ -10,14 +10,18 @@ from typer.testing import CliRunner
 from saaf.app.cli import app, main
 from saaf.app.fit import fit
 from saaf.app.presets import preset_config
-from saaf.errors import SaafError
 from saaf.app.stages import NAMES
+from saaf.errors import SaafError
 from saaf.pipeline import Run
 
 
 def test_presets_pick_backends_and_fast_budget():
     off = preset_config("offline")
-    assert (off.tracks.backend, off.labels.backend, off.features.encoder) == ("offline", "offline", "simulated")
+    assert (off.tracks.backend, off.labels.backend, off.features.encoder) == (
+        "offline",
+        "offline",
+        "simulated",
+    )
     real = preset_config("real")
     assert (real.tracks.backend, real.labels.backend, real.features.encoder) == ("sam2", "vlm", "clip")
     fast = preset_config("offline", fast_mode=True)
@@ -36,7 +40,9 @@ def test_fit_cli_overrides_any_stage_setting_on_top_of_the_preset(monkeypatch):
     from saaf.app import fit as fit_module
 
     got = {}
-    monkeypatch.setattr(fit_module, "fit_and_print", lambda scene, out, config, *preset: got.update(cfg=config))
+    monkeypatch.setattr(
+        fit_module, "fit_and_print", lambda scene, out, config, *preset: got.update(cfg=config)
+    )
     args = ["fit", "S", "--out", "R", "--preset", "real", "--fast", "--splat.steps", "77"]
     args += ["--tracks.min-frames", "4", "--tracks.sam2.points-per-side", "8", "--calibration.scorer", "gap"]
     args += ["--splat.strategy.refine-every", "50"]

@@ -18,7 +18,17 @@ SRC = Path(__file__).resolve().parents[1] / "src" / "saaf"
 
 # Lowest first; a module may import its own layer and the layers before it.
 LAYERS = (
-    ("saaf", "saaf.errors", "saaf.io", "saaf.arrays", "saaf.registry", "saaf.threads", "saaf.hub", "saaf.cli_kit"),
+    # the ground floor: a module here imports no other layer (the command kit included)
+    (
+        "saaf",
+        "saaf.errors",
+        "saaf.io",
+        "saaf.arrays",
+        "saaf.registry",
+        "saaf.threads",
+        "saaf.hub",
+        "saaf.cli_kit",
+    ),  # fmt: skip
     ("saaf.scene",),
     ("saaf.pipeline",),
     ("saaf.splat",),

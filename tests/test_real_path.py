@@ -100,9 +100,9 @@ def scene(tmp_path_factory):
 # would fuse them all into one track.
 OPTIONS = {
     "splat.steps": 30,
-    "track.min-frames": 1, "track.sam2.points-per-side": 4, "track.sam2.pred-iou-thresh": -1e9,
-    "track.sam2.min-mask-area": 0.01, "track.sam2.max-proposals": 3,
-    "label.vlm.model": "stand-in", "label.vlm.http.timeout": 10, "label.vlm.http.retries": 0,
+    "tracks.min-frames": 1, "tracks.sam2.points-per-side": 4, "tracks.sam2.pred-iou-thresh": -1e9,
+    "tracks.sam2.min-mask-area": 0.01, "tracks.sam2.max-proposals": 3,
+    "labels.vlm.model": "stand-in", "labels.vlm.http.timeout": 10, "labels.vlm.http.retries": 0,
     "autoencoder.epochs": 3, "field.steps": 10,
 }  # fmt: skip
 
@@ -141,7 +141,8 @@ def _config(clip: Path, sam2: Path, url: str):
 
 def _cli_args(scene: Path, out: Path, clip: Path, sam2: Path, url: str) -> list[str]:
     args = [SAAF, "fit", str(scene), "--out", str(out), "--preset", "real", "--fast"]
-    args += ["--tracks.sam2.model", str(sam2), "--features.clip.model", str(clip), "--labels.vlm.base-url", url]
+    args += ["--tracks.sam2.model", str(sam2), "--features.clip.model", str(clip)]
+    args += ["--labels.vlm.base-url", url]
     for k, v in OPTIONS.items():
         args += [f"--{k}", str(v)]
     return args
@@ -205,12 +206,13 @@ def test_the_api_with_the_same_settings_finds_every_stage_unchanged(
     """The command line's options make the config that ``saaf.app.fit.fit`` is given here: every stage of
     the CLI's run is skipped as unchanged."""
     from saaf.app.fit import fit
+    from saaf.app.stages import NAMES
 
     out, _ = real_run
     before = json.loads((out / "run.json").read_text())["stages"]
     monkeypatch.delenv("OPENAI_API_KEY", raising=False)
     results = fit(scene, out, config=_config(*models, vlm[0]))
-    assert [r.name for r in results] == ["splat", "tracks", "labels", "features", "autoencoder", "field"]
+    assert [r.name for r in results] == list(NAMES)
     assert all(r.skipped for r in results)
     after = json.loads((out / "run.json").read_text())["stages"]
     assert {s: m["digest"] for s, m in after.items()} == {s: m["digest"] for s, m in before.items()}
@@ -272,7 +274,7 @@ def test_killed_tracking_replays_instead_of_recomputing(scene, models, tmp_path,
     from saaf.tracks import sam2 as sam2_mod
     from saaf.tracks.stage import run_tracks
 
-    cfg = _config(*models, "http://127.0.0.1:9/v1").track
+    cfg = _config(*models, "http://127.0.0.1:9/v1").tracks
     run = Run.create(tmp_path / "run", scene)
     real = sam2_mod.Sam2Segmenter._propose
     calls = []
@@ -299,7 +301,7 @@ def test_sam2_checkpoint_given_as_clip_fails_before_the_splat(scene, models, vlm
     from saaf.app.fit import fit
 
     clip, sam2 = models
-    with pytest.raises(SaafError, match="model_type 'sam2_video'.*give it as track.sam2.model"):
+    with pytest.raises(SaafError, match="model_type 'sam2_video'.*give it as tracks.sam2.model"):
         fit(scene, tmp_path / "api", config=_config(sam2, sam2, vlm[0]))
     assert not (tmp_path / "api" / "splat").exists()
     args = _cli_args(scene, tmp_path / "cli", sam2, sam2, vlm[0])
@@ -307,7 +309,7 @@ def test_sam2_checkpoint_given_as_clip_fails_before_the_splat(scene, models, vlm
     proc = subprocess.run(args, capture_output=True, text=True, env=_env(), timeout=300)
     lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
     assert proc.returncode == 2 and len(lines) == 1 and lines[0].startswith("error: "), proc.stderr[-2000:]
-    assert "track.sam2.model" in lines[0] and not (tmp_path / "cli" / "splat").exists()
+    assert "tracks.sam2.model" in lines[0] and not (tmp_path / "cli" / "splat").exists()
     assert time.perf_counter() - t0 < 120  # stopped before the splat, not after it
 
 
@@ -375,9 +377,10 @@ def test_a_rerun_checks_only_the_stages_that_will_run(real_run, scene, models, v
     assert checked[-1] == ["field"] and len(vlm[1].requests) == probes
     # Another CLIP batch size: features and what reads them rerun; CLIP is checked, SAM2 and the VLM not.
     batch = replace(steps, features=replace(steps.features, batch_size=7))
-    assert stages_to_run(Run.open(out), batch.by_stage()) == ["features", "autoencoder", "field"]
+    after_features = ["features", "autoencoder", "calibration", "field"]
+    assert stages_to_run(Run.open(out), batch.by_stage()) == after_features
     fit(scene, out, config=batch)
-    assert checked[-1] == ["features", "autoencoder", "field"] and len(vlm[1].requests) == probes
+    assert checked[-1] == after_features and len(vlm[1].requests) == probes
     # A stage whose artifacts were damaged reruns (with the same digest: what reads it stays current), so
     # its prerequisites are checked again.
     (out / "labels" / "labels.json").write_text("{}")
@@ -392,8 +395,8 @@ def test_device_moves_every_stage_that_has_one(monkeypatch, tmp_path):
 
     from saaf.app.commands import _preset_defaults
     from saaf.app.commands import fit as fit_command
-    from saaf.cli_kit import parse
     from saaf.app.presets import device_fields
+    from saaf.cli_kit import parse
 
     if not torch.cuda.is_available():
         args = [
@@ -423,6 +426,7 @@ def test_device_moves_every_stage_that_has_one(monkeypatch, tmp_path):
         "labels": {},
         "features": {"clip.device": "cuda:1"},
         "autoencoder": {"device": "cuda:1"},
+        "calibration": {},
         "field": {"device": "cuda:1"},
     }
     _, kw = parse(fit_command, args[:-2], "saaf fit", _preset_defaults(args[:-2]))

@@ -22,7 +22,7 @@ from saaf.scene.scene import Scene
 def fit(
     scene: SceneSpec | str | Path,
     out: str | Path,
-    preset: str = "offline",
+    preset: str | None = None,
     fast: bool = False,
     only: Sequence[str] | None = None,
     config: PipelineConfig | None = None,
@@ -30,11 +30,11 @@ def fit(
     """Run the pipeline's stages on ``scene`` (a folder, or a SceneSpec: how the run reads it) into the
     run folder ``out``.
 
-    ``config`` is the whole config tree (default: the preset ``preset``, shrunk by ``fast``; given, it is
-    the tree ``preset`` and ``fast`` made, with changes): run.json records ``preset`` and ``fast``, which
-    the stage commands start from. ``only`` restricts the stages run (their upstream stages must already
-    be in ``out``). Returns one StageResult per stage run, in order. An error naming a stage's option
-    names it as ``saaf fit`` spells it (``--labels.vlm.base-url``).
+    ``config`` is the whole config tree (default: the preset ``preset``, "offline" unless named, shrunk by
+    ``fast``); run.json records ``preset`` and ``fast``, which the stage commands start from, unless a
+    ``config`` is given without naming the preset it was made from. ``only`` restricts the stages run
+    (their upstream stages must already be in ``out``). Returns one StageResult per stage run, in order.
+    An error naming a stage's option names it as ``saaf fit`` spells it (``--labels.vlm.base-url``).
     """
     if only is not None:
         unknown = [s for s in only if s not in NAMES]
@@ -43,7 +43,7 @@ def fit(
     root = scene.path if isinstance(scene, SceneSpec) else Path(scene)
     if not root.is_dir():
         raise SaafError(root, "scene folder not found")
-    cfg = config if config is not None else preset_config(preset, fast)
+    cfg = config if config is not None else preset_config(preset or "offline", fast)
     wanted = [s for s in NAMES if only is None or s in only]
     configs = {s: c for s, c in cfg.by_stage().items() if s in wanted}
     will_run = list(configs)
@@ -60,7 +60,8 @@ def fit(
     with _fit_spelling(configs):
         check_prerequisites({s: configs[s] for s in will_run})
         run = run or Run.create(out, scene)
-        run.record_preset(preset, fast)
+        if config is None or preset is not None:
+            run.record_preset(preset or "offline", fast)
         results = []
         for name in wanted:
             with _fit_spelling({name: configs[name]}):

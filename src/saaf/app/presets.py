@@ -42,7 +42,7 @@ def _by_stage(self: Any) -> dict[str, Any]:
 _DOC = (
     "Every stage's config, in pipeline order; a field is named as the stage (its package, folder and "
     "command).\n\nAttributes:\n"
-    + "".join(f"    {s.name}: ``{s.command}``: {s.summary}\n" for s in STAGES)
+    + "".join(f"    {s.name}: {s.summary} ({s.command})\n" for s in STAGES)
     + "    device: torch device of every stage that runs on one (the splat, SAM2, CLIP, the autoencoder and\n"
     "        the field), e.g. cuda or cuda:1; it replaces each stage's own device option. Unset: each\n"
     "        stage's own (cpu by default).\n"

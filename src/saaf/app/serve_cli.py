@@ -12,8 +12,8 @@ from typing import Annotated
 import typer
 import tyro
 
-from saaf.cli_kit import Flat, add_command
 from saaf.app.serve_config import ServeConfig, check_config
+from saaf.cli_kit import Flat, add_command
 
 
 def serve(

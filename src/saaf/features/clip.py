@@ -46,8 +46,8 @@ def clip_checkpoint(cfg: ClipConfig):
 
     ckpt = resolve(cfg.model, cfg.revision, "clip.model", "CLIP")
     hint = {
-        "sam2_video": "it is a SAM2 checkpoint: give it as track.sam2.model",
-        "sam2": "it is a SAM2 checkpoint: give it as track.sam2.model",
+        "sam2_video": "it is a SAM2 checkpoint: give it as tracks.sam2.model",
+        "sam2": "it is a SAM2 checkpoint: give it as tracks.sam2.model",
         "": "OpenCLIP-only repos (open_clip_config.json) need a transformers conversion",
     }.get(ckpt.model_type, "give a transformers CLIP checkpoint, e.g. openai/clip-vit-base-patch16")
     require_model_type(ckpt, CLIP_MODEL_TYPES, "clip.model", "CLIP", hint)
