@@ -26,7 +26,7 @@ log = logging.getLogger(__name__)
 
 @dataclass
 class LabelsConfig:
-    """Config of ``saaf label``.
+    """Config of ``saaf labels``.
 
     Attributes:
         backend: "vlm" (OpenAI-compatible chat endpoint with images) or "offline" (ground-truth simulator).

@@ -16,7 +16,7 @@ from saaf.tracks.sam2 import Sam2Config
 
 @dataclass
 class TracksConfig:
-    """Settings of the ``track`` stage (defaults chosen on the synthetic scenes, see the README).
+    """Settings of the ``tracks`` stage (defaults chosen on the synthetic scenes, see the README).
 
     Attributes:
         backend: "offline" (geometry, no weights) or "sam2".

@@ -387,7 +387,7 @@ def load_sam2(cfg: Sam2Config) -> tuple[Any, Any, Checkpoint]:
 
 
 def check_sam2(cfg: Any) -> None:
-    """The ``sam2`` tracker's prerequisite check (``TRACKERS``' ``check``), on the track stage's config:
+    """The ``sam2`` tracker's prerequisite check (``TRACKERS``' ``check``), on the tracks stage's config:
     the device exists and ``cfg.sam2`` names a SAM2 video checkpoint whose weights load."""
     load_sam2(cfg.sam2)
 
