@@ -65,3 +65,46 @@ def test_a_run_that_cannot_be_loaded_names_no_server_path(tmp_path):
         e.value.detail
         == "scene 'kitchen' cannot be loaded now: field/language.pt: unreadable checkpoint under ."
     )
+
+
+class _Field:
+    """What RunCache reads of a loaded field: its scene's frames and its track ids."""
+
+    def __init__(self, name: str) -> None:
+        self.name = name
+        self.scene = type("S", (), {"frames": [0, 1]})()
+        self.track_ids = [1, 2]
+
+
+def test_an_evicted_scene_ends_its_sessions_so_memory_stays_at_max_loaded(tmp_path):
+    import gc
+    import weakref
+
+    from saaf.app.server import create_runs_app
+
+    scene = tmp_path / "scene"
+    scene.mkdir()
+    for name in ("kitchen", "office"):
+        run = Run.create(tmp_path / "runs" / name, scene)
+        run.run_stage("field", {}, [], lambda out, work: (out / "language.pt").write_bytes(b"x"))
+    alive: list[weakref.ref] = []
+
+    def load(path):
+        field = _Field(path.name)
+        alive.append(weakref.ref(field))
+        return field
+
+    cache = RunCache(tmp_path / "runs", max_loaded=1, loader=load)
+    create_runs_app(cache)
+    assert cache.on_evict.__func__ is Sessions.close_scene  # the app wires evictions to its sessions
+    sessions = Sessions(ttl=600.0, max_sessions=10, per_client=10)  # this test's own, to hold dialogues
+    cache.on_evict = sessions.close_scene
+    pending = [sessions.new(cache.get("kitchen").field, "10.0.0.1", None, "kitchen") for _ in range(2)]  # type: ignore[arg-type]
+    cache.get("office")  # evicts the kitchen: both of its pending dialogues end with it
+    gc.collect()
+    assert [r() is not None for r in alive] == [False, True]  # one field in memory, the office's
+    for sid in pending:
+        with pytest.raises(HTTPException) as e:
+            sessions.get(sid, "kitchen")
+        assert e.value.status_code == 404
+    assert len(sessions) == 0 and cache.loaded() == ["office"]

@@ -1,6 +1,6 @@
 """``saaf serve RUNS_DIR``: one server for a folder of runs, through a real client (uvicorn in a thread,
 httpx): /scenes lists both runs, queries and clarifications are answered per scene, and --max-loaded 1
-evicts the least recently used run while its pending session still gets its answer."""
+evicts the least recently used run, ending its pending sessions (memory stays at one field)."""
 
 from __future__ import annotations
 
@@ -79,8 +79,15 @@ def test_queries_on_two_scenes_and_eviction(server):
         png = httpx.get(f"{url}{b['mask_png']}", timeout=60)
         assert png.status_code == 200 and png.content[:4] == b"\x89PNG"
 
-    # a session belongs to its scene; on the kitchen it is answered, its field reused (no third load)
+    # the kitchen's eviction ended its pending session (it would have kept the kitchen in memory)
     sid = q["session_id"]
+    gone = httpx.post(f"{url}/scenes/kitchen/clarify", json={"session_id": sid, "reply": "1"}, timeout=120)
+    assert gone.status_code == 404 and cache.loads == 2
+    assert httpx.get(f"{url}/health").json()["sessions"] == 0
+
+    # a session belongs to its scene, and is answered there
+    r = httpx.post(f"{url}/scenes/kitchen/query", json={"text": "apple"}, timeout=120)
+    sid = r.json()["session_id"]
     wrong = httpx.post(f"{url}/scenes/office/clarify", json={"session_id": sid, "reply": "1"})
     assert wrong.status_code == 404
     a = httpx.post(f"{url}/scenes/kitchen/clarify", json={"session_id": sid, "reply": "1"}, timeout=120)
@@ -88,9 +95,9 @@ def test_queries_on_two_scenes_and_eviction(server):
     ans = a.json()
     assert ans["kind"] == "answer" and ans["session_id"] is None
     assert ans["track_id"] == q["candidates"][0]["track_id"]
-    assert cache.loads == 2 and httpx.get(f"{url}/health").json()["loaded"] == ["kitchen"]
+    assert cache.loads == 3 and httpx.get(f"{url}/health").json()["loaded"] == ["kitchen"]
 
-    # with its session answered nothing holds the kitchen: evicted again, it is freed and read again
+    # nothing holds the kitchen: evicted again, it is freed and read again
     httpx.post(f"{url}/scenes/office/query", json={"text": "rubber duck"}, timeout=120)
     loads = cache.loads
     r = httpx.post(f"{url}/scenes/kitchen/query", json={"text": "rubber duck"}, timeout=120)

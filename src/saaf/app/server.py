@@ -282,6 +282,15 @@ class Sessions:
         with self._lock:
             self._items.pop(sid, None)
 
+    def close_scene(self, scene: str) -> int:
+        """End every session of ``scene`` (its field was evicted: a pending dialogue would keep it in
+        memory past ``--max-loaded``); returns how many. Their /clarify then answers 404."""
+        with self._lock:
+            ended = [sid for sid, v in self._items.items() if v.scene == scene]
+            for sid in ended:
+                del self._items[sid]
+            return len(ended)
+
     def __len__(self) -> int:
         with self._lock:
             self._expire(time.monotonic())
@@ -632,12 +641,12 @@ class RunCache:
     """The runs under a folder, loaded on first use and kept in a least-recently-used cache of at most
     ``max_loaded`` fields.
 
-    An evicted field is freed at once (a garbage collection follows each eviction) unless an open
-    dialogue session or a request still holds it; such a field is reused when its scene is asked for
-    again (a weak reference finds it), so a scene is never in memory twice. Memory is bounded by
-    ``max_loaded`` fields plus those of evicted scenes whose sessions are still pending (each released
-    when its question is answered or its TTL passes). Loads run one at a time, outside the cache's lock,
-    so loaded scenes keep answering meanwhile.
+    An evicted field is freed at once (a garbage collection follows each eviction): ``on_evict(scene)``
+    (the many-runs app's ``Sessions.close_scene``) ends the scene's pending dialogue sessions, which
+    would otherwise hold it, so memory is bounded by ``max_loaded`` fields (plus one a request still in
+    flight holds; such a field is reused when its scene is asked for again, found by a weak reference,
+    so a scene is never in memory twice). Loads run one at a time, outside the cache's lock, so loaded
+    scenes keep answering meanwhile.
     """
 
     def __init__(
@@ -669,6 +678,7 @@ class RunCache:
         self._scanned = -math.inf
         self._runs: dict[str, pathlib.Path] = {}
         self.loads = 0  # fields read from disk (tests and /health read it)
+        self.on_evict: Callable[[str], Any] | None = None
         self.runs(rescan=True)
         if not self._runs:
             raise SaafError(
@@ -750,7 +760,11 @@ class RunCache:
                 while len(self._items) > self.max_loaded:
                     evicted.append(self._items.popitem(last=False)[0])
             if evicted:
-                log.info("scenes %s evicted (--max-loaded %d)", ", ".join(evicted), self.max_loaded)
+                ended = sum(self.on_evict(sid) or 0 for sid in evicted) if self.on_evict else 0
+                log.info(
+                    "scenes %s evicted (--max-loaded %d), %d pending sessions ended",
+                    ", ".join(evicted), self.max_loaded, ended,
+                )  # fmt: skip
                 del field
                 # A field holds reference cycles (its dialogues' shared Places): without a collection
                 # an evicted one would stay in memory until the collector's next full pass.
@@ -778,6 +792,7 @@ def create_runs_app(runs: RunCache, /, config: ServeConfig | None = None, **sett
     the one-run app (:func:`create_app`)."""
     description = "Ambiguity-aware 3D object retrieval on many Gaussian-splatting language fields."
     app, sessions, guarded, auth = _new_app(description, _config(config, settings))
+    runs.on_evict = sessions.close_scene  # an evicted scene's dialogues end with it: memory stays bounded
     scene_errors = {
         404: {"model": ErrorBody, "description": "Unknown scene, or view, session or track of it."},
         503: {"model": ErrorBody, "description": "The scene's run cannot be loaded, or too many dialogue "
