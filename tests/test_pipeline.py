@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -161,3 +162,26 @@ def test_a_norm_scorer_is_refused_for_unit_length_codes(monkeypatch):
     with pytest.raises(SaafError, match="--scorer.*unit length"):
         CalibrationConfig(scorer="radius").resolved("langsplat")
     assert CalibrationConfig().resolved("langsplat").scorer == "gap"
+
+
+def test_every_stage_has_one_name_and_a_generated_command():
+    """Package, folder, command and pipeline-config field of a stage are one name, and its command has
+    one option per field of its config (the command is generated from the Stage, not written)."""
+    import dataclasses
+    import importlib
+
+    from typer.testing import CliRunner
+
+    from saaf.app.cli import app
+    from saaf.app.presets import PipelineConfig
+    from saaf.app.stages import NAMES, STAGES
+    from saaf.cli_kit import config_options
+
+    assert [f.name for f in dataclasses.fields(PipelineConfig)] == [*NAMES, "device"]
+    for stage in STAGES:
+        assert importlib.import_module(f"saaf.{stage.name}.stage").STAGE is stage
+        assert (stage.folder, stage.command) == (stage.name, f"saaf {stage.name}")
+        res = CliRunner().invoke(app, [stage.name, "--help"], terminal_width=250)
+        assert res.exit_code == 0, res.output
+        shown = set(re.findall(r"--([a-z0-9][\w.-]*)", res.output))
+        assert config_options(stage.config()) <= shown, stage.name

@@ -194,15 +194,16 @@ def prefixed(error: SaafError, prefix: str, options: Collection[str]) -> SaafErr
 
 
 def config_options(cfg: Any, prefix: str = "") -> set[str]:
-    """The option spellings (without ``--``) of every field of a config dataclass and the configs nested
-    in it: ``{"min-frames", "sam2.device", ...}``."""
+    """The option spellings (without ``--``) of every field of a config dataclass and of the configs
+    nested in it: ``{"min-frames", "sam2.device", ...}``."""
     out: set[str] = set()
     for f in dataclasses.fields(cfg):
         name = prefix + f.name.replace("_", "-")
-        out.add(name)
         value = getattr(cfg, f.name, None)
         if dataclasses.is_dataclass(value):
             out |= config_options(value, name + ".")
+        else:
+            out.add(name)
     return out
 
 
