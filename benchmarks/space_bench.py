@@ -183,10 +183,16 @@ def evaluate(space, prep: Prepared, mask: np.ndarray | None = None) -> dict:
             "accuracy": float((pred == amb).mean()),
             "balanced_accuracy": float(0.5 * (pred[amb].mean() + (~pred[~amb]).mean())),
         }
+    # The space's own verdict per query and the track each specific one retrieves: what --compare matches
+    # between two reports (e.g. the same trainings under ATEN_CPU_CAPABILITY=avx2 and =default).
+    active = space.scorer_named(space.calibration["scorer"]).is_ambiguous(q)
+    out["decisions"] = "".join("1" if a else "0" for a in active)
     spec = [i for i, ok in enumerate(sel) if ok and not prep.queries[i].ambiguous]
+    out["retrieved"] = []
     if spec:
         sim = space.similarity(space.encode(prep.feats[spec]))
         tracks = space.prototypes.track_ids[np.argmax(sim, 1)]
+        out["retrieved"] = [int(t) for t in tracks]
         hits = [
             prep.track_to_gt.get(int(t), -1) == prep.queries[i].ids[0]
             for t, i in zip(tracks, spec, strict=True)
@@ -247,8 +253,9 @@ def run_task(task: tuple) -> dict:
         train_seconds=hist["seconds"],
         epochs=cfg.epochs,
         batch_size=cfg.batch_size,
-        best_epoch=hist["best_epoch"],
+        averaged_epochs=hist["averaged_epochs"],
         final_loss=hist["epochs"][-1]["loss"],
+        kernel=torch.backends.cpu.get_cpu_capability(),
     )
     if logo:
         r.update(group_ids=ids, removed_labels=len(extra["exclude_labels"]))
@@ -262,8 +269,10 @@ def task_row(task: tuple) -> dict:
 
 
 def task_id(row: dict) -> str:
-    """Identity of a training in the journal: setting, scene, seed, epochs, leave-one-group-out."""
-    return f"{row['key']}|{row['scene']}|{row['seed']}|{row['epochs']}|{row['logo']}"
+    """Identity of a training in the journal: setting, scene, seed, epochs, leave-one-group-out, and the
+    CPU kernels it ran on (``ATEN_CPU_CAPABILITY``): another kernel is another training."""
+    kernel = row.get("kernel", torch.backends.cpu.get_cpu_capability())
+    return f"{row['key']}|{row['scene']}|{row['seed']}|{row['epochs']}|{row['logo']}|{kernel}"
 
 
 def settings(
@@ -339,11 +348,17 @@ def main() -> None:
         help="folder for the synthetic scenes and runs",
     )
     ap.add_argument("--merge", default=None, help="merge the results of another report into --out and exit")
+    ap.add_argument(
+        "--compare", nargs=2, default=None, metavar=("A", "B"), help="print how two reports agree, exit"
+    )
     ap.add_argument("--out", default=str(HERE / "results" / "space_bench.json"), help="result JSON")
     args = ap.parse_args()
     torch.set_num_threads(1)
     if args.merge:
         merge_reports(Path(args.out), Path(args.merge))
+        return
+    if args.compare:
+        print(json.dumps(compare_reports(*map(Path, args.compare)), indent=1))
         return
     from saaf.scene.synth import builtin_scene, synthesize
 
@@ -473,6 +488,30 @@ def best_setting(results: dict) -> dict:
                 rank = (min(top1, 0.9), h["auroc"]["mean"])
                 best = {"setting": k, "scorer": n, "auroc": h["auroc"]["mean"], "retrieval_top1": top1}
     return best
+
+
+def compare_reports(a: Path, b: Path) -> dict:
+    """Per setting: the share of queries whose verdict (ambiguous or not), and of specific queries whose
+    retrieved track, are the same in two reports' runs of one scene and seed (e.g. one per CPU kernel)."""
+    ra, rb = json.loads(a.read_text()), json.loads(b.read_text())
+    out = {}
+    for k in sorted(set(ra["per_run"]) & set(rb["per_run"])):
+        runs_b = {(r["scene"], r["seed"], r["logo"]): r for r in rb["per_run"][k]}
+        same_dec, same_ret, n, n_ret, identical, runs = 0, 0, 0, 0, 0, 0
+        for r in ra["per_run"][k]:
+            o = runs_b.get((r["scene"], r["seed"], r["logo"]))
+            if o is None or "decisions" not in r or "decisions" not in o:
+                continue
+            same_dec += sum(x == y for x, y in zip(r["decisions"], o["decisions"], strict=True))
+            same_ret += sum(x == y for x, y in zip(r["retrieved"], o["retrieved"], strict=True))
+            n += len(r["decisions"])
+            n_ret += len(r["retrieved"])
+            identical += r["decisions"] == o["decisions"] and r["retrieved"] == o["retrieved"]
+            runs += 1
+        if runs:
+            out[k] = {"runs": runs, "runs_identical": identical, "verdicts_same": same_dec / n,
+                      "retrieved_same": same_ret / max(n_ret, 1)}  # fmt: skip
+    return out
 
 
 def merge_reports(out: Path, other: Path) -> None:
