@@ -160,10 +160,17 @@ def _ray_task(
     queue: Any,
     log_path: str,
 ) -> dict[str, Any]:
-    """The Ray task of one scene: :func:`fit_scene`, reporting each stage on the driver's queue."""
+    """The Ray task of one scene: :func:`fit_scene`, reporting each stage on the driver's queue.
+
+    A report is sent without waiting for it (``Queue.put`` would ``ray.get`` the actor's answer): a task
+    blocked in ``ray.get`` hands its CPUs back to Ray, which then starts another scene on them, so
+    ``--num-cpus 2`` ran three one-CPU scenes at once. Reports sent that way may arrive out of order (the
+    queue is an async actor), so each carries its place in the scene's sequence.
+    """
+    sent = iter(range(1, 1 << 30))
 
     def report(n: str, stage: str, skipped: bool, seconds: float) -> None:
-        queue.put((n, stage, skipped, seconds))
+        queue.actor.put_nowait.remote((n, next(sent), stage, skipped, seconds))  # unbounded: never full
 
     return fit_scene(spec, run_dir, config, threads, name, report=report, log_path=log_path)
 
@@ -213,6 +220,28 @@ def _check_reachable(address: str) -> None:
         ) from None
 
 
+def validate_scenes(specs: Sequence[SceneSpec]) -> None:
+    """Every scene read and its structure checked (``saaf.scene.check.check_structure``: files present,
+    decodable and of the intrinsics' size) before any task starts: a broken scene is one SaafError naming
+    its file, raised at once rather than minutes into its task."""
+    from saaf.scene.check import CheckReport, check_structure
+
+    for spec in specs:
+        scene = spec.load()
+        error = CheckReport(len(scene.frames), check_structure(scene)).error()
+        if error is not None:
+            raise error
+
+
+def task_slots(total: dict[str, float], cpus: int, gpus: float) -> int:
+    """How many scene tasks the cluster's resources hold at once: the driver never has more in flight,
+    whatever Ray would do with a task's CPUs while it waits (a second guard beside Ray's own)."""
+    slots = int(total.get("CPU", 0.0) // cpus)
+    if gpus > 0:
+        slots = min(slots, int(total.get("GPU", 0.0) // gpus))
+    return max(1, slots)
+
+
 def fit_many(
     scenes: Sequence[SceneSpec | str | Path],
     out: str | Path,
@@ -230,6 +259,9 @@ def fit_many(
     ``cpus_per_scene``: CPUs each task declares and the threads it runs with (saaf.threads);
     ``gpus_per_scene``: GPUs each task declares (default: 1 when a device in ``config`` names CUDA, else
     0). ``progress`` gets one line per finished stage and per finished scene.
+
+    Every scene is validated (:func:`validate_scenes`) and Ray reached before ``out`` is created, so a
+    refused request leaves nothing behind. At most :func:`task_slots` scenes run at once.
     """
     from saaf.app.stages import NAMES as STAGES
     from saaf.pipeline import check_range
@@ -256,7 +288,7 @@ def fit_many(
     if (out / "run.json").exists():
         raise SaafError(out, "is a run folder; --out names the folder that holds one run per scene")
     gpus = (1.0 if wants_gpu(config) else 0.0) if gpus_per_scene is None else float(gpus_per_scene)
-    out.mkdir(parents=True, exist_ok=True)
+    validate_scenes(specs)
     say = progress or (lambda line: None)
 
     started = start_ray(address, num_cpus)
@@ -267,40 +299,63 @@ def fit_many(
             have = total.get(what, 0.0)
             if need > have:
                 raise SaafError(option, f"each scene asks for {need:g} {what}s; the Ray cluster has {have:g}")
+        out.mkdir(parents=True, exist_ok=True)
         queue = Queue(actor_options={"num_cpus": 0})
         task = ray.remote(_ray_task).options(
             num_cpus=cpus_per_scene, num_gpus=gpus, max_retries=0, name="saaf-fit-scene"
         )
+        slots = task_slots(total, cpus_per_scene, gpus)
         t0 = time.perf_counter()
         refs = {}
-        for spec, i in zip(specs, ids, strict=True):
-            logfile = out / f"{i}.log"
-            refs[task.remote(spec, str(out / i), config, cpus_per_scene, i, queue, str(logfile))] = i
+        waiting = list(zip(specs, ids, strict=True))
+
+        def submit() -> None:
+            while waiting and len(refs) - len(done) < slots:
+                spec, i = waiting.pop(0)
+                logfile = out / f"{i}.log"
+                refs[task.remote(spec, str(out / i), config, cpus_per_scene, i, queue, str(logfile))] = i
+
+        done: dict[str, dict[str, Any]] = {}
+        submit()
         if getattr(config.features, "encoder", None) == "simulated":  # said once every input is checked
             say("the image encoder is SIMULATED from ground truth (offline preset; not recognition)")
         say(
             f"fit-many: {len(specs)} scene(s) into {out}, {cpus_per_scene} CPU(s)"
             + (f" and {gpus:g} GPU(s)" if gpus else "")
             + f" per scene, on {'Ray at ' + address if address else 'a local Ray'} "
-            f"({total.get('CPU', 0):g} CPUs); logs in {out}/<scene>.log"
+            f"({total.get('CPU', 0):g} CPUs, {slots} scene(s) at once); logs in {out}/<scene>.log"
         )
-        done: dict[str, dict[str, Any]] = {}
         counts = dict.fromkeys(ids, 0)
+        early: dict[tuple[str, int], tuple[str, bool, float]] = {}  # reports ahead of their turn
 
         def drain() -> None:
             while True:
                 try:
-                    name, stage, skipped, seconds = queue.get_nowait()
+                    name, seq, stage, skipped, seconds = queue.get_nowait()
                 except Empty:
                     return
-                counts[name] += 1
-                what = "unchanged, skipped" if skipped else f"ran {seconds:.1f} s"
-                say(f"[{name}] {stage} {what} ({counts[name]}/{len(STAGES)})")
+                early[name, seq] = (stage, skipped, seconds)
+                while (name, counts[name] + 1) in early:
+                    counts[name] += 1
+                    stage, skipped, seconds = early.pop((name, counts[name]))
+                    what = "unchanged, skipped" if skipped else f"ran {seconds:.1f} s"
+                    say(f"[{name}] {stage} {what} ({counts[name]}/{len(STAGES)})")
+
+        def drain_scene(name: str, reported: int) -> None:
+            """Lines of every stage a finished scene reported, before its own line (its last reports
+            may still be on their way to the queue); a report lost with a dead worker is not waited for
+            past a few seconds."""
+            deadline = time.monotonic() + 10.0
+            drain()
+            while counts[name] < reported and time.monotonic() < deadline:
+                time.sleep(0.05)
+                drain()
 
         pending = list(refs)
         while pending:
             ready, pending = ray.wait(pending, num_returns=1, timeout=0.5)
             drain()
+            new = len(refs)
             for ref in ready:
                 name = refs[ref]
                 try:
@@ -310,10 +365,13 @@ def fit_many(
                     done[name] = {"status": "failed", "stages": [], "seconds": 0.0,
                                   "error": f"{type(e).__name__}: {first}"}  # fmt: skip
                 r = done[name]
+                drain_scene(name, len(r["stages"]))
                 if r["status"] == "done":
                     say(f"[{name}] done in {r['seconds']:.1f} s")
                 else:
                     say(f"[{name}] FAILED: error: {r['error']}")
+            submit()
+            pending += list(refs)[new:]
         drain()
         say(f"fit-many: {len(specs)} scene(s) in {time.perf_counter() - t0:.1f} s")
     finally:
