@@ -247,15 +247,3 @@ def parse_error(text: str, prog: str) -> SaafError:
     where = m.group(1) if m else prog
     problem = re.sub(r"^Error parsing [^:]+:\s*", "", first)
     return SaafError(where, problem)
-
-
-def stage_summary(res: Any) -> str:
-    """``"unchanged, skipped"`` or ``"12.3 s"`` for a StageResult (what every stage command prints)."""
-    return "unchanged, skipped" if res.skipped else f"{res.seconds:.1f} s"
-
-
-def stage_line(res: Any, head: str, figures: str, simulated: str) -> str:
-    """A stage command's one line ``HEAD (SIMULATED ...): FIGURES -> FOLDER (TIME)``; the SIMULATED note
-    (``simulated`` says what was simulated) only when the stage's summary says it simulated."""
-    tag = f" (SIMULATED {simulated})" if res.summary.get("simulated") else ""
-    return f"{head}{tag}: {figures} -> {res.dir} ({stage_summary(res)})"

@@ -130,6 +130,18 @@ class StageResult:
     summary: dict[str, Any]
 
 
+def stage_summary(res: StageResult) -> str:
+    """``"unchanged, skipped"`` or ``"12.3 s"`` (what every stage command prints)."""
+    return "unchanged, skipped" if res.skipped else f"{res.seconds:.1f} s"
+
+
+def stage_line(res: StageResult, head: str, figures: str, simulated: str) -> str:
+    """A stage command's one line ``HEAD (SIMULATED ...): FIGURES -> FOLDER (TIME)``; the SIMULATED note
+    (``simulated`` says what was simulated) only when the stage's summary says it simulated."""
+    tag = f" (SIMULATED {simulated})" if res.summary.get("simulated") else ""
+    return f"{head}{tag}: {figures} -> {res.dir} ({stage_summary(res)})"
+
+
 @dataclass(frozen=True)
 class Stage:
     """One pipeline stage, described once: each stage package defines ``STAGE = Stage(...)`` in its own

@@ -14,8 +14,7 @@ from saaf.autoencoder.train import (
     load_inputs,
     train_model,
 )
-from saaf.cli_kit import stage_summary
-from saaf.pipeline import Run, Stage, StageResult
+from saaf.pipeline import Run, Stage, StageResult, stage_summary
 
 
 def run_autoencoder(run: Run, cfg: AutoencoderConfig | None = None, force: bool = False) -> StageResult:

@@ -32,10 +32,9 @@ from saaf.autoencoder.train import (
 )
 from saaf.calibration.absence import calibrate_run_absence
 from saaf.calibration.decision import calibrate_labels
-from saaf.cli_kit import stage_line
 from saaf.errors import SaafError
 from saaf.io import write_json
-from saaf.pipeline import Run, Stage, StageResult, check_out_name, check_range
+from saaf.pipeline import Run, Stage, StageResult, check_out_name, check_range, stage_line
 
 PROTOTYPES = ("best_frame", "mean")
 

@@ -11,14 +11,13 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from saaf.cli_kit import stage_line
 from saaf.errors import SaafError
 from saaf.features.base import Crop, Encoder
 from saaf.features.clip import ClipConfig
 from saaf.features.simulated import SimulatedSettings
 from saaf.io import read_json, read_npz, write_json, write_npz
 from saaf.labels.base import label_texts, part_roots, read_labels
-from saaf.pipeline import Run, Stage, StageResult, check_range
+from saaf.pipeline import Run, Stage, StageResult, check_range, stage_line
 from saaf.registry import Backend, Registry
 from saaf.scene.scene import Scene
 from saaf.tracks import TrackSet

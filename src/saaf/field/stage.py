@@ -4,9 +4,8 @@ from __future__ import annotations
 
 import dataclasses
 
-from saaf.cli_kit import stage_summary
 from saaf.field.train import FieldConfig, train_field
-from saaf.pipeline import Run, Stage, StageResult
+from saaf.pipeline import Run, Stage, StageResult, stage_summary
 
 
 def run_field(run: Run, cfg: FieldConfig | None = None, force: bool = False) -> StageResult:

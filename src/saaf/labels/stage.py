@@ -12,11 +12,10 @@ import numpy as np
 from scipy import ndimage
 from tqdm import tqdm
 
-from saaf.cli_kit import stage_line
 from saaf.io import read_json, write_json
 from saaf.labels.base import Label, Labeller, TrackViews, label_owners
 from saaf.labels.vlm import VlmConfig
-from saaf.pipeline import Run, Stage, StageResult, check_range, option_name
+from saaf.pipeline import Run, Stage, StageResult, check_range, option_name, stage_line
 from saaf.registry import Backend, Registry
 from saaf.scene.scene import Scene
 from saaf.tracks import TrackSet

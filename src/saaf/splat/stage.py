@@ -10,10 +10,10 @@ from typing import Annotated, Any
 import typer
 import tyro
 
-from saaf.cli_kit import Flat, stage_summary
+from saaf.cli_kit import Flat
 from saaf.errors import SaafError
 from saaf.io import write_json
-from saaf.pipeline import Run, Stage, StageResult
+from saaf.pipeline import Run, Stage, StageResult, stage_summary
 from saaf.scene.cli import SceneArgs
 from saaf.splat.fit import SplatConfig, check_config, fit_scene
 

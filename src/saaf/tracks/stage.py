@@ -9,9 +9,8 @@ from typing import Any
 
 import numpy as np
 
-from saaf.cli_kit import stage_summary
 from saaf.errors import SaafError
-from saaf.pipeline import Run, Stage, StageResult
+from saaf.pipeline import Run, Stage, StageResult, stage_summary
 from saaf.scene.scene import Scene
 from saaf.tracks.base import FrameData
 from saaf.tracks.config import TRACKERS, TracksConfig, build_backends
