@@ -517,6 +517,14 @@ class Session:
         if res is not None and res.text and turn.kind != "none":
             self.scores.append((res.text, float(res.score), bool(res.ambiguous)))
         self.answer_md.content = f"**saaf:** {turn.text}"
+        ans = getattr(turn, "answer", None)
+        if ans is not None and not ans.parse.plain:  # the parse the answer followed (docs/QUERIES.md)
+            p = ans.parse
+            rels = ", ".join(r.describe() for r in p.relations) or "–"
+            self.answer_md.content += (
+                f"  \nparse: head **{p.head or 'any object'}** · {p.quantifier} · relation {rels}"
+                + (f" · not {', '.join(p.negations)}" if p.negations else "")
+            )
         if turn.kind == "question":
             self._show_question(turn)
         else:
