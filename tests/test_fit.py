@@ -153,7 +153,8 @@ def test_fit_again_skips_every_stage(small_run, monkeypatch):
 
 def test_a_stage_command_starts_from_the_runs_recorded_preset(small_run, tmp_path):
     """'saaf field RUN --force' on a --fast run retrains the fast field (fit recorded the preset), and
-    an option given on the command line still applies on top of it."""
+    an option given on the command line still applies on top of it. The field reads the space's codes,
+    not its calibration: it trains with RUN/calibration/ gone."""
     import shutil
 
     run_dir = tmp_path / "run"
@@ -162,6 +163,7 @@ def test_a_stage_command_starts_from_the_runs_recorded_preset(small_run, tmp_pat
     assert run.preset == {"name": "offline", "fast": True}
     fast_steps = preset_config("offline", fast_mode=True).field.steps
     assert fast_steps != preset_config("offline").field.steps
+    shutil.rmtree(run_dir / "calibration")
     res = CliRunner().invoke(app, ["field", str(run_dir), "--force"])
     assert res.exit_code == 0, res.output
     assert run.meta["stages"]["field"]["config"]["steps"] == fast_steps

@@ -60,6 +60,11 @@ class TrainedModel:
         if history is not None:
             write_json(out / "history.json", history)
 
+    def encode(self, feats: np.ndarray) -> np.ndarray:
+        """Codes ``[N, d]`` of features ``[N, D]``: what the field trains on, which needs no calibration."""
+        with torch.no_grad():
+            return self.model.encode(torch.as_tensor(np.asarray(feats, np.float32))).numpy()
+
     @classmethod
     def load(cls, path: str | Path) -> TrainedModel:
         """The trained model of a space folder (the model in eval mode)."""

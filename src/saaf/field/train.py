@@ -260,17 +260,17 @@ def train_field(run: Run, cfg: FieldConfig, out_dir: Path, work_dir: Path) -> di
     (``language.pt``, ``history.json``), resuming from a checkpoint in ``work_dir``; returns the summary."""
     from tqdm import tqdm
 
-    from saaf.autoencoder import Space
+    from saaf.autoencoder.space import TrainedModel
     from saaf.tracks import TrackSet
 
     scene = run.scene()
     gs = load_splat(run.stage_dir("splat"))
     trackset = TrackSet.load(run.stage_dir("tracks"))
-    space = Space.load(run.stage_dir(cfg.autoencoder))
+    space = TrainedModel.load(run.stage_dir(cfg.autoencoder))  # its codes: the field reads no threshold
     image_feats = read_image_features(run.stage_dir("features"))
     roots = part_roots(read_labels(run.stage_dir("labels")))
     codes = track_codes(image_feats, trackset.tracks, space, cfg.targets, cfg.normalize_targets, roots)
-    d = int(space.code_dim)
+    d = int(space.model.config.code_dim)
     scale = cfg.scale if cfg.scale is not None else 1.0 / scene.downscale
     dev = torch.device(cfg.device)
 
