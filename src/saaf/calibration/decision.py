@@ -143,25 +143,32 @@ class Decision:
         if not isinstance(stored, dict):
             raise SaafError(
                 where,
-                "stores no decision thresholds (written by an older saaf); rerun 'saaf calibration RUN'",
+                "stores no decision thresholds (written by an older saaf); "
+                "rerun 'saaf calibration RUN --force'",
             )
         name = space.scorer.name
-        scales = stored.get("code_witness_scale", {})
-        if name not in scales:
-            raise SaafError(where, f"has no code witness spread for the scorer {name!r}")
         threshold = float(space.threshold)
-        label = stored.get("label_witness")
-        return cls(
-            rule=rule,
-            scorer=name,
-            threshold=threshold,
-            tau=float(space.tau),
-            margin=float(stored["candidate_margin"]),
-            code_witness=Witness(threshold, float(scales[name])),
-            label_witness=None
-            if label is None
-            else Witness(float(label["threshold"]), float(label["scale"])),
-        )
+        try:
+            scales = stored["code_witness_scale"]
+            if name not in scales:
+                raise SaafError(where, f"has no code witness spread for the scorer {name!r}")
+            label = stored["label_witness"]
+            return cls(
+                rule=rule,
+                scorer=name,
+                threshold=threshold,
+                tau=float(space.tau),
+                margin=float(stored["candidate_margin"]),
+                code_witness=Witness(threshold, float(scales[name])),
+                label_witness=None
+                if label is None
+                else Witness(float(label["threshold"]), float(label["scale"])),
+            )
+        except (KeyError, TypeError, ValueError) as e:
+            raise SaafError(
+                where,
+                f"has a malformed decision ({type(e).__name__}: {e}); rerun 'saaf calibration RUN --force'",
+            ) from None
 
 
 def code_scorer_scales(space: Any, feats: np.ndarray) -> dict[str, float]:
