@@ -189,3 +189,14 @@ def test_queries_file_kinds_are_validated(tmp_path):
         write_json(tmp_path / "bad.json", [bad])
         with pytest.raises(SaafError, match=problem):
             load_kind_queries(tmp_path / "bad.json")
+
+
+def test_query_config_chooses_the_llm_parser(model, monkeypatch):
+    from dataclasses import replace
+
+    from saaf.query.parse import LlmParser
+
+    monkeypatch.setenv("OPENAI_BASE_URL", "http://127.0.0.1:9/v1")  # built, never asked here
+    lf = model.field.with_config(replace(model.field.config, parser="llm"))
+    assert isinstance(QueryModel(lf).parser, LlmParser)
+    assert QueryModel(model.field).parser is not None and not isinstance(model.parser, LlmParser)

@@ -189,7 +189,8 @@ def _listing(names: list[str]) -> str:
 class QueryModel:
     """One query model over a language field, for every entry point (query, chat, serve, view, eval).
 
-    ``parser``: text -> Parse (the grammar by default; saaf.query.parse.LlmParser for the optional LLM).
+    ``parser``: text -> Parse (None: the field's QueryConfig.parser, the grammar by default, or
+    saaf.query.parse.LlmParser).
     ``absence``: the absence cut on the label bank's best score; None reads the run's calibration
     (calibration.json "absence") and, for a field without one, calibrates it on the field's own label
     bank (saaf.calibration.absence). ``nearest``: how many seen things an absent answer names.
@@ -203,6 +204,10 @@ class QueryModel:
         nearest: int = 3,
     ) -> None:
         self.field = field
+        if parser is None and getattr(getattr(field, "config", None), "parser", "grammar") == "llm":
+            from saaf.query.parse import LlmParser
+
+            parser = LlmParser()
         self.parser = parser or parse
         self._absence = absence
         self.nearest = nearest

@@ -60,6 +60,10 @@ class QueryConfig:
     """With candidate_source 'codes': keep prototypes with cos >= this x the best cos."""
     cache_size: int = 32
     """Rendered feature maps kept in memory (one per view)."""
+    parser: Literal["grammar", "llm"] = "grammar"
+    """Who parses a query into head, relations and anchors (docs/QUERIES.md): 'grammar' (saaf's own, no
+    network) or 'llm' (an OpenAI-compatible chat endpoint: $OPENAI_BASE_URL, $SAAF_VLM_MODEL and
+    $OPENAI_API_KEY, as the VLM labeller reads them; its answers validated against the same schema)."""
 
     def __post_init__(self) -> None:
         check_out_name(self.field, "field", "--field")
@@ -71,6 +75,7 @@ class QueryConfig:
             ("--candidate-source", self.candidate_source, CANDIDATE_SOURCES),
             ("--retrieve-with", self.retrieve_with, RETRIEVE_WITH),
             ("--surfaces", self.surfaces, SURFACES),
+            ("--parser", self.parser, ("grammar", "llm")),
         ):
             if value not in choices:
                 raise SaafError(option, f"{value!r}: choose one of {', '.join(choices)}")
