@@ -138,3 +138,39 @@ def test_absence_samples_leave_out_near_copies_and_look_alikes():
     assert scores[~present].max() < cal["threshold"] < scores[present].min()
     # A single kind of thing gives no absent sample: no cut.
     assert calibrate_absence(feats[:3], texts[:3], np.array([0, 0, 0])) is None
+
+
+def test_relations_bench_generates_only_clear_queries():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "relations_bench.py"
+    spec = importlib.util.spec_from_file_location("relations_bench", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+
+    def inst(i, label, category, color, b, kind="object"):
+        return {"id": i, "label": label, "category": category, "color": color, "kind": kind,
+                "supercategories": ["fruit"], "aabb_world": b.tolist()}  # fmt: skip
+
+    scene = {
+        "instances": [
+            inst(1, "red apple", "apple", "red", box(-0.3, 0.0, 0.75)),
+            inst(2, "green apple", "apple", "green", box(0.3, 0.0, 0.75)),
+            inst(3, "lemon", "lemon", "yellow", LEMON),
+            inst(4, "table", "table", "wood", TABLE, "background"),
+        ]
+    }
+    qs = {q.text: q for q in bench.generate(scene, FROM_SOUTH, 0)}
+    assert qs["the apple closest to the lemon"].ids == [1]
+    assert qs["the apple closest to the lemon"].anchor_ids == [3]
+    assert qs["the apple farthest from the lemon"].ids == [2]
+    assert qs["the leftmost apple"].ids == [1] and qs["the rightmost apple"].ids == [2]
+    assert qs["the apple that is not red"].ids == [2]
+    assert qs["how many apples are there"].count == 2 and qs["both apples"].ids == [1, 2]
+    # The red apple is 0.1 m left of the lemon, 0.04 of the image width from 2.5 m: no clear side.
+    assert "the apple right of the lemon" not in qs and "the apple left of the lemon" not in qs
+    assert "the biggest apple" not in qs  # equal boxes: no clear superlative
+    assert "a banana" in qs and "a pineapple" in qs and qs["a banana"].kind == "absent"
+    scene["instances"].append(inst(5, "banana", "banana", "yellow", box(0.0, 0.3, 0.75)))
+    assert "a banana" not in {q.text for q in bench.generate(scene, FROM_SOUTH, 0)}
