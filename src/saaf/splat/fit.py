@@ -7,11 +7,12 @@ import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
 import torch
 import torch.nn.functional as F
+import tyro
 from torch import Tensor
 from tqdm import tqdm
 
@@ -59,6 +60,13 @@ class SplatConfig:
         backend: rasterizer backend ("auto": gsplat on CUDA, the C++ kernel on CPU).
         device: "cpu" or "cuda".
         seed: seeds initialisation, view order and splits.
+        from_: a 3DGS PLY trained elsewhere (INRIA 3DGS, gsplat, nerfstudio's ns-export gaussian-splat; SH
+            degree 0-3, any property order, ascii or binary) to use instead of fitting: checked against the
+            scene's cameras (held-out PSNR; an error names the frame it seems to be in). The stage digest
+            holds its content hash.
+        from_frame: the frame the --from PLY is written in, brought into the scene's: "scene" (as it is),
+            "flip-yz", "y-up", "z-up", "nerfstudio", "nerfstudio-colmap", "gsplat" (each computed from the
+            scene's cameras as that tool does) or "scale:S".
     """
 
     steps: int = 2000
@@ -84,6 +92,8 @@ class SplatConfig:
     backend: str = "auto"
     device: str = "cpu"
     seed: int = 0
+    from_: Annotated[Path | None, tyro.conf.arg(name="from")] = None
+    from_frame: str = "scene"
 
     def __post_init__(self) -> None:
         check_config(self)  # before the stage touches the run
@@ -123,6 +133,15 @@ def check_config(cfg: SplatConfig) -> None:
     check_range("--strategy.refine-stop-iter", st.refine_stop_iter, integer=True)
     for name in ("checkpoint_every", "seed"):
         check_range(option_name(name), getattr(cfg, name), 0, integer=True)
+    if cfg.from_ is not None:
+        cfg.from_ = Path(cfg.from_)
+        if not cfg.from_.is_file():
+            raise SaafError("--from", f"{cfg.from_}: PLY file not found")
+    from saaf.splat.foreign import check_frame_name
+
+    check_frame_name(cfg.from_frame)
+    if cfg.from_frame != "scene" and cfg.from_ is None:
+        raise SaafError("--from-frame", "applies to a --from PLY only")
     if not isinstance(cfg.device, str) or not (cfg.device == "cpu" or cfg.device.startswith("cuda")):
         raise SaafError("--device", f"must be cpu or cuda, got {cfg.device!r}")
     if cfg.device.startswith("cuda") and not torch.cuda.is_available():

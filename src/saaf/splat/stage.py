@@ -19,9 +19,12 @@ from saaf.splat.fit import SplatConfig, check_config, fit_scene
 
 
 def run_splat(run: Run, cfg: SplatConfig | None = None, force: bool = False) -> StageResult:
-    """Fit the run's scene and write ``RUN/splat/{gaussians.ply, checkpoint.pt, metrics.json}``."""
+    """Fit the run's scene, or import ``cfg.from_`` (a PLY trained elsewhere, checked against the scene's
+    cameras), and write ``RUN/splat/{gaussians.ply, checkpoint.pt, metrics.json}``."""
     cfg = cfg or SplatConfig()
     check_config(cfg)
+    if cfg.from_ is not None:
+        return _run_import(run, cfg, force)
 
     def build(out: Path, work: Path) -> dict[str, Any]:
         scene = run.scene()
@@ -30,7 +33,28 @@ def run_splat(run: Run, cfg: SplatConfig | None = None, force: bool = False) -> 
         write_json(out / "metrics.json", metrics)
         return {k: metrics[k] for k in ("test_psnr", "train_psnr", "n_gaussians", "steps", "seconds")}
 
-    return run.run_stage("splat", dataclasses.asdict(cfg), list(STAGE.upstream), build, force=force)
+    config = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in ("from_", "from_frame")}
+    return run.run_stage("splat", config, list(STAGE.upstream), build, force=force)
+
+
+def _run_import(run: Run, cfg: SplatConfig, force: bool) -> StageResult:
+    """The splat stage of a foreign PLY: its digest holds the file's content hash and the frame (no
+    training setting applies), so moving the file reruns nothing and another file reruns everything."""
+    from saaf.io import file_hash
+    from saaf.splat.foreign import import_splat
+
+    path = Path(cfg.from_)
+    config = {"from_sha1": file_hash(path), "from_frame": cfg.from_frame}
+
+    def build(out: Path, work: Path) -> dict[str, Any]:
+        gaussians, metrics = import_splat(run.scene(), path, cfg.from_frame, cfg.backend)
+        metrics["from_sha1"] = config["from_sha1"]
+        gaussians.save(out)
+        write_json(out / "metrics.json", metrics)
+        keys = ("test_psnr", "train_psnr", "n_gaussians", "steps", "seconds", "source", "frame", "coverage")
+        return {k: metrics[k] for k in keys}
+
+    return run.run_stage("splat", config, list(STAGE.upstream), build, force=force)
 
 
 def splat(
@@ -71,6 +95,13 @@ def splat(
 def report(res: StageResult) -> str:
     s = res.summary
     test = "n/a" if s.get("test_psnr") is None else f"{s['test_psnr']:.2f} dB"
+    if s.get("source"):
+        frame = "" if s.get("frame", "scene") == "scene" else f" (frame {s['frame']})"
+        return (
+            f"splat: {s.get('n_gaussians')} Gaussians from {s['source']}{frame}, "
+            f"{100 * s.get('coverage', 0):.0f}% in view, train PSNR {s.get('train_psnr')} dB, "
+            f"held-out PSNR {test} ({stage_summary(res)}) -> {res.dir}"
+        )
     return (
         f"splat: {s.get('n_gaussians')} Gaussians, train PSNR {s.get('train_psnr')} dB, "
         f"held-out PSNR {test} ({stage_summary(res)}) -> {res.dir}"
