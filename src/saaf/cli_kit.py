@@ -195,10 +195,11 @@ def prefixed(error: SaafError, prefix: str, options: Collection[str]) -> SaafErr
 
 def config_options(cfg: Any, prefix: str = "") -> set[str]:
     """The option spellings (without ``--``) of every field of a config dataclass and of the configs
-    nested in it: ``{"min-frames", "sam2.device", ...}``."""
+    nested in it: ``{"min-frames", "sam2.device", ...}``; a field named after a Python keyword (``from_``)
+    is spelled without its trailing underscore (``--from``)."""
     out: set[str] = set()
     for f in dataclasses.fields(cfg):
-        name = prefix + f.name.replace("_", "-")
+        name = prefix + f.name.rstrip("_").replace("_", "-")
         value = getattr(cfg, f.name, None)
         if dataclasses.is_dataclass(value):
             out |= config_options(value, name + ".")
