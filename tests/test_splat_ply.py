@@ -232,7 +232,7 @@ def test_nerfstudio_frame_is_named_and_is_nerfstudios(fitted, scene, tmp_path, c
     """nerfstudio's dataparser frame as computed from the scene's cameras (centred on the cameras, their
     mean up along +z, inside the unit cube), and a splat written in it is named as such."""
     from saaf.scene.load import SceneSpec
-    from saaf.splat.foreign import frame, to_scene
+    from saaf.splat.frames import frame, to_scene
     from saaf.splat.gaussians import Gaussians
 
     s = SceneSpec(scene, test_every=4, downscale=1).load()

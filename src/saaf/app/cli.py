@@ -32,6 +32,7 @@ app = typer.Typer(
 BEFORE_STAGES = ["saaf.scene.cli", "saaf.scene.synth.cli"]
 COMMAND_MODULES = [
     "saaf.autoencoder.cli",
+    "saaf.field.export",
     "saaf.query.cli",
     "saaf.app.serve_cli",
     "saaf.eval.cli",

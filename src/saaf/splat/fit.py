@@ -21,6 +21,7 @@ from saaf.io import read_torch, write_torch
 from saaf.pipeline import check_range, option_name
 from saaf.scene.camera import Camera
 from saaf.scene.scene import Scene
+from saaf.splat.frames import check_frame_name
 from saaf.splat.gaussians import Gaussians
 from saaf.splat.rasterize import rasterize
 from saaf.splat.sh import num_sh_bases, rgb_to_sh0
@@ -137,8 +138,6 @@ def check_config(cfg: SplatConfig) -> None:
         cfg.from_ = Path(cfg.from_)
         if not cfg.from_.is_file():
             raise SaafError("--from", f"{cfg.from_}: PLY file not found")
-    from saaf.splat.foreign import check_frame_name
-
     check_frame_name(cfg.from_frame)
     if cfg.from_frame != "scene" and cfg.from_ is None:
         raise SaafError("--from-frame", "applies to a --from PLY only")

@@ -14,6 +14,7 @@ numeric type, either byte order, and fewer f_rest (a lower degree).
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -36,9 +37,15 @@ def write_ply(
     sh0: np.ndarray,
     shN: np.ndarray,
     background: tuple[float, float, float] | None = None,
+    extra: Mapping[str, np.ndarray] | None = None,
+    comments: Sequence[str] = (),
 ) -> None:
     """Write raw (unactivated) parameters: means [N,3], quats [N,4], log scales [N,3], logits [N],
-    sh0 [N,1,3], shN [N,K,3] (K = 0, 3, 8 or 15), and the background colour as a header comment."""
+    sh0 [N,1,3], shN [N,K,3] (K = 0, 3, 8 or 15), and the background colour as a header comment.
+
+    ``extra`` adds per-vertex columns after the standard ones (integer arrays as int32, others float32:
+    ``saaf export``'s instance, label_index and lang_*), which readers of the layout ignore; ``comments``
+    adds header lines (one line each)."""
     n = len(means)
     K = shN.shape[1] if shN.ndim == 3 else 0
     degree = math.isqrt(K + 1) - 1
@@ -61,14 +68,26 @@ def write_ply(
         quats,
     ]
     data = np.concatenate([np.asarray(c, np.float32) for c in cols], axis=1)
-    vertex = np.empty(n, dtype=[(k, "f4") for k in names])
+    extra = dict(extra or {})
+    clash = [k for k in extra if k in names]
+    bad = [k for k, a in extra.items() if np.shape(a) != (n,)]
+    if clash or bad:
+        raise SaafError(path, f"extra columns must be new names of shape [{n}], got {clash + bad}")
+    kinds = {k: "i4" if np.issubdtype(np.asarray(a).dtype, np.integer) else "f4" for k, a in extra.items()}
+    vertex = np.empty(n, dtype=[(k, "f4") for k in names] + list(kinds.items()))
     for i, k in enumerate(names):
         vertex[k] = data[:, i]
-    comments = [f"saaf sh_degree {degree}"]
+    for k, a in extra.items():
+        vertex[k] = np.asarray(a).astype(kinds[k])
+    header = [f"saaf sh_degree {degree}"]
     if background is not None:
-        comments.append("saaf background " + " ".join(repr(float(c)) for c in background))
+        header.append("saaf background " + " ".join(repr(float(c)) for c in background))
+    for c in comments:
+        if "\n" in c or "\r" in c:
+            raise SaafError(path, f"a PLY header comment is one line, got {c!r}")
+        header.append(c)
     with atomic_path(path) as tmp:
-        PlyData([PlyElement.describe(vertex, "vertex")], comments=comments).write(str(tmp))
+        PlyData([PlyElement.describe(vertex, "vertex")], comments=header).write(str(tmp))
 
 
 def _comment(ply: PlyData, key: str) -> list[str] | None:
