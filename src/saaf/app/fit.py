@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Sequence
 from contextlib import contextmanager
@@ -15,6 +16,7 @@ from saaf.app.stages import NAMES
 from saaf.cli_kit import config_options, prefixed
 from saaf.errors import SaafError
 from saaf.pipeline import Run, StageResult, stage_digest
+from saaf.scene.check import require_readable
 from saaf.scene.load import SceneSpec
 from saaf.scene.scene import Scene
 
@@ -59,9 +61,11 @@ def fit(
 
     with _fit_spelling(configs):
         check_prerequisites({s: configs[s] for s in will_run})
+        if run is None:  # a refused scene leaves no run folder behind
+            require_readable(scene if isinstance(scene, SceneSpec) else SceneSpec(root))
         run = run or Run.create(out, scene)
         if config is None or preset is not None:
-            run.record_preset(preset or "offline", fast)
+            run.record_preset(preset or "offline", fast, {s: dataclasses.asdict(c) for s, c in configs.items()})
         results = []
         for name in wanted:
             with _fit_spelling({name: configs[name]}):

@@ -1,8 +1,9 @@
-"""Pinhole cameras. Pose conventions are converted here, once, at the scene boundary.
+"""Cameras. Pose conventions are converted here, once, at the scene boundary.
 
 Everything downstream uses ``w2c`` in OpenCV axes (x right, y down, z forward), which is what gsplat
 calls ``viewmats``, and ``K`` with the pixel origin at the top-left corner of the top-left pixel (pixel
-centres at +0.5), which is both COLMAP's and gsplat's convention.
+centres at +0.5), which is both COLMAP's and gsplat's convention. Every stage sees pinhole cameras: a
+camera with lens distortion (as a reader found it) is undistorted once by ``saaf.scene.undistort``.
 """
 
 from __future__ import annotations
@@ -22,7 +23,10 @@ class Camera:
     K:      [3, 3] intrinsics in pixels.
     w2c:    [4, 4] world-to-camera, OpenCV axes.
     width, height: image size in pixels.
-    dist:   [4] OPENCV distortion k1, k2, p1, p2 (zeros for a pinhole).
+    dist:   distortion coefficients in OpenCV's order for ``model`` (zeros for a pinhole): k1 k2 p1 p2
+            [k3 [k4 k5 k6]] for OPENCV, SIMPLE_RADIAL, RADIAL and FULL_OPENCV; k1 k2 k3 k4 for
+            OPENCV_FISHEYE.
+    model:  the camera model the coefficients belong to, by COLMAP's name.
     """
 
     K: np.ndarray
@@ -30,6 +34,7 @@ class Camera:
     width: int
     height: int
     dist: np.ndarray = field(default_factory=lambda: np.zeros(4))
+    model: str = "PINHOLE"
 
     @classmethod
     def from_c2w_gl(cls, c2w_gl: np.ndarray, K: np.ndarray, width: int, height: int, **kw) -> Camera:
@@ -48,6 +53,15 @@ class Camera:
     fy = property(lambda self: float(self.K[1, 1]))
     cx = property(lambda self: float(self.K[0, 2]))
     cy = property(lambda self: float(self.K[1, 2]))
+
+    @property
+    def distorted(self) -> bool:
+        """True when the camera has lens distortion (it is then undistorted before any stage uses it)."""
+        return bool(np.any(np.asarray(self.dist) != 0))
+
+    @property
+    def fisheye(self) -> bool:
+        return self.model == "OPENCV_FISHEYE"
 
     @property
     def c2w(self) -> np.ndarray:
@@ -69,7 +83,7 @@ class Camera:
         K = self.K.copy()
         K[:2] *= factor
         w, h = round(self.width * factor), round(self.height * factor)
-        return Camera(K=K, w2c=self.w2c.copy(), width=w, height=h, dist=self.dist.copy())
+        return Camera(K=K, w2c=self.w2c.copy(), width=w, height=h, dist=self.dist.copy(), model=self.model)
 
     def project(self, points_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Project [N, 3] world points: returns pixel coordinates [N, 2] (corner origin) and depth z [N]."""

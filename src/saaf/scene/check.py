@@ -8,10 +8,13 @@ same instance id; a point clearly in front of everything b sees around that pixe
 (a free-space violation: this is what a wrong pose produces, and what an id test alone would miss, since
 the depth test would discard such points as occluded); a point behind b's surface is occluded and not
 counted. The fraction of counted points that keep their id says whether poses, depth and ids agree.
+Views taken through a distorting lens are checked as the stages see them: undistorted (``saaf.scene.
+undistort``), which the check does once and caches for the runs that follow.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
@@ -22,7 +25,9 @@ from tqdm import tqdm
 
 from saaf.errors import SaafError
 from saaf.scene.camera import is_rotation
+from saaf.scene.load import SceneSpec
 from saaf.scene.scene import Scene
+from saaf.scene.undistort import pinhole, plan, undistort_scene
 
 # PIL modes that hold one channel of integers: 8- and 16-bit PNG grey, and PIL's 32-bit integer mode.
 _SINGLE_CHANNEL_MODES = ("L", "I", "I;16", "I;16B", "I;16L")
@@ -62,11 +67,13 @@ class PairConsistency:
 
 @dataclass
 class CheckReport:
-    """What ``check_scene`` found. ``consistency`` is None when the scene lacks depth or instance maps."""
+    """What ``check_scene`` found. ``consistency`` is None when the scene lacks depth or instance maps;
+    ``notes`` say what a run will do to the scene (undistort its cameras)."""
 
     frames: int
     problems: list[Problem] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
     pairs: list[PairConsistency] = field(default_factory=list)
 
     @property
@@ -123,8 +130,8 @@ def _check_map_file(path: Path, cam, kind: str, problems: list[Problem]) -> None
 
 
 def distorted_views(scene: Scene) -> list[int]:
-    """Indices of frames whose camera has lens distortion."""
-    return [f.index for f in scene.frames if np.any(np.asarray(f.camera.dist) != 0)]
+    """Indices of frames whose camera still has lens distortion (not yet served undistorted)."""
+    return [f.index for f in scene.frames if f.camera.distorted]
 
 
 def require_sound(scene: Scene) -> None:
@@ -134,6 +141,13 @@ def require_sound(scene: Scene) -> None:
     error = CheckReport(len(scene.frames), check_structure(scene)).error()
     if error is not None:
         raise error
+
+
+def require_readable(spec: SceneSpec) -> None:
+    """A SaafError unless ``spec``'s scene reads as a run reads it (cameras undistortable included) and
+    ``require_sound`` passes: what a command calls before it creates a run folder, so that a refused
+    scene leaves no run.json or .work/ behind."""
+    require_sound(spec.load())
 
 
 def _check_options(neighbours: int, abs_tol: float, rel_tol: float, max_pixels: int | None) -> None:
@@ -154,16 +168,18 @@ def _check_options(neighbours: int, abs_tol: float, rel_tol: float, max_pixels: 
 
 
 def require_pinhole(scene: Scene, purpose: str) -> None:
-    """A SaafError when a frame has lens distortion: saaf renders and reprojects pinhole cameras, and
-    fitting distorted images to them would silently misplace every Gaussian near the image border."""
+    """A SaafError when a frame still has lens distortion: saaf renders and reprojects pinhole cameras,
+    and fitting distorted images to them would silently misplace every Gaussian near the image border. A
+    run's scene (``SceneSpec.load``) never has one; a scene read with ``load_scene`` may."""
     bad = distorted_views(scene)
     if bad:
         f = scene.frames[bad[0]]
-        k = ", ".join(f"{n}={v:g}" for n, v in zip(("k1", "k2", "p1", "p2"), f.camera.dist, strict=False))
+        k = " ".join(f"{v:g}" for v in f.camera.dist)
         raise SaafError(
             scene.extra.get("cameras_file", scene.root),
-            f"{len(bad)} of {len(scene.frames)} views have lens distortion (view {f.index}: {k}); {purpose} "
-            "needs pinhole cameras: undistort the images first (e.g. 'colmap image_undistorter')",
+            f"{len(bad)} of {len(scene.frames)} views have lens distortion (view {f.index}: {f.camera.model} "
+            f"{k}); {purpose} needs pinhole cameras: read the scene with SceneSpec(...).load() or pass it "
+            "through saaf.scene.undistort.undistort_scene, which undistort its views once",
         )
 
 
@@ -188,6 +204,11 @@ def check_structure(scene: Scene) -> list[Problem]:
             )
         if not is_rotation(cam.w2c[:3, :3]) or not np.all(np.isfinite(cam.w2c)):
             problems.append(Problem(cameras_file, f"{what}: pose is not a finite rotation and translation"))
+        if cam.distorted and np.all(np.isfinite(cam.K)) and cam.fx > 0 and cam.fy > 0:
+            try:
+                pinhole(cam, cameras_file)
+            except SaafError as e:
+                problems.append(Problem(cameras_file, f"{what}: {e.problem}"))
         _check_map_file(Path(f.image_path), cam, "image", problems)
         if f.depth_path is not None:
             _check_map_file(Path(f.depth_path), cam, "depth", problems)
@@ -279,20 +300,18 @@ def check_scene(
     depth and instance maps, reprojection consistency between each view and its ``neighbours`` nearest.
 
     Object pixels are those whose id is an instance of kind "object" in scene.json (every non-background
-    id when the scene has no scene.json). Views with lens distortion are left out of the consistency
-    check (pinhole projection would misplace their pixels) and named in ``warnings``.
+    id when the scene has no scene.json). Views with lens distortion are checked undistorted, as every
+    stage of a run sees them, and ``notes`` says so.
     """
     _check_options(neighbours, abs_tol, rel_tol, max_pixels)
     report = CheckReport(frames=len(scene.frames), problems=check_structure(scene))
     if not report.ok:
         return report
-    with_maps = [f.index for f in scene.frames if f.depth_path is not None and f.instance_path is not None]
-    distorted = [i for i in distorted_views(scene) if i in set(with_maps)]
-    if distorted:
-        report.warnings.append(
-            f"{len(distorted)} views with lens distortion left out of the reprojection check"
-        )
-    usable = [i for i in with_maps if i not in set(distorted)]
+    note = plan(scene)
+    if note is not None:
+        report.notes.append(note)
+        scene = undistort_scene(dataclasses.replace(scene, frames=list(scene.frames)))
+    usable = [f.index for f in scene.frames if f.depth_path is not None and f.instance_path is not None]
     if len(usable) < 2:
         return report
 

@@ -162,6 +162,8 @@ def check(scene_path: SceneArg, /, config: Flat[CheckConfig] = CheckConfig()) ->
     if err is not None:
         raise err
     typer.echo(f"structure: ok ({report.frames} frames, {scene.source_format})")
+    for n in report.notes:
+        typer.echo(f"note: {n}")
     for w in report.warnings:
         typer.echo(f"warning: {w}")
     c = report.consistency

@@ -20,6 +20,7 @@ from saaf.scene.formats.colmap import find_sparse_dir, read_model, write_colmap
 from saaf.scene.formats.groundtruth import read_instances, read_queries
 from saaf.scene.formats.transforms import read_transforms, write_transforms
 from saaf.scene.scene import Scene
+from saaf.scene.undistort import undistort_scene
 
 __all__ = ["FORMATS", "SceneSpec", "detect_format", "load_scene", "write_colmap", "write_transforms"]
 
@@ -64,8 +65,9 @@ class SceneSpec:
         return replace(self, path=Path(self.path).resolve(), background=tuple(map(float, self.background)))
 
     def load(self) -> Scene:
-        """The scene, read with this spec's format and background and carrying its split and downscale."""
-        scene = load_scene(self.path, background=self.background, format=self.format)
+        """The scene, read with this spec's format and background and carrying its split and downscale;
+        cameras with lens distortion are served as pinhole views (``saaf.scene.undistort``)."""
+        scene = undistort_scene(load_scene(self.path, background=self.background, format=self.format))
         scene.test_every, scene.downscale = self.test_every, self.downscale
         return scene
 

@@ -15,7 +15,12 @@ from saaf.scene.camera import Camera
 
 @dataclass
 class Frame:
-    """One view. Paths are absolute; depth and instance maps are optional."""
+    """One view. Paths are absolute; depth and instance maps are optional.
+
+    ``lens`` is the camera the files were taken with when it has distortion and ``camera`` is the pinhole
+    camera it was undistorted into (``saaf.scene.undistort.undistort_scene``): the loaders then serve the
+    undistorted pixels (undistorted once, cached), so every stage sees pinhole data.
+    """
 
     index: int
     name: str
@@ -23,10 +28,11 @@ class Frame:
     camera: Camera
     depth_path: Path | None = None
     instance_path: Path | None = None
+    lens: Camera | None = None
 
     def load_image(self, background: tuple[float, float, float] = (1.0, 1.0, 1.0)) -> np.ndarray:
         """[H, W, 3] float32 RGB in [0, 1]; RGBA is composited on ``background``."""
-        im = read_image(self.image_path)
+        im = self._read(self.image_path, "image")
         if im.ndim == 2:
             im = np.repeat(im[..., None], 3, axis=-1)
         if im.dtype == np.uint16:
@@ -41,19 +47,28 @@ class Frame:
 
     def load_depth(self, unit_scale: float) -> np.ndarray | None:
         """[H, W] float32 z-depth in metres (0 = unknown), or None when the frame has no depth."""
-        d = self._read_map(self.depth_path, "depth must be a single-channel PNG")
+        d = self._read_map(self.depth_path, "depth", "depth must be a single-channel PNG")
         return None if d is None else d.astype(np.float32) * np.float32(unit_scale)
 
     def load_instance(self) -> np.ndarray | None:
         """[H, W] int32 instance ids (0 = background), or None when the frame has none."""
-        m = self._read_map(self.instance_path, "instance map must be single-channel")
+        m = self._read_map(self.instance_path, "instance", "instance map must be single-channel")
         return None if m is None else m.astype(np.int32)
 
-    def _read_map(self, path: Path | None, must: str) -> np.ndarray | None:
+    def _read(self, path: Path, kind: str) -> np.ndarray:
+        """The file's pixels as ``camera`` sees them: undistorted (once, then from the cache) when the
+        frame was taken through a distorting ``lens``."""
+        if self.lens is None:
+            return read_image(path)
+        from saaf.scene.undistort import undistorted_pixels
+
+        return undistorted_pixels(path, self.lens, self.camera, kind)
+
+    def _read_map(self, path: Path | None, kind: str, must: str) -> np.ndarray | None:
         """A single-channel map of the frame's size, or None when the frame has none."""
         if path is None:
             return None
-        m = read_image(path)
+        m = self._read(path, kind)
         if m.ndim != 2:
             raise SaafError(path, f"{must}, got shape {m.shape}")
         self._check_size(m, path)

@@ -14,6 +14,7 @@ from saaf.cli_kit import Flat
 from saaf.errors import SaafError
 from saaf.io import write_json
 from saaf.pipeline import Run, Stage, StageResult, stage_summary
+from saaf.scene.check import require_readable
 from saaf.scene.cli import SceneArgs
 from saaf.splat.fit import SplatConfig, check_config, fit_scene
 
@@ -86,6 +87,8 @@ def splat(
                 f"was fitted with other scene options and {', '.join(old.readers('splat'))} read it; "
                 "pass --force to replace it",
             )
+    if not (Path(out) / "run.json").is_file():
+        require_readable(spec)  # a refused scene leaves no run folder behind
     run = Run.create(out, spec)
     if not force:  # every finished stage reads the splat, directly or not: none is left stale
         run.keep_fitted = frozenset(s.split("_")[0] for s in run.meta["stages"])

@@ -1,8 +1,9 @@
 """COLMAP sparse models (``cameras``, ``images``, ``points3D``) in text and binary form.
 
-The binary reader and writer are written by hand with ``struct``: no well-kept pip package reads COLMAP
-models without pulling in pycolmap or OpenCV. The layouts follow COLMAP's reconstruction I/O
-(and its ``scripts/python/read_write_model.py``): little-endian, ``uint64`` counts, ``double`` parameters.
+The binary reader and writer are written by hand with ``struct`` (pycolmap would be a large dependency for
+it). The layouts follow COLMAP's reconstruction I/O (and its ``scripts/python/read_write_model.py``):
+little-endian, ``uint64`` counts, ``double`` parameters. Cameras with lens distortion are read as they
+are; ``saaf.scene.undistort`` serves them to the stages as pinhole views.
 """
 
 from __future__ import annotations
@@ -29,12 +30,12 @@ CAMERA_MODELS: dict[str, tuple[int, int]] = {
     "SIMPLE_RADIAL": (2, 4),
     "RADIAL": (3, 5),
     "OPENCV": (4, 8),
+    "OPENCV_FISHEYE": (5, 8),
+    "FULL_OPENCV": (6, 12),
 }
 MODEL_BY_ID = {mid: name for name, (mid, _) in CAMERA_MODELS.items()}
 # COLMAP's full list, only to name an unsupported model in the error message.
 _OTHER_MODEL_IDS = {
-    5: "OPENCV_FISHEYE",
-    6: "FULL_OPENCV",
     7: "FOV",
     8: "SIMPLE_RADIAL_FISHEYE",
     9: "RADIAL_FISHEYE",
@@ -53,7 +54,8 @@ class ColmapCamera:
     params: np.ndarray
 
     def intrinsics(self) -> tuple[np.ndarray, np.ndarray]:
-        """K [3, 3] and OPENCV distortion [4] (k1, k2, p1, p2) of this camera."""
+        """K [3, 3] and the distortion in OpenCV's order (``Camera.dist``): [4] k1 k2 p1 p2, [8] k1 k2 p1
+        p2 k3 k4 k5 k6 for FULL_OPENCV, [4] k1 k2 k3 k4 for OPENCV_FISHEYE."""
         p = self.params
         dist = np.zeros(4)
         if self.model == "SIMPLE_PINHOLE":
@@ -69,9 +71,9 @@ class ColmapCamera:
             fx = fy = p[0]
             cx, cy = p[1], p[2]
             dist[:2] = p[3:5]
-        else:  # OPENCV
+        else:  # OPENCV, OPENCV_FISHEYE, FULL_OPENCV: fx fy cx cy and the coefficients in OpenCV's order
             fx, fy, cx, cy = p[:4]
-            dist[:] = p[4:8]
+            dist = p[4:].copy()
         return Camera.intrinsics(float(fx), float(fy), float(cx), float(cy)), dist
 
 
@@ -399,7 +401,8 @@ def model_cameras(model: ColmapModel) -> list[tuple[str, Camera]]:
             )
         cam = model.cameras[im.camera_id]
         K, dist = cam.intrinsics()
-        out.append((im.name, Camera(K=K, w2c=im.w2c, width=cam.width, height=cam.height, dist=dist)))
+        camera = Camera(K=K, w2c=im.w2c, width=cam.width, height=cam.height, dist=dist, model=cam.model)
+        out.append((im.name, camera))
     return out
 
 
@@ -410,15 +413,22 @@ def model_from_cameras(
 ) -> ColmapModel:
     """A model for (image NAME, Camera) pairs: one COLMAP camera per distinct intrinsics.
 
-    PINHOLE when a camera has no distortion, OPENCV otherwise.
+    PINHOLE when a camera has no distortion; else OPENCV_FISHEYE for a fisheye, FULL_OPENCV when it has
+    k3..k6, OPENCV otherwise (SIMPLE_RADIAL and RADIAL are OPENCV cameras with fx = fy).
     """
     cameras: dict[int, ColmapCamera] = {}
     key_to_id: dict[tuple, int] = {}
     images: dict[int, ColmapImage] = {}
     for k, (name, cam) in enumerate(named):
         dist = np.asarray(cam.dist, np.float64)
-        if np.any(dist != 0):
-            model, params = "OPENCV", [cam.fx, cam.fy, cam.cx, cam.cy, *dist]
+        if cam.fisheye and cam.distorted:
+            model, params = "OPENCV_FISHEYE", [cam.fx, cam.fy, cam.cx, cam.cy, *dist]
+        elif np.any(dist[4:] != 0):
+            full = np.zeros(8)
+            full[: len(dist)] = dist
+            model, params = "FULL_OPENCV", [cam.fx, cam.fy, cam.cx, cam.cy, *full]
+        elif cam.distorted:
+            model, params = "OPENCV", [cam.fx, cam.fy, cam.cx, cam.cy, *dist[:4]]
         else:
             model, params = "PINHOLE", [cam.fx, cam.fy, cam.cx, cam.cy]
         key = (model, cam.width, cam.height, *params)
@@ -464,9 +474,12 @@ def write_colmap(scene: Scene, sparse_dir: str | Path, binary: bool = False) -> 
     """Write ``scene``'s cameras (and sparse points, if any) as a COLMAP model into ``sparse_dir``.
 
     Image NAMEs are relative to ``scene.root/images`` (COLMAP's image folder), as docs/SCENE_FORMAT.md says.
+    Frames are written with the cameras their files were taken with (``Frame.lens`` when undistorted).
     """
     images_dir = (scene.root / "images").resolve()
-    named = [(Path(os.path.relpath(f.image_path, images_dir)).as_posix(), f.camera) for f in scene.frames]
+    named = [
+        (Path(os.path.relpath(f.image_path, images_dir)).as_posix(), f.lens or f.camera) for f in scene.frames
+    ]
     model = model_from_cameras(named, scene.points_xyz, scene.points_rgb)
     return write_model(model, sparse_dir, binary=binary)
 

@@ -25,7 +25,7 @@ _NOTED: set[str] = set()  # scene roots whose split note was printed (scenes loa
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".PNG", ".JPG", ".JPEG")
 # Split files of the NeRF-synthetic layout, in the order their frames are concatenated.
 SPLIT_FILES = ("train", "val", "test")
-SUPPORTED_MODELS = ("PINHOLE", "OPENCV", "SIMPLE_PINHOLE")
+SUPPORTED_MODELS = ("PINHOLE", "OPENCV", "SIMPLE_PINHOLE", "OPENCV_FISHEYE")
 
 
 def resolve_path(path: Path) -> Path:
@@ -82,12 +82,6 @@ def _frame_camera(top: dict[str, Any], fr: dict[str, Any], image: Path, json_pat
         raise SaafError(
             json_path, f"camera_model {model!r} is not supported (use {' or '.join(SUPPORTED_MODELS)})"
         )
-    for key in ("k3", "k4"):
-        if get(key):
-            raise SaafError(
-                json_path, f"{what}: distortion '{key}' is not supported (OPENCV k1 k2 p1 p2 only)"
-            )
-
     w, h = get("w"), get("h")
     if w is None or h is None:
         w, h = image_size(image)
@@ -110,8 +104,7 @@ def _frame_camera(top: dict[str, Any], fr: dict[str, Any], image: Path, json_pat
         raise SaafError(
             json_path, f"{what}: intrinsics must be positive (fl_x={fx}, fl_y={fy}, w={w}, h={h})"
         )
-    # Like nerfstudio, distortion is read whatever camera_model says (PINHOLE files carry zeros).
-    dist = np.array([get(k) or 0.0 for k in ("k1", "k2", "p1", "p2")])
+    dist, model = _distortion(get, model, json_path, what)
 
     M = fr.get("transform_matrix")
     try:
@@ -129,7 +122,22 @@ def _frame_camera(top: dict[str, Any], fr: dict[str, Any], image: Path, json_pat
             f"{what}: transform_matrix is not a rigid pose (rotation part not orthonormal, det {det:.4g})",
         )
     K = Camera.intrinsics(fx, fy, cx, cy)
-    return Camera.from_c2w_gl(c2w, K, int(round(w)), int(round(h)), dist=dist)
+    return Camera.from_c2w_gl(c2w, K, int(round(w)), int(round(h)), dist=dist, model=model)
+
+
+def _distortion(get, model: str | None, json_path: Path, what: str) -> tuple[np.ndarray, str]:
+    """(coefficients in OpenCV's order, model) of a frame, as nerfstudio reads them: OPENCV_FISHEYE takes
+    k1 k2 k3 k4, every other model k1 k2 p1 p2 and k3 (so a PINHOLE file with zeros is a pinhole)."""
+    k = {key: get(key) or 0.0 for key in ("k1", "k2", "k3", "k4", "p1", "p2")}
+    if model == "OPENCV_FISHEYE":
+        if k["p1"] or k["p2"]:
+            raise SaafError(json_path, f"{what}: OPENCV_FISHEYE has no tangential distortion 'p1' 'p2'")
+        return np.array([k["k1"], k["k2"], k["k3"], k["k4"]]), model
+    if k["k4"]:
+        # nerfstudio's k4 is a fourth radial term, OpenCV's a rational one: neither reads the other's.
+        raise SaafError(json_path, f"{what}: distortion 'k4' is read only with camera_model OPENCV_FISHEYE")
+    dist = [k["k1"], k["k2"], k["p1"], k["p2"]] + ([k["k3"]] if k["k3"] else [])
+    return np.array(dist), "OPENCV"
 
 
 def _optional_map(
@@ -285,8 +293,14 @@ def write_transforms(scene: Scene, path: str | Path) -> Path:
     base.mkdir(parents=True, exist_ok=True)
 
     def intr(cam: Camera) -> dict[str, Any]:
+        if cam.fisheye and cam.distorted:
+            model, names = "OPENCV_FISHEYE", ("k1", "k2", "k3", "k4")
+        else:
+            model, names = ("OPENCV" if cam.distorted else "PINHOLE"), ("k1", "k2", "p1", "p2", "k3")
+            if np.any(np.asarray(cam.dist)[5:] != 0):
+                raise SaafError(path, "FULL_OPENCV distortion (k4..k6) has no transforms.json form")
         d: dict[str, Any] = {
-            "camera_model": "OPENCV" if np.any(cam.dist != 0) else "PINHOLE",
+            "camera_model": model,
             "fl_x": cam.fx,
             "fl_y": cam.fy,
             "cx": cam.cx,
@@ -294,10 +308,11 @@ def write_transforms(scene: Scene, path: str | Path) -> Path:
             "w": cam.width,
             "h": cam.height,
         }
-        d.update({k: float(v) for k, v in zip(("k1", "k2", "p1", "p2"), cam.dist, strict=True)})
+        d.update({k: float(v) for k, v in zip(names, cam.dist, strict=False)})
         return d
 
-    per_frame = [intr(f.camera) for f in scene.frames]
+    # Frames are written with the cameras their files were taken with (Frame.lens when undistorted).
+    per_frame = [intr(f.lens or f.camera) for f in scene.frames]
     shared = all(p == per_frame[0] for p in per_frame)
     out: dict[str, Any] = dict(per_frame[0]) if shared and per_frame else {}
     out["depth_unit_scale_factor"] = scene.depth_unit_scale
