@@ -256,10 +256,10 @@ _HELD: list[socket.socket] = []
 
 def _distorted(c: Ctx) -> list[str]:
     s = c.scene_copy()
-    edit_json(s / "transforms.json", lambda m: {**m, "camera_model": "OPENCV", "k1": 0.05, "k2": -0.01})
-    # The refusal comes when the stage reads the scene, after the new run folder exists: that folder is
-    # the command's own output, so it lies outside the checked trees.
-    return ["splat", str(s), "--out", str(c.tmp.parent / "newrun")]
+    # Distorted cameras are undistorted (issue 26); a lens that folds over cannot be, and is refused
+    # before the run folder exists: it lies inside the checked trees, so none may be left behind.
+    edit_json(s / "transforms.json", lambda m: {**m, "camera_model": "OPENCV", "k1": -9.0, "k2": 0.0})
+    return ["splat", str(s), "--out", str(c.tmp / "newrun")]
 
 
 def _symlink_loop(c: Ctx) -> list[str]:
@@ -273,9 +273,8 @@ def _symlink_loop(c: Ctx) -> list[str]:
 def _truncated_depth_splat(c: Ctx) -> list[str]:
     s = c.scene_copy()
     truncate(s / "depth" / "frame_000.png")
-    # Refused when the splat reads the scene, before any Gaussian is fitted; the new run folder is the
-    # command's own output (as for _distorted).
-    return ["splat", str(s), "--out", str(c.tmp.parent / "newrun"), "--steps", "5"]
+    # Refused before the run folder exists (inside the checked trees: none may be left behind).
+    return ["splat", str(s), "--out", str(c.tmp / "newrun"), "--steps", "5"]
 
 
 def _foreign_folder(c: Ctx) -> list[str]:
@@ -359,7 +358,7 @@ CASES: list[tuple[str, Callable[[Ctx], list[str]], str]] = [
     ("splat-device-bogus", _plain("splat", "{scene}", "--out", "{tmp}/r", "--device", "tpu"), "--device"),
     ("splat-into-foreign-folder", _foreign_folder, "mine"),
     ("splat-missing-scene", _plain("splat", "{tmp}/nothing", "--out", "{tmp}/r"), "nothing"),
-    ("splat-distorted-cameras", _distorted, "distortion"),
+    ("splat-distorted-cameras", _distorted, "cannot be undistorted"),
     ("synth-over-user-files", _synth_over_user_files, "--force"),
     # --- serve ---------------------------------------------------------------------------------------
     ("serve-session-ttl-negative", _plain("serve", "{run}", "--session-ttl", "-5"), "--session-ttl"),
