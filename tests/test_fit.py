@@ -160,7 +160,7 @@ def test_a_stage_command_starts_from_the_runs_recorded_preset(small_run, tmp_pat
     run_dir = tmp_path / "run"
     shutil.copytree(small_run, run_dir)
     run = Run.open(run_dir)
-    assert run.preset == {"name": "offline", "fast": True}
+    assert (run.preset["name"], run.preset["fast"]) == ("offline", True)
     fast_steps = preset_config("offline", fast_mode=True).field.steps
     assert fast_steps != preset_config("offline").field.steps
     shutil.rmtree(run_dir / "calibration")
@@ -170,6 +170,31 @@ def test_a_stage_command_starts_from_the_runs_recorded_preset(small_run, tmp_pat
     res = CliRunner().invoke(app, ["field", str(run_dir), "--steps", str(fast_steps + 5)])
     assert res.exit_code == 0, res.output
     assert run.meta["stages"]["field"]["config"]["steps"] == fast_steps + 5
+
+
+def test_a_stage_command_starts_from_the_settings_fit_was_given(small_run, tmp_path):
+    """A setting given to 'saaf fit' on top of its preset (here --calibration.threshold) is recorded in
+    run.json, and a later plain stage command starts from it: it finds its stage unchanged instead of
+    redoing it with the preset's value; a 'fit --only' keeps what the other stages were given. The recorded
+    settings overlay the preset field by field, nested configs included."""
+    import shutil
+
+    from saaf.app.presets import overlay, recorded_config
+
+    run_dir = tmp_path / "run"
+    shutil.copytree(small_run, run_dir)
+    fast = preset_config("offline", fast_mode=True)
+    cfg = replace(fast, calibration=replace(fast.calibration, threshold=0.4))
+    fit(Run.open(run_dir).scene_root, run_dir, preset="offline", fast=True, config=cfg, only=["calibration"])
+    run = Run.open(run_dir)
+    assert run.preset["config"]["calibration"]["threshold"] == 0.4
+    assert set(run.preset["config"]) == set(NAMES)  # the other stages' record is kept
+    assert recorded_config(run_dir, "calibration").threshold == 0.4
+    res = CliRunner().invoke(app, ["calibration", str(run_dir)])
+    assert res.exit_code == 0 and "unchanged" in res.output, res.output
+    back = overlay(fast.splat, {"steps": 7, "strategy": {"max_gaussians": 123}, "gone": 1})
+    assert (back.steps, back.strategy.max_gaussians) == (7, 123)
+    assert back.strategy.refine_start_iter == fast.splat.strategy.refine_start_iter
 
 
 def test_a_stage_command_keeps_a_stage_that_later_stages_read(small_run, tmp_path):

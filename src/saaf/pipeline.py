@@ -298,9 +298,14 @@ class Run:
         which the stage commands start from; None for a run no fit made."""
         return self.meta.get("preset")
 
-    def record_preset(self, name: str, fast: bool) -> None:
+    def record_preset(self, name: str, fast: bool, config: dict[str, Any] | None = None) -> None:
+        """Record the preset ``saaf fit`` ran with and, in ``config`` (stage name -> its settings as a
+        dict), the settings it was given on top of it, so a later stage command starts from both."""
         meta = self.meta
-        meta["preset"] = {"name": name, "fast": bool(fast)}
+        old = meta.get("preset") or {}
+        same = old.get("name") == name and bool(old.get("fast")) == bool(fast)
+        given = {**(old.get("config") or {} if same else {}), **(config or {})}  # a fit --only keeps the rest
+        meta["preset"] = {"name": name, "fast": bool(fast), **({"config": given} if given else {})}
         write_json(self._meta_path, meta)
 
     def readers(self, name: str) -> list[str]:

@@ -65,7 +65,8 @@ def fit(
             require_readable(scene if isinstance(scene, SceneSpec) else SceneSpec(root))
         run = run or Run.create(out, scene)
         if config is None or preset is not None:
-            run.record_preset(preset or "offline", fast, {s: dataclasses.asdict(c) for s, c in configs.items()})
+            given = {s: dataclasses.asdict(c) for s, c in configs.items()}
+            run.record_preset(preset or "offline", fast, given)
         results = []
         for name in wanted:
             with _fit_spelling({name: configs[name]}):

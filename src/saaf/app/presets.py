@@ -144,7 +144,29 @@ def recorded_config(run_path: str | Path, name: str) -> Any:
     recorded = run.preset if (run.path / "run.json").is_file() else None
     if not recorded or recorded.get("name") not in PRESETS:
         return stage(name).config()
-    return getattr(preset_config(recorded["name"], bool(recorded.get("fast"))), name)
+    base = getattr(preset_config(recorded["name"], bool(recorded.get("fast"))), name)
+    given = (recorded.get("config") or {}).get(name)
+    return overlay(base, given) if isinstance(given, dict) else base
+
+
+def overlay(cfg: Any, values: dict[str, Any]) -> Any:
+    """``cfg`` (a config dataclass) with the settings in ``values`` (its ``dataclasses.asdict`` as run.json
+    stored it) put back: nested configs field by field, JSON's lists as the tuples and strings as the paths
+    the fields hold; a key the config no longer has is ignored (a run recorded by an older saaf)."""
+    changes: dict[str, Any] = {}
+    for f in fields(cfg):
+        if not f.init or f.name not in values:
+            continue
+        cur, new = getattr(cfg, f.name), values[f.name]
+        if is_dataclass(cur) and isinstance(new, dict):
+            changes[f.name] = overlay(cur, new)
+        elif isinstance(cur, tuple) and isinstance(new, list):
+            changes[f.name] = tuple(new)
+        elif isinstance(cur, Path) and isinstance(new, str):
+            changes[f.name] = Path(new)
+        else:
+            changes[f.name] = new
+    return replace(cfg, **changes)
 
 
 def stage_defaults(name: str, run_option: str | None = None) -> Callable[[Sequence[str]], dict[str, Any]]:
