@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -114,3 +116,22 @@ def test_the_averaged_model_carries_batchnorm_statistics_of_its_own_weights():
     with torch.no_grad():
         pre = model.encoder[0](torch.from_numpy(s.feats))
     torch.testing.assert_close(model.encoder[1].running_mean, pre.mean(0), rtol=1e-4, atol=1e-4)
+
+
+def test_the_paper_and_langsplat_keep_their_lowest_loss_epoch():
+    """Weight averaging is saaf's choice; the paper and LangSplat keep the lowest-loss epoch (one flag away
+    for saaf: --keep lowest-loss), and that model is the one the epoch ended with (a rerun that stops at
+    the best epoch gives the same weights)."""
+    assert AutoencoderConfig().resolved().keep == "average"
+    assert AutoencoderConfig(variant="paper").resolved().keep == "lowest-loss"
+    assert AutoencoderConfig(variant="langsplat").resolved().keep == "lowest-loss"
+    with pytest.raises(SaafError, match="--keep"):
+        AutoencoderConfig(keep="median").resolved()
+    s = _samples()
+    cfg = AutoencoderConfig(code_dim=3, epochs=8, batch_size=16, keep="lowest-loss")
+    model, hist = train_model(s, cfg, progress=False)
+    losses = [e["loss"] for e in hist["epochs"]]
+    assert hist["best_epoch"] == int(np.argmin(losses)) and "averaged_epochs" not in hist
+    upto, _ = train_model(s, replace(cfg, epochs=hist["best_epoch"] + 1), progress=False)
+    for a, b in zip(model.state_dict().values(), upto.state_dict().values(), strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)

@@ -46,6 +46,7 @@ VARIANT_DEFAULTS: dict[str, dict[str, Any]] = {
         "epochs": 200,
         "batch_size": 256,
         "shared_in_metric": False,
+        "keep": "average",
     },
     "paper": {
         "code_dim": 3,
@@ -55,6 +56,7 @@ VARIANT_DEFAULTS: dict[str, dict[str, Any]] = {
         "epochs": 500,
         "batch_size": 1024,
         "shared_in_metric": True,
+        "keep": "lowest-loss",  # the paper keeps the epoch with the lowest loss
     },
     "langsplat": {
         "code_dim": 3,
@@ -64,8 +66,11 @@ VARIANT_DEFAULTS: dict[str, dict[str, Any]] = {
         "epochs": 500,
         "batch_size": 1024,
         "shared_in_metric": True,
+        "keep": "lowest-loss",  # LangSplat's autoencoder keeps its best-loss checkpoint
     },
 }
+# Which weights training returns: the average of the last epochs, or the lowest-loss epoch's.
+KEEPS = ("average", "lowest-loss")
 
 
 @dataclass
@@ -83,6 +88,7 @@ class AutoencoderConfig:
     metric_weight: float | None = None  # weight of L_lmc; 0 for langsplat
     norm_weight: float | None = None  # weight of the explicit norm term; saaf 1.0, paper 0
     shared_in_metric: bool | None = None  # shared-label samples in L_lmc: paper True; saaf False (measured)
+    keep: str | None = None  # returned weights: average (saaf) | lowest-loss (paper, langsplat)
     norm_shared_max: float = 0.5  # the norm term pulls shared-label codes below this norm
     norm_single_min: float = 2.0  # ... and holds single-instance codes above this one
     exclude_labels: tuple[str, ...] = ()  # label texts kept out of training and calibration
@@ -127,8 +133,11 @@ class AutoencoderConfig:
             shared_in_metric=d["shared_in_metric"]
             if self.shared_in_metric is None
             else self.shared_in_metric,
+            keep=d["keep"] if self.keep is None else self.keep,
             exclude_labels=tuple(self.exclude_labels),
         )
+        if out.keep not in KEEPS:
+            raise SaafError("--keep", f"unknown choice {out.keep!r}; choose one of {', '.join(KEEPS)}")
         if out.epochs < 1 or out.batch_size < 2:
             raise SaafError("--epochs/--batch-size", "need at least one epoch and batches of two or more")
         if out.code_dim < 1:
@@ -286,12 +295,13 @@ def _recompute_batchnorm(model: Autoencoder, x: torch.Tensor, batches: int) -> N
 def train_model(
     samples: Samples, cfg: AutoencoderConfig, work_dir: Path | None = None, progress: bool | None = None
 ) -> tuple[Autoencoder, dict[str, Any]]:
-    """Train the autoencoder on ``samples``; returns the weight average of the last epochs and the history.
+    """Train the autoencoder on ``samples``; returns the model ``cfg.keep`` names and the history.
 
-    The returned model averages the weights of the last ``AVERAGE_FRACTION`` of the epochs (its BatchNorm
-    statistics re-estimated on the samples) instead of taking the lowest-loss epoch, a knife edge among
-    late epochs of near-equal loss (the test space's seed 0 picked epoch 144 on AVX2 kernels and 145 on the
-    generic ones) whose codes carry their last batches' noise. Deterministic for a seed, a thread count
+    ``keep="lowest-loss"`` (the paper's and LangSplat's procedure) returns the lowest-loss epoch's weights.
+    ``keep="average"`` (saaf's default) averages the weights of the last ``AVERAGE_FRACTION`` of the
+    epochs (BatchNorm statistics re-estimated on the samples): the lowest-loss epoch is a knife edge among
+    late epochs of near-equal loss (the test space's seed 0 picked epoch 144 on AVX2 kernels and 145 on
+    the generic ones) whose codes carry their last batches' noise. Deterministic for a seed, a thread count
     and a device (``cfg.device``: every training tensor lives there; the returned model is on the CPU).
     ``work_dir`` holds a checkpoint every ``cfg.checkpoint_every`` epochs so an interrupted run resumes.
     ``progress=None`` shows the bar on a TTY.
@@ -317,6 +327,7 @@ def train_model(
     average_from = cfg.epochs - max(1, round(cfg.epochs * AVERAGE_FRACTION))
     history: list[dict[str, float]] = []
     average: list[torch.Tensor] | None = None  # running mean of the parameters since average_from
+    best: dict[str, Any] = {"loss": float("inf"), "epoch": -1, "state": None}  # keep="lowest-loss"
     start = 0
     ckpt_path = None if work_dir is None else Path(work_dir) / "train.pt"
     if ckpt_path is not None and ckpt_path.is_file():
@@ -326,6 +337,7 @@ def train_model(
         gen.set_state(ck["gen"])
         history, start = ck["history"], ck["epoch"]
         average = None if ck.get("average") is None else [t.to(dev) for t in ck["average"]]
+        best = ck.get("best", best)
     t0 = time.perf_counter()
     bar = tqdm(
         range(start, cfg.epochs),
@@ -368,7 +380,10 @@ def train_model(
             batches += 1
         row = {k: v / max(batches, 1) for k, v in sums.items()}
         history.append(row)
-        if epoch >= average_from:
+        if cfg.keep == "lowest-loss" and row["loss"] < best["loss"]:
+            state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+            best = {"loss": row["loss"], "epoch": epoch, "state": state}
+        if cfg.keep == "average" and epoch >= average_from:
             params = [p.detach() for p in model.parameters()]
             if average is None:
                 average = [p.clone() for p in params]
@@ -392,9 +407,12 @@ def train_model(
                     "history": history,
                     "epoch": epoch + 1,
                     "average": average,
+                    "best": best,
                 },
             )
     bar.close()
+    if best["state"] is not None:
+        model.load_state_dict(best["state"])
     if average is not None:
         with torch.no_grad():
             for p, a in zip(model.parameters(), average, strict=True):
@@ -403,7 +421,11 @@ def train_model(
     model = model.cpu().eval()  # saved, calibrated and queried on the CPU
     return model, {
         "epochs": history,
-        "averaged_epochs": [average_from, cfg.epochs],
+        **(
+            {"averaged_epochs": [average_from, cfg.epochs]}
+            if cfg.keep == "average"
+            else {"best_epoch": best["epoch"], "best_loss": best["loss"]}
+        ),
         "seconds": time.perf_counter() - t0,
         "samples": {"total": n, "text": int(samples.is_text.sum()), "shared": int(samples.shared.sum())},
     }
