@@ -67,6 +67,8 @@ def _rels(p: Parse) -> list[tuple[str, str | None, bool]]:
         ("the green apple", "green apple", "one", []),
         ("is there a banana here?", "banana", "one", []),
         ("a cup for hot drinks", "cup for hot drinks", "one", []),
+        ("something a child plays with", None, "one", []),
+        ("a bottle of the wine", "bottle of wine", "one", []),
         ("the bottles of wine", "bottle of wine", "all", []),
         ("the apple next to the red mug and on the table", "apple", "one",
          [("near", "red mug", False), ("on", "table", False)]),

@@ -287,7 +287,10 @@ _ARTICLES = {
     "the", "a", "an", "any", "some", "this", "that", "these", "those", "my", "which", "what", "two",
     "three", "four", "five", "several",
 }  # fmt: skip
-_GENERIC = {"one", "ones", "thing", "things", "object", "objects", "item", "items", "stuff"}
+_GENERIC = {
+    "one", "ones", "thing", "things", "object", "objects", "item", "items", "stuff", "something", "anything",
+    "everything",
+}  # fmt: skip
 _CONNECT = [
     "that is", "which is", "that are", "which are", "who is", "that", "which", "is", "are", "sitting",
     "standing", "lying", "placed", "located", "resting", "kept", "put", "and",
@@ -402,6 +405,9 @@ def singular(word: str) -> tuple[str, bool]:
 _POST = {"of", "for", "with", "from", "to", "at", "made", "full", "that", "which", "you", "i"}
 
 
+_NO_CUT = _ARTICLES | _POST | {"in", "on", "by", "near", "and", "or"}
+
+
 def _singular_phrase(words: list[str]) -> tuple[list[str], bool]:
     """The phrase with its head noun singular: the word before the first of _POST ("bottles of wine",
     "a cup for hot drinks"), else the last."""
@@ -504,6 +510,11 @@ def parse(text: str) -> Parse:
             continue
         (after if in_clause else head).append(w)
         i += 1
+    # An article after the first word starts a clause of its own ("something a child plays with").
+    cut = next(
+        (j for j in range(1, len(head)) if head[j] in ("a", "an", "the") and head[j - 1] not in _NO_CUT), None
+    )
+    head = head if cut is None else head[:cut]
     words, plural = _singular_phrase(_strip_phrase(head))
     words = [*_strip_phrase(after), *words]
     if quantifier == "one" and plural and not quantified:
