@@ -286,3 +286,29 @@ def test_bad_from_options_are_refused_before_the_run(scene, tmp_path, capsys):
     assert code == 2 and "--splat.from-frame: applies to a --from PLY only" in err and not out.exists()
     code, _, err = run_cli(["splat", str(scene), "--out", str(out), "--from-frame", "sideways"], capsys)
     assert code == 2 and "unknown frame 'sideways'" in err
+
+
+def test_a_turned_splat_renders_the_same_from_the_turned_cameras(fitted):
+    """``to_scene`` with a general rotation and offset (not a sign flip): the Gaussians brought back from
+    the frame, seen from the cameras brought back alike, render what they rendered before (view-dependent
+    colour of degree 3 included: the SH bands turn with them). A scale is left out here: it moves camera
+    depths across the rasterizer's near plane (the nerfstudio test renders a scaled frame)."""
+    from scipy.spatial.transform import Rotation
+
+    from saaf.pipeline import Run
+    from saaf.scene.camera import Camera
+    from saaf.splat.frames import Frame, to_scene
+    from saaf.splat.gaussians import Gaussians
+
+    g = with_sh(Gaussians.load(fitted / "splat"), 3, seed=2)
+    g.background = (1.0, 1.0, 1.0)
+    R = Rotation.from_rotvec([0.4, -0.9, 0.3]).as_matrix()
+    fr = Frame("test", "", 1.0, R, np.array([0.3, -0.2, 0.5]))  # x_g = R x_back + t
+    back = to_scene(g, fr)
+    S = fr.matrix()
+    for f in Run.open(fitted).scene().frames[:3]:
+        c = f.camera
+        # A point x of ``back`` is where the camera sees S x.
+        a = back.render(Camera(K=c.K, w2c=c.w2c @ S, width=c.width, height=c.height))["rgb"]
+        b = g.render(c)["rgb"]
+        assert float((a - b).abs().max()) < 2e-3

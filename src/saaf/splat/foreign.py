@@ -23,6 +23,7 @@ import torch
 
 from saaf.errors import SaafError
 from saaf.scene.scene import Scene
+from saaf.splat.fit import camera_box, load_views, psnr
 from saaf.splat.frames import FRAMES, Frame, frame, to_scene
 from saaf.splat.gaussians import Gaussians
 
@@ -54,8 +55,6 @@ def _content_radius(scene: Scene) -> tuple[np.ndarray, float]:
         p = np.asarray(scene.points_xyz, np.float64)
         centre = np.median(p, axis=0)
         return centre, float(np.median(np.linalg.norm(p - centre, axis=1)))
-    from saaf.splat.fit import camera_box
-
     box = camera_box([f.camera for f in scene.frames])
     return (box[:3] + box[3:]) / 2, float(box[3] - box[0]) / 4
 
@@ -91,8 +90,6 @@ def coverage(gaussians: Gaussians, scene: Scene) -> float:
 
 def render_psnr(gaussians: Gaussians, views: list, backend: str = "auto") -> float:
     """Mean PSNR of ``gaussians`` on ``views`` (``saaf.splat.fit.load_views``)."""
-    from saaf.splat.fit import psnr
-
     with torch.no_grad():
         scores = [psnr(gaussians.render(v.camera, backend=backend)["rgb"], v.image) for v in views]
     return float(np.mean(scores))
@@ -100,8 +97,6 @@ def render_psnr(gaussians: Gaussians, views: list, backend: str = "auto") -> flo
 
 def empty_psnr(views: list, background: tuple[float, float, float]) -> float:
     """PSNR of the background colour alone: what a splat with nothing in view scores."""
-    from saaf.splat.fit import psnr
-
     bg = torch.tensor(background, dtype=torch.float32)
     return float(np.mean([psnr(bg.expand_as(v.image), v.image) for v in views]))
 
@@ -118,8 +113,6 @@ def screen(
     """Every candidate frame (the chosen one, FRAMES, a scale guess) scored on the scene: coverage for all,
     a low-resolution held-out PSNR for those with enough coverage. Returns the chosen frame's fit, all
     fits, and the empty render's PSNR on the same views."""
-    from saaf.splat.fit import load_views
-
     idx = check_views(scene)[:SCREEN_VIEWS]
     cam = scene.frames[idx[0]].camera
     shrink = max(1, math.ceil(cam.width / scene.downscale / SCREEN_WIDTH))
@@ -129,14 +122,14 @@ def screen(
     guess = scale_guess(scene, gaussians)
     if guess.name not in names and abs(guess.scale - 1) > 0.05:
         frames.append(guess)
-    fits = []
+    scored = []
     for fr in frames:
         g = to_scene(gaussians, fr)
         fit = Fit(fr, coverage(g, scene))
         if fit.coverage >= MIN_COVERAGE:
             fit.psnr = render_psnr(g, views, backend)
-        fits.append(fit)
-    return fits[0], fits, empty_psnr(views, gaussians.background)
+        scored.append(fit)
+    return scored[0], scored, empty_psnr(views, gaussians.background)
 
 
 def fits(fit: Fit, empty: float) -> bool:
@@ -185,14 +178,13 @@ def import_splat(
     colour (foreign tools render on their own), and scored on the held-out and train views at the run's
     resolution; the metrics have the keys of a fitted splat's plus ``source``, ``frame`` and ``coverage``."""
     from saaf.scene.check import require_pinhole
-    from saaf.splat.fit import load_views
 
     t0 = time.perf_counter()
     path = Path(path)
     if len(scene.frames) == 0:
         raise SaafError(scene.root, "scene has no frames")
     require_pinhole(scene, "checking a splat against the cameras")  # the rasterizer ignores distortion
-    raw = Gaussians.load(path)
+    raw = Gaussians.from_ply(path)  # by content, whatever the suffix
     raw.background = tuple(float(c) for c in scene.background_color)
     fit = check_frame(raw, scene, frame_name, str(path), backend)
     g = to_scene(raw, fit.frame)
