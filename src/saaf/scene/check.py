@@ -25,9 +25,9 @@ from tqdm import tqdm
 
 from saaf.errors import SaafError
 from saaf.scene.camera import is_rotation
-from saaf.scene.load import SceneSpec
+from saaf.scene.load import SceneSpec, undistort_plan, undistort_scene
 from saaf.scene.scene import Scene
-from saaf.scene.undistort import pinhole, plan, undistort_scene
+from saaf.scene.undistort import pinhole
 
 # PIL modes that hold one channel of integers: 8- and 16-bit PNG grey, and PIL's 32-bit integer mode.
 _SINGLE_CHANNEL_MODES = ("L", "I", "I;16", "I;16B", "I;16L")
@@ -179,7 +179,7 @@ def require_pinhole(scene: Scene, purpose: str) -> None:
             scene.extra.get("cameras_file", scene.root),
             f"{len(bad)} of {len(scene.frames)} views have lens distortion (view {f.index}: {f.camera.model} "
             f"{k}); {purpose} needs pinhole cameras: read the scene with SceneSpec(...).load() or pass it "
-            "through saaf.scene.undistort.undistort_scene, which undistort its views once",
+            "through saaf.scene.load.undistort_scene, which undistort its views once",
         )
 
 
@@ -307,7 +307,7 @@ def check_scene(
     report = CheckReport(frames=len(scene.frames), problems=check_structure(scene))
     if not report.ok:
         return report
-    note = plan(scene)
+    note = undistort_plan(scene)
     if note is not None:
         report.notes.append(note)
         scene = undistort_scene(dataclasses.replace(scene, frames=list(scene.frames)))

@@ -8,6 +8,7 @@ file gives the cameras and COLMAP the sparse points.
 
 from __future__ import annotations
 
+from collections import Counter
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -20,9 +21,17 @@ from saaf.scene.formats.colmap import find_sparse_dir, read_model, write_colmap
 from saaf.scene.formats.groundtruth import read_instances, read_queries
 from saaf.scene.formats.transforms import read_transforms, write_transforms
 from saaf.scene.scene import Scene
-from saaf.scene.undistort import undistort_scene
+from saaf.scene.undistort import cache_folder, pinhole
 
-__all__ = ["FORMATS", "SceneSpec", "detect_format", "load_scene", "write_colmap", "write_transforms"]
+__all__ = [
+    "FORMATS",
+    "SceneSpec",
+    "detect_format",
+    "load_scene",
+    "undistort_scene",
+    "write_colmap",
+    "write_transforms",
+]
 
 
 @dataclass(frozen=True)
@@ -148,3 +157,29 @@ def load_scene(
     if scene.points_xyz is not None and not np.all(np.isfinite(scene.points_xyz)):
         raise SaafError(scene.extra.get("points_file", root), "sparse points contain non-finite coordinates")
     return scene
+
+
+def undistort_scene(scene: Scene) -> Scene:
+    """``scene`` with every distorted frame given its pinhole camera and ``lens`` (the camera its files
+    were taken with), so that its loaders serve undistorted pixels; other frames are left as they are."""
+    where = scene.extra.get("cameras_file", scene.root)
+    frames = []
+    for f in scene.frames:
+        if f.lens is None and f.camera.distorted:
+            f = replace(f, camera=pinhole(f.camera, where), lens=f.camera)
+        frames.append(f)
+    scene.frames = frames
+    return scene
+
+
+def undistort_plan(scene: Scene) -> str | None:
+    """What ``undistort_scene`` will do to ``scene``, in a line for ``saaf scene check``; None when every
+    camera is a pinhole."""
+    models = Counter(f.camera.model for f in scene.frames if f.lens is None and f.camera.distorted)
+    if not models:
+        return None
+    what = ", ".join(f"{n} camera{'s' if n > 1 else ''} {m}" for m, n in sorted(models.items()))
+    return (
+        f"{what}: will be undistorted once into {cache_folder()} (pinhole cameras of the same size, every "
+        "pixel valid; images bilinear, depth and instance maps nearest)"
+    )

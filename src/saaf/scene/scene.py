@@ -18,7 +18,7 @@ class Frame:
     """One view. Paths are absolute; depth and instance maps are optional.
 
     ``lens`` is the camera the files were taken with when it has distortion and ``camera`` is the pinhole
-    camera it was undistorted into (``saaf.scene.undistort.undistort_scene``): the loaders then serve the
+    camera it was undistorted into (``saaf.scene.load.undistort_scene``): the loaders then serve the
     undistorted pixels (undistorted once, cached), so every stage sees pinhole data.
     """
 

@@ -8,8 +8,8 @@ the scene, none is left black. Its pixels are remapped once per file: images bil
 instance maps by the nearest source pixel (ids never blend, depths never average across an edge). The
 results are cached under ``<cache>/undistorted/`` (``$SAAF_CACHE`` or ``~/.cache/saaf``), keyed by the
 source file's contents, the camera and the kind of map, written atomically and reused by every later read,
-stage and run. The reader keeps the cameras as the files were taken (``load_scene``); ``undistort_scene``
-is what ``SceneSpec.load`` (every stage of a run) applies.
+stage and run. The reader keeps the cameras as the files were taken (``load_scene``);
+``saaf.scene.load.undistort_scene`` is what ``SceneSpec.load`` (every stage of a run) applies.
 """
 
 from __future__ import annotations
@@ -17,20 +17,14 @@ from __future__ import annotations
 import hashlib
 import io
 import logging
-from collections import Counter
-from dataclasses import replace
 from functools import lru_cache
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 
 from saaf.errors import SaafError
 from saaf.io import cache_root, file_hash, read_image, write_bytes
 from saaf.scene.camera import Camera
-
-if TYPE_CHECKING:
-    from saaf.scene.scene import Scene
 
 log = logging.getLogger(__name__)
 
@@ -234,29 +228,3 @@ def undistorted_pixels(path: Path, lens: Camera, view: Camera, kind: str) -> np.
             _WARNED.add(str(stem.parent))
             log.warning("note: cannot cache undistorted frames in %s (%s)", stem.parent, e)
     return out
-
-
-def undistort_scene(scene: Scene) -> Scene:
-    """``scene`` with every distorted frame given its pinhole camera and ``lens`` (the camera its files
-    were taken with), so that its loaders serve undistorted pixels; other frames are left as they are."""
-    where = scene.extra.get("cameras_file", scene.root)
-    frames = []
-    for f in scene.frames:
-        if f.lens is None and f.camera.distorted:
-            f = replace(f, camera=pinhole(f.camera, where), lens=f.camera)
-        frames.append(f)
-    scene.frames = frames
-    return scene
-
-
-def plan(scene: Scene) -> str | None:
-    """What ``undistort_scene`` will do to ``scene``, in a line for ``saaf scene check``; None when every
-    camera is a pinhole."""
-    models = Counter(f.camera.model for f in scene.frames if f.lens is None and f.camera.distorted)
-    if not models:
-        return None
-    what = ", ".join(f"{n} camera{'s' if n > 1 else ''} {m}" for m, n in sorted(models.items()))
-    return (
-        f"{what}: will be undistorted once into {cache_folder()} (pinhole cameras of the same size, every "
-        "pixel valid; images bilinear, depth and instance maps nearest)"
-    )
