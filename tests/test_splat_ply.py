@@ -6,6 +6,7 @@ shuffled property order, ascii or big-endian binary, SH degree 1 or 3) runs thro
 
 from __future__ import annotations
 
+import json
 import sys
 from pathlib import Path
 
@@ -163,9 +164,17 @@ def test_foreign_ascii_ply_runs_through_fit_to_a_query(fitted, scene, tmp_path, 
     torch.testing.assert_close(back.shN, g.shN)
     torch.testing.assert_close(back.means, g.means)
     assert back.background == Gaussians.load(fitted / "splat").background  # the scene's, not black
-    code, stdout, err = run_cli(["query", str(out), "duck"], capsys)
-    assert code == 0, err
-    assert "duck" in stdout.lower()
+    # The query finds the duck where the run fitted by saaf finds it.
+    answers = []
+    for r in (fitted, out):
+        code, stdout, err = run_cli(["query", str(r), "duck", "--json"], capsys)
+        assert code == 0, err
+        answers.append(json.loads(stdout))
+    own_answer, answer = answers
+    assert answer["kind"] == "answer" and "duck" in answer["candidates"][0]["label"]
+    assert answer["num_gaussians"] > 0
+    lo, hi = np.asarray(own_answer["box"]) + [[-0.02], [0.02]]
+    assert ((lo <= answer["centroid"]) & (answer["centroid"] <= hi)).all(), (answer["centroid"], lo, hi)
     # The digest holds the file's contents: the same file again skips, another file reruns.
     code, stdout, err = run_cli(
         ["splat", str(scene), "--out", str(out), *SCENE_OPTIONS, "--from", str(ply)], capsys
