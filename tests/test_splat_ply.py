@@ -76,7 +76,8 @@ def _inria_columns(g) -> dict[str, np.ndarray]:
 
 def write_foreign_ply(path: Path, g, fmt: str, seed: int = 0) -> None:
     """A 3DGS PLY as another tool writes it: the INRIA properties in a shuffled order, in ``fmt``
-    ("ascii" or "binary_big_endian"), with no saaf comments. Written by hand (header + rows)."""
+    ("ascii", "binary_little_endian" or "binary_big_endian"), with no saaf comments; written by hand
+    (header, then rows)."""
     cols = _inria_columns(g)
     names = list(cols)
     np.random.default_rng(seed).shuffle(names)
@@ -90,7 +91,7 @@ def write_foreign_ply(path: Path, g, fmt: str, seed: int = 0) -> None:
             for row in data:
                 f.write((" ".join(repr(float(x)) for x in row) + "\n").encode("ascii"))
         else:
-            f.write(data.astype(">f4").tobytes())
+            f.write(data.astype(">f4" if fmt == "binary_big_endian" else "<f4").tobytes())
 
 
 def inria_load_ply(path: Path) -> dict[str, np.ndarray]:
@@ -212,7 +213,7 @@ def test_a_ply_in_another_frame_is_named_then_imported_with_it(fitted, scene, tm
     )
     assert code == 2
     assert f"error: {ply}: the PLY looks like it is in a frame with y and z flipped" in err
-    assert "--from-frame flip-yz" in err and not (out / "splat").exists()
+    assert "--from-frame flip-yz" in err and not out.exists()  # a refused splat leaves no run folder
     code, stdout, err = run_cli(
         [
             "splat",
@@ -258,7 +259,7 @@ def test_nerfstudio_frame_is_named_and_is_nerfstudios(fitted, scene, tmp_path, c
     # Written in nerfstudio's frame: the inverse of bringing a nerfstudio splat into the scene.
     inv = type(fr)("x", "", 1 / fr.scale, fr.rotation.T, -fr.rotation.T @ fr.translation / fr.scale)
     ply = tmp_path / "ns.ply"
-    write_foreign_ply(ply, to_scene(g, inv), "binary_big_endian")
+    write_foreign_ply(ply, to_scene(g, inv), "binary_little_endian")  # as INRIA's save_ply writes
     code, _, err = run_cli(
         ["splat", str(scene), "--out", str(tmp_path / "r"), *SCENE_OPTIONS, "--from", str(ply)], capsys
     )
@@ -278,11 +279,13 @@ def test_a_splat_of_something_else_is_refused(scene, tmp_path, capsys):
     )  # fmt: skip
     ply = tmp_path / "elsewhere.ply"
     write_foreign_ply(ply, g, "ascii")
+    (tmp_path / "r").mkdir()  # an empty folder given as the run stays, empty
     code, _, err = run_cli(
         ["splat", str(scene), "--out", str(tmp_path / "r"), *SCENE_OPTIONS, "--from", str(ply)], capsys
     )
     assert code == 2
     assert "does not fit the scene's cameras in any known frame" in err and "% of its Gaussians" in err
+    assert list((tmp_path / "r").iterdir()) == []
 
 
 def test_bad_from_options_are_refused_before_the_run(scene, tmp_path, capsys):

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import dataclasses
+import shutil
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -87,12 +88,28 @@ def splat(
                 f"was fitted with other scene options and {', '.join(old.readers('splat'))} read it; "
                 "pass --force to replace it",
             )
-    if not (Path(out) / "run.json").is_file():
+    fresh, existed = not (Path(out) / "run.json").is_file(), Path(out).exists()
+    if fresh:
         require_readable(spec)  # a refused scene leaves no run folder behind
     run = Run.create(out, spec)
     if not force:  # every finished stage reads the splat, directly or not: none is left stale
         run.keep_fitted = frozenset(s.split("_")[0] for s in run.meta["stages"])
-    typer.echo(report(run_splat(run, config, force=force)))
+    try:
+        res = run_splat(run, config, force=force)
+    except SaafError:
+        if fresh:  # nor does a refused splat (a --from PLY that does not fit the cameras)
+            _remove_new_run(run.path, existed)
+        raise
+    typer.echo(report(res))
+
+
+def _remove_new_run(path: Path, existed: bool) -> None:
+    """Undo ``Run.create`` of a run folder that had no run.json: the folder was empty or absent."""
+    if not existed:
+        shutil.rmtree(path, ignore_errors=True)
+        return
+    for child in path.iterdir():
+        shutil.rmtree(child) if child.is_dir() else child.unlink()
 
 
 def report(res: StageResult) -> str:
