@@ -30,10 +30,10 @@ import torch
 from saaf.io import write_json
 from saaf.scene.load import load_scene
 from saaf.scene.synth import builtin_scene, synthesize
-from saaf.tracks.metrics import format_table, surface_metrics, track_metrics
 from saaf.tracks.config import TracksConfig
-from saaf.tracks.trackset import TrackSet
+from saaf.tracks.metrics import format_table, surface_metrics, track_metrics
 from saaf.tracks.stage import track_scene
+from saaf.tracks.trackset import TrackSet
 
 APPLES = ["red_apple", "green_apple", "red_mug", "blue_mug", "lemon", "bread", "duck"]
 SIXTEEN = [
@@ -82,7 +82,14 @@ CASES: dict[str, dict[str, Any] | None] = {
         "style": "varied",
         "background": "zero",
     },
+    # The 30-object room (issue 23) at the size it was made at before, and at the room's default now.
+    "room seed 0 320x240": {"seed": 0, "layout": "room", "views": 96, "size": (320, 240)},
+    "room seed 1 320x240": {"seed": 1, "layout": "room", "views": 96, "size": (320, 240)},
+    "room seed 0 640x480": {"seed": 0, "layout": "room", "views": 96, "size": (640, 480)},
+    "room seed 1 640x480": {"seed": 1, "layout": "room", "views": 96, "size": (640, 480)},
 }
+# Object size bins (median visible px over the views an object shows in, at the scene's own size).
+SIZE_BINS = (0, 150, 300, 600, 1200, 2400, 4800, 10**9)
 
 
 def _load() -> float | None:
@@ -121,8 +128,10 @@ def _case(name: str, root: Path) -> dict:
             sizes.setdefault(int(i), []).append(int(c))
     rows = [r for r in m["instances"] if r["kind"] == "object" and r["eligible"]]
     smallest = min(rows, key=lambda r: np.median(sizes[r["gt_id"]])) if rows else None
+    by_size = _by_size(m, rows, sizes)
     print(f"== {name}: {seconds:.1f} s for {len(ts.frames)} frames (load {load_before})")
     print(format_table(m))
+    print(json.dumps({k: v for k, v in by_size.items() if k != "objects"}))
     return {
         "case": name,
         "synth": CASES[name] or "builtin_scene()",
@@ -150,11 +159,62 @@ def _case(name: str, root: Path) -> dict:
                 "iou": round(smallest["iou"], 4),
             },
         },
+        "by_object_size": by_size,
         "summary": s,
         "instances": [
             {k: (round(v, 4) if isinstance(v, float) else v) for k, v in r.items()} for r in m["instances"]
         ],
         "loop": {k: v for k, v in summary.items() if k != "seconds"},
+    }
+
+
+def _by_size(m: dict, rows: list[dict], sizes: dict[int, list[int]]) -> dict:
+    """Eligible objects per size bin: with a track of their own, split (several tracks), merged into
+    another object's track (the pairs listed), or lost to a background track / untracked; and the
+    smallest object size (median px) from which on every object has a track of its own."""
+    owner = m["track_major"]
+    label = {r["gt_id"]: r["label"] for r in m["instances"]}
+    per: list[dict] = []
+    for r in rows:
+        px = int(np.median(sizes[r["gt_id"]]))
+        t = r["majority_track"]
+        if r["tracks"] == 1 and t:
+            state = "own"
+        elif r["tracks"] > 1:
+            state = "split"
+        elif t and owner.get(t) in label and owner[t] != r["gt_id"]:
+            other = [x for x in rows if x["gt_id"] == owner[t]]
+            state = "merged" if other else "lost"
+        else:
+            state = "lost"
+        per.append(
+            {
+                "label": r["label"],
+                "gt_id": r["gt_id"],
+                "median_px": px,
+                "state": state,
+                "with": label.get(owner.get(t)) if state == "merged" else None,
+            }
+        )
+    bins = []
+    for lo, hi in zip(SIZE_BINS[:-1], SIZE_BINS[1:], strict=True):
+        sel = [p for p in per if lo <= p["median_px"] < hi]
+        if sel:
+            counts = {k: sum(p["state"] == k for p in sel) for k in ("own", "split", "merged", "lost")}
+            bins.append({"px": f"{lo}-{hi}" if hi < 10**9 else f">={lo}", "objects": len(sel), **counts})
+    failed = [p["median_px"] for p in per if p["state"] != "own"]
+    resolved = [
+        p["median_px"] for p in per if p["state"] == "own" and p["median_px"] > max(failed, default=-1)
+    ]
+    return {
+        "bins": bins,
+        "merged_pairs": sorted(
+            {tuple(sorted((p["label"], p["with"]))) for p in per if p["state"] == "merged"}
+        ),
+        "split_objects": [p["label"] for p in per if p["state"] == "split"],
+        "lost_objects": [p["label"] for p in per if p["state"] == "lost"],
+        "all_resolved_from_px": min(resolved) if resolved else None,
+        "objects": sorted(per, key=lambda p: p["median_px"]),
     }
 
 

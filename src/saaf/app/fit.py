@@ -63,6 +63,7 @@ def fit(
         check_prerequisites({s: configs[s] for s in will_run})
         if run is None:  # a refused scene leaves no run folder behind
             require_readable(scene if isinstance(scene, SceneSpec) else SceneSpec(root))
+        _check_memory(run.scene() if run is not None else None, scene, root, configs, will_run)
         run = run or Run.create(out, scene)
         if config is None or preset is not None:
             given = {s: dataclasses.asdict(c) for s, c in configs.items()}
@@ -72,6 +73,27 @@ def fit(
             with _fit_spelling({name: configs[name]}):
                 results.append(run_stage(name, run, configs[name]))
     return results
+
+
+def _check_memory(
+    loaded: Scene | None,
+    scene: SceneSpec | str | Path,
+    root: Path,
+    configs: dict[str, Any],
+    will_run: list[str],
+) -> None:
+    """Refuse, before any stage runs, a fit whose views, pixels and Gaussians need more memory than the
+    machine has (``saaf.scene.limits``)."""
+    from saaf.scene.limits import check_fit_memory, estimate_fit_memory
+
+    if "splat" not in will_run and "tracks" not in will_run:
+        return
+    spec = scene if isinstance(scene, SceneSpec) else SceneSpec(root)
+    sc = loaded if loaded is not None else spec.load()
+    strategy = getattr(configs.get("splat"), "strategy", None)
+    cap = int(getattr(strategy, "max_gaussians", 0) or 0)
+    est = estimate_fit_memory(sc, sc.downscale, cap, splat="splat" in will_run, tracks="tracks" in will_run)
+    check_fit_memory(est)
 
 
 @contextmanager

@@ -162,6 +162,9 @@ def check(scene_path: SceneArg, /, config: Flat[CheckConfig] = CheckConfig()) ->
     if err is not None:
         raise err
     typer.echo(f"structure: ok ({report.frames} frames, {scene.source_format})")
+    from saaf.scene.limits import memory_note
+
+    typer.echo(f"note: {memory_note(scene)}")
     for n in report.notes:
         typer.echo(f"note: {n}")
     for w in report.warnings:

@@ -134,6 +134,7 @@ def track_metrics(
         "spurious": spurious,
         "duplicates": duplicates,
         "background": marked,
+        "track_major": track_major,
         "summary": summary,
     }
 

@@ -13,6 +13,10 @@ from tyro.constructors import PrimitiveConstructorSpec
 
 from saaf.errors import SaafError
 
+# Default image sizes (width, height): table tops, and the room, whose objects are smaller in the views.
+DEFAULT_SIZE = (320, 240)
+ROOM_SIZE = (640, 480)
+
 Background = Literal["instances", "zero"]
 Layout = Literal["spread", "clutter", "room"]
 Style = Literal["default", "varied"]
@@ -69,8 +73,9 @@ class SynthConfig:
     look-alike groups; --list-objects lists them."""
     views: int = 24
     """Number of views, on three rings around the table (the room layout wants 96)."""
-    size: Size = (320, 240)
-    """Image size WIDTHxHEIGHT in pixels."""
+    size: Size | None = None
+    """Image size WIDTHxHEIGHT in pixels; default 320x240, and 640x480 for the room layout (its objects are
+    3-6 cm things seen from 0.5-3 m: at 320x240 a can was 25-40 px wide, too few for the tracker)."""
     supersample: int = 2
     """RGB supersampling factor (anti-aliasing): rendered this much larger and area-averaged."""
     points: int = 4000
@@ -98,3 +103,10 @@ class SynthConfig:
     style: Style = "default"
     """'default' surfaces and light, or 'varied': table, floor and wall textures and a tinted light
     drawn from the seed (objects and placement unchanged)."""
+
+    @property
+    def image_size(self) -> tuple[int, int]:
+        """``size``, or the layout's default when none was given."""
+        if self.size is not None:
+            return self.size
+        return ROOM_SIZE if self.layout == "room" else DEFAULT_SIZE

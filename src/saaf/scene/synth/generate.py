@@ -384,7 +384,7 @@ def synthesize(
     cfg = dataclasses.replace(config or SynthConfig(), **settings)
     objects = list(cfg.objects) or None
     out_dir = Path(out_dir)
-    w, h = (int(v) for v in cfg.size)
+    w, h = (int(v) for v in cfg.image_size)
     if cfg.views < 2:
         raise SaafError("--views", f"need at least 2 views, got {cfg.views}")
     if w < 16 or h < 16:
