@@ -192,9 +192,9 @@ def check_structure(scene: Scene) -> list[Problem]:
     for f in scene.frames:
         cam = f.camera
         what = f"frame {f.index} ({f.name})"
-        if not (
-            np.all(np.isfinite(cam.K)) and cam.fx > 0 and cam.fy > 0 and cam.width > 0 and cam.height > 0
-        ):
+        if cam.width <= 0 or cam.height <= 0:
+            problems.append(Problem(cameras_file, f"{what}: zero-size image ({cam.width}x{cam.height})"))
+        elif not (np.all(np.isfinite(cam.K)) and cam.fx > 0 and cam.fy > 0):
             problems.append(
                 Problem(
                     cameras_file,
