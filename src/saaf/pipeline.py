@@ -208,15 +208,18 @@ def scene_digest(scene: Scene) -> str:
     # Contents, not sizes: a garbled image of the same size must not pass for the one a stage was fitted to.
     meta = {name(p): _content_hash(p) for p in scene.meta_files}
     frames = [(name(p), _content_hash(p)) for p in scene.files()[len(scene.meta_files) :]]
-    return config_hash(
-        {
-            "meta": meta,
-            "frames": frames,
-            "split": scene.split(),
-            "downscale": scene.downscale,
-            "background": list(scene.background_color),
-        }
-    )
+    read = {
+        "meta": meta,
+        "frames": frames,
+        "split": scene.split(),
+        "downscale": scene.downscale,
+        "background": list(scene.background_color),
+    }
+    if any(f.lens is not None for f in scene.frames):  # pixels served undistorted: their code counts too
+        from saaf.scene.undistort import VERSION
+
+        read["undistort"] = VERSION
+    return config_hash(read)
 
 
 class Run:
