@@ -65,7 +65,8 @@ def splat(
     force: bool = False,
     config: Flat[SplatConfig] = SplatConfig(),
 ) -> None:
-    """Fit RGB Gaussians (L1 + D-SSIM, densification) and write RUN/splat/{gaussians.ply, checkpoint.pt,
+    """Fit RGB Gaussians (L1 + D-SSIM, densification), or import a splat trained elsewhere (--from
+    FILE.ply, checked against the cameras), and write RUN/splat/{gaussians.ply, checkpoint.pt,
     metrics.json}; reports the held-out PSNR.
 
     Args:
