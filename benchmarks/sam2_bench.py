@@ -29,10 +29,10 @@ def measure(scene_dir: Path, n_frames: int, loose: bool) -> dict:
     from saaf.errors import SaafError
     from saaf.scene.load import SceneSpec
     from saaf.tracks.base import FrameData
-    from saaf.tracks.sam2 import Sam2Backend, Sam2Config, save_random_sam2
     from saaf.tracks.config import TracksConfig
     from saaf.tracks.geometry import camera_order
     from saaf.tracks.loop import merge_and_filter, track_frames
+    from saaf.tracks.sam2 import Sam2Backend, Sam2Config, save_random_sam2
 
     torch.set_num_threads(1)
     scene = SceneSpec(scene_dir).load()

@@ -107,9 +107,9 @@ def child_fit(scene: str, out: str) -> dict:
 
     threads.apply(1)
     from saaf.app.fit import fit
-    from saaf.io import read_json, read_torch
     from saaf.app.stages import NAMES
-from saaf.pipeline import Run
+    from saaf.io import read_json, read_torch
+    from saaf.pipeline import Run
 
     # Stage by stage, for each one's CPU time beside its wall time: on a shared machine the wall time
     # mostly measures the other jobs, the CPU time what an idle machine would take (one thread).
@@ -189,7 +189,7 @@ def child_query(run_dir: str, gaussians: int) -> dict:
         field = LanguageField(
             FieldRender(field.scene, gs, feats, field.render._rgb_renderer, field.config.cache_size),
             field.decide,
-            Locator(gs, feats, field.tau),
+            Locator.of(gs, feats, field.tau),
             field.run_path,
         )
     texts = _texts(run)

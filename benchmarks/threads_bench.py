@@ -36,7 +36,7 @@ def child(threads: int, steps: int, epochs: int) -> dict:
     import numpy as np
     import torch
 
-    from saaf.autoencoder.train import Samples, AutoencoderConfig, train_model
+    from saaf.autoencoder.train import AutoencoderConfig, Samples, train_model
     from saaf.scene.load import load_scene
     from saaf.scene.synth import builtin_scene
     from saaf.splat.cpu import load_extension

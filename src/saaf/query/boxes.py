@@ -93,6 +93,17 @@ def robust_box(points: np.ndarray, weights: np.ndarray, trim: float = 0.01) -> n
     return box
 
 
+def axis_extents(quats: np.ndarray, scales: np.ndarray) -> np.ndarray:
+    """[N, 3] standard deviation of each Gaussian along the world axes: sqrt(diag(R S^2 R^T)) for unit
+    quaternions ``quats`` [N, 4] (wxyz) and scales ``scales`` [N, 3] (metres, activated)."""
+    import torch
+
+    from saaf.splat.torch_ref import quat_to_rotmat
+
+    r = quat_to_rotmat(torch.as_tensor(quats, dtype=torch.float64)).numpy()  # [N, 3, 3]
+    return np.sqrt(np.einsum("nij,nj->ni", r * r, np.asarray(scales, np.float64) ** 2))
+
+
 def default_voxel(means: np.ndarray) -> float:
     """Cluster voxel size for a scene: 1/100 of the robust diagonal of all Gaussian centres [N, 3]."""
     if len(means) == 0:
@@ -109,20 +120,30 @@ def locate(
     tau: float,
     voxel: float,
     min_opacity: float = 0.1,
+    extents: np.ndarray | None = None,
+    box_sigmas: float = 0.0,
 ) -> Selection:
     """Select the Gaussians that match ``q`` [d], keep the dominant cluster and return its box and centre.
 
-    means [N, 3] world, features [N, d], opacities [N] activated. The centroid is the box centre: surface
-    Gaussians cover the visible side of an object, so their mean is biased towards the cameras, while
-    the box spans the object from its top to where it meets its support.
+    means [N, 3] world, features [N, d], opacities [N] activated. The centroid is the centre of the box of
+    the Gaussians' centres: surface Gaussians cover the visible side of an object, so their mean is biased
+    towards the cameras, while that box spans the object from its top to where it meets its support.
+    With ``extents`` [N, 3] (:func:`axis_extents`) and ``box_sigmas`` k > 0 the box spans each Gaussian's
+    centre +- k standard deviations: an object's outermost Gaussians sit inside its surface, so the box of
+    their centres falls short (the suite's fast fits: ~0.73 of the true width; box IoU 0.50 at k = 0, 0.60
+    / 0.70 / 0.61 at k = 1 / 2 / 2.5 on apples_mugs_s11 + small_s11, 25 objects, centroid error 0.5 cm).
     """
     idx, w = select_gaussians(features, opacities, q, tau, min_opacity)
     if len(idx) == 0:
         return Selection(idx, w, None, None)
     keep = dominant_cluster(means[idx], w, voxel)
     idx, w = idx[keep], w[keep]
-    box = robust_box(means[idx], w)
-    return Selection(idx, w, box, box.mean(axis=0))
+    centres = robust_box(means[idx], w)
+    box = centres
+    if extents is not None and box_sigmas > 0:
+        reach = box_sigmas * extents[idx]
+        box = np.stack([robust_box(means[idx] - reach, w)[0], robust_box(means[idx] + reach, w)[1]])
+    return Selection(idx, w, box, centres.mean(axis=0))
 
 
 def locate_union(
@@ -132,11 +153,16 @@ def locate_union(
     codes: np.ndarray,
     tau: float,
     voxel: float,
+    extents: np.ndarray | None = None,
+    box_sigmas: float = 0.0,
 ) -> Selection:
     """:func:`locate` for each of ``codes`` [k, d] and their union: every selected Gaussian once, the box
     around all boxes (a query for a surface named alike on several planes, e.g. each wall). One code is
     exactly ``locate``."""
-    sels = [locate(means, features, opacities, c, tau, voxel) for c in np.atleast_2d(codes)]
+    sels = [
+        locate(means, features, opacities, c, tau, voxel, extents=extents, box_sigmas=box_sigmas)
+        for c in np.atleast_2d(codes)
+    ]
     if len(sels) == 1:
         return sels[0]
     idx = np.concatenate([s.indices for s in sels])

@@ -60,6 +60,9 @@ class QueryConfig:
     """With candidate_source 'codes': keep prototypes with cos >= this x the best cos."""
     cache_size: int = 32
     """Rendered feature maps kept in memory (one per view)."""
+    box_sigmas: float = 2.0
+    """A 3D box spans its Gaussians' centres +- this many standard deviations along each axis (0: the box
+    of the centres, which falls short of the object: saaf.query.boxes.locate gives the measurement)."""
     parser: Literal["grammar", "llm"] = "grammar"
     """Who parses a query into head, relations and anchors (docs/QUERIES.md): 'grammar' (saaf's own, no
     network) or 'llm' (an OpenAI-compatible chat endpoint: $OPENAI_BASE_URL, $SAAF_VLM_MODEL and
@@ -82,6 +85,7 @@ class QueryConfig:
         check_range("--max-candidates", self.max_candidates, 1, integer=True)
         check_range("--candidate-ratio", self.candidate_ratio, 0, 1)
         check_range("--cache-size", self.cache_size, 0, integer=True)
+        check_range("--box-sigmas", self.box_sigmas, 0, 10)
 
     def setup(self, run: str | Path | Run) -> LanguageField:
         """The query model of ``run`` under these settings (every threshold read from its calibration)."""

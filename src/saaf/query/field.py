@@ -236,7 +236,7 @@ class LanguageField:
         return cls(
             FieldRender(scene, gaussians, features, rgb_renderer, config.cache_size),
             Decider(space, encoder, labels, bank, decision, config, background, label_features),
-            Locator(gaussians, features, decision.tau),
+            Locator.of(gaussians, features, decision.tau, config.box_sigmas),
             run_path,
         )
 
@@ -299,7 +299,10 @@ class LanguageField:
         decide = Decider(
             d.space, d.encoder, d.labels, d.bank, decision, config, d.background, d.label_features
         )
-        return LanguageField(self.render, decide, self.locate, self.run_path)
+        locate = self.locate
+        if config.box_sigmas != locate.box_sigmas:
+            locate = dataclasses.replace(locate, box_sigmas=config.box_sigmas)
+        return LanguageField(self.render, decide, locate, self.run_path)
 
     # ---- rendering ------------------------------------------------------------------------------------
     def render_view(self, view: int) -> tuple[np.ndarray, np.ndarray]:
