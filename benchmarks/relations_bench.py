@@ -155,6 +155,15 @@ def _over(b: np.ndarray, surface: np.ndarray) -> bool:
     return bool(np.all(c >= surface[0, :2]) and np.all(c <= surface[1, :2]))
 
 
+def _codes(ans: Any) -> np.ndarray | None:
+    """The codes an answer's mask is cut with, as the eval protocol reads them: its instances', else (a
+    question) the asked query's own, else none (absent, or nothing satisfies)."""
+    codes = ans.retrieval_codes()
+    if codes is None and ans.kind == "question" and ans.result is not None:
+        codes = np.atleast_2d(ans.result.retrieval_codes)
+    return codes
+
+
 def plain_figures(model: Any, scene: Any, queries: list[dict[str, Any]], views: list[int], gt_of) -> dict:
     """The plain queries' figures answered as before (LanguageField.query) and through the model: specific
     mIoU, ambiguity accuracy (a question iff ambiguous) and the present things the model calls absent."""
@@ -171,7 +180,7 @@ def plain_figures(model: Any, scene: Any, queries: list[dict[str, Any]], views: 
     miou = {}
     for name, codes in (
         ("before", [np.atleast_2d(old[k].retrieval_codes) for k in spec]),
-        ("model", [new[k].retrieval_codes() for k in spec]),
+        ("model", [_codes(new[k]) for k in spec]),
     ):
         per_view = []
         for v in views:
