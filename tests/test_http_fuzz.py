@@ -26,7 +26,11 @@ pytestmark = pytest.mark.skipif(
 def _schemathesis(port: int, token: str | None) -> list[str]:
     exe = str(SCHEMATHESIS) if SCHEMATHESIS.is_file() else "schemathesis"
     cmd = [exe, "run", f"http://127.0.0.1:{port}/openapi.json", "--checks", "all", "--max-examples", "15",
-           "--seed", "12", "--no-color", "--generation-deterministic", "--request-timeout", "60"]  # fmt: skip
+           "--seed", "12", "--no-color", "--generation-deterministic", "--request-timeout", "60",
+           # POST /clarify only answers a session a /query opened, which no schema link can hand the fuzzer:
+           # its "missing test data" warning (every generated session id is unknown: 404, as documented) is
+           # no failure; the sessions themselves are tested in test_server.py and test_serve_limits.py.
+           "--warnings", "off"]  # fmt: skip
     if token:
         cmd += ["-H", f"Authorization: Bearer {token}"]
     return cmd
