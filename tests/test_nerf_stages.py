@@ -13,8 +13,8 @@ import pytest
 
 from saaf.app.fit import fit
 from saaf.app.presets import preset_config
-from saaf.features.stage import read_image_features
 from saaf.app.stages import NAMES
+from saaf.features.stage import read_image_features
 from saaf.pipeline import Run
 from saaf.scene.synth import synthesize
 

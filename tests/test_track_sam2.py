@@ -169,9 +169,9 @@ def test_saved_frames_are_replayed_without_the_model(models, tmp_path):
 
 def test_sam2_tracking_through_merge_and_filter_gives_consistent_tracks(ckpt, tmp_path):
     from saaf.tracks.config import TracksConfig
-    from saaf.tracks.trackset import TrackSet
     from saaf.tracks.geometry import camera_order
     from saaf.tracks.loop import merge_and_filter, track_frames
+    from saaf.tracks.trackset import TrackSet
     from test_track_offline import make_toy_scene
 
     scene = make_toy_scene(tmp_path / "toy", views=5, size=(64, 48))
