@@ -27,12 +27,9 @@ _FENCE = re.compile(r"^```(?:json)?\s*(.*?)\s*```$", re.DOTALL)
 T = TypeVar("T")
 
 
-def parse_labels(content: str | None) -> list[Label]:
-    """Parse ``{"labels": [{"text": str, "level": one of LEVELS}, ...]}``; raises ValueError otherwise.
-
-    One enclosing markdown code fence is tolerated (many servers add it even when told not to); anything
-    else that is not exactly that schema is rejected.
-    """
+def read_json_answer(content: str | None) -> Any:
+    """The JSON value of a chat answer; ValueError when it is empty or not JSON. One enclosing markdown
+    code fence is tolerated (many servers add it even when told not to)."""
     if not content or not content.strip():
         raise ValueError("empty answer")
     text = content.strip()
@@ -40,9 +37,15 @@ def parse_labels(content: str | None) -> list[Label]:
     if fenced:
         text = fenced.group(1)
     try:
-        obj = json.loads(text)
+        return json.loads(text)
     except json.JSONDecodeError as e:
         raise ValueError(f"not JSON ({e.msg} at column {e.colno}): {text[:80]!r}") from None
+
+
+def parse_labels(content: str | None) -> list[Label]:
+    """Parse ``{"labels": [{"text": str, "level": one of LEVELS}, ...]}``; raises ValueError otherwise
+    (:func:`read_json_answer`; anything that is not exactly that schema is rejected)."""
+    obj = read_json_answer(content)
     if not isinstance(obj, dict) or not isinstance(obj.get("labels"), list):
         raise ValueError('expected an object with a "labels" list')
     out = []

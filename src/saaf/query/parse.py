@@ -638,16 +638,9 @@ class LlmParser:
 def parse_llm_answer(content: str | None, text: str) -> Parse:
     """The :class:`Parse` in a chat answer (one markdown fence tolerated); ValueError when it is not JSON
     or not :data:`PARSE_SCHEMA`."""
-    if not content or not content.strip():
-        raise ValueError("empty answer")
-    body = content.strip()
-    fenced = re.match(r"^```(?:json)?\s*(.*?)\s*```$", body, re.DOTALL)
-    if fenced:
-        body = fenced.group(1)
-    try:
-        obj = json.loads(body)
-    except json.JSONDecodeError as e:
-        raise ValueError(f"not JSON ({e.msg}): {body[:80]!r}") from None
+    from saaf.labels.vlm import read_json_answer
+
+    obj = read_json_answer(content)
     if isinstance(obj, dict):
         obj = {**obj, "text": text}
         obj.pop("parser", None)
