@@ -15,9 +15,33 @@ from saaf.query.compose import Answer, QueryModel, clarification_question, union
 from saaf.query.compose import with_article as _with_article
 from saaf.query.field import Candidate, LanguageField, QueryResult
 from saaf.query.parse import parse
-from saaf.query.spatial import Places, distinguish, parse_reply, places_for, resolve
+from saaf.query.relations import union_box
+from saaf.query.spatial import (
+    ORDINAL_WORDS,
+    Places,
+    distinguish,
+    ordinal_word,
+    parse_reply,
+    places_for,
+    resolve,
+)
 
-_ORDINALS = {"first": 1, "second": 2, "third": 3, "fourth": 4, "fifth": 5, "sixth": 6, "last": -1}
+# Positions a reply can name: ordinal words ("tenth"), digits with or without a suffix ("11th", "2"), a
+# cardinal after "number" ("number twelve"); counted from the end: "last", "second last", "penultimate".
+_ORDINALS = {w: k for k, w in enumerate(ORDINAL_WORDS, 1)}
+_CARDINALS = {
+    w: k
+    for k, w in enumerate(
+        "one two three four five six seven eight nine ten eleven twelve thirteen fourteen fifteen sixteen "
+        "seventeen eighteen nineteen twenty".split(),
+        1,
+    )
+}
+_TENS = {"twenty": 20, "thirty": 30, "forty": 40, "fifty": 50}
+_DIGITS = re.compile(r"^(\d+)(?:st|nd|rd|th)?$")
+# A free-form reply must score its best candidate at least this much above the next (cosine) to pick it;
+# one that fits several about equally tells nothing apart and is asked again.
+REPLY_MARGIN = 0.01
 # Words that carry no choice in a reply ("the green one, please" -> "green").
 _FILLER = {
     "the", "a", "an", "one", "ones", "please", "i", "mean", "meant", "want", "that", "this", "it", "is",
@@ -48,6 +72,53 @@ class Turn:
 
 def _words(text: str) -> list[str]:
     return re.findall(r"[a-z0-9]+", text.lower())
+
+
+@dataclass
+class Positions:
+    """The positions a reply names, in the order said: 1-based, negative from the end (-1 "last"), and
+    ``side`` "left" / "right" when counted from a side of the view ("the second from the left")."""
+
+    numbers: list[int]
+    side: str | None = None
+
+
+def positions(text: str) -> Positions:
+    """The positions in ``text`` ("the second and the fourth" -> [2, 4]; "the 11th one" -> [11];
+    "number twelve" -> [12]; "the last one" -> [-1]; "the second last" -> [-2])."""
+    words = _words(text)
+    out: list[int] = []
+    side = None
+    k = 0
+    while k < len(words):
+        w, nxt = words[k], words[k + 1] if k + 1 < len(words) else ""
+        n: int | None = None
+        if w in _ORDINALS or w == "penultimate":
+            n = -2 if w == "penultimate" else _ORDINALS[w]
+            rest = words[k + 1 : k + 3]
+            if rest[:1] == ["last"] or rest == ["to", "last"]:  # "second last", "second to last"
+                n = -n
+                k += len(rest) if rest == ["to", "last"] else 1
+        elif w in _TENS and 0 < _ORDINALS.get(nxt, 0) < 10:  # "twenty first"
+            n = _TENS[w] + _ORDINALS[nxt]
+            k += 1
+        elif w == "last":
+            n = -1
+        elif m := _DIGITS.match(w):
+            n = int(m.group(1))
+        elif w == "number" and (nxt in _CARDINALS or nxt in _TENS):  # "number twelve", "number twenty one"
+            n = _CARDINALS.get(nxt) or _TENS[nxt]
+            k += 1
+            unit = words[k + 1] if k + 1 < len(words) else ""
+            if nxt in _TENS and 0 < _CARDINALS.get(unit, 0) < 10:
+                n += _CARDINALS[unit]
+                k += 1
+        if n is not None and n not in out:
+            out.append(n)
+        if w == "from" and nxt in ("left", "right"):
+            side = nxt
+        k += 1
+    return Positions(out, side)
 
 
 class Dialogue:
@@ -194,14 +265,10 @@ class Dialogue:
         ``feature``: the reply's text feature when the caller has encoded it already (never encoded twice).
         """
         words = _words(reply)
-        # A number or an ordinal picks directly.
-        for w in words:
-            if w.isdigit():
-                k = int(w)
-                return k - 1 if 1 <= k <= len(candidates) else None
-            if w in _ORDINALS:
-                k = _ORDINALS[w]
-                return len(candidates) - 1 if k == -1 else (k - 1 if k <= len(candidates) else None)
+        said = positions(reply)
+        if said.numbers:  # a number or an ordinal picks directly (the first said)
+            picks, missing = _indices(said.numbers[:1], len(candidates))
+            return None if missing is not None else picks[0]
         content = [w for w in words if w not in _FILLER]
         if not content:
             return None
@@ -222,8 +289,9 @@ class Dialogue:
     ) -> int | None:
         """The candidate a free-form reply means: the best cosine of the reply's text feature to one of
         each candidate's labels; under ``candidate_source="codes"`` plus the cosine of the reply's code
-        combined with the pending query's to each prototype. ``feature`` / ``code``: the reply's, when
-        already encoded (they are not encoded again)."""
+        combined with the pending query's to each prototype. None when no candidate leads by
+        REPLY_MARGIN. ``feature`` / ``code``: the reply's, when already encoded (they are not encoded
+        again)."""
         f = self.field
         feat = np.asarray(f.encoder.encode_texts([reply]), np.float32)[0] if feature is None else feature
         ids = [c.track_id for c in candidates]
@@ -238,7 +306,10 @@ class Dialogue:
                 np.linalg.norm(pending_code), 1e-12
             )
             total = total + cosine_to(f.prototypes[rows], combined)
-        return int(np.argmax(total))
+        order = np.argsort(-total, kind="stable")
+        if len(order) > 1 and total[order[0]] - total[order[1]] < REPLY_MARGIN:
+            return None  # it fits several alike: it tells nothing apart
+        return int(order[0])
 
     def _reference(self, phrase: str, exclude: set[int]) -> int | None:
         """The track a reference phrase ("lemon", "sink") names: one whose label holds its words, else the
@@ -272,13 +343,20 @@ class Dialogue:
             if keep and len(keep) < len(cands):
                 return self._question(pending, [cands[k] for k in keep], "Which of these? ")
             return self._again(pending)
-        if any(w.isdigit() or w in _ORDINALS for w in words):
-            k = self.choose(reply, cands, pending.code)
-            return self._again(pending) if k is None else self._pick(cands[k], self._detail(k))
+        said_positions = positions(reply)
+        if said_positions.numbers:
+            return self._by_position(pending, said_positions, words)
         ids = [c.track_id for c in cands]
         names = self.places.names()
-        surface_names = sorted({names[s] for s in (self.places.get(t).support for t in ids) if s is not None})
-        spatial = parse_reply(reply, surface_names, _FILLER)
+        # Every surface of the scene, not only those the candidates stand on: "the one on the counter" when
+        # none is there is an answer to say so, not a new query for the counter.
+        spatial = parse_reply(reply, sorted({names[s] for s in self.places.surfaces}), _FILLER)
+        if spatial.surface_words and not any(
+            _on(names, self.places.get(t).support, spatial.surface_words) for t in ids
+        ):
+            named = [names[s] for s in self.places.surfaces if _on(names, s, spatial.surface_words)]
+            surface = named[0] if named else " ".join(spatial.surface_words)
+            return self._again(pending, f"None of them is on the {surface}. ")
         rest = " ".join(spatial.rest) if spatial.any else " ".join(w for w in words if w not in _FILLER)
         keep = list(range(len(cands)))
         feat = None
@@ -310,15 +388,65 @@ class Dialogue:
         if spatial.any or feat is None:
             return self._again(pending)
         k = self._score_reply(rest, cands, pending.code, feat, q)
-        return self._pick(cands[k], self._detail(k))
+        return self._again(pending) if k is None else self._pick(cands[k], self._detail(k))
+
+    def _by_position(self, pending: QueryResult, said: Positions, words: list[str]) -> Turn:
+        """The candidates a reply's numbers name, in the order said: as the question numbered them, or
+        counted from a side of the view among those the reply's other words name ("the second blue one
+        from the left"). A number past the candidates asks again and says so."""
+        cands = pending.candidates
+        order = list(range(len(cands)))
+        if said.side is not None:
+            spoken = {w for w in words if w not in _FILLER and not positions(w).numbers}
+            content = sorted(spoken - {"from", "left", "right", "to", "last"})
+            order = _label_hits(content, cands) or order
+            xs = [self.places.key(cands[k].track_id, "x", self._w2c()) for k in order]
+            order = [order[i] for i in np.argsort(xs, kind="stable")]
+            if said.side == "right":
+                order = order[::-1]
+        picks, missing = _indices(said.numbers, len(order))
+        if missing is not None:
+            return self._again(pending, f"Sorry, there is no {ordinal_word(abs(missing))} one. ")
+        picks = [order[k] for k in picks]
+        if len(picks) == 1:
+            return self._pick(cands[picks[0]], self._detail(picks[0]))
+        return self._pick_many([cands[k] for k in picks], [self._detail(k) for k in picks])
+
+    def _pick_many(self, chosen: list[Candidate], details: list[str]) -> Turn:
+        """Several candidates picked at once ("the second and the fourth"): one answer over all of them,
+        listed in the order the reply named them."""
+        self.pending = None
+        self._last = [c.track_id for c in chosen]
+        results = [self.field.query_instance(c.track_id, view=self.view) for c in chosen]
+        masks = [r.mask for r in results if r.mask is not None]
+        boxes = [r.box for r in results if r.box is not None]
+        box = union_box(boxes) if boxes else None
+        res = replace(
+            results[0],
+            text=" and ".join(r.text for r in results),
+            ambiguous=False,
+            candidates=[Candidate(c.track_id, c.label, 1.0) for c in chosen],
+            mask=np.any(masks, axis=0) if masks else None,
+            gaussians=np.unique(np.concatenate([r.gaussians for r in results])),
+            box=box,
+            centroid=None if box is None else box.mean(axis=0),
+            track_id=None,
+            reason="set",
+            retrieval_codes=np.concatenate([np.atleast_2d(r.retrieval_codes) for r in results]),
+        )
+        names = [
+            " ".join(filter(None, [_with_article(c.label), d])) for c, d in zip(chosen, details, strict=True)
+        ]
+        return Turn("answer", f"Here are {', '.join(names[:-1])} and {names[-1]}.", res, list(chosen))
 
     def _detail(self, k: int) -> str:
         return self._details[k] if self._details is not None and k < len(self._details) else ""
 
-    def _again(self, pending: QueryResult) -> Turn:
+    def _again(self, pending: QueryResult, why: str = "Sorry, which one? ") -> Turn:
+        """The pending question asked again (never a pick and never a new query), after ``why``."""
         return Turn(
             "question",
-            "Sorry, which one? " + clarification_question(pending.candidates, self._details),
+            why + clarification_question(pending.candidates, self._details),
             pending,
             pending.candidates,
         )
@@ -334,6 +462,24 @@ class Dialogue:
             return False
         content = [w for w in words if w not in _FILLER]
         return not _label_hits(content, candidates)
+
+
+def _indices(numbers: list[int], n: int) -> tuple[list[int], int | None]:
+    """0-based indices of 1-based ``numbers`` (negative from the end) among ``n``, in order and each once;
+    and the first number past them (None when all fit)."""
+    out: list[int] = []
+    for num in numbers:
+        k = num - 1 if num > 0 else n + num
+        if not 0 <= k < n:
+            return out, num
+        if k not in out:
+            out.append(k)
+    return out, None
+
+
+def _on(names: dict[int, str], support: int | None, words: list[str]) -> bool:
+    """Whether the surface ``support`` is the one a reply's surface ``words`` name."""
+    return support is not None and set(words) <= set(names[support].split())
 
 
 def _label_hits(content: list[str], candidates: list[Candidate]) -> list[int]:

@@ -5,8 +5,9 @@ words resolved back onto the candidates.
 Everything is read from the language field itself: an instance's box and Gaussians are those of its
 closed-set query (``LanguageField.query_instance``), a surface is a background track (labels.json kind
 "background": table, shelf, counter, floor), and "on" is the surface with the most Gaussians in a band
-just under the object's box (saaf.query.boxes.support_of). Scenes written with the background as id 0
-have no surface tracks: their questions and replies use the other relations only.
+just under the object's box (saaf.query.boxes.support_of), else the nearest surface below it
+(:func:`support_beneath`: a room's boxes often stop short of the object's bottom). Scenes written with
+the background as id 0 have no surface tracks: their questions and replies use the other relations only.
 """
 
 from __future__ import annotations
@@ -18,7 +19,16 @@ from typing import Any
 
 import numpy as np
 
-from saaf.query.boxes import box_volume, nearest_other, support_of, to_camera
+from saaf.query.boxes import (
+    SUPPORT_ABOVE,
+    SUPPORT_MARGIN,
+    SUPPORT_MIN_POINTS,
+    box_volume,
+    cosine_to,
+    nearest_other,
+    support_of,
+    to_camera,
+)
 
 # Reply words, each a superlative over the remaining candidates: (key along which, pick the max?).
 SUPERLATIVES: dict[str, tuple[str, bool]] = {
@@ -39,6 +49,45 @@ _SELF = {"me", "you", "us", "camera", "robot"}
 SPATIAL_FILLER = {"on", "of", "in", "at", "to", "from", "most", "side", "one", "ones", "the", "a", "an"}
 # A neighbour farther than this (metres, centre to centre) is not "next to" anything.
 NEXT_TO_MAX = 0.4
+# Ordinal words, 1-based ("first" = 1); the question's positions and a reply's numbers both use them.
+ORDINAL_WORDS = (
+    "first second third fourth fifth sixth seventh eighth ninth tenth eleventh twelfth thirteenth "
+    "fourteenth fifteenth sixteenth seventeenth eighteenth nineteenth twentieth"
+).split()
+# A Gaussian below this opacity is no part of a surface (the Locator's own cut).
+_MIN_OPACITY = 0.1
+
+
+def ordinal_word(k: int) -> str:
+    """The ordinal of ``k`` >= 1 in words up to twentieth, then as digits ("21st", "22nd", "111th")."""
+    if 1 <= k <= len(ORDINAL_WORDS):
+        return ORDINAL_WORDS[k - 1]
+    suffix = "th" if 10 <= k % 100 <= 20 else {1: "st", 2: "nd", 3: "rd"}.get(k % 10, "th")
+    return f"{k}{suffix}"
+
+
+def support_beneath(box: np.ndarray, surfaces: dict[int, np.ndarray]) -> int | None:
+    """The surface nearest below a box whose bottom may sit well above the object's (a selection that
+    holds only an object's upper part): of ``surfaces`` {id: Gaussian centres [M, 3]}, the one whose
+    centres within the box's footprint (widened by SUPPORT_MARGIN) and not above its bottom reach highest
+    (their 90th percentile height, so a few strays do not decide); a table under a bottle beats the floor
+    under the table. None when no surface has SUPPORT_MIN_POINTS there."""
+    lo, hi = np.asarray(box[0], np.float64), np.asarray(box[1], np.float64)
+    best, best_top = None, -np.inf
+    for sid, pts in surfaces.items():
+        if len(pts) == 0:
+            continue
+        under = (
+            np.all(pts[:, :2] >= lo[:2] - SUPPORT_MARGIN, axis=1)
+            & np.all(pts[:, :2] <= hi[:2] + SUPPORT_MARGIN, axis=1)
+            & (pts[:, 2] <= lo[2] + SUPPORT_ABOVE)
+        )
+        if int(under.sum()) < SUPPORT_MIN_POINTS:
+            continue
+        top = float(np.percentile(pts[under, 2], 90))
+        if top > best_top:
+            best, best_top = int(sid), top
+    return best
 
 
 @dataclass
@@ -61,6 +110,7 @@ class Places:
         self.field = field
         self._raw: dict[int, tuple[np.ndarray | None, np.ndarray | None, np.ndarray]] = {}
         self._places: dict[int, Place] = {}
+        self._surface_points: dict[int, np.ndarray] = {}
         self._means = np.asarray(field.gaussians["means"].numpy(), np.float64)
 
     def _locate(self, track_id: int) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray]:
@@ -69,6 +119,18 @@ class Places:
             pts = self._means[np.asarray(res.gaussians, np.int64)]
             self._raw[track_id] = (res.box, res.centroid, pts)
         return self._raw[track_id]
+
+    def _surface(self, track_id: int) -> np.ndarray:
+        """Centres [M, 3] of every Gaussian of a surface above the retrieval threshold, all its clusters:
+        a room's floor or a long counter falls apart into pieces, and the instance query keeps only the
+        biggest, so an object on another piece would stand on nothing."""
+        if track_id not in self._surface_points:
+            f = self.field
+            feats = np.asarray(f.features.detach().float().numpy(), np.float32)
+            opac = np.asarray(f.gaussians["opacities"].numpy()).reshape(-1)
+            keep = (cosine_to(feats, f.prototype(track_id)) > f.tau) & (opac > _MIN_OPACITY)
+            self._surface_points[track_id] = self._means[keep]
+        return self._surface_points[track_id]
 
     @property
     def surfaces(self) -> list[int]:
@@ -83,7 +145,10 @@ class Places:
             box, centre, pts = self._locate(track_id)
             support = None
             if box is not None and track_id not in self.field.background_tracks:
-                support = support_of(box, {s: self._locate(s)[2] for s in self.surfaces if s != track_id})
+                surfaces = {s: self._surface(s) for s in self.surfaces if s != track_id}
+                support = support_of(box, surfaces)
+                if support is None:
+                    support = support_beneath(box, surfaces)
             vol = 0.0 if box is None else box_volume(box)
             self._places[track_id] = Place(track_id, box, centre, vol, support, pts)
         return self._places[track_id]
@@ -158,8 +223,7 @@ def _order_words(n: int) -> list[str]:
         return ["on the left", "on the right"]
     if n == 3:
         return ["on the left", "in the middle", "on the right"]
-    ords = ["first", "second", "third", "fourth", "fifth", "sixth", "seventh", "eighth"]
-    return [f"{ords[k] if k < len(ords) else str(k + 1)} from the left" for k in range(n)]
+    return [f"{ordinal_word(k + 1)} from the left" for k in range(n)]
 
 
 def distinguish(places: Places, track_ids: list[int], names: dict[int, str], w2c: np.ndarray) -> list[str]:
@@ -249,8 +313,9 @@ def resolve(
     reference_id: int | None = None,
 ) -> list[int]:
     """Indices into ``track_ids`` that the spatial ``reply`` leaves: those on the named surface, the one
-    nearest the reference object ``reference_id``, then each superlative in turn (a superlative picks one;
-    "middle" the median left to right)."""
+    nearest the reference object ``reference_id``, then each superlative in turn (a superlative keeps the
+    best, all of them where several tie: a reply that tells them apart by nothing picks none; "middle" the
+    median left to right)."""
     keep = list(range(len(track_ids)))
     if reply.surface_words:
         on = [
@@ -276,7 +341,8 @@ def resolve(
             break
         vals = np.array([places.key(track_ids[k], along, w2c) for k in keep])
         vals = np.where(np.isnan(vals), -np.inf if pick_max else np.inf, vals)
-        keep = [keep[int(np.argmax(vals) if pick_max else np.argmin(vals))]]
+        best = np.max(vals) if pick_max else np.min(vals)
+        keep = [keep[i] for i in np.flatnonzero(vals == best)]
     if reply.middle and len(keep) >= 3:
         xs = [places.key(track_ids[k], "x", w2c) for k in keep]
         keep = [keep[int(np.argsort(xs, kind="stable")[len(keep) // 2])]]
