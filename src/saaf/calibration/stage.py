@@ -78,12 +78,19 @@ class CalibrationConfig:
         upstream stage, whose digest counts)."""
         d = asdict(self)
         del d["autoencoder"]
+        # What calibration.json holds changed (the decision's values, the absence cut): a run calibrated
+        # before is recalibrated by its next fit (seconds) instead of refused at load.
+        d["stores"] = CALIBRATION_CONTENTS
         return d
 
     @property
     def out_name(self) -> str:
         """The stage folder: ``calibration`` for ``autoencoder``, ``calibration_<suffix>`` for the rest."""
         return calibration_stage(self.autoencoder)
+
+
+# Bumped when calibration.json gains or changes a value the query side reads.
+CALIBRATION_CONTENTS = 2
 
 
 def unit_codes(variant: str) -> bool:
