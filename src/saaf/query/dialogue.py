@@ -115,8 +115,9 @@ def positions(text: str) -> Positions:
                 k += 1
         if n is not None and n not in out:
             out.append(n)
-        if w == "from" and nxt in ("left", "right"):
-            side = nxt
+        side_word = words[k + 2] if nxt == "the" and k + 2 < len(words) else nxt
+        if w == "from" and side_word in ("left", "right"):  # "from the left", "from left"
+            side = side_word
         k += 1
     return Positions(out, side)
 
