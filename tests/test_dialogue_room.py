@@ -284,6 +284,16 @@ def test_reply_that_tells_nothing_apart_asks_again(field, reply):
     assert d.pending is pending and [c.track_id for c in turn.candidates] == ids
 
 
+def test_size_reply_among_look_alikes_of_one_size_asks_about_those(field):
+    """Two red mugs of one size on the table: "the biggest" of them is no choice, it asks again."""
+    d, _ = _ask(field)
+    turn = d.say("the biggest red one on the table")
+    assert turn.kind == "question" and sorted(c.track_id for c in turn.candidates) == [1, 4], turn.text
+    # Asked again about those two, each named by its nearest other object.
+    assert turn.text.startswith("Which of these? I see a red mug next to the blue mug and a red mug next to")
+    assert d.say("the one by the green mug").result.track_id == 4
+
+
 @pytest.mark.parametrize(
     "reply,expected",
     [

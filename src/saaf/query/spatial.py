@@ -49,6 +49,10 @@ _SELF = {"me", "you", "us", "camera", "robot"}
 SPATIAL_FILLER = {"on", "of", "in", "at", "to", "from", "most", "side", "one", "ones", "the", "a", "an"}
 # A neighbour farther than this (metres, centre to centre) is not "next to" anything.
 NEXT_TO_MAX = 0.4
+# Volumes within this ratio of the biggest (smallest) tie for "the biggest" ("the smallest"): look-alikes of
+# one make (three soda cans) differ in their fitted boxes by noise, and picking among them by it would
+# answer with a coin toss; the reply is asked again about those instead.
+SIZE_TIE = 1.25
 # Ordinal words, 1-based ("first" = 1); the question's positions and a reply's numbers both use them.
 ORDINAL_WORDS = (
     "first second third fourth fifth sixth seventh eighth ninth tenth eleventh twelfth thirteenth "
@@ -314,8 +318,8 @@ def resolve(
 ) -> list[int]:
     """Indices into ``track_ids`` that the spatial ``reply`` leaves: those on the named surface, the one
     nearest the reference object ``reference_id``, then each superlative in turn (a superlative keeps the
-    best, all of them where several tie: a reply that tells them apart by nothing picks none; "middle" the
-    median left to right)."""
+    best, all of them where several tie, for size within SIZE_TIE: a reply that tells them apart by nothing
+    picks none; "middle" the median left to right)."""
     keep = list(range(len(track_ids)))
     if reply.surface_words:
         on = [
@@ -342,7 +346,10 @@ def resolve(
         vals = np.array([places.key(track_ids[k], along, w2c) for k in keep])
         vals = np.where(np.isnan(vals), -np.inf if pick_max else np.inf, vals)
         best = np.max(vals) if pick_max else np.min(vals)
-        keep = [keep[i] for i in np.flatnonzero(vals == best)]
+        near = vals == best
+        if along == "volume" and np.isfinite(best) and best > 0:
+            near = vals >= best / SIZE_TIE if pick_max else vals <= best * SIZE_TIE
+        keep = [keep[i] for i in np.flatnonzero(near)]
     if reply.middle and len(keep) >= 3:
         xs = [places.key(track_ids[k], "x", w2c) for k in keep]
         keep = [keep[int(np.argsort(xs, kind="stable")[len(keep) // 2])]]
