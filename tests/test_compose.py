@@ -200,3 +200,42 @@ def test_query_config_chooses_the_llm_parser(model, monkeypatch):
     lf = model.field.with_config(replace(model.field.config, parser="llm"))
     assert isinstance(QueryModel(lf).parser, LlmParser)
     assert QueryModel(model.field).parser is not None and not isinstance(model.parser, LlmParser)
+
+
+def test_lexical_witness_relates_query_nouns_to_the_labels_in_wordnet():
+    from saaf.calibration.absence import LexicalWitness
+
+    w = LexicalWitness(
+        [("a shiny red apple", "specific"), ("apple", "category"), ("fruit", "supercategory"),
+         ("round fruit", "attribute"), ("rubber duck", "specific"), ("toy", "supercategory"),
+         ("blue ceramic coffee mug", "specific"), ("container", "attribute")]
+    )  # fmt: skip
+    # Equal, more general ("fruit", "container", "toy"), more specific than a kind ("granny smith").
+    for text in ("the crimson apple", "fruit", "a container", "the little toy for the bath", "granny smith"):
+        assert w.related(text) is True, text
+    # Close relatives of what is there: a banana is a fruit and a teddy bear a toy, but neither a kind here;
+    # a compound is read whole (the "wine" of a wine bottle is no colour of the labels).
+    for text in ("a banana", "a pineapple", "a teddy bear", "a wine bottle", "a toothbrush"):
+        assert w.related(text) is False, text
+    # A generic head or a word WordNet lacks is no evidence.
+    for text in ("something to drink from", "the one on the left", "a zorblax"):
+        assert w.related(text) is None, text
+    assert LexicalWitness([]).related("a banana") is None
+
+
+def test_absent_on_lexical_evidence_only_under_its_cut(tmp_path):
+    from test_spatial import _field
+
+    field = _field(tmp_path)
+    # The text cut pinned below every score: only the lexical witness can make a phrase absent.
+    lexical = QueryModel(field, absence=float("-inf"), lexical_absence=1.0)
+    assert lexical.answer("a teddy bear").kind == "absent"
+    assert lexical.answer("how many teddy bears are there").count == 0
+    for text in ("the lemon", "a fruit", "the mug next to the lemon", "something to drink from"):
+        assert lexical.answer(text, view=0).kind != "absent", text
+    assert (
+        QueryModel(field, absence=float("-inf"), lexical_absence=-1.0).answer("a teddy bear").kind != "absent"
+    )
+    # Calibrated: the lexical cut is never below the text cut.
+    calibrated = QueryModel(field)
+    assert calibrated.lexical_absence >= calibrated.absence

@@ -15,11 +15,25 @@ lands above most paraphrases: on a suite scene 8 of 12 held-out paraphrases fell
 The cut maximises balanced accuracy between the two (saaf.autoencoder.calibrate.calibrate_threshold); a
 query whose best bank score is at most the cut is absent. Supercategory-level texts ("fruit",
 "kitchenware") are no samples: they name a class that other kinds of thing in the scene share.
+
+Text similarity alone cannot tell a thing from its close relative ("a teddy bear" scores 0.62 against a
+rubber duck's labels, "the little toy for the bath" 0.59), so a second, lexical witness
+(:class:`LexicalWitness`) reads the head noun of a query against the head nouns of the scene's labels in
+WordNet: a head with a WordNet sense that is none of theirs, no hypernym of theirs ("fruit", "container"
+for a mug) and no hyponym of a thing's own kind ("granny smith" for an apple; a banana is a hyponym of
+"fruit", a label of the apples' class, and does not count) relates to nothing in the scene. Such a head is
+absent unless its bank score clears a second, higher cut (``lexical_threshold``): the same balanced-accuracy
+cut between the absent samples and *near-copy* present samples (only the text itself left out, so that a
+present wording keeps its near-copies: "red apple" against "a red apple"), i.e. a head the witness cannot
+place is answered only when the bank holds close to its very wording. Generic heads ("something",
+"thing", "object", "one") and words WordNet does not know are no evidence either way.
 """
 
 from __future__ import annotations
 
 import re
+from collections.abc import Iterable
+from functools import lru_cache
 from typing import Any
 
 import numpy as np
@@ -36,16 +50,106 @@ def content_words(text: str) -> frozenset[str]:
     return frozenset(re.findall(r"[a-z0-9]+", str(text).lower())) - _FILLER
 
 
+# Words that name no kind of thing: never lexical evidence.
+_GENERIC = frozenset(
+    "one ones thing things object objects item items stuff something anything everything part".split()
+)
+# Label levels that name an instance's own kind: a query noun more specific than one of these is that kind.
+_KIND_LEVELS = frozenset(("specific", "category"))
+
+
+def nouns(text: str) -> tuple[list[str], list[str]] | None:
+    """(units, words): the nouns of ``text`` as WordNet lemmas, a known compound of two neighbouring
+    words as one unit ("teddy_bear", "remote", "drink" for "drinks") and every single word WordNet knows
+    as a noun; fillers and generic words left out. None when the phrase's head is generic ("something you
+    can eat", "the one on the left"): its other nouns say what it does, not what it is."""
+    words = [w for w in re.findall(r"[a-z0-9]+", str(text).lower()) if w not in ("a", "an", "the")]
+    if words and words[0] in _GENERIC:
+        return None
+    words = [w for w in words if w not in _FILLER | _GENERIC]
+    units, j = [], 0
+    while j < len(words):
+        if j + 1 < len(words) and _synsets(f"{words[j]}_{words[j + 1]}"):
+            units.append(f"{words[j]}_{words[j + 1]}")
+            j += 2
+            continue
+        if _synsets(words[j]):
+            units.append(words[j])
+        j += 1
+    return units, [w for w in words if _synsets(w)]
+
+
+@lru_cache(maxsize=8192)
+def _synsets(lemma: str) -> frozenset[Any]:
+    """The noun senses of ``lemma``, of its singular when it is a plural WordNet knows."""
+    from saaf.labels.wordnet import wordnet
+
+    wn = wordnet()
+    base = wn.morphy(lemma, "n")
+    return frozenset(wn.synsets(base or lemma, "n"))
+
+
+@lru_cache(maxsize=8192)
+def _ancestors(lemma: str) -> frozenset[Any]:
+    return frozenset(h for s in _synsets(lemma) for h in s.closure(lambda x: x.hypernyms()))
+
+
+class LexicalWitness:
+    """Whether a query's nouns relate in WordNet to the nouns of a scene's labels (see the module
+    docstring); ``labels``: (text, level) pairs, the labeller's, whatever names it uses."""
+
+    @classmethod
+    def of_labels(
+        cls, labels: dict[int, list[dict[str, str]]], background: Iterable[int] = ()
+    ) -> LexicalWitness:
+        """The witness of labels.json's labels {track id: [{text, level}]}; a background surface's labels
+        ("surface", "backdrop") name its kind, whatever their level, so "the tabletop" relates to them."""
+        bg = {int(t) for t in background}
+        return cls(
+            (lab["text"], "category" if int(t) in bg else lab.get("level"))
+            for t, labs in labels.items()
+            for lab in labs
+            if lab.get("text")
+        )
+
+    def __init__(self, labels: Iterable[tuple[str, str | None]]) -> None:
+        self.any: set[Any] = set()
+        self.kinds: set[Any] = set()
+        self.above: set[Any] = set()  # every hypernym of a label noun: a query noun among them is general
+        for text, level in labels:
+            found = nouns(text)
+            for noun in set(found[0] + found[1]) if found else ():
+                self.any |= _synsets(noun)
+                self.above |= _ancestors(noun)
+                if level in _KIND_LEVELS:
+                    self.kinds |= _synsets(noun)
+
+    def related(self, text: str) -> bool | None:
+        """True when a word of ``text`` is a label noun, or a unit of it (a compound taken whole: the
+        "wine" of "wine bottle" is no colour) a hypernym of one or a hyponym of a kind; False when
+        ``text`` has nouns and none is any of these; None when there is no evidence (no noun WordNet
+        knows, a generic head, no labels)."""
+        found = nouns(text)
+        if not found or not found[0] or not self.any:
+            return None
+        units, words = found
+        if any(_synsets(w) & self.any for w in words):
+            return True
+        return any(_synsets(n) & (self.any | self.above) or _ancestors(n) & self.kinds for n in units)
+
+
 def absence_samples(
     feats: np.ndarray,
     texts: np.ndarray,
     owner: np.ndarray,
     levels: dict[str, str] | None = None,
+    lexical: bool = False,
 ) -> tuple[np.ndarray, np.ndarray]:
     """(scores [S], present [S] bool) over the bank's rows (``feats`` [B, D] L2-normalised, ``texts`` [B],
     ``owner`` [B] instance index per row); ``levels`` maps a text to its label level, so that
     supercategory texts are left out and category texts define look-alikes (None: every text is a sample
-    and look-alikes are the instances sharing the text)."""
+    and look-alikes are the instances sharing the text). ``lexical``: only the samples whose text the
+    :class:`LexicalWitness` of the labels left in relates to nothing (the lexical cut's samples)."""
     feats = np.asarray(feats, np.float32)
     texts = np.asarray(texts).astype(str)
     owner = np.asarray(owner, np.int64)
@@ -74,9 +178,15 @@ def absence_samples(
             for c in category_of.get(k, ()):
                 alike |= owners[c]
         rest = unseen & ~np.isin(owner, sorted(alike))
-        if unseen.any() and rest.any():
-            scores += [float(row[unseen].max()), float(row[rest].max())]
-            present += [True, False]
+        if not (unseen.any() and rest.any()):
+            continue
+        for keep, is_present in ((unseen, True), (rest, False)):
+            if lexical:
+                witness = LexicalWitness((texts[j], levels.get(texts[j])) for j in np.flatnonzero(keep))
+                if witness.related(t) is not False:
+                    continue
+            scores.append(float(row[keep].max()))
+            present.append(is_present)
     return np.asarray(scores, np.float64), np.asarray(present, bool)
 
 
@@ -87,13 +197,21 @@ def calibrate_absence(
     levels: dict[str, str] | None = None,
 ) -> dict[str, Any] | None:
     """The absence cut on the bank's best score, with its balanced accuracy and AUROC on the samples of
-    :func:`absence_samples`; None when either kind of sample is missing (one kind of thing in the scene)."""
+    :func:`absence_samples`, and the higher cut for a head the lexical witness relates to nothing
+    (``lexical_threshold``, on the near-copy samples); None when either kind of sample is missing (one
+    kind of thing in the scene)."""
     scores, present = absence_samples(feats, texts, owner, levels)
     if present.all() or not present.any():
         return None
     thr = calibrate_threshold(scores, present)
+    lex, lex_present = absence_samples(feats, texts, owner, levels, lexical=True)
+    both = lex_present.any() and not lex_present.all()
+    lexical = calibrate_threshold(lex, lex_present).threshold if both else thr.threshold
     return {
         "threshold": thr.threshold,
+        "lexical_threshold": max(thr.threshold, lexical),
+        "n_lexical_present": int(lex_present.sum()),
+        "n_lexical_absent": int((~lex_present).sum()),
         "criterion": thr.criterion,
         "balanced_accuracy": thr.value,
         "auroc": thr.auroc,

@@ -193,7 +193,9 @@ class QueryModel:
     saaf.query.parse.LlmParser).
     ``absence``: the absence cut on the label bank's best score; None reads the run's calibration
     (calibration.json "absence") and, for a field without one, calibrates it on the field's own label
-    bank (saaf.calibration.absence). ``nearest``: how many seen things an absent answer names.
+    bank (saaf.calibration.absence). A phrase whose nouns the lexical witness relates to no label noun
+    is absent under the higher ``lexical_threshold`` of the same calibration (``lexical_absence`` pins
+    it). ``nearest``: how many seen things an absent answer names.
     """
 
     def __init__(
@@ -202,6 +204,7 @@ class QueryModel:
         parser: Callable[[str], Parse] | None = None,
         absence: float | None = None,
         nearest: int = 3,
+        lexical_absence: float | None = None,
     ) -> None:
         self.field = field
         if parser is None and getattr(getattr(field, "config", None), "parser", "grammar") == "llm":
@@ -210,22 +213,43 @@ class QueryModel:
             parser = LlmParser()
         self.parser = parser or parse
         self._absence = absence
+        self._lexical = lexical_absence
+        self._witness = None
         self.nearest = nearest
         self._places = None
 
     @property
     def absence(self) -> float:
         """The absence cut (see the class docstring); -inf when it cannot be calibrated (nothing absent)."""
-        if self._absence is None:
+        return self._cuts()[0]
+
+    @property
+    def lexical_absence(self) -> float:
+        """The cut for a phrase the lexical witness relates to nothing in the scene (class docstring)."""
+        return self._cuts()[1]
+
+    def _cuts(self) -> tuple[float, float]:
+        if self._absence is None or self._lexical is None:
             stored = (getattr(self.field.space, "calibration", None) or {}).get("absence")
-            if stored is not None:
-                self._absence = float(stored["threshold"])
-            else:
+            if stored is None or "lexical_threshold" not in stored:
                 from saaf.calibration.absence import bank_absence
 
-                cal = bank_absence(self.field.label_bank, self.field.labels)
-                self._absence = float("-inf") if cal is None else float(cal["threshold"])
-        return self._absence
+                stored = bank_absence(self.field.label_bank, self.field.labels)
+            cut = float("-inf") if stored is None else float(stored["threshold"])
+            self._absence = cut if self._absence is None else self._absence
+            if self._lexical is None:
+                lexical = cut if stored is None else float(stored["lexical_threshold"])
+                self._lexical = max(self._absence, lexical)
+        return self._absence, self._lexical
+
+    @property
+    def witness(self) -> Any:
+        """saaf.calibration.absence.LexicalWitness of the field's labels."""
+        if self._witness is None:
+            from saaf.calibration.absence import LexicalWitness
+
+            self._witness = LexicalWitness.of_labels(self.field.labels, self.field.background_tracks)
+        return self._witness
 
     @property
     def places(self) -> Any:
@@ -253,10 +277,13 @@ class QueryModel:
             ids = [int(bank.track_ids[j]) for j in bank.tied_surfaces(scores, k)]
         else:
             ids = [] if res.track_id is None else [int(res.track_id)]
-        # A phrase the bank answers best with a background surface is never absent: a scene has its
-        # surfaces, and their labels are few and plain ("the ground underfoot" vs "a grey tiled floor").
+        # A phrase the bank answers best with a background surface is absent only on lexical evidence: a
+        # scene has its surfaces, and their labels are few and plain ("the ground underfoot" vs "a grey
+        # tiled floor"); a phrase whose nouns relate to no label noun is absent under the higher cut.
         top = int(bank.track_ids[int(np.argmax(scores))]) if len(scores) else None
-        return _Phrase(text, res, scores, best, ids, best <= self.absence and top not in bg)
+        absent = best <= self.absence and top not in bg
+        absent = absent or (best <= self.lexical_absence and self.witness.related(text) is False)
+        return _Phrase(text, res, scores, best, ids, absent)
 
     def _nearest_seen(self, ph: _Phrase) -> list[Candidate]:
         lf = self.field
