@@ -22,7 +22,7 @@ from saaf.query import Dialogue
 from saaf.query.config import QueryConfig
 from saaf.query.dialogue import positions
 from saaf.query.field import LanguageField
-from saaf.query.spatial import ordinal_word
+from saaf.query.spatial import ordinal_word, parse_reply
 from saaf.scene import Camera, Frame, Scene
 from saaf.scene.camera import look_at_gl
 from test_query_fakes import gap_scorer, splats_at
@@ -310,3 +310,14 @@ def test_size_and_surface_replies_resolve_in_3d(field, reply, expected):
     d, _ = _ask(field)
     turn = d.say(reply)
     assert turn.kind == "answer" and turn.result.track_id == expected, turn.text
+
+
+def test_a_surface_is_named_by_its_head_noun():
+    """A surface's other words count only beside its noun: "light" alone is not the light wooden table."""
+    names = ["light wooden table", "kitchen counter"]
+    assert parse_reply("the light one", names, set()).surface_words == []
+    assert parse_reply("the light one", names, set()).rest == ["light"]
+    assert parse_reply("the one on the light wooden table", names, set()).surface_words == [
+        "light", "wooden", "table",
+    ]  # fmt: skip
+    assert parse_reply("on the kitchen counter", names, set()).surface_words == ["kitchen", "counter"]

@@ -281,8 +281,8 @@ class SpatialReply:
 
 
 def parse_reply(text: str, surface_names: list[str], filler: set[str]) -> SpatialReply:
-    """Split a reply into its spatial words and the rest (``surface_names``: the labels of the surfaces the
-    candidates stand on; ``filler``: words that carry no choice)."""
+    """Split a reply into its spatial words and the rest (``surface_names``: the names of the surfaces a
+    reply may name; ``filler``: words that carry no choice)."""
     low = " ".join(re.findall(r"[a-z0-9]+", text.lower()))
     reference = None
     nearest_self = False
@@ -294,7 +294,10 @@ def parse_reply(text: str, surface_names: list[str], filler: set[str]) -> Spatia
             nearest_self = True
         elif ref_words:
             reference = " ".join(ref_words)
-    surf_words = {w for n in surface_names for w in n.split()}
+    # A surface is named by its head noun ("counter"); its other words ("kitchen", "light wooden") count
+    # only beside that noun, so "the light one" is a colour, not the light wooden table.
+    said = set(low.split())
+    surf_words = {w for n in surface_names if n.split() and n.split()[-1] in said for w in n.split()}
     sup, middle, surfaces, rest = [], False, [], []
     for w in low.split():
         if w in SUPERLATIVES:
