@@ -251,9 +251,9 @@ def test_scene_without_depth_asks_for_the_splat(tmp_path):
 
 def test_empty_frames_are_reported(toy_scene, capsys):
     from saaf.tracks.base import FrameData
-    from saaf.tracks.offline import OfflinePropagator, OfflineSegmenter
     from saaf.tracks.config import TracksConfig
     from saaf.tracks.loop import track_frames
+    from saaf.tracks.offline import OfflinePropagator, OfflineSegmenter
 
     seg = OfflineSegmenter()
     assert (
@@ -278,8 +278,8 @@ def test_empty_frames_are_reported(toy_scene, capsys):
 def test_builtin_scene_check(small_scene):
     """The issue's check on the built-in synthetic scene; background surfaces marked, none on an object."""
     from saaf.scene.load import load_scene
-    from saaf.tracks.metrics import surface_metrics
     from saaf.tracks.config import TracksConfig
+    from saaf.tracks.metrics import surface_metrics
     from saaf.tracks.stage import track_scene
 
     scene = load_scene(small_scene)
@@ -434,8 +434,8 @@ def bg0_scene(tmp_path_factory) -> Scene:
 def test_background_as_zero_gives_surfaces_no_object_track_and_a_small_object_its_own(bg0_scene, tmp_path):
     from saaf.io import read_json, write_json
     from saaf.tracks.config import TracksConfig
-    from saaf.tracks.trackset import TrackSet
     from saaf.tracks.stage import track_scene
+    from saaf.tracks.trackset import TrackSet
 
     gt0 = bg0_scene.load_instance(6)
     frac = [(bg0_scene.load_instance(f) == SMALL_ID).mean() for f in range(12)]
@@ -549,11 +549,67 @@ def test_what_holds_a_surface_up_is_background_what_stands_beside_or_on_it_is_no
     leg = column(0.42, 0.42, 0.0, 0.71)
     beside = column(0.8, 0.0, 0.0, 0.3)  # on the floor, outside the table's extent
     on_top = column(0.0, 0.0, 0.76, 0.85)
-    assert _under_a_surface(leg, tol, surfaces, {1: top}, centres, 0.8)
-    assert not _under_a_surface(beside, tol, surfaces, {1: top}, centres, 0.8)
-    assert not _under_a_surface(on_top, tol, surfaces, {1: top}, centres, 0.8)
+    up = np.array([0.0, 0.0, 1.0])
+
+    def under(points, pts=None, cams=centres, planes=surfaces, cam_up=up):
+        pts = {1: top} if pts is None else pts
+        return _under_a_surface(
+            points, tol, planes, pts, {1: cams}, 0.8, {1: np.full(len(pts[1]), 0.01)}, cam_up
+        )
+
+    assert under(leg)
+    assert not under(beside)
+    assert not under(on_top)
     # Seen from below (cameras under the plane) the same leg is in front of the surface: not marked.
-    assert not _under_a_surface(leg, tol, surfaces, {1: top}, centres * [1, 1, -1], 0.8)
+    assert not under(leg, cams=centres * [1, 1, -1])
+    # The table's track also took in floor pixels out to x = 1: only its own points on its plane count,
+    # so what stands on the floor beside the table is still not beneath it.
+    floor = np.c_[rng.uniform(-0.5, 1.0, (500, 2)), np.zeros(500)]
+    assert not under(beside, pts={1: np.r_[top, floor]})
+    # A vertical surface (a counter's front face, seen head-on) has nothing beneath it: what is behind
+    # it stands on the counter's top.
+    face = np.c_[np.full(2000, 0.5), rng.uniform(-0.5, 0.5, 2000), rng.uniform(0.0, 0.9, 2000)]
+    behind = column(0.3, 0.0, 0.2, 0.6)
+    cams = np.array([[2.0, 0.3 * np.sin(a), 1.2] for a in np.linspace(-1, 1, 12)])
+    vertical = {1: [(np.array([1.0, 0.0, 0.0]), -0.5)]}
+    assert not under(behind, pts={1: face}, cams=cams, planes=vertical)
+    assert under(behind, pts={1: face}, cams=cams, planes=vertical, cam_up=None)  # without an up: as before
+
+
+def _crease_frame(h: int = 48, w: int = 40, shift: float = 0.0):
+    """Depth of a box's front face (z = 1 above row 24) standing on a floor that comes towards the
+    camera below it: a concave crease with continuous depth; ``shift`` moves the face's right half back
+    by that fraction of the depth (a second box beside it). One colour everywhere."""
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+    z = np.where(v < 24, 1.0 + shift * (u >= w // 2), 1.0 - 0.03 * (v - 24))
+    K = Camera.intrinsics(60.0, 60.0, w / 2, h / 2)
+    cam = Camera(K=K, w2c=np.eye(4), width=w, height=h)
+    image = np.full((h, w, 3), 0.5, np.float32)
+    return image, z.astype(np.float32), cam, v
+
+
+def test_an_object_on_a_surface_of_its_colour_is_cut_at_the_crease():
+    """A can on a board of its own colour meets it with continuous depth: only the concave crease tells
+    them apart, and the normals right next to it straddle it: with ``fold_px`` 1 the crease cuts, with
+    0 (the edge's own normals) the two stay one region."""
+    from saaf.tracks.offline import OfflineSegmenter, OfflineSegmenterConfig
+
+    image, z, cam, v = _crease_frame()
+    no_planes = {"plane_min_frac": 1.0, "min_area": 0.01}
+    props = OfflineSegmenter(OfflineSegmenterConfig(**no_planes, fold_px=1)).propose(image, z, cam)
+    face = [m for m in props if (m & (v < 22)).sum() > 0.8 * m.sum()]
+    assert len(face) == 1 and not np.any(face[0] & (v > 26))
+    old = OfflineSegmenter(OfflineSegmenterConfig(**no_planes, fold_px=0)).propose(image, z, cam)
+    assert len(old) < len(props)
+
+
+def test_two_touching_boxes_of_one_colour_at_different_depths_stay_two():
+    from saaf.tracks.offline import OfflineSegmenter, OfflineSegmenterConfig
+
+    image, z, cam, v = _crease_frame(shift=0.05)
+    props = OfflineSegmenter(OfflineSegmenterConfig(plane_min_frac=1.0, min_area=0.01)).propose(image, z, cam)
+    faces = [m for m in props if (m & (v < 22)).sum() > 0.8 * m.sum()]
+    assert len(faces) == 2
 
 
 def test_background_pixels_regroup_into_one_track_per_plane(toy_scene):

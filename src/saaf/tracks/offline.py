@@ -39,6 +39,11 @@ class OfflineSegmenterConfig:
         ransac_iters: RANSAC hypotheses per plane.
         concave_fold: ``1 - cos`` of the angle between neighbours' normals at a concave crease that cuts
             (0.3: about 45 degrees), weighted with the depth and colour terms.
+        fold_px: the normals compared at an edge are taken this many pixels either side of it (0: the
+            edge's own pixels, whose normals straddle the crease). 1 cut the room's objects from the
+            shelf boards they stand on (proposals merging two objects, 12 frames of the 30-object room:
+            5 -> 0) but also cut ducks at the neck and mugs at the handle on table tops (4 objects
+            split over 3 table-top scenes), so it stays 0 by default.
         bridge_px: regions joined by a neck thinner than about twice this many pixels are split there.
         smooth_px: radius of the median filter applied to depth first (0: none).
         seed: RANSAC seed (proposals are deterministic).
@@ -53,6 +58,7 @@ class OfflineSegmenterConfig:
     min_area: float = 0.001
     ransac_iters: int = 200
     concave_fold: float = 0.3
+    fold_px: int = 0
     bridge_px: int = 2
     smooth_px: int = 0
     seed: int = 0
@@ -206,15 +212,20 @@ class OfflineSegmenter(Segmenter):
         h, w = depth.shape
         ids = np.arange(h * w).reshape(h, w)
         rows, cols = [], []
-        for sl_a, sl_b in (
-            ((slice(None), slice(0, -1)), (slice(None), slice(1, None))),
-            ((slice(0, -1), slice(None)), (slice(1, None), slice(None))),
+        g = cfg.fold_px
+        for axis, sl_a, sl_b in (
+            (1, (slice(None), slice(0, -1)), (slice(None), slice(1, None))),
+            (0, (slice(0, -1), slice(None)), (slice(1, None), slice(None))),
         ):
             za, zb = depth[sl_a], depth[sl_b]
             dz = np.abs(za - zb) / np.maximum(np.minimum(za, zb), 1e-6)
             dc = np.linalg.norm(image[sl_a] - image[sl_b], axis=-1)
-            na, nb = normals[sl_a], normals[sl_b]
-            concave = np.sum((nb - na) * (points[sl_b] - points[sl_a]), -1) < 0
+            # Normals and points a few pixels either side of the edge: the normals next to it come from
+            # differences straddling the crease and are blends of both sides (at a can's base on a board
+            # they differed by under a degree, and the can stayed joined to the shelf).
+            na, nb = _shifted(normals, sl_a, axis, -g), _shifted(normals, sl_b, axis, g)
+            pa, pb = _shifted(points, sl_a, axis, -g), _shifted(points, sl_b, axis, g)
+            concave = np.sum((nb - na) * (pb - pa), -1) < 0
             fold = np.where(concave, 1.0 - np.sum(na * nb, -1), 0.0)
             score = dz / cfg.depth_jump + dc / cfg.color_jump + fold / cfg.concave_fold
             keep = rest[sl_a] & rest[sl_b] & (score < 1.0)
@@ -253,6 +264,15 @@ class OfflineSegmenter(Segmenter):
         nearest = ndimage.distance_transform_edt(seeds == 0, return_distances=False, return_indices=True)
         owner = seeds[nearest[0], nearest[1]]
         return [region & (owner == k) for k in big]
+
+
+def _shifted(a: np.ndarray, sl: tuple[slice, slice], axis: int, by: int) -> np.ndarray:
+    """``a[sl]`` with every pixel taken ``by`` pixels further along ``axis`` (clamped at the border)."""
+    if by == 0:
+        return a[sl]
+    n = a.shape[axis]
+    idx = np.clip(np.arange(n) + by, 0, n - 1)
+    return np.take(a, idx, axis=axis)[sl]
 
 
 def _merge_enclosed(

@@ -6,6 +6,7 @@ in the frames they are missing from (``reclaim_hidden``)."""
 from __future__ import annotations
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from saaf.tracks.base import FrameData
 from saaf.tracks.config import TracksConfig
@@ -35,30 +36,45 @@ def _under_a_surface(
     tol: np.ndarray,
     surfaces: dict[int, list[tuple[np.ndarray, float]]],
     surface_points: dict[int, np.ndarray],
-    centres: np.ndarray,
+    centres: dict[int, np.ndarray],
     frac: float,
+    surface_tol: dict[int, np.ndarray],
+    up: np.ndarray | None,
 ) -> int | None:
     """The surface (its track id) ``frac`` of [N, 3] points lie beneath: on the far side of its plane
     from the cameras and inside its extent (a table's legs, under its top); None when there is none. No
     camera can see an object standing on that surface there, and what holds a surface up is part of the
-    background."""
+    background. ``centres``: per surface, the centres of the cameras that see it; ``surface_tol``: each
+    surface point's flatness tolerance; ``up``: the cameras' mean up
+    direction (None: not known)."""
     for s, planes in surfaces.items():
         for n, d in planes:
-            side = np.sign(np.median(centres @ n + d))
-            if side == 0:
+            # The side of the cameras that see this surface: in a room most cameras are below a table
+            # top (those looking at the floor and the shelf), and taking all of them put everything
+            # standing on the table "beneath" it (the 30-object room, seed 0: 8 objects lost).
+            side = np.sign(np.median(centres[s] @ n + d))
+            # Only a surface the cameras look down on (its normal along the cameras' up): beyond a
+            # counter's front face, seen head-on, stand the objects on its top (the 30-object room).
+            if side == 0 or (up is not None and abs(float(n @ up)) < np.cos(np.deg2rad(30.0))):
                 continue
             below = side * (points @ n + d) < -tol
             if below.mean() < frac:
                 continue
-            # The surface's extent in its plane: the 1st-99th percentile box of its points along two
-            # axes, grown by 5 % a side so that its own rim (a table top's edge face) is inside.
+            # The surface's extent in its plane: its own points on that plane (not what its track took
+            # in elsewhere: a table's track reaching the floor had floor objects "beneath" it), each
+            # point beneath one of them within 5 % of the extent's size, so that the rim is inside.
             u = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
             u /= np.linalg.norm(u)
             axes = np.stack([u, np.cross(n, u)], 1)  # [3, 2]
-            lo, hi = np.percentile(surface_points[s] @ axes, [1, 99], axis=0)
-            lo, hi = lo - 0.05 * (hi - lo), hi + 0.05 * (hi - lo)
-            q = points @ axes
-            inside = np.all((q >= lo) & (q <= hi), 1)
+            sp = surface_points[s]
+            on = sp[np.abs(sp @ n + d) < surface_tol[s]]
+            if len(on) < 10:
+                continue
+            q_s = on @ axes
+            lo, hi = np.percentile(q_s, [1, 99], axis=0)
+            radius = 0.05 * float(np.linalg.norm(hi - lo))
+            dist, _ = cKDTree(q_s).query(points @ axes, distance_upper_bound=max(radius, 1e-9))
+            inside = np.isfinite(dist)
             if np.mean(below & inside) >= frac:
                 return s
     return None
@@ -96,7 +112,13 @@ def mark_background(
             surfaces[t] = planes
     kinds = {t: "background" for t in surfaces}
     under: dict[int, int] = {}  # background track -> the surface it lies beneath
-    centres = np.array([frames.camera(f).center for f in maps])
+    centres = {s: np.array([frames.camera(f).center for f in areas[s]]) for s in surfaces}
+    surface_tol = {s: FLAT_TOL * zs[s] for s in surfaces}
+    # OpenCV axes: a camera's up is minus its y axis; the cameras' mean up is the scene's up when they
+    # are held upright (a capture walked through a room), and says nothing when they point every way.
+    ups = np.array([-frames.camera(f).c2w[:3, 1] for f in maps])
+    mean_up = ups.mean(0)
+    up = mean_up / np.linalg.norm(mean_up) if np.linalg.norm(mean_up) > 0.5 else None
     target: dict[int, int] = {}
     for t in areas:
         if t in surfaces or t not in pts or not surfaces:
@@ -108,7 +130,11 @@ def mark_background(
             target[t] = s_best  # a piece of that surface tracked apart (a strip of floor between objects)
         elif np.mean(np.any(np.stack(list(on.values())), 0)) >= cfg.surface_planar:
             kinds[t] = "background"  # on several surfaces at once: a room corner, a table edge on the floor
-        elif (below := _under_a_surface(pts[t], tol, surfaces, pts, centres, cfg.surface_planar)) is not None:
+        elif (
+            below := _under_a_surface(
+                pts[t], tol, surfaces, pts, centres, cfg.surface_planar, surface_tol, up
+            )
+        ) is not None:
             kinds[t] = "background"  # beneath a surface the cameras look down on: the table's legs
             under[t] = below
     planes_found = 0
