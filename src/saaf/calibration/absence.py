@@ -18,15 +18,15 @@ query whose best bank score is at most the cut is absent. Supercategory-level te
 
 Text similarity alone cannot tell a thing from its close relative ("a teddy bear" scores 0.62 against a
 rubber duck's labels, "the little toy for the bath" 0.59), so a second, lexical witness
-(:class:`LexicalWitness`) reads the head noun of a query against the head nouns of the scene's labels in
-WordNet: a head with a WordNet sense that is none of theirs, no hypernym of theirs ("fruit", "container"
-for a mug) and no hyponym of a thing's own kind ("granny smith" for an apple; a banana is a hyponym of
-"fruit", a label of the apples' class, and does not count) relates to nothing in the scene. Such a head is
-absent unless its bank score clears a second, higher cut (``lexical_threshold``): the same balanced-accuracy
-cut between the absent samples and *near-copy* present samples (only the text itself left out, so that a
-present wording keeps its near-copies: "red apple" against "a red apple"), i.e. a head the witness cannot
-place is answered only when the bank holds close to its very wording. Generic heads ("something",
-"thing", "object", "one") and words WordNet does not know are no evidence either way.
+(:class:`LexicalWitness`) reads the nouns of a query against the nouns of the scene's labels in WordNet:
+a query none of whose words is a label noun, none of whose nouns is a hypernym of one ("fruit",
+"container" for a mug) or a hyponym of a noun naming a thing's own kind ("granny smith" for an apple; a
+banana is a hyponym of "fruit", a label of the apples' class, and does not count) relates to nothing in
+the scene. Such a query is absent under a second cut (``lexical_threshold``, never below the first): the
+same balanced-accuracy cut over only those samples whose text the witness of the labels left in relates
+to nothing, i.e. how high a lexically foreign wording of a present thing scores against how high one of
+an absent thing does. A generic head ("something to drink from", "the one on the left") and words
+WordNet does not know are no evidence either way.
 """
 
 from __future__ import annotations
@@ -117,12 +117,10 @@ class LexicalWitness:
         self.kinds: set[Any] = set()
         self.above: set[Any] = set()  # every hypernym of a label noun: a query noun among them is general
         for text, level in labels:
-            found = nouns(text)
-            for noun in set(found[0] + found[1]) if found else ():
-                self.any |= _synsets(noun)
-                self.above |= _ancestors(noun)
-                if level in _KIND_LEVELS:
-                    self.kinds |= _synsets(noun)
+            senses, above, kinds = _label_senses(text, level)
+            self.any |= senses
+            self.above |= above
+            self.kinds |= kinds
 
     def related(self, text: str) -> bool | None:
         """True when a word of ``text`` is a label noun, or a unit of it (a compound taken whole: the
@@ -132,10 +130,36 @@ class LexicalWitness:
         found = nouns(text)
         if not found or not found[0] or not self.any:
             return None
-        units, words = found
-        if any(_synsets(w) & self.any for w in words):
-            return True
-        return any(_synsets(n) & (self.any | self.above) or _ancestors(n) & self.kinds for n in units)
+        return _relates(found, self.any, self.above, self.kinds)
+
+
+def _relates(found: tuple[list[str], list[str]], senses: set[Any], above: set[Any], kinds: set[Any]) -> bool:
+    units, words = found
+    if any(_synsets(w) & senses for w in words):
+        return True
+    return any(_synsets(n) & (senses | above) or _ancestors(n) & kinds for n in units)
+
+
+@lru_cache(maxsize=16384)
+def _label_senses(text: str, level: str | None) -> tuple[frozenset, frozenset, frozenset]:
+    """A label's noun senses, their hypernyms, and its senses again when its level names a kind."""
+    found = nouns(text)
+    lemmas = set(found[0] + found[1]) if found else set()
+    senses = frozenset(s for n in lemmas for s in _synsets(n))
+    above = frozenset(h for n in lemmas for h in _ancestors(n))
+    return senses, above, senses if level in _KIND_LEVELS else frozenset()
+
+
+def _foreign(texts: np.ndarray, levels: dict[str, str]) -> dict[str, np.ndarray]:
+    """{text: [B] bool, the rows a text relates to} for every text with nouns: a text relates to a set of
+    labels when it relates to one of them (:meth:`LexicalWitness.related` is an "or" over labels)."""
+    rows = [_label_senses(str(t), levels.get(str(t))) for t in texts]
+    out = {}
+    for t in dict.fromkeys(str(x) for x in texts):
+        found = nouns(t)
+        if found and found[0]:
+            out[t] = np.array([bool(r[0]) and _relates(found, *r) for r in rows])
+    return out
 
 
 def absence_samples(
@@ -160,6 +184,9 @@ def absence_samples(
     for i, (t, k) in enumerate(zip(texts, owner, strict=True)):
         owners.setdefault(str(t), set()).add(int(k))
         first.setdefault(str(t), i)
+    if lexical:
+        relates = _foreign(texts, levels)
+        has_nouns = np.array([bool(_label_senses(str(t), levels.get(str(t)))[0]) for t in texts])
     category_of: dict[int, set[str]] = {}
     for t, ks in owners.items():
         if levels.get(t) == "category":
@@ -181,10 +208,9 @@ def absence_samples(
         if not (unseen.any() and rest.any()):
             continue
         for keep, is_present in ((unseen, True), (rest, False)):
-            if lexical:
-                witness = LexicalWitness((texts[j], levels.get(texts[j])) for j in np.flatnonzero(keep))
-                if witness.related(t) is not False:
-                    continue
+            # Foreign: the text has nouns, some label left in has nouns, and the text relates to none.
+            if lexical and (t not in relates or relates[t][keep].any() or not has_nouns[keep].any()):
+                continue
             scores.append(float(row[keep].max()))
             present.append(is_present)
     return np.asarray(scores, np.float64), np.asarray(present, bool)
@@ -197,8 +223,8 @@ def calibrate_absence(
     levels: dict[str, str] | None = None,
 ) -> dict[str, Any] | None:
     """The absence cut on the bank's best score, with its balanced accuracy and AUROC on the samples of
-    :func:`absence_samples`, and the higher cut for a head the lexical witness relates to nothing
-    (``lexical_threshold``, on the near-copy samples); None when either kind of sample is missing (one
+    :func:`absence_samples`, and the cut for a phrase the lexical witness relates to nothing
+    (``lexical_threshold``, on the lexically foreign samples); None when either kind of sample is missing (one
     kind of thing in the scene)."""
     scores, present = absence_samples(feats, texts, owner, levels)
     if present.all() or not present.any():
