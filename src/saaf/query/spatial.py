@@ -176,8 +176,9 @@ class Places:
         return out
 
     def key(self, track_id: int, along: str, w2c: np.ndarray) -> float:
-        """The value ``along`` ("x": camera right, "depth": distance from the camera, "volume", "z": height)
-        of a track's place in the camera ``w2c``."""
+        """The value ``along`` ("x": right in the image, x / z as the query model's view words read it,
+        so a near object and a far one are ordered as the user sees them; "depth": distance from the
+        camera; "volume"; "z": height) of a track's place in the camera ``w2c``."""
         p = self.get(track_id)
         if p.centre is None:
             return float("nan")
@@ -186,7 +187,7 @@ class Places:
         if along == "z":
             return float(p.centre[2])
         c = to_camera(w2c, p.centre[None])[0]
-        return float(c[0]) if along == "x" else float(np.linalg.norm(c))
+        return float(c[0] / max(c[2], 1e-6)) if along == "x" else float(np.linalg.norm(c))
 
     def neighbour(self, track_id: int, exclude: set[int]) -> int | None:
         """The nearest object (not in ``exclude``, not a surface) within NEXT_TO_MAX of ``track_id``."""
