@@ -153,12 +153,13 @@ def _label_senses(text: str, level: str | None) -> tuple[frozenset, frozenset, f
 def _foreign(texts: np.ndarray, levels: dict[str, str]) -> dict[str, np.ndarray]:
     """{text: [B] bool, the rows a text relates to} for every text with nouns: a text relates to a set of
     labels when it relates to one of them (:meth:`LexicalWitness.related` is an "or" over labels)."""
-    rows = [_label_senses(str(t), levels.get(str(t))) for t in texts]
+    names, row_of = np.unique(np.asarray(texts).astype(str), return_inverse=True)
+    senses = [_label_senses(str(t), levels.get(str(t))) for t in names]
     out = {}
-    for t in dict.fromkeys(str(x) for x in texts):
-        found = nouns(t)
+    for t in names:
+        found = nouns(str(t))
         if found and found[0]:
-            out[t] = np.array([bool(r[0]) and _relates(found, *r) for r in rows])
+            out[str(t)] = np.array([bool(r[0]) and _relates(found, *r) for r in senses])[row_of]
     return out
 
 
