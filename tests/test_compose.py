@@ -239,3 +239,18 @@ def test_absent_on_lexical_evidence_only_under_its_cut(tmp_path):
     # Calibrated: the lexical cut is never below the text cut.
     calibrated = QueryModel(field)
     assert calibrated.lexical_absence >= calibrated.absence
+
+
+def test_lexical_witness_without_wordnet_gives_no_evidence(monkeypatch):
+    from saaf.calibration import absence
+
+    caches = (absence._synsets, absence._ancestors, absence._label_senses)
+    for c in caches:
+        c.cache_clear()
+    monkeypatch.setattr(absence, "_wordnet", lambda: None)
+    try:
+        w = absence.LexicalWitness([("apple", "category"), ("fruit", "supercategory")])
+        assert w.related("a banana") is None and w.related("apple") is None
+    finally:
+        for c in caches:
+            c.cache_clear()

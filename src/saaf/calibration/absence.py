@@ -81,12 +81,24 @@ def nouns(text: str) -> tuple[list[str], list[str]] | None:
 
 @lru_cache(maxsize=8192)
 def _synsets(lemma: str) -> frozenset[Any]:
-    """The noun senses of ``lemma``, of its singular when it is a plural WordNet knows."""
-    from saaf.labels.wordnet import wordnet
-
-    wn = wordnet()
+    """The noun senses of ``lemma``, of its singular when it is a plural WordNet knows; none without
+    WordNet (Debian's wordnet-base): the witness then has no evidence and the lexical cut is the first."""
+    wn = _wordnet()
+    if wn is None:
+        return frozenset()
     base = wn.morphy(lemma, "n")
     return frozenset(wn.synsets(base or lemma, "n"))
+
+
+@lru_cache(maxsize=1)
+def _wordnet() -> Any:
+    from saaf.errors import SaafError
+    from saaf.labels.wordnet import wordnet
+
+    try:
+        return wordnet()
+    except SaafError:
+        return None
 
 
 @lru_cache(maxsize=8192)
