@@ -62,3 +62,12 @@ def test_fit_refuses_a_scene_too_large_before_the_run_folder_exists(tmp_path: Pa
     with pytest.raises(SaafError, match="GiB available|MiB"):
         fit(builtin_scene(), out, fast=True)
     assert not out.exists()
+
+
+def test_scene_checks_memory_note_counts_the_splats_default_budget():
+    """saaf scene check's note assumes the splat stage's default Gaussian cap, which the scene layer keeps
+    as a copy of its own (it cannot import the splat's config)."""
+    from saaf.scene.limits import DEFAULT_MAX_GAUSSIANS
+    from saaf.splat.fit import SplatConfig
+
+    assert SplatConfig().strategy.max_gaussians == DEFAULT_MAX_GAUSSIANS

@@ -104,12 +104,15 @@ def check_fit_memory(estimate: FitMemory, available: int | None = None) -> None:
     )
 
 
-def memory_note(scene: Scene) -> str:
+# The splat stage's default Gaussian budget (saaf.splat.fit.SplatConfig's strategy): the scene layer sits
+# below the splat's and cannot read it; tests/test_track_room.py holds the two equal.
+DEFAULT_MAX_GAUSSIANS = 20_000
+
+
+def memory_note(scene: Scene, max_gaussians: int = DEFAULT_MAX_GAUSSIANS) -> str:
     """One line for ``saaf scene check``: what a fit with the splat's default Gaussian budget would need,
     against what this machine has (a warning that fit would refuse it, when it would)."""
-    from saaf.splat.fit import SplatConfig
-
-    est = estimate_fit_memory(scene, scene.downscale, SplatConfig().strategy.max_gaussians)
+    est = estimate_fit_memory(scene, scene.downscale, max_gaussians)
     avail = available_bytes()
     line = (
         f"memory: a fit of {est.views} views at {est.width}x{est.height} needs about"
