@@ -208,10 +208,11 @@ def test_a_stage_command_keeps_a_stage_that_later_stages_read(small_run, tmp_pat
     before = (run_dir / "run.json").read_bytes(), (run_dir / "splat" / "checkpoint.pt").read_bytes()
     res = CliRunner().invoke(app, ["splat", scene, "--out", str(run_dir), "--steps", "0"])
     assert isinstance(res.exception, SaafError), res.output
-    assert "--force" in res.exception.problem and "field read it" in res.exception.problem
+    # the readers are named (other tests of the session may have added stages to the shared run)
+    assert "--force" in res.exception.problem and "field" in res.exception.problem.split(" read it")[0]
     assert ((run_dir / "run.json").read_bytes(), (run_dir / "splat" / "checkpoint.pt").read_bytes()) == before
     res = CliRunner().invoke(app, ["autoencoder", str(run_dir), "--epochs", "3"])
-    assert isinstance(res.exception, SaafError) and "calibration, field" in res.exception.problem
+    assert isinstance(res.exception, SaafError) and "calibration" in res.exception.problem
     res = CliRunner().invoke(app, ["calibration", str(run_dir), "--threshold", "0.4"])
     assert res.exit_code == 0 and "threshold 0.4000" in res.output, res.output
     res = CliRunner().invoke(app, ["splat", scene, "--out", str(run_dir), "--steps", "0", "--force"])
