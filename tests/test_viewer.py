@@ -338,6 +338,14 @@ def test_view_asks_and_narrows_in_the_browser(browser, served, expected, tmp_pat
     page = _wait(d, lambda b: f"shown: red apple (track {red})" in b or "error:" in b)
     assert f"track {red} · red apple" in page, page
 
+    # A plural is answered at once, every instance with a box of its own in the 3-D scene.
+    def instance_boxes() -> int:
+        names = [getattr(h, "name", "") for s in list(served.sessions.values()) for h in s.selection]
+        return sum(n.startswith("/selection/instance_") and not n.endswith("_label") for n in names)
+
+    _send(d, served, "all the apples")
+    _until(lambda: instance_boxes() >= 2)
+
 
 def test_view_token_gate_and_missing_field_error(browser, small_run, tmp_path):
     run = tmp_path / "run"

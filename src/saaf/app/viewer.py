@@ -529,7 +529,8 @@ class Session:
             self._show_question(turn)
         else:
             self._hide_slots()
-            self._show_result(res if turn.kind == "answer" else None)
+            many = ans.instances if ans is not None and len(ans.instances) > 1 else None
+            self._show_result(res if turn.kind == "answer" else None, instances=many)
         self._refresh_panels()
         log.info("%r answered in %.0f ms: %s", text, (time.perf_counter() - t0) * 1e3, turn.text)
 
@@ -628,7 +629,9 @@ class Session:
             scene.add_label(f"{name}_label", text, position=above),
         ]
 
-    def _show_result(self, res: Any) -> None:
+    def _show_result(self, res: Any, instances: list[Any] | None = None) -> None:
+        """Tint the answer's Gaussians and draw its box and centroid; an answer of several ``instances``
+        (a plural, a count) draws one box per instance instead of the box around them all."""
         v = self.v
         self._clear_selection()
         self.result = res
@@ -643,7 +646,10 @@ class Session:
             sel = {k: a[res.gaussians] for k, a in v.splat.items()}
             sel["rgbs"] = tinted(sel["rgbs"])
             self.selection.append(self.client.scene.add_gaussian_splats("/selection/gaussians", **sel))
-        if res.box is not None:
+        for k, inst in enumerate(instances or [], 1):
+            if inst.result.box is not None:
+                self._draw_box(f"/selection/instance_{k}", inst.result.box, HIGHLIGHT, f"{k}. {inst.label}")
+        if res.box is not None and not instances:
             self._draw_box("/selection/box", res.box, HIGHLIGHT, f"{v.labels.get(res.track_id, res.text)}")
             radius = max(float(np.max(res.box[1] - res.box[0])) * 0.06, 1e-3)
             self.selection.append(
