@@ -214,6 +214,10 @@ def test_a_ply_in_another_frame_is_named_then_imported_with_it(fitted, scene, tm
     assert code == 2
     assert f"error: {ply}: the PLY looks like it is in a frame with y and z flipped" in err
     assert "--from-frame flip-yz" in err and not out.exists()  # a refused splat leaves no run folder
+    code, _, err = run_cli(
+        ["fit", str(scene), "--out", str(out), *SCENE_OPTIONS, "--splat.from", str(ply)], capsys
+    )
+    assert code == 2 and "flip-yz" in err and not out.exists()  # nor does 'saaf fit' refused at its splat
     code, stdout, err = run_cli(
         [
             "splat",

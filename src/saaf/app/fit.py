@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import shutil
 import time
 from collections.abc import Sequence
 from contextlib import contextmanager
@@ -64,14 +65,22 @@ def fit(
         if run is None:  # a refused scene leaves no run folder behind
             require_readable(scene if isinstance(scene, SceneSpec) else SceneSpec(root))
         _check_memory(run.scene() if run is not None else None, scene, root, configs, will_run)
+        new_folder = run is None and not Path(out).exists()
         run = run or Run.create(out, scene)
         if config is None or preset is not None:
             given = {s: dataclasses.asdict(c) for s, c in configs.items()}
             run.record_preset(preset or "offline", fast, given)
         results = []
-        for name in wanted:
-            with _fit_spelling({name: configs[name]}):
-                results.append(run_stage(name, run, configs[name]))
+        try:
+            for name in wanted:
+                with _fit_spelling({name: configs[name]}):
+                    results.append(run_stage(name, run, configs[name]))
+        except SaafError:
+            # A first stage refused (a foreign splat that fits no camera, say): a folder this fit made and
+            # no stage finished in is not left behind as a run.
+            if new_folder and not run.meta["stages"]:
+                shutil.rmtree(run.path, ignore_errors=True)
+            raise
     return results
 
 
