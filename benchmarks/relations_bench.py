@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from saaf.errors import SaafError
-from saaf.eval.kinds import KindQuery, score_kinds
+from saaf.eval.kinds import KindQuery, kind_figures, score_kinds
 from saaf.eval.metrics import mask_iou, mean
 from saaf.io import read_json, write_json
 from saaf.pipeline import Run
@@ -281,16 +281,7 @@ def summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
             pooled.setdefault(q["kind"], []).append(q)
     out: dict[str, Any] = {}
     for kind, qs in pooled.items():
-        fig: dict[str, Any] = {"n": len(qs), "questions": sum(q["question"] for q in qs)}
-        if kind == "absent":
-            fig["absent_answered"] = mean(q["absent_answered"] for q in qs)
-        else:
-            fig["right_set"] = mean(q["right_set"] for q in qs)
-            fig["miou"] = mean(q["iou"] for q in qs if q["iou"] is not None)
-            fig["anchor_answers"] = sum(q["anchor_answer"] for q in qs)
-        if kind == "count":
-            fig["count_exact"] = mean(q["count_exact"] for q in qs)
-        out[kind] = fig
+        out[kind] = kind_figures(kind, qs)
     single = [q for k in ("relational", "negation", "superlative") for q in pooled.get(k, [])]
     if single:
         out["relational+negation+superlative"] = {

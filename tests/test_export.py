@@ -4,32 +4,15 @@ label_index and code), read back with plyfile; its instances sit where their tra
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-from tiny_runs import tiny_config, tiny_scene
+from tiny_runs import run_cli, tiny_config, tiny_scene
 
 pytestmark = pytest.mark.timeout(600)
-
-
-def run_cli(args: list[str], capsys) -> tuple[int, str, str]:
-    from saaf.app.cli import main
-
-    capsys.readouterr()
-    old, sys.argv = sys.argv, ["saaf", *args]
-    try:
-        main()
-        code = 0
-    except SystemExit as e:
-        code = e.code if isinstance(e.code, int) else 1
-    finally:
-        sys.argv = old
-    out, err = capsys.readouterr()
-    return code, out, err
 
 
 @pytest.fixture(scope="module")

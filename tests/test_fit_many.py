@@ -7,14 +7,13 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import sys
 from pathlib import Path
 
 import pytest
 
 from saaf.app.fleet import _check_reachable, fit_many, run_ids, task_slots, wants_gpu
 from saaf.errors import SaafError
-from tiny_runs import tiny_config, tiny_scene
+from tiny_runs import run_cli, tiny_config, tiny_scene
 
 ray = pytest.importorskip("ray", reason="ray is not installed (pip install 'saaf[ray]')")
 pytestmark = pytest.mark.timeout(300)
@@ -92,22 +91,6 @@ def test_scenes_in_parallel_within_the_cpus_and_a_failing_one_isolated(fitted):
     assert any(ln.startswith("[broken] FAILED: error: ") for ln in lines)
     assert "error: " in bad.log.read_text()  # the scene's log keeps its error line
     assert not (runs / "broken" / "field").exists()
-
-
-def run_cli(args: list[str], capsys) -> tuple[int, str, str]:
-    from saaf.app.cli import main
-
-    capsys.readouterr()
-    old, sys.argv = sys.argv, ["saaf", *args]
-    try:
-        main()
-        code = 0
-    except SystemExit as e:
-        code = e.code if isinstance(e.code, int) else 1
-    finally:
-        sys.argv = old
-    out, err = capsys.readouterr()
-    return code, out, err
 
 
 def test_cli_rerun_skips_finished_stages_and_exits_2_on_a_failure(fitted, scenes, capsys):

@@ -7,14 +7,13 @@ shuffled property order, ascii or big-endian binary, SH degree 1 or 3) runs thro
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-from tiny_runs import tiny_scene
+from tiny_runs import run_cli, tiny_scene
 
 pytestmark = pytest.mark.timeout(600)
 
@@ -23,23 +22,6 @@ TINY = ["--fast", "--test-every", "4", "--downscale", "1", "--splat.steps", "40"
         "--splat.init-points", "600", "--splat.strategy.max-gaussians", "1200", "--tracks.min-frames", "2",
         "--autoencoder.epochs", "10", "--field.steps", "40"]  # fmt: skip
 SCENE_OPTIONS = ["--test-every", "4", "--downscale", "1"]
-
-
-def run_cli(args: list[str], capsys) -> tuple[int, str, str]:
-    """``saaf ARGS`` in this process: (exit code, stdout, stderr)."""
-    from saaf.app.cli import main
-
-    capsys.readouterr()
-    old, sys.argv = sys.argv, ["saaf", *args]
-    try:
-        main()
-        code = 0
-    except SystemExit as e:
-        code = e.code if isinstance(e.code, int) else 1
-    finally:
-        sys.argv = old
-    out, err = capsys.readouterr()
-    return code, out, err
 
 
 @pytest.fixture(scope="module")

@@ -1,5 +1,5 @@
-"""Tiny scenes and the tiny fit config that the fit-many and serve-many tests share (3 objects, two
-of them apples, 8 views of 64x48; every stage in seconds)."""
+"""Tiny scenes, the tiny fit config and an in-process CLI runner that the fit-many, serve-many, export and
+splat-PLY tests share (3 objects, two of them apples, 8 views of 64x48; every stage in seconds)."""
 
 from __future__ import annotations
 
@@ -34,3 +34,22 @@ def tiny_scene(folder: Path, seed: int) -> Path:
         folder, seed=seed, objects=["red_apple", "green_apple", "duck"], views=8, size=(64, 48),
         supersample=1, points=800, progress=False,
     )  # fmt: skip
+
+
+def run_cli(args: list[str], capsys) -> tuple[int, str, str]:
+    """``saaf ARGS`` in this process, as the console script runs it: (exit code, stdout, stderr)."""
+    import sys
+
+    from saaf.app.cli import main
+
+    capsys.readouterr()
+    old, sys.argv = sys.argv, ["saaf", *args]
+    try:
+        main()
+        code = 0
+    except SystemExit as e:
+        code = e.code if isinstance(e.code, int) else 1
+    finally:
+        sys.argv = old
+    out, err = capsys.readouterr()
+    return code, out, err

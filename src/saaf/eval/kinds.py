@@ -159,14 +159,21 @@ def score_kinds(
         rs = [r for r in rows if r["kind"] == kind]
         if not rs:
             continue
-        fig: dict[str, Any] = {"n": len(rs), "questions": sum(r["question"] for r in rs)}
-        if kind == "absent":
-            fig["absent_answered"] = mean(r["absent_answered"] for r in rs)
-        else:
-            fig["right_set"] = mean(r["right_set"] for r in rs)
-            fig["miou"] = mean(r["iou"] for r in rs if r["iou"] is not None)
-            fig["anchor_answers"] = sum(r["anchor_answer"] for r in rs)
-        if kind == "count":
-            fig["count_exact"] = mean(r["count_exact"] for r in rs)
-        out["per_kind"][kind] = fig
+        out["per_kind"][kind] = kind_figures(kind, rs)
     return out
+
+
+def kind_figures(kind: str, rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """The figures of one query kind over its scored ``rows``: how many, how many got a question, and
+    the absent share (absent queries) or the right-set share, mIoU and anchor answers (the rest), plus
+    exact counts for count queries."""
+    fig: dict[str, Any] = {"n": len(rows), "questions": sum(r["question"] for r in rows)}
+    if kind == "absent":
+        fig["absent_answered"] = mean(r["absent_answered"] for r in rows)
+    else:
+        fig["right_set"] = mean(r["right_set"] for r in rows)
+        fig["miou"] = mean(r["iou"] for r in rows if r["iou"] is not None)
+        fig["anchor_answers"] = sum(r["anchor_answer"] for r in rows)
+    if kind == "count":
+        fig["count_exact"] = mean(r["count_exact"] for r in rows)
+    return fig
