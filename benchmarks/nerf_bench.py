@@ -95,8 +95,37 @@ def make_synthetic(root: Path, n_train: int = 100, n_test: int = 20, seed: int =
     return root
 
 
-def child(scene: str, size: int, steps: int, seed: int) -> dict:
-    """One fit, in this (fresh) process."""
+def parse_set(items: list[str]) -> dict[str, object]:
+    """``KEY=VALUE`` overrides of SplatConfig fields (``strategy.KEY`` for the strategy's), values as JSON
+    (``sh_degree=3``, ``strategy.max_gaussians=40000``, ``random_background=true``)."""
+    out: dict[str, object] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise SystemExit(f"--set {item!r}: expected KEY=VALUE")
+        try:
+            out[key.replace("-", "_")] = json.loads(value)
+        except json.JSONDecodeError:
+            out[key.replace("-", "_")] = value
+    return out
+
+
+def make_config(steps: int, seed: int, overrides: dict[str, object]):
+    """SplatConfig's defaults (what ``saaf splat`` runs) with ``overrides``, no checkpoints."""
+    import dataclasses
+
+    from saaf.splat.fit import SplatConfig
+
+    base = SplatConfig(steps=steps, checkpoint_every=0, seed=seed)
+    top = {k: v for k, v in overrides.items() if not k.startswith("strategy.")}
+    st = {k.split(".", 1)[1]: v for k, v in overrides.items() if k.startswith("strategy.")}
+    return dataclasses.replace(base, **top, strategy=dataclasses.replace(base.strategy, **st))
+
+
+def child(scene: str, size: int, steps: int, seed: int, opts: dict) -> dict:
+    """One fit, in this (fresh) process; ``opts``: ``set`` (config overrides), ``probe_every`` (steps
+    between held-out PSNR probes, 0 = none), ``probe_views`` (how many held-out views a probe renders),
+    ``budget_s`` (end the fit at the first probe past this many fit seconds, 0 = none)."""
     from saaf import threads
 
     threads.apply(1)
@@ -104,44 +133,72 @@ def child(scene: str, size: int, steps: int, seed: int) -> dict:
 
     from saaf.scene.load import SceneSpec
     from saaf.splat.cpu import load_extension
-    from saaf.splat.fit import SplatConfig, fit_scene
-    from saaf.splat.strategy import DefaultStrategy
+    from saaf.splat.fit import load_views, psnr, render_rgb
 
     load_extension()
-    probe = SceneSpec(Path(scene), downscale=1).load()
-    native = probe.frames[0].camera.width
+    probe_scene = SceneSpec(Path(scene), downscale=1).load()
+    native = probe_scene.frames[0].camera.width
     if native % size:
         raise SystemExit(f"{scene}: {native}-pixel images do not scale to {size} by an integer factor")
     sc = SceneSpec(Path(scene), downscale=native // size, background=(1.0, 1.0, 1.0)).load()
     train, test = sc.split()
-    cfg = SplatConfig(
-        steps=steps,
-        init_points=15_000,
-        sh_degree=0,
-        checkpoint_every=0,
-        seed=seed,
-        strategy=DefaultStrategy(refine_start_iter=300, refine_stop_iter=0, max_gaussians=20_000),
-    )
+    cfg = make_config(steps, seed, opts.get("set", {}))
+    every, budget = int(opts.get("probe_every", 0)), float(opts.get("budget_s", 0))
+    # A fixed subset of the held-out views, spread over the split, for the curve.
+    picked = test[:: max(1, len(test) // max(1, int(opts.get("probe_views", len(test)))))]
+    probe_views = load_views(sc, picked, sc.downscale) if every else []
+    bg = torch.ones(1, 3)
+    curve: list[dict] = []
+
+    def probe(step: int, seconds: float, params: dict) -> bool:
+        scores = [
+            psnr(render_rgb(params, v.camera, cfg.sh_degree, bg, cfg.backend), v.image) for v in probe_views
+        ]
+        curve.append(
+            {
+                "step": step,
+                "fit_s": round(seconds, 1),
+                "cpu_s": round(time.process_time() - cpu0, 1),
+                "psnr": round(float(np.mean(scores)), 3),
+                "n_gaussians": len(params["means"]),
+            }
+        )
+        print(json.dumps(curve[-1]), file=sys.stderr, flush=True)
+        return budget > 0 and seconds >= budget
+
+    from saaf.splat.fit import fit_scene
+
     load0 = os.getloadavg()
     cpu0 = time.process_time()
     t = time.perf_counter()
-    _, m = fit_scene(sc, cfg)
+    _, m = fit_scene(sc, cfg, probe_at=range(every, steps + 1, every) if every else (), probe=probe)
+    wall = time.perf_counter() - t
     return {
         "scene": str(scene),
         "size": size,
-        "steps": steps,
+        "steps": m["steps"],
+        "steps_planned": steps,
         "seed": seed,
+        "label": opts.get("label", ""),
+        "set": opts.get("set", {}),
+        "sh_degree": cfg.sh_degree,
+        "max_gaussians": cfg.strategy.max_gaussians,
         "train_views": len(train),
         "test_views": len(test),
         "test_psnr": m["test_psnr"],
         "train_psnr": m["train_psnr"],
         "n_gaussians": m["n_gaussians"],
         "init": m["init"],
-        "wall_s": round(time.perf_counter() - t, 1),
+        "wall_s": round(wall - m["probe_seconds"], 1),
+        "fit_s": m["fit_seconds"],
+        "probe_s": m["probe_seconds"],
         "cpu_s": round(time.process_time() - cpu0, 1),
         "peak_rss_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
         "load_avg_before": [round(x, 2) for x in load0],
         "load_avg_after": [round(x, 2) for x in os.getloadavg()],
+        "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+        "probe_views": picked if every else [],
+        "curve": curve,
         "torch": torch.__version__,
         "commit": _commit(),
     }
@@ -166,12 +223,29 @@ def main() -> None:
     ap.add_argument("--sizes", nargs="+", type=int, default=[200])
     ap.add_argument("--steps", nargs="+", type=int, default=[1000])
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument(
+        "--set",
+        nargs="*",
+        default=[],
+        metavar="KEY=VALUE",
+        help="SplatConfig overrides (sh_degree=3 strategy.max_gaussians=40000 random_background=true)",
+    )
+    ap.add_argument(
+        "--label", default="", help="names the row (rows are merged by scene, size, steps, label)"
+    )
+    ap.add_argument(
+        "--probe-every", type=int, default=0, help="held-out PSNR every N steps into the row's curve"
+    )
+    ap.add_argument("--probe-views", type=int, default=13, help="held-out views a probe renders (spread)")
+    ap.add_argument("--budget-s", type=float, default=0, help="end a fit at the first probe past this time")
     ap.add_argument("--out", type=Path, default=OUT, help=f"results JSON, rows merged (default {OUT})")
-    ap.add_argument("--child", nargs=4, metavar=("SCENE", "SIZE", "STEPS", "SEED"), help=argparse.SUPPRESS)
+    ap.add_argument(
+        "--child", nargs=5, metavar=("SCENE", "SIZE", "STEPS", "SEED", "OPTS"), help=argparse.SUPPRESS
+    )
     args = ap.parse_args()
     if args.child:
-        scene, size, steps, seed = args.child
-        print(json.dumps(child(scene, int(size), int(steps), int(seed))))
+        scene, size, steps, seed, opts = args.child
+        print(json.dumps(child(scene, int(size), int(steps), int(seed), json.loads(opts))))
         return
     scenes = [str(Path(s).resolve()) for s in args.scene]
     for s in scenes:
@@ -182,33 +256,53 @@ def main() -> None:
         scenes.append(str(make_synthetic(SYNTH_DIR)))
     if not scenes:
         raise SystemExit("nothing to run: give --scene PATH (a NeRF-synthetic folder) and/or --synthetic")
+    overrides = parse_set(args.set)
+    make_config(1, 0, overrides)  # a bad key or value stops here, before any fit
+    opts = {
+        "set": overrides,
+        "label": args.label,
+        "probe_every": args.probe_every,
+        "probe_views": args.probe_views,
+        "budget_s": args.budget_s,
+    }
     out = args.out
     result = json.loads(out.read_text()) if out.is_file() else {"rows": []}
     for scene in scenes:
         for size in args.sizes:
             for steps in args.steps:
                 cmd = [sys.executable, __file__, "--child", scene, str(size), str(steps), str(args.seed)]
-                proc = subprocess.run(cmd, capture_output=True, text=True)
+                # No progress bar: the curve's probes (stderr) are what this log is for.
+                env = {**os.environ, "TQDM_DISABLE": "1"}
+                proc = subprocess.run([*cmd, json.dumps(opts)], stdout=subprocess.PIPE, text=True, env=env)
                 if proc.returncode != 0:
-                    raise SystemExit(f"{scene} {size} {steps}: {proc.stderr.strip()[-2000:]}")
+                    raise SystemExit(f"{scene} {size} {steps}: the fit failed (its stderr is above)")
                 row = json.loads(proc.stdout.strip().splitlines()[-1])
                 row["scene_name"] = (
                     "synthetic objects (made here)" if scene == str(SYNTH_DIR) else Path(scene).name
                 )
-                key = (row["scene_name"], size, steps, args.seed)
-                result["rows"] = [
-                    r for r in result["rows"] if (r["scene_name"], r["size"], r["steps"], r["seed"]) != key
-                ]
+
+                def key(r: dict) -> tuple:
+                    return (
+                        r["scene_name"],
+                        r["size"],
+                        r.get("steps_planned", r["steps"]),
+                        r["seed"],
+                        r.get("label", ""),
+                    )
+
+                result["rows"] = [r for r in result["rows"] if key(r) != key(row)]
                 result["rows"].append(row)
-                print(json.dumps(row), flush=True)
+                print(json.dumps({k: v for k, v in row.items() if k != "curve"}), flush=True)
                 result["machine"] = {
                     "cpu": platform.processor() or platform.machine(),
                     "cores": os.cpu_count(),
                     "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
                 }
                 result["what"] = (
-                    "saaf splat fit of NeRF-synthetic-format scenes: SH 0, <= 20k Gaussians, random init in "
-                    "the scene box, white background, 1 thread; PSNR over the held-out (test split) views"
+                    "saaf splat fit of NeRF-synthetic-format scenes with SplatConfig's defaults plus each"
+                    " row's 'set' overrides, white background, 1 thread (saaf's policy); PSNR over the"
+                    " held-out views (the test split, or every 8th view where the scene has none: lego);"
+                    " wall_s and the curve's fit_s exclude the curve's probes"
                 )
                 out.parent.mkdir(parents=True, exist_ok=True)
                 out.write_text(json.dumps(result, indent=2) + "\n")

@@ -32,11 +32,13 @@ def serve(
 
     from saaf.app.server import RunCache, bind_socket, resolve_token, serve_runs
     from saaf.app.server import serve as serve_one
+    from saaf.pipeline import Run
     from saaf.query.cli import simulated_note
 
-    # Every option is checked, and the port bound, before anything is loaded or printed.
+    # Every option is checked, and the port bound, before anything is loaded or printed; the field then
+    # loads in the background while the port answers (/health "loading" until queries can be answered).
     check_config(config)
-    config = dataclasses.replace(config, token=resolve_token(config.host, config.token))
+    config = dataclasses.replace(config, token=resolve_token(config.host, config.token, config.tokens))
     if run.is_dir() and not (run / "run.json").exists():  # a folder of runs
         runs = RunCache(run, max_loaded=config.max_loaded, query=config.query)
         sock = bind_socket(config.host, config.port)
@@ -45,10 +47,18 @@ def serve(
         )
         serve_runs(runs, config, sock=sock)
         return
+    opened = Run.open(run)  # a folder that is no run, or a run whose field never ran: one line, now
+    if opened.manifest(config.query.field) is None:  # (its files are checked by the load)
+        opened.require(config.query.field)
+    num_views = len(opened.scene().frames)
     sock = bind_socket(config.host, config.port)
-    lf = config.query.setup(run)
-    simulated_note(lf)
-    serve_one(lf, config, sock=sock)
+
+    def load():
+        lf = config.query.setup(opened)
+        simulated_note(lf)
+        return lf
+
+    serve_one(load, config, sock=sock, num_views=num_views)
 
 
 def register(app: typer.Typer) -> None:

@@ -4,27 +4,46 @@ POST /query {text, view?} answers a query; an ambiguous one opens a dialogue ses
 a clarification question. POST /clarify {session_id, reply} narrows the pending query of a session.
 GET /views/{i}.png?track_id=... renders view i with that track's mask. GET /health is open to anyone.
 
+Readiness: ``serve`` opens the port at once and loads the field (and builds the rasterizer) in a
+background thread (:class:`Readiness`). Until it can answer queries, GET /health answers HTTP 503
+``{"status": "loading"}`` (a load balancer's or Kubernetes' readiness probe keeps traffic away; a liveness
+probe should wait for it with a startup probe) and every scene route answers 503 with ``Retry-After``;
+then /health answers 200 ``{"status": "ok"}``. A field that cannot be loaded is ``"failed"`` (503, the
+reason without server paths) and stops ``saaf serve`` with its error line (exit 2).
+
 Hardening (each limit is stated in the OpenAPI schema, so that clients and fuzzers can rely on it):
 - bodies are counted as they are read, chunked ones too, and refused past ``max_body`` bytes (413);
 - every validation error is a 422 with ``{"detail": [{"loc", "msg", "type"}]}`` that never echoes the
   input (undecodable text, lone surrogates and 1e400 used to break the error response itself: HTTP 500);
-- a session exists only while an ambiguous query awaits its reply (it closes with the answer), at most
-  ``per_client`` per client address (429 beyond) and ``max_sessions`` in all; when all are open, a client
-  holding fewer than the busiest client takes the place of that client's least recently used session
-  (a fair share: 40 addresses can no longer lock every newcomer out for a TTL), and only when every
-  client holds as many as the asker is the asker refused (503);
-- with a ``token`` every request but /health needs ``Authorization: Bearer <token>`` (401); ``serve``
-  refuses to bind beyond loopback without one.
+- a session exists only while an ambiguous query awaits its reply (it closes with the answer). Its
+  client is the name of the token it came with when that token is from ``tokens`` (a file, one token a
+  line; :func:`saaf.app.serve_config.read_tokens`), else its address (no token, or the one shared
+  ``token``). At most ``per_client`` sessions per client and ``per_address`` per source address,
+  whatever their tokens (429 beyond, with ``Retry-After``): robots behind one NAT with a token each get
+  ``per_client`` each (up to ``per_address`` for the NAT's address), and one token used from 40
+  addresses gets ``per_client`` in all. ``max_sessions`` bounds them in all; when all are open, a client
+  holding at least two fewer than the busiest client takes the place of that client's least recently
+  used session (a fair share of ``max_sessions`` per client), and only when no client holds two more
+  than the asker is the asker refused (503, ``Retry-After``); a client's own traffic never ends its own
+  dialogues;
+- with a ``token`` or ``tokens`` every request but /health needs ``Authorization: Bearer <token>``
+  (401). The presented token is compared with every known one in constant time (its SHA-256 against
+  each, no early exit); tokens are never logged or echoed (errors about the file name its lines).
+  ``serve`` refuses to bind beyond loopback without one;
+- no response names a server path: errors from loading name files relative to their run folder, any
+  other absolute path by its file name, and an unexpected error by its type only.
 """
 
 import dataclasses
 import gc
+import hashlib
 import io
 import ipaddress
 import logging
 import math
 import os
 import pathlib
+import re
 import secrets
 import socket
 import threading
@@ -42,7 +61,7 @@ from fastapi.responses import JSONResponse, Response
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, field_validator
 
-from saaf.app.serve_config import ServeConfig, check_config
+from saaf.app.serve_config import ServeConfig, check_config, read_tokens
 from saaf.errors import SaafError
 from saaf.pipeline import Run
 from saaf.query.config import QueryConfig
@@ -138,13 +157,20 @@ class TurnOut(BaseModel):
     instances: list[InstanceOut] | None = None
 
 
+STATUS_DESCRIPTION = (
+    "'ok' (HTTP 200) once queries can be answered; 'loading' (HTTP 503, with Retry-After) while the field "
+    "loads in the background; 'failed' (HTTP 503) when it could not be loaded, with the reason in detail."
+)
+
+
 class HealthOut(BaseModel):
-    status: Literal["ok"]
+    status: Literal["ok", "loading", "failed"] = Field(..., description=STATUS_DESCRIPTION)
     views: int
-    tracks: int
-    gaussians: int
+    tracks: int | None = Field(..., description="Null until the field is loaded.")
+    gaussians: int | None = Field(..., description="Null until the field is loaded.")
     sessions: int
-    simulated_encoder: bool
+    simulated_encoder: bool | None = Field(..., description="Null until the field is loaded.")
+    detail: str | None = Field(None, description="Why the field could not be loaded ('failed').")
 
 
 def _valid_text(v: str) -> str:
@@ -205,24 +231,30 @@ class _Session:
     dialogue: Dialogue
     last: Turn | None
     used: float
-    client: str
+    client: str  # whom the limits count it for: a token's name ("token NAME") or an address
     scene: str | None = None  # the run a many-runs server opened it on (its /clarify must name it)
+    address: str = ""  # the source address it came from
 
 
 class Sessions:
     """Dialogue sessions by id, safe for concurrent requests, dropped ``ttl`` seconds after last use.
 
-    When a client holds ``per_client`` live sessions, its next one is refused (429). When
+    A session counts for its ``client`` (a token's name, or an address where tokens do not tell clients
+    apart) and for its source ``address``. When the client holds ``per_client`` live sessions, or the
+    address ``per_address`` (None: no limit beyond the client's), its next one is refused (429). When
     ``max_sessions`` are live in all, the global limit degrades by per-client share: the asker takes
     the least recently used session of the client holding the most, if that client holds at least two
     more than the asker (so every client keeps its share of ``max_sessions``, and a client's own
     traffic never ends its own dialogues); otherwise the asker is refused (503).
     """
 
-    def __init__(self, ttl: float, max_sessions: int, per_client: int) -> None:
+    def __init__(
+        self, ttl: float, max_sessions: int, per_client: int, per_address: int | None = None
+    ) -> None:
         self.ttl = ttl
         self.max_sessions = max_sessions
         self.per_client = per_client
+        self.per_address = per_address
         self._items: dict[str, _Session] = {}
         self._lock = threading.Lock()
 
@@ -230,16 +262,44 @@ class Sessions:
         for sid in [s for s, v in self._items.items() if now - v.used > self.ttl]:
             del self._items[sid]
 
-    def new(self, dialogue: Dialogue, client: str, turn: Turn, scene: str | None = None) -> str:
+    def new(
+        self,
+        dialogue: Dialogue,
+        client: str,
+        turn: Turn,
+        scene: str | None = None,
+        address: str | None = None,
+        alive: Callable[[], bool] | None = None,
+    ) -> str:
+        """A new session's id. ``address``: its source address (default ``client``). ``alive``: whether
+        the field the dialogue holds is still loaded, asked under the lock that evictions end sessions
+        under (:meth:`close_scene`): a query answered while its scene was evicted opens no session that
+        would keep the evicted field in memory (503, ask again)."""
+        address = client if address is None else address
+        retry = {"Retry-After": str(math.ceil(self.ttl))}
         with self._lock:
             now = time.monotonic()
             self._expire(now)
+            if alive is not None and not alive():
+                raise HTTPException(
+                    503, "the scene was unloaded while this query was answered; ask again",
+                    headers={"Retry-After": "1"},
+                )  # fmt: skip
             if sum(v.client == client for v in self._items.values()) >= self.per_client:
                 raise HTTPException(
                     429,
                     f"this client has {self.per_client} open dialogue sessions; reply to one or wait "
                     f"up to {self.ttl:g} s for one to expire",
-                    headers={"Retry-After": str(math.ceil(self.ttl))},
+                    headers=retry,
+                )
+            if self.per_address is not None and (
+                sum(v.address == address for v in self._items.values()) >= self.per_address
+            ):
+                raise HTTPException(
+                    429,
+                    f"this address has {self.per_address} open dialogue sessions (of all its clients); "
+                    f"reply to one or wait up to {self.ttl:g} s for one to expire",
+                    headers=retry,
                 )
             if len(self._items) >= self.max_sessions:
                 victim = self._over_share(client)
@@ -247,11 +307,11 @@ class Sessions:
                     raise HTTPException(
                         503,
                         f"{self.max_sessions} dialogue sessions are open; try again later",
-                        headers={"Retry-After": str(math.ceil(self.ttl))},
+                        headers=retry,
                     )
                 del self._items[victim]
             sid = secrets.token_hex(16)
-            self._items[sid] = _Session(dialogue, turn, now, client, scene)
+            self._items[sid] = _Session(dialogue, turn, now, client, scene, address)
             return sid
 
     def _over_share(self, client: str) -> str | None:
@@ -368,8 +428,10 @@ def _errors(status: int, *extra: int) -> dict[int | str, dict[str, Any]]:
         404: "Unknown or expired session, or unknown track.",
         413: "Request body too large.",
         422: "Validation error (the input is not echoed).",
-        429: "This client has too many open dialogue sessions.",
-        503: "Too many dialogue sessions are open.",
+        429: "This client (its token's name under --tokens, else its address) or this address has too many "
+        "open dialogue sessions (Retry-After).",
+        503: "The server is loading (Retry-After; GET /health says 'ok' when it can answer), or too many "
+        "dialogue sessions are open.",
     }
     out: dict[int | str, dict[str, Any]] = {}
     for code in (status, *extra):
@@ -378,18 +440,50 @@ def _errors(status: int, *extra: int) -> dict[int | str, dict[str, Any]]:
     return out
 
 
-def _harden(app: FastAPI, max_body: int, token: str | None) -> tuple[list[Any], tuple[int, ...]]:
-    """The hardening both apps share: the body limit, error bodies that never echo the input, and the
-    bearer token. Returns the dependencies of a guarded route and the extra status it may answer."""
-    app.add_middleware(BodyLimit, max_body=max_body)
+class Tokens:
+    """The bearer tokens a server accepts: the one shared ``token`` (its clients are told apart by
+    address) and the ``named`` ones of a --tokens file (each a client of its own, by name). Only their
+    SHA-256 digests are kept; :meth:`client` compares a presented token with every one in constant time."""
+
+    def __init__(self, token: str | None = None, named: dict[str, str] | None = None) -> None:
+        self._digests: list[tuple[bytes, str | None]] = [
+            (self._digest(t), name) for name, t in (named or {}).items()
+        ]
+        if token is not None:
+            self._digests.append((self._digest(token), None))
+
+    @staticmethod
+    def _digest(token: str) -> bytes:
+        return hashlib.sha256(token.encode("utf-8", "surrogateescape")).digest()
+
+    def __bool__(self) -> bool:
+        return bool(self._digests)
+
+    def client(self, presented: str) -> tuple[bool, str | None]:
+        """(whether ``presented`` is a known token, the client it names: ``"token NAME"``, or None for
+        the shared token). Every digest is compared (no early exit), so the time taken says nothing of
+        which token, or how much of one, matched."""
+        digest = self._digest(presented)
+        ok, client = False, None
+        for known, name in self._digests:
+            if secrets.compare_digest(digest, known):
+                ok, client = True, (None if name is None else f"token {name}")
+        return ok, client
+
+
+def _harden(app: FastAPI, config: ServeConfig) -> tuple[list[Any], tuple[int, ...]]:
+    """The hardening both apps share: the body limit, error bodies that never echo the input or name a
+    server path, and the bearer tokens (``token`` and the ``tokens`` file). Returns the dependencies of
+    a guarded route and the extra status it may answer."""
+    app.add_middleware(BodyLimit, max_body=config.max_body)
+    tokens = Tokens(config.token, read_tokens(config.tokens) if config.tokens is not None else None)
     bearer = HTTPBearer(auto_error=False, description="Required when the server was given a token.")
 
-    def require_token(creds: HTTPAuthorizationCredentials | None = Depends(bearer)) -> None:
-        ok = creds is not None and secrets.compare_digest(
-            creds.credentials.encode("utf-8", "surrogateescape"), token.encode("utf-8")
-        )
+    def require_token(request: Request, creds: HTTPAuthorizationCredentials | None = Depends(bearer)) -> None:
+        ok, client = tokens.client(creds.credentials) if creds is not None else (False, None)
         if not ok:
             raise HTTPException(401, "missing or wrong bearer token", headers={"WWW-Authenticate": "Bearer"})
+        request.state.saaf_client = client  # the session limits' client (None: by address)
 
     @app.exception_handler(RequestValidationError)
     async def invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
@@ -405,7 +499,7 @@ def _harden(app: FastAPI, max_body: int, token: str | None) -> tuple[list[Any], 
 
     @app.exception_handler(SaafError)
     async def saaf_error(request: Request, exc: SaafError) -> JSONResponse:
-        item = {"loc": ["body"], "msg": _safe(str(exc), 500), "type": "value_error"}
+        item = {"loc": ["body"], "msg": _safe(no_paths(str(exc)), 500), "type": "value_error"}
         return JSONResponse({"detail": [item]}, status_code=422)
 
     @app.exception_handler(Exception)
@@ -413,11 +507,16 @@ def _harden(app: FastAPI, max_body: int, token: str | None) -> tuple[list[Any], 
         log.exception("unexpected error on %s %s", request.method, request.url.path)
         return JSONResponse({"detail": f"internal error: {type(exc).__name__}"}, status_code=500)
 
-    return ([Depends(require_token)] if token else []), ((401,) if token else ())
+    return ([Depends(require_token)] if tokens else []), ((401,) if tokens else ())
+
+
+def _address_of(request: Request) -> str:
+    return request.client.host if request.client is not None else "unknown"
 
 
 def _client_of(request: Request) -> str:
-    return request.client.host if request.client is not None else "unknown"
+    """Whom the session limits count a request for: its token's name, else its address."""
+    return getattr(request.state, "saaf_client", None) or _address_of(request)
 
 
 def _turn_json(sid: str | None, turn: Turn, prefix: str) -> dict[str, Any]:
@@ -460,13 +559,111 @@ class _Loaded:
 @dataclass
 class _At:
     """The scene a request of the scene routes is about: ``load()`` its field (loading it on first use),
-    ``check()`` that it exists without loading it (404), its ``id`` (None in the one-run app) and the
-    ``prefix`` its routes are mounted under."""
+    ``check()`` that it exists without loading it (404), its ``id`` (None in the one-run app), the
+    ``prefix`` its routes are mounted under, and ``alive(item)``: whether that loaded field is still
+    the scene's (not evicted)."""
 
     id: str | None
     prefix: str
     load: Callable[[], _Loaded]
     check: Callable[[], Any] = lambda: None
+    alive: Callable[[_Loaded], bool] = lambda item: True
+
+
+class Readiness:
+    """Whether a server can answer queries yet. ``Readiness(work).start()`` runs ``work`` (load the
+    field, warm the text encoder, build the rasterizer) in a background thread, so that the port answers
+    HTTP at once: until ``work`` returns, :meth:`get` refuses with 503 and ``Retry-After`` and /health
+    answers 503 ``{"status": "loading"}``; then :meth:`get` is its value and /health "ok" (200). A
+    failure is kept: "failed", and :meth:`get` a 503 naming it without server paths; ``on_fail(error)``
+    is called (``serve`` stops the server and raises it). ``Readiness.of(value)`` is ready from the start.
+    """
+
+    RETRY_AFTER = 5  # seconds a refused client is told to wait
+
+    def __init__(self, work: Callable[[], Any], what: str = "the field", run: pathlib.Path | None = None):
+        self._work = work
+        self.what = what
+        self.run = run  # a failure's paths are named relative to it
+        self.value: Any = None
+        self.error: Exception | None = None
+        self.on_fail: Callable[[Exception], Any] | None = None
+        self.seconds: float | None = None  # how long ``work`` took
+        self._done = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    @classmethod
+    def of(cls, value: Any) -> "Readiness":
+        ready = cls(lambda: value)
+        ready.value, ready.seconds = value, 0.0
+        ready._done.set()
+        return ready
+
+    def start(self) -> "Readiness":
+        if self._thread is None and not self._done.is_set():
+            self._thread = threading.Thread(target=self._run, name="saaf-load", daemon=True)
+            self._thread.start()
+        return self
+
+    def _run(self) -> None:
+        started = time.monotonic()
+        try:
+            self.value = self._work()
+        except Exception as e:
+            self.error = e
+        self.seconds = time.monotonic() - started
+        self._done.set()
+        if self.error is None:
+            log.info("ready: %s loaded in %.1f s", self.what, self.seconds)
+            return
+        log.error("%s cannot be loaded: %s", self.what, self.error)
+        if self.on_fail is not None:
+            self.on_fail(self.error)
+
+    @property
+    def status(self) -> Literal["ok", "loading", "failed"]:
+        if not self._done.is_set():
+            return "loading"
+        return "failed" if self.error is not None else "ok"
+
+    def wait(self, timeout: float | None = None) -> bool:
+        """Whether ``work`` has ended (loaded or failed) within ``timeout`` seconds."""
+        return self._done.wait(timeout)
+
+    def problem(self) -> str | None:
+        """The failure as a client may see it (no server path), or None."""
+        e = self.error
+        if e is None:
+            return None
+        if isinstance(e, SaafError):
+            return public_error(e, self.run) if self.run is not None else no_paths(str(e))
+        return f"internal error: {type(e).__name__}"
+
+    def get(self) -> Any:
+        """``work``'s value, or the 503 of a server that cannot answer yet (or at all)."""
+        if not self._done.is_set():
+            raise HTTPException(
+                503,
+                f"the server is loading {self.what}; retry in a few seconds (GET /health says 'ok' when "
+                "it can answer)",
+                headers={"Retry-After": str(self.RETRY_AFTER)},
+            )
+        if self.error is not None:
+            raise HTTPException(503, f"the server could not load {self.what}: {self.problem()}")
+        return self.value
+
+
+def _health_status(ready: Readiness, response: Response) -> str:
+    """/health's status; its HTTP status set to 503 (and Retry-After while loading) unless "ok"."""
+    status = ready.status
+    if status != "ok":
+        response.status_code = 503
+        if status == "loading":
+            response.headers["Retry-After"] = str(Readiness.RETRY_AFTER)
+    return status
+
+
+_HEALTH_503 = "Not ready: 'loading' (with Retry-After) or 'failed' (see status)."
 
 
 def _new_app(description: str, config: ServeConfig) -> tuple[FastAPI, Sessions, list[Any], tuple[int, ...]]:
@@ -474,8 +671,9 @@ def _new_app(description: str, config: ServeConfig) -> tuple[FastAPI, Sessions, 
     dependencies of a guarded route and the extra status it may answer."""
     check_config(config)
     app = FastAPI(title="saaf", description=description, version="1")
-    guarded, auth = _harden(app, config.max_body, config.token)
-    return app, Sessions(config.session_ttl, config.max_sessions, config.per_client), guarded, auth
+    guarded, auth = _harden(app, config)
+    sessions = Sessions(config.session_ttl, config.max_sessions, config.per_client, config.per_address)
+    return app, sessions, guarded, auth
 
 
 def _no_view(scene_id: str | None, view: int, num_views: int) -> HTTPException:
@@ -514,7 +712,10 @@ def _scene_routes(
         dialogue = Dialogue(item.field, view=req.view)
         with item.lock:
             turn = dialogue.say(req.text)
-        sid = sessions.new(dialogue, _client_of(request), turn, scene.id) if turn.kind == "question" else None
+        sid = None
+        if turn.kind == "question":
+            client, address = _client_of(request), _address_of(request)
+            sid = sessions.new(dialogue, client, turn, scene.id, address, lambda: scene.alive(item))
         return _turn_json(sid, turn, scene.prefix)
 
     @router.post(
@@ -560,29 +761,58 @@ def _scene_routes(
     return router
 
 
-def create_app(field: LanguageField, /, config: ServeConfig | None = None, **settings: Any) -> FastAPI:
-    """The FastAPI app serving ``field``. Field computations are serialised by one lock (torch renders and
-    the feature-map cache are not shared safely between threads); sessions have their own lock.
-    ``config`` (default ``ServeConfig()``) gives the limits and the token; ``settings`` replace single
-    fields of it (``create_app(field, token="t")``)."""
+def create_app(
+    field: LanguageField | Readiness,
+    /,
+    config: ServeConfig | None = None,
+    num_views: int | None = None,
+    **settings: Any,
+) -> FastAPI:
+    """The FastAPI app serving ``field``: a loaded field, or the :class:`Readiness` that is loading one
+    (then ``num_views``, the scene's views, bounds the view in the schema; /health and the routes answer
+    503 until it is loaded). Field computations are serialised by one lock (torch renders and the
+    feature-map cache are not shared safely between threads); sessions have their own lock. ``config``
+    (default ``ServeConfig()``) gives the limits and the tokens; ``settings`` replace single fields of it
+    (``create_app(field, token="t")``)."""
     description = "Ambiguity-aware 3D object retrieval on a Gaussian-splatting language field."
     app, sessions, guarded, auth = _new_app(description, _config(config, settings))
-    num_views = len(field.scene.frames)
+    ready = field if isinstance(field, Readiness) else Readiness.of(field)
+    if num_views is None:
+        if ready.status != "ok":
+            raise SaafError("num_views", "give the scene's views when the field is still loading")
+        num_views = len(ready.value.scene.frames)
     if num_views < 1:
         raise SaafError("field", "the scene has no views")
-    item = _Loaded(field, threading.Lock(), num_views, {int(t) for t in field.track_ids})
-    scene = _At(None, "", lambda: item)
+    items: list[_Loaded] = []
+    made = threading.Lock()
 
-    @app.get("/health", response_model=HealthOut)
-    def health() -> dict[str, Any]:
-        """Liveness and what is being served (no token needed)."""
+    def load() -> _Loaded:
+        loaded = ready.get()
+        with made:  # one _Loaded, so one lock, per field
+            if not items:
+                n = len(loaded.scene.frames)
+                items.append(_Loaded(loaded, threading.Lock(), n, {int(t) for t in loaded.track_ids}))
+            return items[0]
+
+    scene = _At(None, "", load)
+
+    @app.get(
+        "/health", response_model=HealthOut, responses={503: {"model": HealthOut, "description": _HEALTH_503}}
+    )
+    def health(response: Response) -> dict[str, Any]:
+        """Readiness and what is being served (no token needed): 200 and "ok" once queries can be
+        answered, 503 and "loading" (or "failed") before."""
+        status = _health_status(ready, response)
+        out: dict[str, Any] = {"status": status, "views": num_views, "sessions": len(sessions)}
+        if status != "ok":
+            return {**out, "tracks": None, "gaussians": None, "simulated_encoder": None,
+                    "detail": ready.problem()}  # fmt: skip
+        item = load()
         return {
-            "status": "ok",
-            "views": num_views,
+            **out,
             "tracks": len(item.track_ids),
-            "gaussians": int(len(field.features)),
-            "sessions": len(sessions),
-            "simulated_encoder": bool(getattr(field.encoder, "simulated", False)),
+            "gaussians": int(len(item.field.features)),
+            "simulated_encoder": bool(getattr(item.field.encoder, "simulated", False)),
         }
 
     app.include_router(_scene_routes(lambda: scene, sessions, num_views, guarded, auth, {}))
@@ -603,12 +833,18 @@ class ScenesOut(BaseModel):
 
 
 class FleetHealthOut(BaseModel):
-    status: Literal["ok"]
+    status: Literal["ok", "loading", "failed"] = Field(
+        ..., description=STATUS_DESCRIPTION.replace("the field loads", "the server warms up (the rasterizer)")
+    )
     scenes: int
     loaded: list[str]
     max_loaded: int
     loads: int = Field(..., description="Fields read from disk since the start (evictions cost reloads).")
+    in_memory: int = Field(
+        ..., description="Fields in memory: the loaded ones and any an answer in flight still holds."
+    )
     sessions: int
+    detail: str | None = Field(None, description="Why the server could not warm up ('failed').")
 
 
 _NOT_SERVED: set[pathlib.Path] = set()
@@ -707,6 +943,17 @@ class RunCache:
         with self._lock:
             return list(self._items)
 
+    def holds(self, scene_id: str, item: _Loaded) -> bool:
+        """Whether ``item`` is still the loaded field of ``scene_id`` (not evicted since it was got)."""
+        with self._lock:
+            return self._items.get(scene_id) is item
+
+    def in_memory(self) -> list[str]:
+        """The scenes whose fields are in memory: the loaded ones, and any evicted one that something
+        (an answer in flight) still holds. Pending sessions never hold an evicted field (it ends them)."""
+        with self._lock:
+            return sorted(list(self._pinned.keys()))
+
     def info(self, scene_id: str) -> dict[str, int]:
         """Objects, tracks and views of a run, read from its labels and scene (not its field); cached
         until its run.json changes."""
@@ -772,6 +1019,16 @@ class RunCache:
             return item
 
 
+# An absolute POSIX path inside a message (not a URL's "//host", not a relative "RUN/field/"): the last
+# part is kept.
+_ABSOLUTE = re.compile(r"(?<![\w./~-])/(?:[^\s/'\"`:;,()\[\]{}<>]+/)*([^\s/'\"`:;,()\[\]{}<>]+)/?")
+
+
+def no_paths(text: str) -> str:
+    """``text`` with every absolute path replaced by its last part (a file's name)."""
+    return _ABSOLUTE.sub(lambda m: m.group(1), text)
+
+
 def public_error(e: SaafError, run: pathlib.Path) -> str:
     """``e``'s line as a client may see it: the file named relative to its run folder (or by its name
     alone), never the server's absolute paths."""
@@ -781,39 +1038,58 @@ def public_error(e: SaafError, run: pathlib.Path) -> str:
             where = where.relative_to(run)
         except ValueError:
             where = pathlib.Path(where.name)
-    problem = e.problem.replace(str(run), ".")
+    problem = no_paths(e.problem.replace(str(run), "."))
     return f"{where.as_posix()}: {problem}"
 
 
-def create_runs_app(runs: RunCache, /, config: ServeConfig | None = None, **settings: Any) -> FastAPI:
+def create_runs_app(
+    runs: RunCache, /, config: ServeConfig | None = None, ready: Readiness | None = None, **settings: Any
+) -> FastAPI:
     """The FastAPI app serving every run of ``runs``: GET /scenes, and per scene POST
     /scenes/{id}/query, POST /scenes/{id}/clarify and GET /scenes/{id}/views/{i}.png, the one-run app's
-    routes (:func:`_scene_routes`). Sessions belong to their scene; the limits and the token are those of
-    the one-run app (:func:`create_app`)."""
+    routes (:func:`_scene_routes`). Sessions belong to their scene; the limits and the tokens are those
+    of the one-run app (:func:`create_app`). ``ready``: the server's warm-up (the rasterizer's build),
+    until which /health and the scene routes answer 503 (default: ready at once)."""
     description = "Ambiguity-aware 3D object retrieval on many Gaussian-splatting language fields."
     app, sessions, guarded, auth = _new_app(description, _config(config, settings))
+    ready = ready or Readiness.of(None)
     runs.on_evict = sessions.close_scene  # an evicted scene's dialogues end with it: memory stays bounded
     scene_errors = {
         404: {"model": ErrorBody, "description": "Unknown scene, or view, session or track of it."},
-        503: {"model": ErrorBody, "description": "The scene's run cannot be loaded, or too many dialogue "
-              "sessions are open."},
+        503: {"model": ErrorBody, "description": "The server is warming up (Retry-After), the scene's run "
+              "cannot be loaded, or too many dialogue sessions are open."},
     }  # fmt: skip
+
+    def load(scene_id: str) -> _Loaded:
+        ready.get()
+        return runs.get(scene_id)
 
     def at(scene_id: str = Path(..., description="A scene id from GET /scenes.")) -> _At:
         return _At(
-            scene_id, f"/scenes/{scene_id}", lambda: runs.get(scene_id), lambda: runs.path_of(scene_id)
+            scene_id,
+            f"/scenes/{scene_id}",
+            lambda: load(scene_id),
+            lambda: runs.path_of(scene_id),
+            lambda item: runs.holds(scene_id, item),
         )
 
-    @app.get("/health", response_model=FleetHealthOut)
-    def health() -> dict[str, Any]:
-        """Liveness and what is being served (no token needed)."""
+    @app.get(
+        "/health",
+        response_model=FleetHealthOut,
+        responses={503: {"model": FleetHealthOut, "description": _HEALTH_503}},
+    )
+    def health(response: Response) -> dict[str, Any]:
+        """Readiness and what is being served (no token needed): 200 and "ok" once queries can be
+        answered (each scene's field still loads on its first query), 503 and "loading" before."""
         return {
-            "status": "ok",
+            "status": _health_status(ready, response),
             "scenes": len(runs.runs()),
             "loaded": runs.loaded(),
             "max_loaded": runs.max_loaded,
             "loads": runs.loads,
+            "in_memory": len(runs.in_memory()),
             "sessions": len(sessions),
+            "detail": ready.problem(),
         }
 
     @app.get(
@@ -887,56 +1163,89 @@ def bind_socket(host: str, port: int) -> socket.socket:
     return sock
 
 
-def resolve_token(host: str, token: str | None) -> str | None:
-    """The bearer token: ``token`` or $SAAF_TOKEN; binding beyond loopback without one is refused."""
+def resolve_token(host: str, token: str | None, tokens: pathlib.Path | None = None) -> str | None:
+    """The shared bearer token: ``token`` or $SAAF_TOKEN; binding beyond loopback with neither it nor a
+    ``tokens`` file (``saaf serve --tokens``; None where a command has none) is refused."""
     token = token if token is not None else os.environ.get("SAAF_TOKEN") or None
-    if token is None and not is_loopback(host):
+    if token is None and tokens is None and not is_loopback(host):
         raise SaafError("--host", f"{host} is reachable from other machines: give --token or set SAAF_TOKEN")
     return token
 
 
-def serve(
-    field: LanguageField,
-    /,
-    config: ServeConfig | None = None,
-    sock: socket.socket | None = None,
-    **settings: Any,
-) -> None:
-    """Run the API with uvicorn until interrupted. ``sock``: an already bound socket (from
-    :func:`bind_socket`, so that the CLI reports a busy port before it prints anything else)."""
-    import uvicorn
-
-    config = _config(config, settings)
-    config = dataclasses.replace(config, token=resolve_token(config.host, config.token))
-    app = create_app(field, config)
-    sock = sock or bind_socket(config.host, config.port)
-    # Lazy loads (the text encoder: 10 s; the rasterizer extension) happen here, not inside a request.
+def _warm(field: LanguageField) -> LanguageField:
+    """``field`` after its lazy loads (the text encoder: 10 s; the rasterizer extension), so that they
+    happen before the server says it is ready, not inside a request."""
     warm = getattr(field.encoder, "encode_texts", None)
     if warm is not None:
         warm(["object"])
     field.overlay(0, None)
-    server = uvicorn.Server(uvicorn.Config(app, log_level="info"))
-    server.run(sockets=[sock])
+    return field
 
 
-def serve_runs(
-    runs: RunCache, /, config: ServeConfig | None = None, sock: socket.socket | None = None, **settings: Any
-) -> None:
-    """Run the many-runs API (:func:`create_runs_app`) with uvicorn until interrupted; fields load on
-    their first request."""
+def _run_uvicorn(app: FastAPI, sock: socket.socket, ready: Readiness) -> None:
+    """Serve ``app`` on ``sock`` while ``ready`` loads in the background; a failed load stops the server
+    and is raised here (a SaafError: the CLI's one error line and exit 2)."""
     import uvicorn
 
+    server = uvicorn.Server(uvicorn.Config(app, log_level="info"))
+
+    def stop(error: Exception) -> None:
+        server.should_exit = True
+
+    ready.on_fail = stop
+    ready.start()
+    server.run(sockets=[sock])
+    if ready.error is not None:
+        raise ready.error
+
+
+def serve(
+    field: LanguageField | Callable[[], LanguageField],
+    /,
+    config: ServeConfig | None = None,
+    sock: socket.socket | None = None,
+    num_views: int | None = None,
+    **settings: Any,
+) -> None:
+    """Run the API with uvicorn until interrupted. ``field``: the field, or what loads it (then
+    ``num_views`` is its scene's views). The port answers at once; the load and the warm-up (the text
+    encoder, the rasterizer) run in the background, /health answering 503 "loading" until queries can
+    be answered (:class:`Readiness`); a failed load stops the server and is raised. ``sock``: an already
+    bound socket (from :func:`bind_socket`, so that the CLI reports a busy port before it prints
+    anything else)."""
     config = _config(config, settings)
-    config = dataclasses.replace(config, token=resolve_token(config.host, config.token))
-    app = create_runs_app(runs, config)
+    config = dataclasses.replace(config, token=resolve_token(config.host, config.token, config.tokens))
+    if isinstance(field, LanguageField):
+        loaded = field
+        field, num_views = (lambda: loaded), len(loaded.scene.frames)
+    load = field
+    ready = Readiness(lambda: _warm(load()))
+    app = create_app(ready, config, num_views=num_views)
     sock = sock or bind_socket(config.host, config.port)
-    # The C++ rasterizer is built (once per kernel version) here, not by the first requests: two requests
-    # on two scenes at once each started the ~30 s build, and nothing was answered meanwhile.
+    _run_uvicorn(app, sock, ready)
+
+
+def _warm_runs() -> None:
+    """Build the C++ rasterizer (once per kernel version) before the many-runs server is ready, not in
+    its first requests: two requests on two scenes at once each started the ~30 s build, and nothing
+    was answered meanwhile."""
     try:
         from saaf.splat.cpu import load_extension
 
         load_extension()
     except SaafError as e:  # renders fall back as the splat's backend decides; say why here
         log.warning("%s", e)
-    server = uvicorn.Server(uvicorn.Config(app, log_level="info"))
-    server.run(sockets=[sock])
+
+
+def serve_runs(
+    runs: RunCache, /, config: ServeConfig | None = None, sock: socket.socket | None = None, **settings: Any
+) -> None:
+    """Run the many-runs API (:func:`create_runs_app`) with uvicorn until interrupted: the port answers
+    at once, /health answering 503 "loading" while the rasterizer is built in the background; fields
+    load on their first request."""
+    config = _config(config, settings)
+    config = dataclasses.replace(config, token=resolve_token(config.host, config.token, config.tokens))
+    ready = Readiness(_warm_runs, what="the rasterizer")
+    app = create_runs_app(runs, config, ready=ready)
+    sock = sock or bind_socket(config.host, config.port)
+    _run_uvicorn(app, sock, ready)

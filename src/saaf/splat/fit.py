@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any
@@ -52,6 +53,9 @@ class SplatConfig:
         random_init: where a scene without sparse points or depth (NeRF-synthetic) starts: "box", uniform
             random points in the scene box with grey colours (3DGS's initialisation of synthetic scenes), or
             "rays", points on random rays of the train cameras (saaf's earlier rule).
+        random_background: each step renders on a random colour and compares with the image composited on
+            that colour (3DGS's --random_background), so that transparent Gaussians cannot pass for the
+            background; images without alpha train as they are. Evaluation uses the scene's background.
         init_box: the scene box of random_init "box", (xmin, ymin, zmin, xmax, ymax, zmax) in world units;
             unset: a cube around the point the cameras look at, as wide as the median camera sees at its
             distance (NeRF-synthetic: about +-1.45, where 3DGS uses +-1.3).
@@ -83,6 +87,7 @@ class SplatConfig:
     lr_shN: float = 2.5e-3 / 20
     init_opacity: float = 0.1
     random_init: str = "box"
+    random_background: bool = False
     init_box: tuple[float, float, float, float, float, float] | None = None
     strategy: DefaultStrategy = dataclasses.field(
         default_factory=lambda: DefaultStrategy(
@@ -153,18 +158,43 @@ def check_config(cfg: SplatConfig) -> None:
 class _View:
     index: int
     camera: Camera
-    image: Tensor  # [H, W, 3]
+    image: Tensor  # [H, W, 3] on the scene's background
+    on_black: Tensor | None = None  # [H, W, 3] composited on black (premultiplied colour)
+    transparency: Tensor | None = None  # [H, W, 1] 1 - alpha
+
+    def composited(self, background: Tensor) -> Tensor:
+        """The image on ``background`` [1, 3] (``image`` when the alpha was not loaded)."""
+        if self.on_black is None or self.transparency is None:
+            return self.image
+        return self.on_black + self.transparency * background
 
 
-def load_views(scene: Scene, indices: list[int], downscale: int, device: str = "cpu") -> list[_View]:
-    """Images at 1/downscale (area average) with matching cameras."""
+def _downscaled(img: np.ndarray, downscale: int, w: int, h: int, device: str) -> Tensor:
+    t = torch.from_numpy(img)
+    if downscale > 1:
+        t = t[: h * downscale, : w * downscale]
+        t = F.avg_pool2d(t.permute(2, 0, 1)[None], downscale)[0].permute(1, 2, 0)
+    return t.contiguous().to(device)
+
+
+def load_views(
+    scene: Scene, indices: list[int], downscale: int, device: str = "cpu", alpha: bool = False
+) -> list[_View]:
+    """Images at 1/downscale (area average) with matching cameras; with ``alpha`` also each image on black
+    and its transparency, which :meth:`_View.composited` puts another background behind."""
     views = []
     for i in indices:
         cam = scene.frames[i].camera
         if cam.width <= 0 or cam.height <= 0:
             raise SaafError(scene.frames[i].image_path, f"zero-size image ({cam.width}x{cam.height})")
-        img = torch.from_numpy(scene.load_image(i))
-        if img.numel() == 0:
+        if alpha:
+            # Composited on black and on white, an RGBA image differs by exactly 1 - alpha.
+            black = scene.frames[i].load_image((0.0, 0.0, 0.0))
+            clear = (scene.frames[i].load_image((1.0, 1.0, 1.0)) - black).mean(-1, keepdims=True)
+            img = black + clear * np.asarray(scene.background_color, np.float32)
+        else:
+            img = scene.load_image(i)
+        if img.size == 0:
             raise SaafError(scene.frames[i].image_path, "zero-size image")
         w, h = cam.width // downscale, cam.height // downscale
         if w < 1 or h < 1:
@@ -172,11 +202,13 @@ def load_views(scene: Scene, indices: list[int], downscale: int, device: str = "
                 "--downscale", f"{downscale} leaves no pixels of a {cam.width}x{cam.height} image"
             )
         if downscale > 1:
-            img = img[: h * downscale, : w * downscale]
-            img = F.avg_pool2d(img.permute(2, 0, 1)[None], downscale)[0].permute(1, 2, 0)
             cam = cam.scaled(1.0 / downscale)
             cam = Camera(K=cam.K, w2c=cam.w2c, width=w, height=h, dist=cam.dist)
-        views.append(_View(i, cam, img.contiguous().to(device)))
+        view = _View(i, cam, _downscaled(img, downscale, w, h, device))
+        if alpha:
+            view.on_black = _downscaled(black, downscale, w, h, device)
+            view.transparency = _downscaled(np.ascontiguousarray(clear), downscale, w, h, device)
+        views.append(view)
     return views
 
 
@@ -369,11 +401,34 @@ def _render(params: dict[str, Tensor], view: _View, sh_degree: int, bg: Tensor, 
     return out[0], info
 
 
+def render_rgb(
+    params: dict[str, Tensor], camera: Camera, sh_degree: int, background: Tensor, backend: str = "auto"
+) -> Tensor:
+    """The image [H, W, 3] of the Gaussians ``params`` (fit_scene's raw parameters) seen by ``camera``,
+    on ``background`` [1, 3]; no gradient."""
+    with torch.no_grad():
+        return _render(params, _View(-1, camera, background), sh_degree, background, backend)[0]
+
+
+Probe = Callable[[int, float, dict[str, Tensor]], bool | None]
+
+
 def fit_scene(
-    scene: Scene, cfg: SplatConfig, work_dir: Path | None = None
+    scene: Scene,
+    cfg: SplatConfig,
+    work_dir: Path | None = None,
+    probe_at: Sequence[int] = (),
+    probe: Probe | None = None,
 ) -> tuple[Gaussians, dict[str, Any]]:
-    """Fit Gaussians to ``scene``'s train views; resumes from ``work_dir/train.pt`` when present."""
+    """Fit Gaussians to ``scene``'s train views; resumes from ``work_dir/train.pt`` when present.
+
+    ``probe(step, seconds, params)`` is called after each step count in ``probe_at`` (``seconds``: the fit's
+    time so far, probes excluded; ``params``: the raw parameters, see :func:`render_rgb`); it may return True
+    to end the fit there (a time-budgeted benchmark). The time the probes take is left out of
+    ``fit_seconds``.
+    """
     t0 = time.perf_counter()
+    probe_at, probe_s, stopped_at = set(probe_at), 0.0, None
     if len(scene.frames) == 0:
         raise SaafError(scene.root, "scene has no frames")
     from saaf.scene.check import require_pinhole, require_sound
@@ -385,7 +440,7 @@ def fit_scene(
         raise SaafError("--test-every", "no train views are left after holding out the test views")
     torch.manual_seed(cfg.seed)
     device = cfg.device
-    train = load_views(scene, train_idx, scene.downscale, device)
+    train = load_views(scene, train_idx, scene.downscale, device, alpha=cfg.random_background)
     scale = scene_scale([v.camera for v in train])
     bg = torch.tensor(scene.background_color, dtype=torch.float32, device=device)[None]
     stop = cfg.strategy.refine_stop_iter
@@ -416,10 +471,12 @@ def fit_scene(
     bar = tqdm(range(start, cfg.steps), desc="splat", initial=start, total=cfg.steps, leave=False)
     for step in bar:
         view = train[orders[step // len(train)][step % len(train)]]
-        render, info = _render(params, view, cfg.sh_degree, bg, cfg.backend)
+        step_bg = torch.rand(1, 3, device=device) if cfg.random_background else bg
+        target = view.composited(step_bg) if cfg.random_background else view.image
+        render, info = _render(params, view, cfg.sh_degree, step_bg, cfg.backend)
         strategy.step_pre_backward(params, optimizers, state, step, info)
-        l1 = (render - view.image).abs().mean()
-        d_ssim = 1.0 - ssim(render.permute(2, 0, 1)[None], view.image.permute(2, 0, 1)[None])
+        l1 = (render - target).abs().mean()
+        d_ssim = 1.0 - ssim(render.permute(2, 0, 1)[None], target.permute(2, 0, 1)[None])
         loss = (1.0 - cfg.ssim_lambda) * l1 + cfg.ssim_lambda * d_ssim
         if not torch.isfinite(loss):
             raise SaafError(
@@ -434,7 +491,7 @@ def fit_scene(
         if step % 10 == 0:
             bar.set_postfix(
                 loss=f"{loss.item():.4f}",
-                psnr=f"{psnr(render.detach(), view.image):.2f}",
+                psnr=f"{psnr(render.detach(), target):.2f}",
                 n=len(params["means"]),
             )
         if ckpt_path is not None and cfg.checkpoint_every > 0 and (step + 1) % cfg.checkpoint_every == 0:
@@ -449,11 +506,18 @@ def fit_scene(
                     "rng": torch.get_rng_state(),
                 },
             )
+        if probe is not None and step + 1 in probe_at:
+            t_probe = time.perf_counter()
+            stop = probe(step + 1, t_probe - t0 - probe_s, params)
+            probe_s += time.perf_counter() - t_probe
+            if stop:
+                stopped_at = step + 1
+                break
     bar.close()
     for k in PARAM_KEYS:
         if not bool(torch.isfinite(params[k]).all()):
             raise SaafError("splat", f"parameter '{k}' became non-finite; lower the learning rates")
-    fit_seconds = time.perf_counter() - t0
+    fit_seconds = time.perf_counter() - t0 - probe_s
 
     with torch.no_grad():
         train_psnr = float(
@@ -464,7 +528,7 @@ def fit_scene(
     g = Gaussians(
         **{k: params[k].detach().cpu() for k in PARAM_KEYS},
         sh_degree=cfg.sh_degree,
-        step=cfg.steps,
+        step=stopped_at or cfg.steps,
         background=tuple(float(x) for x in scene.background_color),
     )
     metrics = {
@@ -473,13 +537,14 @@ def fit_scene(
         "test_psnr_per_view": {str(v.index): round(s, 3) for v, s in zip(test, test_scores, strict=True)},
         "train_views": train_idx,
         "test_views": test_idx,
-        "steps": cfg.steps,
+        "steps": stopped_at or cfg.steps,
         "resumed_from": start,
         "n_gaussians": len(g),
         "init": init_source,
         "resolution": [train[0].camera.width, train[0].camera.height],
         "seconds": round(time.perf_counter() - t0, 2),
         "fit_seconds": round(fit_seconds, 2),
+        "probe_seconds": round(probe_s, 2),
         "backend": cfg.backend,
     }
     return g, metrics
