@@ -1,15 +1,18 @@
 """gsplat (CUDA) vs saaf's C++ CPU rasterizer: images and gradients on random scenes, and the CUDA fit
-time of the built-in scene. One prepared script for a CUDA machine with ``pip install 'saaf[cuda]'``.
+time of the built-in scene and of a NeRF-synthetic scene such as lego. One prepared script for a CUDA
+machine with ``pip install 'saaf[cuda]'``.
 
-Run: ``.venv/bin/python benchmarks/gsplat_parity.py [--no-fit] [--cpu-fit]``.
+Run: ``.venv/bin/python benchmarks/gsplat_parity.py [--no-fit] [--cpu-fit] [--nerf LEGO [--nerf-size 800]]``.
 
 It always runs its CPU half first: saaf's C++ kernel against the PyTorch reference (``backend="torch"``) on
 the same scenes the CUDA half uses (images, alphas, depths and every gradient) and the C++ kernel's
 forward + backward times, written to ``benchmarks/results/gsplat_parity_cpu.json`` (with ``--cpu-fit``
 also the CPU fit of the built-in scene). Then, only where ``torch.cuda.is_available()`` and gsplat imports,
 the CUDA half: gsplat against the C++ kernel, gsplat's times and the CUDA fit of the built-in scene (the
-full preset's splat settings) into ``benchmarks/results/gsplat_parity.json``. Without CUDA or gsplat it
-exits with status 1 and says which is missing, after the CPU half is written.
+full preset's splat settings) into ``benchmarks/results/gsplat_parity.json``; with ``--nerf FOLDER`` also
+the CUDA fit of that NeRF-synthetic scene (white background, every 8th view held out) at each
+``--nerf-size``, with its held-out PSNR against fit seconds (3DGS publishes ~35.8 dB on lego at 800^2).
+Without CUDA or gsplat it exits with status 1 and says which is missing, after the CPU half is written.
 """
 
 from __future__ import annotations
@@ -143,6 +146,61 @@ def fit_builtin(device: str) -> dict:
     }
 
 
+def fit_nerf(folder: Path, size: int, steps: int, device: str, probe_every: int = 1000) -> dict:
+    """The splat of a NeRF-synthetic-format ``folder`` at ``size`` x ``size`` (its native size divided by
+    an integer), on a white background, with SplatConfig's defaults raised toward 3DGS's (SH degree 3,
+    random background, up to 1M Gaussians) for ``steps`` steps; held-out PSNR every ``probe_every``
+    steps against the fit's seconds (probes excluded)."""
+    from saaf.scene.load import SceneSpec
+    from saaf.splat.fit import SplatConfig, load_views, psnr, render_rgb
+
+    native = SceneSpec(folder, downscale=1).load().frames[0].camera.width
+    if native % size:
+        raise SystemExit(f"{folder}: {native}-pixel images do not scale to {size} by an integer factor")
+    sc = SceneSpec(folder, downscale=native // size, background=(1.0, 1.0, 1.0)).load()
+    base = SplatConfig()
+    cfg = dataclasses.replace(
+        base,
+        steps=steps,
+        device=device,
+        checkpoint_every=0,
+        sh_degree=3,
+        random_background=True,
+        strategy=dataclasses.replace(base.strategy, max_gaussians=1_000_000),
+    )
+    _, test = sc.split()
+    held_out = load_views(sc, test, sc.downscale, device)
+    bg = torch.ones(1, 3, device=device)
+    curve: list[dict] = []
+
+    def probe(step: int, seconds: float, params: dict) -> None:
+        scores = [
+            psnr(render_rgb(params, v.camera, cfg.sh_degree, bg, cfg.backend), v.image) for v in held_out
+        ]
+        curve.append({"step": step, "fit_s": round(seconds, 1), "psnr": round(sum(scores) / len(scores), 3)})
+        print(json.dumps({"size": size, **curve[-1]}), flush=True)
+
+    from saaf.splat.fit import fit_scene
+
+    t = time.perf_counter()
+    _, m = fit_scene(sc, cfg, probe_at=range(probe_every, steps + 1, probe_every), probe=probe)
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+    return {
+        "scene": folder.name,
+        "size": size,
+        "device": device,
+        "steps": m["steps"],
+        "sh_degree": cfg.sh_degree,
+        "fit_s": m["fit_seconds"],
+        "wall_s": round(time.perf_counter() - t, 1),
+        "test_psnr": m["test_psnr"],
+        "train_psnr": m["train_psnr"],
+        "n_gaussians": m["n_gaussians"],
+        "curve": curve,
+    }
+
+
 def machine() -> dict:
     return {
         "cpu": platform.processor() or platform.machine(),
@@ -168,10 +226,15 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--no-fit", action="store_true", help="skip the CUDA fit of the built-in scene")
     ap.add_argument("--cpu-fit", action="store_true", help="also fit the built-in scene on the CPU")
+    ap.add_argument("--nerf", type=Path, default=None, help="a NeRF-synthetic scene (lego) to fit on CUDA")
+    ap.add_argument("--nerf-size", type=int, nargs="+", default=[800], help="its fit sizes (800 400 200)")
+    ap.add_argument("--nerf-steps", type=int, default=30_000, help="its steps (3DGS's 30k)")
     ap.add_argument(
         "--out", type=Path, default=OUT.parent, help=f"folder for the results JSON (default {OUT.parent})"
     )
     args = ap.parse_args()
+    if args.nerf is not None and not (args.nerf / "transforms_train.json").is_file():
+        raise SystemExit(f"{args.nerf}: no transforms_train.json (give a NeRF-synthetic scene folder)")
     out, out_cpu = args.out / OUT.name, args.out / OUT_CPU.name
     from saaf import threads
 
@@ -202,6 +265,11 @@ def main() -> None:
         print(json.dumps(result["cuda_fit"]), flush=True)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2) + "\n")
+    if args.nerf is not None:
+        result["nerf_fits"] = []
+        for size in args.nerf_size:  # the file is rewritten after each fit: a run cut short keeps the rest
+            result["nerf_fits"].append(fit_nerf(args.nerf, size, args.nerf_steps, "cuda"))
+            out.write_text(json.dumps(result, indent=2) + "\n")
 
 
 if __name__ == "__main__":
