@@ -586,8 +586,8 @@ class Readiness:
         self.what = what
         self.run = run  # a failure's paths are named relative to it
         self.value: Any = None
-        self.error: Exception | None = None
-        self.on_fail: Callable[[Exception], Any] | None = None
+        self.error: BaseException | None = None
+        self.on_fail: Callable[[BaseException], Any] | None = None
         self.seconds: float | None = None  # how long ``work`` took
         self._done = threading.Event()
         self._thread: threading.Thread | None = None
@@ -609,16 +609,18 @@ class Readiness:
         started = time.monotonic()
         try:
             self.value = self._work()
-        except Exception as e:
+        except BaseException as e:  # anything (SystemExit too) ends the load: never "loading" forever
             self.error = e
         self.seconds = time.monotonic() - started
-        self._done.set()
-        if self.error is None:
-            log.info("ready: %s loaded in %.1f s", self.what, self.seconds)
-            return
-        log.error("%s cannot be loaded: %s", self.what, self.error)
-        if self.on_fail is not None:
-            self.on_fail(self.error)
+        try:
+            if self.error is None:
+                log.info("ready: %s loaded in %.1f s", self.what, self.seconds)
+            else:
+                log.error("%s cannot be loaded: %s", self.what, self.error)
+                if self.on_fail is not None:  # before the wait ends: a waiter sees the server stopping
+                    self.on_fail(self.error)
+        finally:
+            self._done.set()
 
     @property
     def status(self) -> Literal["ok", "loading", "failed"]:
@@ -1189,7 +1191,7 @@ def _run_uvicorn(app: FastAPI, sock: socket.socket, ready: Readiness) -> None:
 
     server = uvicorn.Server(uvicorn.Config(app, log_level="info"))
 
-    def stop(error: Exception) -> None:
+    def stop(error: BaseException) -> None:
         server.should_exit = True
 
     ready.on_fail = stop
