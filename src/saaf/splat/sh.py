@@ -24,40 +24,42 @@ def num_sh_bases(degree: int) -> int:
     return (degree + 1) ** 2
 
 
+def sh_basis(degree: int, dirs: Tensor) -> Tensor:
+    """The real SH basis [..., (degree+1)^2] at the directions ``dirs`` [..., 3] (normalised here)."""
+    d = torch.nn.functional.normalize(dirs, dim=-1)
+    x, y, z = d[..., 0], d[..., 1], d[..., 2]
+    b = [torch.full_like(x, C0), -C1 * y, C1 * z, -C1 * x]
+    if degree > 1:
+        xx, yy, zz, xy, yz, xz = x * x, y * y, z * z, x * y, y * z, x * z
+        b += [C2[0] * xy, C2[1] * yz, C2[2] * (2.0 * zz - xx - yy), C2[3] * xz, C2[4] * (xx - yy)]
+        if degree > 2:
+            b += [
+                C3[0] * y * (3 * xx - yy),
+                C3[1] * xy * z,
+                C3[2] * y * (4 * zz - xx - yy),
+                C3[3] * z * (2 * zz - 3 * xx - 3 * yy),
+                C3[4] * x * (4 * zz - xx - yy),
+                C3[5] * z * (xx - yy),
+                C3[6] * x * (xx - 3 * yy),
+            ]
+    return torch.stack(b, dim=-1)
+
+
 def eval_sh(degree: int, coeffs: Tensor, dirs: Tensor) -> Tensor:
     """Colours from SH coefficients.
 
     Args: coeffs [..., K, 3] with K >= (degree+1)^2, dirs [..., 3] viewing directions (normalised here).
     Returns [..., 3] = sum_k basis_k(dir) * coeffs_k + 0.5, clamped at 0 (gsplat's convention).
+
+    Degree > 0 weighs the coefficients by one basis tensor [..., K] and sums: the backward is one
+    [..., K, 3] product instead of one full-size zero-filled gradient per sliced coefficient.
     """
     if degree < 0 or degree > 3:
         raise ValueError(f"sh degree must be 0..3, got {degree}")
-    out = C0 * coeffs[..., 0, :]
-    if degree > 0:
-        d = torch.nn.functional.normalize(dirs, dim=-1)
-        x, y, z = d[..., 0:1], d[..., 1:2], d[..., 2:3]
-        out = out - C1 * y * coeffs[..., 1, :] + C1 * z * coeffs[..., 2, :] - C1 * x * coeffs[..., 3, :]
-        if degree > 1:
-            xx, yy, zz, xy, yz, xz = x * x, y * y, z * z, x * y, y * z, x * z
-            out = (
-                out
-                + C2[0] * xy * coeffs[..., 4, :]
-                + C2[1] * yz * coeffs[..., 5, :]
-                + C2[2] * (2.0 * zz - xx - yy) * coeffs[..., 6, :]
-                + C2[3] * xz * coeffs[..., 7, :]
-                + C2[4] * (xx - yy) * coeffs[..., 8, :]
-            )
-            if degree > 2:
-                out = (
-                    out
-                    + C3[0] * y * (3 * xx - yy) * coeffs[..., 9, :]
-                    + C3[1] * xy * z * coeffs[..., 10, :]
-                    + C3[2] * y * (4 * zz - xx - yy) * coeffs[..., 11, :]
-                    + C3[3] * z * (2 * zz - 3 * xx - 3 * yy) * coeffs[..., 12, :]
-                    + C3[4] * x * (4 * zz - xx - yy) * coeffs[..., 13, :]
-                    + C3[5] * z * (xx - yy) * coeffs[..., 14, :]
-                    + C3[6] * x * (xx - 3 * yy) * coeffs[..., 15, :]
-                )
+    if degree == 0:
+        return torch.clamp_min(C0 * coeffs[..., 0, :] + 0.5, 0.0)
+    k = num_sh_bases(degree)
+    out = (sh_basis(degree, dirs)[..., None] * coeffs[..., :k, :]).sum(-2)
     return torch.clamp_min(out + 0.5, 0.0)
 
 

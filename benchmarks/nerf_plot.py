@@ -1,0 +1,61 @@
+"""Held-out PSNR against fit seconds of ``benchmarks/nerf_bench.py`` rows (their ``curve``), one panel line
+per row, coloured by resolution, with the published 3DGS figure for lego (~35.8 dB at 800x800, 30k steps on a
+GPU) as a horizontal line.
+
+Run: ``.venv/bin/python benchmarks/nerf_plot.py [--json benchmarks/results/nerf_lego.json]
+[--labels LABEL ...] [--out benchmarks/results/nerf_lego_curve.png]`` (default: every row with a curve).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+RESULTS = Path(__file__).parent / "results"
+PUBLISHED_3DGS = 35.8  # Kerbl et al. 2023, lego, 800x800, 30k steps, GPU
+COLOURS = {200: "tab:blue", 400: "tab:orange", 800: "tab:green"}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--json", type=Path, default=RESULTS / "nerf_lego.json")
+    ap.add_argument("--labels", nargs="*", default=None, help="rows to draw (default: all with a curve)")
+    ap.add_argument("--out", type=Path, default=RESULTS / "nerf_lego_curve.png")
+    args = ap.parse_args()
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    data = json.loads(args.json.read_text())
+    rows = [r for r in data["rows"] if r.get("curve")]
+    if args.labels is not None:
+        rows = [r for r in rows if r.get("label") in args.labels]
+    if not rows:
+        raise SystemExit(f"{args.json}: no rows with a curve to draw")
+    fig, ax = plt.subplots(figsize=(7.5, 4.5), dpi=120)
+    for r in sorted(rows, key=lambda r: (r["size"], r.get("label", ""))):
+        xs = [0.0] + [p["fit_s"] for p in r["curve"]]
+        ys = [None] + [p["psnr"] for p in r["curve"]]
+        colour = COLOURS.get(r["size"])
+        name = f"{r['size']}² {r.get('label', '')}".strip()
+        ax.plot(xs[1:], ys[1:], marker=".", color=colour, label=f"{name} ({r['curve'][-1]['psnr']:.2f} dB)")
+    ax.axhline(PUBLISHED_3DGS, color="k", ls="--", lw=1)
+    ax.text(5, PUBLISHED_3DGS - 0.6, "3DGS published: ~35.8 dB at 800², 30k steps on a GPU", fontsize=8)
+    ax.axvline(600, color="grey", ls=":", lw=1)
+    ax.set_xlabel("fit seconds (1 CPU thread; held-out probes excluded)")
+    ax.set_ylabel("held-out PSNR, dB (every 8th view, 13)")
+    machine = data.get("machine", {})
+    ax.set_title(f"saaf splat on lego, {machine.get('cores', '?')}-core CPU, 1 thread", fontsize=10)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(args.out)
+    print(args.out)
+
+
+if __name__ == "__main__":
+    main()
