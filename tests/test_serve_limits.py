@@ -108,3 +108,115 @@ def test_an_evicted_scene_ends_its_sessions_so_memory_stays_at_max_loaded(tmp_pa
             sessions.get(sid, "kitchen")
         assert e.value.status_code == 404
     assert len(sessions) == 0 and cache.loaded() == ["office"]
+
+
+def _two_runs(tmp_path) -> tuple[RunCache, list]:
+    """RUNS/kitchen and RUNS/office served from fake fields (test_query_fakes) under --max-loaded 1, and
+    weak references to every field the cache loaded."""
+    import weakref
+
+    from test_query_fakes import fake_field
+
+    scene = tmp_path / "scene"
+    scene.mkdir()
+    for name in ("kitchen", "office"):
+        run = Run.create(tmp_path / "runs" / name, scene)
+        run.run_stage("field", {}, [], lambda out, work: (out / "language.pt").write_bytes(b"x"))
+    alive: list = []
+
+    def load(path):
+        field = fake_field(tmp_path / "fake" / path.name)
+        alive.append((path.name, weakref.ref(field)))
+        return field
+
+    return RunCache(tmp_path / "runs", max_loaded=1, loader=load), alive
+
+
+def test_max_loaded_1_ends_pending_sessions_of_the_evicted_scene_through_the_app(tmp_path):
+    import gc
+
+    from fastapi.testclient import TestClient
+
+    from saaf.app.server import create_runs_app
+
+    cache, alive = _two_runs(tmp_path)
+    c = TestClient(create_runs_app(cache))
+    pending = []
+    for _ in range(2):  # two pending dialogues on the kitchen: each would hold its field
+        r = c.post("/scenes/kitchen/query", json={"text": "apple"})
+        assert r.status_code == 200 and r.json()["kind"] == "question"
+        pending.append(r.json()["session_id"])
+    health = c.get("/health").json()
+    assert health["loaded"] == ["kitchen"] and health["in_memory"] == 1 and health["sessions"] == 2
+
+    r = c.post("/scenes/office/query", json={"text": "apple"})  # evicts the kitchen
+    assert r.status_code == 200 and r.json()["kind"] == "question"
+    office_sid = r.json()["session_id"]
+    gc.collect()
+    health = c.get("/health").json()
+    assert health["loaded"] == ["office"] and health["in_memory"] == 1 and health["sessions"] == 1
+    assert [(name, ref() is not None) for name, ref in alive] == [("kitchen", False), ("office", True)]
+    for sid in pending:  # the kitchen's dialogues ended with it
+        r = c.post("/scenes/kitchen/clarify", json={"session_id": sid, "reply": "1"})
+        assert r.status_code == 404 and r.json()["detail"] == "unknown or expired session"
+    assert cache.loads == 2  # the refused /clarify loaded nothing
+    # the office's own dialogue goes on
+    r = c.post("/scenes/office/clarify", json={"session_id": office_sid, "reply": "the green one"})
+    assert r.status_code == 200 and r.json()["track_id"] == 2
+    # the kitchen again: read anew (nothing held it), the office evicted in its turn
+    assert c.post("/scenes/kitchen/query", json={"text": "yellow duck"}).json()["track_id"] == 3
+    gc.collect()
+    health = c.get("/health").json()
+    assert health["loaded"] == ["kitchen"] and health["in_memory"] == 1 and cache.loads == 3
+    assert sum(ref() is not None for _, ref in alive) == 1
+
+
+def test_a_query_answered_while_its_scene_was_evicted_opens_no_session():
+    s = Sessions(ttl=600.0, max_sessions=10, per_client=10)
+    with pytest.raises(HTTPException) as e:
+        s.new(None, "10.0.0.1", None, "kitchen", alive=lambda: False)  # type: ignore[arg-type]
+    assert e.value.status_code == 503 and e.value.headers["Retry-After"] == "1"
+    assert len(s) == 0
+    s.new(None, "10.0.0.1", None, "kitchen", alive=lambda: True)  # type: ignore[arg-type]
+    assert len(s) == 1
+
+
+def test_holds_and_in_memory(tmp_path):
+    cache, _ = _two_runs(tmp_path)
+    assert cache.in_memory() == []
+    kitchen = cache.get("kitchen")
+    assert cache.holds("kitchen", kitchen) and not cache.holds("office", kitchen)
+    office = cache.get("office")  # evicts the kitchen; ``kitchen`` here still holds its field
+    assert not cache.holds("kitchen", kitchen) and cache.holds("office", office)
+    assert cache.in_memory() == ["kitchen", "office"]  # held by this test: counted
+    assert cache.get("kitchen").field is kitchen.field  # reused, never in memory twice
+    assert cache.loads == 2
+    del kitchen, office
+    import gc
+
+    gc.collect()
+    assert cache.in_memory() == ["kitchen"]
+
+
+@pytest.mark.parametrize(
+    "text,want",
+    [
+        ("/srv/saaf/runs/kitchen/field/language.pt: not a checkpoint", "language.pt: not a checkpoint"),
+        ("cannot read '/tmp/x/scene.json' (bad JSON)", "cannot read 'scene.json' (bad JSON)"),
+        ("PosixPath('/home/u/run/labels/')", "PosixPath('labels')"),
+        ("file=/var/lib/a.npz, then /opt/b", "file=a.npz, then b"),
+        ("[Errno 2] No such file or directory: /data/runs/x", "[Errno 2] No such file or directory: x"),
+        ("(in /a/b/c.pt)", "(in c.pt)"),
+        # kept: URLs (their //host and path), relative paths, home-relative ones, a lone slash, routes
+        ("see https://example.com/a/b.html", "see https://example.com/a/b.html"),
+        ("a proxy at //cache.local/x", "a proxy at //cache.local/x"),
+        ("RUN/field/language.pt is missing", "RUN/field/language.pt is missing"),
+        ("./scene/images and ../x/y and ~/z", "./scene/images and ../x/y and ~/z"),
+        ("1/2 of 3 / 4", "1/2 of 3 / 4"),
+        ("no path here", "no path here"),
+    ],
+)
+def test_no_paths(text, want):
+    from saaf.app.server import no_paths
+
+    assert no_paths(text) == want

@@ -151,3 +151,129 @@ def test_cli_refuses_a_folder_without_runs(tmp_path, capsys):
     assert e.value.code == 2
     want = f"error: {tmp_path}: holds no run folder with a 'field' stage (run.json and RUN/field/)"
     assert capsys.readouterr().err.strip() == want
+
+
+@pytest.fixture(scope="module")
+def broken_runs(runs_dir, tmp_path_factory):
+    """A folder of copies of the office: one intact, and runs each with one corrupt file."""
+    root = tmp_path_factory.mktemp("broken_runs") / "runs"
+    for name in ("good", "bad_field", "bad_labels", "bad_calibration", "bad_splat"):
+        shutil.copytree(runs_dir / "office", root / name)
+    (root / "bad_field" / "field" / "language.pt").write_bytes(b"not a checkpoint")
+    for p in (root / "bad_labels" / "labels").glob("*.json"):
+        p.write_text("{not json", encoding="utf-8")
+    for p in (root / "bad_calibration" / "calibration").glob("*.json"):
+        p.write_text('{"tau": "high"}', encoding="utf-8")
+    for p in (root / "bad_splat" / "splat").iterdir():
+        if p.is_file():
+            p.write_bytes(b"\x00" * 16)
+    return root
+
+
+def _no_server_path(text: str, root) -> None:
+    """No absolute path of the server in ``text``: not the runs' tmp folder, nor any folder above it."""
+    assert str(root) not in text and str(root.parent) not in text, text
+    assert "/tmp/" not in text and "pytest-of-" not in text, text
+
+
+def test_broken_runs_answer_without_a_server_path(broken_runs):
+    from fastapi.testclient import TestClient
+
+    cache = RunCache(broken_runs, max_loaded=2)
+    c = TestClient(create_runs_app(cache), raise_server_exceptions=False)
+    scenes = c.get("/scenes")
+    assert scenes.status_code == 200
+    _no_server_path(scenes.text, broken_runs)
+    assert "good" in {s["id"] for s in scenes.json()["scenes"]}
+    ok = c.post("/scenes/good/query", json={"text": "rubber duck"})
+    assert ok.status_code == 200, ok.text
+    for name in sorted(cache.runs()):
+        if name == "good":
+            continue
+        for r in (
+            c.post(f"/scenes/{name}/query", json={"text": "apple"}),
+            c.post(f"/scenes/{name}/query", json={"text": "rubber duck", "view": 1}),
+            c.get(f"/scenes/{name}/views/0.png"),
+            c.get(f"/scenes/{name}/views/1.png", params={"track_id": 1}),
+            c.post(f"/scenes/{name}/clarify", json={"session_id": "0" * 32, "reply": "1"}),
+        ):
+            _no_server_path(r.text, broken_runs)
+            assert r.status_code != 500, (name, r.text)  # a broken run is the client's 503, not a crash
+        _no_server_path(c.get("/health").text, broken_runs)
+
+
+def _saaf() -> str:
+    import pathlib
+
+    exe = pathlib.Path(sys.executable).parent / "saaf"
+    return str(exe) if exe.exists() else "saaf"
+
+
+def _wait_for_health(proc, url: str, deadline: float, until_ok: bool):
+    """Poll GET /health until it answers (any status) or, with ``until_ok``, until it says "ok"; the
+    pause between polls is a wait on the process (which fails the test at once if it exits)."""
+    import subprocess
+    import time
+
+    while True:
+        assert time.monotonic() < deadline, f"no {'ok' if until_ok else 'answer'} from {url}/health in time"
+        try:
+            r = httpx.get(f"{url}/health", timeout=10)
+            if not until_ok or (r.status_code == 200 and r.json()["status"] == "ok"):
+                return r
+            assert r.status_code == 503 and r.json()["status"] == "loading", r.text
+        except httpx.TransportError:
+            pass  # not listening yet
+        try:
+            code = proc.wait(timeout=0.25)
+        except subprocess.TimeoutExpired:
+            continue
+        raise AssertionError(f"saaf serve exited with {code} before /health said ok")
+
+
+def _serve_process(run, tmp_path):
+    import subprocess
+
+    from test_server import _free_port
+
+    port = _free_port()
+    log = open(tmp_path / "serve.log", "wb")  # noqa: SIM115 - closed by the caller's finally
+    proc = subprocess.Popen(
+        [_saaf(), "serve", str(run), "--port", str(port)], stdout=log, stderr=subprocess.STDOUT
+    )
+    return proc, f"http://127.0.0.1:{port}", log
+
+
+def test_saaf_serve_answers_health_while_loading_then_ok(runs_dir, tmp_path):
+    import time
+
+    proc, url, log = _serve_process(runs_dir / "office", tmp_path)
+    try:
+        first = _wait_for_health(proc, url, time.monotonic() + 240, until_ok=False)
+        assert first.status_code in (200, 503) and first.json()["status"] in ("ok", "loading")
+        assert first.json()["views"] == 8  # the port answers with the scene's views before the load ends
+        ok = _wait_for_health(proc, url, time.monotonic() + 300, until_ok=True)
+        assert ok.json()["tracks"] >= 3 and ok.json()["gaussians"] > 0
+        r = httpx.post(f"{url}/query", json={"text": "apple"}, timeout=120)
+        assert r.status_code == 200 and r.json()["kind"] in ("question", "answer"), r.text
+    finally:
+        proc.terminate()
+        proc.wait(timeout=60)
+        log.close()
+
+
+@pytest.mark.parametrize("name,says", [("bad_field", "language.pt"), ("bad_calibration", "KeyError")])
+def test_saaf_serve_on_a_broken_run_exits_2_with_one_line(broken_runs, tmp_path, name, says):
+    """The port opens, the load fails in the background, the server stops: one error line, exit 2."""
+    proc, url, log = _serve_process(broken_runs / name, tmp_path)
+    try:
+        code = proc.wait(timeout=300)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        log.close()
+    out = (tmp_path / "serve.log").read_text(encoding="utf-8", errors="replace")
+    assert code == 2, out
+    assert "Traceback" not in out, out
+    errors = [line for line in out.splitlines() if line.startswith("error: ")]
+    assert len(errors) == 1 and says in errors[0], out

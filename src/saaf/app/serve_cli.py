@@ -14,6 +14,7 @@ import tyro
 
 from saaf.app.serve_config import ServeConfig, check_config
 from saaf.cli_kit import Flat, add_command
+from saaf.errors import SaafError
 
 
 def serve(
@@ -54,7 +55,12 @@ def serve(
     sock = bind_socket(config.host, config.port)
 
     def load():
-        lf = config.query.setup(opened)
+        try:
+            lf = config.query.setup(opened)
+        except (SaafError, MemoryError):
+            raise
+        except Exception as e:  # a file that reads but holds the wrong thing: still one line, exit 2
+            raise SaafError(run, f"cannot be loaded ({type(e).__name__}: {e})") from e
         simulated_note(lf)
         return lf
 

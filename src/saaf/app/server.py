@@ -998,6 +998,13 @@ class RunCache:
                     log.warning("scene %s cannot be loaded: %s", scene_id, e)
                     problem = public_error(e, path)
                     raise HTTPException(503, f"scene {scene_id!r} cannot be loaded now: {problem}") from None
+                except Exception as e:  # a file that reads but holds the wrong thing (a KeyError deep in
+                    # a loader): still the run's fault, not the server's; its paths stay in the log
+                    log.exception("scene %s cannot be loaded", scene_id)
+                    raise HTTPException(
+                        503, f"scene {scene_id!r} cannot be loaded now: internal error: {type(e).__name__} "
+                        "reading its run (the server's log says where)",
+                    ) from None  # fmt: skip
                 self.loads += 1
             n = len(field.scene.frames)
             evicted = []
