@@ -189,8 +189,11 @@ def test_holds_and_in_memory(tmp_path):
     office = cache.get("office")  # evicts the kitchen; ``kitchen`` here still holds its field
     assert not cache.holds("kitchen", kitchen) and cache.holds("office", office)
     assert cache.in_memory() == ["kitchen", "office"]  # held by this test: counted
-    assert cache.get("kitchen").field is kitchen.field  # reused, never in memory twice
-    assert cache.loads == 2
+    again = cache.get("kitchen")  # evicts the office
+    assert again.field is kitchen.field and cache.loads == 2  # reused, never in memory twice
+    # the first item's field is loaded again: a query answered on it may open its session
+    assert cache.holds("kitchen", kitchen) and not cache.holds("office", office)
+    del again
     del kitchen, office
     import gc
 

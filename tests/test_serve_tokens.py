@@ -224,3 +224,23 @@ def test_sessions_count_for_client_and_address():
         s.new(None, "token a", None, address="10.0.0.3")  # type: ignore[arg-type]
     assert e.value.status_code == 429 and "client" in e.value.detail
     assert len(s) == 4
+
+
+def test_the_shared_token_must_not_be_a_named_one(tmp_path, monkeypatch, capsys):
+    path = _file(tmp_path, "alice:alice-s3cret-1\nbob:bob-s3cret-2\n")
+    with pytest.raises(SaafError) as e:
+        check_config(ServeConfig(token="bob-s3cret-2", tokens=path))
+    assert e.value.where == "--token" and "'bob'" in e.value.problem and "s3cret" not in str(e.value)
+    with pytest.raises(SaafError, match="--token"):
+        create_app(fake_field(tmp_path / "scene"), ServeConfig(token="alice-s3cret-1", tokens=path))
+    # $SAAF_TOKEN is the shared token too: refused before anything is bound or loaded, in one line
+    monkeypatch.setenv("SAAF_TOKEN", "alice-s3cret-1")
+    code, _, err = run_cli(["serve", str(tmp_path / "no-run"), "--tokens", str(path), "--port", "1"], capsys)
+    assert code == 2 and err.strip().startswith("error: --token: is also the token 'alice'"), err
+    assert len(err.strip().splitlines()) == 1 and "s3cret" not in err
+
+
+def test_a_byte_order_mark_is_not_part_of_the_first_name(tmp_path):
+    path = tmp_path / "tokens.txt"
+    path.write_bytes("alice:alice-s3cret-1\r\nbob-s3cret-2\r\n".encode("utf-8-sig"))
+    assert read_tokens(path) == {"alice": "alice-s3cret-1", "line 2": "bob-s3cret-2"}

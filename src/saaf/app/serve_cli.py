@@ -40,6 +40,7 @@ def serve(
     # loads in the background while the port answers (/health "loading" until queries can be answered).
     check_config(config)
     config = dataclasses.replace(config, token=resolve_token(config.host, config.token, config.tokens))
+    check_config(config)  # again with $SAAF_TOKEN read: it must not be one of the --tokens file's
     if run.is_dir() and not (run / "run.json").exists():  # a folder of runs
         runs = RunCache(run, max_loaded=config.max_loaded, query=config.query)
         sock = bind_socket(config.host, config.port)

@@ -60,7 +60,13 @@ def check_config(config: ServeConfig) -> None:
     if config.token is not None and not config.token.strip():
         raise SaafError("--token", "must not be empty")
     if config.tokens is not None:
-        read_tokens(config.tokens)
+        named = read_tokens(config.tokens)
+        if config.token is not None and config.token in named.values():
+            # it would be both a named client and the shared one (told apart by address): refuse
+            name = next(n for n, t in named.items() if t == config.token)
+            raise SaafError(
+                "--token", f"is also the token {name!r} of --tokens {config.tokens}; give another"
+            )
 
 
 # A token's name: what logs and limits call its client (the token itself is never written anywhere).
@@ -73,7 +79,7 @@ def read_tokens(path: str | Path) -> dict[str, str]:
     and lines starting with ``#`` are skipped. Errors name the file and the line, never a token."""
     path = Path(path)
     try:
-        text = path.read_bytes().decode("utf-8")
+        text = path.read_bytes().decode("utf-8-sig")  # a byte-order mark (Windows editors) is dropped
     except FileNotFoundError:
         raise SaafError(path, "--tokens: file not found") from None
     except IsADirectoryError:

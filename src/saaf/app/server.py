@@ -946,9 +946,12 @@ class RunCache:
             return list(self._items)
 
     def holds(self, scene_id: str, item: _Loaded) -> bool:
-        """Whether ``item`` is still the loaded field of ``scene_id`` (not evicted since it was got)."""
+        """Whether ``item``'s field is the loaded field of ``scene_id`` (not evicted since it was got, or
+        loaded again since)."""
         with self._lock:
-            return self._items.get(scene_id) is item
+            loaded = self._items.get(scene_id)
+            # the same field counts, reloaded since (a reload reuses a field still held: a new _Loaded)
+            return loaded is not None and loaded.field is item.field
 
     def in_memory(self) -> list[str]:
         """The scenes whose fields are in memory: the loaded ones, and any evicted one that something
