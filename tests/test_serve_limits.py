@@ -223,3 +223,28 @@ def test_no_paths(text, want):
     from saaf.app.server import no_paths
 
     assert no_paths(text) == want
+
+
+def test_a_40_address_flood_leaves_a_newcomer_answerable():
+    """Issue 25's flood: 40 addresses asking for 32 sessions each fill the 1000 slots; a new client's
+    ambiguous query still gets a session, and every flooder keeps its fair share."""
+    import time
+
+    s = Sessions(ttl=600.0, max_sessions=1000, per_client=32)
+    started = time.monotonic()
+    refused = 0
+    for round_ in range(32):
+        for a in range(40):
+            try:
+                s.new(None, f"10.0.{a}.1", None)  # type: ignore[arg-type]
+            except HTTPException as e:
+                assert e.status_code == 503, round_
+                refused += 1
+    assert len(s) == 1000 and refused > 0
+    newcomer = s.new(None, "192.168.1.7", None)  # type: ignore[arg-type]
+    assert s.get(newcomer) is not None and len(s) == 1000
+    counts: dict[str, int] = {}
+    for v in s._items.values():
+        counts[v.client] = counts.get(v.client, 0) + 1
+    assert sorted(counts.values()) == [1, 24] + [25] * 39  # a fair share each; one gave a slot up
+    assert time.monotonic() - started < 60  # the full-server path is one pass over the sessions

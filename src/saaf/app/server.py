@@ -318,10 +318,11 @@ class Sessions:
         """The least recently used session of the client holding the most sessions (of those, the one
         whose session is oldest), when it holds at least two more than ``client``; called locked."""
         counts: dict[str, int] = {}
-        for v in self._items.values():
+        oldest: dict[str, float] = {}
+        for v in self._items.values():  # one pass: a full server with many clients stays O(sessions)
             counts[v.client] = counts.get(v.client, 0) + 1
+            oldest[v.client] = min(oldest.get(v.client, math.inf), v.used)
         mine = counts.get(client, 0)
-        oldest = {c: min(v.used for v in self._items.values() if v.client == c) for c in counts}
         busiest = max(counts, key=lambda c: (counts[c], -oldest[c]))
         if counts[busiest] < mine + 2:
             return None
