@@ -45,6 +45,13 @@ class OfflineSegmenterConfig:
             5 -> 0) but also cut ducks at the neck and mugs at the handle on table tops (4 objects
             split over 3 table-top scenes), so it stays 0 by default.
         bridge_px: regions joined by a neck thinner than about twice this many pixels are split there.
+        surface_planes: a region made mostly (``surface_frac``) of up to this many planes (each holding
+            at least a tenth of it: the boards and panels of a shelf, a small table top RANSAC missed) is
+            a surface; what is left off its planes, standing in front of one of them and much smaller
+            than the surface (``standing_ratio``), is cut from it as objects of their own (0: never).
+        surface_frac: fraction of a region's pixels its planes must hold for it to be a surface.
+        standing_ratio: a part left off the planes is an object on the surface when the surface's extent
+            (the 5-95 % box diagonal of its on-plane points) is at least this many times the part's.
         smooth_px: radius of the median filter applied to depth first (0: none).
         seed: RANSAC seed (proposals are deterministic).
     """
@@ -60,6 +67,9 @@ class OfflineSegmenterConfig:
     concave_fold: float = 0.3
     fold_px: int = 0
     bridge_px: int = 2
+    surface_planes: int = 8
+    surface_frac: float = 0.6
+    standing_ratio: float = 3.0
     smooth_px: int = 0
     seed: int = 0
 
@@ -109,7 +119,7 @@ class OfflineSegmenter(Segmenter):
         rest = has_normal.copy()
         for m in planes:
             rest &= ~m
-        regions = self._regions(image, depth, points, normals, rest)
+        regions = self._regions(image, depth, points, normals, rest, camera.center)
         min_px = self._min_px(h, w)
         props = [(m, True) for m in planes] + [(m, False) for m in regions]
         props = [p for p in props if p[0].sum() >= min_px]
@@ -203,7 +213,13 @@ class OfflineSegmenter(Segmenter):
         return (dist < tol / 3) | ((dist < tol) & (np.abs(nrm @ n) > cos_tol))
 
     def _regions(
-        self, image: np.ndarray, depth: np.ndarray, points: np.ndarray, normals: np.ndarray, rest: np.ndarray
+        self,
+        image: np.ndarray,
+        depth: np.ndarray,
+        points: np.ndarray,
+        normals: np.ndarray,
+        rest: np.ndarray,
+        center: np.ndarray | None = None,
     ) -> list[np.ndarray]:
         """Connected regions of ``rest``: neighbours are joined unless depth jumps, the surface folds
         inwards (where two objects touch the crease is concave; an object's own edges are convex), or
@@ -238,11 +254,95 @@ class OfflineSegmenter(Segmenter):
         labels[~rest] = -1
         uniq, counts = np.unique(labels[rest], return_counts=True)
         min_px = self._min_px(h, w)
-        out = []
+        out, surfaces = [], []
         for u, n in zip(uniq, counts, strict=True):
             if n >= min_px:
-                out += self._split_bridges(labels == u, min_px)
-        return _merge_enclosed(out, points, depth, cfg.plane_dist)
+                for part in self._split_bridges(labels == u, min_px):
+                    cut = self._split_standing(part, points, normals, depth, center, min_px)
+                    surfaces += [len(cut) > 1] + [False] * (len(cut) - 1)
+                    out += cut
+        return _merge_enclosed(out, points, depth, cfg.plane_dist, surfaces)
+
+    def _split_standing(
+        self,
+        region: np.ndarray,
+        points: np.ndarray,
+        normals: np.ndarray,
+        depth: np.ndarray,
+        center: np.ndarray | None,
+        min_px: float,
+    ) -> list[np.ndarray]:
+        """Cut the objects standing on a surface from the surface's region.
+
+        An object standing on a shelf board or in front of its back panel meets it with continuous depth
+        and often no crease the normals resolve, so one region holds the shelf and everything on it
+        (the 30-object room, seed 0: a shelf proposal held a bottle, a mug and two balls in 12 frames,
+        and the four were never tracked). Geometry tells them apart: the region is peeled into planes;
+        when at most ``surface_planes`` planes hold ``surface_frac`` of it, it is a surface, and each
+        connected part left off all its planes that lies in front of one of them (on the cameras' side:
+        standing on it or before it, a concave meeting) and is ``standing_ratio`` times smaller than
+        the surface is a proposal of its own. The parts of a convex object (a box's second face, a
+        mug's curved sides) lie behind its planes, and a mug's handle is not that much smaller than
+        its body, so objects are not cut up; pieces below ``min_px`` stay with the surface.
+        """
+        cfg = self.cfg
+        if center is None or cfg.surface_planes <= 0 or region.sum() < 2 * min_px:
+            return [region]
+        total = int(region.sum())
+        size = _extent(points[region])
+        cos_tol = np.cos(np.deg2rad(cfg.plane_normal_deg))
+        left = region.copy()
+        planes: list[tuple[np.ndarray, float]] = []
+        for _ in range(cfg.surface_planes):
+            if left.sum() < max(min_px, 0.05 * total):
+                break
+            n, d, _, _ = fit_plane(points[left], cfg.plane_dist * depth[left])
+            # The plane's part: its inliers (the rule of the RANSAC planes) in pieces of at least min_px
+            # (a plane through the leftovers of several things crosses each of them in a thin strip).
+            dist, tol = np.abs(points @ n + d), cfg.plane_dist * depth
+            on = left & ((dist < tol / 3) | ((dist < tol) & (np.abs(normals @ n) > cos_tol)))
+            pieces, count = ndimage.label(on)
+            sizes = ndimage.sum_labels(on, pieces, np.arange(1, count + 1))
+            on = np.isin(pieces, 1 + np.flatnonzero(sizes >= min_px))
+            # A plane of the surface spans much of it; the largest plane left being small (a book's
+            # cover, a box's face) means what is left are the things on it.
+            if on.sum() < max(min_px, 0.05 * total) or cfg.standing_ratio * _extent(points[on]) < size:
+                break
+            planes.append((n, d))
+            left &= ~on
+        if not planes or left.sum() > (1.0 - cfg.surface_frac) * total:
+            return [region]
+        extent = _extent(points[region & ~left])
+        parts, count = ndimage.label(ndimage.binary_opening(left, iterations=1))
+        cut = []
+        for k, box in enumerate(ndimage.find_objects(parts), start=1):
+            blob = np.zeros_like(region)
+            blob[box] = parts[box] == k
+            # Back the rim the opening took off (what of it is off the planes).
+            blob = ndimage.binary_dilation(blob, iterations=1) & left
+            if blob.sum() < min_px:
+                continue
+            for part in self._split_bridges(blob, min_px):  # two objects side by side on it
+                # An object has a body: a strip (a board's front edge, a rim whose normals are blends)
+                # has no core left after eroding ``bridge_px``, as in _split_bridges.
+                core = ndimage.binary_erosion(part, iterations=cfg.bridge_px)
+                if part.sum() < min_px or core.sum() < min_px / 2:
+                    continue
+                pp, zp = points[part], depth[part]
+                if cfg.standing_ratio * _extent(pp) > extent:
+                    continue
+                # In front: most of the part lies beyond twice the inlier tolerance on the camera's side.
+                tol = cfg.plane_dist * zp
+                if any(np.median(np.sign(center @ n + d) * (pp @ n + d) / tol) > 2.0 for n, d in planes):
+                    cut.append(part)
+        if not cut:
+            return [region]
+        # The surface first: _regions marks it as one, so that _merge_enclosed never puts back in what
+        # was cut from it (the objects lie in its holes).
+        rest = region.copy()
+        for part in cut:
+            rest &= ~part
+        return [rest, *cut]
 
     def _split_bridges(self, region: np.ndarray, min_px: float) -> list[np.ndarray]:
         """Cut thin bridges (two touching objects meet in a few pixels where depth is continuous).
@@ -266,6 +366,14 @@ class OfflineSegmenter(Segmenter):
         return [region & (owner == k) for k in big]
 
 
+def _extent(points: np.ndarray) -> float:
+    """Size of [N, 3] points: the diagonal of their 5-95 % box (a few stray pixels do not count)."""
+    if len(points) == 0:
+        return 0.0
+    lo, hi = np.percentile(points, [5, 95], axis=0)
+    return float(np.linalg.norm(hi - lo))
+
+
 def _shifted(a: np.ndarray, sl: tuple[slice, slice], axis: int, by: int) -> np.ndarray:
     """``a[sl]`` with every pixel taken ``by`` pixels further along ``axis`` (clamped at the border)."""
     if by == 0:
@@ -276,18 +384,26 @@ def _shifted(a: np.ndarray, sl: tuple[slice, slice], axis: int, by: int) -> np.n
 
 
 def _merge_enclosed(
-    regions: list[np.ndarray], points: np.ndarray, depth: np.ndarray, plane_dist: float
+    regions: list[np.ndarray],
+    points: np.ndarray,
+    depth: np.ndarray,
+    plane_dist: float,
+    surfaces: list[bool] | None = None,
 ) -> list[np.ndarray]:
     """Merge a region lying in a hole of another into it: the inside of a mug or bowl is cut from its
     outside by the depth jump at the rim, yet it belongs to the same object.
 
     Planes found by RANSAC are not passed here (every object lies in a hole of the table), and a region
     that is itself flat (a surface RANSAC missed: a fifth plane, a patch of noisy depth) never takes in
-    what lies in its holes: a small object standing on it is not its cavity.
+    what lies in its holes: a small object standing on it is not its cavity. ``surfaces`` (one flag per
+    region) marks regions known to be surfaces (``OfflineSegmenter._split_standing`` cut objects from
+    them): they count as flat, whatever their planes.
     """
-    regions = sorted(regions, key=lambda m: -int(m.sum()))
+    flags = surfaces if surfaces is not None else [False] * len(regions)
+    order = sorted(range(len(regions)), key=lambda k: -int(regions[k].sum()))
+    regions = [regions[k] for k in order]
     filled = [ndimage.binary_fill_holes(m) for m in regions]
-    flat: dict[int, bool] = {}
+    flat: dict[int, bool] = {j: True for j, k in enumerate(order) if flags[k]}
     owner = list(range(len(regions)))
     for i in range(len(regions)):
         for j in range(len(regions)):

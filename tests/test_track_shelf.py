@@ -1,0 +1,162 @@
+"""Issue 23: objects standing on a shelf are cut from the shelf's region and tracked apart.
+
+A tiny ray-cast shelf (a back panel and a board, one colour with the objects on it, so that colour
+never cuts) with two small boxes standing on the board in front of the panel: their depth is continuous
+with the board along their bases and no crease is resolved, so the depth/colour graph makes one region
+of shelf and boxes. RANSAC planes are off (``plane_min_frac`` 1: a shelf too small in the view for
+them, as in a room) so that only the region's own geometry can tell the boxes from the shelf.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from saaf.io import write_json, write_png
+from saaf.scene.camera import GL_TO_CV, Camera, look_at_gl
+from saaf.scene.formats.transforms import write_transforms
+from saaf.scene.scene import Frame, Instance, Scene
+
+# (id, min corner, max corner): axis-aligned boxes, world z up, the cameras at -y looking at +y.
+PANEL, BOARD, LEFT, RIGHT = 10, 11, 1, 2
+BOXES = [
+    (PANEL, (-0.40, 0.28, 0.00), (0.40, 0.30, 0.60)),
+    (BOARD, (-0.40, 0.00, 0.18), (0.40, 0.28, 0.20)),
+    (LEFT, (-0.20, 0.08, 0.20), (-0.12, 0.16, 0.30)),
+    (RIGHT, (0.10, 0.10, 0.20), (0.18, 0.18, 0.28)),
+]
+FAR_Y = 1.2  # a far wall (id 0), well behind the shelf
+
+
+def _render(cam: Camera) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """rgb [H, W, 3], z-depth [H, W] and instance ids [H, W] (0: the far wall) of one view."""
+    h, w = cam.height, cam.width
+    u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
+    d_cam = np.stack([(u - cam.cx) / cam.fx, (v - cam.cy) / cam.fy, np.ones_like(u)], -1).reshape(-1, 3)
+    dirs = d_cam @ cam.c2w[:3, :3].T
+    o = cam.c2w[:3, 3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_best = np.where(dirs[:, 1] > 0, (FAR_Y - o[1]) / dirs[:, 1], np.inf)
+        ids = np.zeros(len(dirs), np.int32)
+        for bid, lo, hi in BOXES:
+            t0 = (np.asarray(lo) - o) / dirs
+            t1 = (np.asarray(hi) - o) / dirs
+            tn = np.max(np.minimum(t0, t1), 1)
+            tf = np.min(np.maximum(t0, t1), 1)
+            hit = (tn < tf) & (tn > 0) & (tn < t_best)
+            t_best[hit], ids[hit] = tn[hit], bid
+    rgb = np.where((ids > 0)[:, None], [0.6, 0.45, 0.3], [0.8, 0.8, 0.85]).astype(np.float32)
+    z = np.where(np.isfinite(t_best), t_best, 0.0)  # z-depth: d_cam has z = 1
+    return rgb.reshape(h, w, 3), z.reshape(h, w).astype(np.float32), ids.reshape(h, w)
+
+
+def _camera(a: float, size: tuple[int, int] = (128, 96)) -> Camera:
+    w, h = size
+    eye = np.array([0.9 * np.sin(a), -0.9 * np.cos(a), 0.55])
+    c2w = look_at_gl(eye, np.array([0.0, 0.15, 0.22])) @ GL_TO_CV
+    K = Camera.intrinsics(1.1 * w, 1.1 * w, w / 2, h / 2)
+    return Camera(K=K, w2c=np.linalg.inv(c2w), width=w, height=h)
+
+
+def _shelf_scene(root: Path, views: int = 10) -> Scene:
+    frames = []
+    for i, a in enumerate(np.linspace(-0.5, 0.5, views)):
+        cam = _camera(a)
+        rgb, z, ids = _render(cam)
+        ids[ids >= PANEL] = 0  # the shelf is background (id 0, no instance entry), as other tools write it
+        name = f"frame_{i:03d}.png"
+        write_png(root / "images" / name, (rgb * 255 + 0.5).astype(np.uint8))
+        write_png(root / "instance" / name, ids.astype(np.uint16))
+        write_png(root / "depth" / name, np.round(z * 1000).astype(np.uint16))
+        frames.append(
+            Frame(
+                index=i,
+                name=name,
+                image_path=root / "images" / name,
+                camera=cam,
+                depth_path=root / "depth" / name,
+                instance_path=root / "instance" / name,
+            )
+        )
+    instances = [Instance(LEFT, "left box"), Instance(RIGHT, "right box")]
+    scene = Scene(root=root, frames=frames, source_format="test", instances=instances)
+    write_transforms(scene, root)
+    write_json(
+        root / "scene.json",
+        {
+            "background_id": 0,
+            "instances": [{"id": i.id, "label": i.label, "kind": i.kind} for i in instances],
+        },
+    )
+    return scene
+
+
+NO_PLANES = {"plane_min_frac": 1.0}
+
+
+def _objects_alone(props: list[np.ndarray], ids: np.ndarray) -> dict[int, bool]:
+    """Per box: whether one proposal holds most of it and little of anything else."""
+    out = {}
+    for b in (LEFT, RIGHT):
+        obj = ids == b
+        best = max(props, key=lambda m: int((m & obj).sum()))
+        out[b] = bool((best & obj).sum() >= 0.7 * obj.sum() and (best & ~obj).sum() <= 0.3 * obj.sum())
+    return out
+
+
+def test_the_shelf_region_would_hold_both_boxes_and_is_split_into_shelf_and_boxes():
+    from saaf.tracks.offline import OfflineSegmenter, OfflineSegmenterConfig
+
+    rgb, z, ids = _render(_camera(0.2))
+    cam = _camera(0.2)
+    # Without the rule the shelf's region holds both boxes (the case the rule is for).
+    old = OfflineSegmenter(OfflineSegmenterConfig(**NO_PLANES, surface_planes=0)).propose(rgb, z, cam)
+    shelf = ids >= PANEL
+    big = max(old, key=lambda m: int((m & shelf).sum()))
+    assert all((big & (ids == b)).sum() >= 0.7 * (ids == b).sum() for b in (LEFT, RIGHT))
+    props = OfflineSegmenter(OfflineSegmenterConfig(**NO_PLANES)).propose(rgb, z, cam)
+    assert np.sum(props, axis=0).max() == 1
+    assert _objects_alone(props, ids) == {LEFT: True, RIGHT: True}
+    big = max(props, key=lambda m: int((m & shelf).sum()))
+    assert (big & shelf).sum() >= 0.9 * shelf.sum()  # the shelf stays one proposal
+
+
+def test_a_convex_object_is_not_cut_into_faces():
+    """A box seen on a corner shows two or three faces, each on its own plane and each behind the
+    others' planes (convex): nothing of it stands in front of a face, so it stays one proposal; the
+    same box on the shelf is cut from it."""
+    from saaf.tracks.offline import OfflineSegmenter, OfflineSegmenterConfig
+
+    seg = OfflineSegmenter(OfflineSegmenterConfig(**NO_PLANES, min_area=0.002))
+    for a in (-0.6, 0.0, 0.6):
+        cam = _camera(a, size=(256, 192))
+        rgb, z, ids = _render(cam)
+        alone = np.where(ids == LEFT, z, 0.0).astype(np.float32)  # the box alone, nothing around it
+        props = seg.propose(rgb, alone, cam)
+        assert len(props) == 1 and (props[0] & (ids == LEFT)).sum() >= 0.95 * (ids == LEFT).sum()
+        assert _objects_alone(seg.propose(rgb, z, cam), ids)[LEFT]
+
+
+@pytest.fixture(scope="module")
+def shelf_scene(tmp_path_factory) -> Scene:
+    return _shelf_scene(tmp_path_factory.mktemp("shelf"))
+
+
+def test_objects_standing_on_a_shelf_get_tracks_of_their_own(shelf_scene):
+    from saaf.tracks.config import TracksConfig
+    from saaf.tracks.offline import OfflineSegmenterConfig
+    from saaf.tracks.stage import track_scene
+
+    scene = replace(shelf_scene, test_every=0)
+    cfg = TracksConfig(offline=OfflineSegmenterConfig(**NO_PLANES))
+    ts, _ = track_scene(scene, cfg, progress=False)
+    obj = ts.metrics["summary"]["object"]
+    assert obj["exactly_one_track"] == obj["eligible"] == 2
+    assert obj["mean_iou"] >= 0.7
+    # The rule off: the shelf's track swallows both boxes.
+    off = TracksConfig(offline=OfflineSegmenterConfig(**NO_PLANES, surface_planes=0))
+    ts_off, _ = track_scene(scene, off, progress=False)
+    assert ts_off.metrics["summary"]["object"]["exactly_one_track"] < 2
