@@ -37,11 +37,13 @@ def main() -> None:
         raise SystemExit(f"{args.json}: no rows with a curve to draw")
     fig, ax = plt.subplots(figsize=(7.5, 4.5), dpi=120)
     for r in sorted(rows, key=lambda r: (r["size"], r.get("label", ""))):
-        xs = [0.0] + [p["fit_s"] for p in r["curve"]]
-        ys = [None] + [p["psnr"] for p in r["curve"]]
-        colour = COLOURS.get(r["size"])
+        xs = [p["fit_s"] for p in r["curve"]]
+        ys = [p["psnr"] for p in r["curve"]]
+        if r["curve"][-1]["step"] < r["steps"] and r.get("test_psnr") is not None:
+            xs.append(r["fit_s"])  # a time budget ended the fit between probes: its final figure
+            ys.append(r["test_psnr"])
         name = f"{r['size']}² {r.get('label', '')}".strip()
-        ax.plot(xs[1:], ys[1:], marker=".", color=colour, label=f"{name} ({r['curve'][-1]['psnr']:.2f} dB)")
+        ax.plot(xs, ys, marker=".", color=COLOURS.get(r["size"]), label=f"{name} ({ys[-1]:.2f} dB)")
     ax.axhline(PUBLISHED_3DGS, color="k", ls="--", lw=1)
     ax.text(5, PUBLISHED_3DGS - 0.6, "3DGS published: ~35.8 dB at 800², 30k steps on a GPU", fontsize=8)
     ax.axvline(600, color="grey", ls=":", lw=1)

@@ -3,6 +3,7 @@ clearly on bad scenes."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -326,3 +327,23 @@ def test_cpp_ssim_matches_the_torch_ssim_and_its_gradient():
         assert rel < 1e-5, rel
     with pytest.raises(SaafError, match="first image only"):
         ssim_cpu(a0[0], b[0].requires_grad_(True), gaussian_window())
+
+
+def test_a_time_budget_ends_the_fit_and_a_loose_one_changes_nothing(tiny_scene, monkeypatch):
+    import types
+
+    import saaf.splat.fit as fit_module
+
+    scene = spec(tiny_scene).load()
+    cfg = small_cfg(steps=60)
+    plain, m_plain = fit_scene(scene, cfg)
+    loose, m_loose = fit_scene(scene, dataclasses.replace(cfg, time_budget_s=1e6))
+    assert m_loose["steps"] == m_plain["steps"] == 60
+    assert torch.equal(loose.means, plain.means)  # the steps' schedule is ahead of a loose budget's
+    # A clock that moves one second a reading: the 20 s budget ends the fit long before its 60 steps.
+    clock = iter(range(10**6))
+    monkeypatch.setattr(fit_module, "time", types.SimpleNamespace(perf_counter=lambda: float(next(clock))))
+    g, m = fit_scene(scene, dataclasses.replace(cfg, time_budget_s=20.0))
+    assert 0 < m["steps"] < 20 and g.step == m["steps"], m
+    with pytest.raises(SaafError, match="time-budget"):
+        SplatConfig(time_budget_s=-1.0)

@@ -38,6 +38,10 @@ class SplatConfig:
 
     Attributes:
         steps: optimisation steps, one train view each.
+        time_budget_s: when > 0, the fit also ends after this many seconds (this process's, counted from
+            the start of the fit, images loaded included) and its schedule follows whichever of steps and
+            time is further along: the centres' learning rate decays and densification stops (at 70%) by
+            that fraction, so a time-limited fit still ends annealed. 0: steps only.
         init_points: Gaussians to start from (subsampled COLMAP points, depth points or random).
         sh_degree: degree of the view-dependent colour (0 = constant colour, fastest).
         ssim_lambda: weight of D-SSIM in the loss ``(1 - l) L1 + l (1 - SSIM)``.
@@ -75,6 +79,7 @@ class SplatConfig:
     """
 
     steps: int = 2000
+    time_budget_s: float = 0.0
     init_points: int = 15_000
     sh_degree: int = 0
     ssim_lambda: float = 0.2
@@ -117,6 +122,7 @@ def check_config(cfg: SplatConfig) -> None:
     if not 0 <= cfg.sh_degree <= 3:
         raise SaafError("--sh-degree", f"must be 0..3, got {cfg.sh_degree}")
     check_range("--ssim-lambda", cfg.ssim_lambda, 0, 1)
+    check_range("--time-budget-s", cfg.time_budget_s, 0)
     check_range("--init-opacity", cfg.init_opacity, above=0, hi=0.999)
     if cfg.random_init not in RANDOM_INITS:
         raise SaafError("--random-init", f"must be one of {', '.join(RANDOM_INITS)}, got {cfg.random_init!r}")
@@ -444,6 +450,7 @@ def fit_scene(
     scale = scene_scale([v.camera for v in train])
     bg = torch.tensor(scene.background_color, dtype=torch.float32, device=device)[None]
     stop = cfg.strategy.refine_stop_iter
+    auto_stop = stop <= 0  # at 70% of the run: of the steps, or of the time budget when that comes first
     strategy = dataclasses.replace(cfg.strategy, refine_stop_iter=stop if stop > 0 else int(0.7 * cfg.steps))
     ckpt_path = work_dir / "train.pt" if work_dir is not None else None
     start, init_source = 0, None
@@ -467,9 +474,17 @@ def fit_scene(
 
     gen = np.random.default_rng(cfg.seed)
     orders = [gen.permutation(len(train)) for _ in range(cfg.steps // len(train) + 1)]
-    decay = (cfg.lr_means_final / cfg.lr_means) ** (1.0 / max(cfg.steps, 1))
+    ratio = cfg.lr_means_final / cfg.lr_means if cfg.lr_means > 0 else 1.0
+    budget = float(cfg.time_budget_s)
     bar = tqdm(range(start, cfg.steps), desc="splat", initial=start, total=cfg.steps, leave=False)
     for step in bar:
+        if budget > 0:
+            time_done = (time.perf_counter() - t0 - probe_s) / budget
+            if time_done >= 1.0:
+                stopped_at = step
+                break
+            if auto_stop and time_done >= 0.7 and strategy.refine_stop_iter > step:
+                strategy.refine_stop_iter = step
         view = train[orders[step // len(train)][step % len(train)]]
         step_bg = torch.rand(1, 3, device=device) if cfg.random_background else bg
         target = view.composited(step_bg) if cfg.random_background else view.image
@@ -486,7 +501,11 @@ def fit_scene(
         for opt in optimizers.values():
             opt.step()
             opt.zero_grad(set_to_none=True)
-        optimizers["means"].param_groups[0]["lr"] = cfg.lr_means * scale * decay ** (step + 1)
+        # Exponential decay by the run's progress: (step + 1) / steps, or the time budget's share when ahead.
+        progress = (step + 1) / max(cfg.steps, 1)
+        if budget > 0:
+            progress = max(progress, (time.perf_counter() - t0 - probe_s) / budget)
+        optimizers["means"].param_groups[0]["lr"] = cfg.lr_means * scale * ratio ** min(progress, 1.0)
         strategy.step_post_backward(params, optimizers, state, step, info)
         if step % 10 == 0:
             bar.set_postfix(
@@ -528,7 +547,7 @@ def fit_scene(
     g = Gaussians(
         **{k: params[k].detach().cpu() for k in PARAM_KEYS},
         sh_degree=cfg.sh_degree,
-        step=stopped_at or cfg.steps,
+        step=cfg.steps if stopped_at is None else stopped_at,
         background=tuple(float(x) for x in scene.background_color),
     )
     metrics = {
@@ -537,7 +556,7 @@ def fit_scene(
         "test_psnr_per_view": {str(v.index): round(s, 3) for v, s in zip(test, test_scores, strict=True)},
         "train_views": train_idx,
         "test_views": test_idx,
-        "steps": stopped_at or cfg.steps,
+        "steps": cfg.steps if stopped_at is None else stopped_at,
         "resumed_from": start,
         "n_gaussians": len(g),
         "init": init_source,
