@@ -164,3 +164,20 @@ def test_serve_stops_and_raises_when_the_load_fails(tmp_path):
     assert not thread.is_alive(), "serve did not stop after a failed load"
     assert len(raised) == 1 and isinstance(raised[0], SaafError)
     assert raised[0].where == str(run / "field" / "language.pt")
+
+
+def test_the_warm_up_loads_what_the_first_query_would(tmp_path, monkeypatch):
+    """``serve``'s background work leaves nothing for the first query to load: the text encoder, the
+    rasterizer (a first render) and the parser's WordNet (4 s, once found inside the first query)."""
+    import importlib
+
+    from saaf.app.server import _warm, _warm_runs
+
+    parse_module = importlib.import_module("saaf.query.parse")  # (saaf.query.parse is also a function)
+
+    field = fake_field(tmp_path)
+    for warm in (lambda: _warm(field), _warm_runs):
+        parse_module._wordnet.cache_clear()
+        parse_module.singular.cache_clear()
+        warm()
+        assert parse_module._wordnet.cache_info().currsize == 1

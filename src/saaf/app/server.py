@@ -1192,7 +1192,16 @@ def _warm(field: LanguageField) -> LanguageField:
     if warm is not None:
         warm(["object"])
     field.overlay(0, None)
+    _warm_parser()
     return field
+
+
+def _warm_parser() -> None:
+    """Load what the query parser reads on its first plural (WordNet's morphology: 4 s on a 2-core CPU),
+    so that the first query after "ok" is answered as fast as the next."""
+    from saaf.query.parse import parse
+
+    parse("the cups")  # (not a generic word like "objects": those are dropped before WordNet)
 
 
 def _run_uvicorn(app: FastAPI, sock: socket.socket, ready: Readiness) -> None:
@@ -1248,6 +1257,7 @@ def _warm_runs() -> None:
         load_extension()
     except SaafError as e:  # renders fall back as the splat's backend decides; say why here
         log.warning("%s", e)
+    _warm_parser()
 
 
 def serve_runs(
