@@ -244,3 +244,24 @@ def test_a_byte_order_mark_is_not_part_of_the_first_name(tmp_path):
     path = tmp_path / "tokens.txt"
     path.write_bytes("alice:alice-s3cret-1\r\nbob-s3cret-2\r\n".encode("utf-8-sig"))
     assert read_tokens(path) == {"alice": "alice-s3cret-1", "line 2": "bob-s3cret-2"}
+
+
+def test_the_many_runs_server_counts_a_token_over_all_its_scenes(tmp_path):
+    from saaf.app.server import create_runs_app
+    from test_serve_limits import _two_runs
+
+    cache, _ = _two_runs(tmp_path)
+    cache.max_loaded = 2
+    path = _file(tmp_path, "alice:alice-s3cret-1\nbob:bob-s3cret-2\n")
+    app = create_runs_app(cache, ServeConfig(tokens=path, per_client=2))
+    assert _client(app, "10.0.3.1", None).get("/scenes").status_code == 401
+    assert _client(app, "10.0.3.1", "nope").get("/scenes").status_code == 401
+    assert _client(app, "10.0.3.1", None).get("/health").status_code == 200
+    alice = [_client(app, f"10.0.3.{i}", "alice-s3cret-1") for i in (1, 2, 3)]
+    assert alice[0].get("/scenes").status_code == 200
+
+    def ask(c, scene):
+        return c.post(f"/scenes/{scene}/query", json={"text": "apple"}).status_code
+
+    assert [ask(alice[0], "kitchen"), ask(alice[1], "office"), ask(alice[2], "kitchen")] == [200, 200, 429]
+    assert ask(_client(app, "10.0.3.3", "bob-s3cret-2"), "office") == 200
