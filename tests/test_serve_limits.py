@@ -133,7 +133,6 @@ def _two_runs(tmp_path) -> tuple[RunCache, list]:
 
 
 def test_max_loaded_1_ends_pending_sessions_of_the_evicted_scene_through_the_app(tmp_path):
-    import gc
 
     from fastapi.testclient import TestClient
 
@@ -152,8 +151,7 @@ def test_max_loaded_1_ends_pending_sessions_of_the_evicted_scene_through_the_app
     r = c.post("/scenes/office/query", json={"text": "apple"})  # evicts the kitchen
     assert r.status_code == 200 and r.json()["kind"] == "question"
     office_sid = r.json()["session_id"]
-    gc.collect()
-    health = c.get("/health").json()
+    health = c.get("/health").json()  # (no collection here: the eviction itself frees the field)
     assert health["loaded"] == ["office"] and health["in_memory"] == 1 and health["sessions"] == 1
     assert [(name, ref() is not None) for name, ref in alive] == [("kitchen", False), ("office", True)]
     for sid in pending:  # the kitchen's dialogues ended with it
@@ -165,7 +163,6 @@ def test_max_loaded_1_ends_pending_sessions_of_the_evicted_scene_through_the_app
     assert r.status_code == 200 and r.json()["track_id"] == 2
     # the kitchen again: read anew (nothing held it), the office evicted in its turn
     assert c.post("/scenes/kitchen/query", json={"text": "yellow duck"}).json()["track_id"] == 3
-    gc.collect()
     health = c.get("/health").json()
     assert health["loaded"] == ["kitchen"] and health["in_memory"] == 1 and cache.loads == 3
     assert sum(ref() is not None for _, ref in alive) == 1
