@@ -74,6 +74,7 @@ def test_queries_on_two_scenes_and_eviction(server):
     assert b["kind"] in ("answer", "question") and b["candidates"]
     health = httpx.get(f"{url}/health").json()
     assert health["loaded"] == ["office"] and health["max_loaded"] == 1 and cache.loads == 2
+    assert health["in_memory"] == 1  # the kitchen's field went with its pending session
     if b["kind"] == "answer":
         assert b["mask_png"].startswith("/scenes/office/views/1.png?track_id=")
         png = httpx.get(f"{url}{b['mask_png']}", timeout=60)
