@@ -65,7 +65,7 @@ def serve(
         simulated_note(lf)
         return lf
 
-    serve_one(load, config, sock=sock, num_views=num_views)
+    serve_one(load, config, sock=sock, num_views=num_views, run=opened.path.resolve())
 
 
 def register(app: typer.Typer) -> None:

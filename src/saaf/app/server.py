@@ -1227,6 +1227,7 @@ def serve(
     config: ServeConfig | None = None,
     sock: socket.socket | None = None,
     num_views: int | None = None,
+    run: pathlib.Path | None = None,
     **settings: Any,
 ) -> None:
     """Run the API with uvicorn until interrupted. ``field``: the field, or what loads it (then
@@ -1234,14 +1235,14 @@ def serve(
     encoder, the rasterizer) run in the background, /health answering 503 "loading" until queries can
     be answered (:class:`Readiness`); a failed load stops the server and is raised. ``sock``: an already
     bound socket (from :func:`bind_socket`, so that the CLI reports a busy port before it prints
-    anything else)."""
+    anything else). ``run``: the run folder, that a failure's files are named relative to."""
     config = _config(config, settings)
     config = dataclasses.replace(config, token=resolve_token(config.host, config.token, config.tokens))
     if isinstance(field, LanguageField):
         loaded = field
         field, num_views = (lambda: loaded), len(loaded.scene.frames)
     load = field
-    ready = Readiness(lambda: _warm(load()))
+    ready = Readiness(lambda: _warm(load()), run=run)
     app = create_app(ready, config, num_views=num_views)
     sock = sock or bind_socket(config.host, config.port)
     _run_uvicorn(app, sock, ready)
