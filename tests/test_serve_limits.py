@@ -207,6 +207,7 @@ def test_holds_and_in_memory(tmp_path):
         ("file=/var/lib/a.npz, then /opt/b", "file=a.npz, then b"),
         ("[Errno 2] No such file or directory: /data/runs/x", "[Errno 2] No such file or directory: x"),
         ("(in /a/b/c.pt)", "(in c.pt)"),
+        ("fetched file:///srv/runs/x.ply", "fetched file://x.ply"),
         # kept: URLs (their //host and path), relative paths, home-relative ones, a lone slash, routes
         ("see https://example.com/a/b.html", "see https://example.com/a/b.html"),
         ("a proxy at //cache.local/x", "a proxy at //cache.local/x"),

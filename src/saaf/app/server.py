@@ -1032,9 +1032,11 @@ class RunCache:
             return item
 
 
-# An absolute POSIX path inside a message (not a URL's "//host", not a relative "RUN/field/"): the last
-# part is kept.
-_ABSOLUTE = re.compile(r"(?<![\w./~-])/(?:[^\s/'\"`:;,()\[\]{}<>]+/)*([^\s/'\"`:;,()\[\]{}<>]+)/?")
+# An absolute POSIX path inside a message (not a URL's "//host", not a relative "RUN/field/"; a file URL's
+# "file:///srv/..." is one): the last part is kept.
+_ABSOLUTE = re.compile(
+    r"(?:(?<![\w./~-])|(?<=file://))/(?:[^\s/'\"`:;,()\[\]{}<>]+/)*([^\s/'\"`:;,()\[\]{}<>]+)/?"
+)
 
 
 def no_paths(text: str) -> str:
