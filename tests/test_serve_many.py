@@ -278,3 +278,24 @@ def test_saaf_serve_on_a_broken_run_exits_2_with_one_line(broken_runs, tmp_path,
     assert "Traceback" not in out, out
     errors = [line for line in out.splitlines() if line.startswith("error: ")]
     assert len(errors) == 1 and says in errors[0], out
+
+
+def test_saaf_serve_runs_answers_health_then_ok_and_queries(runs_dir, tmp_path):
+    """``saaf serve RUNS``: the port answers while the rasterizer is built, then "ok"; a scene's query
+    loads it, and /health counts it in memory."""
+    import time
+
+    proc, url, log = _serve_process(runs_dir, tmp_path)
+    try:
+        first = _wait_for_health(proc, url, time.monotonic() + 240, until_ok=False)
+        assert first.json()["status"] in ("ok", "loading") and first.json()["scenes"] == 2
+        ok = _wait_for_health(proc, url, time.monotonic() + 300, until_ok=True).json()
+        assert ok["loaded"] == [] and ok["in_memory"] == 0 and ok["detail"] is None
+        r = httpx.post(f"{url}/scenes/office/query", json={"text": "rubber duck"}, timeout=120)
+        assert r.status_code == 200, r.text
+        health = httpx.get(f"{url}/health", timeout=30).json()
+        assert health["loaded"] == ["office"] and health["in_memory"] == 1
+    finally:
+        proc.terminate()
+        proc.wait(timeout=60)
+        log.close()
