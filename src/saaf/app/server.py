@@ -634,9 +634,9 @@ class Readiness:
         return self._done.wait(timeout)
 
     def problem(self) -> str | None:
-        """The failure as a client may see it (no server path), or None."""
+        """The failure as a client may see it (no server path), or None (also while still "loading")."""
         e = self.error
-        if e is None:
+        if e is None or not self._done.is_set():
             return None
         if isinstance(e, SaafError):
             return public_error(e, self.run) if self.run is not None else no_paths(str(e))
