@@ -263,7 +263,9 @@ def test_saaf_serve_answers_health_while_loading_then_ok(runs_dir, tmp_path):
         log.close()
 
 
-@pytest.mark.parametrize("name,says", [("bad_field", "language.pt"), ("bad_calibration", "KeyError")])
+@pytest.mark.parametrize(
+    "name,says", [("bad_field", "language.pt"), ("bad_calibration", "holds no 'scorer'")]
+)
 def test_saaf_serve_on_a_broken_run_exits_2_with_one_line(broken_runs, tmp_path, name, says):
     """The port opens, the load fails in the background, the server stops: one error line, exit 2."""
     proc, url, log = _serve_process(broken_runs / name, tmp_path)

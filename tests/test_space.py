@@ -588,3 +588,17 @@ def test_fit_with_only_a_new_threshold_reruns_only_the_calibration(small_run, tm
     assert new.threshold == old.score + 1.0 and new.score == old.score and not new.ambiguous
     # the fused decision measures the scorer from its (now higher) cut: the query reads as less ambiguous
     assert new_fused.score < old_fused.score
+
+
+def test_a_calibration_without_its_scorer_is_one_error_naming_the_file(tmp_path, monkeypatch):
+    """A calibration.json that reads but lacks 'scorer' (hand-edited, or another tool's) is a SaafError
+    naming the file, not a KeyError deep in Space."""
+    from saaf.autoencoder import space as space_module
+    from saaf.errors import SaafError
+    from saaf.io import write_json
+
+    monkeypatch.setattr(space_module.TrainedModel, "load", classmethod(lambda cls, path: None))
+    write_json(tmp_path / "calibration.json", {"tau": {"threshold": 0.5}})
+    with pytest.raises(SaafError, match="holds no 'scorer'") as e:
+        space_module.Space.load(tmp_path / "autoencoder", calibration=tmp_path)
+    assert "calibration.json" in str(e.value)

@@ -200,6 +200,9 @@ class Space:
             cal_path = path.parent / calibration_stage(path.name) / "calibration.json"
         if not cal_path.is_file():
             raise SaafError(cal_path, "the space is not calibrated; run 'saaf calibration RUN' first")
-        space = cls(trained, read_json(cal_path))
+        calibration = read_json(cal_path)
+        if not isinstance(calibration, dict) or not isinstance(calibration.get("scorer"), str):
+            raise SaafError(cal_path, "holds no 'scorer': rerun 'saaf calibration RUN --force'")
+        space = cls(trained, calibration)
         space.calibration_path = cal_path
         return space
