@@ -204,6 +204,17 @@ def child(scene: str, size: int, steps: int, seed: int, opts: dict) -> dict:
     }
 
 
+def cpu_name() -> str:
+    """The CPU's model name and whether it has AVX2 (/proc/cpuinfo), else what platform knows."""
+    try:
+        info = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return platform.processor() or platform.machine()
+    names = [ln.split(":", 1)[1].strip() for ln in info.splitlines() if ln.startswith("model name")]
+    flags = next((ln for ln in info.splitlines() if ln.startswith("flags")), "").split()
+    return (names[0] if names else platform.machine()) + (" AVX2" if "avx2" in flags else "")
+
+
 def _commit() -> str:
     """The checkout's commit ("+dirty" when src/saaf/splat differs from it): which code a row measured."""
     root = Path(__file__).resolve().parents[1]
@@ -294,7 +305,7 @@ def main() -> None:
                 result["rows"].append(row)
                 print(json.dumps({k: v for k, v in row.items() if k != "curve"}), flush=True)
                 result["machine"] = {
-                    "cpu": platform.processor() or platform.machine(),
+                    "cpu": cpu_name(),
                     "cores": os.cpu_count(),
                     "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
                 }
