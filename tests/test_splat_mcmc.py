@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from saaf.splat.mcmc import MCMCStrategy, add_by_opacity, inject_noise, relocate_dead, relocation
+from test_splat_fit import tiny_scene  # noqa: F401 (the fixture)
 
 
 def gaussians(opacities: list[float], seed: int = 0):
@@ -89,7 +90,7 @@ def test_schedule_and_loss_term():
     assert len(params["means"]) == 4  # 1.05 x 4 rounds down: no growth on 4
     reg = st.regularization(params)
     reg.backward()
-    assert float(reg) > 0 and float(params["opacities"].grad.min()) > 0  # the term pulls opacities down
+    assert float(reg.detach()) > 0 and float(params["opacities"].grad.min()) > 0  # the term pulls opacities down
 
 
 @pytest.mark.parametrize("bad", [{"sh0"}, set()])
@@ -102,3 +103,24 @@ def test_sanity_names_what_is_missing(bad):
             MCMCStrategy().check_sanity(params, optimizers)
     else:
         MCMCStrategy().check_sanity(params, optimizers)
+
+
+def test_an_mcmc_fit_holds_its_budget_and_learns(tiny_scene):  # noqa: F811 (the imported fixture)
+    """``--densify mcmc``: the count grows by relocation and 5 % rounds up to cap_max, never past it,
+    and the fit reaches the default strategy's held-out quality class on the tiny scene."""
+    import dataclasses
+
+    from saaf.errors import SaafError
+    from saaf.splat.fit import SplatConfig, fit_scene
+    from test_splat_fit import small_cfg, spec
+
+    torch.set_num_threads(1)
+    mcmc = MCMCStrategy(cap_max=700, refine_start_iter=20, refine_stop_iter=0, refine_every=20)
+    cfg = dataclasses.replace(small_cfg(), densify="mcmc", mcmc=mcmc)
+    g, m = fit_scene(spec(tiny_scene).load(), cfg)
+    assert 600 < m["n_gaussians"] <= 700, m["n_gaussians"]
+    assert m["test_psnr"] > 18.0, m
+    with pytest.raises(SaafError, match="--densify"):
+        SplatConfig(densify="gradient")
+    with pytest.raises(SaafError, match="--mcmc.cap-max"):
+        SplatConfig(mcmc=MCMCStrategy(cap_max=0))

@@ -24,6 +24,7 @@ from saaf.scene.camera import Camera
 from saaf.scene.scene import Scene
 from saaf.splat.frames import check_frame_name
 from saaf.splat.gaussians import Gaussians
+from saaf.splat.mcmc import MCMCStrategy
 from saaf.splat.rasterize import rasterize
 from saaf.splat.sh import num_sh_bases, rgb_to_sh0
 from saaf.splat.strategy import DefaultStrategy
@@ -65,6 +66,10 @@ class SplatConfig:
             distance (NeRF-synthetic: about +-1.45, where 3DGS uses +-1.3).
         strategy: densification (gsplat's DefaultStrategy rules and names), at saaf's schedule: from
             step 300, every 100 steps, until 70% of the steps, at most 20000 Gaussians.
+        densify: "default" (``strategy``: clone, split and prune by image-plane gradients) or "mcmc"
+            (``mcmc``: a fixed budget placed by relocation and noise, gsplat's MCMCStrategy).
+        mcmc: the MCMC strategy, at saaf's schedule (from step 300, every 100 steps, until 70% of the
+            steps, at most 20000 Gaussians, as ``strategy``).
         checkpoint_every: a resumable checkpoint goes to the run's work folder this often.
         backend: rasterizer backend ("auto": gsplat on CUDA, the C++ kernel on CPU).
         device: "cpu" or "cuda".
@@ -99,6 +104,10 @@ class SplatConfig:
             refine_start_iter=300, refine_stop_iter=0, max_gaussians=20_000
         )
     )
+    densify: str = "default"
+    mcmc: MCMCStrategy = dataclasses.field(
+        default_factory=lambda: MCMCStrategy(cap_max=20_000, refine_start_iter=300, refine_stop_iter=0)
+    )
     checkpoint_every: int = 500
     backend: str = "auto"
     device: str = "cpu"
@@ -108,6 +117,9 @@ class SplatConfig:
 
     def __post_init__(self) -> None:
         check_config(self)  # before the stage touches the run
+
+
+DENSIFY = ("default", "mcmc")
 
 
 def check_config(cfg: SplatConfig) -> None:
@@ -143,6 +155,15 @@ def check_config(cfg: SplatConfig) -> None:
             integer=True,
         )
     check_range("--strategy.refine-stop-iter", st.refine_stop_iter, integer=True)
+    if cfg.densify not in DENSIFY:
+        raise SaafError("--densify", f"must be one of {', '.join(DENSIFY)}, got {cfg.densify!r}")
+    mc = cfg.mcmc
+    for name in ("noise_lr", "opacity_reg", "scale_reg"):
+        check_range("--mcmc." + option_name(name)[2:], getattr(mc, name), 0)
+    check_range("--mcmc.min-opacity", mc.min_opacity, above=0, hi=0.999)
+    for name in ("cap_max", "refine_start_iter", "refine_every"):
+        check_range("--mcmc." + option_name(name)[2:], getattr(mc, name), 1, integer=True)
+    check_range("--mcmc.refine-stop-iter", mc.refine_stop_iter, integer=True)
     for name in ("checkpoint_every", "seed"):
         check_range(option_name(name), getattr(cfg, name), 0, integer=True)
     if cfg.from_ is not None:
@@ -449,9 +470,11 @@ def fit_scene(
     train = load_views(scene, train_idx, scene.downscale, device, alpha=cfg.random_background)
     scale = scene_scale([v.camera for v in train])
     bg = torch.tensor(scene.background_color, dtype=torch.float32, device=device)[None]
-    stop = cfg.strategy.refine_stop_iter
+    chosen: DefaultStrategy | MCMCStrategy = cfg.mcmc if cfg.densify == "mcmc" else cfg.strategy
+    stop = chosen.refine_stop_iter
     auto_stop = stop <= 0  # at 70% of the run: of the steps, or of the time budget when that comes first
-    strategy = dataclasses.replace(cfg.strategy, refine_stop_iter=stop if stop > 0 else int(0.7 * cfg.steps))
+    strategy = dataclasses.replace(chosen, refine_stop_iter=stop if stop > 0 else int(0.7 * cfg.steps))
+    regularization = getattr(strategy, "regularization", None)  # MCMC's pull on opacities and scales
     ckpt_path = work_dir / "train.pt" if work_dir is not None else None
     start, init_source = 0, None
     if ckpt_path is not None and ckpt_path.is_file():
@@ -493,6 +516,8 @@ def fit_scene(
         l1 = (render - target).abs().mean()
         d_ssim = 1.0 - ssim(render.permute(2, 0, 1)[None], target.permute(2, 0, 1)[None])
         loss = (1.0 - cfg.ssim_lambda) * l1 + cfg.ssim_lambda * d_ssim
+        if regularization is not None:
+            loss = loss + regularization(params)
         if not torch.isfinite(loss):
             raise SaafError(
                 "splat", f"training diverged at step {step} (non-finite loss); lower the learning rates"
