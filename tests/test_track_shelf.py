@@ -160,3 +160,32 @@ def test_objects_standing_on_a_shelf_get_tracks_of_their_own(shelf_scene):
     off = TracksConfig(offline=OfflineSegmenterConfig(**NO_PLANES, surface_planes=0))
     ts_off, _ = track_scene(scene, off, progress=False)
     assert ts_off.metrics["summary"]["object"]["exactly_one_track"] < 2
+
+
+def test_an_object_inside_a_surface_track_starts_its_own_when_it_stands_off_the_plane():
+    """A counter's track took in the mug standing on it (one proposal held both in an earlier view);
+    now the mug is a proposal of its own, a tenth of the counter's: by size alone it would be a fragment
+    of the counter's track, but it stands off the plane of the proposal that refines that track, so it
+    starts a track. A strip of the counter itself (on its plane) still joins; without depth, as before."""
+    from saaf.tracks.config import TracksConfig
+    from saaf.tracks.loop import _off_surface, associate
+
+    h, w = 60, 80
+    cam = Camera(K=Camera.intrinsics(80.0, 80.0, w / 2, h / 2), w2c=np.eye(4), width=w, height=h)
+    depth = np.full((h, w), 1.0, np.float32)  # a surface facing the camera 1 m away
+    mug = np.zeros((h, w), bool)
+    mug[20:32, 30:42] = True  # 144 px, 10 cm in front of the surface
+    depth[mug] = 0.9
+    strip = np.zeros((h, w), bool)
+    strip[50:54, 5:41] = True  # 144 px of the surface tracked apart
+    counter = ~mug & ~strip
+    track = np.ones((h, w), bool)  # the counter's track holds everything
+    cfg = TracksConfig(min_area=0.01)
+    off = _off_surface([counter, mug, strip], depth, cam)
+    assert off(1, 0) and not off(2, 0)
+    id_map, next_id, stats, _ = associate({1: track}, [counter, mug, strip], 2, cfg, off)
+    assert stats["split"] == 1 and next_id == 3
+    assert (id_map[mug] == 2).all() and (id_map[counter] == 1).all() and (id_map[strip] == 1).all()
+    id_map, next_id, stats, _ = associate({1: track}, [counter, mug, strip], 2, cfg)
+    assert stats["split"] == 0 and (id_map == 1).all()
+    assert _off_surface([counter, mug], None, cam) is None

@@ -12,6 +12,7 @@ and marked ``kind: "background"`` (``mark_background``); every other track is an
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -41,10 +42,16 @@ class FrameEvents:
 
 
 def associate(
-    propagated: Masks, proposals: list[np.ndarray], next_id: int, cfg: TracksConfig
+    propagated: Masks,
+    proposals: list[np.ndarray],
+    next_id: int,
+    cfg: TracksConfig,
+    off_surface: Callable[[int, int], bool] | None = None,
 ) -> tuple[np.ndarray | None, int, dict[str, int], FrameEvents]:
     """One frame of the loop: combine propagated tracks and new proposals into an id map.
 
+    ``off_surface(k, r)``: whether proposal ``k`` stands off the plane of proposal ``r`` when ``r`` is
+    a flat surface (geometry; ``track_frames`` gives it from depth), or None: sizes alone decide.
     Returns the [H, W] int32 id map (None when there is nothing in either), the next free track id,
     counts of what happened (refined, absorbed, new, ignored proposals) and the frame's merge evidence.
     """
@@ -93,13 +100,26 @@ def associate(
         # second thing when it is large: two touching objects that one proposal covered in the first
         # view they were seen in (a loaf and the apple against it) stayed one track for all 21 frames,
         # every later proposal of the apple absorbed into the loaf's track. A small one stays a
-        # fragment (a mug's handle cut off at the crease).
+        # fragment (a mug's handle cut off at the crease), unless the refining proposal is a flat
+        # surface and it stands off that surface's plane: an object the surface's track took in where
+        # one proposal held both (the 30-object room, seed 0: a black mug inside the counter's track in
+        # every frame, its own proposals absorbed, a tenth of the counter's). A piece of the surface
+        # lies on its plane and still joins.
         min_px = cfg.min_area * shape[0] * shape[1]
         for j, ks in assigned.items():
-            ref_area = float(sum(a_p[k] for k in refining.get(j, [])))
+            refs = refining.get(j, [])
+            ref_area = float(sum(a_p[k] for k in refs))
             if not ref_area:
                 continue
-            for k in [k for k in ks if k in absorbed and a_p[k] >= max(cfg.split_frac * ref_area, min_px)]:
+
+            def apart(k: int, refs: list[int] = refs, ref_area: float = ref_area) -> bool:
+                if a_p[k] < min_px:
+                    return False
+                if a_p[k] >= cfg.split_frac * ref_area:
+                    return True
+                return off_surface is not None and any(off_surface(k, r) for r in refs)
+
+            for k in [k for k in ks if k in absorbed and apart(k)]:
                 ks.remove(k)
                 new.append(k)
                 stats["absorbed"] -= 1
@@ -154,7 +174,8 @@ def track_frames(
         done = sorted(maps, key=lambda s: (view_distance(frames, s, f, scale), s))[: cfg.num_sources]
         sources = {s: {int(t): maps[s] == t for t in np.unique(maps[s]) if t > 0} for s in done}
         propagated = propagator.propagate(sources, f) if done else {}
-        id_map, next_id, stats, ev = associate(propagated, proposals, next_id, cfg)
+        off = _off_surface(proposals, frames.depth(f), frames.camera(f))
+        id_map, next_id, stats, ev = associate(propagated, proposals, next_id, cfg, off)
         events.append(ev)
         for k in totals:
             totals[k] += stats[k]
@@ -166,6 +187,32 @@ def track_frames(
         )
     absorbed = _merge_contained(maps, events)
     return maps, {"no_proposals": no_proposals, "raw_tracks": next_id - 1, "fragments": absorbed, **totals}
+
+
+def _off_surface(
+    proposals: list[np.ndarray], depth: np.ndarray | None, camera
+) -> Callable[[int, int], bool] | None:
+    """``associate``'s surface test for one frame: proposal ``k`` stands off proposal ``r``'s plane
+    when ``r`` is a large flat patch (``plane_of``) and the median of ``k``'s points lies more than
+    twice the flatness tolerance (``FLAT_TOL`` of their depth) from that plane. None without depth."""
+    if depth is None or camera is None:
+        return None
+    points = camera.unproject(depth)
+    valid = depth > 0
+    planes: dict[int, tuple[np.ndarray, float] | None] = {}
+
+    def off(k: int, r: int) -> bool:
+        if r not in planes:
+            sel = proposals[r] & valid
+            planes[r] = plane_of(points[sel], FLAT_TOL * depth[sel])
+        plane = planes[r]
+        sel = proposals[k] & valid
+        if plane is None or not sel.any():
+            return False
+        n, d = plane
+        return bool(np.median(np.abs(points[sel] @ n + d) / (FLAT_TOL * depth[sel])) > 2.0)
+
+    return off
 
 
 def _merge_contained(
@@ -277,12 +324,18 @@ def _merge_3d(maps: dict[int, np.ndarray], frames: FrameData, cfg: TracksConfig)
             # surfaces of the same box in space, and never shares a frame with its first half.
             respawned = frames_of[a].isdisjoint(frames_of[b]) and box_iou(boxes[a], boxes[b]) >= 0.3
             if same_plane or respawned:
-                parent[root(a)] = root(b)
+                # A track joins one other, the first it matches (as fragments do below), never by
+                # moving the group it is in: a piece of floor that had joined a book lying on it
+                # (respawned) then took the book into the floor with it (same plane; the 30-object
+                # room, seed 0). Every track's own link still chains pieces into one.
+                parent[a] = root(b)
                 merges += 1
-                continue
+                break
             # An object standing on a surface shares the voxels of its base with it, and a small one
-            # little else: a flat track takes in only what lies on its plane (same_plane above).
-            on_surface = planes[b] is not None and planes[a] is None
+            # little else: a flat track takes in only what lies on its plane (same_plane above), also
+            # when the object is flat itself (a book lying on the floor, 3 cm above it: its voxels are
+            # the floor's in 2 cm voxels; the 30-object room, seed 0, merged it into the floor).
+            on_surface = planes[b] is not None
             shared = np.intersect1d(vox[a], vox[b], assume_unique=True).size
             if not on_surface and shared >= cfg.merge_overlap * vox[a].size and shared > best_shared:
                 best, best_shared = b, shared
