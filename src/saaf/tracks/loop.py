@@ -332,10 +332,8 @@ def _merge_3d(maps: dict[int, np.ndarray], frames: FrameData, cfg: TracksConfig)
                 merges += 1
                 break
             # An object standing on a surface shares the voxels of its base with it, and a small one
-            # little else: a flat track takes in only what lies on its plane (same_plane above), also
-            # when the object is flat itself (a book lying on the floor, 3 cm above it: its voxels are
-            # the floor's in 2 cm voxels; the 30-object room, seed 0, merged it into the floor).
-            on_surface = planes[b] is not None
+            # little else: a flat track takes in only what lies on its plane (same_plane above).
+            on_surface = planes[b] is not None and planes[a] is None
             shared = np.intersect1d(vox[a], vox[b], assume_unique=True).size
             if not on_surface and shared >= cfg.merge_overlap * vox[a].size and shared > best_shared:
                 best, best_shared = b, shared
