@@ -97,7 +97,7 @@ def make_synthetic(root: Path, n_train: int = 100, n_test: int = 20, seed: int =
 
 def parse_set(items: list[str]) -> dict[str, object]:
     """``KEY=VALUE`` overrides of SplatConfig fields (``strategy.KEY`` for the strategy's), values as JSON
-    (``sh_degree=3``, ``strategy.max_gaussians=40000``, ``random_background=true``)."""
+    (``sh_degree=3``, ``strategy.max_gaussians=40000``, ``densify=mcmc``, ``mcmc.cap_max=40000``)."""
     out: dict[str, object] = {}
     for item in items:
         key, sep, value = item.partition("=")
@@ -111,15 +111,25 @@ def parse_set(items: list[str]) -> dict[str, object]:
 
 
 def make_config(steps: int, seed: int, overrides: dict[str, object]):
-    """SplatConfig's defaults (what ``saaf splat`` runs) with ``overrides``, no checkpoints."""
+    """SplatConfig's defaults (what ``saaf splat`` runs) with ``overrides``, no checkpoints; ``NAME.KEY``
+    sets a field of the nested dataclass ``NAME`` (``strategy.max_gaussians``, ``mcmc.cap_max``)."""
     import dataclasses
 
     from saaf.splat.fit import SplatConfig
 
     base = SplatConfig(steps=steps, checkpoint_every=0, seed=seed)
-    top = {k: v for k, v in overrides.items() if not k.startswith("strategy.")}
-    st = {k.split(".", 1)[1]: v for k, v in overrides.items() if k.startswith("strategy.")}
-    return dataclasses.replace(base, **top, strategy=dataclasses.replace(base.strategy, **st))
+    top = {k: v for k, v in overrides.items() if "." not in k}
+    nested: dict[str, dict[str, object]] = {}
+    for k, v in overrides.items():
+        if "." in k:
+            name, field = k.split(".", 1)
+            nested.setdefault(name, {})[field] = v
+    for name, fields in nested.items():
+        inner = getattr(base, name, None)
+        if not dataclasses.is_dataclass(inner):
+            raise SystemExit(f"--set {name}.…: SplatConfig has no nested settings '{name}'")
+        top[name] = dataclasses.replace(inner, **fields)
+    return dataclasses.replace(base, **top)
 
 
 def child(scene: str, size: int, steps: int, seed: int, opts: dict) -> dict:

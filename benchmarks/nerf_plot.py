@@ -1,6 +1,6 @@
-"""Held-out PSNR against fit seconds of ``benchmarks/nerf_bench.py`` rows (their ``curve``), one panel line
-per row, coloured by resolution, with the published 3DGS figure for lego (~35.8 dB at 800x800, 30k steps on a
-GPU) as a horizontal line.
+"""Held-out PSNR against fit seconds of ``benchmarks/nerf_bench.py`` rows (their ``curve``), one line
+per row (solid 200², dashed 400², dotted 800²), with the published 3DGS figure for lego (~35.8 dB at
+800x800, 30k steps on a GPU) as a horizontal line.
 
 Run: ``.venv/bin/python benchmarks/nerf_plot.py [--json benchmarks/results/nerf_lego.json]
 [--labels LABEL ...] [--out benchmarks/results/nerf_lego_curve.png]`` (default: every row with a curve).
@@ -14,7 +14,7 @@ from pathlib import Path
 
 RESULTS = Path(__file__).parent / "results"
 PUBLISHED_3DGS = 35.8  # Kerbl et al. 2023, lego, 800x800, 30k steps, GPU
-COLOURS = {200: "tab:blue", 400: "tab:orange", 800: "tab:green"}
+STYLES = {200: "-", 400: "--", 800: ":"}
 
 
 def main() -> None:
@@ -36,18 +36,19 @@ def main() -> None:
     if not rows:
         raise SystemExit(f"{args.json}: no rows with a curve to draw")
     fig, ax = plt.subplots(figsize=(7.5, 4.5), dpi=120)
-    for r in sorted(rows, key=lambda r: (r["size"], r.get("label", ""))):
+    for i, r in enumerate(sorted(rows, key=lambda r: (r["size"], r.get("label", "")))):
         xs = [p["fit_s"] for p in r["curve"]]
         ys = [p["psnr"] for p in r["curve"]]
         if r["curve"][-1]["step"] < r["steps"] and r.get("test_psnr") is not None:
             xs.append(r["fit_s"])  # a time budget ended the fit between probes: its final figure
             ys.append(r["test_psnr"])
         name = f"{r['size']}² {r.get('label', '')}".strip()
-        ax.plot(xs, ys, marker=".", color=COLOURS.get(r["size"]), label=f"{name} ({ys[-1]:.2f} dB)")
+        style = STYLES.get(r["size"], "-.")
+        ax.plot(xs, ys, style, marker=".", color=f"C{i % 10}", label=f"{name} ({ys[-1]:.2f} dB)")
     ax.axhline(PUBLISHED_3DGS, color="k", ls="--", lw=1)
     ax.text(5, PUBLISHED_3DGS - 0.6, "3DGS published: ~35.8 dB at 800², 30k steps on a GPU", fontsize=8)
     ax.axvline(600, color="grey", ls=":", lw=1)
-    ax.set_xlabel("fit seconds (1 CPU thread; held-out probes excluded)")
+    ax.set_xlabel("fit seconds, wall (1 CPU thread; images loaded included, held-out probes excluded)")
     ax.set_ylabel("held-out PSNR, dB (every 8th view, 13)")
     machine = data.get("machine", {})
     ax.set_title(f"saaf splat on lego, {machine.get('cores', '?')}-core CPU, 1 thread", fontsize=10)
