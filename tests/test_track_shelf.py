@@ -189,3 +189,50 @@ def test_an_object_inside_a_surface_track_starts_its_own_when_it_stands_off_the_
     id_map, next_id, stats, _ = associate({1: track}, [counter, mug, strip], 2, cfg)
     assert stats["split"] == 0 and (id_map == 1).all()
     assert _off_surface([counter, mug], None, cam) is None
+
+
+class _Frames:
+    """FrameData's depth and camera for fixed arrays (what ``_merge_3d`` reads)."""
+
+    def __init__(self, depths: dict[int, np.ndarray], cam: Camera) -> None:
+        self.depths, self.cam = depths, cam
+
+    def depth(self, f: int) -> np.ndarray:
+        return self.depths[f]
+
+    def camera(self, f: int) -> Camera:
+        return self.cam
+
+
+def test_a_track_joins_one_other_without_moving_the_group_it_is_in():
+    """A piece of floor tracked where a book was (frames the book's track is not in, the same place:
+    'respawned') joins the book's track; that it also lies on the floor's plane must not take the book
+    into the floor: each track makes one link, its own."""
+    from saaf.tracks.config import TracksConfig
+    from saaf.tracks.loop import _merge_3d
+
+    h, w = 60, 80
+    cam = Camera(K=Camera.intrinsics(80.0, 80.0, w / 2, h / 2), w2c=np.eye(4), width=w, height=h)
+    v, u = np.mgrid[0:h, 0:w]
+    spot = (v >= 20) & (v < 40) & (u >= 30) & (u < 50)
+    floor_d = np.full((h, w), 1.0, np.float32)  # the floor, facing the camera 1 m away
+    book_d = floor_d.copy()
+    book_d[spot] = np.where(u < 40, 0.93, 0.99)[spot]  # the book: two faces, not one plane
+    # The floor piece, smaller than the book: mostly on the floor, a rim raised (the book's edge).
+    part = spot & (u >= 34) & (u < 46)
+    piece_d = floor_d.copy()
+    piece_d[part & (v >= 37)] = 0.95
+    floor, book, piece = 1, 2, 3
+    maps, depths = {}, {}
+    for f in range(4):
+        m = np.full((h, w), floor, np.int32)
+        if f < 2:
+            m[spot] = book
+        else:
+            m[part] = piece
+        maps[f], depths[f] = m, book_d if f < 2 else piece_d
+    frames = _Frames(depths, cam)
+    merges = _merge_3d(maps, frames, TracksConfig())
+    assert merges >= 1
+    assert (maps[0][spot] == book).all() and (maps[1][spot] == book).all()  # not the floor's
+    assert (maps[2][part] == book).all()  # the piece joined the book
