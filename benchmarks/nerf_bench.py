@@ -4,12 +4,15 @@ Runs any NeRF-synthetic folder (``transforms_train.json`` + ``transforms_test.js
 on white; lego, chair, ...) given with ``--scene``, and an object-centric scene in the same format made here
 (``--synthetic``): catalogue objects of ``saaf.scene.synth`` in a cluster, rendered with alpha from a camera
 sphere's upper half (Blender's layout: 100 train views, held-out test views from other directions). Each
-(scene, size, steps) runs in a fresh process (peak RSS is per process), one thread, SH degree 0 and at most
-20k Gaussians, from the 3DGS-style random initialisation in the scene box (``SplatConfig.random_init``).
+(scene, size, steps) runs in a fresh process (peak RSS is per process), one thread, with SplatConfig's
+defaults (SH degree 0, at most 20k Gaussians, the 3DGS-style random initialisation in the scene box) plus
+``--set`` overrides.
 
 Run: ``.venv/bin/python benchmarks/nerf_bench.py [--scene PATH ...] [--synthetic] [--sizes 200 400]
-[--steps 1000 3000]``; writes ``benchmarks/results/nerf_bench.json`` (rows are merged by scene, size and
-steps, so runs can be split).
+[--steps 1000 3000]``; writes ``benchmarks/results/nerf_bench.json`` (rows are merged by scene, size,
+steps and label, so runs can be split). Lego's best 10-minute setting (README, ``results/nerf_lego.json``):
+``--scene lego --sizes 200 --steps 30000 --probe-every 400 --set sh_degree=3 time_budget_s=595
+strategy.max_gaussians=40000 --label rb0_sh3_40k_t595 --out benchmarks/results/nerf_lego.json``.
 """
 
 from __future__ import annotations
