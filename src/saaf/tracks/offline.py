@@ -50,8 +50,9 @@ class OfflineSegmenterConfig:
             a surface; what is left off its planes, standing in front of one of them and much smaller
             than the surface (``standing_ratio``), is cut from it as objects of their own (0: never).
         surface_frac: fraction of a region's pixels its planes must hold for it to be a surface.
-        standing_ratio: a part left off the planes is an object on the surface when the surface's extent
-            (the 5-95 % box diagonal of its on-plane points) is at least this many times the part's.
+        standing_ratio: a part left off the planes is an object on the surface when it stands in front of
+            one of the surface's planes whose extent (the 5-95 % box diagonal of its points) is at least
+            this many times the part's; each plane of a surface spans at least 1/this of the region.
         smooth_px: radius of the median filter applied to depth first (0: none).
         seed: RANSAC seed (proposals are deterministic).
     """
@@ -69,7 +70,7 @@ class OfflineSegmenterConfig:
     bridge_px: int = 2
     surface_planes: int = 8
     surface_frac: float = 0.6
-    standing_ratio: float = 3.0
+    standing_ratio: float = 4.0
     smooth_px: int = 0
     seed: int = 0
 
@@ -281,7 +282,7 @@ class OfflineSegmenter(Segmenter):
         when at most ``surface_planes`` planes hold ``surface_frac`` of it, it is a surface, and each
         connected part left off all its planes that lies in front of one of them (on the cameras' side:
         standing on it or before it, a concave meeting) and is ``standing_ratio`` times smaller than
-        the surface is a proposal of its own. The parts of a convex object (a box's second face, a
+        that plane is a proposal of its own. The parts of a convex object (a box's second face, a
         mug's curved sides) lie behind its planes, and a mug's handle is not that much smaller than
         its body, so objects are not cut up; pieces below ``min_px`` stay with the surface.
         """
@@ -292,7 +293,7 @@ class OfflineSegmenter(Segmenter):
         size = _extent(points[region])
         cos_tol = np.cos(np.deg2rad(cfg.plane_normal_deg))
         left = region.copy()
-        planes: list[tuple[np.ndarray, float]] = []
+        planes: list[tuple[np.ndarray, float, float]] = []  # normal, offset, extent of its piece
         for _ in range(cfg.surface_planes):
             if left.sum() < max(min_px, 0.05 * total):
                 break
@@ -306,13 +307,13 @@ class OfflineSegmenter(Segmenter):
             on = np.isin(pieces, 1 + np.flatnonzero(sizes >= min_px))
             # A plane of the surface spans much of it; the largest plane left being small (a book's
             # cover, a box's face) means what is left are the things on it.
-            if on.sum() < max(min_px, 0.05 * total) or cfg.standing_ratio * _extent(points[on]) < size:
+            piece = _extent(points[on])
+            if on.sum() < max(min_px, 0.05 * total) or cfg.standing_ratio * piece < size:
                 break
-            planes.append((n, d))
+            planes.append((n, d, piece))
             left &= ~on
         if not planes or left.sum() > (1.0 - cfg.surface_frac) * total:
             return [region]
-        extent = _extent(points[region & ~left])
         parts, count = ndimage.label(ndimage.binary_opening(left, iterations=1))
         cut = []
         for k, box in enumerate(ndimage.find_objects(parts), start=1):
@@ -328,12 +329,16 @@ class OfflineSegmenter(Segmenter):
                 core = ndimage.binary_erosion(part, iterations=cfg.bridge_px)
                 if part.sum() < min_px or core.sum() < min_px / 2:
                     continue
-                pp, zp = points[part], depth[part]
-                if cfg.standing_ratio * _extent(pp) > extent:
-                    continue
-                # In front: most of the part lies beyond twice the inlier tolerance on the camera's side.
-                tol = cfg.plane_dist * zp
-                if any(np.median(np.sign(center @ n + d) * (pp @ n + d) / tol) > 2.0 for n, d in planes):
+                # In front of a plane much larger than the part: most of the part lies beyond twice
+                # the inlier tolerance on the camera's side of a plane whose piece is ``standing_ratio``
+                # times its size (a faceted mug's handle stands before a facet little larger than it:
+                # a table-top mug was cut so with the surface's size as the measure).
+                pp, tol = points[part], cfg.plane_dist * depth[part]
+                need = cfg.standing_ratio * _extent(pp)
+                if any(
+                    e >= need and np.median(np.sign(center @ n + d) * (pp @ n + d) / tol) > 2.0
+                    for n, d, e in planes
+                ):
                     cut.append(part)
         if not cut:
             return [region]
