@@ -21,7 +21,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from saaf.splat.strategy import Optimizers, Params, _update
+from saaf.splat.strategy import Optimizers, Params, _update, check_sanity
 from saaf.splat.torch_ref import quat_to_rotmat
 
 N_MAX = 51  # most copies one Gaussian is split into per round (gsplat's binomial table size)
@@ -57,12 +57,7 @@ class MCMCStrategy:
 
     def check_sanity(self, params: Params, optimizers: Optimizers) -> None:
         """Every trainable parameter has one single-group optimizer; geometry keys are present."""
-        trainable = {k for k, p in params.items() if p.requires_grad}
-        if trainable != set(optimizers):
-            raise ValueError(f"params {sorted(trainable)} and optimizers {sorted(optimizers)} differ")
-        for key in ("means", "scales", "quats", "opacities"):
-            if key not in params:
-                raise ValueError(f"'{key}' is required in params")
+        check_sanity(params, optimizers)
 
     def step_pre_backward(
         self, params: Params, optimizers: Optimizers, state: dict[str, Any], step: int, info: dict[str, Any]

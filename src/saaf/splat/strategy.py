@@ -62,12 +62,7 @@ class DefaultStrategy:
 
     def check_sanity(self, params: Params, optimizers: Optimizers) -> None:
         """Every trainable parameter has one single-group optimizer; geometry keys are present."""
-        trainable = {k for k, p in params.items() if p.requires_grad}
-        if trainable != set(optimizers):
-            raise ValueError(f"params {sorted(trainable)} and optimizers {sorted(optimizers)} differ")
-        for key in ("means", "scales", "quats", "opacities"):
-            if key not in params:
-                raise ValueError(f"'{key}' is required in params")
+        check_sanity(params, optimizers)
 
     def step_pre_backward(
         self, params: Params, optimizers: Optimizers, state: dict[str, Any], step: int, info: dict[str, Any]
@@ -155,6 +150,16 @@ class DefaultStrategy:
         if n:
             remove(params, optimizers, state, prune)
         return n
+
+
+def check_sanity(params: Params, optimizers: Optimizers) -> None:
+    """What either strategy needs: one optimizer per trainable parameter, and the geometry keys."""
+    trainable = {k for k, p in params.items() if p.requires_grad}
+    if trainable != set(optimizers):
+        raise ValueError(f"params {sorted(trainable)} and optimizers {sorted(optimizers)} differ")
+    for key in ("means", "scales", "quats", "opacities"):
+        if key not in params:
+            raise ValueError(f"'{key}' is required in params")
 
 
 @torch.no_grad()
