@@ -90,7 +90,8 @@ def test_schedule_and_loss_term():
     assert len(params["means"]) == 4  # 1.05 x 4 rounds down: no growth on 4
     reg = st.regularization(params)
     reg.backward()
-    assert float(reg.detach()) > 0 and float(params["opacities"].grad.min()) > 0  # the term pulls opacities down
+    assert float(reg.detach()) > 0
+    assert float(params["opacities"].grad.min()) > 0  # the term pulls opacities down
 
 
 @pytest.mark.parametrize("bad", [{"sh0"}, set()])
