@@ -232,7 +232,7 @@ def main() -> None:
     result: dict = {
         "benchmark": "room_bench",
         "preset": "offline (SIMULATED image encoder)" + (" fast" if args.fast else ""),
-        "scene": f"saaf synth --layout room --views {args.views} --seed {args.seed} (320x240)",
+        "scene": f"saaf synth --layout room --views {args.views} --seed {args.seed} (size per room)",
         "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "threads": 1},
         "date": time.strftime("%Y-%m-%d"),
         "rooms": {},
@@ -256,6 +256,10 @@ def main() -> None:
         room = result["rooms"].setdefault(str(n), {})
         room["objects"] = sum(i.get("kind") == "object" for i in meta["instances"])
         room["synth_seconds"] = synth_s
+        from saaf.scene.load import SceneSpec
+
+        camera = SceneSpec(scene).load().frames[0].camera
+        room["image_size"] = [camera.width, camera.height]
         room["load"] = os.getloadavg()
         run = args.work / f"run{n}"
         if not args.sweep_only:
