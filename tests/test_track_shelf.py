@@ -236,3 +236,50 @@ def test_a_track_joins_one_other_without_moving_the_group_it_is_in():
     assert merges >= 1
     assert (maps[0][spot] == book).all() and (maps[1][spot] == book).all()  # not the floor's
     assert (maps[2][part] == book).all()  # the piece joined the book
+
+
+def test_a_track_does_not_take_the_surface_behind_it_from_a_proposal_that_holds_both():
+    """A ball's track (1.0 m away) is taken over by a proposal that also holds the shelf's back panel
+    behind it (1.3 m): the track takes the ball and leaves the panel, where it would otherwise drift onto
+    the panel. A proposal that continues the ball in depth (it came further into view) is taken whole;
+    without depth, as before."""
+    from saaf.tracks.config import TracksConfig
+    from saaf.tracks.loop import _behind, associate
+
+    h, w = 60, 80
+    depth = np.full((h, w), 1.3, np.float32)  # the panel
+    ball = np.zeros((h, w), bool)
+    ball[20:36, 30:46] = True
+    depth[ball] = 1.0
+    both = np.zeros((h, w), bool)
+    both[10:50, 20:60] = True  # the ball and the panel around it
+    assert (_behind(both, ball, depth) == (both & ~ball)).all()
+    cfg = TracksConfig(min_area=0.01)
+    cut = lambda m, t: _behind(m, t, depth)  # noqa: E731
+    id_map, next_id, _, _ = associate({1: ball}, [both], 2, cfg, None, cut)
+    assert (id_map[ball] == 1).all() and (id_map[both & ~ball] == 0).all() and next_id == 2
+    id_map, _, _, _ = associate({1: ball}, [both], 2, cfg)
+    assert (id_map[both] == 1).all()
+    # The ball's other half came into view: its depth continues across the border and is kept.
+    more = ball.copy()
+    more[20:36, 46:52] = True
+    depth[20:36, 46:52] = 1.01
+    assert not _behind(more, ball, depth).any()
+    id_map, _, _, _ = associate({1: ball}, [more], 2, cfg, None, cut)
+    assert (id_map[more] == 1).all()
+
+
+def test_two_sides_of_one_object_seen_by_turns_are_one_box_and_two_objects_side_by_side_are_not():
+    """A ball tracked front and back by turns: the halves' boxes overlap little (IoU ~0.2) but their
+    union is no longer than the ball, so the 3-D merge may join them; two like balls side by side, or a
+    small thing against a large one, stay apart."""
+    from saaf.arrays import box_iou
+    from saaf.tracks.loop import _one_object
+
+    front = np.array([[0.0, 0.0, 0.0], [0.08, 0.05, 0.08]])
+    back = np.array([[0.0, 0.04, 0.0], [0.08, 0.09, 0.08]])
+    assert box_iou(front, back) < 0.3 and _one_object(front, back)
+    beside = front + np.array([0.075, 0.0, 0.0])  # a second ball touching the first
+    assert not _one_object(front, beside)
+    small = np.array([[0.07, 0.0, 0.0], [0.11, 0.04, 0.04]])  # a golf ball against it
+    assert not _one_object(front, small)

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from scipy import ndimage
 from tqdm import tqdm
 
 from saaf.arrays import box_iou
@@ -47,11 +48,14 @@ def associate(
     next_id: int,
     cfg: TracksConfig,
     off_surface: Callable[[int, int], bool] | None = None,
+    behind: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
 ) -> tuple[np.ndarray | None, int, dict[str, int], FrameEvents]:
     """One frame of the loop: combine propagated tracks and new proposals into an id map.
 
     ``off_surface(k, r)``: whether proposal ``k`` stands off the plane of proposal ``r`` when ``r`` is
     a flat surface (geometry; ``track_frames`` gives it from depth), or None: sizes alone decide.
+    ``behind(proposal, track)``: the pixels of a proposal that takes over a propagated track that lie
+    past a depth step behind the track (``_behind``), which the track does not take, or None.
     Returns the [H, W] int32 id map (None when there is nothing in either), the next free track id,
     counts of what happened (refined, absorbed, new, ignored proposals) and the frame's merge evidence.
     """
@@ -129,7 +133,13 @@ def associate(
     id_map = np.zeros(shape, np.int32)
     for j, ks in assigned.items():
         for k in ks:
-            id_map[proposals[k]] = tids[j]
+            m = proposals[k]
+            if behind is not None and k not in absorbed:
+                # A proposal that holds the track and the surface behind it (a ball and the shelf's
+                # back panel) would move the track onto that surface, frame after frame, until the
+                # object's own proposals start a second track: the track takes what is not behind.
+                m = m & ~behind(m, propagated[tids[j]])
+            id_map[m] = tids[j]
     for j, t in enumerate(tids):
         if j not in assigned:
             id_map[propagated[t]] = t
@@ -175,7 +185,9 @@ def track_frames(
         sources = {s: {int(t): maps[s] == t for t in np.unique(maps[s]) if t > 0} for s in done}
         propagated = propagator.propagate(sources, f) if done else {}
         off = _off_surface(proposals, frames.depth(f), frames.camera(f))
-        id_map, next_id, stats, ev = associate(propagated, proposals, next_id, cfg, off)
+        depth = frames.depth(f)
+        behind = None if depth is None else (lambda m, t, depth=depth: _behind(m, t, depth))
+        id_map, next_id, stats, ev = associate(propagated, proposals, next_id, cfg, off, behind)
         events.append(ev)
         for k in totals:
             totals[k] += stats[k]
@@ -187,6 +199,33 @@ def track_frames(
         )
     absorbed = _merge_contained(maps, events)
     return maps, {"no_proposals": no_proposals, "raw_tracks": next_id - 1, "fragments": absorbed, **totals}
+
+
+def _behind(proposal: np.ndarray, track: np.ndarray, depth: np.ndarray, step: float = 0.05) -> np.ndarray:
+    """The pixels of ``proposal`` outside ``track`` that lie behind it past a depth step: where the
+    proposal leaves the track, the depth there jumps by more than ``step`` (relative) behind the track's
+    pixel next to it along most of that border, and those pixels lie deeper than ``step`` past the
+    track's 95th-percentile depth. An object coming further into view continues in depth across the
+    border, and nothing is cut."""
+    out = np.zeros_like(proposal)
+    extra = proposal & ~track & (depth > 0)
+    if not extra.any() or not track.any():
+        return out
+    rows, cols = np.nonzero(proposal | track)
+    sl = (slice(max(rows.min() - 1, 0), rows.max() + 2), slice(max(cols.min() - 1, 0), cols.max() + 2))
+    t, e, z = track[sl] & (depth[sl] > 0), extra[sl], depth[sl]
+    if not t.any():
+        return out
+    near = ndimage.grey_dilation(np.where(t, z, 0.0), size=3)
+    ring = e & (near > 0)
+    if not ring.any():
+        return out
+    jump = (z[ring] - near[ring]) / near[ring]
+    if np.median(jump) <= step:
+        return out
+    far = np.percentile(z[t], 95) * (1.0 + step)
+    out[sl] = e & (z > far)
+    return out
 
 
 def _off_surface(
@@ -281,6 +320,19 @@ def merge_and_filter(
     return out, {"merged": merged, "dropped": len(areas) - len(keep), "tracks": len(keep)}
 
 
+def _one_object(a: np.ndarray, b: np.ndarray, grow: float = 1.25, alike: float = 0.5) -> bool:
+    """Whether boxes ``a`` and ``b`` ([2, 3]) overlap on every axis, are of like size (the smaller's
+    largest side at least ``alike`` of the larger's) and their union's largest side is at most ``grow``
+    times the larger's: two sides of one object, where two objects side by side make a union about twice
+    as long."""
+    lo, hi = np.maximum(a[0], b[0]), np.minimum(a[1], b[1])
+    if np.any(hi <= lo):
+        return False
+    sa, sb = float(np.max(a[1] - a[0])), float(np.max(b[1] - b[0]))
+    union = float(np.max(np.maximum(a[1], b[1]) - np.minimum(a[0], b[0])))
+    return min(sa, sb) >= alike * max(sa, sb) and union <= grow * max(sa, sb)
+
+
 def _merge_3d(maps: dict[int, np.ndarray], frames: FrameData, cfg: TracksConfig) -> int:
     """Union tracks whose voxel sets overlap (in place on ``maps``); returns the number of merges."""
     sampled = track_points(maps, frames)
@@ -305,8 +357,20 @@ def _merge_3d(maps: dict[int, np.ndarray], frames: FrameData, cfg: TracksConfig)
 
     tol = {t: FLAT_TOL * z for t, z in zs.items()}
     planes = {t: plane_of(pts[t], tol[t]) for t in pts}
-    boxes = {t: np.percentile(p, [5, 95], axis=0) for t, p in pts.items()}
-    frames_of = {t: {f for f, m in maps.items() if np.any(m == t)} for t in pts}
+    # The frames a track is seen in are those it covers at least a quarter of its largest area in, and
+    # its box is of those: a track that drifted off its object keeps a sliver of what lay behind it in
+    # frames where a second track has the object (a soccer ball's track on the shelf behind it in the 6
+    # frames of the ball's second; the 30-object room, seed 0), which is no evidence that the two were
+    # seen apart and no part of the object's box.
+    areas = track_areas(maps)
+    seen = {t: {f for f, n in a.items() if n >= 0.25 * max(a.values())} for t, a in areas.items()}
+    main = {}
+    for f, m in maps.items():
+        main[f] = np.where(np.isin(m, [t for t in seen if f in seen[t]]), m, 0).astype(m.dtype)
+    main_pts = track_points(main, frames)
+    box_pts = main_pts[0] if main_pts is not None else pts
+    boxes = {t: np.percentile(box_pts.get(t, p), [5, 95], axis=0) for t, p in pts.items()}
+    frames_of = {t: seen.get(t, set()) for t in pts}
     merges = 0
     ids = sorted(vox, key=lambda t: len(vox[t]))
     for i, a in enumerate(ids):
@@ -322,7 +386,11 @@ def _merge_3d(maps: dict[int, np.ndarray], frames: FrameData, cfg: TracksConfig)
             )
             # A track lost (occluded, out of view) and found again from the other side covers other
             # surfaces of the same box in space, and never shares a frame with its first half.
-            respawned = frames_of[a].isdisjoint(frames_of[b]) and box_iou(boxes[a], boxes[b]) >= 0.3
+            # Seen from two sides, its halves' boxes may overlap little, but their union is no larger
+            # than the object (``_one_object``; a ball tracked front and back by turns).
+            respawned = frames_of[a].isdisjoint(frames_of[b]) and (
+                box_iou(boxes[a], boxes[b]) >= 0.3 or _one_object(boxes[a], boxes[b])
+            )
             if same_plane or respawned:
                 # A track joins one other, the first it matches (as fragments do below), never by
                 # moving the group it is in: a piece of floor that had joined a book lying on it
