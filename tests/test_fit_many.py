@@ -16,7 +16,8 @@ from saaf.errors import SaafError
 from tiny_runs import run_cli, tiny_config, tiny_scene
 
 ray = pytest.importorskip("ray", reason="ray is not installed (pip install 'saaf[ray]')")
-pytestmark = pytest.mark.timeout(300)
+# Ray's start and three scene fits: 300 s was not enough beside a CPU hog on both cores (2026-12-22).
+pytestmark = pytest.mark.timeout(900)
 
 # The tiny fit of every scene, as options of saaf fit-many (the Python config below is the same tree).
 TINY = ["--fast", "--test-every", "4", "--downscale", "1", "--splat.steps", "40",

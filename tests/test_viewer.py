@@ -169,6 +169,10 @@ def browser(tmp_path_factory):
     for f in flags:
         opts.add_argument(f)
     driver = webdriver.Chrome(service=Service(CHROMEDRIVER), options=opts)
+    # Each WebDriver command waits for chromium's answer up to urllib3's 120 s; beside a CPU hog on both
+    # cores a click on the software-WebGL page took longer (2026-12-22). Chrome() takes no ClientConfig,
+    # so its connection's is raised here (every request reads it).
+    driver.command_executor._client_config.timeout = WAIT_S
     yield driver
     driver.quit()
 
