@@ -142,16 +142,15 @@ def make_toy_scene(
     if background_zero:
         instances = []
     instances += [Instance(s[0], f"sphere {s[0]}") for s in spheres] + [Instance(b[0], "box") for b in BOXES]
-    scene = Scene(root=root, frames=frames, source_format="test", instances=instances)
-    # Written too so that the folder loads like any scene (the CLI reads it through saaf.scene.load).
-    write_transforms(scene, root)
-    write_json(
-        root / "scene.json",
-        {
-            "background_id": 0,
-            "instances": [{"id": i.id, "label": i.label, "kind": i.kind} for i in instances],
-        },
-    )
+    return write_scene_folder(Scene(root=root, frames=frames, source_format="test", instances=instances))
+
+
+def write_scene_folder(scene: Scene) -> Scene:
+    """``scene`` written into its root as transforms.json and scene.json (background 0), so that the folder
+    loads like any scene (the CLI reads it through saaf.scene.load)."""
+    write_transforms(scene, scene.root)
+    instances = [{"id": i.id, "label": i.label, "kind": i.kind} for i in scene.instances]
+    write_json(scene.root / "scene.json", {"background_id": 0, "instances": instances})
     return scene
 
 

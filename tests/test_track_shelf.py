@@ -15,10 +15,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from saaf.io import write_json, write_png
+from saaf.io import write_png
 from saaf.scene.camera import GL_TO_CV, Camera, look_at_gl
-from saaf.scene.formats.transforms import write_transforms
 from saaf.scene.scene import Frame, Instance, Scene
+from test_track_offline import write_scene_folder
 
 # (id, min corner, max corner): axis-aligned boxes, world z up, the cameras at -y looking at +y.
 PANEL, BOARD, LEFT, RIGHT = 10, 11, 1, 2
@@ -82,16 +82,7 @@ def _shelf_scene(root: Path, views: int = 10) -> Scene:
             )
         )
     instances = [Instance(LEFT, "left box"), Instance(RIGHT, "right box")]
-    scene = Scene(root=root, frames=frames, source_format="test", instances=instances)
-    write_transforms(scene, root)
-    write_json(
-        root / "scene.json",
-        {
-            "background_id": 0,
-            "instances": [{"id": i.id, "label": i.label, "kind": i.kind} for i in instances],
-        },
-    )
-    return scene
+    return write_scene_folder(Scene(root=root, frames=frames, source_format="test", instances=instances))
 
 
 NO_PLANES = {"plane_min_frac": 1.0}
