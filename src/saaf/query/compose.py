@@ -501,24 +501,33 @@ def union_result(ans: Answer) -> QueryResult:
     """One QueryResult for every instance of a plural or count answer (an entry point that shows one
     result: the viewer, the JSON API's top-level fields): the union of their masks and Gaussians, the box
     around their boxes; its ``candidates`` are the instances."""
+    results = [i.result for i in ans.instances]
+    candidates = [Candidate(i.track_id, i.label, 1.0) for i in ans.instances]
+    return union_of(results, candidates, ans.parse.text, ans.retrieval_codes())
+
+
+def union_of(
+    results: list[QueryResult], candidates: list[Candidate], text: str, retrieval_codes: Any
+) -> QueryResult:
+    """One "set" QueryResult over ``results`` (one per instance, in order): the union of their masks and
+    Gaussians, the box around their boxes and its centre; no single track."""
     from dataclasses import replace
 
-    results = [i.result for i in ans.instances]
     masks = [r.mask for r in results if r.mask is not None]
     boxes = [r.box for r in results if r.box is not None]
     box = union_box(boxes) if boxes else None
     return replace(
         results[0],
-        text=ans.parse.text,
+        text=text,
         ambiguous=False,
-        candidates=[Candidate(i.track_id, i.label, 1.0) for i in ans.instances],
+        candidates=candidates,
         mask=np.any(masks, axis=0) if masks else None,
         gaussians=np.unique(np.concatenate([r.gaussians for r in results])),
         box=box,
         centroid=None if box is None else box.mean(axis=0),
         track_id=None,
         reason="set",
-        retrieval_codes=ans.retrieval_codes(),
+        retrieval_codes=retrieval_codes,
     )
 
 

@@ -11,11 +11,10 @@ import numpy as np
 
 from saaf.errors import SaafError
 from saaf.query.boxes import cosine_to
-from saaf.query.compose import Answer, QueryModel, clarification_question, union_result
+from saaf.query.compose import Answer, QueryModel, clarification_question, union_of, union_result
 from saaf.query.compose import with_article as _with_article
 from saaf.query.field import Candidate, LanguageField, QueryResult
 from saaf.query.parse import parse
-from saaf.query.relations import union_box
 from saaf.query.spatial import (
     ORDINAL_WORDS,
     Places,
@@ -419,21 +418,11 @@ class Dialogue:
         self.pending = None
         self._last = [c.track_id for c in chosen]
         results = [self.field.query_instance(c.track_id, view=self.view) for c in chosen]
-        masks = [r.mask for r in results if r.mask is not None]
-        boxes = [r.box for r in results if r.box is not None]
-        box = union_box(boxes) if boxes else None
-        res = replace(
-            results[0],
-            text=" and ".join(r.text for r in results),
-            ambiguous=False,
-            candidates=[Candidate(c.track_id, c.label, 1.0) for c in chosen],
-            mask=np.any(masks, axis=0) if masks else None,
-            gaussians=np.unique(np.concatenate([r.gaussians for r in results])),
-            box=box,
-            centroid=None if box is None else box.mean(axis=0),
-            track_id=None,
-            reason="set",
-            retrieval_codes=np.concatenate([np.atleast_2d(r.retrieval_codes) for r in results]),
+        res = union_of(
+            results,
+            [Candidate(c.track_id, c.label, 1.0) for c in chosen],
+            " and ".join(r.text for r in results),
+            np.concatenate([np.atleast_2d(r.retrieval_codes) for r in results]),
         )
         names = [
             " ".join(filter(None, [_with_article(c.label), d])) for c, d in zip(chosen, details, strict=True)
