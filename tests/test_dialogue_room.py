@@ -17,16 +17,13 @@ import numpy as np
 import pytest
 import torch
 
-from saaf.io import write_png
 from saaf.query import Dialogue
 from saaf.query.config import QueryConfig
 from saaf.query.dialogue import positions
 from saaf.query.field import LanguageField
 from saaf.query.spatial import ordinal_word, parse_reply
-from saaf.scene import Camera, Frame, Scene
-from saaf.scene.camera import look_at_gl
 from test_query_fakes import gap_scorer, splats_at
-from test_spatial import OneHotSpace
+from test_spatial import OneHotSpace, grey_scene
 
 T = 17
 TABLE, SHELF, FLOOR, COUNTER = 14, 15, 16, 17
@@ -126,23 +123,11 @@ def _gaussians() -> tuple[dict[str, torch.Tensor], np.ndarray]:
     return splats_at(np.concatenate(means)), np.concatenate(feats)
 
 
-def _scene(root) -> Scene:
-    w, h = 64, 48
-    K = Camera.intrinsics(60.0, 60.0, w / 2, h / 2)
-    frames = []
-    for i, eye in enumerate(EYES):
-        cam = Camera.from_c2w_gl(look_at_gl(eye, TARGET), K, w, h)
-        path = root / f"frame_{i:03d}.png"
-        write_png(path, np.full((h, w, 3), 128, np.uint8))
-        frames.append(Frame(index=i, name=path.name, image_path=path, camera=cam))
-    return Scene(root=root, frames=frames, source_format="test")
-
-
 @pytest.fixture(scope="module")
 def field(tmp_path_factory) -> LanguageField:
     gs, feats = _gaussians()
     return LanguageField.assemble(
-        scene=_scene(tmp_path_factory.mktemp("room")),
+        scene=grey_scene(tmp_path_factory.mktemp("room"), EYES, TARGET),
         gaussians=gs,
         features=torch.tensor(feats, dtype=torch.float32),
         space=RoomSpace(),

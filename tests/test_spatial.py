@@ -125,12 +125,13 @@ def _gaussians(rng: np.random.Generator) -> tuple[dict[str, torch.Tensor], np.nd
     return splats_at(np.concatenate(means)), np.concatenate(feats)
 
 
-def _scene(root) -> Scene:
+def grey_scene(root, eyes: list[np.ndarray] = EYES, target: np.ndarray = TARGET) -> Scene:
+    """A scene of grey 64x48 views from ``eyes`` looking at ``target`` (the fake fields need cameras only)."""
     w, h = 64, 48
     K = Camera.intrinsics(60.0, 60.0, w / 2, h / 2)
     frames = []
-    for i, eye in enumerate(EYES):
-        cam = Camera.from_c2w_gl(look_at_gl(eye, TARGET), K, w, h)
+    for i, eye in enumerate(eyes):
+        cam = Camera.from_c2w_gl(look_at_gl(eye, target), K, w, h)
         path = root / f"frame_{i:03d}.png"
         write_png(path, np.full((h, w, 3), 128, np.uint8))
         frames.append(Frame(index=i, name=path.name, image_path=path, camera=cam))
@@ -140,7 +141,7 @@ def _scene(root) -> Scene:
 def _field(root, candidate_source: str = "labels") -> LanguageField:
     gs, feats = _gaussians(np.random.default_rng(0))
     return LanguageField.assemble(
-        scene=_scene(root),
+        scene=grey_scene(root),
         gaussians=gs,
         features=torch.tensor(feats, dtype=torch.float32),
         space=OneHotSpace(),
