@@ -338,7 +338,8 @@ def test_catalogue_has_look_alikes():
         cats.setdefault(s.category, []).append(s.name)
         assert s.description and s.color and s.supercategories
     assert {"red_apple", "green_apple"} <= set(cats["apple"])
-    assert sum(not CATALOGUE[n].room for n in cats["mug"]) == 3 and len(cats["mug"]) == 6
+    assert sum(not CATALOGUE[n].room for n in cats["mug"]) == 3
+    assert sum(not CATALOGUE[n].large for n in cats["mug"]) == 6 and len(cats["mug"]) >= 8
     assert len(cats["ball"]) >= 3
     # The extended entries make every look-alike group at least three strong.
     for cat in ("apple", "bottle", "can", "mug", "ball"):

@@ -70,6 +70,9 @@ class ObjectSpec:
     # Entries added for the room layout (more mugs, books, bowls) are drawn only by it: table-top draws,
     # extended ones included, stay what they were.
     room: bool = False
+    # Entries added for the large room (more than 30 objects: more mugs, balls, books, bowls, bottles,
+    # boxes and cartons) are drawn only by it, so that the 6 x 6 m room's draws stay what they were.
+    large: bool = False
 
 
 def _rot_x(deg: float) -> np.ndarray:
@@ -265,12 +268,14 @@ def object_spec(row: dict[str, Any]) -> ObjectSpec:
         mass=row["mass"],
         extended=row.get("extended", False),
         room=row.get("room", False),
+        large=row.get("large", False),
     )
 
 
 # The catalogue is data: one row per object in catalogue.json, in draw order (the order is part of what
 # a seed draws, so new rows go at the end). Rows marked "extended" (a third apple, can, bottle and rubber
-# ball; lime, plum, golf ball) and "room" (more mugs, books, bowls, an orange) are drawn only when asked.
+# ball; lime, plum, golf ball) and "room" (more mugs, books, bowls, an orange) are drawn only when asked;
+# rows marked "large" as well (room.LARGE_ROOM) only by a room of more than 30 objects.
 CATALOGUE_FILE = Path(__file__).with_name("catalogue.json")
 CATALOGUE: dict[str, ObjectSpec] = {s.name: s for s in map(object_spec, read_json(CATALOGUE_FILE))}
 

@@ -40,7 +40,15 @@ def synth(
     if list_objects:
         for spec in CATALOGUE.values():
             sup = ", ".join(spec.supercategories)
-            extra = " [extended]" if spec.extended else " [room]" if spec.room else ""
+            extra = (
+                " [extended]"
+                if spec.extended
+                else " [large room]"
+                if spec.large
+                else " [room]"
+                if spec.room
+                else ""
+            )
             typer.echo(f"{spec.name:14s} {spec.label:18s} category={spec.category:8s} ({sup}){extra}")
         return
     if out is None:

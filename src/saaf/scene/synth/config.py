@@ -86,9 +86,12 @@ class SynthConfig:
     layout: Layout = "spread"
     """'spread', or 'clutter': objects packed touching, partly hidden behind each other from low views;
     'room': --count (default 30) objects on a table, a counter with a sink, a two-board shelf and the
-    floor of a 6 x 6 m room, look-alike groups of 3-5 (use --views 96)."""
+    floor of a 6 x 6 m room, look-alike groups of 3-5 (use --views 96); more than 30 (up to 63) furnish
+    an 8 x 8 m room that adds a desk, a bookcase and more floor, look-alike groups of 4-6 (60 objects:
+    use --views 180)."""
     count: int | None = None
-    """Number of objects to draw (default 7, up to 18; 25 with --extended; 30 in the room layout)."""
+    """Number of objects to draw (default 7, up to 18; 25 with --extended; 30 in the room layout,
+    up to 63 in its large room)."""
     lookalikes: int | None = None
     """Draw look-alike groups of exactly K objects of one category (e.g. 3 mugs); default: groups of
     2-3."""

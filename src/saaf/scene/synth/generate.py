@@ -412,6 +412,7 @@ def synthesize(
     if cfg.layout == "room":
         # The room draws from the whole catalogue (extended and room entries included).
         specs = room_layout.resolve_room(objects, rng, 30 if cfg.count is None else cfg.count, cfg.lookalikes)
+        plan = room_layout.room_plan(len(specs))
     else:
         specs = resolve(objects, rng, 7 if cfg.count is None else cfg.count, cfg.lookalikes, cfg.extended)
     if not 0 <= cfg.small <= len(specs):
@@ -433,7 +434,7 @@ def synthesize(
         shapes[k] = Shape(sh.mesh.transformed(scale=scale), sh.texture, sh.rgba, sh.source)
     assets = robosuite_assets(cache)
     style_rng = np.random.default_rng([cfg.seed, 1]) if cfg.style == "varied" else None
-    room = room_layout.room_furniture(rng) if cfg.layout == "room" else _room(rng, assets, style_rng)
+    room = room_layout.room_furniture(rng, plan) if cfg.layout == "room" else _room(rng, assets, style_rng)
     light = _light(rng)
     if style_rng is not None:
         light = _varied_light(style_rng)
@@ -444,9 +445,9 @@ def synthesize(
         with World() as world:
             if cfg.layout == "room":
                 bodies, instances, verts, groups = room_layout.settle_room(
-                    world, specs, shapes, room, rng, cfg.seed, cfg.background
+                    world, specs, shapes, room, rng, cfg.seed, cfg.background, plan
                 )
-                cams = room_layout.room_cameras(cfg.views, (w, h), verts, groups, rng)
+                cams = room_layout.room_cameras(cfg.views, (w, h), verts, groups, rng, plan)
             else:
                 bodies, instances, verts = _settle(
                     world, specs, shapes, room, rng, cfg.seed, cfg.background, cfg.layout, footprints
