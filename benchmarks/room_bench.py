@@ -2,14 +2,17 @@
 
 Run: .venv/bin/python benchmarks/room_bench.py --counts 10 30 --dims 3 8 16 32 --work /tmp/room/bench
      [--fast] [--views 96] [--seed 0] [--out benchmarks/results/room_bench_fast.json]
+     .venv/bin/python benchmarks/room_bench.py --counts 60 --views 180 --dims 3 8 16 --fast \
+     --max-rss-gib 12 --out benchmarks/results/room_bench_60.json   (the large room, issue 23)
 
 Per object count: ``saaf synth --layout room`` (skipped when the scene is there), ``saaf fit`` and ``saaf
 eval`` in fresh processes, each sampled once a second for its resident memory, so that every stage's
-seconds (from RUN/run.json) come with the peak memory seen while it ran. The sweep copies the fitted run's
-splat, tracks, labels and features and reruns only the autoencoder (+ calibration) and the field with
-``--autoencoder.code-dim d``, then evaluates. A run or sweep point already fitted is reused (its first
-fit's samples are read back from WORK/<name>.rss). The offline preset SIMULATES the image encoder: the
-figures measure everything around the models, never recognition.
+seconds (from RUN/run.json) come with the peak memory seen while it ran, and a process past
+``--max-rss-gib`` is stopped (the benchmark then fails, naming the stage's log). The sweep copies the
+fitted run's splat, tracks, labels and features and reruns only the autoencoder (+ calibration) and the
+field with ``--autoencoder.code-dim d``, then evaluates. A run or sweep point already fitted is reused
+(its first fit's samples are read back from WORK/<name>.rss). The offline preset SIMULATES the image
+encoder: the figures measure everything around the models, never recognition.
 """
 
 from __future__ import annotations
@@ -32,22 +35,35 @@ SAAF = [str(Path(sys.executable).parent / "saaf")]
 REUSED = ("splat", "tracks", "labels", "features")
 
 
+# Resident memory (GiB) past which a stage is stopped; None: no limit (--max-rss-gib).
+MAX_RSS_GIB: float | None = None
+
+
 def _run_sampled(cmd: list[str], log: Path, rss: Path) -> float:
     """Run ``cmd`` (stdout+stderr to ``log``), appending "epoch rss_kB" of it and its children to ``rss``
-    once a second; returns the wall seconds."""
+    once a second; returns the wall seconds. Past MAX_RSS_GIB the process tree is killed: on a shared
+    machine a runaway stage must not take the others' memory."""
     env = {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1"}
     t0 = time.time()
+    over = False
     with log.open("w") as out, rss.open("a") as samples:
         proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env=env)
         ps = psutil.Process(proc.pid)
         while proc.poll() is None:
             try:
-                kb = sum(p.memory_info().rss for p in [ps, *ps.children(recursive=True)]) // 1024
+                tree = [ps, *ps.children(recursive=True)]
+                kb = sum(p.memory_info().rss for p in tree) // 1024
                 samples.write(f"{time.time():.2f} {kb}\n")
                 samples.flush()
+                if MAX_RSS_GIB is not None and kb > MAX_RSS_GIB * 1024**2:
+                    over = True
+                    for p in reversed(tree):
+                        p.kill()
             except psutil.Error:
                 pass
             time.sleep(1.0)
+    if over:
+        raise SystemExit(f"{' '.join(cmd)} passed {MAX_RSS_GIB} GiB resident and was stopped; see {log}")
     if proc.returncode != 0:
         raise SystemExit(f"{' '.join(cmd)} failed ({proc.returncode}); see {log}")
     return time.time() - t0
@@ -201,6 +217,24 @@ def fit_and_eval(
     }
 
 
+def _commit() -> str:
+    """The commit whose code the fit runs. saaf imported from a snapshot outside this checkout (PYTHONPATH
+    to a ``git archive`` of one commit, so that others' edits to a shared checkout cannot reach a fit
+    that runs for an hour) names it in a COMMIT file beside its src/; else the checkout's commit (short),
+    "+dirty" when tracked files differ from it."""
+    import saaf
+
+    pkg = Path(saaf.__file__).resolve().parent
+    if not pkg.is_relative_to(ROOT.parent):
+        mark = pkg.parent.parent / "COMMIT"
+        return mark.read_text().strip() if mark.is_file() else f"unknown (saaf from {pkg})"
+
+    def git(*a: str) -> str:
+        return subprocess.run(["git", *a], cwd=ROOT, capture_output=True, text=True).stdout.strip()
+
+    return git("rev-parse", "--short", "HEAD") + ("+dirty" if git("status", "--porcelain", "-uno") else "")
+
+
 def sweep_run(base: Path, d: int) -> Path:
     """A copy of ``base`` holding only the stages the sweep reuses (the autoencoder and field are redone)."""
     out = base.with_name(f"{base.name}_d{d}")
@@ -218,7 +252,14 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--counts", type=int, nargs="+", default=[10, 30])
     ap.add_argument("--dims", type=int, nargs="*", default=[3, 8, 16, 32])
-    ap.add_argument("--views", type=int, default=96)
+    ap.add_argument(
+        "--views",
+        type=int,
+        nargs="+",
+        default=[96],
+        help="views of each room (one for all, or one per count)",
+    )
+    ap.add_argument("--max-rss-gib", type=float, default=None, help="stop a stage past this resident memory")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--fast", action="store_true", help="the fast preset (saaf fit --fast)")
     ap.add_argument(
@@ -228,11 +269,17 @@ def main() -> None:
     ap.add_argument("--work", type=Path, default=Path("/tmp/saaf-room-bench"))
     ap.add_argument("--out", type=Path, default=ROOT / "results" / "room_bench_fast.json")
     args = ap.parse_args()
+    global MAX_RSS_GIB
+    MAX_RSS_GIB = args.max_rss_gib
+    if len(args.views) not in (1, len(args.counts)):
+        ap.error("--views: one number, or one per --counts")
+    views = args.views * len(args.counts) if len(args.views) == 1 else args.views
+    views_of = dict(zip(args.counts, views, strict=True))
     args.work.mkdir(parents=True, exist_ok=True)
     result: dict = {
         "benchmark": "room_bench",
         "preset": "offline (SIMULATED image encoder)" + (" fast" if args.fast else ""),
-        "scene": f"saaf synth --layout room --views {args.views} --seed {args.seed} (size per room)",
+        "scene": f"saaf synth --layout room --seed {args.seed} (views and size per room)",
         "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "threads": 1},
         "date": time.strftime("%Y-%m-%d"),
         "rooms": {},
@@ -243,7 +290,7 @@ def main() -> None:
         scene = args.work / f"room{n}"
         if not (scene / "scene.json").is_file():
             t0 = time.time()
-            synth = ["synth", str(scene), "--layout", "room", "--count", str(n), "--views", str(args.views)]
+            synth = ["synth", str(scene), "--layout", "room", "--count", str(n), "--views", str(views_of[n])]
             subprocess.run(
                 [*SAAF, *synth, "--seed", str(args.seed)],
                 check=True,
@@ -260,10 +307,14 @@ def main() -> None:
 
         camera = SceneSpec(scene).load().frames[0].camera
         room["image_size"] = [camera.width, camera.height]
+        room["views"] = meta["synth"]["views"]
         room["load"] = os.getloadavg()
         run = args.work / f"run{n}"
         if not args.sweep_only:
+            if not (run / "field" / "language.pt").is_file():
+                room["commit"] = _commit()
             room["fit"] = fit_and_eval(scene, run, args.work, args.fast)
+            room["load_after_fit_eval"] = os.getloadavg()
             write_json(args.out, result)
         if args.spatial:
             room["spatial_dialogue"] = spatial_check(run)
