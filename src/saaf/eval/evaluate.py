@@ -24,7 +24,7 @@ from saaf.arrays import box_iou, l2_normalise
 from saaf.autoencoder.calibrate import auroc, calibration_stage
 from saaf.eval import baselines as bl
 from saaf.eval.kinds import has_kinds, load_kind_queries, score_kinds
-from saaf.eval.metrics import accuracy, box_center, mean
+from saaf.eval.metrics import accuracy, box_center, by_size, mean, size_class
 from saaf.eval.protocol import (
     EvalConfig,
     answer_queries,
@@ -178,7 +178,7 @@ def _saaf_answers(queries, answers, space, gt_of: dict[int, int], scene) -> dict
     norms = np.asarray([a.norm for a in answers], np.float64)
     flagged = [bool(a.ambiguous) for a in answers]
     per_query = []
-    recalls, cerr, biou, answered = [], [], [], []
+    recalls, cerr, biou, answered, sized = [], [], [], [], []
     for q, a, s, n in zip(queries, answers, scores, norms, strict=True):
         cand_tracks = [int(c.track_id) for c in (a.candidates or [])]
         cand_gt = sorted({gt_of.get(t, 0) for t in cand_tracks} - {0})
@@ -204,8 +204,10 @@ def _saaf_answers(queries, answers, space, gt_of: dict[int, int], scene) -> dict
                 row["gt_box"] = np.asarray(gt_box).tolist()
                 row["centroid_error_m"] = float(np.linalg.norm(np.asarray(a.centroid) - box_center(gt_box)))
                 row["box_iou"] = box_iou(a.box, gt_box)
+                row["size"] = size_class(gt_box)
                 cerr.append(row["centroid_error_m"])
                 biou.append(row["box_iou"])
+                sized.append((row["size"], row["box_iou"]))
         per_query.append(row)
     return {
         "ambiguity": {
@@ -218,6 +220,8 @@ def _saaf_answers(queries, answers, space, gt_of: dict[int, int], scene) -> dict
         "clarification_recall": mean(recalls),
         "centroid_error_m": mean(cerr),
         "box_iou": mean(biou),
+        # Box IoU per object size (saaf.eval.metrics.size_class of the true box): {class: {n, mean}}.
+        "box_iou_by_size": by_size(sized),
         "box_answered": mean(answered),
         "answers": per_query,
     }

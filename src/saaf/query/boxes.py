@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from scipy import ndimage
@@ -173,6 +175,182 @@ def locate_union(
         return Selection(idx.astype(np.int64), w, None, None)
     box = np.stack([np.min([b[0] for b in boxes], 0), np.max([b[1] for b in boxes], 0)])
     return Selection(idx.astype(np.int64), w, box, box.mean(axis=0))
+
+
+# ---- boxes from geometry: a track's pixels back-projected with depth ------------------------------------
+# Measured on the 30-object room (fast preset, 640x480, scene depth, offline tracks; 28 object queries) and
+# on table-top scenes of other seeds (benchmarks/box_bench.py): the box of an object's own back-projected
+# pixels reaches its visible surface, where the Gaussians' centres +- 2 std overshoot (room box IoU 0.39).
+# Points are taken on every other pixel: the room's mean box IoU is the same at a stride of 1 and 2
+# (0.808 / 0.807), at a quarter of the points.
+GEOMETRY_STRIDE = 2
+# Per-axis trim of the box of a track's points: 0.5 % a side. On the room with scene depth, 0.2 / 0.5 / 1 /
+# 2 % gave box IoU 0.83 / 0.83 / 0.80 / 0.75 with the bottom taken to the support; 0.5 % leaves 20 of the
+# MAX_POINTS to a side against stray pixels.
+GEOMETRY_TRIM = 0.005
+# Multi-view consistency (a visual-hull test): a point is kept when it falls inside the track's mask in at
+# least this share of the frames where the track is seen and the point is in view. A pixel of the mask
+# that is not the object (background depth at its edge, a mask leaking onto a neighbour in some frames,
+# depth rendered from a blurry splat that lands behind or below the object) lands outside the mask in
+# the views that see it from elsewhere. Room (28 object queries), box IoU at a share of 0.3 / 0.5 / 0.7:
+# 0.83 / 0.82 / 0.84 with the scene's depth, 0.29 / 0.43 / 0.53 with depth rendered from the fast splat
+# (no test: 0.83 and 0.10; the Gaussians' box: 0.39). Testing "in the mask or behind the frame's depth"
+# instead keeps points hidden under the table (rendered depth: 0.39 at 0.8).
+HULL_SHARE = 0.7
+# Consistency is tested on at most this many of a track's points (seeded sample): projections cost
+# points x frames.
+MAX_POINTS = 4000
+# The ring of pixels around a mask whose points may show the surface an object stands on (px).
+RING_PX = 3
+# The bottom of an object standing on a surface is hidden (a ball touches it at a point, a bowl's foot is
+# under its rim): the box's bottom is lowered to the support height, the median height of the ring points
+# within SUPPORT_BAND x the box's largest side below its bottom and as far around its footprint; at least
+# SUPPORT_MIN_RING of them. Room, scene depth: the lowest visible point sat 0.3-1.9 cm above the surface
+# (bowls 1.2-1.9 cm of 14-18 cm wide: 0.13 of the largest side; balls 0.9-1.7 cm of 7-10 cm: 0.17).
+SUPPORT_BAND = 0.25
+SUPPORT_MIN_RING = 20
+
+
+def track_points(
+    id_maps: Mapping[int, np.ndarray],
+    cameras: Mapping[int, Any],
+    depth_of: Callable[[int], np.ndarray | None],
+    tracks: Iterable[int] | None = None,
+    stride: int = GEOMETRY_STRIDE,
+    ring_px: int = RING_PX,
+) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray], dict[int, np.ndarray]]:
+    """Back-project each track's pixels with depth, over every frame of ``id_maps`` {frame: [H, W] track
+    ids} (``cameras`` {frame: Camera}, ``depth_of(frame)`` [H, W] z-depth in metres, 0 unknown, or None).
+
+    Returns (points {track: [P, 3] world}, ring {track: [Q, 3] world points of the pixels within
+    ``ring_px`` of its mask that are not its own}, views {frame: id map}, for :func:`consistent`). Only
+    the ``tracks`` named (default: every id > 0) are kept; a frame without depth adds no points but still
+    takes part in the consistency test.
+    """
+    from scipy import ndimage
+
+    want = None if tracks is None else {int(t) for t in tracks}
+    pts: dict[int, list[np.ndarray]] = {}
+    ring: dict[int, list[np.ndarray]] = {}
+    views: dict[int, np.ndarray] = {}
+    for f in sorted(id_maps):
+        m = np.asarray(id_maps[f])
+        views[f] = m
+        ms = m[::stride, ::stride]
+        d = depth_of(f)
+        if d is None:
+            continue
+        d = np.asarray(d, np.float32)
+        world = cameras[f].unproject(d)[::stride, ::stride].astype(np.float32)
+        ds = d[::stride, ::stride]
+        known = ds > 0
+        ids = [int(t) for t in np.unique(ms) if t > 0 and (want is None or int(t) in want)]
+        for t in ids:
+            own = ms == t
+            around = ndimage.binary_dilation(own, iterations=max(1, round(ring_px / stride))) & ~own
+            pts.setdefault(t, []).append(world[own & known])
+            ring.setdefault(t, []).append(world[around & known])
+    out_p = {t: np.concatenate(v) for t, v in pts.items()}
+    out_r = {t: np.concatenate(v) for t, v in ring.items()}
+    return out_p, out_r, views
+
+
+def consistent(
+    points: np.ndarray,
+    track: int,
+    views: Mapping[int, np.ndarray],
+    cameras: Mapping[int, Any],
+    share: float = HULL_SHARE,
+) -> np.ndarray:
+    """[P] bool: the ``points`` [P, 3] that fall inside ``track``'s mask in at least ``share`` of the
+    ``views`` {frame: [H, W] id map} where the track is seen and the point projects
+    into the image (a visual-hull test, no depth needed). A point no such view sees is kept."""
+    seen = np.zeros(len(points), np.int32)
+    inside = np.zeros(len(points), np.int32)
+    p = np.asarray(points, np.float64)
+    for f, m in views.items():
+        if not (m == track).any():
+            continue
+        uv, z = cameras[f].project(p)
+        h, w = m.shape
+        with np.errstate(invalid="ignore"):
+            u = np.floor(uv[:, 0])
+            v = np.floor(uv[:, 1])
+        vis = (z > 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        k = np.flatnonzero(vis)
+        seen[k] += 1
+        inside[k] += m[v[k].astype(np.int64), u[k].astype(np.int64)] == track
+    return (seen == 0) | (inside >= share * seen)
+
+
+def support_height(box: np.ndarray, ring: np.ndarray, band: float = SUPPORT_BAND) -> float | None:
+    """Height (world z) of the surface under ``box`` [2, 3]: the median z of the ``ring`` points [Q, 3]
+    within ``band`` x the box's largest side below its bottom (and 2 % of it above) and as far around
+    its footprint; None with fewer than SUPPORT_MIN_RING such points (nothing under it)."""
+    lo, hi = np.asarray(box[0], np.float64), np.asarray(box[1], np.float64)
+    reach = band * float(np.max(hi - lo))
+    if len(ring) == 0 or reach <= 0:
+        return None
+    near = (
+        np.all(ring[:, :2] >= lo[:2] - reach, axis=1)
+        & np.all(ring[:, :2] <= hi[:2] + reach, axis=1)
+        & (ring[:, 2] >= lo[2] - reach)
+        & (ring[:, 2] <= lo[2] + 0.08 * reach)
+    )
+    if int(near.sum()) < SUPPORT_MIN_RING:
+        return None
+    return float(np.median(ring[near, 2]))
+
+
+def geometry_box(
+    points: np.ndarray,
+    ring: np.ndarray | None = None,
+    keep: np.ndarray | None = None,
+    trim: float = GEOMETRY_TRIM,
+) -> np.ndarray | None:
+    """[2, 3] box of a track's back-projected ``points`` [P, 3] (those of ``keep`` [P] bool when given and
+    not empty), trimmed by ``trim`` a side per axis, its bottom lowered to the support the ``ring`` points
+    show (:func:`support_height`); None without points."""
+    if keep is not None and keep.any():
+        points = points[keep]
+    if len(points) == 0:
+        return None
+    box = robust_box(points, np.ones(len(points), np.float32), trim)
+    if ring is not None:
+        z = support_height(box, ring)
+        if z is not None and z < box[0, 2]:
+            box[0, 2] = z
+    return box
+
+
+def track_boxes(
+    id_maps: Mapping[int, np.ndarray],
+    cameras: Mapping[int, Any],
+    depth_of: Callable[[int], np.ndarray | None],
+    tracks: Iterable[int] | None = None,
+    voxel: float | None = None,
+    seed: int = 0,
+) -> dict[int, np.ndarray]:
+    """{track: [2, 3] world box} from the tracks' pixels back-projected with depth (:func:`track_points`),
+    the points that the other views contradict dropped (:func:`consistent`, on a seeded sample of at most
+    MAX_POINTS), with ``voxel`` only their dominant spatial cluster kept (:func:`dominant_cluster`, as
+    for the Gaussians: a small object's few pixels leave strays that the trim does not reach; the room's
+    lime, 4 cm, boxed 73 x 161 x 17 cm without it, 3 x 4 x 4 cm with it), boxed with a trim and the
+    bottom taken to the support (:func:`geometry_box`). Computed once when a query model loads; a query
+    then reads its target's box."""
+    pts, ring, views = track_points(id_maps, cameras, depth_of, tracks)
+    rng = np.random.default_rng(seed)
+    out: dict[int, np.ndarray] = {}
+    for t, p in pts.items():
+        if len(p) > MAX_POINTS:
+            p = p[np.sort(rng.choice(len(p), MAX_POINTS, replace=False))]
+        keep = consistent(p, t, views, cameras)
+        if voxel is not None and keep.any():
+            keep[keep] = dominant_cluster(p[keep], np.ones(int(keep.sum())), voxel)
+        box = geometry_box(p, ring[t], keep)
+        if box is not None:
+            out[t] = box
+    return out
 
 
 # ---- spatial relations between located instances (clarification that names where things are) ----------

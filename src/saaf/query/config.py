@@ -20,6 +20,8 @@ RETRIEVE_WITH = ("target", "query")
 # the target on its best label (LabelBank.tied_surfaces); "candidates", every candidate when all are
 # surfaces (the rule before, which also took the table and floor within the margin of "the walls").
 SURFACES = ("tied", "candidates")
+# Where a 3D box comes from (QueryConfig.box).
+BOXES = ("track", "gaussians")
 
 
 @dataclass(frozen=True)
@@ -60,9 +62,16 @@ class QueryConfig:
     """With candidate_source 'codes': keep prototypes with cos >= this x the best cos."""
     cache_size: int = 32
     """Rendered feature maps kept in memory (one per view)."""
+    box: Literal["track", "gaussians"] = "track"
+    """Where an answer's 3D box comes from: 'track' (the pixels of the track it resolves to, back-projected
+    with the scene's depth, or depth rendered from the splat, computed per track at load:
+    saaf.query.boxes.track_boxes) or 'gaussians' (the selected Gaussians' centres +- box_sigmas standard
+    deviations, the box before). An answer over several tracks (walls) always uses 'gaussians'.
+    benchmarks/box_bench.py compares them (room: box IoU 0.39 -> 0.84)."""
     box_sigmas: float = 2.0
     """A 3D box spans its Gaussians' centres +- this many standard deviations along each axis (0: the box
-    of the centres, which falls short of the object: saaf.query.boxes.locate gives the measurement)."""
+    of the centres, which falls short of the object: saaf.query.boxes.locate gives the measurement); the
+    box of box 'gaussians' and of answers without a track box."""
     parser: Literal["grammar", "llm"] = "grammar"
     """Who parses a query into head, relations and anchors (docs/QUERIES.md): 'grammar' (saaf's own, no
     network) or 'llm' (an OpenAI-compatible chat endpoint: $OPENAI_BASE_URL, $SAAF_VLM_MODEL and
@@ -79,6 +88,7 @@ class QueryConfig:
             ("--retrieve-with", self.retrieve_with, RETRIEVE_WITH),
             ("--surfaces", self.surfaces, SURFACES),
             ("--parser", self.parser, ("grammar", "llm")),
+            ("--box", self.box, BOXES),
         ):
             if value not in choices:
                 raise SaafError(option, f"{value!r}: choose one of {', '.join(choices)}")

@@ -18,6 +18,7 @@ from saaf.features import read_text_features
 from saaf.io import read_torch
 from saaf.labels import labels_by_track, read_labels
 from saaf.pipeline import Run
+from saaf.query.boxes import default_voxel
 from saaf.query.config import QueryConfig
 from saaf.query.decide import Candidate, Decider
 from saaf.query.locate import Locator
@@ -108,6 +109,27 @@ class QueryResult:
         if mask == "rle" and self.mask is not None:
             out["mask"] = mask_to_rle(self.mask)
         return out
+
+
+def geometry_boxes(run: Run, scene: Any, voxel: float | None = None) -> dict[int, np.ndarray]:
+    """{object track: [2, 3] world box} of ``run``'s tracks from their pixels back-projected with depth
+    (saaf.query.boxes.track_boxes): the scene's depth maps, else depth rendered from the splat (as the
+    tracker reads it, saaf.tracks.stage.depth_source). Computed once at load, held in memory, never
+    written; {} for a run without tracks (every box then comes from the Gaussians). Background tracks
+    (table, floor, walls) keep the Gaussians' box. ``voxel``: the clustering cell of the Gaussians
+    (Locator.voxel), for the points' dominant cluster."""
+    from saaf.query.boxes import track_boxes
+    from saaf.tracks import TrackSet
+    from saaf.tracks.stage import depth_source
+
+    if run.manifest("tracks") is None:
+        return {}
+    tracks = TrackSet.load(run.stage_dir("tracks"))
+    if not tracks.object_ids:
+        return {}
+    maps = {f: tracks.id_map(f).astype(np.uint16) for f in tracks.frames}  # as masks.npz holds them
+    cameras = {f: scene.frames[f].camera for f in tracks.frames}
+    return track_boxes(maps, cameras, depth_source(run, scene), tracks.object_ids, voxel=voxel)
 
 
 def mask_to_rle(mask: np.ndarray) -> dict[str, Any]:
@@ -221,10 +243,12 @@ class LanguageField:
         background_tracks: Any = (),
         rgb_renderer: Any = None,
         run_path: Path | None = None,
+        track_boxes: dict[int, np.ndarray] | None = None,
     ) -> LanguageField:
         """A query model from parts in memory. Without ``decision`` the label bank and the decision are
         calibrated here, as the calibration stage does (saaf.calibration.decision.calibrate_decision);
-        :meth:`load` always reads the stored one."""
+        :meth:`load` always reads the stored one. ``track_boxes`` {track: [2, 3]} are the tracks' geometry
+        boxes (:func:`geometry_boxes`); without them every box comes from the Gaussians."""
         config = config or QueryConfig()
         background = frozenset(int(t) for t in background_tracks)
         track_ids, texts_of, feats = bank_inputs(space, labels, dict(text_bank or {}), encoder.encode_texts)
@@ -236,7 +260,7 @@ class LanguageField:
         return cls(
             FieldRender(scene, gaussians, features, rgb_renderer, config.cache_size),
             Decider(space, encoder, labels, bank, decision, config, background, label_features),
-            Locator.of(gaussians, features, decision.tau, config.box_sigmas),
+            Locator.of(gaussians, features, decision.tau, config.box_sigmas, config.box, track_boxes),
             run_path,
         )
 
@@ -271,8 +295,9 @@ class LanguageField:
         bank = {str(t): f.astype(np.float32) for t, f in zip(text["texts"], text["feats"], strict=True)}
         label_data = read_labels(run.require("labels"))
         background = [int(i["track_id"]) for i in label_data["instances"] if i.get("kind") == "background"]
+        scene = run.scene()
         return cls.assemble(
-            scene=run.scene(),
+            scene=scene,
             gaussians=gs,
             features=feats,
             space=space,
@@ -284,6 +309,9 @@ class LanguageField:
             background_tracks=background,
             rgb_renderer=SplatRGB(run.stage_dir("splat")),
             run_path=run.path,
+            track_boxes=geometry_boxes(run, scene, default_voxel(gs["means"].numpy()))
+            if config.box == "track"
+            else None,
         )
 
     def with_config(self, config: QueryConfig, decision: Decision | None = None) -> LanguageField:
@@ -300,8 +328,13 @@ class LanguageField:
             d.space, d.encoder, d.labels, d.bank, decision, config, d.background, d.label_features
         )
         locate = self.locate
-        if config.box_sigmas != locate.box_sigmas:
-            locate = dataclasses.replace(locate, box_sigmas=config.box_sigmas)
+        if config.box_sigmas != locate.box_sigmas or config.box != locate.box:
+            boxes = locate.track_boxes
+            if config.box == "track" and not boxes and self.run_path is not None:
+                boxes = geometry_boxes(Run.open(self.run_path), self.scene, locate.voxel)
+            locate = dataclasses.replace(
+                locate, box_sigmas=config.box_sigmas, box=config.box, track_boxes=boxes
+            )
         return LanguageField(self.render, decide, locate, self.run_path)
 
     # ---- rendering ------------------------------------------------------------------------------------
@@ -349,7 +382,9 @@ class LanguageField:
         if int(track_id) not in self.track_ids:
             raise SaafError("track", f"no track {track_id}; tracks are {', '.join(map(str, self.track_ids))}")
         q = self.prototype(track_id)
-        res = self.query_code(q, view, text=self.names[int(track_id)], force_specific=True)
+        res = self.query_code(
+            q, view, text=self.names[int(track_id)], force_specific=True, track_id=int(track_id)
+        )
         res.track_id = int(track_id)
         res.reason = "instance"
         return res
@@ -362,9 +397,11 @@ class LanguageField:
         timings: dict[str, float] | None = None,
         force_specific: bool = False,
         feature: np.ndarray | None = None,
+        track_id: int | None = None,
     ) -> QueryResult:
         """Score the code ``q`` [d] (of the text feature ``feature`` [D], when known): see :meth:`query`.
-        ``force_specific`` skips the ambiguity test."""
+        ``force_specific`` skips the ambiguity test; ``track_id`` names the track the box is of (default:
+        the answer's target)."""
         timings = dict(timings or {})
         if view is not None:
             self.render.check_view(view)
@@ -382,7 +419,8 @@ class LanguageField:
         if j.ambiguous:
             sel_idx, box, centroid = np.zeros(0, np.int64), None, None
         else:
-            sel = self.locate.select(j.retrieval_codes)
+            box_of = track_id if track_id is not None else None if j.target is None else j.target.track_id
+            sel = self.locate.select(j.retrieval_codes, box_of)
             sel_idx, box, centroid = sel.indices, sel.box, sel.centroid
         t3 = time.perf_counter()
         timings.update(score=(t1 - t0) * 1e3 + pixel_ms, render=render_ms, locate=(t3 - t2) * 1e3)
