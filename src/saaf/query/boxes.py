@@ -184,18 +184,19 @@ def locate_union(
 # Points are taken on every other pixel: the room's mean box IoU is the same at a stride of 1 and 2
 # (0.808 / 0.807), at a quarter of the points.
 GEOMETRY_STRIDE = 2
-# Per-axis trim of the box of a track's points: 0.5 % a side. On the room with scene depth, 0.2 / 0.5 / 1 /
-# 2 % gave box IoU 0.83 / 0.83 / 0.80 / 0.75 with the bottom taken to the support; 0.5 % leaves 20 of the
-# MAX_POINTS to a side against stray pixels.
-GEOMETRY_TRIM = 0.005
+# Per-axis trim of the box of a track's points: 0.2 % a side (8 of the MAX_POINTS). The constants below were
+# swept on the room and four table tops (seeds 11-14, fast preset, 24 views at 320x240; 77 object queries,
+# the mean of the five scenes' box IoU; benchmarks/box_bench.py's answers): with the scene's depth, trim
+# 0.2 / 0.5 / 1 % gave 0.947 / 0.938 / 0.92; with depth rendered from the splat 0.754 / 0.722 / 0.664.
+GEOMETRY_TRIM = 0.002
 # Multi-view consistency (a visual-hull test): a point is kept when it falls inside the track's mask in at
 # least this share of the frames where the track is seen and the point is in view. A pixel of the mask
 # that is not the object (background depth at its edge, a mask leaking onto a neighbour in some frames,
 # depth rendered from a blurry splat that lands behind or below the object) lands outside the mask in
-# the views that see it from elsewhere. Room (28 object queries), box IoU at a share of 0.3 / 0.5 / 0.7:
-# 0.83 / 0.82 / 0.84 with the scene's depth, 0.29 / 0.43 / 0.53 with depth rendered from the fast splat
-# (no test: 0.83 and 0.10; the Gaussians' box: 0.39). Testing "in the mask or behind the frame's depth"
-# instead keeps points hidden under the table (rendered depth: 0.39 at 0.8).
+# the views that see it from elsewhere. Five scenes as above, share 0 (no test) / 0.5 / 0.7 / 0.8: scene
+# depth 0.930 / 0.953 / 0.947 / 0.932, rendered depth (the room alone without the test: 0.10) - / 0.652 /
+# 0.754 / 0.760; 0.7 serves both. Testing "in the mask or behind the frame's depth" instead keeps points
+# hidden under the table (room, rendered depth: 0.39).
 HULL_SHARE = 0.7
 # Consistency is tested on at most this many of a track's points (seeded sample): projections cost
 # points x frames.
@@ -206,7 +207,9 @@ RING_PX = 3
 # under its rim): the box's bottom is lowered to the support height, the median height of the ring points
 # within SUPPORT_BAND x the box's largest side below its bottom and as far around its footprint; at least
 # SUPPORT_MIN_RING of them. Room, scene depth: the lowest visible point sat 0.3-1.9 cm above the surface
-# (bowls 1.2-1.9 cm of 14-18 cm wide: 0.13 of the largest side; balls 0.9-1.7 cm of 7-10 cm: 0.17).
+# (bowls 1.2-1.9 cm of 14-18 cm wide: 0.13 of the largest side; balls 0.9-1.7 cm of 7-10 cm: 0.17). Five
+# scenes: 0.866 without, 0.938 with it (band 0.25 and 0.5 alike). Only on measured depth: rendered depth
+# blurs the ring below the surface (0.754 without, 0.716 with), so track_boxes takes ``support``.
 SUPPORT_BAND = 0.25
 SUPPORT_MIN_RING = 20
 
@@ -329,15 +332,17 @@ def track_boxes(
     depth_of: Callable[[int], np.ndarray | None],
     tracks: Iterable[int] | None = None,
     voxel: float | None = None,
+    support: bool = True,
     seed: int = 0,
 ) -> dict[int, np.ndarray]:
     """{track: [2, 3] world box} from the tracks' pixels back-projected with depth (:func:`track_points`),
     the points that the other views contradict dropped (:func:`consistent`, on a seeded sample of at most
     MAX_POINTS), with ``voxel`` only their dominant spatial cluster kept (:func:`dominant_cluster`, as
     for the Gaussians: a small object's few pixels leave strays that the trim does not reach; the room's
-    lime, 4 cm, boxed 73 x 161 x 17 cm without it, 3 x 4 x 4 cm with it), boxed with a trim and the
-    bottom taken to the support (:func:`geometry_box`). Computed once when a query model loads; a query
-    then reads its target's box."""
+    lime, 4 cm, boxed 73 x 161 x 17 cm without it, 3 x 4 x 4 cm with it; five scenes 0.938 -> 0.947),
+    boxed with a trim and, with ``support`` (measured depth), the bottom taken to the support
+    (:func:`geometry_box`). Computed once when a query model loads; a query then reads its target's
+    box."""
     pts, ring, views = track_points(id_maps, cameras, depth_of, tracks)
     rng = np.random.default_rng(seed)
     out: dict[int, np.ndarray] = {}
@@ -347,7 +352,7 @@ def track_boxes(
         keep = consistent(p, t, views, cameras)
         if voxel is not None and keep.any():
             keep[keep] = dominant_cluster(p[keep], np.ones(int(keep.sum())), voxel)
-        box = geometry_box(p, ring[t], keep)
+        box = geometry_box(p, ring[t] if support else None, keep)
         if box is not None:
             out[t] = box
     return out

@@ -67,7 +67,8 @@ class QueryConfig:
     with the scene's depth, or depth rendered from the splat, computed per track at load:
     saaf.query.boxes.track_boxes) or 'gaussians' (the selected Gaussians' centres +- box_sigmas standard
     deviations, the box before). An answer over several tracks (walls) always uses 'gaussians'.
-    benchmarks/box_bench.py compares them (room: box IoU 0.39 -> 0.84)."""
+    benchmarks/box_bench.py compares them (box IoU with the scene's depth: room 0.39 -> 0.86, four table
+    tops 0.70 -> 0.97; with depth rendered from the fast splat 0.57 and 0.80)."""
     box_sigmas: float = 2.0
     """A 3D box spans its Gaussians' centres +- this many standard deviations along each axis (0: the box
     of the centres, which falls short of the object: saaf.query.boxes.locate gives the measurement); the

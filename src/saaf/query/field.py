@@ -129,7 +129,9 @@ def geometry_boxes(run: Run, scene: Any, voxel: float | None = None) -> dict[int
         return {}
     maps = {f: tracks.id_map(f).astype(np.uint16) for f in tracks.frames}  # as masks.npz holds them
     cameras = {f: scene.frames[f].camera for f in tracks.frames}
-    return track_boxes(maps, cameras, depth_source(run, scene), tracks.object_ids, voxel=voxel)
+    depth = depth_source(run, scene)
+    # The bottom goes to the support on measured depth only (saaf.query.boxes.SUPPORT_BAND says why).
+    return track_boxes(maps, cameras, depth, tracks.object_ids, voxel=voxel, support=scene.has_depth)
 
 
 def mask_to_rle(mask: np.ndarray) -> dict[str, Any]:

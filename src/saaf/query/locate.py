@@ -20,7 +20,8 @@ class Locator:
     with depth (``track_boxes`` {track: [2, 3]}, computed at load: saaf.query.boxes.track_boxes); an answer
     without one (a surface over several tracks, a track with no depth) falls back to "gaussians": the
     dominant spatial cluster of the selected Gaussians, their centres +- ``box_sigmas`` standard deviations
-    along each axis (0: the box of the centres). The room (28 object queries): box IoU 0.39 -> 0.84.
+    along each axis (0: the box of the centres). Box IoU (benchmarks/box_bench.py, scene depth): the room
+    0.39 -> 0.86, four table tops 0.69-0.71 -> 0.96-0.98.
     """
 
     means: np.ndarray  # [N, 3] world
