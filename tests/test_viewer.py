@@ -37,6 +37,10 @@ from saaf.scene.camera import Camera, look_at_gl
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 CHROMEDRIVER = shutil.which("chromedriver")
 WAIT_S = 420  # software WebGL on a loaded 2-core machine makes the page slow, never wrong
+# A browser test makes a dozen waits of up to WAIT_S: beside a CPU hog on both cores (load ~5, 2026-12-22) the
+# dialogue test ran past pytest's 600 s default while every step was still making progress (SwiftShader
+# draws the splat on the CPU at every animation frame), so the browser tests get a budget of their own.
+BROWSER_TEST_S = 1800
 
 
 # ---- geometry and rules (no run, no browser) ------------------------------------------------------------
@@ -299,6 +303,7 @@ def monkeypatch_module():
         yield mp
 
 
+@pytest.mark.timeout(BROWSER_TEST_S)
 def test_view_asks_and_narrows_in_the_browser(browser, served, expected, tmp_path):
     d = browser
     d.get(served.url())
@@ -351,6 +356,7 @@ def test_view_asks_and_narrows_in_the_browser(browser, served, expected, tmp_pat
     _until(lambda: instance_boxes() >= 2)
 
 
+@pytest.mark.timeout(BROWSER_TEST_S)
 def test_view_token_gate_and_missing_field_error(browser, small_run, tmp_path):
     run = tmp_path / "run"
     shutil.copytree(small_run, run, ignore=lambda d, names: ["field"] if Path(d) == Path(small_run) else [])
