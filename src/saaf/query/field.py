@@ -111,6 +111,11 @@ class QueryResult:
         return out
 
 
+# geometry_boxes per (run, tracks, depth source, voxel), in memory only: a few runs' worth (48 bytes a box).
+_GEOMETRY_CACHE: dict[tuple, dict[int, np.ndarray]] = {}
+_GEOMETRY_CACHE_SIZE = 8
+
+
 def geometry_boxes(run: Run, scene: Any, voxel: float | None = None) -> dict[int, np.ndarray]:
     """{object track: [2, 3] world box} of ``run``'s tracks from their pixels back-projected with depth
     (saaf.query.boxes.track_boxes): the scene's depth maps, else depth rendered from the splat (as the
@@ -122,8 +127,15 @@ def geometry_boxes(run: Run, scene: Any, voxel: float | None = None) -> dict[int
     from saaf.tracks import TrackSet
     from saaf.tracks.stage import depth_source
 
-    if run.manifest("tracks") is None:
+    manifest = run.manifest("tracks")
+    if manifest is None:
         return {}
+    # Variants of one run loaded in one process (eval's ablation, benchmarks) share the boxes: the tracks'
+    # digest, the depth source and the voxel name them; the splat's digest where depth is rendered.
+    splat = None if scene.has_depth else (run.manifest("splat") or {}).get("digest")
+    key = (str(run.path), manifest.get("digest"), bool(scene.has_depth), splat, voxel)
+    if key in _GEOMETRY_CACHE:
+        return {t: b.copy() for t, b in _GEOMETRY_CACHE[key].items()}
     tracks = TrackSet.load(run.stage_dir("tracks"))
     if not tracks.object_ids:
         return {}
@@ -131,7 +143,11 @@ def geometry_boxes(run: Run, scene: Any, voxel: float | None = None) -> dict[int
     cameras = {f: scene.frames[f].camera for f in tracks.frames}
     depth = depth_source(run, scene)
     # The bottom goes to the support on measured depth only (saaf.query.boxes.SUPPORT_BAND says why).
-    return track_boxes(maps, cameras, depth, tracks.object_ids, voxel=voxel, support=scene.has_depth)
+    boxes = track_boxes(maps, cameras, depth, tracks.object_ids, voxel=voxel, support=scene.has_depth)
+    while len(_GEOMETRY_CACHE) >= _GEOMETRY_CACHE_SIZE:
+        _GEOMETRY_CACHE.pop(next(iter(_GEOMETRY_CACHE)))
+    _GEOMETRY_CACHE[key] = boxes
+    return {t: b.copy() for t, b in boxes.items()}
 
 
 def mask_to_rle(mask: np.ndarray) -> dict[str, Any]:
