@@ -86,6 +86,20 @@ def test_a_mask_leaking_in_one_view_is_voted_out(views):
     assert consistent(clean[1], 1, grid_clean, cams).mean() > 0.95
 
 
+def test_eroding_the_mask_keeps_the_points_away_from_its_edge(views):
+    """``erode_px`` takes only the pixels that far inside each mask: fewer points and a box inside the
+    full one. The sides barely move (a side seen at a mask's edge in one view is inside the mask in the
+    views at right angles), the bottom rises: the lowest visible points lie at the mask's lower edge in
+    every view."""
+    cams, depth, ids = views
+    full, _, _ = track_points(ids, cams, depth.get)
+    inner, _, _ = track_points(ids, cams, depth.get, erode_px=2)
+    assert len(inner[1]) < 0.8 * len(full[1])
+    b_full, b_inner = geometry_box(full[1]), geometry_box(inner[1])
+    assert np.all(b_inner[0] >= b_full[0] - 0.001) and np.all(b_inner[1] <= b_full[1] + 0.001)
+    assert b_inner[0, 2] > b_full[0, 2] + 0.005
+
+
 def test_frames_without_depth_add_no_points(views):
     """A frame whose depth is unknown (None) adds no points; the box comes from the others."""
     cams, depth, ids = views

@@ -221,6 +221,7 @@ def track_points(
     tracks: Iterable[int] | None = None,
     stride: int = GEOMETRY_STRIDE,
     ring_px: int = RING_PX,
+    erode_px: int = 0,
 ) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray], dict[int, np.ndarray]]:
     """Back-project each track's pixels with depth, over every frame of ``id_maps`` {frame: [H, W] track
     ids} (``cameras`` {frame: Camera}, ``depth_of(frame)`` [H, W] z-depth in metres, 0 unknown, or None).
@@ -228,7 +229,11 @@ def track_points(
     Returns (points {track: [P, 3] world}, ring {track: [Q, 3] world points of the pixels within
     ``ring_px`` of its mask that are not its own}, views {frame: id map}, for :func:`consistent`). Only
     the ``tracks`` named (default: every id > 0) are kept; a frame without depth adds no points but still
-    takes part in the consistency test.
+    takes part in the consistency test. ``erode_px`` > 0 takes the points inside the mask eroded by that
+    many pixels (full resolution), away from its edge: off by default, as the offline tracker's masks
+    follow depth edges and the consistency test drops what leaks (room + four table tops, rendered depth:
+    box IoU 0.754 / 0.749 / 0.720 at 0 / 1 / 2 px; the room with scene depth, before the test: 0.78 /
+    0.74 / 0.72); masks from another segmenter may want it.
     """
     from scipy import ndimage
 
@@ -251,7 +256,11 @@ def track_points(
         for t in ids:
             own = ms == t
             around = ndimage.binary_dilation(own, iterations=max(1, round(ring_px / stride))) & ~own
-            pts.setdefault(t, []).append(world[own & known])
+            inner = own
+            if erode_px > 0:
+                full = m == t
+                inner = ndimage.binary_erosion(full, iterations=erode_px)[::stride, ::stride]
+            pts.setdefault(t, []).append(world[inner & known])
             ring.setdefault(t, []).append(world[around & known])
     out_p = {t: np.concatenate(v) for t, v in pts.items()}
     out_r = {t: np.concatenate(v) for t, v in ring.items()}
