@@ -9,8 +9,8 @@ Per object count: ``saaf synth --layout room`` (skipped when the scene is there)
 eval`` in fresh processes, each sampled once a second for its resident memory, so that every stage's
 seconds (from RUN/run.json) come with the peak memory seen while it ran, and a process past
 ``--max-rss-gib`` is stopped (the benchmark then fails, naming the stage's log). The sweep copies the
-fitted run's splat, tracks, labels and features and reruns only the autoencoder (+ calibration) and the
-field with ``--autoencoder.code-dim d``, then evaluates. A run or sweep point already fitted is reused
+fitted run's splat, tracks, labels and features and reruns only the autoencoder, the calibration and the
+field with ``saaf autoencoder --code-dim d``, then evaluates. A run or sweep point already fitted is reused
 (its first fit's samples are read back from WORK/<name>.rss). The offline preset SIMULATES the image
 encoder: the figures measure everything around the models, never recognition.
 """
@@ -330,8 +330,10 @@ def main() -> None:
                 room["sweep"][str(d)] = {**room["fit"], "reused": "the fit"}
                 continue
             sr = sweep_run(run, d)
+            # Calibration is a stage of its own (since ad99795): eval reads its thresholds.
             cmds = [
                 [*SAAF, "autoencoder", str(sr), "--code-dim", str(d)],
+                [*SAAF, "calibration", str(sr)],
                 [*SAAF, "field", str(sr), "--steps", str(steps)],
             ]
             room["sweep"][str(d)] = fit_and_eval(scene, sr, args.work, args.fast, cmds)
