@@ -177,6 +177,10 @@ def browser(tmp_path_factory):
     # cores a click on the software-WebGL page took longer (2026-12-22). Chrome() takes no ClientConfig,
     # so its connection's is raised here (every request reads it).
     driver.command_executor._client_config.timeout = WAIT_S
+    # Selenium's checks (is_displayed, clickable) run as scripts in the page, cut at 30 s by default: the
+    # page's main thread, busy drawing each frame in software, took longer beside the hog (load ~7).
+    driver.set_script_timeout(WAIT_S)
+    driver.set_page_load_timeout(WAIT_S)
     yield driver
     driver.quit()
 
