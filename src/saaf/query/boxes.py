@@ -178,25 +178,26 @@ def locate_union(
 
 
 # ---- boxes from geometry: a track's pixels back-projected with depth ------------------------------------
-# Measured on the 30-object room (fast preset, 640x480, scene depth, offline tracks; 28 object queries) and
+# Measured on the 30-object room (fast preset, 640x480, scene depth, offline tracks; 33 object queries) and
 # on table-top scenes of other seeds (benchmarks/box_bench.py): the box of an object's own back-projected
-# pixels reaches its visible surface, where the Gaussians' centres +- 2 std overshoot (room box IoU 0.39).
+# pixels reaches its visible surface, where the Gaussians' centres +- 2 std overshoot (room box IoU 0.39,
+# table tops 0.59-0.71 with sides 1.15 x the true ones on average).
 # Points are taken on every other pixel: the room's mean box IoU is the same at a stride of 1 and 2
 # (0.808 / 0.807), at a quarter of the points.
 GEOMETRY_STRIDE = 2
 # Per-axis trim of the box of a track's points: 0.2 % a side (8 of the MAX_POINTS). The constants below were
 # swept on the room and four table tops (seeds 11-14, fast preset, 24 views at 320x240; 77 object queries,
 # the mean of the five scenes' box IoU; benchmarks/box_bench.py's answers): with the scene's depth, trim
-# 0.2 / 0.5 / 1 % gave 0.947 / 0.938 / 0.92; with depth rendered from the splat 0.754 / 0.722 / 0.664.
+# 0.2 / 0.5 / 1 % gave 0.947 / 0.938 / 0.913; with depth rendered from the splat 0.754 / 0.722 / 0.664.
 GEOMETRY_TRIM = 0.002
 # Multi-view consistency (a visual-hull test): a point is kept when it falls inside the track's mask in at
 # least this share of the frames where the track is seen and the point is in view. A pixel of the mask
 # that is not the object (background depth at its edge, a mask leaking onto a neighbour in some frames,
 # depth rendered from a blurry splat that lands behind or below the object) lands outside the mask in
 # the views that see it from elsewhere. Five scenes as above, share 0 (no test) / 0.5 / 0.7 / 0.8: scene
-# depth 0.930 / 0.953 / 0.947 / 0.932, rendered depth (the room alone without the test: 0.10) - / 0.652 /
-# 0.754 / 0.760; 0.7 serves both. Testing "in the mask or behind the frame's depth" instead keeps points
-# hidden under the table (room, rendered depth: 0.39).
+# depth 0.930 / 0.953 / 0.947 / 0.932; rendered depth 0.652 / 0.754 / 0.760 at 0.5 / 0.7 / 0.8 (the room
+# alone without the test: 0.10); 0.7 serves both. Testing "in the mask or behind the frame's depth"
+# instead keeps points hidden under the table (room, rendered depth: 0.39).
 HULL_SHARE = 0.7
 # Consistency is tested on at most this many of a track's points (seeded sample): projections cost
 # points x frames.
@@ -208,7 +209,7 @@ RING_PX = 3
 # within SUPPORT_BAND x the box's largest side below its bottom and as far around its footprint; at least
 # SUPPORT_MIN_RING of them. Room, scene depth: the lowest visible point sat 0.3-1.9 cm above the surface
 # (bowls 1.2-1.9 cm of 14-18 cm wide: 0.13 of the largest side; balls 0.9-1.7 cm of 7-10 cm: 0.17). Five
-# scenes: 0.866 without, 0.938 with it (band 0.25 and 0.5 alike). Only on measured depth: rendered depth
+# scenes: 0.898 without, 0.947 with it (band 0.25 and 0.5 alike). Only on measured depth: rendered depth
 # blurs the ring below the surface (0.754 without, 0.716 with), so track_boxes takes ``support``.
 SUPPORT_BAND = 0.25
 SUPPORT_MIN_RING = 20
@@ -348,7 +349,7 @@ def track_boxes(
     the points that the other views contradict dropped (:func:`consistent`, on a seeded sample of at most
     MAX_POINTS), with ``voxel`` only their dominant spatial cluster kept (:func:`dominant_cluster`, as
     for the Gaussians: a small object's few pixels leave strays that the trim does not reach; the room's
-    lime, 4 cm, boxed 73 x 161 x 17 cm without it, 3 x 4 x 4 cm with it; five scenes 0.938 -> 0.947),
+    lime, 4 cm, boxed 73 x 161 x 17 cm without it, 3 x 4 x 4 cm with it; five scenes 0.937 -> 0.947),
     boxed with a trim and, with ``support`` (measured depth), the bottom taken to the support
     (:func:`geometry_box`). Computed once when a query model loads; a query then reads its target's
     box."""
