@@ -6,7 +6,8 @@ Everything is read from the language field itself: an instance's box and Gaussia
 closed-set query (``LanguageField.query_instance``), a surface is a background track (labels.json kind
 "background": table, shelf, counter, floor), and "on" is the surface with the most Gaussians in a band
 just under the object's box (saaf.query.boxes.support_of), else the nearest surface below it
-(:func:`support_beneath`: a room's boxes often stop short of the object's bottom). Scenes written with
+(:func:`support_beneath`: a box from the Gaussians, ``--box gaussians``, or from a track that sees only an
+object's upper part can stop short of its bottom). Scenes written with
 the background as id 0 have no surface tracks: their questions and replies use the other relations only.
 """
 
