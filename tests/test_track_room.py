@@ -33,7 +33,10 @@ def test_memory_estimate_grows_with_views_pixels_and_gaussians():
     more_px = estimate_fit_memory(_Scene(24, 640, 480), 2, 20_000)
     more_g = estimate_fit_memory(_Scene(24, 320, 240), 2, 2_000_000)
     assert more_views.tracker_bytes > small.tracker_bytes and more_views.splat_bytes > small.splat_bytes
-    assert more_px.tracker_bytes > 3 * small.tracker_bytes
+    # The tracker works at 320x240 at most (TracksConfig.max_pixels): 640x480 grows its full-size id maps.
+    assert more_px.tracker_bytes > small.tracker_bytes + 24 * (640 * 480 - 320 * 240) * 4 - 1
+    full = estimate_fit_memory(_Scene(24, 640, 480), 2, 20_000, track_pixels=0)
+    assert full.tracker_bytes > 3 * small.tracker_bytes
     assert more_g.splat_bytes > small.splat_bytes + 1_000_000 * 59 * 4
     no_splat = estimate_fit_memory(_Scene(24, 320, 240), 2, 20_000, splat=False)
     assert no_splat.splat_bytes == 0 and no_splat.tracker_bytes == small.tracker_bytes

@@ -68,6 +68,71 @@ class FrameData:
         return d
 
 
+class ScaledFrames(FrameData):
+    """A scene's frames at 1/``factor`` of their size (integer ``factor``): images averaged over each
+    ``factor`` x ``factor`` block, depth sampled at the block's centre pixel (an average would put points
+    between an object and what is behind it), cameras scaled to match. What the tracker reads when it
+    works below the images' resolution (``TracksConfig.max_pixels``); ``factor`` 1 is the scene's own."""
+
+    def __init__(
+        self,
+        scene: Scene,
+        factor: int,
+        depth_fn: Callable[[int], np.ndarray | None] | None = None,
+        cache_size: int = 16,
+    ) -> None:
+        super().__init__(scene, depth_fn, cache_size)
+        self.factor = int(factor)
+
+    def camera(self, i: int) -> Camera:
+        cam = self.scene.frames[i].camera
+        k = self.factor
+        if k == 1:
+            return cam
+        K = cam.K.copy()
+        K[:2] /= k
+        w, h = cam.width // k, cam.height // k
+        return Camera(K=K, w2c=cam.w2c.copy(), width=w, height=h, dist=cam.dist.copy(), model=cam.model)
+
+    def image(self, i: int) -> np.ndarray:
+        return self._cached("image", i, lambda j: block_mean(self.scene.load_image(j), self.factor))
+
+    def depth(self, i: int) -> np.ndarray | None:
+        def load(j: int) -> np.ndarray | None:
+            d = self._depth_fn(j)
+            return None if d is None else block_centre(d, self.factor)
+
+        return self._cached("depth", i, load)
+
+
+def block_mean(img: np.ndarray, k: int) -> np.ndarray:
+    """[H // k, W // k, ...] mean of each k x k block of ``img`` (the last rows / columns that do not fill
+    a block are dropped)."""
+    if k == 1:
+        return img
+    h, w = img.shape[0] // k * k, img.shape[1] // k * k
+    x = img[:h, :w]
+    return x.reshape(h // k, k, w // k, k, *x.shape[2:]).mean(axis=(1, 3)).astype(img.dtype)
+
+
+def block_centre(a: np.ndarray, k: int) -> np.ndarray:
+    """[H // k, W // k] sample of ``a`` at each k x k block's centre pixel (row and column ``k // 2``)."""
+    if k == 1:
+        return a
+    h, w = a.shape[0] // k * k, a.shape[1] // k * k
+    return np.ascontiguousarray(a[k // 2 : h : k, k // 2 : w : k])
+
+
+def upsample_ids(ids: np.ndarray, k: int, height: int, width: int) -> np.ndarray:
+    """[height, width] id map from one at 1/k of it (:class:`ScaledFrames`): each id repeated over its
+    k x k block, the rows / columns no block covered taking the nearest block's."""
+    if k == 1 and ids.shape == (height, width):
+        return ids
+    up = np.repeat(np.repeat(ids, k, axis=0), k, axis=1)[:height, :width]
+    pad = ((0, height - up.shape[0]), (0, width - up.shape[1]))
+    return np.pad(up, pad, mode="edge") if any(p[1] for p in pad) else up
+
+
 class Segmenter(ABC):
     """Class-agnostic mask proposals for one frame."""
 

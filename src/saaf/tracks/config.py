@@ -47,6 +47,14 @@ class TracksConfig:
             floor, each wall; see ``_one_track_per_plane``); False keeps them as tracked.
         reclaim: give an object track back its pixels in the frames it is missing from, where its surface
             went to another track (needs depth; see ``reclaim_hidden``); False keeps the loop's maps.
+        max_pixels: the tracker works on the frames at 1/k of their size, k the smallest integer that
+            leaves at most this many pixels a frame (``saaf.scene.limits.track_factor``), and brings its
+            masks back to full size (each id over its k x k block); 0: always at full size. Backends
+            whose settings are not in pixels (SAM2, which resizes every frame itself) see the full
+            frames. 76800 (320x240): the offline tracker's pixel-unit settings (bridge_px, close_px, the
+            pixel graph) were chosen and measured there, and the 30-object room rendered at 640x480
+            tracked worse at full size (seed 0: 24/29 objects with one track each with the tracker
+            before 44dfc10, seed 1: 25/30) than at half of it (28/29, 29/30), at 2-3 times the cost.
         offline, offline_propagation, sam2: backend settings.
     """
 
@@ -67,6 +75,7 @@ class TracksConfig:
     surface_span: float = 0.5
     per_surface: bool = True
     reclaim: bool = True
+    max_pixels: int = 76_800
     offline: OfflineSegmenterConfig = field(default_factory=OfflineSegmenterConfig)
     offline_propagation: OfflinePropagatorConfig = field(default_factory=OfflinePropagatorConfig)
     sam2: Sam2Config = field(default_factory=Sam2Config)
@@ -86,6 +95,7 @@ class TracksConfig:
             "surface_span",
         ):
             check_range(option_name(name), getattr(self, name), 0, 1)
+        check_range("--max-pixels", self.max_pixels, 0, integer=True)
         for name in ("num_sources", "min_frames", "top_k"):
             check_range(option_name(name), getattr(self, name), 1, integer=True)
         check_range("--merge-voxel", self.merge_voxel, above=0)
@@ -110,6 +120,8 @@ class TrackerBackend:
     check:       ``"module:function"`` of the stage's config raising a SaafError when the backend cannot
                  run here (``saaf.registry.Backend.check``: ``saaf fit`` runs it first), or None.
     settings:    the TracksConfig fields only this backend reads (``saaf.registry.Backend.settings``).
+    pixel_scaled: its settings are in pixels of the frames it sees, so it may track below the images'
+                 size (``TracksConfig.max_pixels``); False for a backend that resizes frames itself.
     """
 
     target: str
@@ -117,6 +129,7 @@ class TrackerBackend:
     digest: Callable[[TracksConfig], dict[str, Any]] | None = None
     check: str | None = None
     settings: tuple[str, ...] = ()
+    pixel_scaled: bool = False
 
 
 def _offline_backends(
@@ -147,7 +160,9 @@ TRACKERS: Registry[TrackerBackend] = Registry("tracking backend", "--backend")
 # offline_propagation is no backend's alone: reclaim_hidden reprojects with it after any backend.
 TRACKERS.register(
     "offline",
-    TrackerBackend("saaf.tracks.config:_offline_backends", needs_depth=True, settings=("offline",)),
+    TrackerBackend(
+        "saaf.tracks.config:_offline_backends", needs_depth=True, settings=("offline",), pixel_scaled=True
+    ),
 )
 TRACKERS.register(
     "sam2",
@@ -158,6 +173,14 @@ TRACKERS.register(
         settings=("sam2",),
     ),
 )
+
+
+def track_factor(cfg: TracksConfig, width: int, height: int) -> int:
+    """The k the tracker divides ``width`` x ``height`` frames by (``TracksConfig.max_pixels``,
+    ``saaf.scene.limits.track_factor``): 1 for a backend that is not ``pixel_scaled``."""
+    from saaf.scene.limits import track_factor as factor
+
+    return factor(width, height, cfg.max_pixels) if TRACKERS[cfg.backend].pixel_scaled else 1
 
 
 def build_backends(

@@ -12,8 +12,8 @@ import numpy as np
 from saaf.errors import SaafError
 from saaf.pipeline import Run, Stage, StageResult, stage_summary
 from saaf.scene.scene import Scene
-from saaf.tracks.base import FrameData
-from saaf.tracks.config import TRACKERS, TracksConfig, build_backends
+from saaf.tracks.base import ScaledFrames, upsample_ids
+from saaf.tracks.config import TRACKERS, TracksConfig, build_backends, track_factor
 from saaf.tracks.geometry import camera_order
 from saaf.tracks.loop import merge_and_filter, track_frames
 from saaf.tracks.surfaces import mark_background, reclaim_hidden
@@ -53,7 +53,11 @@ def track_scene(
     if not train:
         raise SaafError(scene.root, "the scene has no train views to track")
     depth_fn = depth_source(run, scene) if TRACKERS[cfg.backend].needs_depth or scene.has_depth else None
-    frames = FrameData(scene, depth_fn)
+    # The loop, the merge and the surface rules work at the tracker's size (TracksConfig.max_pixels);
+    # the maps come back to the images' size at the end.
+    full = scene.frames[train[0]].camera
+    k = track_factor(cfg, full.width, full.height)
+    frames = ScaledFrames(scene, k, depth_fn)
     segmenter, propagator = build_backends(cfg, frames, run.work_dir("tracks") if run is not None else None)
     t0 = time.perf_counter()
     order = camera_order(frames, train)
@@ -70,6 +74,10 @@ def track_scene(
             summary.update(reclaimed)
         summary["tracks"] = len(track_areas(maps))
     summary["seconds"] = round(time.perf_counter() - t0, 3)
+    summary["scale"] = 1.0 / k
+    if k > 1:
+        cams = {f: scene.frames[f].camera for f in maps}
+        maps = {f: upsample_ids(m, k, cams[f].height, cams[f].width) for f, m in maps.items()}
     ts = TrackSet.from_maps(maps, cfg.backend, cfg.top_k, kinds)
     if scene.has_instances:
         from saaf.tracks.metrics import track_metrics
