@@ -1,9 +1,11 @@
 """Presets as typed config trees: one ``PipelineConfig`` holds every stage's config.
 
 ``offline`` picks the backends that need no model weights (the image encoder is simulated from ground
-truth); ``real`` picks SAM2, the VLM labeller and CLIP. Every other setting is the stage owner's default.
+truth); ``real`` picks SAM2, the VLM labeller and CLIP. Both grow the splat's Gaussian counts with the
+training views' pixels (``SplatConfig.scale_to_pixels``). Every other setting is the stage owner's default.
 ``fast`` shrinks the optimisation stages so that a whole fit of the small built-in scene runs in about a
-minute on one CPU thread; the tests and the demo's quick mode use it. ``saaf fit`` parses this tree, so any
+minute on one CPU thread (a capture with more views gets as many field steps per view, a larger one as
+many Gaussians per pixel); the tests and the demo's quick mode use it. ``saaf fit`` parses this tree, so any
 preset value can be overridden on the command line (``--splat.steps 500 --tracks.min-frames 4``); ``saaf
 fit`` records the preset in run.json, and the stage commands start from the recorded one.
 """
@@ -21,6 +23,7 @@ from saaf.errors import SaafError
 from saaf.features.stage import FeaturesConfig
 from saaf.labels.stage import LabelsConfig
 from saaf.pipeline import Run, StageResult
+from saaf.splat.fit import SplatConfig
 from saaf.tracks.config import TracksConfig
 
 
@@ -87,6 +90,7 @@ def with_device(cfg: Any, device: str) -> Any:
 def offline() -> PipelineConfig:
     """No model weights: geometric tracker, WordNet labeller, SIMULATED image encoder (needs ground truth)."""
     return PipelineConfig(
+        splat=SplatConfig(scale_to_pixels=True),
         tracks=TracksConfig(backend="offline"),
         labels=LabelsConfig(backend="offline"),
         features=FeaturesConfig(encoder="simulated"),
@@ -96,6 +100,7 @@ def offline() -> PipelineConfig:
 def real() -> PipelineConfig:
     """The models: SAM2 tracker, VLM labeller (OpenAI-compatible endpoint), CLIP encoder."""
     return PipelineConfig(
+        splat=SplatConfig(scale_to_pixels=True),
         tracks=TracksConfig(backend="sam2"),
         labels=LabelsConfig(backend="vlm"),
         features=FeaturesConfig(encoder="clip"),
@@ -119,7 +124,8 @@ def fast(cfg: PipelineConfig) -> PipelineConfig:
         ),
         # The splat's resolution, every pixel each step: building full-resolution rendering matrices
         # (~0.9 CPU s a view at 320x240) would cost more than 150 steps do.
-        field=replace(cfg.field, steps=150, scale=None),
+        # 150 steps is 8 a training view of the built-in scene; a capture with more views gets as many.
+        field=replace(cfg.field, steps=150, visits_per_view=8.0, scale=None),
     )
 
 

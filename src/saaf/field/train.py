@@ -4,6 +4,7 @@ per pixel the code of the track covering it (the paper's best-frame embedding, o
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -35,6 +36,11 @@ class FieldConfig:
         targets: "best-frame" (the code of each track's best-frame image feature in every frame; the paper)
             or "per-frame" (that frame's own image feature; the LangSplat-style target / ablation).
         steps: optimisation steps, one training view per step.
+        visits_per_view: when > 0, at least this many steps per supervised training view (``steps``
+            rises to it), so that a capture with more views gets as many looks at each (the fast preset's
+            8: its 150 steps on the built-in scene's 18 training views; the 30-object room's 84 views at
+            150 steps saw each under 2 times, and 600 steps took its held-out mIoU 0.801 -> 0.815, seed 1,
+            fast). 0: ``steps`` as given.
         lr: Adam learning rate of the per-Gaussian features.
         loss: "l1" on the codes, "cos" (1 - cosine), or "l1+cos", on supervised pixels only. L1 is the
             default by measurement (benchmarks/field_bench.py, small run, 300 steps): held-out mean
@@ -64,6 +70,7 @@ class FieldConfig:
 
     targets: str = "best-frame"
     steps: int = 1500
+    visits_per_view: float = 0.0
     lr: float = 0.02
     loss: str = "l1"
     normalize_targets: bool = True
@@ -85,6 +92,7 @@ class FieldConfig:
         if self.loss not in LOSSES:
             raise SaafError("--loss", f"unknown loss {self.loss!r}; choose {', '.join(LOSSES)}")
         check_range("--steps", self.steps, 1, integer=True)
+        check_range("--visits-per-view", self.visits_per_view, 0)
         check_range("--lr", self.lr, above=0)
         check_range("--scale", self.scale, None, 1, above=0)
         check_range("--interleave", self.interleave, 1, 8, integer=True)
@@ -312,14 +320,15 @@ def train_field(run: Run, cfg: FieldConfig, out_dir: Path, work_dir: Path) -> di
     if not data:
         raise SaafError(run.stage_dir("tracks"), "the training views have no tracked pixels to supervise")
 
+    steps = field_steps(cfg, len(data))
     gs = {k: v.to(dev) for k, v in gs.items()}  # for views past the budget, rasterized on dev
     # Zero start: Gaussians that no supervised pixel sees keep a zero feature and never match a query.
     features = torch.zeros(len(gs["means"]), d, device=dev, requires_grad=True)
     opt = torch.optim.Adam([features], lr=cfg.lr)
     # The view order is fixed by the seed up front, so a resumed run visits the same views.
-    order = np.random.default_rng(cfg.seed).integers(len(data), size=cfg.steps)
+    order = np.random.default_rng(cfg.seed).integers(len(data), size=steps)
     # Each visit of a view takes its next pixel grid: the n-th visit of view v supervises grid n % k^2.
-    visit = np.zeros(cfg.steps, np.int64)
+    visit = np.zeros(steps, np.int64)
     seen = np.zeros(len(data), np.int64)
     for s, v in enumerate(order):
         visit[s], seen[v] = seen[v], seen[v] + 1
@@ -334,7 +343,7 @@ def train_field(run: Run, cfg: FieldConfig, out_dir: Path, work_dir: Path) -> di
         start = int(state["step"])
         history = [float(x) for x in state["history"].tolist()]
 
-    bar = tqdm(range(start, cfg.steps), desc=f"field ({cfg.targets})", initial=start, total=cfg.steps)
+    bar = tqdm(range(start, steps), desc=f"field ({cfg.targets})", initial=start, total=steps)
     for step in bar:
         grids = data[order[step]]
         view, target = grids[visit[step] % len(grids)]
@@ -345,7 +354,7 @@ def train_field(run: Run, cfg: FieldConfig, out_dir: Path, work_dir: Path) -> di
         history.append(loss.item())
         if step % 10 == 0:
             bar.set_postfix(loss=f"{np.mean(history[-10:]):.4f}")
-        if (step + 1) % cfg.checkpoint_every == 0 and step + 1 < cfg.steps:
+        if (step + 1) % cfg.checkpoint_every == 0 and step + 1 < steps:
             write_torch(
                 ckpt,
                 {
@@ -375,6 +384,7 @@ def train_field(run: Run, cfg: FieldConfig, out_dir: Path, work_dir: Path) -> di
         "code_dim": d,
         "gaussians": len(feats),
         "views": len(data),
+        "steps": steps,
         "scale": scale,
         "interleave": k,
         "final_loss": float(np.mean(history[-20:])),
@@ -382,6 +392,12 @@ def train_field(run: Run, cfg: FieldConfig, out_dir: Path, work_dir: Path) -> di
     }
     write_json(out_dir / "history.json", {"loss": history, "summary": summary})
     return summary
+
+
+def field_steps(cfg: FieldConfig, views: int) -> int:
+    """The steps a field of ``views`` supervised training views takes: ``cfg.steps``, raised to
+    ``cfg.visits_per_view`` per view when that is set."""
+    return max(cfg.steps, math.ceil(cfg.visits_per_view * views)) if cfg.visits_per_view > 0 else cfg.steps
 
 
 def _predict(gs: dict[str, torch.Tensor], view: Any, features: torch.Tensor) -> torch.Tensor:

@@ -64,6 +64,17 @@ class SplatConfig:
         init_box: the scene box of random_init "box", (xmin, ymin, zmin, xmax, ymax, zmax) in world units;
             unset: a cube around the point the cameras look at, as wide as the median camera sees at its
             distance (NeRF-synthetic: about +-1.45, where 3DGS uses +-1.3).
+        depth_top_up: a scene whose sparse points are fewer than ``init_points`` and that has depth maps
+            starts from all its points plus depth points up to ``init_points`` (the synthetic scenes
+            write 4000 points: the 30-object room's small objects had 0-6 of them, and kept 0-5
+            Gaussians after a fast fit).
+        scale_to_pixels: ``init_points`` and the cap on the Gaussians (``strategy.max_gaussians``,
+            ``mcmc.cap_max``) are for training views of ``saaf.scene.limits.SPLAT_REFERENCE_PIXELS``
+            (160x120, the built-in scene at downscale 2, where they were chosen); views with more pixels
+            get proportionally more, up to ``saaf.scene.limits.MAX_SCALED_GAUSSIANS``
+            (``saaf.scene.limits.scaled_count``), so that a Gaussian covers about as many pixels at any
+            image size. False (``saaf splat``'s default): the counts as given; ``saaf fit``'s presets
+            set True.
         strategy: densification (gsplat's DefaultStrategy rules and names), at saaf's schedule: from
             step 300, every 100 steps, until 70% of the steps, at most 20000 Gaussians.
         densify: "default" (``strategy``: clone, split and prune by image-plane gradients) or "mcmc"
@@ -99,6 +110,8 @@ class SplatConfig:
     random_init: str = "box"
     random_background: bool = False
     init_box: tuple[float, float, float, float, float, float] | None = None
+    depth_top_up: bool = True
+    scale_to_pixels: bool = False
     strategy: DefaultStrategy = dataclasses.field(
         default_factory=lambda: DefaultStrategy(
             refine_start_iter=300, refine_stop_iter=0, max_gaussians=20_000
@@ -239,6 +252,27 @@ def load_views(
     return views
 
 
+def pixel_budget(cfg: SplatConfig, scene: Scene) -> tuple[SplatConfig, dict[str, Any]]:
+    """``cfg`` with ``init_points`` and the Gaussian caps grown with the scene's training-view pixels
+    (``SplatConfig.scale_to_pixels``, ``saaf.scene.limits.scaled_count``), and what was chosen."""
+    from saaf.scene.limits import pixel_factor, scaled_count
+
+    cam = scene.frames[0].camera
+    w, h, d = cam.width, cam.height, scene.downscale
+    note: dict[str, Any] = {"pixel_factor": round(pixel_factor(w, h, d), 3), "scaled": cfg.scale_to_pixels}
+    if cfg.scale_to_pixels:
+        st, mc = cfg.strategy, cfg.mcmc
+        cfg = dataclasses.replace(
+            cfg,
+            init_points=scaled_count(cfg.init_points, w, h, d),
+            strategy=dataclasses.replace(st, max_gaussians=scaled_count(st.max_gaussians, w, h, d)),
+            mcmc=dataclasses.replace(mc, cap_max=scaled_count(mc.cap_max, w, h, d)),
+        )
+    cap = cfg.mcmc.cap_max if cfg.densify == "mcmc" else cfg.strategy.max_gaussians
+    note.update(init_points=cfg.init_points, max_gaussians=cap)
+    return cfg, note
+
+
 def scene_scale(cameras: list[Camera]) -> float:
     """1.1 x the largest distance of a camera from the cameras' centroid (3DGS / gsplat)."""
     centres = np.stack([c.center for c in cameras])
@@ -259,22 +293,16 @@ def initial_points(scene: Scene, train: list[int], cfg: SplatConfig) -> tuple[np
         if len(xyz) > cfg.init_points:
             pick = rng.choice(len(xyz), cfg.init_points, replace=False)
             xyz, rgb = xyz[pick], rgb[pick]
+        has_depth = all(scene.frames[i].depth_path is not None for i in train)
+        if cfg.depth_top_up and has_depth and len(xyz) < cfg.init_points:
+            more = depth_points(scene, train, cfg.init_points - len(xyz), rng)
+            if more is not None:
+                return np.concatenate([xyz, more[0]]), np.concatenate([rgb, more[1]]), "points+depth"
         return xyz, rgb, "points"
     if all(scene.frames[i].depth_path is not None for i in train):
-        per_view = max(1, math.ceil(cfg.init_points / len(train)))
-        xyz_all, rgb_all = [], []
-        for i in train:
-            depth = scene.load_depth(i)
-            img = scene.load_image(i)
-            world = scene.frames[i].camera.unproject(depth)
-            ok = np.flatnonzero((depth > 0).reshape(-1))
-            if len(ok) == 0:
-                continue
-            pick = rng.choice(ok, min(per_view, len(ok)), replace=False)
-            xyz_all.append(world.reshape(-1, 3)[pick])
-            rgb_all.append(img.reshape(-1, 3)[pick])
-        if xyz_all:
-            return np.concatenate(xyz_all), np.concatenate(rgb_all).astype(np.float64), "depth"
+        got = depth_points(scene, train, cfg.init_points, rng)
+        if got is not None:
+            return got[0], got[1], "depth"
     cams = [scene.frames[i].camera for i in train]
     if cfg.random_init == "box":
         # 3DGS's synthetic-scene initialisation: uniform points in a box, colours near grey.
@@ -293,6 +321,28 @@ def initial_points(scene: Scene, train: list[int], cfg: SplatConfig) -> tuple[np
         xyz.append(c.c2w[:3, :3] @ (ray * dist) + c.c2w[:3, 3])
     xyz = np.stack(xyz)
     return xyz, rng.uniform(0.3, 0.7, size=xyz.shape), "random-rays"
+
+
+def depth_points(
+    scene: Scene, train: list[int], n: int, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """About ``n`` points [P, 3] and colours [P, 3] back-projected from the train views' depth maps, the
+    same number from every view at random pixels with a depth; None when no view has one."""
+    per_view = max(1, math.ceil(n / len(train)))
+    xyz_all, rgb_all = [], []
+    for i in train:
+        depth = scene.load_depth(i)
+        img = scene.load_image(i)
+        world = scene.frames[i].camera.unproject(depth)
+        ok = np.flatnonzero((depth > 0).reshape(-1))
+        if len(ok) == 0:
+            continue
+        pick = rng.choice(ok, min(per_view, len(ok)), replace=False)
+        xyz_all.append(world.reshape(-1, 3)[pick])
+        rgb_all.append(img.reshape(-1, 3)[pick])
+    if not xyz_all:
+        return None
+    return np.concatenate(xyz_all), np.concatenate(rgb_all).astype(np.float64)
 
 
 def camera_box(cameras: list[Camera]) -> np.ndarray:
@@ -468,6 +518,7 @@ def fit_scene(
     torch.manual_seed(cfg.seed)
     device = cfg.device
     train = load_views(scene, train_idx, scene.downscale, device, alpha=cfg.random_background)
+    cfg, budget_note = pixel_budget(cfg, scene)
     scale = scene_scale([v.camera for v in train])
     bg = torch.tensor(scene.background_color, dtype=torch.float32, device=device)[None]
     chosen: DefaultStrategy | MCMCStrategy = cfg.mcmc if cfg.densify == "mcmc" else cfg.strategy
@@ -586,6 +637,7 @@ def fit_scene(
         "n_gaussians": len(g),
         "init": init_source,
         "resolution": [train[0].camera.width, train[0].camera.height],
+        "budget": budget_note,
         "seconds": round(time.perf_counter() - t0, 2),
         "fit_seconds": round(fit_seconds, 2),
         "probe_seconds": round(probe_s, 2),
