@@ -308,8 +308,9 @@ def main() -> None:
         camera = SceneSpec(scene).load().frames[0].camera
         room["image_size"] = [camera.width, camera.height]
         room["views"] = meta["synth"]["views"]
-        room["load"] = os.getloadavg()
         run = args.work / f"run{n}"
+        if "load" not in room or not (run / "field" / "language.pt").is_file():
+            room["load"] = os.getloadavg()  # at the fit's start: a later call reusing the fit keeps it
         if not args.sweep_only:
             if not (run / "field" / "language.pt").is_file():
                 room["commit"] = _commit()

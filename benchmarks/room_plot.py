@@ -4,7 +4,9 @@ Run: .venv/bin/python benchmarks/room_plot.py [--out benchmarks/results/room_sca
 
 Reads the room_bench results (benchmarks/room_bench.py) named in SOURCES and prints one markdown row per
 (object count, image size, code dimension): SaaF mIoU, AUROC, clarification recall, centroid error, box
-IoU, fit seconds and peak memory, with the views, the commit the fit ran and the load beside them. The
+IoU, fit seconds (a sweep point's: its own autoencoder, calibration and field, plus the reused stages'
+seconds of the fit it copies) and peak memory, with the views, the commit the fit ran and the load (1 min
+average at the fit's start, or at the sweep point's end) beside them. The
 plot draws each quality figure against the object count, one line per (image size, code dimension);
 the issue's checks (mIoU >= 0.70, AUROC >= 0.90) are drawn as dotted lines. Rooms were fitted on
 different days with different code (the commit column), so a step between two counts is the room's
