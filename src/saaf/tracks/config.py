@@ -43,6 +43,10 @@ class TracksConfig:
             same fraction decides joining a surface and lying beneath one.
         surface_border: fraction of its frames in which a surface's mask touches the image border.
         surface_span: fraction of the image width or height a surface's mask spans in its largest frame.
+        surface_span_frames: fraction of its frames in which a surface's mask spans ``surface_span``.
+            0.25 by measurement on the 30-object room (seed 0, 640x480 tracked at 320x240): its table,
+            counter, floor and walls spanned that much in 0.44-0.91 of their frames, two books lying on
+            the table and the floor, flat and filling the view in a close-up, in 0.06 and 0.08.
         per_surface: regroup the background tracks' pixels into one track per surface plane (table top,
             floor, each wall; see ``_one_track_per_plane``); False keeps them as tracked.
         reclaim: give an object track back its pixels in the frames it is missing from, where its surface
@@ -73,6 +77,7 @@ class TracksConfig:
     surface_planar: float = 0.8
     surface_border: float = 0.5
     surface_span: float = 0.5
+    surface_span_frames: float = 0.25
     per_surface: bool = True
     reclaim: bool = True
     max_pixels: int = 76_800
@@ -93,6 +98,7 @@ class TracksConfig:
             "surface_planar",
             "surface_border",
             "surface_span",
+            "surface_span_frames",
         ):
             check_range(option_name(name), getattr(self, name), 0, 1)
         check_range("--max-pixels", self.max_pixels, 0, integer=True)

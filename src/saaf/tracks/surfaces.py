@@ -80,6 +80,17 @@ def _under_a_surface(
     return None
 
 
+def _span(m: np.ndarray, t: int) -> float:
+    """The larger of the height and width fractions of the frame that track ``t``'s mask in the id map
+    ``m`` spans (0 when it is not there)."""
+    rows = np.flatnonzero((m == t).any(1))
+    if not len(rows):
+        return 0.0
+    cols = np.flatnonzero((m == t).any(0))
+    h, w = m.shape
+    return max((rows[-1] - rows[0] + 1) / h, (cols[-1] - cols[0] + 1) / w)
+
+
 def mark_background(
     maps: dict[int, np.ndarray], frames: FrameData, order: list[int], cfg: TracksConfig
 ) -> tuple[dict[int, np.ndarray], dict[int, str], dict[str, int]]:
@@ -103,9 +114,12 @@ def mark_background(
         if t not in pts or len(pts[t]) < 50:
             continue
         best = max(a, key=lambda f: (a[f], -f))
-        rows, cols = np.nonzero(maps[best] == t)
-        span = max((rows.max() - rows.min() + 1) / h, (cols.max() - cols.min() + 1) / w)
-        if border.get(t, 0) < cfg.surface_border * len(a) or span < cfg.surface_span:
+        if border.get(t, 0) < cfg.surface_border * len(a) or _span(maps[best], t) < cfg.surface_span:
+            continue
+        # A surface spans much of most views that see it; a flat object (a book on the floor) only of
+        # the close-ups it fills (TracksConfig.surface_span_frames).
+        wide = sum(_span(maps[f], t) >= cfg.surface_span for f in a)
+        if wide < cfg.surface_span_frames * len(a):
             continue
         planes = _surface_planes(pts[t], FLAT_TOL * zs[t], cfg.surface_planar)
         if planes:
