@@ -10,7 +10,8 @@ average at the fit's start, or at the sweep point's end) beside them. The
 plot draws each quality figure against the object count, one line per (image size, code dimension);
 the issue's checks (mIoU >= 0.70, AUROC >= 0.90) are drawn as dotted lines. Rooms were fitted on
 different days with different code (the commit column), so a step between two counts is the room's
-size and the code's change together where the commits differ.
+size and the code's change together where the commits differ; a refit of a room on later code (LATER)
+is drawn as a star beside its series.
 """
 
 from __future__ import annotations
@@ -25,7 +26,14 @@ from saaf.io import read_json
 ROOT = Path(__file__).resolve().parent
 RESULTS = ROOT / "results"
 # Result files, in the order a count found in several is listed.
-SOURCES = ("room_bench_fast.json", "room_bench_fast_640.json", "room_bench_60.json")
+SOURCES = (
+    "room_bench_fast.json",
+    "room_bench_fast_640.json",
+    "room_bench_60.json",
+    "room_bench_60_head.json",
+)
+# Files of a refit on later code: drawn as stars beside the series, not joined to it.
+LATER = ("room_bench_60_head.json",)
 FIGURES = (
     ("saaf_miou", "SaaF mIoU", 0.70),
     ("auroc", "ambiguity AUROC", 0.90),
@@ -133,24 +141,26 @@ def plot(data: list[dict], out: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(2, 3, figsize=(13, 7.5))
-    series: dict[tuple[str, int], list[dict]] = {}
+    series: dict[tuple[str, int, str], list[dict]] = {}
     for r in data:
-        series.setdefault((r["size"], r["d"]), []).append(r)
+        later = r["commit"] if r["file"] in LATER else ""
+        series.setdefault((r["size"], r["d"], later), []).append(r)
     colours = {3: "tab:red", 8: "tab:blue", 16: "tab:green", 32: "tab:purple"}
     counts = sorted({r["objects"] for r in data})
     panels = [*FIGURES, ("peak_gib", "peak memory (GiB)", None)]
     for ax, (key, title, check) in zip(axes.flat, panels, strict=True):
-        for (size, d), rs in sorted(series.items()):
+        for (size, d, later), rs in sorted(series.items()):
             rs = sorted((r for r in rs if r.get(key) is not None), key=lambda r: r["objects"])
             if not rs:
                 continue
-            style = "-o" if size == "640x480" else "--s"
+            style = "*" if later else "-o" if size == "640x480" else "--s"
             ax.plot(
                 [r["objects"] for r in rs],
                 [r[key] for r in rs],
                 style,
                 color=colours.get(d, "grey"),
-                label=f"{size}, d={d}",
+                label=f"{size}, d={d}" + (f", code of {later}" if later else ""),
+                markersize=11 if later else 6,
                 alpha=0.9,
             )
         if check is not None:
@@ -159,9 +169,10 @@ def plot(data: list[dict], out: Path) -> None:
         ax.set_xlabel("objects in the room")
         ax.set_xticks(counts)
         ax.grid(alpha=0.3)
-    axes.flat[0].legend(fontsize=7)
+    handles, labels = axes.flat[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=5, fontsize=8)
     fig.suptitle("saaf room layout, fast preset, 1 thread, seed 0 (offline preset: SIMULATED image encoder)")
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.08, 1, 1))
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=110)
 
