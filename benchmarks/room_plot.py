@@ -31,9 +31,11 @@ SOURCES = (
     "room_bench_fast_640.json",
     "room_bench_60.json",
     "room_bench_60_head.json",
+    "room_bench_30_s0.json",
+    "room_bench_30_s1.json",
 )
 # Files of a refit on later code: drawn as stars beside the series, not joined to it.
-LATER = ("room_bench_60_head.json",)
+LATER = ("room_bench_60_head.json", "room_bench_30_s0.json", "room_bench_30_s1.json")
 FIGURES = (
     ("saaf_miou", "SaaF mIoU", 0.70),
     ("auroc", "ambiguity AUROC", 0.90),
@@ -55,6 +57,11 @@ def _views(doc: dict, room: dict) -> int | None:
     if "views" in room:
         return int(room["views"])
     m = re.search(r"--views (\d+)", doc.get("scene", ""))
+    return int(m.group(1)) if m else None
+
+
+def _seed(doc: dict) -> int | None:
+    m = re.search(r"--seed (\d+)", doc.get("scene", ""))
     return int(m.group(1)) if m else None
 
 
@@ -82,6 +89,7 @@ def rows(sources: tuple[str, ...] = SOURCES) -> list[dict]:
                 "objects": int(count),
                 "size": _size(doc, room),
                 "views": _views(doc, room),
+                "seed": _seed(doc),
                 "commit": room.get("commit") or _committed_in(path),
                 "file": name,
                 "date": doc.get("date"),
@@ -119,15 +127,15 @@ def _fmt(v: object, digits: int = 3) -> str:
 def table(data: list[dict]) -> str:
     """The rows as a markdown table."""
     head = [
-        "objects", "size", "views", "d", "mIoU", "AUROC", "clar. recall", "centroid cm", "box IoU",
+        "objects", "seed", "size", "views", "d", "mIoU", "AUROC", "clar. recall", "centroid cm", "box IoU",
         "fit s", "peak GiB", "load", "code",
     ]  # fmt: skip
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for r in sorted(data, key=lambda r: (r["objects"], r["size"], r["d"])):
+    for r in sorted(data, key=lambda r: (r["objects"], r["size"], r["d"], r["seed"] or 0)):
         cells = [
-            r["objects"], r["size"], r["views"], r["d"], _fmt(r["saaf_miou"]), _fmt(r["auroc"]),
-            _fmt(r["clarification_recall"]), _fmt(r["centroid_error_cm"], 1), _fmt(r["box_iou"]),
-            _fmt(r["fit_s"], 0), _fmt(r["peak_gib"], 2), _fmt(r["load1"], 1), r["commit"],
+            r["objects"], _fmt(r["seed"]), r["size"], r["views"], r["d"], _fmt(r["saaf_miou"]),
+            _fmt(r["auroc"]), _fmt(r["clarification_recall"]), _fmt(r["centroid_error_cm"], 1),
+            _fmt(r["box_iou"]), _fmt(r["fit_s"], 0), _fmt(r["peak_gib"], 2), _fmt(r["load1"], 1), r["commit"],
         ]  # fmt: skip
         lines.append("| " + " | ".join(str(c) for c in cells) + " |")
     return "\n".join(lines)
@@ -171,7 +179,10 @@ def plot(data: list[dict], out: Path) -> None:
         ax.grid(alpha=0.3)
     handles, labels = axes.flat[0].get_legend_handles_labels()
     fig.legend(handles, labels, loc="lower center", ncol=5, fontsize=8)
-    fig.suptitle("saaf room layout, fast preset, 1 thread, seed 0 (offline preset: SIMULATED image encoder)")
+    fig.suptitle(
+        "saaf room layout, fast preset, 1 thread, seed 0 and a second seed's star at 30 "
+        "(offline preset: SIMULATED image encoder)"
+    )
     fig.tight_layout(rect=(0, 0.08, 1, 1))
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=110)
