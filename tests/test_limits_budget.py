@@ -15,6 +15,7 @@ from saaf.scene.limits import (
     scaled_count,
     track_factor,
 )
+from test_track_room import _Scene  # a scene of views of one size, all the estimate reads
 
 
 def test_gaussian_counts_grow_with_the_training_views_pixels_never_below_the_given():
@@ -44,16 +45,6 @@ def test_tracks_config_holds_the_limits_frame_budget_and_sam2_sees_full_frames()
     assert tracker_factor(TracksConfig(backend="sam2"), 640, 480) == 1
     with pytest.raises(Exception, match="max-pixels"):
         TracksConfig(max_pixels=-1)
-
-
-class _Cam:
-    def __init__(self, w: int, h: int) -> None:
-        self.width, self.height = w, h
-
-
-class _Scene:
-    def __init__(self, views: int, w: int, h: int) -> None:
-        self.frames = [type("F", (), {"camera": _Cam(w, h)})() for _ in range(views)]
 
 
 def test_memory_estimate_counts_the_scaled_cap_and_the_trackers_frame_size():

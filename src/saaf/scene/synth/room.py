@@ -110,19 +110,9 @@ LARGE_ROOM = RoomPlan(
     (
         *SURFACES,
         Surface("desk", DESK[0], (DESK[1][0] - 0.06, DESK[1][1] - 0.06), DESK[2], "desk"),
-        Surface(
-            "bookcase",
-            BOOKCASE[0],
-            (BOOKCASE[1][0] - 0.04, BOOKCASE[1][1] - 0.03),
-            BOOKCASE[2][0],
-            "bookcase",
-        ),
-        Surface(
-            "bookcase",
-            BOOKCASE[0],
-            (BOOKCASE[1][0] - 0.04, BOOKCASE[1][1] - 0.03),
-            BOOKCASE[2][1],
-            "bookcase",
+        *(
+            Surface("bookcase", BOOKCASE[0], (BOOKCASE[1][0] - 0.04, BOOKCASE[1][1] - 0.03), z, "bookcase")
+            for z in BOOKCASE[2]
         ),
         Surface("floor", FLOOR_PATCH_2[0], FLOOR_PATCH_2[1], 0.0, "floor2"),
     ),
