@@ -236,8 +236,6 @@ def track_points(
     box IoU 0.754 / 0.749 / 0.720 at 0 / 1 / 2 px; the room with scene depth, before the test: 0.78 /
     0.74 / 0.72); masks from another segmenter may want it.
     """
-    from scipy import ndimage
-
     want = None if tracks is None else {int(t) for t in tracks}
     pts: dict[int, list[np.ndarray]] = {}
     ring: dict[int, list[np.ndarray]] = {}
